@@ -1,0 +1,46 @@
+"""MIND-CAVs wire contract: every message type, key expressions, codec and small Zenoh glue."""
+
+from .audit import GENESIS_HASH, ActivePlan, AuditRecord, canonical_bytes, compute_hash, seal
+from .base import SCHEMA_VERSION, WireModel
+from .codec import DecodeError, decode, encode
+from .goals import Goal, GoalPhraseError, KeepLaneGoal, ReachLaneGoal, TakeExitGoal, parse_goal_phrase
+from .intent import (
+    AckDecision,
+    Constraints,
+    Decision,
+    DecisionKind,
+    ErrorReply,
+    Intent,
+    IntentRequest,
+    Maneuver,
+    NackDecision,
+    Plan,
+    PlanDecision,
+    PlanPrimitive,
+    PriorityClass,
+    ValidatorVerdict,
+)
+from .keys import Keys, last_chunk
+from .kinematics import BSM, Observation, SceneGrid
+from .scenario import (
+    ExitSpec,
+    RoadSpec,
+    ScenarioError,
+    ScenarioSpec,
+    VehicleSpec,
+    builtin_scenario_names,
+    load_scenario,
+)
+from .sim import (
+    ArbiterStatus,
+    Control,
+    Mode,
+    RunInfo,
+    RunManifest,
+    TelemetryFrame,
+    Tick,
+    VehicleStatus,
+    VehicleTelemetry,
+)
+
+__all__ = [name for name in dir() if not name.startswith("_")]

@@ -1,0 +1,72 @@
+"""Audit record R = <I, P, P-hat, o, d> with ids, sequence number, times and its hash chain."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+from pydantic import Field
+
+from .base import SCHEMA_VERSION, WireModel
+from .intent import DecisionKind, Intent, Plan, ValidatorVerdict
+from .kinematics import Observation
+
+GENESIS_HASH = "0" * 64
+
+
+class ActivePlan(WireModel):
+    """An approved plan in the arbiter's database D, with the state it started from."""
+
+    vehicle_id: str
+    request_id: str
+    plan: Plan
+    start_step: int
+    start_sim_time_s: float
+    start_x_m: float
+    start_lane: int
+    start_speed_mps: float
+
+
+class AuditRecord(WireModel):
+    """One arbitration outcome, immutable once written; `hash` covers every other field."""
+
+    schema_version: int = SCHEMA_VERSION
+    record_id: str
+    mec_id: str
+    seq: int = Field(ge=0, description="Per-MEC sequence number, gap-free")
+    run_id: str
+    request_id: str
+    vehicle_id: str
+    kind: DecisionKind
+    step: int
+    sim_time_s: float
+    effective_step: int
+    wall_time_unix_s: float
+    arbitration_latency_ms: float
+    reasoner: str
+    config_version: str
+    intent: Intent
+    plan: Plan
+    approved_plan: Plan | None
+    observation: Observation
+    rationale: str
+    verdict: ValidatorVerdict
+    context: tuple[ActivePlan, ...] = Field(default=(), description="Active plans the decision was taken against")
+    prev_hash: str
+    hash: str = ""
+
+
+def canonical_bytes(record: AuditRecord) -> bytes:
+    """Canonical encoding hashed into the chain: sorted-key compact JSON of all fields but `hash`."""
+    data = record.model_dump(mode="json", exclude={"hash"})
+    return json.dumps(data, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+
+
+def compute_hash(record: AuditRecord) -> str:
+    """SHA-256 of the record's canonical encoding (which includes `prev_hash`)."""
+    return hashlib.sha256(canonical_bytes(record)).hexdigest()
+
+
+def seal(record: AuditRecord) -> AuditRecord:
+    """Return the record with its `hash` filled in."""
+    return record.model_copy(update={"hash": compute_hash(record)})

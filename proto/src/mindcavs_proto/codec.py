@@ -1,0 +1,39 @@
+"""Codec: wire models to and from JSON bytes (UTF-8), with type adapters for unions."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any, TypeVar
+
+from pydantic import TypeAdapter, ValidationError
+
+T = TypeVar("T")
+
+ENCODING = "application/json"
+
+
+class DecodeError(ValueError):
+    """A payload that is not a valid message of the expected type; the message says why."""
+
+
+@lru_cache(maxsize=None)
+def _adapter(message_type: Any) -> TypeAdapter[Any]:
+    return TypeAdapter(message_type)
+
+
+def encode(message: Any) -> bytes:
+    """Serialise a wire model (or a union member) to compact JSON bytes."""
+    return message.model_dump_json().encode("utf-8")
+
+
+def decode(message_type: type[T] | Any, payload: bytes | bytearray | memoryview | str) -> T:
+    """Parse bytes into `message_type` (a model class or an Annotated union); DecodeError on failure."""
+    raw = payload if isinstance(payload, str) else bytes(payload)
+    try:
+        return _adapter(message_type).validate_json(raw)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc']) or '(root)'}: {err['msg']}" for err in exc.errors()[:8]
+        )
+        name = getattr(message_type, "__name__", str(message_type))
+        raise DecodeError(f"invalid {name}: {problems}") from None

@@ -1,0 +1,86 @@
+"""Key-expression builders: the only place where Zenoh key strings are spelled (variable chunks last)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ROOT = "mindcavs/@v1"
+SERVICES = ("sim-conductor", "vehicle-agent", "mec-arbiter", "cloud-audit")
+
+
+def _chunk(value: str, what: str) -> str:
+    if not value or any(c in value for c in "/*$?#@ "):
+        raise ValueError(f"{what} {value!r} is not a valid key-expression chunk")
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    """All key expressions of one region (one MEC coverage area)."""
+
+    region: str = "local"
+
+    def __post_init__(self) -> None:
+        _chunk(self.region, "region")
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.region}"
+
+    def bsm(self, vehicle_id: str) -> str:
+        return f"{self.prefix}/bsm/{_chunk(vehicle_id, 'vehicle id')}"
+
+    def bsm_all(self) -> str:
+        return f"{self.prefix}/bsm/*"
+
+    def intent(self, vehicle_id: str) -> str:
+        return f"{self.prefix}/intent/{_chunk(vehicle_id, 'vehicle id')}"
+
+    def intent_all(self) -> str:
+        return f"{self.prefix}/intent/*"
+
+    def arbiter_request(self, vehicle_id: str) -> str:
+        return f"{self.prefix}/arbiter/request/{_chunk(vehicle_id, 'vehicle id')}"
+
+    def arbiter_request_all(self) -> str:
+        return f"{self.prefix}/arbiter/request/*"
+
+    def arbiter_status(self) -> str:
+        return f"{self.prefix}/arbiter/status"
+
+    def control(self, vehicle_id: str) -> str:
+        return f"{self.prefix}/control/{_chunk(vehicle_id, 'vehicle id')}"
+
+    def control_all(self) -> str:
+        return f"{self.prefix}/control/*"
+
+    def tick(self) -> str:
+        return f"{self.prefix}/sim/tick"
+
+    def telemetry(self) -> str:
+        return f"{self.prefix}/telemetry"
+
+    def manifest(self, run_id: str) -> str:
+        return f"{self.prefix}/runs/manifest/{_chunk(run_id, 'run id')}"
+
+    def manifest_all(self) -> str:
+        return f"{self.prefix}/runs/manifest/*"
+
+    def audit(self, mec_id: str) -> str:
+        return f"{self.prefix}/audit/{_chunk(mec_id, 'MEC id')}"
+
+    def audit_all(self) -> str:
+        return f"{self.prefix}/audit/*"
+
+    def alive(self, service: str, instance: str) -> str:
+        if service not in SERVICES:
+            raise ValueError(f"unknown service {service!r}; known: {', '.join(SERVICES)}")
+        return f"{self.prefix}/alive/{service}/{_chunk(instance, 'instance')}"
+
+    def alive_all(self, service: str | None = None) -> str:
+        return f"{self.prefix}/alive/{service}/*" if service else f"{self.prefix}/alive/**"
+
+
+def last_chunk(key_expr: object) -> str:
+    """The rightmost chunk of a concrete key (e.g. the vehicle id of a control key)."""
+    return str(key_expr).rsplit("/", 1)[-1]

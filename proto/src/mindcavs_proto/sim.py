@@ -1,0 +1,96 @@
+"""Simulation-side messages: lockstep tick, control command, telemetry frame, run info and manifest."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from .base import SCHEMA_VERSION, WireModel
+from .intent import DecisionKind
+from .kinematics import BSM
+from .scenario import ScenarioSpec
+
+Mode = Literal["ia", "fcfs", "marl", "mind"]
+VehicleStatus = Literal["cruising", "awaiting_approval", "executing", "fallback"]
+
+
+class RunInfo(WireModel):
+    """Everything a service needs to take part in one run; carried by the run's first tick."""
+
+    run_id: str
+    scenario: ScenarioSpec
+    mode: Mode
+    seed: int
+
+
+class Tick(WireModel):
+    """Lockstep clock: the world state at `step`; every live agent answers with one Control for it.
+
+    `requests_closed` lists the request ids that agents submitted during step - 1, so the arbiter
+    knows the batch of that step is complete and can decide it in priority order.
+    """
+
+    schema_version: int = SCHEMA_VERSION
+    run_id: str
+    step: int = Field(ge=0)
+    sim_time_s: float = Field(ge=0)
+    bsms: tuple[BSM, ...]
+    requests_closed: tuple[str, ...] = ()
+    run: RunInfo | None = Field(default=None, description="Present on step 0 of every run")
+    final: bool = Field(default=False, description="True on the last tick of a run; no control is expected")
+
+
+class Control(WireModel):
+    """A vehicle agent's command for one step: lane and speed targets for the low-level controllers."""
+
+    schema_version: int = SCHEMA_VERSION
+    run_id: str
+    vehicle_id: str
+    step: int = Field(ge=0)
+    target_lane: int = Field(ge=1, description="Paper numbering: 1 = leftmost")
+    target_speed_mps: float = Field(ge=0)
+    status: VehicleStatus = "cruising"
+    request_id: str | None = Field(default=None, description="Set when an intent request was sent this step")
+
+
+class VehicleTelemetry(WireModel):
+    """One vehicle in a telemetry frame (the run contract's fields)."""
+
+    vehicle_id: str
+    x_m: float
+    y_m: float
+    speed_mps: float
+    lane: int
+    heading_rad: float
+
+
+class TelemetryFrame(WireModel):
+    """One 0.1 s frame of `telemetry.jsonl`."""
+
+    step: int
+    sim_time_s: float
+    vehicles: tuple[VehicleTelemetry, ...]
+
+
+class RunManifest(WireModel):
+    """What is needed to reproduce a run: scenario, mode, seed, versions and a hash of the config."""
+
+    schema_version: int = SCHEMA_VERSION
+    run_id: str
+    scenario: str
+    mode: Mode
+    seed: int
+    dt_s: float
+    package_versions: dict[str, str]
+    config_hash: str
+    scenario_spec: ScenarioSpec
+
+
+class ArbiterStatus(WireModel):
+    """Answer of the arbiter's status queryable: decision counts for a run."""
+
+    mec_id: str
+    run_id: str | None
+    decisions: dict[DecisionKind, int]
+    active_plans: int
