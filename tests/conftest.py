@@ -10,17 +10,22 @@ from mindcavs_proto.bus import open_session
 from mindcavs_proto.settings import ZenohSettings
 
 
-def free_port() -> int:
-    """A TCP port that was free a moment ago on 127.0.0.1."""
+def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
 @pytest.fixture
+def free_port():
+    """Callable returning a TCP port that was free a moment ago on 127.0.0.1."""
+    return _free_port
+
+
+@pytest.fixture
 def zenoh_endpoint() -> Iterator[str]:
     """Start a Zenoh router (zenoh-python in router mode) and yield its `tcp/127.0.0.1:PORT` endpoint."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
     router = open_session(ZenohSettings(zenoh_mode="router", zenoh_listen=endpoint))
     try:
         yield endpoint
