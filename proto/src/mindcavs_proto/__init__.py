@@ -41,6 +41,7 @@ from .sim import (
     Tick,
     VehicleStatus,
     VehicleTelemetry,
+    run_id,
 )
 
 __all__ = [name for name in dir() if not name.startswith("_")]

@@ -77,8 +77,9 @@ def query(
     reply_type: Any,
     timeout_s: float,
 ) -> Any | None:
-    """Send one request and wait for the first reply; None when nobody answered within `timeout_s`."""
-    replies = session.get(key, payload=encode(request), encoding=ENCODING, timeout=timeout_s)
+    """Send one request (None: no payload) and wait for the first reply; None when nobody answered in time."""
+    payload = encode(request) if request is not None else None
+    replies = session.get(key, payload=payload, encoding=ENCODING, timeout=timeout_s)
     for reply in replies:
         return _read_reply(reply, reply_type)
     return None

@@ -15,6 +15,11 @@ Mode = Literal["ia", "fcfs", "marl", "mind"]
 VehicleStatus = Literal["cruising", "awaiting_approval", "executing", "fallback"]
 
 
+def run_id(scenario_name: str, mode: str, seed: int) -> str:
+    """Deterministic run id: the same scenario, mode and seed always name the same run."""
+    return f"{scenario_name}-{mode}-s{seed}"
+
+
 class RunInfo(WireModel):
     """Everything a service needs to take part in one run; carried by the run's first tick."""
 

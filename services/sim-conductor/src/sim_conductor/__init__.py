@@ -1,0 +1,1 @@
+"""Simulation conductor: steps the highway-env world in lockstep and runs experiments."""

@@ -1,0 +1,244 @@
+"""Conductor node: drives the lockstep over Zenoh and turns runs into files (thin adapter over domain/)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from mindcavs_proto import (
+    ArbiterStatus,
+    Control,
+    Keys,
+    RunInfo,
+    ScenarioSpec,
+    TelemetryFrame,
+    Tick,
+    last_chunk,
+)
+from mindcavs_proto import bus
+
+from .domain.goals import all_goals_satisfied
+from .domain.metrics import compute_metrics
+from .domain.world import World
+from .runfiles import build_manifest, merge_results, write_json, write_telemetry
+
+log = logging.getLogger("sim_conductor")
+
+
+class ConductorError(RuntimeError):
+    """The experiment cannot go on (peers missing, stopped); the message says which and why."""
+
+
+@dataclass
+class _StepControls:
+    """Controls received for the step being waited on, guarded by a condition variable."""
+
+    run_id: str = ""
+    step: int = -1
+    received: dict[str, Control] = field(default_factory=dict)
+
+
+class Conductor:
+    """Runs experiments: one lockstep loop per run, files per run, results.json at the end of each run."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        *,
+        control_timeout_s: float,
+        start_timeout_s: float,
+        status_timeout_s: float,
+        stop: threading.Event | None = None,
+    ) -> None:
+        self._session = session
+        self._keys = keys
+        self._control_timeout_s = control_timeout_s
+        self._start_timeout_s = start_timeout_s
+        self._status_timeout_s = status_timeout_s
+        self._stop = stop or threading.Event()
+        self._cond = threading.Condition()
+        self._controls = _StepControls()
+        self._alive_agents: set[str] = set()
+        self._tick_pub = session.declare_publisher(keys.tick())
+        self._telemetry_pub = session.declare_publisher(keys.telemetry())
+        self._subscriber = bus.subscribe(session, keys.control_all(), Control, self._on_control)
+        self._liveliness_sub = session.liveliness().declare_subscriber(
+            keys.alive_all("vehicle-agent"), self._on_agent_liveliness, history=True
+        )
+
+    # --- Zenoh callbacks (zenoh threads): only record and notify -------------------------------
+
+    def _on_control(self, control: Control, key: str) -> None:
+        if last_chunk(key) != control.vehicle_id:
+            log.warning("control for %s arrived on %s; dropped", control.vehicle_id, key)
+            return
+        with self._cond:
+            c = self._controls
+            if control.run_id == c.run_id and control.step == c.step:
+                c.received[control.vehicle_id] = control
+                self._cond.notify_all()
+
+    def _on_agent_liveliness(self, sample: zenoh.Sample) -> None:
+        vehicle_id = last_chunk(sample.key_expr)
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive_agents.add(vehicle_id)
+            else:
+                self._alive_agents.discard(vehicle_id)
+                log.error("vehicle-agent %s is gone", vehicle_id)
+            self._cond.notify_all()
+
+    # --- experiment -------------------------------------------------------------------------
+
+    def wait_for_peers(self, scenario: ScenarioSpec, mode: str) -> None:
+        """Block until every scenario vehicle's agent (and the arbiter in mind mode) is alive."""
+        wanted = {v.vehicle_id for v in scenario.vehicles}
+        deadline = time.monotonic() + self._start_timeout_s
+        with self._cond:
+            while not wanted <= self._alive_agents:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._stop.is_set():
+                    missing = ", ".join(sorted(wanted - self._alive_agents))
+                    raise ConductorError(f"vehicle agents not alive after {self._start_timeout_s:.0f} s: {missing}")
+                self._cond.wait(min(remaining, 0.2))
+        if mode in ("mind", "fcfs"):
+            while not bus.alive_instances(self._session, self._keys.alive_all("mec-arbiter"), timeout_s=0.5):
+                if time.monotonic() > deadline or self._stop.is_set():
+                    raise ConductorError(f"mode {mode!r} needs the mec-arbiter, which is not alive")
+                time.sleep(0.1)
+
+    def run_experiment(self, scenario: ScenarioSpec, mode: str, seed: int, runs: int, out_dir: Path) -> dict[str, Any]:
+        """Run `runs` runs with seeds seed..seed+runs-1; write run folders and results.json; return results."""
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.wait_for_peers(scenario, mode)
+        results: dict[str, Any] = {}
+        for index in range(runs):
+            run_seed = seed + index
+            entry = self.run_once(scenario, mode, run_seed, out_dir)
+            results = merge_results(out_dir / "results.json", [entry])
+            log.info(
+                "run %d/%d %s: completed=%s time=%.1f s gaps=%d brakes=%d/%d decisions=%s",
+                index + 1, runs, entry["run_id"], entry["completed"], entry["completion_time_s"],
+                entry["gap_violations"], entry["unnecessary_braking"], entry["unnecessary_braking_windowed"],
+                entry["decisions"],
+            )
+        return results
+
+    def run_once(self, scenario: ScenarioSpec, mode: str, seed: int, out_dir: Path) -> dict[str, Any]:
+        """One lockstep run; returns its results.json entry."""
+        manifest = build_manifest(scenario, mode, seed)
+        run_id = manifest.run_id
+        run_dir = out_dir / run_id
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json(run_dir / "manifest.json", manifest.model_dump(mode="json"))
+        bus.publish(self._session, self._keys.manifest(run_id), manifest)
+
+        world = World(scenario, seed=seed)
+        info = RunInfo(run_id=run_id, scenario=scenario, mode=mode, seed=seed)  # type: ignore[arg-type]
+        frames: list[TelemetryFrame] = []
+        failed: set[str] = set()
+        requests_closed: tuple[str, ...] = ()
+        max_steps = int(round(scenario.timeout_s / scenario.dt_s))
+        wall_start = time.perf_counter()
+        while True:
+            if self._stop.is_set():
+                raise ConductorError("stopped by signal")
+            step, sim_time_s = world.step, world.sim_time_s
+            frame = world.frame()
+            frames.append(frame)
+            self._telemetry_pub.put(frame.model_dump_json())
+            final = all_goals_satisfied(scenario, frame) or step >= max_steps
+            bsms = world.bsms()
+            with self._cond:  # arm the control collector before the tick can be answered
+                self._controls = _StepControls(run_id=run_id, step=step)
+            tick = Tick(
+                run_id=run_id, step=step, sim_time_s=sim_time_s, bsms=bsms, requests_closed=requests_closed,
+                run=info if step == 0 else None, final=final,
+            )
+            for bsm in bsms:
+                bus.publish(self._session, self._keys.bsm(bsm.vehicle_id), bsm)
+            self._tick_pub.put(tick.model_dump_json())
+            if final:
+                break
+            controls = self._collect_controls(scenario, failed)
+            requests = []
+            for vehicle_id, control in sorted(controls.items()):
+                world.apply_control(vehicle_id, control.target_lane, control.target_speed_mps)
+                if control.request_id:
+                    requests.append(control.request_id)
+            requests_closed = tuple(requests)
+            world.advance()
+        wall_s = time.perf_counter() - wall_start
+
+        write_telemetry(run_dir / "telemetry.jsonl", frames)
+        metrics = compute_metrics(scenario, frames)
+        decisions = self._decision_counts(run_id) if mode in ("mind", "fcfs") else {"ACK": 0, "PLAN": 0, "NACK": 0}
+        entry = {
+            "run_id": run_id,
+            "scenario": scenario.name,
+            "mode": mode,
+            "seed": seed,
+            **{k: metrics.as_dict()[k] for k in (
+                "completed", "completion_time_s", "gap_violations", "unnecessary_braking",
+                "unnecessary_braking_windowed",
+            )},
+            "min_pair_distance_m": metrics.as_dict().get("min_pair_distance_m"),
+            "decisions": decisions,
+            "failed_agents": sorted(failed),
+            "steps": len(frames),
+            "wall_time_s": round(wall_s, 3),
+            "dir": str(run_dir),
+        }
+        write_json(run_dir / "metrics.json", entry)
+        return entry
+
+    def _collect_controls(self, scenario: ScenarioSpec, failed: set[str]) -> dict[str, Control]:
+        """Wait for the control of every live, non-failed vehicle for the armed step."""
+        deadline = time.monotonic() + self._control_timeout_s
+        with self._cond:
+            while True:
+                expected = {v.vehicle_id for v in scenario.vehicles} - failed
+                expected &= self._alive_agents | set(self._controls.received)
+                if expected <= set(self._controls.received):
+                    break
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._stop.is_set():
+                    late = expected - set(self._controls.received)
+                    for vehicle_id in sorted(late):
+                        log.error("vehicle-agent %s sent no control for step %d: marked failed for this run",
+                                  vehicle_id, self._controls.step)
+                    failed |= late
+                    break
+                self._cond.wait(remaining)
+            for v in scenario.vehicles:
+                if v.vehicle_id not in self._alive_agents and v.vehicle_id not in failed:
+                    log.error("vehicle-agent %s is not alive: marked failed for this run", v.vehicle_id)
+                    failed.add(v.vehicle_id)
+            return dict(self._controls.received)
+
+    def _decision_counts(self, run_id: str) -> dict[str, int]:
+        """Ask the arbiter how many ACK / PLAN / NACK it gave in this run (zeros if it does not answer)."""
+        try:
+            status = bus.query(
+                self._session, f"{self._keys.arbiter_status()}?run_id={run_id}", b"", ArbiterStatus,
+                timeout_s=self._status_timeout_s,
+            )
+        except bus.QueryError as exc:
+            log.error("arbiter status query failed: %s", exc)
+            status = None
+        if status is None:
+            log.error("arbiter did not answer the status query for %s; decisions recorded as 0", run_id)
+            return {"ACK": 0, "PLAN": 0, "NACK": 0}
+        return {k: int(status.decisions.get(k, 0)) for k in ("ACK", "PLAN", "NACK")}
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+        self._liveliness_sub.undeclare()
+        self._tick_pub.undeclare()
+        self._telemetry_pub.undeclare()

@@ -1,0 +1,36 @@
+"""Conductor settings (env prefix CONDUCTOR_), read once at start."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mindcavs_proto.settings import ZenohSettings
+from pydantic import Field, field_validator
+from pydantic_settings import SettingsConfigDict
+
+BUILT_MODES = ("ia", "mind")
+ALL_MODES = ("ia", "fcfs", "marl", "mind")
+
+
+class ConductorSettings(ZenohSettings):
+    """What the conductor runs and how long it waits for its peers."""
+
+    model_config = SettingsConfigDict(env_prefix="CONDUCTOR_")
+
+    scenario: str = Field(default="S2", description="Built-in scenario name (S1, S2, S3) or path to a scenario TOML")
+    mode: str = Field(default="mind", description="Coordination mode: ia, fcfs, marl or mind")
+    runs: int = Field(default=1, ge=1, description="Number of runs; run i uses seed + i")
+    seed: int = Field(default=0, ge=0, description="Seed of the first run")
+    out_dir: Path = Field(default=Path("runs"), description="Folder for results.json and one folder per run")
+    control_timeout_s: float = Field(
+        default=5.0, gt=0, description="Wall-clock wait for a vehicle's control before it is marked failed"
+    )
+    start_timeout_s: float = Field(default=60.0, gt=0, description="Wall-clock wait for agents (and arbiter) to be alive")
+    status_timeout_s: float = Field(default=3.0, gt=0, description="Wall-clock wait for the arbiter's status answer")
+
+    @field_validator("mode")
+    @classmethod
+    def _known_mode(cls, value: str) -> str:
+        if value not in ALL_MODES:
+            raise ValueError(f"must be one of {', '.join(ALL_MODES)}")
+        return value

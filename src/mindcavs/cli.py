@@ -1,0 +1,114 @@
+"""`mindcavs` command line: run scenarios on the local stack, check service health, export schemas."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from mindcavs_proto import Keys, ScenarioError, load_scenario
+from mindcavs_proto import bus
+from mindcavs_proto.keys import SERVICES
+from mindcavs_proto.settings import ZenohSettings
+from rich.console import Console
+from rich.table import Table
+
+from .launcher import BUILT_MODES, LaunchError, install_sigterm_as_interrupt, plan_launch, run_stack
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
+console = Console()
+MODES = ("ia", "fcfs", "marl", "mind")
+
+
+def _fail(message: str, code: int = 2) -> None:
+    console.print(f"[red]error:[/] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+@app.command()
+def run(
+    scenario: Annotated[str, typer.Option(help="S1, S2, S3, or a path to a scenario TOML file")] = "S2",
+    mode: Annotated[str, typer.Option(help="ia | fcfs | marl | mind")] = "mind",
+    runs: Annotated[int, typer.Option(min=1, help="number of runs; run i uses seed + i")] = 1,
+    seed: Annotated[int, typer.Option(min=0, help="seed of the first run")] = 0,
+    out: Annotated[Path, typer.Option(help="output folder (results.json, one folder per run, logs/)")] = Path("runs"),
+) -> None:
+    """Start the router and every service as processes, run the scenario, tear down, print a table."""
+    logging.basicConfig(level=logging.WARNING)
+    if mode not in MODES:
+        _fail(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+    if mode not in BUILT_MODES:
+        _fail(f"mode {mode!r} is not built yet (built: {', '.join(BUILT_MODES)})")
+    try:
+        spec = load_scenario(scenario)
+    except ScenarioError as exc:
+        _fail(str(exc))
+    install_sigterm_as_interrupt()
+    plan = plan_launch(scenario, spec, mode, runs, seed, out)
+    console.print(f"[bold]MIND-CAVs[/] {spec.name} ({spec.description}) · mode {mode} · {runs} run(s) from seed {seed}"
+                  f" · output {out}/")
+    try:
+        results = run_stack(plan, spec, mode, runs, seed, out, console)
+    except LaunchError as exc:
+        _fail(str(exc), code=1)
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted; every process has been stopped[/]")
+        raise typer.Exit(130) from None
+    console.print(results_table(results["runs"]))
+    console.print(f"Results: {out / 'results.json'} · telemetry: {out}/<run_id>/telemetry.jsonl · logs: {out}/logs/")
+
+
+def results_table(runs: list[dict[str, Any]]) -> Table:
+    """The runs of one invocation as a table (the paper's metrics plus arbitration outcomes)."""
+    table = Table(title="MIND-CAVs runs")
+    for column in ("run", "completed", "time (s)", "gap viol.", "brakes", "brakes 1 s", "ACK/PLAN/NACK"):
+        table.add_column(column, justify="right" if column != "run" else "left")
+    for r in runs:
+        d = r.get("decisions", {})
+        table.add_row(
+            r["run_id"], "yes" if r["completed"] else "[red]no[/]", f"{r['completion_time_s']:.1f}",
+            str(r["gap_violations"]), str(r["unnecessary_braking"]), str(r["unnecessary_braking_windowed"]),
+            f"{d.get('ACK', 0)}/{d.get('PLAN', 0)}/{d.get('NACK', 0)}",
+        )
+    return table
+
+
+@app.command()
+def health(
+    service: Annotated[str, typer.Argument(help=f"one of {', '.join(SERVICES)}")],
+    instance: Annotated[str | None, typer.Option(help="instance (vehicle id, MEC id); any if omitted")] = None,
+    connect: Annotated[str, typer.Option(envvar="MINDCAVS_ZENOH_CONNECT", help="router endpoint")] = (
+        "tcp/127.0.0.1:7447"
+    ),
+    region: Annotated[str, typer.Option(envvar="MINDCAVS_REGION")] = "local",
+    timeout_s: Annotated[float, typer.Option(help="liveliness query timeout")] = 2.0,
+) -> None:
+    """Exit 0 when SERVICE has a liveliness token on the router (used by compose healthchecks)."""
+    if service not in SERVICES:
+        _fail(f"unknown service {service!r}; known: {', '.join(SERVICES)}")
+    keys = Keys(region)
+    key = keys.alive(service, instance) if instance else keys.alive_all(service)
+    try:
+        with bus.open_session(ZenohSettings(zenoh_connect=connect)) as session:
+            alive = bus.alive_instances(session, key, timeout_s=timeout_s)
+    except Exception as exc:  # zenoh raises ZError when the router is unreachable
+        _fail(f"cannot reach the Zenoh router at {connect}: {exc}", code=1)
+    if not alive:
+        console.print(f"{service}: not alive")
+        raise typer.Exit(1)
+    console.print(f"{service}: alive ({', '.join(sorted(k.rsplit('/', 1)[-1] for k in alive))})")
+
+
+@app.command("export-schemas")
+def export_schemas(out: Annotated[Path, typer.Argument(help="folder for <Type>.schema.json files")]) -> None:
+    """Write the JSON Schema of every wire type."""
+    from mindcavs_proto.schema import export
+
+    for path in export(out):
+        console.print(str(path))
+
+
+def main() -> None:  # pragma: no cover - console-script convenience
+    sys.exit(app())

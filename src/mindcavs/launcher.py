@@ -1,0 +1,179 @@
+"""Local launcher: router + cloud-audit + mec-arbiter + one agent per vehicle + conductor, as OS processes.
+
+It composes the services through processes and the Zenoh wire only; it never imports a service.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import socket
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mindcavs_proto import Keys, ScenarioSpec, run_id
+from mindcavs_proto import bus
+from mindcavs_proto.settings import ZenohSettings
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from .supervisor import ServiceSpec, Supervisor, python_module
+
+log = logging.getLogger("mindcavs")
+BUILT_MODES = ("ia", "mind")
+SERVICE_PREFIXES = {"sim-conductor": "CONDUCTOR_", "vehicle-agent": "AGENT_", "mec-arbiter": "ARBITER_",
+                    "cloud-audit": "AUDIT_"}
+
+
+class LaunchError(RuntimeError):
+    """The stack could not start or a run could not go on; the message names the service."""
+
+
+@dataclass(frozen=True)
+class LaunchPlan:
+    """Everything the launcher starts, with the settings each process gets (env), before anything runs."""
+
+    endpoint: str
+    api_url: str
+    services: tuple[ServiceSpec, ...]
+    conductor: ServiceSpec
+    waits_for: tuple[tuple[str, str], ...]  # (service, instance) liveliness tokens to wait for
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def plan_launch(
+    scenario_ref: str, scenario: ScenarioSpec, mode: str, runs: int, seed: int, out_dir: Path,
+    *, region: str = "local", router_port: int | None = None, api_port: int | None = None,
+    database_url: str | None = None,
+) -> LaunchPlan:
+    """Decide the processes and their environment for one `mindcavs run`."""
+    endpoint = f"tcp/127.0.0.1:{router_port or free_port()}"
+    api_port = api_port or free_port()
+
+    def zenoh_env(service: str) -> dict[str, str]:
+        prefix = SERVICE_PREFIXES[service]
+        return {f"{prefix}ZENOH_CONNECT": endpoint, f"{prefix}ZENOH_MODE": "client", f"{prefix}REGION": region}
+
+    db_url = database_url or f"sqlite:///{(out_dir / 'audit.sqlite').resolve()}"
+    services = [
+        ServiceSpec("router", python_module("mindcavs.router", "--listen", endpoint)),
+        ServiceSpec(
+            "cloud-audit", python_module("cloud_audit"), restart=True,
+            env={**zenoh_env("cloud-audit"), "AUDIT_DATABASE_URL": db_url, "AUDIT_API_HOST": "127.0.0.1",
+                 "AUDIT_API_PORT": str(api_port)},
+        ),
+        ServiceSpec("mec-arbiter", python_module("mec_arbiter"), restart=True,
+                    env={**zenoh_env("mec-arbiter"), "ARBITER_MEC_ID": "mec-1"}),
+    ]
+    waits = [("cloud-audit", "main"), ("mec-arbiter", "mec-1")]
+    for vehicle in scenario.vehicles:
+        services.append(ServiceSpec(
+            f"vehicle-agent-{vehicle.vehicle_id}", python_module("vehicle_agent"),
+            env={**zenoh_env("vehicle-agent"), "AGENT_VEHICLE_ID": vehicle.vehicle_id},
+        ))
+        waits.append(("vehicle-agent", vehicle.vehicle_id))
+    conductor = ServiceSpec(
+        "sim-conductor", python_module("sim_conductor"),
+        env={**zenoh_env("sim-conductor"), "CONDUCTOR_SCENARIO": scenario_ref, "CONDUCTOR_MODE": mode,
+             "CONDUCTOR_RUNS": str(runs), "CONDUCTOR_SEED": str(seed), "CONDUCTOR_OUT_DIR": str(out_dir.resolve())},
+    )
+    return LaunchPlan(endpoint, f"http://127.0.0.1:{api_port}", tuple(services), conductor, tuple(waits))
+
+
+def _wait_for_port(endpoint: str, timeout_s: float) -> bool:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+def _raise_if_dead(sup: Supervisor, console: Console) -> None:
+    dead = sup.poll(on_event=lambda m: console.print(f"[yellow]{m}[/]"))
+    for name, code in dead.items():
+        raise LaunchError(f"{name} exited with code {code} during start-up:\n{sup.log_tail(name)}")
+
+
+def run_stack(
+    plan: LaunchPlan, scenario: ScenarioSpec, mode: str, runs: int, seed: int, out_dir: Path,
+    console: Console, *, start_timeout_s: float = 60.0,
+) -> dict[str, Any]:
+    """Start everything, run the experiment, tear everything down; return results.json's content."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results_path = out_dir / "results.json"
+    wanted_ids = [run_id(scenario.name, mode, seed + i) for i in range(runs)]
+    previous_mtime = results_path.stat().st_mtime_ns if results_path.exists() else None
+    with Supervisor(out_dir / "logs") as sup:
+        router, *others = plan.services
+        sup.start(router)
+        if not _wait_for_port(plan.endpoint, 10.0):
+            _raise_if_dead(sup, console)
+            raise LaunchError(f"router did not listen on {plan.endpoint} within 10 s")
+        settings = ZenohSettings(zenoh_connect=plan.endpoint)
+        keys = Keys(next(v for k, v in plan.conductor.env.items() if k.endswith("REGION")))
+        with bus.open_session(settings) as session:
+            for spec in others:
+                sup.start(spec)
+            console.print(f"[dim]Zenoh router {plan.endpoint}; processes: "
+                          + ", ".join(f"{n}={p}" for n, p in sup.pids().items()) + "[/]")
+            wanted = {keys.alive(s, i) for s, i in plan.waits_for}
+            deadline = time.monotonic() + start_timeout_s
+            while not wanted <= (alive := bus.alive_instances(session, keys.alive_all(), timeout_s=0.5)):
+                _raise_if_dead(sup, console)
+                if time.monotonic() > deadline:
+                    raise LaunchError("not alive after start-up: " + ", ".join(sorted(wanted - alive)))
+                time.sleep(0.1)
+            console.print(f"All services alive. Audit API: [bold]{plan.api_url}[/] (docs at {plan.api_url}/docs)")
+            sup.start(plan.conductor)
+            reported: set[str] = set()
+            with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                          TimeElapsedColumn(), console=console, transient=False) as progress:
+                task = progress.add_task(f"{scenario.name} · {mode}", total=runs)
+                while True:
+                    code = sup.wait_exit("sim-conductor")
+                    progress.update(task, completed=_count_done(results_path, wanted_ids, previous_mtime))
+                    if code is not None:
+                        break
+                    for name, dead_code in sup.poll(on_event=lambda m: console.print(f"[yellow]{m}[/]")).items():
+                        if name == "router":
+                            raise LaunchError(f"the Zenoh router exited with code {dead_code}; the run cannot go on")
+                        if name not in reported:
+                            reported.add(name)
+                            console.print(f"[red]{name} died (exit {dead_code}); last log lines:[/]\n"
+                                          f"{sup.log_tail(name)}")
+                    time.sleep(0.1)
+            if code != 0:
+                raise LaunchError(f"sim-conductor exited with code {code}:\n{sup.log_tail('sim-conductor', 25)}")
+            sup.forget("sim-conductor")
+    results = json.loads(results_path.read_text(encoding="utf-8"))
+    results["runs"] = [r for r in results["runs"] if r["run_id"] in wanted_ids]
+    return results
+
+
+def _count_done(results_path: Path, wanted_ids: list[str], previous_mtime: int | None) -> int:
+    try:
+        if previous_mtime is not None and results_path.stat().st_mtime_ns == previous_mtime:
+            return 0
+        runs = json.loads(results_path.read_text(encoding="utf-8")).get("runs", [])
+    except (OSError, json.JSONDecodeError):
+        return 0
+    return sum(1 for r in runs if r.get("run_id") in wanted_ids)
+
+
+def install_sigterm_as_interrupt() -> None:
+    """Make SIGTERM to the launcher behave like Ctrl-C, so teardown runs either way."""
+    def _raise(*_: object) -> None:
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, _raise)
