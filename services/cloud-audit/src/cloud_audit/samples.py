@@ -1,0 +1,118 @@
+"""Synthetic but valid audit streams (sealed hash chains) and run manifests for tests, benchmarks and demos."""
+
+from __future__ import annotations
+
+from mindcavs_proto import (
+    GENESIS_HASH,
+    ActivePlan,
+    AuditRecord,
+    DecisionKind,
+    Intent,
+    Observation,
+    Plan,
+    PlanPrimitive,
+    ReachLaneGoal,
+    RunManifest,
+    SceneGrid,
+    ValidatorVerdict,
+    load_scenario,
+    seal,
+)
+
+DT_S = 0.1  # [s] the conductor's step
+KINDS: tuple[DecisionKind, ...] = ("ACK", "PLAN", "NACK")
+
+
+def sample_manifest(run_id: str, scenario: str = "S1", mode: str = "mind", seed: int = 0) -> RunManifest:
+    """A manifest for a run of a built-in scenario."""
+    spec = load_scenario(scenario)
+    return RunManifest(
+        run_id=run_id,
+        scenario=spec.name,
+        mode=mode,  # type: ignore[arg-type]
+        seed=seed,
+        dt_s=spec.dt_s,
+        package_versions={"mindcavs-proto": "0.1.0", "mindcavs-cloud-audit": "0.1.0"},
+        config_hash="0" * 16,
+        scenario_spec=spec,
+    )
+
+
+def _observation(vehicle_id: str, step: int) -> Observation:
+    return Observation(
+        vehicle_id=vehicle_id,
+        step=step,
+        sim_time_s=step * DT_S,
+        x_m=20.0 + 11.1 * step * DT_S,
+        y_m=0.0,
+        heading_rad=0.0,
+        speed_mps=11.1,
+        lane=1,
+        scene=SceneGrid(cell_length_m=5.0, behind_m=20.0, ahead_m=40.0, rows=("....E.......", "..x.........")),
+    )
+
+
+def sample_records(
+    run_id: str,
+    count: int,
+    mec_id: str = "mec-1",
+    start_seq: int = 0,
+    prev_hash: str = GENESIS_HASH,
+    vehicle_ids: tuple[str, ...] = ("V1", "V2"),
+) -> list[AuditRecord]:
+    """`count` sealed records of one MEC chained from `prev_hash`; kinds cycle ACK, PLAN, NACK."""
+    records: list[AuditRecord] = []
+    proposed = Plan(primitives=(PlanPrimitive(target_lane=2, speed_mps=11.1, hold_s=3.0),))
+    revised = Plan(
+        primitives=(
+            PlanPrimitive(target_lane=1, speed_mps=10.0, hold_s=1.0),
+            PlanPrimitive(target_lane=2, speed_mps=11.1, hold_s=3.0),
+        )
+    )
+    for i in range(count):
+        seq = start_seq + i
+        step = seq + 1
+        vehicle_id = vehicle_ids[i % len(vehicle_ids)]
+        kind = KINDS[i % len(KINDS)]
+        approved = {"ACK": proposed, "PLAN": revised, "NACK": None}[kind]
+        verdict = ValidatorVerdict(ok=True) if approved else ValidatorVerdict(ok=False, reasons=("gap below d_safe",))
+        context = (
+            ActivePlan(
+                vehicle_id="V9",
+                request_id="r-ctx",
+                plan=proposed,
+                start_step=0,
+                start_sim_time_s=0.0,
+                start_x_m=0.0,
+                start_lane=2,
+                start_speed_mps=11.1,
+            ),
+        )
+        record = AuditRecord(
+            record_id=f"{mec_id}-{run_id}-{seq}",
+            mec_id=mec_id,
+            seq=seq,
+            run_id=run_id,
+            request_id=f"{run_id}-{vehicle_id}-{step}",
+            vehicle_id=vehicle_id,
+            kind=kind,
+            step=step,
+            sim_time_s=step * DT_S,
+            effective_step=step + 4,
+            wall_time_unix_s=1_700_000_000.0 + seq * 0.013,
+            arbitration_latency_ms=0.25,
+            reasoner="rules",
+            config_version="test",
+            intent=Intent(goal=ReachLaneGoal(lane=2), maneuver="lane_change_right", horizon_s=5.0),
+            plan=proposed,
+            approved_plan=approved,
+            observation=_observation(vehicle_id, step),
+            rationale=f"{kind} for {vehicle_id}",
+            verdict=verdict,
+            context=context if kind == "PLAN" else (),
+            prev_hash=prev_hash,
+        )
+        sealed = seal(record)
+        records.append(sealed)
+        prev_hash = sealed.hash
+    return records

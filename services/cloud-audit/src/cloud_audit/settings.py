@@ -1,0 +1,57 @@
+"""Settings of the cloud-audit service, read once at start from `AUDIT_*` environment variables."""
+
+from __future__ import annotations
+
+import logging
+
+from mindcavs_proto.settings import ZenohSettings
+from pydantic import Field, field_validator
+from pydantic_settings import SettingsConfigDict
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
+class AuditSettings(ZenohSettings):
+    """Where to store audit records, where to serve the API, and how to batch writes.
+
+    The Zenoh fields come from `ZenohSettings` and take this prefix too (`AUDIT_ZENOH_CONNECT`, `AUDIT_REGION`).
+    """
+
+    model_config = SettingsConfigDict(env_prefix="AUDIT_")
+
+    database_url: str = Field(
+        default="sqlite:///audit.sqlite",
+        description="SQLAlchemy URL of the audit store: sqlite:///PATH or postgresql+psycopg://USER@HOST:PORT/DB",
+    )
+    api_host: str = Field(default="127.0.0.1", description="Interface the HTTP API binds to (0.0.0.0 in containers)")
+    api_port: int = Field(default=8088, ge=1, le=65535, description="TCP port of the HTTP API")
+    batch_size: int = Field(default=100, ge=1, le=10_000, description="Most records written in one transaction")
+    flush_interval_s: float = Field(
+        default=0.2, gt=0, le=60, description="Longest time a received record waits before it is written [s]"
+    )
+    log_level: str = Field(default="INFO", description="Logging level: DEBUG, INFO, WARNING or ERROR")
+
+    @field_validator("database_url")
+    @classmethod
+    def _parsable_url(cls, value: str) -> str:
+        # Only the syntax is checked here (exit 2 via load_settings); reachability is checked when the store opens.
+        try:
+            make_url(value)
+        except ArgumentError:
+            raise ValueError("must be a URL like sqlite:///audit.sqlite or postgresql+psycopg://user@host/db") from None
+        return value
+
+    @field_validator("log_level")
+    @classmethod
+    def _known_level(cls, value: str) -> str:
+        level = value.upper()
+        if level not in LOG_LEVELS:
+            raise ValueError(f"must be one of {', '.join(LOG_LEVELS)}")
+        return level
+
+    @property
+    def log_level_number(self) -> int:
+        """The `logging` level number of `log_level`."""
+        return logging.getLevelNamesMapping()[self.log_level]
