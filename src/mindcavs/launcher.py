@@ -137,6 +137,7 @@ def run_stack(
                 time.sleep(0.1)
             console.print(f"All services alive. Audit API: [bold]{plan.api_url}[/] (docs at {plan.api_url}/docs)")
             sup.start(plan.conductor)
+            console.print(f"[dim]sim-conductor pid={sup.pid('sim-conductor')}[/]")
             reported: set[str] = set()
             with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                           TimeElapsedColumn(), console=console, transient=False) as progress:

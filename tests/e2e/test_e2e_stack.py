@@ -1,0 +1,131 @@
+"""The whole stack as real processes over a real Zenoh router: S1-S3 in ia and mind modes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from conftest import MINDCAVS, alive, parse_pids, read_frames, read_results, run_mindcavs
+
+pytestmark = pytest.mark.e2e
+
+RUN_KEYS = {
+    "run_id", "scenario", "mode", "seed", "completed", "completion_time_s", "gap_violations",
+    "unnecessary_braking", "unnecessary_braking_windowed", "decisions", "dir",
+}
+SERVICES = {"router", "cloud-audit", "mec-arbiter", "vehicle-agent-V1", "vehicle-agent-V2"}
+
+
+def _check_contract(out: Path, scenario: str, mode: str) -> dict:
+    results = read_results(out)
+    (run,) = [r for r in results["runs"] if r["scenario"] == scenario and r["mode"] == mode]
+    assert RUN_KEYS <= set(run)
+    assert set(run["decisions"]) == {"ACK", "PLAN", "NACK"}
+    summary = results["summary"][scenario][mode]
+    for metric in ("completion_time_s", "gap_violations", "unnecessary_braking", "unnecessary_braking_windowed"):
+        assert set(summary[metric]) == {"mean", "std", "ci95"}
+    run_dir = Path(run["dir"])
+    assert (run_dir / "manifest.json").is_file()
+    frames = read_frames(run_dir / "telemetry.jsonl")
+    assert frames[0]["step"] == 0 and frames[0]["sim_time_s"] == 0
+    assert set(frames[0]["vehicles"][0]) == {"vehicle_id", "x_m", "y_m", "speed_mps", "lane", "heading_rad"}
+    steps = [f["step"] for f in frames]
+    assert steps == list(range(len(frames)))
+    return run
+
+
+def test_s1_ia_reaches_lane_4_with_separate_processes_and_leaves_none(tmp_path):
+    out = tmp_path / "s1"
+    proc = run_mindcavs("run", "--scenario", "S1", "--mode", "ia", "--runs", "1", "--seed", "0", "--out", str(out))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    pids = parse_pids(proc.stdout)
+    assert SERVICES <= set(pids) and len(set(pids.values())) == len(pids)
+    assert not [name for name, pid in pids.items() if alive(pid)]
+    run = _check_contract(out, "S1", "ia")
+    assert run["completed"] and run["completion_time_s"] < 60
+    last = read_frames(Path(run["dir"]) / "telemetry.jsonl")[-1]
+    assert {v["vehicle_id"]: v["lane"] for v in last["vehicles"]}["V1"] == 4
+    assert "S1-ia-s0" in proc.stdout  # the printed table
+
+    again = tmp_path / "s1-again"
+    proc2 = run_mindcavs("run", "--scenario", "S1", "--mode", "ia", "--runs", "1", "--seed", "0", "--out", str(again))
+    assert proc2.returncode == 0, proc2.stdout + proc2.stderr
+    first = (out / "S1-ia-s0" / "telemetry.jsonl").read_bytes()
+    assert first == (again / "S1-ia-s0" / "telemetry.jsonl").read_bytes()
+
+
+@pytest.mark.parametrize(("scenario", "mode"), [("S1", "mind"), ("S2", "ia"), ("S2", "mind"), ("S3", "ia"),
+                                                ("S3", "mind")])
+def test_scenarios_run_end_to_end(tmp_path, scenario, mode):
+    out = tmp_path / f"{scenario}-{mode}"
+    proc = run_mindcavs("run", "--scenario", scenario, "--mode", mode, "--runs", "1", "--seed", "0", "--out", str(out))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    run = _check_contract(out, scenario, mode)
+    assert run["completed"], run
+    if mode == "mind":
+        assert run["decisions"]["ACK"] + run["decisions"]["PLAN"] >= 1
+        assert (out / "audit.sqlite").is_file()
+    assert not [n for n, pid in parse_pids(proc.stdout).items() if alive(pid)]
+
+
+def test_unbuilt_mode_exits_non_zero_with_a_message(tmp_path):
+    proc = run_mindcavs("run", "--scenario", "S1", "--mode", "marl", "--out", str(tmp_path))
+    assert proc.returncode == 2 and "not built yet" in proc.stdout
+
+
+def _start_launcher(out: Path, *args: str) -> subprocess.Popen[str]:
+    env = {**os.environ, "COLUMNS": "200", "NO_COLOR": "1"}
+    return subprocess.Popen(
+        [MINDCAVS, "run", "--out", str(out), *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env=env,
+    )
+
+
+def _read_until(proc: subprocess.Popen[str], marker: str, timeout_s: float = 60) -> str:
+    seen = ""
+    deadline = time.monotonic() + timeout_s
+    while marker not in seen:
+        assert time.monotonic() < deadline, f"no {marker!r} in:\n{seen}"
+        line = proc.stdout.readline()
+        assert line, f"launcher ended before {marker!r}:\n{seen}"
+        seen += line
+    return seen
+
+
+def test_ctrl_c_tears_everything_down(tmp_path):
+    proc = _start_launcher(tmp_path / "int", "--scenario", "S3", "--mode", "mind")
+    seen = _read_until(proc, "All services alive")
+    pids = parse_pids(seen)
+    proc.send_signal(signal.SIGINT)
+    rest, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 130, seen + rest
+    assert not [n for n, pid in pids.items() if alive(pid)]
+
+
+def test_killed_arbiter_is_restarted_and_the_run_finishes(tmp_path):
+    proc = _start_launcher(tmp_path / "kill", "--scenario", "S3", "--mode", "mind")
+    seen = _read_until(proc, "All services alive")
+    pids = parse_pids(seen)
+    os.kill(pids["mec-arbiter"], signal.SIGKILL)
+    rest, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, seen + rest
+    assert "mec-arbiter exited" in rest and "restarting" in rest
+    assert not [n for n, pid in pids.items() if alive(pid)]
+
+
+def test_killed_conductor_stops_the_run_with_a_clear_error(tmp_path):
+    proc = _start_launcher(tmp_path / "cond", "--scenario", "S3", "--mode", "ia")
+    seen = _read_until(proc, "All services alive")
+    pids = parse_pids(seen)
+    seen += _read_until(proc, "sim-conductor pid=")
+    conductor_pid = int(seen.rsplit("sim-conductor pid=", 1)[1].split()[0])
+    assert conductor_pid, "conductor process not found"
+    os.kill(conductor_pid, signal.SIGKILL)
+    rest, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 1, seen + rest
+    assert "sim-conductor exited with code" in rest
+    assert not [n for n, pid in pids.items() if alive(pid)]
