@@ -31,7 +31,16 @@ from sqlalchemy import (
 )
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import URL, Connection, make_url
-from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError, SQLAlchemyError
+from sqlalchemy.exc import (
+    ArgumentError,
+    DBAPIError,
+    DisconnectionError,
+    InterfaceError,
+    NoSuchModuleError,
+    OperationalError,
+    SQLAlchemyError,
+)
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from sqlalchemy.pool import StaticPool
 
 from .models import RunDetail, RunSummary, empty_counts
@@ -82,7 +91,19 @@ RecordKey = tuple[str, int]
 
 
 class StoreError(RuntimeError):
-    """The database cannot be opened or used; the message is one line and hides any password."""
+    """The database cannot be opened or used; the message is one line and hides any password.
+
+    `transient` is True when retrying may succeed (connection lost, database locked): writers retry those
+    and set aside only the records that fail for good.
+    """
+
+    def __init__(self, message: str, transient: bool = False) -> None:
+        super().__init__(message)
+        self.transient = transient
+
+
+def _transient(exc: BaseException) -> bool:
+    return isinstance(exc, (OperationalError, InterfaceError, DisconnectionError, PoolTimeoutError))
 
 
 @dataclass(frozen=True)
@@ -170,7 +191,7 @@ class AuditStore:
         except StoreError:
             raise
         except (SQLAlchemyError, NoSuchModuleError, ImportError, OSError) as exc:
-            raise StoreError(f"cannot open database {self.url}: {_one_line(exc)}") from None
+            raise StoreError(f"cannot open database {self.url}: {_one_line(exc)}", _transient(exc)) from None
         self.dialect: str = self.engine.dialect.name
         self._insert = postgresql.insert if self.dialect == "postgresql" else sqlite.insert
 
@@ -228,7 +249,7 @@ class AuditStore:
                 skipped = [r for r in batch.values() if r.record_id not in inserted_ids]
                 conflicts = self._conflicts(conn, skipped) if skipped else ()
         except SQLAlchemyError as exc:
-            raise StoreError(f"cannot append to {self.url}: {_one_line(exc)}") from None
+            raise StoreError(f"cannot append to {self.url}: {_one_line(exc)}", _transient(exc)) from None
         return AppendResult(
             inserted=len(inserted_ids),
             duplicates=len(skipped) + in_batch_duplicates,
@@ -266,7 +287,8 @@ class AuditStore:
             with self.engine.begin() as conn:
                 return conn.execute(stmt).first() is not None
         except SQLAlchemyError as exc:
-            raise StoreError(f"cannot store run {manifest.run_id!r} in {self.url}: {_one_line(exc)}") from None
+            message = f"cannot store run {manifest.run_id!r} in {self.url}: {_one_line(exc)}"
+            raise StoreError(message, _transient(exc)) from None
 
     def count_records(self) -> int:
         """Number of audit records stored, over all runs."""

@@ -1,0 +1,145 @@
+"""Entrypoint of cloud-audit: open the store, ingest from Zenoh, serve the HTTP API until SIGTERM/SIGINT."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+from types import FrameType
+
+import uvicorn
+from mindcavs_proto import Keys
+from mindcavs_proto.bus import declare_liveliness, open_session
+from mindcavs_proto.settings import load_settings
+
+from .api import create_app
+from .ingest import Ingest
+from .settings import AuditSettings
+from .store import AuditStore, StoreError
+from .writer import AuditWriter
+
+SERVICE = "cloud-audit"
+INSTANCE = "main"
+STOP_TIMEOUT_S = 30.0  # [s] longest wait for the writer to flush at shutdown
+
+log = logging.getLogger("cloud_audit")
+
+
+class _Shutdown:
+    """SIGTERM/SIGINT handler that asks the server to stop, whenever the signal arrives.
+
+    uvicorn installs its own handlers while serving and re-raises the signal afterwards; this handler is
+    the one it restores, so the re-raised signal ends up here instead of killing the process mid-flush.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.server: uvicorn.Server | None = None
+
+    def __call__(self, signum: int, _frame: FrameType | None) -> None:
+        if not self.requested:
+            log.info("%s received, shutting down", signal.Signals(signum).name)
+        self.requested = True
+        if self.server is not None:
+            self.server.should_exit = True
+
+    def install(self) -> None:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self)
+
+
+def api_url(host: str, port: int) -> str:
+    """The base URL of the API for a bind address."""
+    return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
+
+
+async def _serve(server: uvicorn.Server, url: str) -> bool:
+    """Serve until `server.should_exit`; False when the server could not start (e.g. the port is taken)."""
+
+    async def serve() -> bool:
+        try:
+            await server.serve()
+        except SystemExit:  # uvicorn's way of saying it cannot bind; caught here, not left in the task
+            return False
+        return True
+
+    task = asyncio.create_task(serve())
+    # Announce the URL only once the socket is bound, so the log line can be trusted.
+    while not server.started and not task.done():
+        await asyncio.sleep(0.02)
+    if server.started:
+        log.info("API at %s", url)
+    return await task
+
+
+def run(settings: AuditSettings) -> int:
+    """Run the service until a signal; returns the process exit status."""
+    shutdown = _Shutdown()
+    shutdown.install()
+    try:
+        keys = Keys(settings.region)
+    except ValueError as exc:
+        log.error("bad setting AUDIT_REGION: %s", exc)
+        return 2
+    try:
+        store = AuditStore(settings.database_url)
+    except StoreError as exc:
+        log.error("AUDIT_DATABASE_URL: %s", exc)
+        return 1
+    try:
+        log.info("store %s (%s)", store.url, store.dialect)
+        return _run_with_store(settings, keys, store, shutdown)
+    finally:
+        store.close()
+
+
+def _run_with_store(settings: AuditSettings, keys: Keys, store: AuditStore, shutdown: _Shutdown) -> int:
+    url = api_url(settings.api_host, settings.api_port)
+    server = uvicorn.Server(
+        uvicorn.Config(create_app(store), host=settings.api_host, port=settings.api_port, log_level="warning")
+    )
+    shutdown.server = server
+    try:
+        session = open_session(settings)
+    except Exception as exc:  # zenoh raises its own ZError; the message is what the user needs
+        log.error(
+            "cannot open the Zenoh session (AUDIT_ZENOH_CONNECT=%s): %s",
+            settings.zenoh_connect,
+            " ".join(str(exc).split()),
+        )
+        return 1
+    # Closing the session is what lets the process exit: zenoh's threads are not daemon threads.
+    with session:
+        ingest = Ingest(session, keys, AuditWriter(store, settings.batch_size, settings.flush_interval_s))
+        ingest.start()
+        # Declared after the subscribers: a peer that sees the token can rely on records being ingested.
+        token = declare_liveliness(session, keys.alive(SERVICE, INSTANCE))
+        status = 0
+        try:
+            if not shutdown.requested and not asyncio.run(_serve(server, url)):
+                log.error("cannot serve the API on %s (AUDIT_API_HOST / AUDIT_API_PORT)", url)
+                status = 1
+        finally:
+            # Token first (peers see us going), then subscribers, then the flush of everything received.
+            token.undeclare()
+            stats = ingest.stop(STOP_TIMEOUT_S)
+            log.info(
+                "stopped: %d records stored, %d duplicates, %d runs, %d dropped, %d failed",
+                stats.inserted,
+                stats.duplicates,
+                stats.runs,
+                stats.dropped,
+                stats.failed,
+            )
+    return status
+
+
+def main() -> None:
+    """Console script `cloud-audit` and `python -m cloud_audit`."""
+    settings = load_settings(AuditSettings, SERVICE)
+    logging.basicConfig(level=settings.log_level_number, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    raise SystemExit(run(settings))
+
+
+if __name__ == "__main__":
+    main()

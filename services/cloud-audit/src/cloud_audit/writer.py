@@ -1,0 +1,193 @@
+"""Batching writer: one thread drains a queue of records and manifests into the store (no Zenoh here)."""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, replace
+
+from mindcavs_proto import AuditRecord, RunManifest
+
+from .store import AuditStore, StoreError
+
+log = logging.getLogger(__name__)
+
+MAX_PENDING = 100_000  # items queued before new ones are dropped: callbacks run on Zenoh threads and must not block
+RETRY_INITIAL_S = 0.2  # [s] first back-off after a transient database error
+RETRY_MAX_S = 5.0  # [s] longest back-off
+STOP_RETRIES = 3  # transient failures tolerated per batch once stopping, before the batch is given up
+
+Item = AuditRecord | RunManifest
+_STOP = object()
+
+
+@dataclass(frozen=True)
+class WriterStats:
+    """Counters of one writer since it started."""
+
+    received: int = 0  # records and manifests accepted into the queue
+    inserted: int = 0  # records newly stored
+    duplicates: int = 0  # records already stored (skipped)
+    conflicts: int = 0  # duplicates whose content differs from the stored record
+    runs: int = 0  # manifests newly stored
+    batches: int = 0  # transactions that stored records
+    dropped: int = 0  # items refused because the queue was full or the writer stopped
+    failed: int = 0  # items the database refused for good, or given up at shutdown
+
+
+class AuditWriter:
+    """Accepts records and manifests from any thread and writes them in batches on its own thread.
+
+    A batch is written when it holds `batch_size` records or its oldest item has waited `flush_interval_s`.
+    `stop()` writes everything accepted before it, then returns.
+    """
+
+    def __init__(self, store: AuditStore, batch_size: int = 100, flush_interval_s: float = 0.2) -> None:
+        self.store = store
+        self.batch_size = batch_size
+        self.flush_interval_s = flush_interval_s
+        self._queue: queue.Queue[object] = queue.Queue(maxsize=MAX_PENDING)
+        self._lock = threading.Lock()
+        self._stats = WriterStats()
+        self._accepting = False
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+
+    @property
+    def stats(self) -> WriterStats:
+        """A snapshot of the counters."""
+        with self._lock:
+            return self._stats
+
+    def _count(self, **deltas: int) -> None:
+        with self._lock:
+            self._stats = replace(self._stats, **{k: getattr(self._stats, k) + v for k, v in deltas.items()})
+
+    def start(self) -> None:
+        """Start the writer thread."""
+        # Daemon: if the database hangs at shutdown, stop() times out and the process can still exit.
+        self._thread = threading.Thread(target=self._run, name="audit-writer", daemon=True)
+        self._accepting = True
+        self._thread.start()
+
+    def submit(self, item: Item) -> bool:
+        """Queue a record or manifest without blocking; False (and counted as dropped) if it cannot be taken."""
+        with self._lock:
+            accepting = self._accepting
+        if not accepting:
+            self._count(dropped=1)
+            log.warning("writer stopped: dropping %s", _describe(item))
+            return False
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self._count(dropped=1)
+            log.error("audit queue full (%d items): dropping %s", MAX_PENDING, _describe(item))
+            return False
+        self._count(received=1)
+        return True
+
+    def stop(self, timeout_s: float = 30.0) -> bool:
+        """Write everything accepted so far and end the thread; False if it did not finish within `timeout_s`."""
+        with self._lock:
+            self._accepting = False
+        if self._thread is None:
+            return True
+        deadline = time.monotonic() + timeout_s
+        try:
+            self._queue.put(_STOP, timeout=timeout_s)  # waits only while the queue is full
+        except queue.Full:
+            log.error("audit writer is stuck; %d items may be lost", self.pending)
+            return False
+        self._thread.join(max(0.0, deadline - time.monotonic()))
+        if self._thread.is_alive():
+            log.error("audit writer did not finish within %.1f s; %d items may be lost", timeout_s, self.pending)
+            return False
+        return True
+
+    @property
+    def pending(self) -> int:
+        """Items queued but not yet taken by the writer thread."""
+        return self._queue.qsize()
+
+    def _run(self) -> None:
+        records: list[AuditRecord] = []
+        manifests: list[RunManifest] = []
+        deadline: float | None = None
+        while True:
+            timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                item = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                item = None  # the oldest item has waited flush_interval_s
+            if item is _STOP:
+                self._stopping = True
+                self._flush(records, manifests)
+                return
+            if isinstance(item, AuditRecord):
+                records.append(item)
+            elif isinstance(item, RunManifest):
+                manifests.append(item)
+            if item is not None:
+                if deadline is None:
+                    deadline = time.monotonic() + self.flush_interval_s
+                if len(records) < self.batch_size and time.monotonic() < deadline:
+                    continue
+            self._flush(records, manifests)
+            records, manifests, deadline = [], [], None
+
+    def _flush(self, records: list[AuditRecord], manifests: list[RunManifest]) -> None:
+        if not records and not manifests:
+            return
+        try:
+            self._write_with_retry(records, manifests)
+        except Exception as exc:  # not transient: find the items the database refuses, keep the rest
+            log.warning("batch of %d items refused (%s); writing them one by one", len(records) + len(manifests), exc)
+            for item in (*manifests, *records):
+                single = ([item], []) if isinstance(item, AuditRecord) else ([], [item])
+                try:
+                    self._write_with_retry(*single)
+                except Exception as item_exc:
+                    self._count(failed=1)
+                    log.error("could not store %s: %s", _describe(item), item_exc)
+
+    def _write_with_retry(self, records: list[AuditRecord], manifests: list[RunManifest]) -> None:
+        delay_s = RETRY_INITIAL_S
+        attempt = 0
+        while True:
+            try:
+                self._write(records, manifests)
+                return
+            except StoreError as exc:
+                if not exc.transient:
+                    raise
+                attempt += 1
+                if self._stopping and attempt > STOP_RETRIES:
+                    self._count(failed=len(records) + len(manifests))
+                    log.error("giving up %d items at shutdown: %s", len(records) + len(manifests), exc)
+                    return
+                log.warning("database unavailable, retrying in %.1f s: %s", delay_s, exc)
+                time.sleep(delay_s)
+                delay_s = min(delay_s * 2, RETRY_MAX_S)
+
+    def _write(self, records: list[AuditRecord], manifests: list[RunManifest]) -> None:
+        # Manifests first, so a run shows up with its metadata no later than its first records.
+        new_runs = sum(1 for m in manifests if self.store.upsert_run(m))
+        if new_runs:
+            self._count(runs=new_runs)
+        if not records:
+            return
+        result = self.store.append_records(records)
+        self._count(inserted=result.inserted, duplicates=result.duplicates, conflicts=len(result.conflicts), batches=1)
+        for mec_id, seq in result.conflicts:
+            log.warning("record %s/%d differs from the stored one; the stored record is kept", mec_id, seq)
+
+
+def _describe(item: object) -> str:
+    if isinstance(item, AuditRecord):
+        return f"audit record {item.mec_id}/{item.seq} ({item.record_id})"
+    if isinstance(item, RunManifest):
+        return f"manifest of run {item.run_id}"
+    return repr(item)
