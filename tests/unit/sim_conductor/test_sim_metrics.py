@@ -54,7 +54,9 @@ def s1() -> ScenarioSpec:
 
 def test_completion_time_from_first_frame_to_first_frame_with_goals(s1: ScenarioSpec) -> None:
     # starts at step 5 (t = 0.5 s) so the time must be relative to the first frame, not to t = 0
-    frames = [frame(5 + k, ("V1", 50.0 + k, 0.0, 11.0, 1 if k < 12 else 4), ("V2", 0.0, 4.0, 11.0, 2)) for k in range(20)]
+    frames = [
+        frame(5 + k, ("V1", 50.0 + k, 0.0, 11.0, 1 if k < 12 else 4), ("V2", 0.0, 4.0, 11.0, 2)) for k in range(20)
+    ]
     m = compute_metrics(s1, frames)
     assert m.completed is True
     assert m.completion_time_s == pytest.approx(1.2)
@@ -245,8 +247,16 @@ def test_summary_mean_std_and_student_t_interval() -> None:
 
 @pytest.mark.parametrize(
     ("df", "expected"),
-    [(1, 12.7062047362), (2, 4.3026527297), (3, 3.1824463053), (4, 2.7764451052), (9, 2.2621571627),
-     (29, 2.0452296421), (100, 1.9839715184), (1000, 1.9623390808)],
+    [
+        (1, 12.7062047362),
+        (2, 4.3026527297),
+        (3, 3.1824463053),
+        (4, 2.7764451052),
+        (9, 2.2621571627),
+        (29, 2.0452296421),
+        (100, 1.9839715184),
+        (1000, 1.9623390808),
+    ],
 )
 def test_t_critical_matches_the_student_t_table(df: int, expected: float) -> None:
     assert t_critical(df) == pytest.approx(expected, abs=1e-9)

@@ -71,9 +71,7 @@ def completion(scenario: ScenarioSpec, frames: Sequence[TelemetryFrame]) -> tupl
 
 def gap_violations(scenario: ScenarioSpec, frames: Sequence[TelemetryFrame]) -> int:
     """Number of frames in which some pair of vehicles is closer than `d_safe_m` (Euclidean on x_m, y_m)."""
-    return sum(
-        1 for frame in frames if any(d < scenario.d_safe_m - _EPS for d in _nearest_distances_m(frame).values())
-    )
+    return sum(1 for frame in frames if any(d < scenario.d_safe_m - _EPS for d in _nearest_distances_m(frame).values()))
 
 
 def unnecessary_braking(scenario: ScenarioSpec, frames: Sequence[TelemetryFrame]) -> int:
