@@ -1,0 +1,328 @@
+"""Zenoh adapter of the arbiter: holds request queries, decides each closed step's batch on one worker thread."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import signal
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+from mindcavs_proto import AuditRecord, Decision, IntentRequest, Keys, Tick, bus
+from mindcavs_proto.codec import DecodeError, decode
+from mindcavs_proto.settings import load_settings
+
+from .domain import Arbiter, make_reasoner
+from .settings import ArbiterSettings
+
+log = logging.getLogger("mec_arbiter")
+
+SERVICE = "mec-arbiter"
+_POLL_S = 0.1  # how often the worker looks at timeouts when nothing arrives
+_STOP = object()
+
+
+@dataclass
+class Held:
+    """A request query held until its batch is decided."""
+
+    query: zenoh.Query
+    request: IntentRequest
+    received_s: float  # time.monotonic() at arrival
+
+
+class ArbiterNode:
+    """Wires an `Arbiter` to the bus: request and status queryables, tick subscriber, audit publisher.
+
+    Zenoh callbacks only decode and enqueue; every state change and every decision happens on one
+    worker thread, in queue order, so the outcome never depends on zenoh's thread scheduling.
+    """
+
+    def __init__(self, settings: ArbiterSettings, session: zenoh.Session) -> None:
+        self.settings = settings
+        self.session = session
+        self.keys = Keys(settings.region)
+        self.arbiter = Arbiter(
+            mec_id=settings.mec_id,
+            reasoner=make_reasoner(settings.reasoner),
+            limits=settings.limits(),
+            config_version=settings.config_version(),
+            latency=settings.latency(),
+            d_safe_from_scenario=settings.d_safe_m is None,
+        )
+        self._audit_key = self.keys.audit(settings.mec_id)
+        self._lock = threading.Lock()  # the status queryable reads the arbiter from a zenoh thread
+        self._inbox: queue.Queue[Any] = queue.Queue()
+        self._backlog: deque[Any] = deque()
+        self._held: dict[str, Held] = {}  # requests of the current run, by request id
+        self._early: dict[str, Held] = {}  # requests of a run whose first tick has not been seen (yet)
+        self._seen_runs: set[str] = set()
+        self._missed: dict[str, int] = {}  # listed by a tick but absent when the batch was decided -> step
+        self._last_step = 0
+        self._worker = threading.Thread(target=self._work, name="arbiter-worker")
+        self._declared: list[Any] = []
+        self._token: zenoh.LivelinessToken | None = None
+
+    def start(self) -> None:
+        """Declare subscriber and queryables, start the worker, then announce liveliness."""
+        self._worker.start()
+        self._declared = [
+            bus.subscribe(self.session, self.keys.tick(), Tick, self._on_tick),
+            self.session.declare_queryable(self.keys.arbiter_request_all(), self._on_request),
+            self.session.declare_queryable(self.keys.arbiter_status(), self._on_status),
+        ]
+        # Peers that see the token can rely on the subscriber and queryables above.
+        self._token = bus.declare_liveliness(self.session, self.keys.alive(SERVICE, self.settings.mec_id))
+        log.info(
+            "mec-arbiter %s serving region %r (reasoner %s, config %s)",
+            self.settings.mec_id,
+            self.settings.region,
+            self.settings.reasoner,
+            self.arbiter.config_version,
+        )
+
+    def close(self) -> None:
+        """Withdraw the token and declarations, stop the worker, answer what is still held."""
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for declared in reversed(self._declared):
+            declared.undeclare()
+        self._declared = []
+        self._inbox.put(_STOP)
+        if self._worker.is_alive():
+            self._worker.join(timeout=10.0)
+        for held in [*self._held.values(), *self._early.values()]:
+            self._answer_error(held, "internal_error", "mec-arbiter is shutting down")
+        self._held.clear()
+        self._early.clear()
+
+    # --- zenoh callbacks: decode and enqueue only -------------------------------------------------
+
+    def _on_request(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload
+            if payload is None:
+                raise DecodeError("empty payload: expected an IntentRequest")
+            request = decode(IntentRequest, payload.to_bytes())
+        except DecodeError as exc:
+            log.warning("malformed request on %s: %s", query.key_expr, exc)
+            self._reply_error_now(query, "malformed_request", str(exc))
+            return
+        except Exception as exc:  # never let a bad query kill the callback thread
+            log.exception("could not read request on %s", query.key_expr)
+            self._reply_error_now(query, "internal_error", f"could not read request: {exc}")
+            return
+        self._inbox.put(Held(query, request, time.monotonic()))
+
+    def _on_tick(self, tick: Tick, _key: str) -> None:
+        self._inbox.put(tick)
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        try:
+            run_id = query.parameters.get("run_id") or None
+            with self._lock:
+                status = self.arbiter.status(run_id)
+            bus.reply(query, status)
+        except Exception:
+            log.exception("status query failed")
+        finally:
+            query.drop()
+
+    @staticmethod
+    def _reply_error_now(query: zenoh.Query, code: str, message: str) -> None:
+        try:
+            bus.reply_error(query, code, message)
+        except Exception:
+            log.exception("could not send error reply")
+        finally:
+            query.drop()
+
+    # --- worker ----------------------------------------------------------------------------------
+
+    def _work(self) -> None:
+        while True:
+            item = self._next(_POLL_S)
+            if item is _STOP:
+                return
+            try:
+                if isinstance(item, Held):
+                    self._accept(item)
+                elif isinstance(item, Tick):
+                    self._handle_tick(item)
+                self._expire_held()
+            except Exception:  # a bug in one step must not stop the arbiter serving the next ones
+                log.exception("worker failed on %s", type(item).__name__)
+
+    def _next(self, timeout_s: float) -> Any:
+        if self._backlog:
+            return self._backlog.popleft()
+        try:
+            return self._inbox.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def _accept(self, held: Held) -> None:
+        request = held.request
+        if request.request_id in self._held or request.request_id in self._early:
+            self._answer_error(held, "malformed_request", f"duplicate request id {request.request_id!r}")
+        elif request.run_id == self.arbiter.run_id:
+            if request.request_id in self._missed:
+                step = self._missed.pop(request.request_id)
+                self._reject(held, f"arrived after its batch was decided at step {step}")
+            else:
+                self._held[request.request_id] = held
+        elif request.run_id in self._seen_runs:
+            self._answer_error(held, "unknown_run", f"run {request.run_id!r} is over")
+        else:
+            self._early[request.request_id] = held
+
+    def _handle_tick(self, tick: Tick) -> None:
+        if tick.run is not None and tick.run.run_id != self.arbiter.run_id:
+            self._reject_all_held("the run ended before the request was decided")
+            with self._lock:
+                self.arbiter.start_run(tick.run)
+            self._seen_runs.add(tick.run.run_id)
+            self._missed.clear()
+            for request_id in [r for r, h in self._early.items() if h.request.run_id == tick.run.run_id]:
+                self._held[request_id] = self._early.pop(request_id)
+        with self._lock:
+            current = self.arbiter.on_tick(tick)
+        if not current:
+            log.debug("ignoring tick of run %r (not the current run)", tick.run_id)
+            return
+        self._last_step = tick.step
+        if tick.requests_closed:
+            self._decide(tick)
+        if tick.final:
+            self._reject_all_held("the run ended (final tick) before the request was listed by a tick")
+
+    def _decide(self, tick: Tick) -> None:
+        batch = self._collect(tick.requests_closed)
+        if not batch:
+            return
+        started = time.perf_counter()
+        try:
+            with self._lock:
+                results = self.arbiter.decide_batch([h.request for h in batch], decided_step=tick.step)
+        except Exception as exc:
+            log.exception("deciding the batch of step %d failed", tick.step - 1)
+            for held in batch:
+                self._answer_error(held, "internal_error", f"arbitration failed: {exc}")
+            return
+        by_id = {h.request.request_id: h for h in batch}
+        for decision, record in results:
+            self._answer(by_id[decision.request_id], decision, record)
+        log.info(
+            "step %d: decided %d request(s) in %.2f ms: %s",
+            tick.step - 1,
+            len(results),
+            (time.perf_counter() - started) * 1000.0,
+            ", ".join(f"{d.vehicle_id}={d.kind}" for d, _ in results),
+        )
+
+    def _collect(self, request_ids: tuple[str, ...]) -> list[Held]:
+        """The held requests of a closed step, waiting (bounded) for listed ones that are still in flight."""
+        deadline = time.monotonic() + self.settings.batch_wait_s
+        missing = [r for r in request_ids if r not in self._held]
+        while missing and (remaining := deadline - time.monotonic()) > 0:
+            try:
+                item = self._inbox.get(timeout=remaining)
+            except queue.Empty:
+                break
+            if isinstance(item, Held):
+                self._accept(item)
+                missing = [r for r in missing if r not in self._held]
+            else:
+                self._backlog.append(item)  # ticks keep their order; they are handled after this batch
+                if item is _STOP:
+                    break
+        for request_id in missing:
+            log.warning(
+                "request %s listed by the tick never arrived within %.1f s", request_id, self.settings.batch_wait_s
+            )
+            self._missed[request_id] = self._last_step
+        return [self._held.pop(r) for r in dict.fromkeys(request_ids) if r in self._held]
+
+    def _expire_held(self) -> None:
+        now = time.monotonic()
+        for request_id, held in list(self._early.items()):
+            if now - held.received_s > self.settings.unknown_run_wait_s:
+                del self._early[request_id]
+                self._answer_error(held, "unknown_run", f"no run {held.request.run_id!r} is known to this arbiter")
+        for request_id, held in list(self._held.items()):
+            if now - held.received_s > self.settings.unlisted_timeout_s:
+                del self._held[request_id]
+                self._reject(held, f"no tick listed the request within {self.settings.unlisted_timeout_s:.1f} s")
+
+    def _reject_all_held(self, reason: str) -> None:
+        for held in list(self._held.values()):
+            self._reject(held, reason)
+        self._held.clear()
+
+    def _reject(self, held: Held, reason: str) -> None:
+        with self._lock:
+            decision, record = self.arbiter.reject(held.request, reason, decided_step=self._last_step)
+        self._answer(held, decision, record)
+
+    def _answer(self, held: Held, decision: Decision, record: AuditRecord) -> None:
+        try:
+            bus.reply(held.query, decision)
+        except Exception:
+            log.exception("could not reply to %s", held.request.request_id)
+        finally:
+            held.query.drop()
+        try:
+            bus.publish(self.session, self._audit_key, record)
+        except Exception:
+            log.exception("could not publish audit record %s", record.record_id)
+
+    def _answer_error(self, held: Held, code: str, message: str) -> None:
+        log.info("request %s: %s: %s", held.request.request_id, code, message)
+        self._reply_error_now(held.query, code, message)
+
+
+def _env_help() -> str:
+    lines = ["settings (environment variables):"]
+    for name, field in ArbiterSettings.model_fields.items():
+        lines.append(f"  ARBITER_{name.upper():<24} {field.description or ''} (default: {field.default!r})")
+    return "\n".join(lines)
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Entry point: read settings, serve until SIGTERM/SIGINT, close the session, return the exit status."""
+    parser = argparse.ArgumentParser(
+        prog=SERVICE,
+        description="MIND-CAVs MEC arbiter: decides intent requests in lockstep with the simulation.",
+        epilog=_env_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.parse_args(argv)
+    settings = load_settings(ArbiterSettings, SERVICE)
+    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    stop = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.set())
+    try:
+        session = bus.open_session(settings)
+    except Exception as exc:
+        log.error("cannot open a Zenoh session to %s: %s", settings.zenoh_connect, exc)
+        return 1
+    try:
+        node = ArbiterNode(settings, session)
+        node.start()
+        try:
+            while not stop.wait(0.5):
+                pass
+            log.info("stopping")
+        finally:
+            node.close()
+    finally:
+        session.close()  # an unclosed session keeps zenoh threads alive and the process from exiting
+    return 0
