@@ -238,7 +238,8 @@ class AuditStore:
                 "hash": r.hash,
                 "body": canonical_json(r),
             }
-            for r in batch.values()
+            # Key order: concurrent writers of overlapping batches then lock rows in one order and cannot deadlock.
+            for _, r in sorted(batch.items())
         ]
         # ON CONFLICT DO NOTHING (no target: both the primary key and (mec_id, seq)) never overwrites and never
         # raises, even when another writer inserts the same record concurrently; RETURNING tells what was new.
