@@ -1,0 +1,131 @@
+"""Arbiter core: the deterministic validator's well-formedness, feasibility and conflict checks."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+from mec_arbiter.domain import ArbiterLimits, validate
+from mindcavs_proto import ExitSpec, RoadSpec
+
+LIMITS = ArbiterLimits()
+V = 11.1111
+
+
+def _check(build, req, bsms=(), active_plans=(), road=None, effective_step=0):
+    kwargs = {"road": road} if road is not None else {}
+    ctx = build.context(bsms=bsms, active_plans=active_plans, effective_step=effective_step, **kwargs)
+    return validate(req, ctx, LIMITS)
+
+
+def test_plan_far_from_everyone_is_ok(build):
+    req = build.request("V1", build.plan((2, V, 4.0), (2, V, 4.0)), lane=1, x_m=100.0)
+    others = (build.bsm("V1", 1, 100.0), build.bsm("V2", 2, 300.0), build.bsm("V3", 4, 40.0))
+    verdict = _check(build, req, bsms=others)
+    assert verdict.ok, verdict.reasons
+    assert verdict.reasons == () and verdict.conflicts_with == ()
+
+
+def test_lane_outside_the_road_is_refused(build):
+    req = build.request("V1", build.plan((4, V, 4.0), (5, V, 4.0)), lane=4, x_m=100.0)
+    verdict = _check(build, req)
+    assert not verdict.ok
+    assert any("lane 5 is outside 1..4" in r for r in verdict.reasons), verdict.reasons
+
+
+def test_exit_lane_is_a_lane_only_where_the_exit_exists(build):
+    road = RoadSpec(lanes_count=4, speed_limit_mps=13.8889, exit=ExitSpec(start_x_m=400.0, length_m=200.0))
+    at_exit = build.request("V1", build.plan((5, V, 4.0)), lane=4, x_m=410.0)
+    assert _check(build, at_exit, road=road).ok
+    too_early = build.request("V1", build.plan((5, V, 4.0)), lane=4, x_m=100.0)
+    verdict = _check(build, too_early, road=road)
+    assert not verdict.ok and "exit lane" in verdict.reasons[0]
+    no_exit = _check(build, at_exit)  # the same plan on a road without an exit
+    assert not no_exit.ok and "outside 1..4" in no_exit.reasons[0]
+
+
+def test_more_than_one_lane_per_primitive_is_refused(build):
+    req = build.request("V1", build.plan((3, V, 8.0)), lane=1, x_m=100.0)
+    verdict = _check(build, req)
+    assert not verdict.ok
+    assert verdict.reasons == ("primitive 1: lane 1 -> 3 changes more than one lane at once",)
+
+
+def test_speed_above_the_limit_is_refused(build):
+    req = build.request("V1", build.plan((1, 11.5, 4.0), (1, 20.0, 6.0)), lane=1, x_m=100.0, max_accel_mps2=6.0)
+    verdict = _check(build, req)
+    assert not verdict.ok
+    assert any("primitive 2: speed 20.00 m/s exceeds the speed limit 13.89 m/s" in r for r in verdict.reasons)
+
+
+def test_speed_change_beyond_the_intents_accel_bound_is_refused(build):
+    # 11.1 -> 13.8 m/s in 0.5 s needs 5.4 m/s^2; the intent allows 3.0.
+    req = build.request("V1", build.plan((1, 13.8, 0.5), (1, 13.8, 3.0)), lane=1, x_m=100.0)
+    verdict = _check(build, req)
+    assert not verdict.ok
+    assert "cannot accelerate" in verdict.reasons[0] and "> 3.00 m/s^2" in verdict.reasons[0]
+    gentle = build.request("V1", build.plan((1, 13.8, 1.0), (1, 13.8, 3.0)), lane=1, x_m=100.0)
+    assert _check(build, gentle).ok
+
+
+def test_plan_longer_than_its_horizon_or_the_maximum_is_refused(build):
+    long_plan = build.request("V1", build.plan((1, V, 10.0)), lane=1, x_m=100.0, horizon_s=5.0)
+    verdict = _check(build, long_plan)
+    assert not verdict.ok and "longer than the intent's horizon" in verdict.reasons[0]
+    within_one_step = build.request("V1", build.plan((1, V, 5.1)), lane=1, x_m=100.0, horizon_s=5.0)
+    assert _check(build, within_one_step).ok
+    huge = build.request("V1", build.plan(*[(1, V, 10.0)] * 13), lane=1, x_m=100.0)
+    verdict = _check(build, huge)
+    assert not verdict.ok and any("maximum 120.0 s" in r for r in verdict.reasons)
+
+
+def test_request_of_another_run_is_refused(build):
+    req = build.request("V1", build.plan((1, V, 4.0)), lane=1, x_m=100.0, run_id="old-run")
+    verdict = _check(build, req)
+    assert not verdict.ok and "current run is 'r1'" in verdict.reasons[0]
+
+
+def test_two_plans_merging_into_the_same_lane_at_the_same_s_conflict(build):
+    # V2 (lane 3) already has an approved move to lane 2; V1 (lane 1, same x) now asks for lane 2 too.
+    v2_plan = build.active("V2", build.plan((2, V, 6.0)), lane=3, x_m=100.0, start_step=0)
+    req = build.request("V1", build.plan((2, V, 6.0)), lane=1, x_m=100.0)
+    verdict = _check(build, req, bsms=(build.bsm("V1", 1, 100.0), build.bsm("V2", 3, 100.0)), active_plans=(v2_plan,))
+    assert not verdict.ok
+    assert verdict.conflicts_with == ("V2",)
+    assert re.fullmatch(
+        r"conflict with the approved plan of V2 in lane 2 at t=\+0\.0 s \(gap 0\.0 m < 5\.0 m\)", verdict.reasons[0]
+    ), verdict.reasons
+
+
+def test_conflict_with_a_vehicle_without_a_plan_uses_its_constant_speed_prediction(build):
+    # V2 keeps lane 2 at 8 m/s, 20 m ahead; V1 at 11.1 m/s moving into lane 2 closes in.
+    req = build.request("V1", build.plan((2, V, 8.0)), lane=1, x_m=100.0)
+    verdict = _check(build, req, bsms=(build.bsm("V2", 2, 120.0, speed_mps=8.0),))
+    assert not verdict.ok and verdict.conflicts_with == ("V2",)
+    t_s = float(re.search(r"t=\+([0-9.]+) s", verdict.reasons[0]).group(1))
+    assert t_s == pytest.approx(15.0 / (V - 8.0), abs=0.15)  # gap 20 m closes to 5 m at 3.1 m/s
+    assert "lane 2" in verdict.reasons[0]
+
+
+def test_same_speed_six_metres_behind_is_not_a_conflict(build):
+    # S1's stagger: V2 6 m behind in lane 2 at the same speed never comes within d_safe.
+    req = build.request("V1", build.plan((2, V, 4.0), (3, V, 4.0), (4, V, 4.0)), lane=1, x_m=56.0)
+    assert _check(build, req, bsms=(build.bsm("V1", 1, 56.0), build.bsm("V2", 2, 50.0))).ok
+
+
+def test_start_state_is_the_bsm_extrapolated_to_the_effective_step(build):
+    # At step 0 V2 is 20 m ahead in lane 2 at 8 m/s; V1 at 11.1 m/s. Starting 3 s later, the gap is ~10.7 m
+    # and a 3 s lane change closes it below d_safe, which it would not have done from t=0 over 3 s.
+    req = build.request("V1", build.plan((2, V, 3.0)), lane=1, x_m=100.0)
+    bsms = (build.bsm("V1", 1, 100.0), build.bsm("V2", 2, 120.0, speed_mps=8.0))
+    assert _check(build, req, bsms=bsms, effective_step=0).ok
+    late = _check(build, req, bsms=bsms, effective_step=30)
+    assert not late.ok and late.conflicts_with == ("V2",)
+
+
+def test_validation_is_deterministic(build):
+    req = build.request("V1", build.plan((2, V, 6.0)), lane=1, x_m=100.0)
+    bsms = (build.bsm("V2", 2, 103.0), build.bsm("V3", 2, 97.0))
+    first = _check(build, req, bsms=bsms)
+    assert first == _check(build, req, bsms=bsms)
+    assert first.conflicts_with == ("V2", "V3")
