@@ -1,0 +1,346 @@
+"""MIND-CAVs vehicle side: the execute-after-approval state machine around planner, executor and governor."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from mindcavs_proto import (
+    Constraints,
+    Decision,
+    Goal,
+    IntentRequest,
+    Observation,
+    PriorityClass,
+    RoadSpec,
+    VehicleStatus,
+)
+
+from .executor import PlanExecutor
+from .lanes import lane_available
+from .longitudinal import DEFAULT_GOVERNOR, FALLBACK_GOVERNOR, GovernorParams, governed_speed
+from .planner import DEFAULT_CONSTRAINTS, goal_lane, goal_satisfied, propose
+
+FALLBACK_SLOWDOWN_MPS = 3.0  # [m/s] fallback drives this much below cruise (paper §IV-A: "reduce speed")
+REPLAN_LEAD_S = 1.0  # [s] a plan that stops short of the goal is followed up this long before it ends
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class AgentOutput:
+    """What the agent does at one step: low-level targets, its status, and a request to send (if any)."""
+
+    target_lane: int
+    target_speed_mps: float
+    status: VehicleStatus
+    request: IntentRequest | None = None
+
+
+@dataclass
+class AgentCounters:
+    """Per-run counts for telemetry and logs."""
+
+    requests: int = 0
+    acks: int = 0
+    revised_plans: int = 0
+    nacks: int = 0
+    reply_timeouts: int = 0
+    late_decisions: int = 0  # decisions whose modelled latency exceeded delta_max (treated as timeouts)
+    stale_decisions: int = 0  # decisions for no pending request (wrong run, duplicate, after a timeout)
+    fallbacks: int = 0  # entries into the fallback policy
+    fallback_steps: int = 0
+    horizon_overruns: int = 0  # approved plans that ended with the goal still unmet
+    plans_started: int = 0
+    plans_completed: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        """The counters as a plain mapping."""
+        return asdict(self)
+
+
+@dataclass
+class _Pending:
+    request: IntentRequest
+    submitted_step: int
+    deadline_step: int  # the latest effective step an in-time answer (latency <= delta_max) can have
+    decision: Decision | None = None
+    timed_out: bool = False
+
+    @property
+    def request_id(self) -> str:
+        return self.request.request_id
+
+    @property
+    def earliest_effect_step(self) -> int:
+        # The arbiter decides at k + 1 at the earliest and its answer applies from k + 2 at the earliest; nothing
+        # that arrives earlier may change behaviour sooner, or thread timing would leak into the run.
+        return self.submitted_step + 2
+
+
+class MindAgent:
+    """Execute-after-approval (paper §IV-A, §V): propose (I, P, o), keep the old plan while waiting, execute
+    only what the edge approved, and fall back to a conservative policy when the answer does not come in time.
+
+    Behaviour at a step is one of: the approved plan's active primitive ("executing"), keep lane at the
+    governor's speed ("cruising"), or keep lane `FALLBACK_SLOWDOWN_MPS` below cruise with a wider headway
+    ("fallback"). The status is "awaiting_approval" while a request is pending, unless the vehicle is in
+    fallback (it stays there until a valid answer arrives). Every speed goes through the shared governor.
+
+    Time is the simulation step; every transition happens at a step that depends only on the step a request
+    was submitted at and on the decision's contents, never on when a reply was delivered:
+    - a decision applies from max(effective_step, k + 2) for a request of step k;
+    - NACK: the pending request is dropped (an approved plan still running goes on), retry after back-off;
+    - a decision with modelled_latency_s > delta_max_s: fallback from the step an answer with latency
+      delta_max_s would have applied (k + 1 + round(delta_max_s / dt_s)), retry after back-off;
+    - no answer by k + 2 (`on_reply_timeout`, or nothing delivered at all): fallback from k + 2;
+    - an approved plan that ends with the goal unmet: fallback (it overran its horizon), retry after back-off.
+      A plan that was never meant to reach the goal (e.g. a revision that only yields) is followed up by a new
+      request REPLAN_LEAD_S before it ends instead.
+    A request is created when the goal is unmet, nothing is pending, no plan is running (or the running one
+    stops short of the goal and is about to end) and the back-off has passed.
+    """
+
+    def __init__(
+        self,
+        vehicle_id: str,
+        goal: Goal,
+        road: RoadSpec,
+        dt_s: float,
+        *,
+        delta_max_s: float = 1.0,
+        retry_backoff_s: float = 1.0,
+        constraints: Constraints = DEFAULT_CONSTRAINTS,
+        priority_class: PriorityClass = "normal",
+        cruise_speed_mps: float | None = None,
+        governor: GovernorParams = DEFAULT_GOVERNOR,
+        fallback_governor: GovernorParams = FALLBACK_GOVERNOR,
+    ) -> None:
+        if dt_s <= 0:
+            raise ValueError(f"dt_s must be positive, got {dt_s}")
+        self.vehicle_id = vehicle_id
+        self.goal = goal
+        self.road = road
+        self.dt_s = dt_s
+        self.delta_max_s = delta_max_s
+        self.retry_backoff_s = retry_backoff_s
+        self.constraints = constraints
+        self.priority_class: PriorityClass = priority_class
+        self.governor = governor
+        self.fallback_governor = fallback_governor
+        self._configured_cruise_mps = cruise_speed_mps
+        self._backoff_steps = max(1, int(round(retry_backoff_s / dt_s + _EPS)))
+        self._deadline_steps = max(2, 1 + int(round(delta_max_s / dt_s + _EPS)))
+        self._run_id: str | None = None
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        self.counters = AgentCounters()
+        self._cruise_mps: float | None = self._configured_cruise_mps
+        self._pending: _Pending | None = None
+        self._executor: PlanExecutor | None = None
+        self._fallback = False
+        self._retry_at_step = 0
+        self._last_status: VehicleStatus = "cruising"
+
+    # --- inputs ------------------------------------------------------------------------------------------------
+
+    def reset(self, run_id: str) -> None:
+        """Start a run: forget plans, requests, counters and the cruise speed of any previous run."""
+        self._run_id = run_id
+        self._reset_state()
+
+    def on_tick(self, obs: Observation, step: int, sim_time_s: float) -> AgentOutput:
+        """Decide this step's targets (and maybe a request to send), from the observation and what is known."""
+        if self._run_id is None:
+            raise RuntimeError("MindAgent.reset(run_id) must be called before on_tick")
+        if self._cruise_mps is None:
+            self._cruise_mps = min(self.road.speed_limit_mps, self.constraints.max_speed_mps, max(0.0, obs.speed_mps))
+        self._resolve_pending(step)
+        self._finish_plan(obs, step)
+        request = self._maybe_request(obs, step, sim_time_s)
+        lane, speed, status = self._command(obs, step)
+        self._last_status = status
+        return AgentOutput(target_lane=lane, target_speed_mps=speed, status=status, request=request)
+
+    def pending_request_needing_reply(self, step: int) -> str | None:
+        """Id of the pending request whose answer must be known before acting at `step`, else None.
+
+        That is a request submitted at step k with step >= k + 2 and neither a decision nor a timeout yet.
+        """
+        p = self._pending
+        if p is None or p.decision is not None or p.timed_out or step < p.earliest_effect_step:
+            return None
+        return p.request_id
+
+    def on_decision(self, decision: Decision) -> None:
+        """Take the arbiter's answer to the pending request; it applies from its effective step (see class doc)."""
+        p = self._pending
+        if (
+            p is None
+            or decision.request_id != p.request_id
+            or decision.run_id != self._run_id
+            or p.decision is not None
+            or p.timed_out
+        ):
+            self.counters.stale_decisions += 1
+            return
+        p.decision = decision
+
+    def on_reply_timeout(self, request_id: str) -> None:
+        """No usable answer to `request_id` came in time: fallback from k + 2 (ignored for other ids)."""
+        p = self._pending
+        if p is not None and p.request_id == request_id and p.decision is None:
+            p.timed_out = True
+
+    # --- read-outs ---------------------------------------------------------------------------------------------
+
+    @property
+    def run_id(self) -> str | None:
+        """The run the agent was last reset for."""
+        return self._run_id
+
+    @property
+    def status(self) -> VehicleStatus:
+        """Status reported at the last step."""
+        return self._last_status
+
+    @property
+    def pending_request_id(self) -> str | None:
+        """Id of the request awaiting its decision, if any."""
+        return None if self._pending is None else self._pending.request_id
+
+    @property
+    def executor(self) -> PlanExecutor | None:
+        """The approved plan being executed, if any."""
+        return self._executor
+
+    @property
+    def in_fallback(self) -> bool:
+        """Whether the fallback policy is active."""
+        return self._fallback
+
+    @property
+    def cruise_speed_mps(self) -> float | None:
+        """Speed kept when cruising: given at construction, else the first observed speed (within the limit)."""
+        return self._cruise_mps
+
+    # --- transitions -------------------------------------------------------------------------------------------
+
+    def _enter_fallback(self, step: int) -> None:
+        if not self._fallback:
+            self.counters.fallbacks += 1
+        self._fallback = True
+        self._retry_at_step = step + self._backoff_steps
+
+    def _resolve_pending(self, step: int) -> None:
+        p = self._pending
+        if p is None:
+            return
+        if p.decision is None and not p.timed_out and step >= p.earliest_effect_step:
+            # The node delivers the answer (or a timeout) before this tick; if it did neither, do not wait for ever
+            p.timed_out = True
+        if p.timed_out:
+            if step >= p.earliest_effect_step:
+                self._pending = None
+                self.counters.reply_timeouts += 1
+                self._enter_fallback(step)
+            return
+        decision = p.decision
+        if decision is None:
+            return
+        if decision.modelled_latency_s > self.delta_max_s + _EPS:
+            if step >= p.deadline_step:
+                self._pending = None
+                self.counters.late_decisions += 1
+                self._enter_fallback(step)
+            return
+        apply_step = max(decision.effective_step, p.earliest_effect_step)
+        if step < apply_step:
+            return
+        self._pending = None
+        if decision.kind == "NACK":
+            self.counters.nacks += 1
+            self._fallback = False  # a valid answer ends fallback; a still-running approved plan goes on
+            self._retry_at_step = apply_step + self._backoff_steps
+            return
+        if decision.kind == "ACK":
+            self.counters.acks += 1
+        else:
+            self.counters.revised_plans += 1
+        assert decision.approved_plan is not None
+        self._executor = PlanExecutor(decision.approved_plan, apply_step, self.dt_s)
+        self._fallback = False
+        self.counters.plans_started += 1
+
+    def _finish_plan(self, obs: Observation, step: int) -> None:
+        ex = self._executor
+        if ex is None or not ex.done(step):
+            return
+        self._executor = None
+        self.counters.plans_completed += 1
+        if goal_satisfied(self.goal, obs, self.road):
+            return
+        if ex.plan.primitives[-1].target_lane == goal_lane(self.goal, self.road):
+            # Meant to reach the goal and did not within its horizon: paper §IV-A says fall back
+            self.counters.horizon_overruns += 1
+            self._enter_fallback(step)
+
+    def _may_replan_during(self, ex: PlanExecutor, obs: Observation, step: int) -> bool:
+        """A running plan is followed up early only if it stops short of the goal and only holds the lane now."""
+        remaining = ex.remaining_primitives(step)
+        return (
+            ex.plan.primitives[-1].target_lane != goal_lane(self.goal, self.road)
+            and all(p.target_lane == obs.lane for p in remaining)
+            and ex.remaining_s(step) <= REPLAN_LEAD_S + _EPS
+        )
+
+    def _maybe_request(self, obs: Observation, step: int, sim_time_s: float) -> IntentRequest | None:
+        if self._pending is not None or step < self._retry_at_step or goal_satisfied(self.goal, obs, self.road):
+            return None
+        if self._executor is not None and not self._may_replan_during(self._executor, obs, step):
+            return None
+        proposal = propose(
+            self.goal,
+            obs,
+            self.road,
+            self.constraints,
+            self.priority_class,
+            cruise_speed_mps=self._cruise_mps,
+            dt_s=self.dt_s,
+        )
+        if proposal is None:
+            self._retry_at_step = step + self._backoff_steps  # nothing plannable now (e.g. exit missed): look later
+            return None
+        intent, plan = proposal
+        assert self._run_id is not None
+        request = IntentRequest(
+            request_id=f"{self._run_id}:{self.vehicle_id}:{step}",
+            run_id=self._run_id,
+            vehicle_id=self.vehicle_id,
+            step=step,
+            sim_time_s=sim_time_s,
+            intent=intent,
+            plan=plan,
+            observation=obs,
+        )
+        self._pending = _Pending(request=request, submitted_step=step, deadline_step=step + self._deadline_steps)
+        self.counters.requests += 1
+        return request
+
+    def _command(self, obs: Observation, step: int) -> tuple[int, float, VehicleStatus]:
+        cruise = self._cruise_mps or 0.0
+        pending = self._pending is not None
+        targets = self._executor.targets(step) if self._executor is not None else None
+        if targets is not None:
+            lane, speed = targets
+            if not lane_available(lane, obs.x_m, self.road):
+                # Behind the plan's schedule for the exit (the governor was slower than planned): the exit lane
+                # is not beside us yet, so wait in the rightmost lane instead of steering into nothing.
+                lane = min(lane, self.road.lanes_count)
+            status: VehicleStatus = "awaiting_approval" if pending else "executing"
+            return lane, governed_speed(obs, self.road, speed, lane, params=self.governor), status
+        if self._fallback:
+            self.counters.fallback_steps += 1
+            desired = max(0.0, cruise - FALLBACK_SLOWDOWN_MPS)
+            return obs.lane, governed_speed(obs, self.road, desired, params=self.fallback_governor), "fallback"
+        status = "awaiting_approval" if pending else "cruising"
+        return obs.lane, governed_speed(obs, self.road, cruise, params=self.governor), status

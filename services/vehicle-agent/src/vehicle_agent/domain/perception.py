@@ -1,0 +1,99 @@
+"""Local perception: the ego's observation o = (pose, velocity, lane, compact scene) built from the step's BSMs."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from mindcavs_proto import BSM, Observation, RoadSpec, SceneGrid
+
+from .lanes import bsm_lanes, row_lanes
+
+CELL_LENGTH_M = 5.0  # [m] one vehicle length per grid cell
+GRID_BEHIND_M = 50.0  # [m]
+GRID_AHEAD_M = 50.0  # [m]
+FREE, OCCUPIED, EGO = ".", "x", "E"
+
+
+def scene_grid(
+    ego: BSM,
+    neighbours: Sequence[BSM],
+    road: RoadSpec,
+    cell_length_m: float = CELL_LENGTH_M,
+    behind_m: float = GRID_BEHIND_M,
+    ahead_m: float = GRID_AHEAD_M,
+) -> SceneGrid:
+    """Top-down occupancy around `ego`: one row per lane (row 0 = Lane 1, the exit lane last if the road has one).
+
+    Cells are centred on the ego: cell i of a row is centred at dx = (i - n_behind) * cell_length_m with
+    n_behind = round(behind_m / cell_length_m), so the ego sits in exactly one cell ('E') and the centres run
+    from -behind_m to +ahead_m. A neighbour marks 'x' in every cell its body overlaps longitudinally, in every
+    lane its body overlaps laterally (a vehicle mid lane change shows in both lanes). 'E' is never overwritten.
+    """
+    n_behind = round(behind_m / cell_length_m)
+    n_ahead = round(ahead_m / cell_length_m)
+    n_cells = n_behind + 1 + n_ahead
+    lanes = row_lanes(road)
+    rows = {lane: [FREE] * n_cells for lane in lanes}
+
+    def cell_range(dx_m: float, length_m: float) -> range:
+        # Cell i spans [(i - n_behind - 0.5) * L, (i - n_behind + 0.5) * L); half-open so that a body exactly
+        # one cell long and aligned with the grid marks one cell, not two.
+        lo = math.floor((dx_m - length_m / 2) / cell_length_m + 0.5 + 1e-9) + n_behind
+        hi = math.ceil((dx_m + length_m / 2) / cell_length_m + 0.5 - 1e-9) + n_behind
+        return range(max(lo, 0), min(hi, n_cells))
+
+    for other in neighbours:
+        for lane in bsm_lanes(other, road):
+            if lane in rows:
+                for i in cell_range(other.x_m - ego.x_m, other.length_m):
+                    rows[lane][i] = OCCUPIED
+    for lane in bsm_lanes(ego, road):
+        if lane in rows:
+            rows[lane][n_behind] = EGO
+    return SceneGrid(
+        cell_length_m=cell_length_m,
+        behind_m=n_behind * cell_length_m,
+        ahead_m=n_ahead * cell_length_m,
+        rows=tuple("".join(rows[lane]) for lane in lanes),
+    )
+
+
+def observe(
+    ego_id: str,
+    bsms: Sequence[BSM],
+    road: RoadSpec,
+    step: int,
+    sim_time_s: float,
+    sensor_range_m: float = 100.0,
+) -> Observation:
+    """The ego's local observation at `step`: its pose, speed and lane, neighbours within range, and the grid.
+
+    Neighbours are the other vehicles whose centre is within `sensor_range_m` (Euclidean) of the ego's, sorted
+    by vehicle id so the observation does not depend on message order. Raises KeyError if `ego_id` has no BSM.
+    """
+    ego = next((b for b in bsms if b.vehicle_id == ego_id), None)
+    if ego is None:
+        raise KeyError(ego_id)
+    neighbours = tuple(
+        sorted(
+            (
+                b
+                for b in bsms
+                if b.vehicle_id != ego_id and math.hypot(b.x_m - ego.x_m, b.y_m - ego.y_m) <= sensor_range_m
+            ),
+            key=lambda b: b.vehicle_id,
+        )
+    )
+    return Observation(
+        vehicle_id=ego_id,
+        step=step,
+        sim_time_s=sim_time_s,
+        x_m=ego.x_m,
+        y_m=ego.y_m,
+        heading_rad=ego.heading_rad,
+        speed_mps=ego.speed_mps,
+        lane=ego.lane,
+        scene=scene_grid(ego, neighbours, road),
+        neighbours=neighbours,
+    )
