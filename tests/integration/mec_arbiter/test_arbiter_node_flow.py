@@ -1,0 +1,116 @@
+"""Arbiter node over a real router: lockstep request flow, audit records, status, errors, shutdown."""
+
+from __future__ import annotations
+
+import json
+import queue
+import signal
+import time
+
+import pytest
+from mindcavs_proto import ArbiterStatus, ErrorReply, compute_hash, decode
+from mindcavs_proto.bus import QueryError, publish, query
+
+
+def _decide_one(session, arb, wire, run, request, step=0, replies=None):
+    """Send `request` during step `step`, close the step with the next tick, return the answer."""
+    replies = replies or wire.Replies()
+    replies.send(session, arb.keys, request)
+    publish(session, arb.keys.tick(), wire.tick(run, step + 1, requests_closed=(request.request_id,)))
+    return replies.get()
+
+
+def test_request_is_held_until_its_step_closes_then_acked_and_audited(zenoh_session, arbiter_process, wire, s1_run):
+    arb = arbiter_process
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 0, first=True))
+    request = wire.request(s1_run, "V1", (2, 3, 4))
+    replies = wire.Replies()
+    replies.send(zenoh_session, arb.keys, request)
+    with pytest.raises(queue.Empty):
+        replies.get(timeout_s=0.5)  # no answer before the tick that closes step 0
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 1, requests_closed=(request.request_id,)))
+    request_id, decision, error = replies.get()
+    assert error is None, error
+    assert (request_id, decision.kind, decision.vehicle_id, decision.mec_id) == ("V1-0", "ACK", "V1", arb.mec_id)
+    assert decision.decided_step == 1 and decision.effective_step >= 2
+    assert decision.approved_plan == request.plan and decision.verdict.ok
+
+    record = arb.audit.get(timeout=5.0)
+    assert (record.request_id, record.kind, record.seq, record.record_id) == ("V1-0", "ACK", 0, f"{arb.mec_id}:0")
+    assert record.hash == compute_hash(record) and record.effective_step == decision.effective_step
+
+    status = query(zenoh_session, arb.keys.arbiter_status() + f"?run_id={s1_run.run_id}", None, ArbiterStatus, 5.0)
+    assert isinstance(status, ArbiterStatus)
+    assert status.run_id == s1_run.run_id and status.decisions["ACK"] == 1 and status.active_plans == 1
+
+
+def test_garbage_gets_an_error_reply_and_the_next_request_is_still_served(zenoh_session, arbiter_process, wire, s1_run):
+    arb = arbiter_process
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 0, first=True))
+    replies = list(zenoh_session.get(arb.keys.arbiter_request("V1"), payload=b"\xff{not json", timeout=5.0))
+    assert len(replies) == 1 and replies[0].err is not None
+    error = decode(ErrorReply, replies[0].err.payload.to_bytes())
+    assert error.code == "malformed_request" and "IntentRequest" in error.message
+
+    wrong_shape = wire.request(s1_run, "V1", (2,)).model_dump(mode="json") | {"plan": {"primitives": []}}
+    replies = list(zenoh_session.get(arb.keys.arbiter_request("V1"), payload=encode_json(wrong_shape), timeout=5.0))
+    assert (
+        replies[0].err is not None and decode(ErrorReply, replies[0].err.payload.to_bytes()).code == "malformed_request"
+    )
+
+    _, decision, error = _decide_one(zenoh_session, arb, wire, s1_run, wire.request(s1_run, "V1", (2,)))
+    assert error is None and decision.kind == "ACK"
+
+
+@pytest.mark.parametrize("arbiter_process", [{"ARBITER_UNKNOWN_RUN_WAIT_S": "0.3"}], indirect=True)
+def test_request_for_an_unknown_run_gets_unknown_run(zenoh_session, arbiter_process, wire, s1_run):
+    arb = arbiter_process
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 0, first=True))
+    replies = wire.Replies()
+    replies.send(zenoh_session, arb.keys, wire.request(s1_run, "V1", (2,), run_id="no-such-run"))
+    _, decision, error = replies.get()
+    assert decision is None and isinstance(error, QueryError) and error.error.code == "unknown_run"
+
+
+def test_conflicting_requests_of_one_step_one_ack_one_nack(zenoh_session, arbiter_process, wire, s1_run):
+    # S1 start: V1 in lane 1 at x=56, V2 in lane 2 at x=50. V1 moves right through lane 2 at its speed;
+    # V2 speeds up to 13.8 m/s while moving to lane 3, closing the 6 m gap in the lanes they share.
+    arb = arbiter_process
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 0, first=True))
+    replies = wire.Replies()
+    v1 = wire.request(s1_run, "V1", (2, 3))
+    v2 = wire.request(s1_run, "V2", (3,), speed_mps=13.8)
+    for r in (v2, v1):
+        replies.send(zenoh_session, arb.keys, r)
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 1, requests_closed=(v2.request_id, v1.request_id)))
+    answers = {rid: d for rid, d, _ in (replies.get(), replies.get())}
+    assert answers["V1-0"].kind == "ACK"  # same submission time: the smaller vehicle id first
+    assert answers["V2-0"].kind == "NACK" and answers["V2-0"].verdict.conflicts_with == ("V1",)
+    records = [arb.audit.get(timeout=5.0), arb.audit.get(timeout=5.0)]
+    assert [(r.vehicle_id, r.seq) for r in records] == [("V1", 0), ("V2", 1)]  # priority order, not arrival
+    assert records[1].prev_hash == records[0].hash
+
+
+def test_final_tick_nacks_requests_no_tick_listed(zenoh_session, arbiter_process, wire, s1_run):
+    arb = arbiter_process
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 0, first=True))
+    replies = wire.Replies()
+    replies.send(zenoh_session, arb.keys, wire.request(s1_run, "V1", (2,)))
+    time.sleep(0.3)
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 1, final=True))
+    _, decision, error = replies.get()
+    assert error is None and decision.kind == "NACK" and "run ended" in decision.rationale
+    assert arb.audit.get(timeout=5.0).kind == "NACK"
+
+
+def test_sigterm_exits_zero_quickly(zenoh_session, arbiter_process, wire):
+    arb = arbiter_process
+    started = time.monotonic()
+    arb.proc.send_signal(signal.SIGTERM)
+    assert arb.proc.wait(timeout=10.0) == 0, arb.log()
+    assert time.monotonic() - started < 5.0
+    assert "stopping" in arb.log()
+
+
+def encode_json(data: dict) -> bytes:
+    return json.dumps(data).encode("utf-8")
