@@ -103,6 +103,39 @@ def test_final_tick_nacks_requests_no_tick_listed(zenoh_session, arbiter_process
     assert arb.audit.get(timeout=5.0).kind == "NACK"
 
 
+def test_tick_before_its_request_waits_for_the_request(zenoh_session, arbiter_process, wire, s1_run):
+    arb = arbiter_process
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 0, first=True))
+    request = wire.request(s1_run, "V1", (2,))
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 1, requests_closed=(request.request_id,)))
+    time.sleep(0.3)  # the arbiter is now waiting (bounded by ARBITER_BATCH_WAIT_S = 2 s) for the listed request
+    replies = wire.Replies()
+    replies.send(zenoh_session, arb.keys, request)
+    _, decision, error = replies.get()
+    assert error is None and decision.kind == "ACK" and decision.decided_step == 1
+
+
+@pytest.mark.parametrize(
+    "arbiter_process", [{"ARBITER_BATCH_WAIT_S": "0.2", "ARBITER_UNLISTED_TIMEOUT_S": "0.5"}], indirect=True
+)
+def test_late_and_unlisted_requests_are_nacked(zenoh_session, arbiter_process, wire, s1_run):
+    arb = arbiter_process
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 0, first=True))
+    late = wire.request(s1_run, "V1", (2,))
+    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 1, requests_closed=(late.request_id,)))
+    time.sleep(0.6)  # longer than the batch wait: step 0 is decided without it
+    replies = wire.Replies()
+    replies.send(zenoh_session, arb.keys, late)
+    _, decision, error = replies.get()
+    assert error is None and decision.kind == "NACK" and "after its batch was decided" in decision.rationale
+
+    unlisted = wire.request(s1_run, "V2", (1,), step=1)
+    replies.send(zenoh_session, arb.keys, unlisted)  # no tick will ever list it
+    _, decision, error = replies.get()
+    assert error is None and decision.kind == "NACK" and "no tick listed the request" in decision.rationale
+    assert [arb.audit.get(timeout=5.0).seq for _ in range(2)] == [0, 1]
+
+
 def test_sigterm_exits_zero_quickly(zenoh_session, arbiter_process, wire):
     arb = arbiter_process
     started = time.monotonic()

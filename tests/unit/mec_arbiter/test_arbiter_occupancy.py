@@ -81,3 +81,19 @@ def test_first_conflict_needs_a_shared_lane_and_a_short_gap(build):
     long_a = state_occupancy(build.bsm("A", 2, 100.0, 10.0), 5.0, DT)
     later = first_conflict(long_a, closing_in, 5.0)
     assert later is not None and later.t_s == pytest.approx(3.1)
+
+
+def test_speed_profile_matches_a_step_by_step_reference(build):
+    p = build.plan((1, 13.0, 1.5), (2, 4.0, 0.7), (2, 9.0, 3.0), (3, 9.0, 0.3))
+    occ = plan_occupancy(p, 10.0, 1, 11.0, 0.0, DT, 6.0)
+    v, s = [11.0], [10.0]
+    targets = [13.0] * 15 + [4.0] * 7 + [9.0] * 30 + [9.0] * (len(occ) - 1 - 52)
+    for target in targets:  # the definition: move toward the target by at most a*dt per step
+        v_next = v[-1] + max(-0.6, min(0.6, target - v[-1]))
+        s.append(s[-1] + 0.5 * (v[-1] + v_next) * DT)
+        v.append(v_next)
+    assert np.allclose(occ.speed_mps, v) and np.allclose(occ.s_m, s)
+    # Lane 3 is asked for at 5.2 s while the 1 -> 2 change (1.5-5.5 s) still runs: it runs 5.5-9.5 s,
+    # past the plan's 5.5 s, and the occupancy lasts until it ends.
+    assert len(occ) == 95 + 1
+    assert occ.lanes_at(54) == {1, 2} and occ.lanes_at(55) == {2, 3} and occ.lanes_at(95) == {3}

@@ -168,16 +168,21 @@ def plan_occupancy(
         lane_lo[end:] = to_lane
         lane_hi[end:] = to_lane
 
-    # Speed target per step: the primitive running at that step (the last one after the plan ends).
-    primitive_of_step = np.minimum(np.searchsorted(bounds, np.arange(n_steps), side="right"), len(plan.primitives) - 1)
-    targets = np.array([p.speed_mps for p in plan.primitives])[primitive_of_step]
-    s = np.empty(n_steps + 1)
+    # Within each primitive the speed ramps linearly toward its target at the limit, then holds it;
+    # the last primitive's target also holds while a late lane change finishes.
     v = np.empty(n_steps + 1)
-    s[0], v[0] = start_x_m, start_speed_mps
-    dv_max = accel_limit_mps2 * dt_s
-    for k in range(n_steps):
-        v[k + 1] = v[k] + min(max(targets[k] - v[k], -dv_max), dv_max)
-        s[k + 1] = s[k] + 0.5 * (v[k] + v[k + 1]) * dt_s  # exact for constant acceleration within a step
+    v[0] = start_speed_mps
+    ends = np.append(bounds[:-1], n_steps)
+    dv_per_step = accel_limit_mps2 * dt_s
+    for primitive, first, end in zip(plan.primitives, starts, ends, strict=True):
+        first, end = int(first), int(end)
+        if end <= first:
+            continue
+        delta = primitive.speed_mps - v[first]
+        ramp = np.minimum(dv_per_step * np.arange(1, end - first + 1), abs(delta))
+        v[first + 1 : end + 1] = v[first] + np.copysign(ramp, delta)
+    # Trapezoidal integration: exact for constant acceleration within a step.
+    s = start_x_m + np.concatenate([[0.0], np.cumsum(0.5 * (v[:-1] + v[1:]) * dt_s)])
     return Occupancy(start_step=start_step, dt_s=dt_s, s_m=s, speed_mps=v, lane_lo=lane_lo, lane_hi=lane_hi)
 
 
