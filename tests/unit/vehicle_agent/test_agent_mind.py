@@ -1,0 +1,237 @@
+"""MIND-CAVs execute-after-approval state machine: requests, reply rule, decisions, fallback and retries."""
+
+from __future__ import annotations
+
+import pytest
+from mindcavs_proto import KeepLaneGoal, Plan, PlanPrimitive, ReachLaneGoal
+from vehicle_agent.domain.mind import FALLBACK_SLOWDOWN_MPS, MindAgent
+
+RIGHTMOST = ReachLaneGoal(lane="rightmost")
+CRUISE = 40 / 3.6
+
+
+def _agent(mk, goal=RIGHTMOST, **kwargs) -> MindAgent:
+    agent = MindAgent("V1", goal, mk.road4, 0.1, **kwargs)
+    agent.reset("run")
+    return agent
+
+
+def _alone(mk, step: int, lane: int = 1, x_m: float | None = None):
+    """V1 alone on the road (free-road plans change lane at once)."""
+    x = 56.0 + CRUISE * step * 0.1 if x_m is None else x_m
+    return mk.obs("V1", [mk.bsm("V1", x, lane, step=step)], step=step)
+
+
+def _tick(agent: MindAgent, obs):
+    return agent.on_tick(obs, obs.step, obs.sim_time_s)
+
+
+def test_keep_lane_never_requests_and_cruises(mk):
+    agent = _agent(mk, goal=KeepLaneGoal())
+    for step in range(30):
+        out = _tick(agent, _alone(mk, step))
+        assert out.request is None
+        assert (out.target_lane, out.status) == (1, "cruising")
+        assert out.target_speed_mps == pytest.approx(CRUISE)
+
+
+def test_request_is_created_once_with_a_step_stamped_id(mk):
+    agent = _agent(mk)
+    first = _tick(agent, _alone(mk, 0))
+    assert first.request is not None
+    assert first.request.request_id == "run:V1:0"
+    assert (first.request.run_id, first.request.vehicle_id, first.request.step) == ("run", "V1", 0)
+    assert first.request.observation.vehicle_id == "V1"
+    assert first.status == "awaiting_approval"
+    # keeps lane and speed while waiting
+    assert (first.target_lane, first.target_speed_mps) == (1, pytest.approx(CRUISE))
+    second = _tick(agent, _alone(mk, 1))
+    assert second.request is None
+    assert second.status == "awaiting_approval"
+    assert agent.counters.requests == 1
+
+
+def test_reply_is_needed_from_k_plus_2(mk):
+    agent = _agent(mk)
+    assert agent.pending_request_needing_reply(0) is None
+    _tick(agent, _alone(mk, 0))
+    assert agent.pending_request_needing_reply(0) is None
+    assert agent.pending_request_needing_reply(1) is None
+    _tick(agent, _alone(mk, 1))
+    assert agent.pending_request_needing_reply(2) == "run:V1:0"
+    assert agent.pending_request_needing_reply(5) == "run:V1:0"
+
+
+def test_a_received_decision_no_longer_needs_waiting_for(mk):
+    agent = _agent(mk)
+    out = _tick(agent, _alone(mk, 0))
+    agent.on_decision(mk.decision("ACK", "run:V1:0", decided_step=1, effective_step=4, plan=out.request.plan))
+    assert agent.pending_request_needing_reply(2) is None
+
+
+def test_ack_applies_only_from_the_effective_step(mk):
+    agent = _agent(mk)
+    plan = _tick(agent, _alone(mk, 0)).request.plan
+    assert plan.primitives[0].target_lane == 2  # free road: the first primitive changes lane at once
+    # the decision arrives early (step 1), before it takes effect at step 5
+    agent.on_decision(mk.decision("ACK", "run:V1:0", decided_step=1, effective_step=5, latency_s=0.335, plan=plan))
+    for step in range(1, 5):
+        out = _tick(agent, _alone(mk, step))
+        assert (out.target_lane, out.status) == (1, "awaiting_approval"), step
+    out = _tick(agent, _alone(mk, 5))
+    assert (out.target_lane, out.status) == (2, "executing")
+    assert agent.executor is not None and agent.executor.start_step == 5
+    assert agent.counters.acks == 1
+
+
+def test_delivery_time_of_a_decision_does_not_change_behaviour(mk):
+    def run(deliver_at: int):
+        agent = _agent(mk)
+        plan = _tick(agent, _alone(mk, 0)).request.plan
+        decision = mk.decision("ACK", "run:V1:0", decided_step=1, effective_step=4, plan=plan)
+        outs = []
+        for step in range(1, 12):
+            if step == deliver_at:
+                agent.on_decision(decision)
+            out = _tick(agent, _alone(mk, step))
+            outs.append((out.target_lane, out.target_speed_mps, out.status))
+        return outs
+
+    assert run(1) == run(2)
+
+
+def test_revised_plan_is_executed_instead_of_the_proposed_one(mk):
+    agent = _agent(mk)
+    _tick(agent, _alone(mk, 0))
+    revised = Plan(
+        primitives=(
+            PlanPrimitive(target_lane=1, speed_mps=9.0, hold_s=2.0),
+            PlanPrimitive(target_lane=2, speed_mps=9.0, hold_s=4.0),
+        )
+    )
+    agent.on_decision(mk.decision("PLAN", "run:V1:0", decided_step=1, effective_step=8, latency_s=0.69, plan=revised))
+    outs = {step: _tick(agent, _alone(mk, step)) for step in range(1, 30)}
+    assert outs[8].target_lane == 1 and outs[8].status == "executing"
+    assert outs[8].target_speed_mps == pytest.approx(9.0)
+    assert outs[27].target_lane == 1 and outs[28].target_lane == 2  # 2.0 s after the effective step
+    assert agent.counters.revised_plans == 1
+
+
+def test_nack_drops_the_request_and_retries_after_the_back_off(mk):
+    agent = _agent(mk, retry_backoff_s=1.0)
+    _tick(agent, _alone(mk, 0))
+    agent.on_decision(mk.decision("NACK", "run:V1:0", decided_step=1, effective_step=4))
+    outs = {step: _tick(agent, _alone(mk, step)) for step in range(1, 16)}
+    assert outs[3].status == "awaiting_approval"
+    assert outs[4].status == "cruising"
+    assert all(outs[s].request is None for s in range(1, 14))
+    assert all(outs[s].target_lane == 1 for s in range(1, 16))
+    assert outs[14].request is not None and outs[14].request.request_id == "run:V1:14"
+    assert agent.counters.nacks == 1
+
+
+def test_reply_timeout_means_fallback_slower_speed_and_a_later_retry(mk):
+    agent = _agent(mk, retry_backoff_s=1.0)
+    _tick(agent, _alone(mk, 0))
+    _tick(agent, _alone(mk, 1))
+    agent.on_reply_timeout("run:V1:0")
+    assert agent.pending_request_needing_reply(2) is None
+    out = _tick(agent, _alone(mk, 2))
+    assert out.status == "fallback"
+    assert out.target_lane == 1
+    assert out.target_speed_mps == pytest.approx(CRUISE - FALLBACK_SLOWDOWN_MPS)
+    later = {step: _tick(agent, _alone(mk, step)) for step in range(3, 14)}
+    assert all(later[s].request is None for s in range(3, 12))
+    assert later[12].request is not None
+    assert later[13].status == "fallback"  # stays conservative until a valid answer arrives
+    assert agent.counters.reply_timeouts == 1 and agent.counters.fallbacks == 1
+
+
+def test_an_undelivered_reply_at_k_plus_2_is_a_timeout(mk):
+    agent = _agent(mk)
+    _tick(agent, _alone(mk, 0))
+    _tick(agent, _alone(mk, 1))
+    out = _tick(agent, _alone(mk, 2))  # nothing delivered, no timeout reported: the agent does not wait for ever
+    assert out.status == "fallback"
+
+
+def test_an_early_error_reply_takes_effect_only_at_k_plus_2(mk):
+    agent = _agent(mk)
+    _tick(agent, _alone(mk, 0))
+    agent.on_reply_timeout("run:V1:0")
+    assert _tick(agent, _alone(mk, 1)).status == "awaiting_approval"
+    assert _tick(agent, _alone(mk, 2)).status == "fallback"
+
+
+def test_late_decision_is_treated_as_a_timeout(mk):
+    agent = _agent(mk, delta_max_s=1.0)
+    plan = _tick(agent, _alone(mk, 0)).request.plan
+    agent.on_decision(mk.decision("ACK", "run:V1:0", decided_step=1, effective_step=16, latency_s=1.5, plan=plan))
+    outs = {step: _tick(agent, _alone(mk, step)) for step in range(1, 25)}
+    # waits until delta_max has passed in sim time (an answer with latency 1.0 s would apply at 0 + 1 + 10)
+    assert outs[10].status == "awaiting_approval"
+    assert outs[11].status == "fallback"
+    assert outs[11].target_speed_mps < CRUISE - 2.0
+    # the late plan is never executed
+    assert all(outs[s].target_lane == 1 for s in range(1, 25))
+    assert agent.counters.late_decisions == 1 and agent.counters.plans_started == 0
+
+
+def test_plan_that_reaches_the_goal_ends_in_cruising_without_new_requests(mk):
+    agent = _agent(mk, goal=ReachLaneGoal(lane=2))
+    one_lane = Plan(primitives=(PlanPrimitive(target_lane=2, speed_mps=CRUISE, hold_s=4.0),))
+    _tick(agent, _alone(mk, 0))
+    agent.on_decision(mk.decision("ACK", "run:V1:0", decided_step=1, effective_step=3, plan=one_lane))
+    for step in range(1, 60):  # the plan runs over steps 3..42
+        out = _tick(agent, _alone(mk, step, lane=1 if step < 10 else 2))
+        assert out.request is None
+    assert out.status == "cruising" and out.target_lane == 2
+    assert agent.counters.plans_completed == 1 and agent.counters.fallbacks == 0
+
+
+def test_plan_past_its_horizon_with_the_goal_unmet_falls_back(mk):
+    agent = _agent(mk, goal=ReachLaneGoal(lane=2))
+    one_lane = Plan(primitives=(PlanPrimitive(target_lane=2, speed_mps=CRUISE, hold_s=1.0),))
+    _tick(agent, _alone(mk, 0))
+    agent.on_decision(mk.decision("ACK", "run:V1:0", decided_step=1, effective_step=3, plan=one_lane))
+    outs = {step: _tick(agent, _alone(mk, step, lane=1)) for step in range(1, 25)}  # never gets across
+    assert outs[12].status == "executing"
+    assert outs[13].status == "fallback" and outs[13].target_lane == 1
+    assert agent.counters.horizon_overruns == 1
+    assert outs[23].request is not None  # retry after the back-off
+
+
+def test_a_plan_short_of_the_goal_is_followed_up_before_it_ends(mk):
+    agent = _agent(mk)
+    yield_only = Plan(primitives=(PlanPrimitive(target_lane=1, speed_mps=9.0, hold_s=3.0),))
+    _tick(agent, _alone(mk, 0))
+    agent.on_decision(mk.decision("PLAN", "run:V1:0", decided_step=1, effective_step=5, plan=yield_only))
+    outs = {step: _tick(agent, _alone(mk, step)) for step in range(1, 27)}
+    requests = [s for s, o in outs.items() if o.request is not None]
+    assert requests == [25]  # 1.0 s before the plan's end at step 35
+    assert outs[25].status == "awaiting_approval" and outs[25].target_speed_mps == pytest.approx(9.0)
+    assert agent.counters.fallbacks == 0
+
+
+def test_stale_and_foreign_decisions_are_ignored(mk):
+    agent = _agent(mk)
+    plan = _tick(agent, _alone(mk, 0)).request.plan
+    agent.on_decision(mk.decision("ACK", "run:V1:99", decided_step=1, effective_step=3, plan=plan))
+    agent.on_decision(mk.decision("ACK", "run:V1:0", run_id="other", decided_step=1, effective_step=3, plan=plan))
+    assert agent.counters.stale_decisions == 2
+    assert agent.pending_request_needing_reply(2) == "run:V1:0"
+
+
+def test_reset_starts_a_clean_run(mk):
+    agent = _agent(mk)
+    _tick(agent, _alone(mk, 0))
+    agent.reset("run2")
+    assert agent.pending_request_id is None and agent.counters.requests == 0
+    out = _tick(agent, _alone(mk, 0))
+    assert out.request.request_id == "run2:V1:0"
+
+
+def test_on_tick_before_reset_is_an_error(mk):
+    agent = MindAgent("V1", RIGHTMOST, mk.road4, 0.1)
+    with pytest.raises(RuntimeError):
+        _tick(agent, _alone(mk, 0))
