@@ -235,3 +235,15 @@ def test_on_tick_before_reset_is_an_error(mk):
     agent = MindAgent("V1", RIGHTMOST, mk.road4, 0.1)
     with pytest.raises(RuntimeError):
         _tick(agent, _alone(mk, 0))
+
+
+def test_fallback_ends_once_the_goal_is_met_and_nothing_is_left_to_ask(mk):
+    agent = _agent(mk, goal=ReachLaneGoal(lane=2))
+    one_lane = Plan(primitives=(PlanPrimitive(target_lane=2, speed_mps=CRUISE, hold_s=1.0),))
+    _tick(agent, _alone(mk, 0))
+    agent.on_decision(mk.decision("ACK", "run:V1:0", decided_step=1, effective_step=3, plan=one_lane))
+    outs = {step: _tick(agent, _alone(mk, step, lane=1 if step < 14 else 2)) for step in range(1, 30)}
+    assert outs[13].status == "fallback"  # overran by a step
+    assert outs[22].status == "fallback"  # still within the back-off
+    assert outs[23].status == "cruising" and outs[23].request is None
+    assert outs[29].target_speed_mps == pytest.approx(CRUISE)

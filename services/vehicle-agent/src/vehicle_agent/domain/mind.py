@@ -92,11 +92,13 @@ class MindAgent:
     - a decision with modelled_latency_s > delta_max_s: fallback from the step an answer with latency
       delta_max_s would have applied (k + 1 + round(delta_max_s / dt_s)), retry after back-off;
     - no answer by k + 2 (`on_reply_timeout`, or nothing delivered at all): fallback from k + 2;
+      a timeout while an approved plan is still running does not cut that plan short: fallback follows it;
     - an approved plan that ends with the goal unmet: fallback (it overran its horizon), retry after back-off.
       A plan that was never meant to reach the goal (e.g. a revision that only yields) is followed up by a new
       request REPLAN_LEAD_S before it ends instead.
     A request is created when the goal is unmet, nothing is pending, no plan is running (or the running one
-    stops short of the goal and is about to end) and the back-off has passed.
+    stops short of the goal and is about to end) and the back-off has passed. Once the back-off has passed
+    with nothing to ask for (goal met, or nothing plannable), fallback ends and the vehicle cruises.
     """
 
     def __init__(
@@ -294,7 +296,12 @@ class MindAgent:
         )
 
     def _maybe_request(self, obs: Observation, step: int, sim_time_s: float) -> IntentRequest | None:
-        if self._pending is not None or step < self._retry_at_step or goal_satisfied(self.goal, obs, self.road):
+        if self._pending is not None or step < self._retry_at_step:
+            return None
+        if goal_satisfied(self.goal, obs, self.road):
+            # Nothing left to negotiate (e.g. the lane was reached just after a plan overran): waiting in fallback
+            # for an answer that will never be asked for would slow the vehicle for the rest of the run.
+            self._fallback = False
             return None
         if self._executor is not None and not self._may_replan_during(self._executor, obs, step):
             return None
@@ -308,7 +315,9 @@ class MindAgent:
             dt_s=self.dt_s,
         )
         if proposal is None:
-            self._retry_at_step = step + self._backoff_steps  # nothing plannable now (e.g. exit missed): look later
+            # Nothing plannable now (e.g. the exit was missed): cruise rather than fall back, and look again later
+            self._fallback = False
+            self._retry_at_step = step + self._backoff_steps
             return None
         intent, plan = proposal
         assert self._run_id is not None
