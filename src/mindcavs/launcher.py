@@ -71,7 +71,8 @@ def plan_launch(
                  "AUDIT_API_PORT": str(api_port)},
         ),
         ServiceSpec("mec-arbiter", python_module("mec_arbiter"), restart=True,
-                    env={**zenoh_env("mec-arbiter"), "ARBITER_MEC_ID": "mec-1"}),
+                    env={**zenoh_env("mec-arbiter"), "ARBITER_MEC_ID": "mec-1",
+                         "ARBITER_STATE_DIR": str((out_dir / "arbiter-state").resolve())}),
     ]
     waits = [("cloud-audit", "main"), ("mec-arbiter", "mec-1")]
     for vehicle in scenario.vehicles:

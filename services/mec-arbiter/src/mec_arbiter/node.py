@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import logging
 import queue
 import signal
@@ -10,6 +12,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -34,6 +37,11 @@ class Held:
     query: zenoh.Query
     request: IntentRequest
     received_s: float  # time.monotonic() at arrival
+
+
+@dataclass(frozen=True)
+class _StatusQuery:
+    query: zenoh.Query
 
 
 class ArbiterNode:
@@ -68,8 +76,34 @@ class ArbiterNode:
         self._declared: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
 
+    @property
+    def _chain_path(self) -> Path | None:
+        if self.settings.state_dir is None:
+            return None
+        return self.settings.state_dir / f"{self.settings.mec_id}-chain.json"
+
+    def _load_chain(self) -> None:
+        """Continue the audit chain where a previous process of this MEC left it (seq stays gap-free)."""
+        path = self._chain_path
+        if path is None or not path.is_file():
+            return
+        state = json.loads(path.read_text(encoding="utf-8"))
+        self.arbiter.next_seq = int(state["next_seq"])
+        self.arbiter.last_hash = str(state["last_hash"])
+        log.info("audit chain resumed at seq %d from %s", self.arbiter.next_seq, path)
+
+    def _save_chain(self) -> None:
+        path = self._chain_path
+        if path is None:
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"next_seq": self.arbiter.next_seq, "last_hash": self.arbiter.last_hash}))
+        os.replace(tmp, path)
+
     def start(self) -> None:
         """Declare subscriber and queryables, start the worker, then announce liveliness."""
+        self._load_chain()
         self._worker.start()
         self._declared = [
             bus.subscribe(self.session, self.keys.tick(), Tick, self._on_tick),
@@ -124,6 +158,11 @@ class ArbiterNode:
         self._inbox.put(tick)
 
     def _on_status(self, query: zenoh.Query) -> None:
+        # Answered on the worker, after every tick received before it: the counts then include the
+        # batch decided on a run's final tick, which the conductor asks about right after publishing it.
+        self._inbox.put(_StatusQuery(query))
+
+    def _answer_status(self, query: zenoh.Query) -> None:
         try:
             run_id = query.parameters.get("run_id") or None
             with self._lock:
@@ -155,6 +194,8 @@ class ArbiterNode:
                     self._accept(item)
                 elif isinstance(item, Tick):
                     self._handle_tick(item)
+                elif isinstance(item, _StatusQuery):
+                    self._answer_status(item.query)
                 self._expire_held()
             except Exception:  # a bug in one step must not stop the arbiter serving the next ones
                 log.exception("worker failed on %s", type(item).__name__)
@@ -271,6 +312,7 @@ class ArbiterNode:
         self._answer(held, decision, record)
 
     def _answer(self, held: Held, decision: Decision, record: AuditRecord) -> None:
+        self._save_chain()  # before anything leaves the process: a restart must not reuse this seq
         try:
             bus.reply(held.query, decision)
         except Exception:

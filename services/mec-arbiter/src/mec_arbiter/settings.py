@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 from importlib import metadata
+from pathlib import Path
 from typing import Literal
 
 from mindcavs_proto.settings import ZenohSettings
@@ -65,6 +66,10 @@ class ArbiterSettings(ZenohSettings):
     )
     speed_tolerance_mps: float = Field(
         default=0.25, ge=0, description="Slack on the per-primitive speed-change feasibility check (sensor noise)"
+    )
+    state_dir: Path | None = Field(
+        default=None,
+        description="Folder where the audit chain position (next seq, last hash) survives restarts; unset = none",
     )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(default="INFO", description="Logging level")
 

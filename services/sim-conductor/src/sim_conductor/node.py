@@ -226,7 +226,7 @@ class Conductor:
         """Ask the arbiter how many ACK / PLAN / NACK it gave in this run (zeros if it does not answer)."""
         try:
             status = bus.query(
-                self._session, f"{self._keys.arbiter_status()}?run_id={run_id}", b"", ArbiterStatus,
+                self._session, f"{self._keys.arbiter_status()}?run_id={run_id}", None, ArbiterStatus,
                 timeout_s=self._status_timeout_s,
             )
         except bus.QueryError as exc:
