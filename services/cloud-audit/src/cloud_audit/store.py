@@ -47,8 +47,8 @@ from .models import RunDetail, RunSummary, empty_counts
 
 log = logging.getLogger(__name__)
 
-# Measured with bench/bench_ingest.py (batches of 100, WAL): FULL costs little once commits are batched,
-# and an audit trail should survive a power cut, so FULL it is (see the README for the numbers).
+# Measured with bench/bench_ingest.py (WAL, 2 cores): committing per 100 records FULL gives ~10 k rec/s against
+# ~11 k for NORMAL (per record: ~1.1 k vs ~2.5 k). An audit trail should survive a power cut, so FULL it is.
 SQLITE_SYNCHRONOUS = "FULL"
 SQLITE_BUSY_TIMEOUT_MS = 5000  # the API reads while the writer commits; wait instead of failing "database is locked"
 POSTGRES_CONNECT_TIMEOUT_S = 10  # an unreachable host must fail start-up, not hang it
