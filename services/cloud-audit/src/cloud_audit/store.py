@@ -88,6 +88,7 @@ runs = Table(
 )
 
 RecordKey = tuple[str, int]
+_SUMMARY_COLUMNS = ("run_id", "scenario", "mode", "seed", "created")
 
 
 class StoreError(RuntimeError):
@@ -337,9 +338,6 @@ class AuditStore:
         for rid, kind, n in conn.execute(stmt):
             counts.setdefault(rid, {})[kind] = int(n)
         return counts
-
-
-_SUMMARY_COLUMNS = ("run_id", "scenario", "mode", "seed", "created")
 
 
 def _summary(run_id: str, row: Any | None, counts: dict[str, int] | None) -> RunSummary:
