@@ -15,6 +15,7 @@ from mindcavs_proto.settings import ZenohSettings
 from rich.console import Console
 from rich.table import Table
 
+from .commands import register_all
 from .launcher import BUILT_MODES, LaunchError, install_sigterm_as_interrupt, plan_launch, run_stack
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
@@ -108,6 +109,9 @@ def export_schemas(out: Annotated[Path, typer.Argument(help="folder for <Type>.s
 
     for path in export(out):
         console.print(str(path))
+
+
+register_all(app)
 
 
 def main() -> None:  # pragma: no cover - console-script convenience
