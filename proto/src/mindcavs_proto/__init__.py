@@ -3,8 +3,10 @@
 from .audit import GENESIS_HASH, ActivePlan, AuditRecord, canonical_bytes, compute_hash, seal
 from .base import SCHEMA_VERSION, WireModel
 from .codec import DecodeError, decode, encode
+from .dynamics import LANE_CHANGE_S, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M
 from .goals import Goal, GoalPhraseError, KeepLaneGoal, ReachLaneGoal, TakeExitGoal, parse_goal_phrase
 from .intent import (
+    MAX_PLAN_PRIMITIVES,
     AckDecision,
     Constraints,
     Decision,

@@ -7,9 +7,9 @@ from highway_env import utils
 from highway_env.road.lane import LineType, StraightLane
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
 from highway_env.vehicle.controller import ControlledVehicle
-from mindcavs_proto import BSM, ScenarioSpec, TelemetryFrame, VehicleTelemetry
+from mindcavs_proto import BSM, MAX_ACCEL_MPS2, ScenarioSpec, TelemetryFrame, VehicleTelemetry
 
-MAX_ACCELERATION_MPS2 = 6.0  # [m/s²] bound on |acceleration| (DESIGN §5); highway-env itself does not clip
+MAX_ACCELERATION_MPS2 = MAX_ACCEL_MPS2  # shared bound (mindcavs_proto.dynamics); highway-env itself does not clip
 MAX_TARGET_SPEED_MPS = 40.0  # [m/s] highway-env's Vehicle.MAX_SPEED; the speed limit is the arbiter's business
 SUBSTEPS_PER_STEP = 2  # physics and low-level controllers run at 20 Hz under the 10 Hz lockstep
 
