@@ -15,16 +15,21 @@ from pathlib import Path
 MINDCAVS = str(Path(sys.executable).with_name("mindcavs"))
 
 
-def whole_run(mode: str, out: Path) -> dict:
+# A full-length (60 s) variant of S3: the exit lies beyond reach, so every run lasts until the timeout.
+FULL_LENGTH_SCENARIO = (Path(__file__).parent / "S3_full_length.toml")
+
+
+def whole_run(mode: str, out: Path, scenario: str = "S1") -> dict:
     started = time.perf_counter()
-    proc = subprocess.run([MINDCAVS, "run", "--scenario", "S1", "--mode", mode, "--runs", "1", "--seed", "0",
+    proc = subprocess.run([MINDCAVS, "run", "--scenario", scenario, "--mode", mode, "--runs", "1", "--seed", "0",
                            "--out", str(out)], capture_output=True, text=True)
     wall_s = time.perf_counter() - started
     if proc.returncode != 0:
         raise SystemExit(f"mindcavs run failed:\n{proc.stdout}\n{proc.stderr}")
     run = json.loads((out / "results.json").read_text())["runs"][0]
-    sim_s = run["steps"] * 0.1
+    sim_s = (run["steps"] - 1) * 0.1  # frames include t = 0
     return {
+        "scenario": run["scenario"],
         "mode": mode,
         "wall_s_spawn_to_teardown": round(wall_s, 3),
         "sim_time_s": round(sim_s, 1),
@@ -51,7 +56,8 @@ def world_only(steps: int = 2000) -> dict:
 def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         results = [whole_run(mode, Path(tmp) / mode) for mode in ("ia", "mind")]
-    print(json.dumps({"benchmark": "s1_whole_run", "runs": results, **world_only()}, indent=2))
+        results += [whole_run(mode, Path(tmp) / f"full-{mode}", str(FULL_LENGTH_SCENARIO)) for mode in ("ia", "mind")]
+    print(json.dumps({"benchmark": "whole_run", "runs": results, **world_only()}, indent=2))
 
 
 if __name__ == "__main__":

@@ -66,7 +66,7 @@ def _check_contract(out: Path, scenario: str, mode: str) -> dict:
     assert (run_dir / "manifest.json").is_file()
     frames = read_frames(run_dir / "telemetry.jsonl")
     assert frames[0]["step"] == 0 and frames[0]["sim_time_s"] == 0
-    assert set(frames[0]["vehicles"][0]) == {"vehicle_id", "x_m", "y_m", "speed_mps", "lane", "heading_rad"}
+    assert {"vehicle_id", "x_m", "y_m", "speed_mps", "lane", "heading_rad"} <= set(frames[0]["vehicles"][0])
     steps = [f["step"] for f in frames]
     assert steps == list(range(len(frames)))
     return run

@@ -39,6 +39,7 @@ from .sim import (
     Mode,
     RunInfo,
     RunManifest,
+    RunResult,
     TelemetryFrame,
     Tick,
     VehicleStatus,

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 ROOT = "mindcavs/@v1"
-SERVICES = ("sim-conductor", "vehicle-agent", "mec-arbiter", "cloud-audit")
+SERVICES = ("sim-conductor", "vehicle-agent", "mec-arbiter", "cloud-audit", "rerun-bridge")
 
 
 def _chunk(value: str, what: str) -> str:
@@ -45,6 +45,10 @@ class Keys:
     def arbiter_request_all(self) -> str:
         return f"{self.prefix}/arbiter/request/*"
 
+    def arbiter_replay(self) -> str:
+        """Queryable where the arbiter re-decides a recorded request (AuditRecord -> Decision)."""
+        return f"{self.prefix}/arbiter/replay"
+
     def arbiter_status(self) -> str:
         return f"{self.prefix}/arbiter/status"
 
@@ -57,14 +61,21 @@ class Keys:
     def tick(self) -> str:
         return f"{self.prefix}/sim/tick"
 
-    def telemetry(self) -> str:
-        return f"{self.prefix}/telemetry"
+    def telemetry(self, run_id: str | None = None) -> str:
+        """One run's telemetry frames; without a run id, the wildcard over every run (for subscribers)."""
+        return f"{self.prefix}/telemetry/{_chunk(run_id, 'run id') if run_id else '*'}"
 
     def manifest(self, run_id: str) -> str:
         return f"{self.prefix}/runs/manifest/{_chunk(run_id, 'run id')}"
 
     def manifest_all(self) -> str:
         return f"{self.prefix}/runs/manifest/*"
+
+    def run_result(self, run_id: str) -> str:
+        return f"{self.prefix}/runs/result/{_chunk(run_id, 'run id')}"
+
+    def run_result_all(self) -> str:
+        return f"{self.prefix}/runs/result/*"
 
     def audit(self, mec_id: str) -> str:
         return f"{self.prefix}/audit/{_chunk(mec_id, 'MEC id')}"

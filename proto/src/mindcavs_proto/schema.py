@@ -13,7 +13,7 @@ from .audit import ActivePlan, AuditRecord
 from .intent import Decision, ErrorReply, Intent, IntentRequest, Plan
 from .kinematics import BSM, Observation
 from .scenario import ScenarioSpec
-from .sim import ArbiterStatus, Control, RunInfo, RunManifest, TelemetryFrame, Tick
+from .sim import ArbiterStatus, Control, RunInfo, RunManifest, RunResult, TelemetryFrame, Tick
 
 WIRE_TYPES: dict[str, Any] = {
     "BSM": BSM,
@@ -30,6 +30,7 @@ WIRE_TYPES: dict[str, Any] = {
     "TelemetryFrame": TelemetryFrame,
     "RunInfo": RunInfo,
     "RunManifest": RunManifest,
+    "RunResult": RunResult,
     "ArbiterStatus": ArbiterStatus,
     "Scenario": ScenarioSpec,
 }

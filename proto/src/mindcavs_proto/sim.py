@@ -60,7 +60,7 @@ class Control(WireModel):
 
 
 class VehicleTelemetry(WireModel):
-    """One vehicle in a telemetry frame (the run contract's fields)."""
+    """One vehicle in a telemetry frame: the run contract's fields plus the agent's status in that step."""
 
     vehicle_id: str
     x_m: float
@@ -68,6 +68,7 @@ class VehicleTelemetry(WireModel):
     speed_mps: float
     lane: int
     heading_rad: float
+    status: VehicleStatus | None = Field(default=None, description="From the vehicle's control for this step")
 
 
 class TelemetryFrame(WireModel):
@@ -90,6 +91,25 @@ class RunManifest(WireModel):
     package_versions: dict[str, str]
     config_hash: str
     scenario_spec: ScenarioSpec
+
+
+class RunResult(WireModel):
+    """A finished run's metrics, published by the conductor (the results.json entry as a message)."""
+
+    schema_version: int = SCHEMA_VERSION
+    run_id: str
+    scenario: str
+    mode: Mode
+    seed: int
+    completed: bool
+    completion_time_s: float
+    gap_violations: int
+    unnecessary_braking: int
+    unnecessary_braking_windowed: int
+    min_pair_distance_m: float | None = None
+    decisions: dict[DecisionKind, int]
+    failed_agents: tuple[str, ...] = ()
+    steps: int
 
 
 class ArbiterStatus(WireModel):

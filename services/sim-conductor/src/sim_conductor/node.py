@@ -15,6 +15,7 @@ from mindcavs_proto import (
     Control,
     Keys,
     RunInfo,
+    RunResult,
     ScenarioSpec,
     TelemetryFrame,
     Tick,
@@ -66,7 +67,6 @@ class Conductor:
         self._controls = _StepControls()
         self._alive_agents: set[str] = set()
         self._tick_pub = session.declare_publisher(keys.tick())
-        self._telemetry_pub = session.declare_publisher(keys.telemetry())
         self._subscriber = bus.subscribe(session, keys.control_all(), Control, self._on_control)
         self._liveliness_sub = session.liveliness().declare_subscriber(
             keys.alive_all("vehicle-agent"), self._on_agent_liveliness, history=True
@@ -144,6 +144,8 @@ class Conductor:
         frames: list[TelemetryFrame] = []
         failed: set[str] = set()
         requests_closed: tuple[str, ...] = ()
+        statuses: dict[str, str] = {}  # each vehicle's latest control status, written into its frames
+        telemetry_key = self._keys.telemetry(run_id)
         max_steps = int(round(scenario.timeout_s / scenario.dt_s))
         wall_start = time.perf_counter()
         while True:
@@ -151,8 +153,6 @@ class Conductor:
                 raise ConductorError("stopped by signal")
             step, sim_time_s = world.step, world.sim_time_s
             frame = world.frame()
-            frames.append(frame)
-            self._telemetry_pub.put(frame.model_dump_json())
             final = all_goals_satisfied(scenario, frame) or step >= max_steps
             bsms = world.bsms()
             with self._cond:  # arm the control collector before the tick can be answered
@@ -165,8 +165,11 @@ class Conductor:
                 bus.publish(self._session, self._keys.bsm(bsm.vehicle_id), bsm)
             self._tick_pub.put(tick.model_dump_json())
             if final:
+                self._record_frame(frames, frame, statuses, telemetry_key)
                 break
             controls = self._collect_controls(scenario, failed)
+            statuses.update({vid: c.status for vid, c in controls.items()})
+            self._record_frame(frames, frame, statuses, telemetry_key)
             requests = []
             for vehicle_id, control in sorted(controls.items()):
                 world.apply_control(vehicle_id, control.target_lane, control.target_speed_mps)
@@ -196,7 +199,20 @@ class Conductor:
             "dir": str(run_dir),
         }
         write_json(run_dir / "metrics.json", entry)
+        result = RunResult.model_validate({k: v for k, v in entry.items() if k in RunResult.model_fields})
+        bus.publish(self._session, self._keys.run_result(run_id), result)
         return entry
+
+    def _record_frame(
+        self, frames: list[TelemetryFrame], frame: TelemetryFrame, statuses: dict[str, str], key: str
+    ) -> None:
+        """Stamp each vehicle's status for the step into the frame, keep it and publish it (10 Hz)."""
+        if statuses:
+            frame = frame.model_copy(update={"vehicles": tuple(
+                v.model_copy(update={"status": statuses.get(v.vehicle_id)}) for v in frame.vehicles
+            )})
+        frames.append(frame)
+        self._session.put(key, frame.model_dump_json(exclude_none=True))
 
     def _collect_controls(self, scenario: ScenarioSpec, failed: set[str]) -> dict[str, Control]:
         """Wait for the control of every live, non-failed vehicle for the armed step."""
@@ -241,4 +257,3 @@ class Conductor:
         self._subscriber.undeclare()
         self._liveliness_sub.undeclare()
         self._tick_pub.undeclare()
-        self._telemetry_pub.undeclare()

@@ -59,7 +59,7 @@ def write_telemetry(path: Path, frames: Iterable[TelemetryFrame]) -> None:
     """One compact JSON object per frame; byte-identical for identical frames."""
     with path.open("w", encoding="utf-8") as fh:
         for frame in frames:
-            fh.write(frame.model_dump_json())
+            fh.write(frame.model_dump_json(exclude_none=True))
             fh.write("\n")
 
 

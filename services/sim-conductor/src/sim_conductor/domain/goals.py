@@ -10,7 +10,8 @@ def vehicle_goal_satisfied(scenario: ScenarioSpec, vehicle_id: str, frame: Telem
 
     reach_lane: its reported lane is the goal lane; take_exit: it is in the exit lane (`road.exit_lane`);
     keep_lane: always. A vehicle that the frame does not contain has not reached a lane or exit goal.
-    The take_exit deadline (`within_s`) is not checked here: the scenario timeout bounds the run.
+    An exit taken after the goal's deadline (`within_s`, from the run's start) does not count: the
+    route was missed, so the run goes on to its timeout and is not completed.
     Raises KeyError if the scenario has no such vehicle.
     """
     goal = scenario.vehicle(vehicle_id).goal
@@ -22,7 +23,8 @@ def vehicle_goal_satisfied(scenario: ScenarioSpec, vehicle_id: str, frame: Telem
     if isinstance(goal, ReachLaneGoal):
         return lane == goal.target_lane(scenario.road.lanes_count)
     if isinstance(goal, TakeExitGoal):
-        return scenario.road.exit_lane is not None and lane == scenario.road.exit_lane
+        in_time = goal.within_s is None or frame.sim_time_s <= goal.within_s + 1e-9
+        return in_time and scenario.road.exit_lane is not None and lane == scenario.road.exit_lane
     raise TypeError(f"unknown goal kind {goal!r}")
 
 
