@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from .commands import register_all
-from .launcher import BUILT_MODES, LaunchError, install_sigterm_as_interrupt, plan_launch, run_stack
+from .launcher import BUILT_MODES, Experiment, LaunchError, install_sigterm_as_interrupt, plan_launch, run_stack
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 console = Console()
@@ -47,11 +47,12 @@ def run(
     except ScenarioError as exc:
         _fail(str(exc))
     install_sigterm_as_interrupt()
-    plan = plan_launch(scenario, spec, mode, runs, seed, out)
+    experiments = [Experiment(scenario, spec, mode, runs, seed)]
+    plan = plan_launch(experiments, out)
     console.print(f"[bold]MIND-CAVs[/] {spec.name} ({spec.description}) · mode {mode} · {runs} run(s) from seed {seed}"
                   f" · output {out}/")
     try:
-        results = run_stack(plan, spec, mode, runs, seed, out, console)
+        results = run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         _fail(str(exc), code=1)
     except KeyboardInterrupt:

@@ -33,13 +33,29 @@ class LaunchError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class Experiment:
+    """One scenario x mode with `runs` seeds starting at `seed`: one conductor invocation."""
+
+    scenario_ref: str  # what the user typed: a built-in name or a TOML path (passed to the conductor)
+    scenario: ScenarioSpec
+    mode: str
+    runs: int
+    seed: int
+
+    @property
+    def run_ids(self) -> list[str]:
+        return [run_id(self.scenario.name, self.mode, self.seed + i) for i in range(self.runs)]
+
+
+@dataclass(frozen=True)
 class LaunchPlan:
     """Everything the launcher starts, with the settings each process gets (env), before anything runs."""
 
     endpoint: str
     api_url: str
+    region: str
     services: tuple[ServiceSpec, ...]
-    conductor: ServiceSpec
+    conductors: tuple[ServiceSpec, ...]  # run one after another, one per experiment
     waits_for: tuple[tuple[str, str], ...]  # (service, instance) liveliness tokens to wait for
 
 
@@ -50,11 +66,10 @@ def free_port() -> int:
 
 
 def plan_launch(
-    scenario_ref: str, scenario: ScenarioSpec, mode: str, runs: int, seed: int, out_dir: Path,
-    *, region: str = "local", router_port: int | None = None, api_port: int | None = None,
-    database_url: str | None = None,
+    experiments: list[Experiment], out_dir: Path, *, region: str = "local", router_port: int | None = None,
+    api_port: int | None = None, database_url: str | None = None, resume: bool = False,
 ) -> LaunchPlan:
-    """Decide the processes and their environment for one `mindcavs run`."""
+    """Decide the processes and their environment: shared services once, one conductor per experiment."""
     endpoint = f"tcp/127.0.0.1:{router_port or free_port()}"
     api_port = api_port or free_port()
 
@@ -75,18 +90,23 @@ def plan_launch(
                          "ARBITER_STATE_DIR": str((out_dir / "arbiter-state").resolve())}),
     ]
     waits = [("cloud-audit", "main"), ("mec-arbiter", "mec-1")]
-    for vehicle in scenario.vehicles:
+    vehicle_ids = sorted({v.vehicle_id for e in experiments for v in e.scenario.vehicles})
+    for vehicle_id in vehicle_ids:
         services.append(ServiceSpec(
-            f"vehicle-agent-{vehicle.vehicle_id}", python_module("vehicle_agent"),
-            env={**zenoh_env("vehicle-agent"), "AGENT_VEHICLE_ID": vehicle.vehicle_id},
+            f"vehicle-agent-{vehicle_id}", python_module("vehicle_agent"),
+            env={**zenoh_env("vehicle-agent"), "AGENT_VEHICLE_ID": vehicle_id},
         ))
-        waits.append(("vehicle-agent", vehicle.vehicle_id))
-    conductor = ServiceSpec(
-        "sim-conductor", python_module("sim_conductor"),
-        env={**zenoh_env("sim-conductor"), "CONDUCTOR_SCENARIO": scenario_ref, "CONDUCTOR_MODE": mode,
-             "CONDUCTOR_RUNS": str(runs), "CONDUCTOR_SEED": str(seed), "CONDUCTOR_OUT_DIR": str(out_dir.resolve())},
+        waits.append(("vehicle-agent", vehicle_id))
+    conductors = tuple(
+        ServiceSpec(
+            "sim-conductor", python_module("sim_conductor"),
+            env={**zenoh_env("sim-conductor"), "CONDUCTOR_SCENARIO": e.scenario_ref, "CONDUCTOR_MODE": e.mode,
+                 "CONDUCTOR_RUNS": str(e.runs), "CONDUCTOR_SEED": str(e.seed),
+                 "CONDUCTOR_OUT_DIR": str(out_dir.resolve()), "CONDUCTOR_RESUME": "true" if resume else "false"},
+        )
+        for e in experiments
     )
-    return LaunchPlan(endpoint, f"http://127.0.0.1:{api_port}", tuple(services), conductor, tuple(waits))
+    return LaunchPlan(endpoint, f"http://127.0.0.1:{api_port}", region, tuple(services), conductors, tuple(waits))
 
 
 def _wait_for_port(endpoint: str, timeout_s: float) -> bool:
@@ -108,13 +128,13 @@ def _raise_if_dead(sup: Supervisor, console: Console) -> None:
 
 
 def run_stack(
-    plan: LaunchPlan, scenario: ScenarioSpec, mode: str, runs: int, seed: int, out_dir: Path,
-    console: Console, *, start_timeout_s: float = 60.0,
+    plan: LaunchPlan, experiments: list[Experiment], out_dir: Path, console: Console, *,
+    start_timeout_s: float = 60.0,
 ) -> dict[str, Any]:
-    """Start everything, run the experiment, tear everything down; return results.json's content."""
+    """Start everything, run every experiment, tear everything down; return results.json for these runs."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results_path = out_dir / "results.json"
-    wanted_ids = [run_id(scenario.name, mode, seed + i) for i in range(runs)]
+    wanted_ids = [rid for e in experiments for rid in e.run_ids]
     previous_mtime = results_path.stat().st_mtime_ns if results_path.exists() else None
     with Supervisor(out_dir / "logs") as sup:
         router, *others = plan.services
@@ -122,9 +142,8 @@ def run_stack(
         if not _wait_for_port(plan.endpoint, 10.0):
             _raise_if_dead(sup, console)
             raise LaunchError(f"router did not listen on {plan.endpoint} within 10 s")
-        settings = ZenohSettings(zenoh_connect=plan.endpoint)
-        keys = Keys(next(v for k, v in plan.conductor.env.items() if k.endswith("REGION")))
-        with bus.open_session(settings) as session:
+        keys = Keys(plan.region)
+        with bus.open_session(ZenohSettings(zenoh_connect=plan.endpoint)) as session:
             for spec in others:
                 sup.start(spec)
             console.print(f"[dim]Zenoh router {plan.endpoint}; processes: "
@@ -137,31 +156,37 @@ def run_stack(
                     raise LaunchError("not alive after start-up: " + ", ".join(sorted(wanted - alive)))
                 time.sleep(0.1)
             console.print(f"All services alive. Audit API: [bold]{plan.api_url}[/] (docs at {plan.api_url}/docs)")
-            sup.start(plan.conductor)
-            console.print(f"[dim]sim-conductor pid={sup.pid('sim-conductor')}[/]")
             reported: set[str] = set()
             with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                           TimeElapsedColumn(), console=console, transient=False) as progress:
-                task = progress.add_task(f"{scenario.name} · {mode}", total=runs)
-                while True:
-                    code = sup.wait_exit("sim-conductor")
+                task = progress.add_task("runs", total=len(wanted_ids))
+                for experiment, conductor in zip(experiments, plan.conductors, strict=True):
+                    progress.update(task, description=f"{experiment.scenario.name} · {experiment.mode}")
+                    sup.start(conductor)
+                    console.print(f"[dim]sim-conductor pid={sup.pid('sim-conductor')}[/]")
+                    while (code := sup.wait_exit("sim-conductor")) is None:
+                        progress.update(task, completed=_count_done(results_path, wanted_ids, previous_mtime))
+                        _report_deaths(sup, console, reported)
+                        time.sleep(0.1)
                     progress.update(task, completed=_count_done(results_path, wanted_ids, previous_mtime))
-                    if code is not None:
-                        break
-                    for name, dead_code in sup.poll(on_event=lambda m: console.print(f"[yellow]{m}[/]")).items():
-                        if name == "router":
-                            raise LaunchError(f"the Zenoh router exited with code {dead_code}; the run cannot go on")
-                        if name not in reported:
-                            reported.add(name)
-                            console.print(f"[red]{name} died (exit {dead_code}); last log lines:[/]\n"
-                                          f"{sup.log_tail(name)}")
-                    time.sleep(0.1)
-            if code != 0:
-                raise LaunchError(f"sim-conductor exited with code {code}:\n{sup.log_tail('sim-conductor', 25)}")
-            sup.forget("sim-conductor")
+                    if code != 0:
+                        raise LaunchError(
+                            f"sim-conductor exited with code {code}:\n{sup.log_tail('sim-conductor', 25)}"
+                        )
+                    sup.forget("sim-conductor")
     results = json.loads(results_path.read_text(encoding="utf-8"))
     results["runs"] = [r for r in results["runs"] if r["run_id"] in wanted_ids]
     return results
+
+
+def _report_deaths(sup: Supervisor, console: Console, reported: set[str]) -> None:
+    """Restart what may be restarted; name the services that died; stop if the router is gone."""
+    for name, dead_code in sup.poll(on_event=lambda m: console.print(f"[yellow]{m}[/]")).items():
+        if name == "router":
+            raise LaunchError(f"the Zenoh router exited with code {dead_code}; the run cannot go on")
+        if name not in reported:
+            reported.add(name)
+            console.print(f"[red]{name} died (exit {dead_code}); last log lines:[/]\n{sup.log_tail(name)}")
 
 
 def _count_done(results_path: Path, wanted_ids: list[str], previous_mtime: int | None) -> int:

@@ -163,3 +163,19 @@ def test_killed_conductor_stops_the_run_with_a_clear_error(tmp_path):
     assert proc.returncode == 1, seen + rest
     assert "sim-conductor exited with code" in rest
     assert not [n for n, pid in pids.items() if alive(pid)]
+
+
+def test_evaluate_writes_table_figures_report_and_resumes(tmp_path):
+    out = tmp_path / "eval"
+    proc = run_mindcavs("evaluate", "--runs", "2", "--out", str(out), timeout_s=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    modes = {r["mode"] for r in evaluation["runs"]}
+    assert len(evaluation["runs"]) == 3 * len(modes) * 2
+    for name in ("table.md", "table.csv", "report.md", "S1_results.png", "S2_results.png", "S3_results.png"):
+        assert (out / name).stat().st_size > 0, name
+    telemetry = out / "S1-ia-s0" / "telemetry.jsonl"
+    before = telemetry.stat().st_mtime_ns
+    again = run_mindcavs("evaluate", "--runs", "2", "--out", str(out), timeout_s=600)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert telemetry.stat().st_mtime_ns == before  # kept, not redone

@@ -48,7 +48,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         token = bus.declare_liveliness(session, keys.alive("sim-conductor", "main"))
         try:
-            conductor.run_experiment(scenario, settings.mode, settings.seed, settings.runs, settings.out_dir)
+            conductor.run_experiment(
+                scenario, settings.mode, settings.seed, settings.runs, settings.out_dir, resume=settings.resume
+            )
         except ConductorError as exc:
             log.error("%s", exc)
             return 1

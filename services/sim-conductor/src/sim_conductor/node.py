@@ -20,13 +20,14 @@ from mindcavs_proto import (
     TelemetryFrame,
     Tick,
     last_chunk,
+    run_id,
 )
 from mindcavs_proto import bus
 
 from .domain.goals import all_goals_satisfied
 from .domain.metrics import compute_metrics
 from .domain.world import World
-from .runfiles import build_manifest, merge_results, write_json, write_telemetry
+from .runfiles import build_manifest, finished_run_ids, merge_results, write_json, write_telemetry
 
 log = logging.getLogger("sim_conductor")
 
@@ -113,18 +114,27 @@ class Conductor:
                     raise ConductorError(f"mode {mode!r} needs the mec-arbiter, which is not alive")
                 time.sleep(0.1)
 
-    def run_experiment(self, scenario: ScenarioSpec, mode: str, seed: int, runs: int, out_dir: Path) -> dict[str, Any]:
-        """Run `runs` runs with seeds seed..seed+runs-1; write run folders and results.json; return results."""
+    def run_experiment(
+        self, scenario: ScenarioSpec, mode: str, seed: int, runs: int, out_dir: Path, *, resume: bool = False
+    ) -> dict[str, Any]:
+        """Run `runs` runs with seeds seed..seed+runs-1; write run folders and results.json; return results.
+
+        With `resume`, runs already recorded in results.json whose telemetry file exists are kept.
+        """
         out_dir.mkdir(parents=True, exist_ok=True)
-        self.wait_for_peers(scenario, mode)
+        done = finished_run_ids(out_dir) if resume else set()
+        todo = [seed + i for i in range(runs) if run_id(scenario.name, mode, seed + i) not in done]
+        if len(todo) < runs:
+            log.info("resume: %d of %d runs already in %s", runs - len(todo), runs, out_dir)
+        if todo:
+            self.wait_for_peers(scenario, mode)
         results: dict[str, Any] = {}
-        for index in range(runs):
-            run_seed = seed + index
+        for index, run_seed in enumerate(todo):
             entry = self.run_once(scenario, mode, run_seed, out_dir)
             results = merge_results(out_dir / "results.json", [entry])
             log.info(
                 "run %d/%d %s: completed=%s time=%.1f s gaps=%d brakes=%d/%d decisions=%s",
-                index + 1, runs, entry["run_id"], entry["completed"], entry["completion_time_s"],
+                index + 1, len(todo), entry["run_id"], entry["completed"], entry["completion_time_s"],
                 entry["gap_violations"], entry["unnecessary_braking"], entry["unnecessary_braking_windowed"],
                 entry["decisions"],
             )

@@ -70,6 +70,15 @@ def write_json(path: Path, data: Any) -> None:
     tmp.replace(path)
 
 
+def finished_run_ids(out_dir: Path) -> set[str]:
+    """Run ids recorded in out_dir/results.json whose telemetry file is present (what a resume keeps)."""
+    try:
+        runs = json.loads((out_dir / "results.json").read_text(encoding="utf-8")).get("runs", [])
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return set()
+    return {r["run_id"] for r in runs if (out_dir / r["run_id"] / "telemetry.jsonl").is_file()}
+
+
 def merge_results(results_path: Path, new_runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Add runs to results.json, replacing earlier entries with the same run_id, and recompute the summary."""
     runs: list[dict[str, Any]] = []

@@ -22,6 +22,9 @@ class ConductorSettings(ZenohSettings):
     runs: int = Field(default=1, ge=1, description="Number of runs; run i uses seed + i")
     seed: int = Field(default=0, ge=0, description="Seed of the first run")
     out_dir: Path = Field(default=Path("runs"), description="Folder for results.json and one folder per run")
+    resume: bool = Field(
+        default=False, description="Keep runs already in out_dir/results.json (with their telemetry) instead of redoing them"
+    )
     control_timeout_s: float = Field(
         default=5.0, gt=0, description="Wall-clock wait for a vehicle's control before it is marked failed"
     )

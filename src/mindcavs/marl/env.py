@@ -1,0 +1,360 @@
+"""PettingZoo ParallelEnv over the conductor's World: the scenario vehicles as agents of the MARL baseline."""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from mindcavs_proto import (
+    BSM,
+    KeepLaneGoal,
+    ReachLaneGoal,
+    ScenarioSpec,
+    TakeExitGoal,
+    VehicleSpec,
+    load_scenario,
+)
+from pettingzoo import ParallelEnv
+from sim_conductor.domain.goals import vehicle_goal_satisfied
+from sim_conductor.domain.world import World, frame_from_bsms
+from vehicle_agent.marl_policy import (
+    ACTIONS,
+    DECISION_STEPS,
+    OBS_CLIP,
+    OBS_SIZE,
+    SPEED_STEP_MPS,
+    GoalTarget,
+    ManeuverController,
+    encode_observation,
+    exit_window_m,
+)
+
+DEFAULT_SCENARIOS = ("S1", "S2", "S3")
+
+
+@dataclass(frozen=True)
+class RewardParams:
+    """Per-agent reward of one decision (0.5 s); see docs/marl.md."""
+
+    progress: float = 1.0  # per lane of lateral progress toward the goal lane's centre (negative when moving away)
+    time_cost: float = 0.02  # per decision while a lane / exit goal is not reached
+    gap_violation: float = 1.0  # per 0.1 s frame in which the vehicle is closer than d_safe to another one
+    proximity: float = 0.1  # at a decision, times (2 d_safe - d) / d_safe for a nearest vehicle closer than 2 d_safe
+    braking: float = 0.2  # per SPEED_STEP_MPS (5 km/h) of speed lost over the decision
+    speed_deviation: float = 0.05  # keep-lane agents: per speed limit of |speed - start speed|
+    goal_bonus: float = 5.0  # when the goal first holds
+    missed_goal: float = 5.0  # an exit passed or a deadline missed: the goal can no longer be reached
+    crash: float = 10.0  # bodies touched (highway-env's collision); the episode ends
+
+
+@dataclass(frozen=True)
+class RandomizationParams:
+    """How training episodes vary the scenario (seeded by the env's generator)."""
+
+    exact_fraction: float = 0.3  # share of episodes that keep the scenario's own layout and goals (jittered)
+    jitter_x_m: float = 1.0  # exact episodes: ± uniform longitudinal jitter per vehicle
+    jitter_speed_mps: float = 0.3  # exact episodes: ± uniform speed jitter per vehicle
+    offset_x_m: float = 12.0  # random episodes: ± uniform longitudinal offset per vehicle around the base
+    base_x_m: float = 50.0  # random episodes: base position (the scenarios start at 50-56 m)
+    exit_base_x_m: tuple[float, float] = (40.0, 360.0)  # base position range when a vehicle must take the exit
+    speed_mps: tuple[float, float] = (9.5, 12.5)  # random episodes: uniform initial speed (34-45 km/h)
+    min_distance_m: float = 7.0  # initial Euclidean distance between any two vehicles, at least
+    p_keep: float = 0.3  # goal probabilities per vehicle in random episodes (renormalised without an exit)
+    p_exit: float = 0.15
+    exit_deadline_s: float = 60.0
+
+
+@dataclass
+class _Agent:
+    target: GoalTarget
+    controller: ManeuverController
+    start_speed_mps: float
+    done: bool = False
+    reached: bool = False
+
+
+def _goal_distance_lanes(target: GoalTarget, y_m: float, lane_width_m: float) -> float:
+    return abs((target.lane - 1) * lane_width_m - y_m) / lane_width_m
+
+
+class MarlHighwayEnv(ParallelEnv):
+    """The scenario's vehicles as agents on the conductor's World, one decision every DECISION_STEPS steps (0.5 s).
+
+    Observation: `vehicle_agent.marl_policy.encode_observation` of the shared vehicle states (OBS_SIZE floats in
+    [-OBS_CLIP, OBS_CLIP]). Actions: Discrete(5) = ACTIONS, mapped by `ManeuverController` exactly as the runtime
+    policy maps them; the targets are applied at every 0.1 s step of the World. An agent terminates when its goal
+    holds (or can no longer hold); the episode ends when every lane / exit goal is done (keep-lane agents then
+    terminate), at a crash, or at the scenario's timeout (truncation). `reset(options={"scenario": "S1",
+    "randomize": False})` plays one scenario exactly as written.
+    """
+
+    metadata = {"name": "mindcavs_marl_v0", "render_modes": [], "is_parallelizable": True}
+
+    def __init__(
+        self,
+        scenarios: Sequence[str | ScenarioSpec] = DEFAULT_SCENARIOS,
+        *,
+        randomize: bool = True,
+        reward: RewardParams = RewardParams(),
+        randomization: RandomizationParams = RandomizationParams(),
+        perception_noise: tuple[float, float] = (0.0, 0.0),
+        seed: int = 0,
+    ) -> None:
+        specs = [s if isinstance(s, ScenarioSpec) else load_scenario(s) for s in scenarios]
+        if not specs:
+            raise ValueError("need at least one scenario")
+        ids = [v.vehicle_id for v in specs[0].vehicles]
+        for s in specs[1:]:
+            if [v.vehicle_id for v in s.vehicles] != ids:
+                raise ValueError(f"scenario {s.name}: vehicle ids {[v.vehicle_id for v in s.vehicles]} != {ids}")
+        self.scenarios = {s.name: s for s in specs}
+        self.randomize = randomize
+        self.reward_params = reward
+        self.randomization = randomization
+        self.perception_noise = perception_noise  # σ of other vehicles' (x, y) [m] and speed [m/s] in observations
+        self.possible_agents = list(ids)
+        self.agents: list[str] = []
+        self._rng = np.random.default_rng(seed)
+        self._noise_rng = np.random.default_rng([seed, 1])
+        self._world: World | None = None
+        self._spec: ScenarioSpec | None = None
+        self._state: dict[str, _Agent] = {}
+        self._bsms: tuple[BSM, ...] = ()
+        self._decisions = 0
+        self._max_decisions = 0
+
+    # --- spaces ---------------------------------------------------------------------------------------------------
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019 - one space object per agent, as the API test demands
+    def observation_space(self, agent: str) -> spaces.Box:
+        return spaces.Box(-OBS_CLIP, OBS_CLIP, shape=(OBS_SIZE,), dtype=np.float32)
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019
+    def action_space(self, agent: str) -> spaces.Discrete:
+        return spaces.Discrete(len(ACTIONS))
+
+    # --- episode --------------------------------------------------------------------------------------------------
+
+    @property
+    def world(self) -> World:
+        """The World of the current episode."""
+        if self._world is None:
+            raise RuntimeError("call reset() first")
+        return self._world
+
+    @property
+    def episode_scenario(self) -> ScenarioSpec:
+        """The (possibly randomised) scenario of the current episode."""
+        if self._spec is None:
+            raise RuntimeError("call reset() first")
+        return self._spec
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+            self._noise_rng = np.random.default_rng([seed, 1])
+        options = options or {}
+        names = sorted(self.scenarios)
+        name = options.get("scenario") or names[int(self._rng.integers(len(names)))]
+        base = self.scenarios[name]
+        randomize = bool(options.get("randomize", self.randomize))
+        spec = sample_episode(base, self._rng, self.randomization) if randomize else base
+        self._spec = spec
+        self._world = World(spec, seed=int(self._rng.integers(2**31)))
+        road = spec.road
+        self._state = {}
+        for v in spec.vehicles:
+            target = GoalTarget.from_goal(v.goal, road, v.lane)
+            self._state[v.vehicle_id] = _Agent(target, ManeuverController(target, v.lane, v.speed_mps, road),
+                                               v.speed_mps)
+        self._decisions = 0
+        self._max_decisions = int(round(spec.timeout_s / (spec.dt_s * DECISION_STEPS)))
+        self._bsms = self._world.bsms()
+        self.agents = list(self.possible_agents)
+        obs = {a: self._observe(a) for a in self.agents}
+        infos = {a: self._info(a) for a in self.agents}
+        return obs, infos
+
+    def step(self, actions: dict[str, Any]):
+        world = self.world
+        spec = self.episode_scenario
+        p = self.reward_params
+        live = list(self.agents)
+        t_s = world.sim_time_s
+        by_id = {b.vehicle_id: b for b in self._bsms}
+        for a in live:
+            if a in actions:
+                self._state[a].controller.apply(int(actions[a]), by_id[a], t_s)
+        before = {b.vehicle_id: b for b in self._bsms}
+        violations = dict.fromkeys(self.possible_agents, 0)
+        vehicles = list(zip(world.vehicle_ids, world.road.vehicles, strict=True))
+        for _ in range(DECISION_STEPS):
+            for vid, _v in vehicles:
+                c = self._state[vid].controller
+                world.apply_control(vid, c.target_lane, c.target_speed_mps)
+            world.advance()
+            for vid, d in _nearest_distances(vehicles).items():
+                if d < spec.d_safe_m - 1e-9:
+                    violations[vid] += 1
+        self._decisions += 1
+        self._bsms = world.bsms()
+        now = {b.vehicle_id: b for b in self._bsms}
+        frame = frame_from_bsms(world.step, world.sim_time_s, self._bsms)
+        nearest = _nearest_distances(vehicles)
+        crashed = {vid for vid, v in vehicles if v.crashed}
+        w = spec.road.lane_width_m
+        window = exit_window_m(spec.road)
+
+        rewards: dict[str, float] = {}
+        terminated: dict[str, bool] = {}
+        for a in live:
+            st = self._state[a]
+            b0, b1 = before[a], now[a]
+            r = p.progress * (
+                _goal_distance_lanes(st.target, b0.y_m, w) - _goal_distance_lanes(st.target, b1.y_m, w)
+            )
+            r -= p.gap_violation * violations[a]
+            d_prox = 2 * spec.d_safe_m
+            if nearest[a] < d_prox:
+                r -= p.proximity * (d_prox - nearest[a]) / spec.d_safe_m
+            r -= p.braking * max(0.0, b0.speed_mps - b1.speed_mps) / SPEED_STEP_MPS
+            done = False
+            if st.target.kind == "keep_lane":
+                r -= p.speed_deviation * abs(b1.speed_mps - st.start_speed_mps) / spec.road.speed_limit_mps
+            else:
+                r -= p.time_cost
+                if vehicle_goal_satisfied(spec, a, frame):
+                    r += p.goal_bonus
+                    st.reached = done = True
+                elif _goal_missed(st.target, b1, world.sim_time_s, window, spec.road.exit_lane):
+                    r -= p.missed_goal
+                    done = True
+            if a in crashed:
+                r -= p.crash
+            rewards[a] = float(r)
+            terminated[a] = done
+            st.done = done
+        targets_done = all(st.done for st in self._state.values() if st.target.kind != "keep_lane")
+        if crashed or targets_done:
+            terminated = dict.fromkeys(live, True)
+        truncate = self._decisions >= self._max_decisions
+        truncated = {a: truncate and not terminated[a] for a in live}
+        for a in live:
+            if terminated[a] or truncated[a]:
+                self._state[a].done = True
+        obs = {a: self._observe(a) for a in live}
+        infos = {a: self._info(a) for a in live}
+        self.agents = [a for a in live if not (terminated[a] or truncated[a])]
+        return obs, rewards, terminated, truncated, infos
+
+    def render(self) -> None:
+        return None
+
+    def close(self) -> None:
+        self._world = None
+
+    # --- helpers --------------------------------------------------------------------------------------------------
+
+    def _observe(self, agent: str) -> np.ndarray:
+        spec = self.episode_scenario
+        by_id = {b.vehicle_id: b for b in self._bsms}
+        ego = by_id[agent]
+        others: list[BSM] = [b for b in self._bsms if b.vehicle_id != agent]
+        sigma_pos, sigma_v = self.perception_noise
+        if sigma_pos > 0 or sigma_v > 0:
+            noise = self._noise_rng.normal(size=(len(others), 3))
+            others = [
+                b.model_copy(update={
+                    "x_m": b.x_m + sigma_pos * n[0], "y_m": b.y_m + sigma_pos * n[1],
+                    "speed_mps": max(0.0, b.speed_mps + sigma_v * n[2]),
+                })
+                for b, n in zip(others, noise, strict=True)
+            ]
+        c = self._state[agent].controller
+        x = encode_observation(ego, others, spec.road, c.goal, c.target_lane, c.target_speed_mps,
+                               self.world.sim_time_s)
+        return np.asarray(x, dtype=np.float32)
+
+    def _info(self, agent: str) -> dict[str, Any]:
+        st = self._state[agent]
+        return {"goal": st.target.kind, "goal_lane": st.target.lane, "reached": st.reached,
+                "scenario": self.episode_scenario.name, "sim_time_s": self.world.sim_time_s}
+
+    def episode_success(self) -> bool:
+        """Whether every lane / exit goal of the current episode has been reached."""
+        return all(st.reached for st in self._state.values() if st.target.kind != "keep_lane")
+
+
+def _nearest_distances(vehicles: Sequence[tuple[str, Any]]) -> dict[str, float]:
+    """Per vehicle, the Euclidean centre distance to its nearest other vehicle (inf if alone)."""
+    nearest = {vid: math.inf for vid, _ in vehicles}
+    for i, (a, va) in enumerate(vehicles):
+        for b, vb in vehicles[i + 1 :]:
+            d = math.hypot(va.position[0] - vb.position[0], va.position[1] - vb.position[1])
+            nearest[a] = min(nearest[a], d)
+            nearest[b] = min(nearest[b], d)
+    return nearest
+
+
+def _goal_missed(target: GoalTarget, bsm: BSM, sim_time_s: float, window: tuple[float, float] | None,
+                 exit_lane: int | None) -> bool:
+    """An exit goal that can no longer hold: past the exit's entry window outside the exit lane, or too late."""
+    if target.kind != "take_exit":
+        return False
+    if target.deadline_s is not None and sim_time_s > target.deadline_s + 1e-9:
+        return True
+    return window is not None and bsm.x_m > window[1] and bsm.lane != exit_lane
+
+
+def sample_episode(base: ScenarioSpec, rng: np.random.Generator, params: RandomizationParams) -> ScenarioSpec:
+    """A training variant of `base`: its own layout and goals jittered, or random lanes, offsets and goals.
+
+    Vehicle ids, the road, the timeout and the metric thresholds stay those of `base`.
+    """
+    road = base.road
+    n = road.lanes_count
+    if rng.random() < params.exact_fraction:
+        vehicles = [
+            v.model_copy(update={
+                "x_m": max(0.0, v.x_m + rng.uniform(-params.jitter_x_m, params.jitter_x_m)),
+                "speed_mps": max(0.0, v.speed_mps + rng.uniform(-params.jitter_speed_mps, params.jitter_speed_mps)),
+            })
+            for v in base.vehicles
+        ]
+        return base.model_copy(update={"vehicles": tuple(vehicles)})
+    p_exit = params.p_exit if road.exit is not None else 0.0
+    kinds: list[str] = []
+    for _ in base.vehicles:
+        u = rng.random() * (1.0 if road.exit is not None else 1.0 - params.p_exit)
+        kinds.append("keep" if u < params.p_keep else "exit" if u < params.p_keep + p_exit else "lane")
+    if all(k == "keep" for k in kinds):
+        kinds[int(rng.integers(len(kinds)))] = "lane"
+    lo, hi = params.exit_base_x_m if "exit" in kinds else (params.base_x_m, params.base_x_m)
+    base_x = rng.uniform(lo, hi)
+    for _attempt in range(100):
+        lanes = [int(rng.integers(1, n + 1)) for _ in base.vehicles]
+        xs = [base_x + rng.uniform(-params.offset_x_m, params.offset_x_m) for _ in base.vehicles]
+        ok = all(
+            math.hypot(xs[i] - xs[j], (lanes[i] - lanes[j]) * road.lane_width_m) >= params.min_distance_m
+            for i in range(len(xs)) for j in range(i + 1, len(xs))
+        )
+        if ok:
+            break
+    vehicles = []
+    for v, kind, lane, x in zip(base.vehicles, kinds, lanes, xs, strict=True):
+        if kind == "keep":
+            goal: Any = KeepLaneGoal()
+        elif kind == "exit":
+            goal = TakeExitGoal(within_s=params.exit_deadline_s)
+        else:
+            choices = [k for k in range(1, n + 1) if k != lane]
+            goal = ReachLaneGoal(lane=int(choices[int(rng.integers(len(choices)))]))
+        vehicles.append(VehicleSpec(vehicle_id=v.vehicle_id, lane=lane, x_m=max(0.0, x),
+                                    speed_mps=float(rng.uniform(*params.speed_mps)), goal=goal,
+                                    priority_class=v.priority_class))
+    return ScenarioSpec.model_validate({**base.model_dump(), "vehicles": [v.model_dump() for v in vehicles]})

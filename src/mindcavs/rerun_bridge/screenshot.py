@@ -1,0 +1,176 @@
+"""Developer tool: a PNG of a recording in Rerun's web viewer, rendered by headless Chromium (docs/img/rerun.png).
+
+`python -m mindcavs.rerun_bridge.screenshot RECORDING.rrd OUT.png` starts `rerun RECORDING --web-viewer` on free
+ports, opens the viewer in headless Chromium (software WebGL), waits until the viewer has drawn, and
+captures the page through the DevTools protocol over a pipe (no third-party client needed). Every
+process it starts is stopped before it returns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import logging
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger("mindcavs.rerun_bridge.screenshot")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _DevTools:
+    """DevTools protocol over `--remote-debugging-pipe` (fd 3: commands in, fd 4: events out, NUL-separated JSON)."""
+
+    def __init__(self, chromium: str, args: list[str]) -> None:
+        to_child_r, self._to_child = os.pipe()
+        self._from_child, from_child_w = os.pipe()
+
+        def _map_fds() -> None:
+            os.dup2(to_child_r, 3)
+            os.dup2(from_child_w, 4)
+
+        self.proc = subprocess.Popen(
+            [chromium, "--remote-debugging-pipe", *args],
+            pass_fds=(to_child_r, from_child_w),
+            preexec_fn=_map_fds,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        os.close(to_child_r)
+        os.close(from_child_w)
+        self._buffer = b""
+        self._next_id = 0
+
+    def call(self, method: str, session_id: str | None = None, **params: Any) -> dict[str, Any]:
+        self._next_id += 1
+        message: dict[str, Any] = {"id": self._next_id, "method": method, "params": params}
+        if session_id:
+            message["sessionId"] = session_id
+        os.write(self._to_child, json.dumps(message).encode() + b"\0")
+        while True:
+            reply = self._read()
+            if reply.get("id") == self._next_id:
+                if "error" in reply:
+                    raise RuntimeError(f"{method}: {reply['error']}")
+                return reply.get("result", {})
+
+    def _read(self) -> dict[str, Any]:
+        while b"\0" not in self._buffer:
+            chunk = os.read(self._from_child, 1 << 20)
+            if not chunk:
+                raise RuntimeError("chromium closed the DevTools pipe")
+            self._buffer += chunk
+        raw, self._buffer = self._buffer.split(b"\0", 1)
+        return json.loads(raw)
+
+    def close(self) -> None:
+        try:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            self.proc.wait(timeout=10)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+        os.close(self._to_child)
+        os.close(self._from_child)
+
+
+def _wait_http(url: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with urllib.request.urlopen(url, timeout=1.0):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{url} did not answer within {timeout_s:.0f} s") from None
+            time.sleep(0.2)
+
+
+def screenshot(
+    recording: Path,
+    out: Path,
+    *,
+    width: int = 1600,
+    height: int = 1000,
+    settle_s: float = 25.0,
+    chromium: str | None = None,
+    rerun: str | None = None,
+) -> Path:
+    """Render `recording` in the web viewer and write a PNG to `out`; returns `out`."""
+    chromium = chromium or shutil.which("chromium") or shutil.which("chromium-browser") or "chromium"
+    rerun = rerun or str(Path(sys.executable).with_name("rerun"))
+    web_port, grpc_port = _free_port(), _free_port()
+    viewer = subprocess.Popen(
+        [rerun, str(recording), "--web-viewer", "--web-viewer-port", str(web_port), "--port", str(grpc_port),
+         "--bind", "127.0.0.1"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        env={**os.environ, "BROWSER": "true"},  # the CLI may try to open a browser itself; make that a no-op
+    )
+    profile = tempfile.mkdtemp(prefix="mindcavs-chromium-")
+    devtools = None
+    try:
+        base = f"http://127.0.0.1:{web_port}"
+        _wait_http(base, 30.0)
+        grpc = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
+        url = f"{base}/?url={grpc}&renderer=webgl"
+        devtools = _DevTools(chromium, [
+            "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
+            "--disable-background-networking", "--disable-component-update", "--no-first-run",
+            f"--user-data-dir={profile}", f"--window-size={width},{height}", "about:blank",
+        ])
+        target = devtools.call("Target.createTarget", url="about:blank")["targetId"]
+        session = devtools.call("Target.attachToTarget", targetId=target, flatten=True)["sessionId"]
+        devtools.call("Emulation.setDeviceMetricsOverride", session, width=width, height=height,
+                      deviceScaleFactor=1, mobile=False)
+        devtools.call("Page.enable", session)
+        devtools.call("Page.navigate", session, url=url)
+        time.sleep(settle_s)  # the wasm viewer compiles, connects and lays out; there is no "drawn" event to wait for
+        shot = devtools.call("Page.captureScreenshot", session, format="png")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(base64.b64decode(shot["data"]))
+        return out
+    finally:
+        if devtools is not None:
+            devtools.close()
+        try:
+            os.killpg(viewer.pid, signal.SIGTERM)
+            viewer.wait(timeout=10)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            os.killpg(viewer.pid, signal.SIGKILL)
+            viewer.wait()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mindcavs.rerun_bridge.screenshot", description=__doc__)
+    parser.add_argument("recording", type=Path)
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--width", type=int, default=1600)
+    parser.add_argument("--height", type=int, default=1000)
+    parser.add_argument("--settle-s", type=float, default=25.0, help="wall time to let the viewer load and draw")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO)
+    path = screenshot(args.recording, args.out, width=args.width, height=args.height, settle_s=args.settle_s)
+    log.info("wrote %s", path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
