@@ -8,8 +8,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from mindcavs_proto import Keys, ScenarioError, load_scenario
-from mindcavs_proto import bus
+from mindcavs_proto import Keys, ScenarioError, bus, load_scenario
 from mindcavs_proto.keys import SERVICES
 from mindcavs_proto.settings import ZenohSettings
 from rich.console import Console

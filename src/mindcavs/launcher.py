@@ -14,8 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mindcavs_proto import Keys, ScenarioSpec, run_id
-from mindcavs_proto import bus
+from mindcavs_proto import Keys, ScenarioSpec, bus, run_id
 from mindcavs_proto.settings import ZenohSettings
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn

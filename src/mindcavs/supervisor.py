@@ -62,7 +62,7 @@ class Supervisor:
         self._running: dict[str, _Running] = {}
         self.events: list[str] = []
 
-    def __enter__(self) -> "Supervisor":
+    def __enter__(self) -> Supervisor:
         return self
 
     def __exit__(self, *_exc: object) -> None:

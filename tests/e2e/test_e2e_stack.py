@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+
 MINDCAVS = str(Path(sys.executable).with_name("mindcavs"))
 PIDS_LINE = re.compile(r"processes: (.+)")
 

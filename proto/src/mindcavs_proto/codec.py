@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from typing import Any, TypeVar
 
 from pydantic import TypeAdapter, ValidationError
@@ -16,7 +16,7 @@ class DecodeError(ValueError):
     """A payload that is not a valid message of the expected type; the message says why."""
 
 
-@lru_cache(maxsize=None)
+@cache
 def _adapter(message_type: Any) -> TypeAdapter[Any]:
     return TypeAdapter(message_type)
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import re
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import Field
 
@@ -43,7 +43,7 @@ class KeepLaneGoal(WireModel):
     kind: Literal["keep_lane"] = "keep_lane"
 
 
-Goal = Annotated[Union[ReachLaneGoal, TakeExitGoal, KeepLaneGoal], Field(discriminator="kind")]
+Goal = Annotated[ReachLaneGoal | TakeExitGoal | KeepLaneGoal, Field(discriminator="kind")]
 
 _NUMBER = r"(\d+(?:\.\d+)?)"
 _SECONDS = rf"{_NUMBER}\s*(?:s|sec|secs|second|seconds)"

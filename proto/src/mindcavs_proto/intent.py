@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import BeforeValidator, Field
 
@@ -119,7 +119,7 @@ class NackDecision(_DecisionBase):
     approved_plan: None = None
 
 
-Decision = Annotated[Union[AckDecision, PlanDecision, NackDecision], Field(discriminator="kind")]
+Decision = Annotated[AckDecision | PlanDecision | NackDecision, Field(discriminator="kind")]
 DecisionKind = Literal["ACK", "PLAN", "NACK"]
 
 

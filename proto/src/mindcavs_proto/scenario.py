@@ -67,7 +67,7 @@ class ScenarioSpec(WireModel):
     braking_window_s: float = Field(default=1.0, gt=0)
 
     @model_validator(mode="after")
-    def _check_consistency(self) -> "ScenarioSpec":
+    def _check_consistency(self) -> ScenarioSpec:
         ids = [v.vehicle_id for v in self.vehicles]
         if len(set(ids)) != len(ids):
             raise ValueError(f"vehicle ids must be unique, got {ids}")

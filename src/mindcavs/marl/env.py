@@ -130,11 +130,11 @@ class MarlHighwayEnv(ParallelEnv):
 
     # --- spaces ---------------------------------------------------------------------------------------------------
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - one space object per agent, as the API test demands
+    @functools.cache  # noqa: B019 - one space object per agent, as the API test demands
     def observation_space(self, agent: str) -> spaces.Box:
         return spaces.Box(-OBS_CLIP, OBS_CLIP, shape=(OBS_SIZE,), dtype=np.float32)
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
+    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Discrete:
         return spaces.Discrete(len(ACTIONS))
 

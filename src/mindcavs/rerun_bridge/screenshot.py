@@ -37,20 +37,22 @@ def _free_port() -> int:
 class _DevTools:
     """DevTools protocol over `--remote-debugging-pipe` (fd 3: commands in, fd 4: events out, NUL-separated JSON)."""
 
-    def __init__(self, chromium: str, args: list[str]) -> None:
+    def __init__(self, chromium: str, args: list[str], log_file: Any = subprocess.DEVNULL) -> None:
         to_child_r, self._to_child = os.pipe()
         self._from_child, from_child_w = os.pipe()
 
         def _map_fds() -> None:
-            os.dup2(to_child_r, 3)
-            os.dup2(from_child_w, 4)
+            # Move both ends out of the way first: either may already sit on fd 3 or 4.
+            r, w = os.dup(to_child_r), os.dup(from_child_w)
+            os.dup2(r, 3)
+            os.dup2(w, 4)
 
         self.proc = subprocess.Popen(
             [chromium, "--remote-debugging-pipe", *args],
             pass_fds=(to_child_r, from_child_w),
             preexec_fn=_map_fds,
             stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
+            stderr=log_file,
             start_new_session=True,
         )
         os.close(to_child_r)

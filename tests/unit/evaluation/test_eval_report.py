@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import csv
 
-from mindcavs.evaluation.report import table_rows, write_figures, write_report, write_tables
 from sim_conductor.domain.metrics import summarize
+
+from mindcavs.evaluation.report import table_rows, write_figures, write_report, write_tables
 
 
 def _run(scenario, mode, seed, time_s, gaps=0, brakes=0, decisions=None):

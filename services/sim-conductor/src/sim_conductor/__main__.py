@@ -8,8 +8,7 @@ import signal
 import sys
 import threading
 
-from mindcavs_proto import Keys, ScenarioError, load_scenario
-from mindcavs_proto import bus
+from mindcavs_proto import Keys, ScenarioError, bus, load_scenario
 from mindcavs_proto.settings import load_settings
 
 from .node import Conductor, ConductorError

@@ -19,10 +19,10 @@ from mindcavs_proto import (
     ScenarioSpec,
     TelemetryFrame,
     Tick,
+    bus,
     last_chunk,
     run_id,
 )
-from mindcavs_proto import bus
 
 from .domain.goals import all_goals_satisfied
 from .domain.metrics import compute_metrics

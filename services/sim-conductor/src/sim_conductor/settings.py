@@ -23,12 +23,15 @@ class ConductorSettings(ZenohSettings):
     seed: int = Field(default=0, ge=0, description="Seed of the first run")
     out_dir: Path = Field(default=Path("runs"), description="Folder for results.json and one folder per run")
     resume: bool = Field(
-        default=False, description="Keep runs already in out_dir/results.json (with their telemetry) instead of redoing them"
+        default=False,
+        description="Keep runs already in out_dir/results.json (with their telemetry) instead of redoing them",
     )
     control_timeout_s: float = Field(
         default=5.0, gt=0, description="Wall-clock wait for a vehicle's control before it is marked failed"
     )
-    start_timeout_s: float = Field(default=60.0, gt=0, description="Wall-clock wait for agents (and arbiter) to be alive")
+    start_timeout_s: float = Field(
+        default=60.0, gt=0, description="Wall-clock wait for agents (and arbiter) to be alive"
+    )
     status_timeout_s: float = Field(default=3.0, gt=0, description="Wall-clock wait for the arbiter's status answer")
 
     @field_validator("mode")
