@@ -1,0 +1,158 @@
+# MIND-CAVs under compose: `docker compose up` runs S2 in mind mode and writes ./runs/results.json.
+# SCENARIO, MODE, RUNS, SEED (and the rest of .env.example) choose others. docs/compose.md explains it all.
+#
+# This file follows src/mindcavs/stackspec.py, the stack description the local launcher uses too; the tests in
+# tests/unit/deploy/ fail when the two disagree (services, commands, settings) or when a variable here is not a
+# setting of its service. Every setting is listed in docs/settings.md.
+
+x-app: &app
+  build:
+    context: .
+    dockerfile: Dockerfile
+  image: mindcavs:local
+  init: true # tini as PID 1: signals reach the service, zombies are reaped
+
+x-healthcheck: &healthcheck
+  interval: 2s
+  timeout: 10s
+  retries: 30
+  start_period: 5s
+
+x-after-router: &after-router
+  zenoh:
+    condition: service_healthy
+
+x-agent-env: &agent-env
+  AGENT_ZENOH_CONNECT: tcp/zenoh:7447
+  AGENT_ZENOH_MODE: client
+  AGENT_REGION: local
+
+services:
+  zenoh:
+    image: eclipse/zenoh:1.10.2
+    command: ["-c", "/etc/zenoh/router.json5"]
+    volumes:
+      - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
+    healthcheck:
+      # The router's REST plugin answers on the container's loopback only; busybox wget is in the image.
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/*/router"]
+      <<: *healthcheck
+
+  postgres:
+    image: postgres:15
+    environment:
+      POSTGRES_USER: mindcavs
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-mindcavs}
+      POSTGRES_DB: mindcavs
+    volumes:
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "mindcavs", "-d", "mindcavs"]
+      <<: *healthcheck
+
+  cloud-audit:
+    <<: *app
+    command: ["cloud-audit"]
+    restart: on-failure:3
+    stop_grace_period: 35s # the writer may take up to 30 s to flush at shutdown
+    environment:
+      AUDIT_ZENOH_CONNECT: tcp/zenoh:7447
+      AUDIT_ZENOH_MODE: client
+      AUDIT_REGION: local
+      AUDIT_DATABASE_URL: postgresql+psycopg://mindcavs:${POSTGRES_PASSWORD:-mindcavs}@postgres:5432/mindcavs
+      AUDIT_API_HOST: 0.0.0.0
+      AUDIT_API_PORT: "8088"
+    ports:
+      - "${API_PORT:-8088}:8088"
+    depends_on:
+      <<: *after-router
+      postgres:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "mindcavs", "health", "cloud-audit", "--instance", "main", "--region", "local",
+             "--connect", "tcp/zenoh:7447"]
+      <<: *healthcheck
+
+  mec-arbiter:
+    <<: *app
+    command: ["mec-arbiter"]
+    restart: on-failure:3
+    environment:
+      ARBITER_ZENOH_CONNECT: tcp/zenoh:7447
+      ARBITER_ZENOH_MODE: client
+      ARBITER_REGION: local
+      ARBITER_MEC_ID: mec-1
+      ARBITER_STATE_DIR: /var/lib/mindcavs/arbiter
+    volumes:
+      # The audit chain position lives as long as the audit store does (both are volumes).
+      - arbiter-state:/var/lib/mindcavs/arbiter
+    depends_on: *after-router
+    healthcheck:
+      test: ["CMD", "mindcavs", "health", "mec-arbiter", "--instance", "mec-1", "--region", "local",
+             "--connect", "tcp/zenoh:7447"]
+      <<: *healthcheck
+
+  # One agent per vehicle, each with its id: S1-S3 have V1 and V2. Other vehicles: docs/compose.md.
+  vehicle-agent-v1:
+    <<: *app
+    command: ["vehicle-agent"]
+    environment:
+      <<: *agent-env
+      AGENT_VEHICLE_ID: V1
+    depends_on: *after-router
+    healthcheck:
+      test: ["CMD", "mindcavs", "health", "vehicle-agent", "--instance", "V1", "--region", "local",
+             "--connect", "tcp/zenoh:7447"]
+      <<: *healthcheck
+
+  vehicle-agent-v2:
+    <<: *app
+    command: ["vehicle-agent"]
+    environment:
+      <<: *agent-env
+      AGENT_VEHICLE_ID: V2
+    depends_on: *after-router
+    healthcheck:
+      test: ["CMD", "mindcavs", "health", "vehicle-agent", "--instance", "V2", "--region", "local",
+             "--connect", "tcp/zenoh:7447"]
+      <<: *healthcheck
+
+  # Runs the experiment, writes RESULTS_DIR (./runs) and exits; the other services stay up for the audit API.
+  sim-conductor:
+    <<: *app
+    command: ["sim-conductor"]
+    user: "${HOST_UID:-1000}:${HOST_GID:-1000}"
+    environment:
+      CONDUCTOR_ZENOH_CONNECT: tcp/zenoh:7447
+      CONDUCTOR_ZENOH_MODE: client
+      CONDUCTOR_REGION: local
+      CONDUCTOR_SCENARIO: ${SCENARIO:-S2}
+      CONDUCTOR_MODE: ${MODE:-mind}
+      CONDUCTOR_RUNS: ${RUNS:-1}
+      CONDUCTOR_SEED: ${SEED:-0}
+      CONDUCTOR_OUT_DIR: /runs
+      CONDUCTOR_RESUME: ${RESUME:-false}
+    volumes:
+      - ${RESULTS_DIR:-./runs}:/runs
+    depends_on:
+      cloud-audit:
+        condition: service_healthy
+      mec-arbiter:
+        condition: service_healthy
+      vehicle-agent-v1:
+        condition: service_healthy
+      vehicle-agent-v2:
+        condition: service_healthy
+
+  # `docker compose --profile viewer up`: Rerun's web viewer at http://localhost:9090 (gRPC proxy on 9876).
+  viewer:
+    <<: *app
+    profiles: ["viewer"]
+    command: ["rerun", "--serve-web", "--bind", "0.0.0.0", "--port", "9876", "--web-viewer-port", "9090"]
+    ports:
+      - "${VIEWER_PORT:-9090}:9090"
+      - "${VIEWER_GRPC_PORT:-9876}:9876"
+
+volumes:
+  pgdata:
+  arbiter-state:

@@ -1,0 +1,343 @@
+"""The stack as data: which services run, with which command, settings model and environment.
+
+This is the one description that the local launcher (`mindcavs run`) and `compose.yaml` both follow; the tests in
+`tests/unit/deploy/` check compose.yaml against it, and `mindcavs settings-doc` documents it. Like the launcher, it
+composes services through processes and environment variables only: settings models are named by import path
+(strings) and never imported here.
+
+Everything that differs between running on this machine and running under compose is a `Site` (router endpoint,
+output folder, database URL, API bind address, arbiter state folder); every other setting is the same in both.
+Run `python -m mindcavs.stackspec compose-override SCENARIO.toml` to get the compose services of a scenario whose
+vehicles are not V1 and V2 (see docs/compose.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from mindcavs_proto import ScenarioSpec, load_scenario, run_id
+
+from .supervisor import ServiceSpec, python_module
+
+REGION = "local"  # key-expression region of the stack (one MEC coverage area)
+MEC_ID = "mec-1"  # the one MEC arbiter of the stack
+AUDIT_INSTANCE = "main"  # liveliness instance of cloud-audit
+ROUTER_IMAGE = "eclipse/zenoh:1.10.2"  # tag = the eclipse-zenoh Python package's version (a test checks it)
+APP_IMAGE = "mindcavs:local"  # the one image built from ./Dockerfile for every service
+ROUTER_CONFIG = "/etc/zenoh/router.json5"  # where compose mounts deploy/zenoh/router.json5 in the router container
+COMPOSE_ENDPOINT = "tcp/zenoh:7447"  # the router as compose's clients reach it
+MAX_RESTARTS = 3  # restarts of a survivable service (launcher and compose alike)
+
+
+@dataclass(frozen=True)
+class ServiceType:
+    """One kind of service: its package, console script, settings model and env prefix."""
+
+    service: str  # the name in liveliness keys and `mindcavs health SERVICE`
+    module: str  # `python -m module`
+    script: str  # console script of the same entry point (the container command)
+    settings_model: str  # "module:Class" of its pydantic-settings model
+    env_prefix: str
+
+
+SERVICE_TYPES: dict[str, ServiceType] = {
+    t.service: t
+    for t in (
+        ServiceType("cloud-audit", "cloud_audit", "cloud-audit", "cloud_audit.settings:AuditSettings", "AUDIT_"),
+        ServiceType("mec-arbiter", "mec_arbiter", "mec-arbiter", "mec_arbiter.settings:ArbiterSettings", "ARBITER_"),
+        ServiceType("vehicle-agent", "vehicle_agent", "vehicle-agent", "vehicle_agent.settings:AgentSettings",
+                    "AGENT_"),
+        ServiceType("sim-conductor", "sim_conductor", "sim-conductor", "sim_conductor.settings:ConductorSettings",
+                    "CONDUCTOR_"),
+    )
+}
+SERVICE_PREFIXES = {name: t.env_prefix for name, t in SERVICE_TYPES.items()}
+
+# Setting fields whose values depend on where the stack runs; all other settings are identical everywhere.
+SITE_SETTINGS = frozenset({"zenoh_connect", "database_url", "api_host", "api_port", "out_dir", "state_dir"})
+
+
+@dataclass(frozen=True)
+class Site:
+    """Where the stack runs: the only values that differ between the local launcher and compose."""
+
+    endpoint: str  # Zenoh router endpoint the clients connect to
+    out_dir: str  # the conductor's output folder (results.json, one folder per run)
+    database_url: str  # the audit store
+    api_host: str  # interface the audit API binds to
+    api_port: str  # port of the audit API (inside the container under compose)
+    state_dir: str  # the arbiter's audit-chain position
+
+    @property
+    def api_url(self) -> str:
+        host = "127.0.0.1" if self.api_host in ("0.0.0.0", "::") else self.api_host
+        return f"http://{host}:{self.api_port}"
+
+
+COMPOSE_POSTGRES_USER = "mindcavs"
+COMPOSE_POSTGRES_DB = "mindcavs"
+COMPOSE_SITE = Site(
+    endpoint=COMPOSE_ENDPOINT,
+    out_dir="/runs",
+    database_url=f"postgresql+psycopg://{COMPOSE_POSTGRES_USER}:mindcavs@postgres:5432/{COMPOSE_POSTGRES_DB}",
+    api_host="0.0.0.0",
+    api_port="8088",
+    state_dir="/var/lib/mindcavs/arbiter",
+)
+
+
+def free_port() -> int:
+    """A TCP port that was free on 127.0.0.1 a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def local_site(
+    out_dir: Path, *, router_port: int | None = None, api_port: int | None = None, database_url: str | None = None,
+) -> Site:
+    """The site of `mindcavs run`: a router on a free loopback port, SQLite in the output folder by default."""
+    out = out_dir.resolve()
+    return Site(
+        endpoint=f"tcp/127.0.0.1:{router_port or free_port()}",
+        out_dir=str(out),
+        database_url=database_url or f"sqlite:///{out / 'audit.sqlite'}",
+        api_host="127.0.0.1",
+        api_port=str(api_port or free_port()),
+        state_dir=str(out / "arbiter-state"),
+    )
+
+
+class ExperimentLike(Protocol):
+    scenario_ref: str
+    scenario: ScenarioSpec
+    mode: str
+    runs: int
+    seed: int
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One scenario x mode with `runs` seeds starting at `seed`: one conductor invocation."""
+
+    scenario_ref: str  # what the user typed: a built-in name or a TOML path (passed to the conductor)
+    scenario: ScenarioSpec
+    mode: str
+    runs: int
+    seed: int
+
+    @property
+    def run_ids(self) -> list[str]:
+        return [run_id(self.scenario.name, self.mode, self.seed + i) for i in range(self.runs)]
+
+
+@dataclass(frozen=True)
+class StackService:
+    """One process of the stack: how it starts locally and under compose, and the settings it gets."""
+
+    name: str  # process and log name in the launcher: router, cloud-audit, vehicle-agent-V1, sim-conductor
+    compose_name: str  # service name in compose.yaml
+    module: str  # started locally as `python -m module *args`
+    args: tuple[str, ...] = ()
+    type: ServiceType | None = None  # None for the router
+    env: Mapping[str, str] = field(default_factory=dict)  # settings as environment variables
+    restart: bool = False  # restarted (up to MAX_RESTARTS times) when it dies
+    liveliness: tuple[str, str] | None = None  # (service, instance) token it declares once ready
+    needs: tuple[str, ...] = ()  # names of the services that must be ready before it starts
+
+    @property
+    def script(self) -> str | None:
+        """The container command (a console script); None for the router, which is the eclipse/zenoh image."""
+        return self.type.script if self.type else None
+
+    @property
+    def compose_restart(self) -> str:
+        return f"on-failure:{MAX_RESTARTS}" if self.restart else "no"
+
+    def process_spec(self) -> ServiceSpec:
+        """How the local launcher's supervisor starts it."""
+        return ServiceSpec(self.name, python_module(self.module, *self.args), env=dict(self.env),
+                           restart=self.restart, max_restarts=MAX_RESTARTS)
+
+    def health_argv(self, endpoint: str, region: str = REGION) -> list[str]:
+        """The readiness check compose runs in the container (`mindcavs health`); empty when it has none."""
+        if self.liveliness is None:
+            return []
+        service, instance = self.liveliness
+        return ["mindcavs", "health", service, "--instance", instance, "--region", region, "--connect", endpoint]
+
+
+@dataclass(frozen=True)
+class Stack:
+    """Every process of one launch: long-running services (router first) and the conductors, run one by one."""
+
+    site: Site
+    region: str
+    services: tuple[StackService, ...]
+    conductors: tuple[StackService, ...]
+
+    @property
+    def waits_for(self) -> tuple[tuple[str, str], ...]:
+        """Liveliness tokens that must exist before the first conductor starts."""
+        return tuple(s.liveliness for s in self.services if s.liveliness)
+
+    def process_specs(self) -> tuple[ServiceSpec, ...]:
+        return tuple(s.process_spec() for s in self.services)
+
+    def conductor_specs(self) -> tuple[ServiceSpec, ...]:
+        return tuple(c.process_spec() for c in self.conductors)
+
+    def by_compose_name(self) -> dict[str, StackService]:
+        """Services by compose name; the conductor of the first experiment stands for `sim-conductor`."""
+        return {s.compose_name: s for s in (*self.services, *self.conductors[:1])}
+
+
+def agent_compose_name(vehicle_id: str) -> str:
+    return f"vehicle-agent-{vehicle_id.lower()}"
+
+
+def _zenoh_env(kind: ServiceType, site: Site, region: str) -> dict[str, str]:
+    p = kind.env_prefix
+    return {f"{p}ZENOH_CONNECT": site.endpoint, f"{p}ZENOH_MODE": "client", f"{p}REGION": region}
+
+
+def build_stack(
+    experiments: Sequence[ExperimentLike], site: Site, *, region: str = REGION, resume: bool = False,
+) -> Stack:
+    """The processes of one launch and the environment of each: shared services once, one conductor per experiment."""
+    audit, arbiter, agent, conductor = (SERVICE_TYPES[n] for n in
+                                        ("cloud-audit", "mec-arbiter", "vehicle-agent", "sim-conductor"))
+    router = StackService("router", "zenoh", "mindcavs.router", ("--listen", site.endpoint))
+    services = [
+        router,
+        StackService(
+            "cloud-audit", "cloud-audit", audit.module, type=audit, restart=True,
+            env={**_zenoh_env(audit, site, region), "AUDIT_DATABASE_URL": site.database_url,
+                 "AUDIT_API_HOST": site.api_host, "AUDIT_API_PORT": site.api_port},
+            liveliness=("cloud-audit", AUDIT_INSTANCE), needs=("router",),
+        ),
+        StackService(
+            "mec-arbiter", "mec-arbiter", arbiter.module, type=arbiter, restart=True,
+            env={**_zenoh_env(arbiter, site, region), "ARBITER_MEC_ID": MEC_ID, "ARBITER_STATE_DIR": site.state_dir},
+            liveliness=("mec-arbiter", MEC_ID), needs=("router",),
+        ),
+    ]
+    for vehicle_id in sorted({v.vehicle_id for e in experiments for v in e.scenario.vehicles}):
+        services.append(StackService(
+            f"vehicle-agent-{vehicle_id}", agent_compose_name(vehicle_id), agent.module, type=agent,
+            env={**_zenoh_env(agent, site, region), "AGENT_VEHICLE_ID": vehicle_id},
+            liveliness=("vehicle-agent", vehicle_id), needs=("router",),
+        ))
+    ready = tuple(s.name for s in services if s.liveliness)
+    conductors = tuple(
+        StackService(
+            "sim-conductor", "sim-conductor", conductor.module, type=conductor,
+            env={**_zenoh_env(conductor, site, region), "CONDUCTOR_SCENARIO": e.scenario_ref,
+                 "CONDUCTOR_MODE": e.mode, "CONDUCTOR_RUNS": str(e.runs), "CONDUCTOR_SEED": str(e.seed),
+                 "CONDUCTOR_OUT_DIR": site.out_dir, "CONDUCTOR_RESUME": "true" if resume else "false"},
+            needs=ready,
+        )
+        for e in experiments
+    )
+    return Stack(site, region, tuple(services), conductors)
+
+
+# ---- compose -------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ComposeVariable:
+    """A variable compose.yaml interpolates (from the shell or `.env`); none of them reaches a service unrenamed."""
+
+    name: str
+    default: str
+    meaning: str
+
+
+COMPOSE_VARIABLES = (
+    ComposeVariable("SCENARIO", "S2", "Scenario the conductor runs: S1, S2, S3, or a TOML path inside the container "
+                    "(see docs/compose.md for your own scenarios) -> CONDUCTOR_SCENARIO"),
+    ComposeVariable("MODE", "mind", "Coordination mode: ia or mind (fcfs, marl once built) -> CONDUCTOR_MODE"),
+    ComposeVariable("RUNS", "1", "Number of runs; run i uses SEED + i -> CONDUCTOR_RUNS"),
+    ComposeVariable("SEED", "0", "Seed of the first run -> CONDUCTOR_SEED"),
+    ComposeVariable("RESUME", "false", "true: keep runs already in results.json instead of redoing them "
+                    "-> CONDUCTOR_RESUME"),
+    ComposeVariable("RESULTS_DIR", "./runs", "Host folder mounted at /runs: results.json, one folder per run"),
+    ComposeVariable("HOST_UID", "1000", "User id the conductor writes RESULTS_DIR as (set to `id -u` on Linux)"),
+    ComposeVariable("HOST_GID", "1000", "Group id the conductor writes RESULTS_DIR as (set to `id -g` on Linux)"),
+    ComposeVariable("API_PORT", "8088", "Host port of the cloud-audit HTTP API (/health, /runs, /docs)"),
+    ComposeVariable("POSTGRES_PASSWORD", "mindcavs", "Password of the `mindcavs` PostgreSQL user (URL-safe "
+                    "characters only: it is part of AUDIT_DATABASE_URL)"),
+    ComposeVariable("VIEWER_PORT", "9090", "Host port of the Rerun web viewer (profile `viewer`)"),
+    ComposeVariable("VIEWER_GRPC_PORT", "9876", "Host port of the Rerun viewer's gRPC proxy (profile `viewer`)"),
+)
+
+# Environment that compose sets and that is no MIND-CAVs setting: the official images' own variables.
+COMPOSE_IMAGE_ENV = {
+    "postgres": frozenset({"POSTGRES_USER", "POSTGRES_PASSWORD", "POSTGRES_DB"}),
+    "zenoh": frozenset({"RUST_LOG"}),
+}
+# Compose services that are infrastructure of the compose stack only (the launcher has SQLite and no viewer).
+COMPOSE_INFRA = {"postgres": "the audit store (AUDIT_DATABASE_URL)", "viewer": "Rerun web viewer, profile `viewer`"}
+COMPOSE_EXTRA_NEEDS = {"cloud-audit": ("postgres",)}  # compose-only start-order edges
+COMPOSE_OUTPUT_DIRS = frozenset({"./runs"})  # bind-mounted host folders that a run creates
+
+
+def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_path: str | None = None) -> dict[str, Any]:
+    """compose services for a scenario whose vehicles compose.yaml does not have (it has V1 and V2).
+
+    One `vehicle-agent-<id>` per further vehicle (extending `vehicle-agent-v1`, with its own id and healthcheck),
+    the scenario file mounted read-only into the conductor, and the conductor waiting for every agent.
+    """
+    stack = build_stack([Experiment(scenario_ref, scenario, "mind", 1, 0)], COMPOSE_SITE)
+    target = container_path or f"/scenarios/{Path(scenario_ref).name}"
+    services: dict[str, Any] = {}
+    depends: dict[str, Any] = {}
+    for s in stack.services:
+        if s.type is None or s.type.service != "vehicle-agent":
+            continue
+        depends[s.compose_name] = {"condition": "service_healthy"}
+        if s.compose_name in ("vehicle-agent-v1", "vehicle-agent-v2"):
+            continue
+        services[s.compose_name] = {
+            "extends": {"file": "compose.yaml", "service": "vehicle-agent-v1"},
+            "environment": {"AGENT_VEHICLE_ID": s.env["AGENT_VEHICLE_ID"]},
+            "healthcheck": {"test": ["CMD", *s.health_argv(COMPOSE_ENDPOINT)]},
+        }
+    conductor: dict[str, Any] = {"environment": {"CONDUCTOR_SCENARIO": target}, "depends_on": depends}
+    if Path(scenario_ref).suffix == ".toml":
+        conductor["volumes"] = [f"{Path(scenario_ref).as_posix()}:{target}:ro"]
+    services["sim-conductor"] = conductor
+    return {"services": services}
+
+
+def _yaml(data: Any) -> str:
+    import yaml  # PyYAML: a dependency of the test tools and of this command only
+
+    return yaml.safe_dump(data, sort_keys=False, default_flow_style=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mindcavs.stackspec", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    override = sub.add_parser("compose-override", help="compose services for a scenario's vehicles (YAML on stdout)")
+    override.add_argument("scenario", help="S1, S2, S3 or a scenario TOML path relative to the repository root")
+    args = parser.parse_args(argv)
+    try:
+        spec = load_scenario(args.scenario)
+    except Exception as exc:  # ScenarioError and file errors: one line for the user
+        sys.stderr.write(f"{exc}\n")
+        return 2
+    sys.stdout.write("# Generated by `python -m mindcavs.stackspec compose-override " + args.scenario + "`.\n"
+                     + _yaml(compose_override(args.scenario, spec)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

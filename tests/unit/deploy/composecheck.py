@@ -1,0 +1,315 @@
+"""Reads compose.yaml the way compose does (interpolation, YAML merge keys) and checks it against the stack spec.
+
+A helper of the deploy tests (not collected itself; loaded by path with `load_helper`). It imports the services'
+settings models, to know which environment variables are settings.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import shutil
+import subprocess
+import sys
+from collections.abc import Mapping
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import yaml
+from mindcavs import stackspec
+from mindcavs.commands.settings_doc import load_model
+from mindcavs_proto import load_scenario
+
+ROOT = Path(__file__).resolve().parents[3]
+COMPOSE = ROOT / "compose.yaml"
+BIN = Path(sys.executable).parent
+APP_SERVICES_EXTRA = ("viewer",)  # built from our image but not part of the stack the launcher starts
+
+_VAR = re.compile(r"\$(?:(?P<escaped>\$)|\{(?P<braced>[^}]*)\}|(?P<named>[A-Za-z_][A-Za-z0-9_]*))")
+_BRACED = re.compile(r"^(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?:(?P<op>:-|-|:\?|\?|:\+|\+)(?P<arg>.*))?$", re.S)
+
+
+def load_helper(name: str = "composecheck") -> Any:
+    """This module, loaded from its file (the tests run in importlib mode, so it is not importable by name)."""
+    spec = importlib.util.spec_from_file_location(name, Path(__file__))
+    module = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(module)
+    return module
+
+
+# ---- reading -------------------------------------------------------------------------------------------------
+
+
+def variables_used(text: str) -> set[str]:
+    """Names of every `${VAR...}` / `$VAR` compose.yaml interpolates (comments excluded)."""
+    names = set()
+    for line in text.splitlines():
+        code = line.split(" #", 1)[0] if not line.lstrip().startswith("#") else ""
+        for m in _VAR.finditer(code):
+            if m.group("braced") is not None:
+                names.add(_BRACED.match(m.group("braced")).group("name"))
+            elif m.group("named"):
+                names.add(m.group("named"))
+    return names
+
+
+def interpolate(value: str, env: Mapping[str, str]) -> str:
+    """compose's variable substitution: $$, $VAR, ${VAR}, ${VAR:-default}, ${VAR-default}, ${VAR:?err} ..."""
+
+    def one(m: re.Match[str]) -> str:
+        if m.group("escaped"):
+            return "$"
+        if m.group("named"):
+            return env.get(m.group("named"), "")
+        b = _BRACED.match(m.group("braced"))
+        if b is None:
+            raise ValueError(f"bad substitution ${{{m.group('braced')}}}")
+        name, op, arg = b.group("name", "op", "arg")
+        val = env.get(name)
+        if op is None:
+            return val or ""
+        if op == ":-":
+            return val if val else arg
+        if op == "-":
+            return arg if val is None else val
+        if op in (":?", "?"):
+            if (op == ":?" and not val) or val is None:
+                raise ValueError(f"required variable {name}: {arg}")
+            return val
+        if op == ":+":
+            return arg if val else ""
+        if op == "+":
+            return arg if val is not None else ""
+        raise ValueError(f"bad substitution ${{{m.group('braced')}}}")
+
+    return _VAR.sub(one, value)
+
+
+def _walk(node: Any, env: Mapping[str, str]) -> Any:
+    if isinstance(node, str):
+        return interpolate(node, env)
+    if isinstance(node, list):
+        return [_walk(n, env) for n in node]
+    if isinstance(node, dict):
+        return {k: _walk(v, env) for k, v in node.items()}
+    return node
+
+
+def _normalize(service: dict[str, Any]) -> dict[str, Any]:
+    s = dict(service)
+    env = s.get("environment") or {}
+    if isinstance(env, list):
+        env = dict(item.split("=", 1) if "=" in item else (item, "") for item in env)
+    s["environment"] = {k: "" if v is None else str(v).lower() if isinstance(v, bool) else str(v)
+                        for k, v in env.items()}
+    deps = s.get("depends_on") or {}
+    if isinstance(deps, list):
+        deps = {d: {"condition": "service_started"} for d in deps}
+    s["depends_on"] = deps
+    if isinstance(s.get("command"), str):
+        s["command"] = s["command"].split()
+    return s
+
+
+def parse_compose(text: str, env: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """compose.yaml as compose sees it: merge keys resolved, variables substituted, services normalized."""
+    data = _walk(yaml.safe_load(text), dict(env or {}))
+    data = {k: v for k, v in data.items() if not k.startswith("x-")}
+    data["services"] = {name: _normalize(s) for name, s in data["services"].items()}
+    return data
+
+
+def load_compose(env: Mapping[str, str] | None = None, path: Path = COMPOSE) -> dict[str, Any]:
+    return parse_compose(path.read_text(encoding="utf-8"), env)
+
+
+def docker_compose() -> str | None:
+    return shutil.which("docker-compose")
+
+
+def docker_compose_config(*files: Path, env: Mapping[str, str] | None = None,
+                          cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
+    """`docker-compose -f FILE... config` (validates without a Docker engine)."""
+    binary = docker_compose()
+    assert binary, "docker-compose is not installed"
+    argv = [binary]
+    for f in files:
+        argv += ["-f", str(f)]
+    base = {k: v for k, v in __import__("os").environ.items()
+            if k in ("PATH", "HOME", "LANG", "LC_ALL") or k.startswith("DOCKER_")}
+    return subprocess.run([*argv, "config"], capture_output=True, text=True, cwd=cwd,
+                          env={**base, **(env or {})}, timeout=60)
+
+
+# ---- the stack spec --------------------------------------------------------------------------------------------
+
+
+def expected_stack(env: Mapping[str, str] | None = None) -> stackspec.Stack:
+    """The stack compose should run for these compose variables, as stackspec describes it."""
+    values = {v.name: v.default for v in stackspec.COMPOSE_VARIABLES}
+    values.update({k: v for k, v in (env or {}).items() if v})
+    experiment = stackspec.Experiment(values["SCENARIO"], load_scenario(values["SCENARIO"]), values["MODE"],
+                                      int(values["RUNS"]), int(values["SEED"]))
+    return stackspec.build_stack([experiment], stackspec.COMPOSE_SITE, resume=values["RESUME"] == "true")
+
+
+def setting_names(model_path: str) -> set[str]:
+    model = load_model(model_path)
+    prefix = model.model_config.get("env_prefix", "")
+    return {f"{prefix}{name.upper()}" for name in model.model_fields}
+
+
+def console_scripts() -> dict[str, str]:
+    """Installed console scripts -> distribution name."""
+    scripts = {}
+    for dist in metadata.distributions():
+        for ep in dist.entry_points:
+            if ep.group == "console_scripts":
+                scripts[ep.name] = dist.metadata["Name"]
+    return scripts
+
+
+def _model_problems(name: str, model_path: str, env: Mapping[str, str]) -> list[str]:
+    """Values that the settings model would reject (validated the way the service reads them)."""
+    from pydantic import ValidationError
+
+    model = load_model(model_path)
+    prefix = model.model_config.get("env_prefix", "")
+    kwargs = {k[len(prefix):].lower(): v for k, v in env.items() if k.startswith(prefix)}
+    try:
+        model(**kwargs)
+    except ValidationError as exc:
+        return [f"{name}: {prefix}{'.'.join(map(str, e['loc'])).upper()}: {e['msg']}" for e in exc.errors()]
+    return []
+
+
+def check_compose(model: dict[str, Any], *, env: Mapping[str, str] | None = None, root: Path = ROOT) -> list[str]:
+    """Every way compose.yaml disagrees with the stack spec, the settings models or the repository; [] if none."""
+    problems: list[str] = []
+    services: dict[str, Any] = model.get("services", {})
+    stack = expected_stack(env)
+    expected = stack.by_compose_name()
+    app_names = set(expected) - {"zenoh"} | set(APP_SERVICES_EXTRA)
+    wanted = set(expected) | set(stackspec.COMPOSE_INFRA)
+    if set(services) != wanted:
+        problems.append(f"services {sorted(services)} != stack + infra {sorted(wanted)}")
+    scripts = console_scripts()
+    declared_volumes = set((model.get("volumes") or {}).keys())
+
+    for name, svc in services.items():
+        where = f"service {name}"
+        # Image and build context.
+        if name in app_names:
+            build = svc.get("build") or {}
+            context = root / (build.get("context", ".") if isinstance(build, dict) else build)
+            if not context.is_dir():
+                problems.append(f"{where}: build context {context} does not exist")
+            dockerfile = context / (build.get("dockerfile", "Dockerfile") if isinstance(build, dict) else "Dockerfile")
+            if not dockerfile.is_file():
+                problems.append(f"{where}: Dockerfile {dockerfile} does not exist")
+            if svc.get("image") != stackspec.APP_IMAGE:
+                problems.append(f"{where}: image {svc.get('image')!r} != {stackspec.APP_IMAGE!r}")
+            command = svc.get("command") or []
+            if not command or command[0] not in scripts or not (BIN / command[0]).exists():
+                problems.append(f"{where}: command {command!r} is not an installed console script")
+        # Mounts.
+        for volume in svc.get("volumes") or []:
+            source = volume.split(":", 1)[0] if isinstance(volume, str) else volume.get("source", "")
+            if source.startswith((".", "/")):
+                if source in stackspec.COMPOSE_OUTPUT_DIRS:
+                    continue
+                if not (root / source).exists():
+                    problems.append(f"{where}: mounted path {source} does not exist")
+            elif source not in declared_volumes:
+                problems.append(f"{where}: named volume {source!r} is not declared under volumes:")
+        # depends_on targets exist and have a healthcheck when waited on as healthy.
+        for dep, cond in svc["depends_on"].items():
+            if dep not in services:
+                problems.append(f"{where}: depends on unknown service {dep!r}")
+            elif (cond or {}).get("condition") == "service_healthy" and not services[dep].get("healthcheck"):
+                problems.append(f"{where}: waits for {dep} to be healthy, but {dep} has no healthcheck")
+        # Environment of infrastructure and extra services: only their images' own variables.
+        if name not in expected or name == "zenoh":
+            allowed = stackspec.COMPOSE_IMAGE_ENV.get(name, frozenset())
+            for key in set(svc["environment"]) - allowed:
+                problems.append(f"{where}: environment variable {key} is not a documented compose-only variable")
+            continue
+        spec = expected[name]
+        # Command, environment, readiness, restart and start order against the stack spec.
+        if svc.get("command") != [spec.script]:
+            problems.append(f"{where}: command {svc.get('command')!r} != stack spec [{spec.script!r}]")
+        known = setting_names(spec.type.settings_model)
+        for key in sorted(svc["environment"]):
+            if key not in known:
+                problems.append(f"{where}: environment variable {key} is not a setting of "
+                                f"{spec.type.settings_model} (env prefix {spec.type.env_prefix})")
+        problems += _model_problems(name, spec.type.settings_model, svc["environment"])
+        if svc["environment"] != dict(spec.env):
+            diff = {k: (svc["environment"].get(k), spec.env.get(k))
+                    for k in set(svc["environment"]) | set(spec.env) if svc["environment"].get(k) != spec.env.get(k)}
+            problems.append(f"{where}: environment differs from the stack spec (compose, spec): {diff}")
+        health = ((svc.get("healthcheck") or {}).get("test")) or []
+        want_health = spec.health_argv(stackspec.COMPOSE_ENDPOINT, stack.region)
+        if want_health and health != ["CMD", *want_health]:
+            problems.append(f"{where}: healthcheck {health!r} != ['CMD', *{want_health!r}]")
+        if not want_health and health:
+            problems.append(f"{where}: has a healthcheck but the stack spec declares no readiness for it")
+        if str(svc.get("restart", "no")) != spec.compose_restart:
+            problems.append(f"{where}: restart {svc.get('restart')!r} != {spec.compose_restart!r}")
+        compose_names = {s.name: s.compose_name for s in stack.services}
+        needs = {compose_names[n] for n in spec.needs} | set(stackspec.COMPOSE_EXTRA_NEEDS.get(name, ()))
+        if set(svc["depends_on"]) != needs:
+            problems.append(f"{where}: depends_on {sorted(svc['depends_on'])} != stack spec {sorted(needs)}")
+        for dep, cond in svc["depends_on"].items():
+            if (cond or {}).get("condition") != "service_healthy":
+                problems.append(f"{where}: depends_on {dep} must wait for service_healthy")
+
+    problems += _check_router(services.get("zenoh"), root)
+    problems += _check_api_port(services.get("cloud-audit"))
+    return problems
+
+
+def _check_router(svc: dict[str, Any] | None, root: Path) -> list[str]:
+    import zenoh
+
+    if svc is None:
+        return ["no zenoh service"]
+    problems = []
+    want = f"eclipse/zenoh:{metadata.version('eclipse-zenoh')}"
+    if svc.get("image") != want:
+        problems.append(f"service zenoh: image {svc.get('image')!r} != {want!r} (the installed eclipse-zenoh)")
+    command = svc.get("command") or []
+    if command[:1] != ["-c"] or len(command) < 2:
+        problems.append(f"service zenoh: command {command!r} does not pass a config file with -c")
+        return problems
+    mounts = {v.split(":")[1]: v.split(":")[0] for v in svc.get("volumes") or [] if isinstance(v, str)}
+    source = mounts.get(command[1])
+    if source is None:
+        problems.append(f"service zenoh: config {command[1]} is not mounted")
+        return problems
+    try:
+        conf = zenoh.Config.from_file(str(root / source))
+    except Exception as exc:  # ZError: the same parser and schema as zenohd 1.10
+        return [*problems, f"service zenoh: {source} is not a valid Zenoh config: {exc}"]
+    if json.loads(conf.get_json("mode")) != "router":
+        problems.append(f"service zenoh: {source} mode is not router")
+    if json.loads(conf.get_json("scouting/multicast/enabled")) is not False:
+        problems.append(f"service zenoh: {source} must switch multicast scouting off")
+    port = stackspec.COMPOSE_ENDPOINT.rsplit(":", 1)[1]
+    if not any(e.endswith(f":{port}") for e in json.loads(conf.get_json("listen/endpoints"))):
+        problems.append(f"service zenoh: {source} does not listen on port {port}")
+    return problems
+
+
+def _check_api_port(svc: dict[str, Any] | None) -> list[str]:
+    if svc is None:
+        return []
+    port = svc["environment"].get("AUDIT_API_PORT")
+    targets = [str(p).rsplit(":", 1)[-1] if not isinstance(p, dict) else str(p.get("target"))
+               for p in svc.get("ports") or []]
+    if port not in targets:
+        return [f"service cloud-audit: AUDIT_API_PORT {port} is not published (ports {targets})"]
+    return []
