@@ -1,4 +1,7 @@
-"""Closed-loop checks on a tiny kinematic world: IA and MIND reach their goals in S1-S3 without gap violations."""
+"""Closed-loop checks on a tiny kinematic world: IA and MIND reach their goals in S1-S3 without gap violations.
+
+Commands pass through the safety filter as in the node (`filtered=False` runs the bare policies).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ from vehicle_agent.domain.ia import IsolatedAutonomyPolicy
 from vehicle_agent.domain.mind import MindAgent
 from vehicle_agent.domain.perception import observe
 from vehicle_agent.domain.planner import goal_lane
+from vehicle_agent.domain.safety_filter import SafetyFilter
 
 DT_S = 0.1
 LATERAL_SPEED_MPS = 2.0  # one 4 m lane in 2 s: about the conductor's measured settle time
@@ -45,6 +49,8 @@ class KinematicWorld:
         self.step = 0
         self.min_distance_m = math.inf
         self.lane_history: dict[str, list[int]] = {vid: [] for vid in self.cars}
+        self.y_history: dict[str, list[float]] = {vid: [] for vid in self.cars}
+        self.speed_history: dict[str, list[float]] = {vid: [] for vid in self.cars}
         self.exit_entry_x_m: dict[str, float] = {}
 
     def lane_of(self, car: _Car) -> int:
@@ -90,6 +96,8 @@ class KinematicWorld:
                 self.min_distance_m = min(self.min_distance_m, math.hypot(a.x_m - b.x_m, a.y_m - b.y_m))
         for car in cars:
             self.lane_history[car.vehicle_id].append(self.lane_of(car))
+            self.y_history[car.vehicle_id].append(car.y_m)
+            self.speed_history[car.vehicle_id].append(car.speed_mps)
         self.step += 1
 
 
@@ -99,13 +107,17 @@ def _goal_reached_s(world: KinematicWorld, vehicle_id: str) -> float | None:
     return next(((k + 1) * DT_S for k, seen in enumerate(history) if seen == lane), None)
 
 
-def _run_ia(name: str, steps: int = 600) -> KinematicWorld:
+def _run_ia(name: str, steps: int = 600, filtered: bool = True) -> KinematicWorld:
     world = KinematicWorld(load_scenario(name))
     policies = {v.vehicle_id: IsolatedAutonomyPolicy(v.vehicle_id, v.goal, world.road) for v in world.scenario.vehicles}
+    filters = {vid: SafetyFilter(world.road) for vid in policies}
     for _ in range(steps):
         bsms = world.bsms()
         for vid, policy in policies.items():
-            lane, speed = policy.act(observe(vid, bsms, world.road, world.step, world.step * DT_S))
+            obs = observe(vid, bsms, world.road, world.step, world.step * DT_S)
+            lane, speed = policy.act(obs)
+            if filtered:
+                lane, speed, _ = filters[vid].filter(obs, lane, speed)
             world.apply(vid, lane, speed)
         world.advance()
     return world
@@ -136,8 +148,11 @@ class _AckingArbiter:
         )
 
 
-def _run_mind(name: str, arbiter: _AckingArbiter, steps: int = 600) -> tuple[KinematicWorld, dict[str, MindAgent]]:
+def _run_mind(
+    name: str, arbiter: _AckingArbiter, steps: int = 600, filtered: bool = True
+) -> tuple[KinematicWorld, dict[str, MindAgent]]:
     world = KinematicWorld(load_scenario(name))
+    filters = {v.vehicle_id: SafetyFilter(world.road) for v in world.scenario.vehicles}
     agents = {}
     for v in world.scenario.vehicles:
         agents[v.vehicle_id] = MindAgent(v.vehicle_id, v.goal, world.road, DT_S, priority_class=v.priority_class)
@@ -153,13 +168,15 @@ def _run_mind(name: str, arbiter: _AckingArbiter, steps: int = 600) -> tuple[Kin
                     agent.on_decision(arbiter.decide(in_flight.pop(due)))
                 else:
                     agent.on_reply_timeout(due)
-            out = agent.on_tick(
-                observe(vid, bsms, world.road, world.step, world.step * DT_S), world.step, world.step * DT_S
-            )
+            obs = observe(vid, bsms, world.road, world.step, world.step * DT_S)
+            out = agent.on_tick(obs, world.step, world.step * DT_S)
             if out.request is not None:
                 arbiter.requests.append(out.request)
                 in_flight[out.request.request_id] = out.request
-            world.apply(vid, out.target_lane, out.target_speed_mps)
+            lane, speed = out.target_lane, out.target_speed_mps
+            if filtered:
+                lane, speed, _ = filters[vid].filter(obs, lane, speed)
+            world.apply(vid, lane, speed)
         world.advance()
     return world, agents
 
@@ -207,9 +224,10 @@ def test_mind_does_not_move_before_approval_takes_effect():
     arbiter = _AckingArbiter(latency_s=0.69)
     world, _ = _run_mind("S1", arbiter, steps=120)
     effective = arbiter.requests[0].step + 1 + round(0.69 / DT_S)
-    plan = arbiter.requests[0].plan
-    first_change = next(k for k, lane in enumerate(world.lane_history["V1"]) if lane != 1)
-    assert first_change >= effective + round(plan.primitives[0].hold_s / DT_S)
+    assert arbiter.requests[0].plan.primitives[0].target_lane == 2  # direct: the change is the first primitive
+    # y_history[k] is the lateral position after advance k: the control of step `effective` is the first to steer
+    assert all(y == 0.0 for y in world.y_history["V1"][:effective])
+    assert world.y_history["V1"][effective] > 0.0
 
 
 def test_mind_without_answers_stays_put_in_fallback_and_keeps_retrying():
@@ -219,3 +237,19 @@ def test_mind_without_answers_stays_put_in_fallback_and_keeps_retrying():
     assert agents["V1"].status == "fallback" or agents["V1"].pending_request_id is not None
     assert len(arbiter.requests) >= 5
     assert world.cars["V1"].speed_mps < 40 / 3.6 - 2.0
+
+
+@pytest.mark.parametrize("name", ["S1", "S2", "S3"])
+def test_the_filter_does_not_change_ia_when_nobody_is_too_close(name):
+    # IA's own gap checks keep everybody well apart, so the filter never steps in: identical trajectories
+    bare, filtered = _run_ia(name, steps=400, filtered=False), _run_ia(name, steps=400, filtered=True)
+    assert bare.y_history == filtered.y_history
+    assert bare.speed_history == filtered.speed_history
+
+
+def test_an_unsafe_acked_plan_is_caught_by_the_filter():
+    # The ACKing stand-in approves V1's direct S1 plan although it cuts in 6 m ahead of V2; unfiltered the cut-in
+    # is close, filtered V2 drops back so the two stay at least d_safe + margin apart once V1 is in Lane 2.
+    world, _ = _run_mind("S1", _AckingArbiter(), steps=200)
+    assert world.min_distance_m >= 5.0
+    assert min(world.speed_history["V2"]) < 40 / 3.6 - 1.0  # V2 braked for the cut-in

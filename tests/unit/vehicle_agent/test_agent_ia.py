@@ -31,11 +31,11 @@ def test_a_vehicle_beside_in_another_lane_does_not_block(mk):
 
 
 def test_relative_speed_matters_for_the_rear_gap(mk):
-    # 20 m bumper gap behind: enough at equal speed, not when the follower closes at 4 m/s over a 4 s change
+    # 17 m bumper gap behind: enough at equal speed (10 m), not when the follower closes at 4 m/s over a 2.5 s change
     same = IsolatedAutonomyPolicy("V1", RIGHTMOST, mk.road4)
     closing = IsolatedAutonomyPolicy("V1", RIGHTMOST, mk.road4)
-    assert same.act(mk.obs("V1", [mk.bsm("V1", 100.0, 1), mk.bsm("R", 75.0, 2)]))[0] == 2
-    assert closing.act(mk.obs("V1", [mk.bsm("V1", 100.0, 1), mk.bsm("R", 75.0, 2, speed_mps=CRUISE + 4)]))[0] == 1
+    assert same.act(mk.obs("V1", [mk.bsm("V1", 100.0, 1), mk.bsm("R", 78.0, 2)]))[0] == 2
+    assert closing.act(mk.obs("V1", [mk.bsm("V1", 100.0, 1), mk.bsm("R", 78.0, 2, speed_mps=CRUISE + 4)]))[0] == 1
 
 
 def test_blocked_from_behind_speeds_up_blocked_ahead_slows_down(mk):

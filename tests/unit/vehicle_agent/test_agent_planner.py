@@ -1,8 +1,9 @@
-"""Rules-based planner: lane sequences, speeds, horizons, gap opening and exits."""
+"""Rules-based planner: direct lane sequences, speeds, horizons, optional gap opening and exits."""
 
 from __future__ import annotations
 
 import pytest
+from mindcavs_proto import LANE_CHANGE_S as DYNAMICS_LANE_CHANGE_S
 from mindcavs_proto import Constraints, KeepLaneGoal, ReachLaneGoal, TakeExitGoal
 from vehicle_agent.domain.lanes import LANE_CHANGE_S
 from vehicle_agent.domain.planner import (
@@ -42,10 +43,25 @@ def test_s1_plan_changes_one_lane_per_primitive_to_lane_4(mk):
     assert all(0 <= p.speed_mps <= mk.road4.speed_limit_mps for p in plan.primitives)
 
 
-def test_s1_neighbour_alongside_makes_the_ego_speed_up_first(mk):
-    # V2 is 6 m behind in Lane 2 (a 1 m bumper gap): changing right away would cut it off
+def test_proposals_are_direct_by_default_even_with_a_neighbour_alongside(mk):
+    # MIND-CAVs leaves the conflict with V2 (6 m behind in Lane 2) to the arbiter: the plan states the goal
     obs = mk.obs("V1", mk.s1())
     _, plan = propose(RIGHTMOST, obs, mk.road4)
+    assert [p.target_lane for p in plan.primitives] == [2, 3, 4, 4]
+    assert [p.hold_s for p in plan.primitives] == [LANE_CHANGE_S] * 3 + [CRUISE_HOLD_S]
+    assert all(p.speed_mps == pytest.approx(obs.speed_mps) for p in plan.primitives)
+    _, v2_plan = propose(ReachLaneGoal(lane="leftmost"), mk.obs("V2", mk.s1()), mk.road4)
+    assert [p.target_lane for p in v2_plan.primitives] == [1, 1]
+
+
+def test_lane_change_primitives_use_the_shared_lane_change_time():
+    assert LANE_CHANGE_S == DYNAMICS_LANE_CHANGE_S == 2.5
+
+
+def test_with_open_gap_a_neighbour_alongside_makes_the_ego_speed_up_first(mk):
+    # V2 is 6 m behind in Lane 2 (a 1 m bumper gap): changing right away would cut it off
+    obs = mk.obs("V1", mk.s1())
+    _, plan = propose(RIGHTMOST, obs, mk.road4, open_gap=True)
     first = plan.primitives[0]
     assert first.target_lane == 1
     assert first.speed_mps > obs.speed_mps + 1.0
@@ -63,10 +79,10 @@ def test_free_road_plan_keeps_the_current_speed_and_starts_at_once(mk):
     assert all(p.speed_mps == pytest.approx(12.0) for p in plan.primitives)
 
 
-def test_neighbour_ahead_in_next_lane_makes_the_ego_drop_back(mk):
+def test_with_open_gap_a_neighbour_ahead_in_next_lane_makes_the_ego_drop_back(mk):
     # S2's V2: wants Lane 1 where V1 is 6 m ahead
     obs = mk.obs("V2", mk.s1())
-    intent, plan = propose(ReachLaneGoal(lane="leftmost"), obs, mk.road4)
+    intent, plan = propose(ReachLaneGoal(lane="leftmost"), obs, mk.road4, open_gap=True)
     assert intent.maneuver == "lane_change_left"
     assert plan.primitives[0].target_lane == 2
     assert plan.primitives[0].speed_mps < obs.speed_mps - 1.0

@@ -8,8 +8,7 @@ import signal
 import sys
 import threading
 
-from mindcavs_proto import GoalPhraseError, Keys
-from mindcavs_proto import bus
+from mindcavs_proto import GoalPhraseError, Keys, bus
 from mindcavs_proto.settings import load_settings
 
 from .node import AgentNode
@@ -34,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
             node = AgentNode(
                 session, keys, settings.vehicle_id, goal_override=settings.goal, delta_max_s=settings.delta_max_s,
                 reply_wait_wall_s=settings.reply_wait_wall_s, sensor_range_m=settings.sensor_range_m,
+                retry_backoff_s=settings.retry_backoff_s, fcfs_retry_jitter_s=settings.fcfs_retry_jitter_s,
+                preload_marl=settings.preload_marl,
             )
         except GoalPhraseError as exc:
             sys.stderr.write(f"vehicle-agent: bad setting AGENT_GOAL: {exc}\n")

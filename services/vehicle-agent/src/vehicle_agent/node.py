@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import importlib
 import logging
 import queue
 import threading
+from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
@@ -13,21 +15,43 @@ from mindcavs_proto import (
     Decision,
     Goal,
     Keys,
+    Observation,
     RunInfo,
     Tick,
+    VehicleStatus,
+    bus,
     parse_goal_phrase,
 )
-from mindcavs_proto import bus
 
 from .domain.ia import IsolatedAutonomyPolicy
 from .domain.mind import MindAgent
 from .domain.perception import observe
+from .domain.safety_filter import FilterParams, SafetyFilter
 
 log = logging.getLogger("vehicle_agent")
 
+ARBITRATED_MODES = ("mind", "fcfs")
+
+
+@dataclass
+class _RunStats:
+    """What the node counts per run, logged when the run ends."""
+
+    steps: int = 0
+    filter_speed_reductions: int = 0
+    filter_lane_holds: int = 0
+    filter_solves: int = 0
+    statuses: dict[str, int] = field(default_factory=dict)
+
 
 class AgentNode:
-    """One vehicle: a worker thread handles ticks in order; Zenoh callbacks only enqueue."""
+    """One vehicle: a worker thread handles ticks in order; Zenoh callbacks only enqueue or set flags.
+
+    Per step: observation -> the run mode's policy (ia, mind, fcfs, marl) -> safety filter -> Control. In the
+    arbitrated modes (mind, fcfs) the IntentRequest is sent before the Control that names it, and from step
+    k + 2 on the worker waits (bounded) for the reply to a request of step k before computing the control
+    (docs/protocol.md). A liveliness subscriber on the arbiter's tokens turns "arbiter gone" into a fallback.
+    """
 
     def __init__(
         self,
@@ -39,6 +63,9 @@ class AgentNode:
         delta_max_s: float,
         reply_wait_wall_s: float,
         sensor_range_m: float,
+        retry_backoff_s: float = 1.0,
+        fcfs_retry_jitter_s: float = 1.0,
+        preload_marl: bool = False,
     ) -> None:
         self._session = session
         self._keys = keys
@@ -47,24 +74,66 @@ class AgentNode:
         self._delta_max_s = delta_max_s
         self._reply_wait_wall_s = reply_wait_wall_s
         self._sensor_range_m = sensor_range_m
+        self._retry_backoff_s = retry_backoff_s
+        self._fcfs_retry_jitter_s = fcfs_retry_jitter_s
         self._ticks: queue.Queue[Tick | None] = queue.Queue()
         self._replies: dict[str, tuple[Any, Exception | None]] = {}
         self._reply_cond = threading.Condition()
+        # Arbiter liveliness, written by the Zenoh callback, read by the worker
+        self._alive_lock = threading.Lock()
+        self._arbiter_tokens: set[str] = set()
+        self._arbiter_gone = False  # every token seen has disappeared (never True before one was seen)
+        self._arbiter_losses = 0
+        self._losses_seen = 0
         self._run: RunInfo | None = None
         self._mind: MindAgent | None = None
         self._ia: IsolatedAutonomyPolicy | None = None
+        self._marl: Any = None
+        self._filter: SafetyFilter | None = None
+        self._stats = _RunStats()
+        self._run_open = False
+        self._marl_module: Any = None
+        self._marl_error: str | None = None
+        self._marl_lock = threading.Lock()
+        if preload_marl:
+            threading.Thread(target=self._load_marl_module, name="marl-preload", daemon=True).start()
         self._control_pub = session.declare_publisher(keys.control(vehicle_id))
         self._worker = threading.Thread(target=self._work, name=f"agent-{vehicle_id}", daemon=True)
         self._worker.start()
+        self._alive_sub = session.liveliness().declare_subscriber(
+            keys.alive_all("mec-arbiter"), self._on_arbiter_liveliness, history=True
+        )
         self._subscriber = bus.subscribe(session, keys.tick(), Tick, lambda tick, _key: self._ticks.put(tick))
 
     def close(self) -> None:
         self._subscriber.undeclare()
+        self._alive_sub.undeclare()
         self._ticks.put(None)
         self._worker.join(timeout=5)
         self._control_pub.undeclare()
 
-    # --- worker thread -----------------------------------------------------------------------
+    # --- Zenoh callbacks -----------------------------------------------------------------------------------
+
+    def _on_arbiter_liveliness(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._alive_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._arbiter_tokens.add(key)
+                self._arbiter_gone = False
+                log.info("%s: arbiter alive (%s)", self.vehicle_id, key)
+            else:
+                self._arbiter_tokens.discard(key)
+                if not self._arbiter_tokens:
+                    self._arbiter_gone = True
+                    self._arbiter_losses += 1
+                log.warning("%s: arbiter liveliness lost (%s)", self.vehicle_id, key)
+
+    def _on_reply(self, request_id: str, decision: Any, error: Exception | None) -> None:
+        with self._reply_cond:
+            self._replies[request_id] = (decision, error)
+            self._reply_cond.notify_all()
+
+    # --- worker thread -------------------------------------------------------------------------------------
 
     def _work(self) -> None:
         while (tick := self._ticks.get()) is not None:
@@ -72,43 +141,83 @@ class AgentNode:
                 self._handle_tick(tick)
             except Exception:  # a bug in one step must not silence the vehicle for the rest of the run
                 log.exception("%s: failed to handle tick %d", self.vehicle_id, tick.step)
+        self._end_run("agent stopped")
 
     def _start_run(self, run: RunInfo) -> None:
+        self._end_run("a new run started")
         self._run = run
+        self._run_open = True
+        self._stats = _RunStats()
         with self._reply_cond:
             self._replies.clear()
+        with self._alive_lock:
+            self._losses_seen = self._arbiter_losses  # losses before this run are not this run's business
         scenario = run.scenario
         spec = scenario.vehicle(self.vehicle_id)
         goal = self._goal_override or spec.goal
         self._mind = None
         self._ia = None
+        self._marl = None
+        params = FilterParams(dt_s=scenario.dt_s, d_safe_m=scenario.d_safe_m)
+        if self._filter is None or self._filter.params != params:
+            self._filter = SafetyFilter(scenario.road, params)
+        else:
+            self._filter.reset(scenario.road)
         if run.mode == "ia":
             self._ia = IsolatedAutonomyPolicy(self.vehicle_id, goal, scenario.road)
-        elif run.mode == "mind":
+        elif run.mode in ARBITRATED_MODES:
             self._mind = MindAgent(
-                self.vehicle_id, goal, scenario.road, scenario.dt_s,
-                delta_max_s=self._delta_max_s, priority_class=spec.priority_class,
+                self.vehicle_id, goal, scenario.road, scenario.dt_s, delta_max_s=self._delta_max_s,
+                retry_backoff_s=self._retry_backoff_s,
+                retry_jitter_s=self._fcfs_retry_jitter_s if run.mode == "fcfs" else 0.0,
+                priority_class=spec.priority_class,
             )
-            self._mind.reset(run.run_id)
+            self._mind.reset(run.run_id, run.seed)
+        elif run.mode == "marl":
+            self._marl = self._make_marl_policy(goal)
         else:
             log.error("%s: mode %r is not built; keeping lane", self.vehicle_id, run.mode)
         log.info("%s: run %s (%s), goal %s", self.vehicle_id, run.run_id, run.mode, goal.model_dump())
 
+    def _end_run(self, why: str) -> None:
+        """Log the run's counters once (final tick, a new run, or shutdown)."""
+        if not self._run_open or self._run is None:
+            return
+        self._run_open = False
+        stats = self._stats
+        parts = {
+            "steps": stats.steps,
+            "statuses": dict(sorted(stats.statuses.items())),
+            "filter_speed_reductions": stats.filter_speed_reductions,
+            "filter_lane_holds": stats.filter_lane_holds,
+            "filter_solves": stats.filter_solves,
+        }
+        if self._mind is not None:
+            parts.update(self._mind.counters.as_dict())
+        log.info("%s: run %s ended (%s): %s", self.vehicle_id, self._run.run_id, why,
+                 " ".join(f"{k}={v}" for k, v in parts.items()))
+
     def _handle_tick(self, tick: Tick) -> None:
         if tick.run is not None:
             if not any(v.vehicle_id == self.vehicle_id for v in tick.run.scenario.vehicles):
+                self._end_run("a run without this vehicle started")
                 self._run = None
                 return
             self._start_run(tick.run)
         run = self._run
-        if run is None or tick.run_id != run.run_id or tick.final:
+        if run is None or tick.run_id != run.run_id:
+            return
+        if tick.final:
+            self._end_run("final tick")
             return
         obs = observe(
             self.vehicle_id, tick.bsms, run.scenario.road, tick.step, tick.sim_time_s,
             sensor_range_m=self._sensor_range_m,
         )
         request_id = None
+        status: VehicleStatus = "cruising"
         if self._mind is not None:
+            self._check_arbiter(obs, tick.step)
             self._apply_replies(tick.step)
             out = self._mind.on_tick(obs, tick.step, tick.sim_time_s)
             target_lane, target_speed, status = out.target_lane, out.target_speed_mps, out.status
@@ -122,21 +231,46 @@ class AgentNode:
                 )
         elif self._ia is not None:
             target_lane, target_speed = self._ia.act(obs)
-            status = "cruising"
+        elif self._marl is not None:
+            target_lane, target_speed = self._marl.act(obs, tick.bsms, run.scenario.road)
         else:
-            target_lane, target_speed, status = obs.lane, obs.speed_mps, "cruising"
+            target_lane, target_speed = obs.lane, obs.speed_mps
+        assert self._filter is not None
+        lane, speed, info = self._filter.filter(obs, int(target_lane), float(target_speed))
+        stats = self._stats
+        stats.steps += 1
+        stats.statuses[status] = stats.statuses.get(status, 0) + 1
+        stats.filter_speed_reductions += int(info.speed_reduced)
+        stats.filter_lane_holds += int(info.lane_held)
+        stats.filter_solves += int(info.active)
+        if info.lane_held:
+            log.info("%s: step %d lane change to %d held back (%s too close)", self.vehicle_id, tick.step,
+                     info.desired_lane, info.gate_blocker)
         control = Control(
-            run_id=run.run_id, vehicle_id=self.vehicle_id, step=tick.step, target_lane=target_lane,
-            target_speed_mps=max(0.0, float(target_speed)), status=status, request_id=request_id,
+            run_id=run.run_id, vehicle_id=self.vehicle_id, step=tick.step, target_lane=lane,
+            target_speed_mps=max(0.0, speed), status=status, request_id=request_id,
         )
         self._control_pub.put(control.model_dump_json())
+
+    def _check_arbiter(self, obs: Observation, step: int) -> None:
+        """Deliver an arbiter loss (liveliness gone) to the state machine once, at the next step."""
+        assert self._mind is not None
+        with self._alive_lock:
+            losses = self._arbiter_losses
+        if losses == self._losses_seen:
+            return
+        self._losses_seen = losses
+        if self._mind.on_arbiter_lost(obs, step):
+            log.warning("%s: step %d arbiter gone: fallback", self.vehicle_id, step)
 
     def _apply_replies(self, step: int) -> None:
         """Hand arrived replies to the state machine; block for one that is due so timing never matters."""
         assert self._mind is not None
         due = self._mind.pending_request_needing_reply(step)
+        with self._alive_lock:
+            gone = self._arbiter_gone
         with self._reply_cond:
-            if due is not None and due not in self._replies:
+            if due is not None and due not in self._replies and not gone:
                 self._reply_cond.wait_for(lambda: due in self._replies, timeout=self._reply_wait_wall_s)
             arrived = sorted(self._replies.items())
             self._replies.clear()
@@ -145,14 +279,33 @@ class AgentNode:
                 self._mind.on_decision(decision)
             else:
                 log.warning("%s: no usable reply to %s (%s): fallback", self.vehicle_id, request_id,
-                            error or "timeout")
+                            error or "no reply")
                 self._mind.on_reply_timeout(request_id)
         if due is not None and self._mind.pending_request_needing_reply(step) == due:
-            log.warning("%s: reply to %s not received within %.1f s wall: fallback", self.vehicle_id, due,
-                        self._reply_wait_wall_s)
+            log.warning("%s: reply to %s not received within %.1f s wall%s: fallback", self.vehicle_id, due,
+                        self._reply_wait_wall_s, " (arbiter gone)" if gone else "")
             self._mind.on_reply_timeout(due)
 
-    def _on_reply(self, request_id: str, decision: Any, error: Exception | None) -> None:
-        with self._reply_cond:
-            self._replies[request_id] = (decision, error)
-            self._reply_cond.notify_all()
+    # --- MARL hook -----------------------------------------------------------------------------------------
+
+    def _load_marl_module(self) -> Any:
+        """Import `vehicle_agent.marl_policy` once (it pulls in torch, which takes seconds); None if missing."""
+        with self._marl_lock:
+            if self._marl_module is None and self._marl_error is None:
+                try:
+                    self._marl_module = importlib.import_module(f"{__package__}.marl_policy")
+                except Exception as exc:  # missing module, missing torch, broken weights: say so, keep lane
+                    self._marl_error = f"{type(exc).__name__}: {exc}"
+            return self._marl_module
+
+    def _make_marl_policy(self, goal: Goal) -> Any:
+        module = self._load_marl_module()
+        if module is None:
+            log.error("%s: marl mode but the MARL policy is unavailable (%s); keeping lane", self.vehicle_id,
+                      self._marl_error)
+            return None
+        try:
+            return module.MarlPolicy.load(goal)
+        except Exception:
+            log.exception("%s: could not load the MARL policy; keeping lane", self.vehicle_id)
+            return None

@@ -23,3 +23,12 @@ class AgentSettings(ZenohSettings):
         default=2.0, gt=0, description="Wall-clock wait for an arbiter reply that is due before falling back"
     )
     sensor_range_m: float = Field(default=100.0, gt=0, description="Range of local perception")
+    retry_backoff_s: float = Field(
+        default=1.0, gt=0, description="Wait (sim time) before a new request after a NACK, timeout or fallback"
+    )
+    fcfs_retry_jitter_s: float = Field(
+        default=1.0, ge=0, description="fcfs: extra back-off, uniform in [0, this], drawn from the run seed"
+    )
+    preload_marl: bool = Field(
+        default=False, description="Import the MARL policy (and torch, several seconds) at start instead of at step 0"
+    )

@@ -6,14 +6,10 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
-from mindcavs_proto import BSM, Observation, RoadSpec
+from mindcavs_proto import BSM, LANE_CHANGE_S, VEHICLE_LENGTH_M, Observation, RoadSpec
 
-# One lane change as the planner budgets it. The conductor measured (highway-env controller, 40 km/h, one lane)
-# that the reported lane switches after ~0.4 s and the vehicle settles within 0.2 m of the new centre after ~1.8 s;
-# a teammate is measuring the full 3-4 s manoeuvre. 4.0 s is the conservative budget the arbiter also uses for its
-# both-lanes occupancy, so plans and validation agree.
-LANE_CHANGE_S = 4.0  # [s]
-VEHICLE_LENGTH_M = 5.0  # [m] every vehicle in the scenarios
+# LANE_CHANGE_S (2.5 s per lane) and VEHICLE_LENGTH_M come from mindcavs_proto.dynamics, shared with the world and
+# the arbiter's occupancy model, so plans, execution and validation agree; the rest of the agent imports them from here.
 D_SAFE_M = 5.0  # [m] Euclidean centre distance below which a frame counts as a gap violation (paper §VII-C)
 
 

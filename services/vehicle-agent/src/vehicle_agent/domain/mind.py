@@ -1,7 +1,12 @@
-"""MIND-CAVs vehicle side: the execute-after-approval state machine around planner, executor and governor."""
+"""MIND-CAVs vehicle side: the execute-after-approval state machine around planner, executor and governor.
+
+The same machine serves `mind` (the arbiter decides by priority and may revise) and `fcfs` (the arbiter decides in
+arrival order without revision; a NACKed vehicle retries after a back-off with seeded jitter).
+"""
 
 from __future__ import annotations
 
+import random
 from dataclasses import asdict, dataclass
 
 from mindcavs_proto import (
@@ -49,8 +54,10 @@ class AgentCounters:
     fallbacks: int = 0  # entries into the fallback policy
     fallback_steps: int = 0
     horizon_overruns: int = 0  # approved plans that ended with the goal still unmet
+    arbiter_losses: int = 0  # times the arbiter's liveliness disappeared while this vehicle depended on it
     plans_started: int = 0
     plans_completed: int = 0
+    plans_aborted: int = 0  # approved plans cut short because the arbiter went away
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain mapping."""
@@ -80,10 +87,13 @@ class MindAgent:
     """Execute-after-approval (paper §IV-A, §V): propose (I, P, o), keep the old plan while waiting, execute
     only what the edge approved, and fall back to a conservative policy when the answer does not come in time.
 
-    Behaviour at a step is one of: the approved plan's active primitive ("executing"), keep lane at the
+    Proposals are direct (planner default): the goal-directed plan at the cruise speed; conflicts are the edge's
+    to resolve. Behaviour at a step is one of: the approved plan's active primitive, lane and speed exactly as
+    approved ("executing"; revised plans with holds, yields and speed changes included), keep lane at the
     governor's speed ("cruising"), or keep lane `FALLBACK_SLOWDOWN_MPS` below cruise with a wider headway
     ("fallback"). The status is "awaiting_approval" while a request is pending, unless the vehicle is in
-    fallback (it stays there until a valid answer arrives). Every speed goes through the shared governor.
+    fallback (it stays there until a valid answer arrives). Cruising and fallback speeds go through the shared
+    governor; an approved plan does not (the arbiter validated it; the node's safety filter is under everything).
 
     Time is the simulation step; every transition happens at a step that depends only on the step a request
     was submitted at and on the decision's contents, never on when a reply was delivered:
@@ -96,9 +106,16 @@ class MindAgent:
     - an approved plan that ends with the goal unmet: fallback (it overran its horizon), retry after back-off.
       A plan that was never meant to reach the goal (e.g. a revision that only yields) is followed up by a new
       request REPLAN_LEAD_S before it ends instead.
+    - the arbiter's liveliness disappears (`on_arbiter_lost`): a vehicle that depends on it (something pending,
+      a plan running, or its goal unmet) drops both and falls back at once, then retries after the back-off.
     A request is created when the goal is unmet, nothing is pending, no plan is running (or the running one
     stops short of the goal and is about to end) and the back-off has passed. Once the back-off has passed
     with nothing to ask for (goal met, or nothing plannable), fallback ends and the vehicle cruises.
+
+    Retry back-off after a NACK, a timeout, a late decision, a horizon overrun or a lost arbiter is
+    `retry_backoff_s` plus a jitter drawn uniformly from [0, `retry_jitter_s`] by a generator seeded from the
+    run seed and the vehicle id (`reset(run_id, seed)`), so vehicles NACKed together do not retry in lock-step
+    and the same seed gives the same retries.
     """
 
     def __init__(
@@ -110,6 +127,7 @@ class MindAgent:
         *,
         delta_max_s: float = 1.0,
         retry_backoff_s: float = 1.0,
+        retry_jitter_s: float = 0.0,
         constraints: Constraints = DEFAULT_CONSTRAINTS,
         priority_class: PriorityClass = "normal",
         cruise_speed_mps: float | None = None,
@@ -124,6 +142,9 @@ class MindAgent:
         self.dt_s = dt_s
         self.delta_max_s = delta_max_s
         self.retry_backoff_s = retry_backoff_s
+        if retry_jitter_s < 0:
+            raise ValueError(f"retry_jitter_s must not be negative, got {retry_jitter_s}")
+        self.retry_jitter_s = retry_jitter_s
         self.constraints = constraints
         self.priority_class: PriorityClass = priority_class
         self.governor = governor
@@ -132,6 +153,7 @@ class MindAgent:
         self._backoff_steps = max(1, int(round(retry_backoff_s / dt_s + _EPS)))
         self._deadline_steps = max(2, 1 + int(round(delta_max_s / dt_s + _EPS)))
         self._run_id: str | None = None
+        self._rng = random.Random(0)
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -145,9 +167,14 @@ class MindAgent:
 
     # --- inputs ------------------------------------------------------------------------------------------------
 
-    def reset(self, run_id: str) -> None:
-        """Start a run: forget plans, requests, counters and the cruise speed of any previous run."""
+    def reset(self, run_id: str, seed: int = 0) -> None:
+        """Start a run: forget plans, requests, counters and the cruise speed of any previous run.
+
+        The retry jitter generator is seeded from (`seed`, vehicle id): string seeding is hashed with SHA-512 by
+        `random`, so it is stable across processes (unlike `hash()`).
+        """
         self._run_id = run_id
+        self._rng = random.Random(f"{seed}:{self.vehicle_id}:retry")
         self._reset_state()
 
     def on_tick(self, obs: Observation, step: int, sim_time_s: float) -> AgentOutput:
@@ -186,6 +213,27 @@ class MindAgent:
             self.counters.stale_decisions += 1
             return
         p.decision = decision
+
+    def on_arbiter_lost(self, obs: Observation, step: int) -> bool:
+        """The arbiter's liveliness token disappeared: fall back now if this vehicle depends on the arbiter.
+
+        It does when a request is pending, a plan is running or its goal is unmet; a keep-lane vehicle with
+        nothing to ask is left alone. Returns whether the agent fell back.
+        """
+        depends = (
+            self._pending is not None or self._executor is not None or not goal_satisfied(self.goal, obs, self.road)
+        )
+        if not depends:
+            return False
+        self.counters.arbiter_losses += 1
+        if self._pending is not None:
+            self._pending = None
+            self.counters.reply_timeouts += 1
+        if self._executor is not None:
+            self._executor = None
+            self.counters.plans_aborted += 1
+        self._enter_fallback(step)
+        return True
 
     def on_reply_timeout(self, request_id: str) -> None:
         """No usable answer to `request_id` came in time: fallback from k + 2 (ignored for other ids)."""
@@ -227,11 +275,18 @@ class MindAgent:
 
     # --- transitions -------------------------------------------------------------------------------------------
 
+    def _retry_steps(self) -> int:
+        """Back-off before the next request, in steps: the fixed part plus the seeded jitter."""
+        if self.retry_jitter_s <= 0:
+            return self._backoff_steps
+        jitter_s = self._rng.uniform(0.0, self.retry_jitter_s)
+        return self._backoff_steps + int(round(jitter_s / self.dt_s + _EPS))
+
     def _enter_fallback(self, step: int) -> None:
         if not self._fallback:
             self.counters.fallbacks += 1
         self._fallback = True
-        self._retry_at_step = step + self._backoff_steps
+        self._retry_at_step = step + self._retry_steps()
 
     def _resolve_pending(self, step: int) -> None:
         p = self._pending
@@ -262,7 +317,7 @@ class MindAgent:
         if decision.kind == "NACK":
             self.counters.nacks += 1
             self._fallback = False  # a valid answer ends fallback; a still-running approved plan goes on
-            self._retry_at_step = apply_step + self._backoff_steps
+            self._retry_at_step = apply_step + self._retry_steps()
             return
         if decision.kind == "ACK":
             self.counters.acks += 1
@@ -313,6 +368,7 @@ class MindAgent:
             self.priority_class,
             cruise_speed_mps=self._cruise_mps,
             dt_s=self.dt_s,
+            open_gap=False,  # direct: the arbiter resolves conflicts (paper §V-B)
         )
         if proposal is None:
             # Nothing plannable now (e.g. the exit was missed): cruise rather than fall back, and look again later
@@ -346,7 +402,8 @@ class MindAgent:
                 # is not beside us yet, so wait in the rightmost lane instead of steering into nothing.
                 lane = min(lane, self.road.lanes_count)
             status: VehicleStatus = "awaiting_approval" if pending else "executing"
-            return lane, governed_speed(obs, self.road, speed, lane, params=self.governor), status
+            # Exactly as approved: the arbiter validated this speed; the safety filter below still guards the gaps
+            return lane, speed, status
         if self._fallback:
             self.counters.fallback_steps += 1
             desired = max(0.0, cruise - FALLBACK_SLOWDOWN_MPS)

@@ -1,4 +1,4 @@
-"""Rules-based intent/plan generator: one lane-change primitive per lane toward the goal (paper §V-A)."""
+"""Rules-based intent/plan generator: the goal-directed plan, one lane-change primitive per lane (paper §V-A)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from mindcavs_proto import (
+    MAX_ACCEL_MPS2,
     Constraints,
     Goal,
     Intent,
@@ -40,7 +41,7 @@ SPEED_ADJUST_MPS = 10 / 3.6  # [m/s] how much faster/slower the ego drives to op
 MAX_GAP_OPEN_S = 10.0  # [s] longest gap-opening phase worth proposing; beyond it the arbiter may revise
 MIN_GAP_OPEN_S = 1.0  # [s] a gap-opening phase long enough for the speed change to be feasible
 MAX_HOLD_S = 60.0  # [s] longest wait in the rightmost lane for the exit that one plan covers
-PLANNER_ACCEL_LIMIT_MPS2 = 6.0  # [m/s^2] the conductor's bound; prediction uses the smaller of it and the intent's
+PLANNER_ACCEL_LIMIT_MPS2 = MAX_ACCEL_MPS2  # [m/s^2] world's bound; prediction uses the smaller of it and the intent's
 _EPS = 1e-9
 DEFAULT_CONSTRAINTS = Constraints()
 
@@ -184,6 +185,7 @@ def propose(
     *,
     cruise_speed_mps: float | None = None,
     dt_s: float = 0.1,
+    open_gap: bool = False,
     gap_params: GapParams = DEFAULT_GAP,
 ) -> tuple[Intent, Plan] | None:
     """An intent and plan that take the ego from its lane to its goal, or None if there is nothing to propose.
@@ -191,8 +193,10 @@ def propose(
     None when the goal already holds, for keep_lane, and when the goal cannot be planned (an exit already
     passed, a goal lane off the road). Otherwise the plan is:
 
-    1. optionally a gap-opening phase in the current lane, when the gap check into the next lane fails now
-       (e.g. a neighbour alongside): drive SPEED_ADJUST_MPS faster or slower until it would pass;
+    1. only with `open_gap=True`: a gap-opening phase in the current lane, when the gap check into the next
+       lane fails now (e.g. a neighbour alongside): drive SPEED_ADJUST_MPS faster or slower until it would pass.
+       MIND-CAVs proposes *direct* plans (the default): resolving conflicts with other vehicles is the edge's
+       job (paper §V-B), so the proposal states what the vehicle wants, not a locally negotiated compromise;
     2. one primitive per lane toward the goal (target = next lane, hold = LANE_CHANGE_S);
     3. for take_exit: the rightmost lane is held until the ego is predicted to be beside the exit lane
        (its whole body inside the exit's extent), then a primitive into the exit lane;
@@ -222,7 +226,7 @@ def propose(
     change_mps = cruise_mps
     # Opening a gap only makes sense for a change that starts right away (not for an exit still ahead)
     opening = None
-    if path or lane_available(first_lane, obs.x_m, road):
+    if open_gap and (path or lane_available(first_lane, obs.x_m, road)):
         opening = _opening_phase(obs, first_lane, road, cruise_mps, limit_mps, kin, gap_params)
     if opening is not None:
         change_mps, hold_s = opening

@@ -1,0 +1,349 @@
+"""Safety filter under every command: a soft horizon-10 longitudinal MPC solved with OSQP, and a lateral gate.
+
+Every mode (ia, fcfs, mind, marl) passes its (target lane, target speed) through `SafetyFilter.filter` before the
+command goes out (paper §IV-A: "a soft MPC-based safety filter that enforces control-barrier-style constraints
+(minimum gap and bounded acceleration)"). Pure: no Zenoh, deterministic, unit-tested directly.
+
+Longitudinal part. The conductor's speed controller turns a target speed u into a = (u - v) / tau (tau = 0.6 s,
+bounded to ±MAX_ACCEL_MPS2). Over one step dt with u held, that first-order lag is integrated exactly (zero-order
+hold), so speed and position over the horizon are affine in the N target speeds u_0..u_{N-1}:
+
+    v_{k+1} = u_k + (v_k - u_k) e,           e = exp(-dt / tau)
+    x_{k+1} = x_k + u_k dt + (v_k - u_k) tau (1 - e)
+
+Vehicles ahead (centre strictly ahead, occupying any lane the ego occupies or is steering into) are predicted at
+constant speed. For k = 1..N the centre distance to each must stay above the gap D_j + h v_k (D_j = max(d_safe,
+half the two lengths) + margin, h a time headway), and at k = N also above D_j + h v_N + c_T (v_N - v_j), a
+linear, conservative stand-in for the braking distance (v_N - v_j)^2 / (2 b) that lets a 1 s horizon see a slow
+leader early (c_T = max closing speed / (2 b), valid for closing speeds up to that bound).
+
+Side rows: lanes are 4 m apart and d_safe is a 5 m *Euclidean* centre distance, so drawing level with a vehicle in
+the next lane is already a gap violation. A vehicle ahead whose lateral offset dy is below d_safe + margin, in a
+lane the ego neither occupies nor steers into, must therefore stay ahead by sqrt((d_safe + margin)^2 - dy^2): the
+ego does not pass it (no headway term, it is not a car to follow).
+
+Since only the right-hand sides depend on which vehicles are ahead, all leaders fold into one row per step and kind
+(the tightest bound), so the constraint matrix never changes: OSQP factorises once and each step only updates q, l
+and u, warm-started from the previous solution. Every gap row has a slack (L1 + quadratic penalty, an exact
+penalty: zero whenever the gaps can be kept), so the QP always has a solution; when they cannot, the least
+violation is maximal braking.
+
+The accelerations are bounded by rows |u_k - v_k| <= tau * a_max. The objective tracks the desired speed
+(and smooths the u sequence). The answer is u_0, never above the desired speed: the filter only ever slows down.
+
+Fast path: when the desired command kept for the whole horizon already satisfies every row (in particular when
+nothing is ahead), the desired speed is returned unchanged without solving, so free driving is not affected at all.
+
+Lateral part (gate): a lane change is never *started* into a lane where a vehicle there would come within
+d_safe + gate margin (centre distance, constant speeds over `gate_horizon_s`) or, ahead, could not be braked for:
+the command keeps the current lane for that step instead, and the policy's status is left as it is.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from mindcavs_proto import MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, Observation, RoadSpec
+
+from .lanes import bsm_lanes, ego_lanes
+
+_INF = 1e30  # OSQP clips to its own OSQP_INFTY
+_TOL = 1e-6  # [m] feasibility tolerance of the fast path
+_SPEED_DECIMALS = 4  # 0.1 mm/s: same rounding as the BSMs; also makes warm- and cold-started answers identical
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    """Model, safety envelope and weights of the filter (see docs/vehicle.md for the choices)."""
+
+    horizon: int = 10  # N steps
+    dt_s: float = 0.1  # [s] step of the lockstep
+    speed_tau_s: float = 0.6  # [s] conductor's speed controller: a = (u - v) / tau
+    max_accel_mps2: float = MAX_ACCEL_MPS2  # [m/s^2] world's bound, both directions
+    max_decel_mps2: float = MAX_ACCEL_MPS2
+    d_safe_m: float = 5.0  # [m] centre distance that counts as a gap violation (the scenario's d_safe)
+    margin_m: float = 1.0  # [m] kept on top of d_safe
+    time_headway_s: float = 0.5  # [s] below the arbiter's 0.8 s and the governor's 1.5 s: a net, not a car follower
+    terminal_decel_mps2: float = MAX_ACCEL_MPS2  # [m/s^2] braking the terminal row budgets for
+    max_closing_mps: float = 14.0  # [m/s] closing speed up to which the terminal row bounds the braking distance
+    w_track: float = 1.0  # per (m/s)^2 of u_k - desired
+    w_smooth: float = 0.5  # per (m/s)^2 of u_k - u_{k-1}
+    w_slack_lin: float = 1.0e3  # per m of gap violation (exact penalty)
+    w_slack_quad: float = 1.0e2  # per m^2 of gap violation
+    gate_margin_m: float = 0.5  # [m] on top of d_safe for the lateral gate
+    gate_horizon_s: float = 1.0  # [s] "immediate": constant-speed look-ahead of the lateral gate
+    ego_length_m: float = VEHICLE_LENGTH_M
+
+    @property
+    def terminal_coeff_s(self) -> float:
+        """c_T of the terminal row: (v - v_L)^2 / (2 b) <= c_T (v - v_L) for 0 <= v - v_L <= max_closing_mps."""
+        return self.max_closing_mps / (2 * self.terminal_decel_mps2)
+
+
+DEFAULT_FILTER = FilterParams()
+
+
+@dataclass(frozen=True)
+class FilterInfo:
+    """What the filter did at one step (for logs and counters; `solve_time_s` is wall clock, everything else is
+    deterministic)."""
+
+    desired_lane: int
+    desired_speed_mps: float
+    leaders: int = 0  # vehicles ahead that were constraints
+    active: bool = False  # the QP was solved (the desired command would have broken a gap row)
+    speed_reduced: bool = False  # the output speed is below the desired one
+    lane_held: bool = False  # the lateral gate kept the current lane instead of starting a change
+    gate_blocker: str | None = None  # vehicle that made the gate hold the lane
+    max_slack_m: float = 0.0  # largest gap violation the answer accepts (0 when the gaps can be kept)
+    solver_status: str = "not_run"
+    iterations: int = 0
+    solve_time_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class _Leader:
+    vehicle_id: str
+    dx_m: float  # centre distance ahead of the ego now
+    speed_mps: float
+    gap_m: float  # D_j: centre distance to keep (before the headway term, for vehicles in the ego's lanes)
+    side: bool = False  # in a lane next to the ego's: only "do not draw level" applies
+
+
+class SafetyFilter:
+    """Filters (lane, speed) commands on one road; one instance per vehicle, `reset()` at the start of each run.
+
+    `warm_start=False` solves every QP from scratch (used to check that warm starting does not change answers).
+    """
+
+    def __init__(self, road: RoadSpec, params: FilterParams = DEFAULT_FILTER, *, warm_start: bool = True) -> None:
+        if params.horizon < 1 or params.dt_s <= 0 or params.speed_tau_s <= 0:
+            raise ValueError(f"invalid filter parameters: {params}")
+        self.params = params
+        self.road = road
+        self._warm_start = warm_start
+        self._build()
+        self.reset()
+
+    # --- problem set-up (once) -----------------------------------------------------------------------------
+
+    def _build(self) -> None:
+        p = self.params
+        n = p.horizon
+        e = math.exp(-p.dt_s / p.speed_tau_s)
+        g = p.speed_tau_s * (1 - e)
+        # v = Av * v0 + Bv @ u and x = Ax * v0 + Bx @ u for k = 0..N (ego-relative positions, x_0 = 0)
+        av = np.zeros(n + 1)
+        bv = np.zeros((n + 1, n))
+        ax = np.zeros(n + 1)
+        bx = np.zeros((n + 1, n))
+        av[0] = 1.0
+        for k in range(n):
+            av[k + 1] = e * av[k]
+            bv[k + 1] = e * bv[k]
+            bv[k + 1, k] += 1 - e
+            ax[k + 1] = ax[k] + g * av[k]
+            bx[k + 1] = bx[k] + g * bv[k]
+            bx[k + 1, k] += p.dt_s - g
+        self._av, self._bv, self._ax, self._bx = av, bv, ax, bx
+        h, c_t = p.time_headway_s, p.terminal_coeff_s
+
+        # Variables z = [u_0..u_{N-1}, s_1..s_N]. Rows:
+        #   gap k (k=1..N):   -x_k - h v_k + s_k                >= l  (leaders fold into l)
+        #   terminal:         -x_N - (h + c_T) v_N + s_N        >= l
+        #   side k (k=1..N):  -x_k + s_k                        >= l  (next-lane vehicles ahead)
+        #   accel k (0..N-1): u_k - v_k in [-tau b, tau a]      (v_k's v0 part moves into the bounds)
+        #   u_k >= 0, s_k >= 0
+        eye_n = np.eye(n)
+        gap_u = -(bx[1:] + h * bv[1:])
+        term_u = -(bx[n] + (h + c_t) * bv[n])[None, :]
+        side_u = -bx[1:]
+        acc_u = eye_n - bv[:n]
+        a_u = np.vstack([gap_u, term_u, side_u, acc_u, eye_n, np.zeros((n, n))])
+        term_s = np.zeros((1, n))
+        term_s[0, n - 1] = 1.0
+        a_s = np.vstack([eye_n, term_s, eye_n, np.zeros((n, n)), np.zeros((n, n)), eye_n])
+        self._a = sp.csc_matrix(np.hstack([a_u, a_s]))
+        self._m = self._a.shape[0]
+        self._n = 2 * n
+        # Constant parts of the bounds that multiply v0
+        self._gap_v0 = ax[1:] + h * av[1:]
+        self._term_v0 = ax[n] + (h + c_t) * av[n]
+        self._side_v0 = ax[1:]
+        self._acc_v0 = av[:n]
+
+        diff = np.diff(eye_n, axis=0)  # (u_{k+1} - u_k) rows
+        p_u = 2 * (p.w_track * eye_n + p.w_smooth * diff.T @ diff)
+        p_s = 2 * p.w_slack_quad * eye_n
+        self._p = sp.csc_matrix(np.block([[p_u, np.zeros((n, n))], [np.zeros((n, n)), p_s]]))
+        self._solver = osqp.OSQP()
+        self._solver.setup(
+            self._p, np.zeros(self._n), self._a, np.zeros(self._m), np.full(self._m, _INF),
+            verbose=False, warm_starting=self._warm_start, polishing=True, polish_refine_iter=5,
+            eps_abs=1e-6, eps_rel=1e-6, max_iter=4000,
+            # rho adapts every 25 iterations, not after a fraction of the (wall-clock) setup time: deterministic
+            adaptive_rho=True, adaptive_rho_interval=25,
+        )
+
+    def reset(self, road: RoadSpec | None = None) -> None:
+        """Start of a run (on `road`, default the same): cold start and forget the last commanded lane, so runs never
+        depend on each other. The factorisation is kept."""
+        if road is not None:
+            self.road = road
+        self._solver.warm_start(x=np.zeros(self._n), y=np.zeros(self._m))
+        self._last_lane: int | None = None
+        self.solves = 0
+        self.interventions = 0
+        self.lane_holds = 0
+
+    # --- per step ------------------------------------------------------------------------------------------
+
+    def filter(self, obs: Observation, target_lane: int, target_speed_mps: float) -> tuple[int, float, FilterInfo]:
+        """The (lane, speed) to command instead of the policy's: unchanged unless safety needs otherwise."""
+        road = self.road
+        desired = max(0.0, float(target_speed_mps))
+        lane, blocker = self._gate(obs, road, int(target_lane), desired)
+        self._last_lane = lane
+        if blocker is not None:
+            self.lane_holds += 1
+        lanes = set(ego_lanes(obs, road)) | _lanes_between(obs.lane, lane)
+        leaders = self._leaders(obs, road, lanes)
+        base = FilterInfo(
+            desired_lane=int(target_lane), desired_speed_mps=desired, leaders=len(leaders),
+            lane_held=blocker is not None, gate_blocker=blocker,
+        )
+        if not leaders or self._keeps_gaps(obs.speed_mps, desired, leaders):
+            return lane, desired, base
+        speed, info = self._solve(obs.speed_mps, desired, leaders, base)
+        if info.speed_reduced:
+            self.interventions += 1
+        return lane, speed, info
+
+    def _leaders(self, obs: Observation, road: RoadSpec, lanes: set[int]) -> list[_Leader]:
+        p = self.params
+        keep = p.d_safe_m + p.margin_m
+        out = []
+        for b in obs.neighbours:
+            dx = b.x_m - obs.x_m
+            if dx <= 0:
+                continue
+            if bsm_lanes(b, road) & lanes:
+                gap = max(p.d_safe_m, (p.ego_length_m + b.length_m) / 2) + p.margin_m
+                out.append(_Leader(b.vehicle_id, dx, max(0.0, b.speed_mps), gap))
+                continue
+            dy = abs(b.y_m - obs.y_m)
+            if dy < keep:
+                out.append(_Leader(b.vehicle_id, dx, max(0.0, b.speed_mps), math.sqrt(keep**2 - dy**2), side=True))
+        return out
+
+    def _bounds_rhs(self, leaders: list[_Leader]) -> tuple[np.ndarray, float, np.ndarray]:
+        """Leader-dependent parts of the gap (k = 1..N), terminal and side rows: max over leaders of D_j - x_j(k)."""
+        p = self.params
+        t = p.dt_s * np.arange(1, p.horizon + 1)
+        gap = np.full(p.horizon, -_INF)
+        side = np.full(p.horizon, -_INF)
+        term = -_INF
+        for lead in leaders:
+            x_lead = lead.dx_m + lead.speed_mps * t
+            if lead.side:
+                side = np.maximum(side, lead.gap_m - x_lead)
+                continue
+            gap = np.maximum(gap, lead.gap_m - x_lead)
+            term = max(term, lead.gap_m - x_lead[-1] - p.terminal_coeff_s * lead.speed_mps)
+        return gap, term, side
+
+    def _keeps_gaps(self, v0: float, desired: float, leaders: list[_Leader]) -> bool:
+        """Whether holding the desired speed (within the acceleration bound) keeps every gap row."""
+        p = self.params
+        e = math.exp(-p.dt_s / p.speed_tau_s)
+        g = p.speed_tau_s * (1 - e)
+        v, x = v0, 0.0
+        vs, xs = [], []
+        for _ in range(p.horizon):
+            u = min(max(desired, v - p.speed_tau_s * p.max_decel_mps2), v + p.speed_tau_s * p.max_accel_mps2)
+            x = x + u * p.dt_s + (v - u) * g
+            v = u + (v - u) * e
+            vs.append(v)
+            xs.append(x)
+        gap, term, side = self._bounds_rhs(leaders)
+        h = p.time_headway_s
+        x_arr, v_arr = np.asarray(xs), np.asarray(vs)
+        if np.any(-x_arr - h * v_arr < gap - _TOL) or np.any(-x_arr < side - _TOL):
+            return False
+        return -xs[-1] - (h + p.terminal_coeff_s) * vs[-1] >= term - _TOL
+
+    def _solve(self, v0: float, desired: float, leaders: list[_Leader], base: FilterInfo) -> tuple[float, FilterInfo]:
+        p = self.params
+        n = p.horizon
+        gap, term, side = self._bounds_rhs(leaders)
+        tau = p.speed_tau_s
+        lo = np.concatenate([
+            gap + self._gap_v0 * v0,
+            [term + self._term_v0 * v0],
+            side + self._side_v0 * v0,
+            -tau * p.max_decel_mps2 + self._acc_v0 * v0,
+            np.zeros(n),
+            np.zeros(n),
+        ])
+        hi = np.concatenate([
+            np.full(2 * n + 1, _INF),
+            tau * p.max_accel_mps2 + self._acc_v0 * v0,
+            np.full(n, _INF),
+            np.full(n, _INF),
+        ])
+        q = np.concatenate([np.full(n, -2 * p.w_track * desired), np.full(n, p.w_slack_lin)])
+        self._solver.update(q=q, l=lo, u=hi)
+        if not self._warm_start:
+            self._solver.warm_start(x=np.zeros(self._n), y=np.zeros(self._m))
+        started = time.perf_counter()
+        result = self._solver.solve(raise_error=False)
+        elapsed = time.perf_counter() - started
+        self.solves += 1
+        status = str(result.info.status)
+        floor = max(0.0, v0 - tau * p.max_decel_mps2)
+        if result.info.status_val in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
+            u0 = float(result.x[0])
+            slack = float(max(0.0, np.max(result.x[n:])))
+        else:  # cannot happen for this always-feasible QP; if it does, the conservative answer is to brake
+            u0, slack = floor, math.inf
+        speed = round(min(desired, max(floor, u0, 0.0)), _SPEED_DECIMALS)
+        info = FilterInfo(
+            desired_lane=base.desired_lane, desired_speed_mps=desired, leaders=base.leaders, active=True,
+            speed_reduced=speed < desired - 10 ** -_SPEED_DECIMALS, lane_held=base.lane_held,
+            gate_blocker=base.gate_blocker, max_slack_m=round(slack, 6), solver_status=status,
+            iterations=int(result.info.iter), solve_time_s=elapsed,
+        )
+        return speed, info
+
+    def _gate(self, obs: Observation, road: RoadSpec, target_lane: int, desired: float) -> tuple[int, str | None]:
+        """The lane to command and, if the change was held back, the vehicle that made it so."""
+        last = obs.lane if self._last_lane is None else self._last_lane
+        occupied = ego_lanes(obs, road)
+        if target_lane == last or target_lane in occupied:
+            return target_lane, None  # not the start of a lane change
+        p = self.params
+        keep = p.d_safe_m + p.gate_margin_m
+        steps = max(1, int(round(p.gate_horizon_s / p.dt_s)))
+        new_lanes = _lanes_between(obs.lane, target_lane) - set(occupied)
+        for b in obs.neighbours:
+            if not bsm_lanes(b, road) & new_lanes:
+                continue
+            dx = b.x_m - obs.x_m
+            dv = b.speed_mps - obs.speed_mps
+            # constant speeds over the look-ahead: the closest the two centres come
+            closest = min(abs(dx + dv * p.dt_s * k) for k in range(steps + 1))
+            if closest < keep:
+                return obs.lane, b.vehicle_id
+            if dx > 0 and dv < 0 and dx - keep < dv * dv / (2 * p.max_decel_mps2):
+                return obs.lane, b.vehicle_id  # ahead, closing, and too close to brake for
+        return target_lane, None
+
+
+def _lanes_between(a: int, b: int) -> set[int]:
+    lo, hi = min(a, b), max(a, b)
+    return set(range(lo, hi + 1))
