@@ -289,11 +289,27 @@ COMPOSE_EXTRA_NEEDS = {"cloud-audit": ("postgres",)}  # compose-only start-order
 COMPOSE_OUTPUT_DIRS = frozenset({"./runs"})  # bind-mounted host folders that a run creates
 
 
+HEALTHCHECK_TIMING = {"interval": "2s", "timeout": "10s", "retries": 30, "start_period": "5s"}
+
+
+def compose_agent(service: StackService) -> dict[str, Any]:
+    """A vehicle agent as a compose service, exactly as compose.yaml writes V1 and V2 (a test checks both)."""
+    return {
+        "build": {"context": ".", "dockerfile": "Dockerfile"},
+        "image": APP_IMAGE,
+        "init": True,
+        "command": [service.script],
+        "environment": dict(service.env),
+        "depends_on": {"zenoh": {"condition": "service_healthy"}},
+        "healthcheck": {"test": ["CMD", *service.health_argv(COMPOSE_ENDPOINT)], **HEALTHCHECK_TIMING},
+    }
+
+
 def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_path: str | None = None) -> dict[str, Any]:
     """compose services for a scenario whose vehicles compose.yaml does not have (it has V1 and V2).
 
-    One `vehicle-agent-<id>` per further vehicle (extending `vehicle-agent-v1`, with its own id and healthcheck),
-    the scenario file mounted read-only into the conductor, and the conductor waiting for every agent.
+    One `vehicle-agent-<id>` per further vehicle, the scenario file mounted read-only into the conductor, the
+    conductor's CONDUCTOR_SCENARIO pointing at it, and the conductor waiting for every agent.
     """
     stack = build_stack([Experiment(scenario_ref, scenario, "mind", 1, 0)], COMPOSE_SITE)
     target = container_path or f"/scenarios/{Path(scenario_ref).name}"
@@ -303,16 +319,15 @@ def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_pat
         if s.type is None or s.type.service != "vehicle-agent":
             continue
         depends[s.compose_name] = {"condition": "service_healthy"}
-        if s.compose_name in ("vehicle-agent-v1", "vehicle-agent-v2"):
-            continue
-        services[s.compose_name] = {
-            "extends": {"file": "compose.yaml", "service": "vehicle-agent-v1"},
-            "environment": {"AGENT_VEHICLE_ID": s.env["AGENT_VEHICLE_ID"]},
-            "healthcheck": {"test": ["CMD", *s.health_argv(COMPOSE_ENDPOINT)]},
-        }
-    conductor: dict[str, Any] = {"environment": {"CONDUCTOR_SCENARIO": target}, "depends_on": depends}
+        if s.compose_name not in ("vehicle-agent-v1", "vehicle-agent-v2"):
+            services[s.compose_name] = compose_agent(s)
+    conductor: dict[str, Any] = {"depends_on": depends}
     if Path(scenario_ref).suffix == ".toml":
-        conductor["volumes"] = [f"{Path(scenario_ref).as_posix()}:{target}:ro"]
+        source = Path(scenario_ref).as_posix()
+        if not source.startswith(("/", "./", "../")):
+            source = f"./{source}"  # a bare name would be a named volume
+        conductor["environment"] = {"CONDUCTOR_SCENARIO": target}
+        conductor["volumes"] = [f"{source}:{target}:ro"]
     services["sim-conductor"] = conductor
     return {"services": services}
 

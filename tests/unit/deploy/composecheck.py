@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import re
 import shutil
 import subprocess
 import sys
+import tempfile
 from collections.abc import Mapping
 from importlib import metadata
 from pathlib import Path
@@ -19,7 +21,7 @@ from typing import Any
 
 import yaml
 from mindcavs import stackspec
-from mindcavs.commands.settings_doc import load_model
+from mindcavs.commands.settings_doc import load_model  # noqa: F401 - also used by the tests
 from mindcavs_proto import load_scenario
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -135,13 +137,14 @@ def docker_compose_config(*files: Path, env: Mapping[str, str] | None = None,
     """`docker-compose -f FILE... config` (validates without a Docker engine)."""
     binary = docker_compose()
     assert binary, "docker-compose is not installed"
-    argv = [binary]
-    for f in files:
-        argv += ["-f", str(f)]
-    base = {k: v for k, v in __import__("os").environ.items()
+    base = {k: v for k, v in os.environ.items()
             if k in ("PATH", "HOME", "LANG", "LC_ALL") or k.startswith("DOCKER_")}
-    return subprocess.run([*argv, "config"], capture_output=True, text=True, cwd=cwd,
-                          env={**base, **(env or {})}, timeout=60)
+    with tempfile.NamedTemporaryFile("w", suffix=".env") as empty:  # a developer's .env must not change the result
+        argv = [binary, "--env-file", empty.name]
+        for f in files:
+            argv += ["-f", str(f)]
+        return subprocess.run([*argv, "config"], capture_output=True, text=True, cwd=cwd,
+                              env={**base, **(env or {})}, timeout=60)
 
 
 # ---- the stack spec --------------------------------------------------------------------------------------------
@@ -257,6 +260,15 @@ def check_compose(model: dict[str, Any], *, env: Mapping[str, str] | None = None
             problems.append(f"{where}: healthcheck {health!r} != ['CMD', *{want_health!r}]")
         if not want_health and health:
             problems.append(f"{where}: has a healthcheck but the stack spec declares no readiness for it")
+        if spec.type.service == "vehicle-agent":
+            rendered = _normalize(stackspec.compose_agent(spec))
+            for key, value in rendered.items():
+                if svc.get(key) != value:
+                    problems.append(f"{where}: {key} differs from stackspec.compose_agent (compose-override "
+                                    f"renders further agents with it): {svc.get(key)!r} != {value!r}")
+        if svc.get("healthcheck") and {k: v for k, v in svc["healthcheck"].items() if k != "test"} != (
+                stackspec.HEALTHCHECK_TIMING):
+            problems.append(f"{where}: healthcheck timing != stackspec.HEALTHCHECK_TIMING")
         if str(svc.get("restart", "no")) != spec.compose_restart:
             problems.append(f"{where}: restart {svc.get('restart')!r} != {spec.compose_restart!r}")
         compose_names = {s.name: s.compose_name for s in stack.services}
