@@ -185,7 +185,9 @@ class SafetyFilter:
         self._solver.setup(
             self._p, np.zeros(self._n), self._a, np.zeros(self._m), np.full(self._m, _INF),
             verbose=False, warm_starting=self._warm_start, polishing=True, polish_refine_iter=5,
-            eps_abs=1e-6, eps_rel=1e-6, max_iter=4000,
+            # tight tolerances: ADMM then lands close enough for polishing to find the exact active set, which
+            # makes the (rounded) answer independent of the warm start
+            eps_abs=1e-8, eps_rel=1e-8, max_iter=20000,
             # rho adapts every 25 iterations, not after a fraction of the (wall-clock) setup time: deterministic
             adaptive_rho=True, adaptive_rho_interval=25,
         )
@@ -287,7 +289,9 @@ class SafetyFilter:
             [term + self._term_v0 * v0],
             side + self._side_v0 * v0,
             -tau * p.max_decel_mps2 + self._acc_v0 * v0,
-            np.zeros(n),
+            # No u >= 0 here: near standstill it would be active together with the gap rows (a degenerate QP that
+            # ADMM converges on slowly); a negative answer is clamped to 0 below, which is what the world does.
+            np.full(n, -_INF),
             np.zeros(n),
         ])
         hi = np.concatenate([

@@ -1,0 +1,209 @@
+"""Safety filter: unchanged when free, keeps gaps in a closed loop with the conductor's speed controller, always
+answers (slack), warm start = cold start, deterministic, and the lateral gate."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from mindcavs_proto import BSM
+from vehicle_agent.domain.safety_filter import DEFAULT_FILTER, SafetyFilter
+
+CRUISE = 40 / 3.6
+TAU_S = 0.6  # the conductor's speed controller: a = (v_target - v) / 0.6 s, bounded to ±6 m/s^2
+A_MAX = 6.0
+KEEP_M = DEFAULT_FILTER.d_safe_m + DEFAULT_FILTER.margin_m
+
+
+class _Car:
+    """Point mass driven like the conductor drives a vehicle: 2 substeps of 0.05 s, P speed control, lateral ramp."""
+
+    def __init__(self, vehicle_id: str, x_m: float, lane: int, speed_mps: float) -> None:
+        self.vehicle_id, self.x_m, self.y_m, self.speed_mps = vehicle_id, x_m, (lane - 1) * 4.0, speed_mps
+        self.target_lane, self.target_speed_mps = lane, speed_mps
+        self.max_abs_accel = 0.0
+
+    @property
+    def lane(self) -> int:
+        return int(round(self.y_m / 4.0)) + 1
+
+    def bsm(self, step: int) -> BSM:
+        return BSM(
+            vehicle_id=self.vehicle_id, step=step, sim_time_s=round(step * 0.1, 6), x_m=self.x_m, y_m=self.y_m,
+            speed_mps=self.speed_mps, heading_rad=0.0, lane=self.lane,
+        )
+
+    def advance(self) -> None:
+        for _ in range(2):
+            accel = max(-A_MAX, min(A_MAX, (self.target_speed_mps - self.speed_mps) / TAU_S))
+            self.max_abs_accel = max(self.max_abs_accel, abs(accel))
+            self.x_m += self.speed_mps * 0.05
+            self.speed_mps = max(0.0, self.speed_mps + accel * 0.05)
+            dy = (self.target_lane - 1) * 4.0 - self.y_m
+            self.y_m += max(-0.1, min(0.1, dy))  # 2 m/s lateral
+
+
+def _obs(mk, ego: _Car, others: list[_Car], step: int = 0):
+    return mk.obs(ego.vehicle_id, [ego.bsm(step)] + [o.bsm(step) for o in others], step=step)
+
+
+def _follow(mk, flt: SafetyFilter, ego: _Car, leader: _Car, desired_mps: float, steps: int, leader_speed=None):
+    """Closed loop: the ego asks for `desired_mps`, the filter answers, both cars advance. Returns min centre gap
+    and the commands."""
+    min_gap, commands = math.inf, []
+    for step in range(steps):
+        if leader_speed is not None:
+            leader.target_speed_mps = leader_speed(step)
+        lane, speed, info = flt.filter(_obs(mk, ego, [leader], step), ego.target_lane, desired_mps)
+        assert speed <= desired_mps + 1e-9  # the filter only ever slows down
+        commands.append((lane, speed))
+        ego.target_lane, ego.target_speed_mps = lane, speed
+        ego.advance()
+        leader.advance()
+        min_gap = min(min_gap, math.hypot(leader.x_m - ego.x_m, leader.y_m - ego.y_m))
+    return min_gap, commands
+
+
+def test_no_vehicle_leaves_lane_and_speed_unchanged(mk):
+    flt = SafetyFilter(mk.road4)
+    for desired in (0.0, 5.0, CRUISE, 13.8889, 30.0):
+        lane, speed, info = flt.filter(_obs(mk, _Car("E", 100.0, 2, CRUISE), []), 3, desired)
+        assert (lane, speed) == (3, desired)
+        assert not info.active and not info.speed_reduced and not info.lane_held
+    assert flt.solves == 0
+
+
+def test_a_leader_far_enough_ahead_changes_nothing(mk):
+    flt = SafetyFilter(mk.road4)
+    lane, speed, info = flt.filter(_obs(mk, _Car("E", 100.0, 2, CRUISE), [_Car("L", 140.0, 2, CRUISE)]), 2, 13.8889)
+    assert (lane, speed) == (2, 13.8889) and info.leaders == 1 and not info.active
+
+
+def test_leader_closing_fast_reduces_the_target_speed_and_the_gap_is_kept(mk):
+    flt = SafetyFilter(mk.road4)
+    ego, leader = _Car("E", 0.0, 1, 13.8889), _Car("L", 40.0, 1, 3.0)
+    first_lane, first_speed, info = flt.filter(_obs(mk, ego, [leader]), 1, 13.8889)
+    min_gap, commands = _follow(mk, flt, ego, leader, 13.8889, steps=200)
+    assert min_gap >= KEEP_M - 0.05
+    assert ego.max_abs_accel <= A_MAX + 1e-9
+    assert min(s for _, s in commands) < 13.8889 - 5.0  # it did slow down a lot
+    # settles behind the leader at its speed with the headway: D + h v
+    assert leader.x_m - ego.x_m == pytest.approx(KEEP_M + DEFAULT_FILTER.time_headway_s * 3.0, abs=0.05)
+    assert ego.speed_mps == pytest.approx(3.0, abs=0.01)
+
+
+def test_a_braking_leader_is_followed_without_violating_the_gap(mk):
+    flt = SafetyFilter(mk.road4)
+    ego, leader = _Car("E", 0.0, 1, CRUISE), _Car("L", 20.0, 1, CRUISE)
+    min_gap, _ = _follow(mk, flt, ego, leader, CRUISE, steps=150, leader_speed=lambda k: 0.0 if k >= 10 else CRUISE)
+    # The leader is predicted at constant speed, so its full braking eats a little of the 1 m margin, never d_safe
+    assert min_gap >= DEFAULT_FILTER.d_safe_m + 0.5
+    assert leader.speed_mps == pytest.approx(0.0, abs=1e-6) and ego.speed_mps == pytest.approx(0.0, abs=0.01)
+
+
+def test_commanded_acceleration_stays_within_the_bound(mk):
+    flt = SafetyFilter(mk.road4)
+    ego, leader = _Car("E", 0.0, 1, 13.8889), _Car("L", 30.0, 1, 2.0)
+    for step in range(60):
+        _, speed, _ = flt.filter(_obs(mk, ego, [leader], step), 1, 13.8889)
+        assert (speed - ego.speed_mps) / TAU_S >= -A_MAX - 1e-6
+        ego.target_speed_mps = speed
+        ego.advance()
+        leader.advance()
+
+
+def test_infeasible_case_still_answers_and_brakes_maximally(mk):
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 2, CRUISE)
+    lane, speed, info = flt.filter(_obs(mk, ego, [_Car("L", 104.5, 2, CRUISE)]), 2, CRUISE)
+    assert info.active and info.solver_status == "solved"
+    assert info.max_slack_m > 0.0  # the gap cannot be kept: the slack says by how much
+    assert lane == 2
+    assert speed == pytest.approx(CRUISE - TAU_S * A_MAX, abs=1e-3)  # a = -6 m/s^2
+
+
+def test_warm_start_gives_the_same_answers_as_cold_start(mk):
+    def run(warm: bool):
+        flt = SafetyFilter(mk.road4, warm_start=warm)
+        ego, leader = _Car("E", 0.0, 1, 13.8889), _Car("L", 35.0, 1, 4.0)
+        return _follow(mk, flt, ego, leader, 13.8889, steps=120, leader_speed=lambda k: 8.0 if k > 60 else 4.0)[1]
+
+    warm, cold = run(True), run(False)
+    assert warm == cold
+    assert len(set(warm)) > 10  # the QP was really in charge of many steps
+
+
+def test_same_inputs_same_outputs_and_reset_forgets_the_previous_run(mk):
+    def run(flt: SafetyFilter):
+        ego, leader = _Car("E", 0.0, 1, 13.8889), _Car("L", 35.0, 1, 4.0)
+        return _follow(mk, flt, ego, leader, 13.8889, steps=80)[1]
+
+    used = SafetyFilter(mk.road4)
+    first = run(used)
+    used.reset()
+    assert run(used) == first == run(SafetyFilter(mk.road4))
+
+
+def test_a_vehicle_in_the_target_lane_counts_during_a_lane_change(mk):
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 1, 13.8889)
+    slow_in_lane_2 = _Car("L", 125.0, 2, 5.0)
+    _, keep_speed, keep_info = flt.filter(_obs(mk, ego, [slow_in_lane_2]), 1, 13.8889)
+    assert keep_speed == 13.8889 and not keep_info.active  # the next lane is not the ego's business
+    flt.reset()
+    lane, speed, info = flt.filter(_obs(mk, ego, [slow_in_lane_2]), 2, 13.8889)
+    assert lane == 2 and speed < 13.8889 - 0.5 and info.active
+
+
+def test_while_straddling_both_lanes_are_watched(mk):
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 1, 13.8889)
+    ego.y_m = 2.0  # half way between Lane 1 and Lane 2, steering back to Lane 1
+    _, speed, info = flt.filter(_obs(mk, ego, [_Car("L", 120.0, 2, 5.0)]), 1, 13.8889)
+    assert info.active and speed < 13.8889 - 0.5
+
+
+def test_a_slower_vehicle_in_the_next_lane_is_not_passed(mk):
+    # 4 m lanes, 5 m Euclidean d_safe: drawing level with a car one lane over is already a violation
+    flt = SafetyFilter(mk.road4)
+    ego, beside = _Car("E", 0.0, 1, 13.8889), _Car("N", 12.0, 2, CRUISE - 2.0)
+    min_gap, _ = _follow(mk, flt, ego, beside, 13.8889, steps=150)
+    assert min_gap >= DEFAULT_FILTER.d_safe_m
+    assert ego.x_m < beside.x_m
+    far = _Car("F", 12.0, 3, CRUISE - 2.0)  # two lanes over (8 m): passing it is fine
+    flt.reset()
+    _, speed, info = flt.filter(_obs(mk, _Car("E", 0.0, 1, 13.8889), [far]), 1, 13.8889)
+    assert speed == 13.8889 and info.leaders == 0
+
+
+def test_gate_holds_the_lane_when_the_target_lane_is_occupied_alongside(mk):
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 1, CRUISE)
+    lane, speed, info = flt.filter(_obs(mk, ego, [_Car("N", 102.0, 2, CRUISE)]), 2, CRUISE)
+    assert lane == 1 and info.lane_held and info.gate_blocker == "N" and info.desired_lane == 2
+    assert flt.lane_holds == 1
+
+
+def test_gate_holds_the_lane_for_a_fast_vehicle_closing_from_behind(mk):
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 1, CRUISE)
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 90.0, 2, CRUISE + 6.0)]), 2, CRUISE)
+    assert lane == 1 and info.gate_blocker == "R"
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 90.0, 2, CRUISE)]), 2, CRUISE)
+    assert lane == 2 and not info.lane_held  # 10 m behind at equal speed: no immediate collision
+
+
+def test_gate_holds_the_lane_for_a_stopped_vehicle_ahead_that_cannot_be_braked_for(mk):
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 1, 13.8889)
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("S", 115.0, 2, 0.0)]), 2, 13.8889)
+    assert lane == 1 and info.gate_blocker == "S"
+
+
+def test_gate_only_guards_the_start_of_a_change(mk):
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 1, CRUISE)
+    assert flt.filter(_obs(mk, ego, [_Car("N", 130.0, 2, CRUISE)]), 2, CRUISE)[0] == 2  # started: clear
+    # one step later someone is alongside: the change is under way, the gate does not yank it back
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("N", 101.0, 2, CRUISE)], step=1), 2, CRUISE)
+    assert lane == 2 and not info.lane_held
