@@ -49,7 +49,8 @@ class _DevTools:
 
         self.proc = subprocess.Popen(
             [chromium, "--remote-debugging-pipe", *args],
-            pass_fds=(to_child_r, from_child_w),
+            # close_fds would run after preexec_fn and close 3 and 4 again; Python's own fds are non-inheritable.
+            close_fds=False,
             preexec_fn=_map_fds,
             stdout=subprocess.DEVNULL,
             stderr=log_file,
@@ -105,6 +106,12 @@ def _wait_http(url: str, timeout_s: float) -> None:
             time.sleep(0.2)
 
 
+def _click(devtools: _DevTools, session: str, x: float, y: float) -> None:
+    """A left click at page coordinates (e.g. on the time panel's ruler, to pick the time shown)."""
+    for kind in ("mousePressed", "mouseReleased"):
+        devtools.call("Input.dispatchMouseEvent", session, type=kind, x=x, y=y, button="left", clickCount=1)
+
+
 def screenshot(
     recording: Path,
     out: Path,
@@ -114,8 +121,14 @@ def screenshot(
     settle_s: float = 25.0,
     chromium: str | None = None,
     rerun: str | None = None,
+    when: str | None = None,
+    clicks: tuple[tuple[float, float], ...] = (),
 ) -> Path:
-    """Render `recording` in the web viewer and write a PNG to `out`; returns `out`."""
+    """Render `recording` in the web viewer and write a PNG to `out`; returns `out`.
+
+    `when` is passed as the data URL's `#when=` fragment (e.g. `step@120`); `clicks` are page coordinates
+    clicked once the viewer is drawn, e.g. a point on the time ruler to show that moment instead of the end.
+    """
     chromium = chromium or shutil.which("chromium") or shutil.which("chromium-browser") or "chromium"
     rerun = rerun or str(Path(sys.executable).with_name("rerun"))
     web_port, grpc_port = _free_port(), _free_port()
@@ -130,7 +143,8 @@ def screenshot(
     try:
         base = f"http://127.0.0.1:{web_port}"
         _wait_http(base, 30.0)
-        grpc = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
+        data_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy" + (f"#when={when}" if when else "")
+        grpc = urllib.parse.quote(data_url, safe="")
         url = f"{base}/?url={grpc}&renderer=webgl"
         devtools = _DevTools(chromium, [
             "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
@@ -144,6 +158,9 @@ def screenshot(
         devtools.call("Page.enable", session)
         devtools.call("Page.navigate", session, url=url)
         time.sleep(settle_s)  # the wasm viewer compiles, connects and lays out; there is no "drawn" event to wait for
+        for x, y in clicks:
+            _click(devtools, session, x, y)
+            time.sleep(2.0)
         shot = devtools.call("Page.captureScreenshot", session, format="png")
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_bytes(base64.b64decode(shot["data"]))
@@ -166,10 +183,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("out", type=Path)
     parser.add_argument("--width", type=int, default=1600)
     parser.add_argument("--height", type=int, default=1000)
+    parser.add_argument("--when", help="time to show, e.g. step@120 (default: the end)")
+    parser.add_argument("--click", action="append", default=[], metavar="X,Y",
+                        help="click at page coordinates after loading (repeatable), e.g. on the time ruler")
     parser.add_argument("--settle-s", type=float, default=25.0, help="wall time to let the viewer load and draw")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO)
-    path = screenshot(args.recording, args.out, width=args.width, height=args.height, settle_s=args.settle_s)
+    path = screenshot(args.recording, args.out, width=args.width, height=args.height, settle_s=args.settle_s,
+                      when=args.when,
+                      clicks=tuple(tuple(float(c) for c in xy.split(",")) for xy in args.click))
     log.info("wrote %s", path)
     return 0
 

@@ -1,0 +1,326 @@
+"""Rerun bridge: subscribes to a region's ticks, controls, intents, audit records and manifests on Zenoh, and
+writes one recording per run to `<out_dir>/<run_id>/recording.rrd` (optionally streaming it to a viewer).
+
+It only listens: it publishes nothing and nobody waits for it, so it cannot slow or change a run. Zenoh
+callbacks only put decoded messages on a queue; one worker (the main thread) does all the Rerun logging.
+A run starts with the Tick that carries `run` (step 0) and ends with its final Tick; its recording is
+closed `--linger-s` seconds later (so audit records decided on the final tick still get in), at SIGTERM /
+SIGINT, or when the same run id starts again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mindcavs_proto import AuditRecord, Control, IntentRequest, Keys, RunInfo, RunManifest, Tick, bus
+from mindcavs_proto.keys import SERVICES
+from mindcavs_proto.settings import ZenohSettings
+
+log = logging.getLogger("mindcavs.rerun_bridge")
+
+READY_LINE = "rerun-bridge ready"
+RECORDING_FILE = "recording.rrd"
+SERVICE_NAME = "rerun-bridge"  # liveliness service name, declared only once proto's SERVICES knows it
+DEFAULT_LINGER_S = 5.0  # [s] wall time a finished run's recording stays open for late audit records
+DEFAULT_SPAWN_PORT = 9876
+STREAM_FLUSH_TIMEOUT_S = 10.0  # [s] bound on waiting for a viewer when closing a streamed recording
+_STOP = object()
+
+
+class SinkError(ValueError):
+    """A `--rerun` value that is not save, spawn or connect=HOST:PORT."""
+
+
+@dataclass(frozen=True)
+class SinkSpec:
+    """Where recordings go: always the run's recording.rrd, plus a viewer for spawn / connect."""
+
+    mode: str  # save | spawn | connect
+    url: str | None = None  # gRPC proxy URL of the viewer for spawn / connect
+
+    @classmethod
+    def parse(cls, value: str, spawn_port: int = DEFAULT_SPAWN_PORT) -> SinkSpec:
+        """`save`, `spawn`, `connect=HOST:PORT` or `connect=rerun+http://HOST:PORT/proxy`."""
+        if value == "save":
+            return cls("save")
+        if value == "spawn":
+            return cls("spawn", f"rerun+http://127.0.0.1:{spawn_port}/proxy")
+        if value.startswith("connect="):
+            target = value.removeprefix("connect=").strip()
+            if target.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+                return cls("connect", target)
+            host, _, port = target.rpartition(":")
+            if host and port.isdigit():
+                return cls("connect", f"rerun+http://{host}:{port}/proxy")
+        raise SinkError(f"--rerun {value!r}: use save, spawn, or connect=HOST:PORT")
+
+    def sinks(self, path: Path) -> list[Any]:
+        import rerun as rr
+
+        sinks: list[Any] = [rr.FileSink(str(path))]
+        if self.url is not None:
+            sinks.append(rr.GrpcSink(self.url))
+        return sinks
+
+
+@dataclass
+class _LiveRun:
+    """One run being recorded."""
+
+    info: RunInfo
+    path: Path
+    rec: Any
+    recorder: Any
+    pending: Tick | None = None
+    statuses: dict[int, dict[str, str]] = field(default_factory=dict)
+    last_status: dict[str, str] = field(default_factory=dict)
+    finished_at: float | None = None  # monotonic time of the final tick
+
+
+class Bridge:
+    """Turns the wire messages of runs into recordings; not thread-safe (feed it from one thread)."""
+
+    def __init__(
+        self, out_dir: Path, sink: SinkSpec, *, linger_s: float = DEFAULT_LINGER_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.out_dir = out_dir
+        self.sink = sink
+        self.linger_s = linger_s
+        self._clock = clock
+        self._runs: dict[str, _LiveRun] = {}
+        self._manifests: dict[str, RunManifest] = {}
+        self._ignored: set[str] = set()
+        self.closed: list[Path] = []
+
+    # --- dispatch ------------------------------------------------------------------------------
+
+    def handle(self, message: Any) -> None:
+        """Route one decoded message."""
+        if isinstance(message, Tick):
+            self._on_tick(message)
+        elif isinstance(message, Control):
+            self._on_control(message)
+        elif isinstance(message, IntentRequest):
+            self._on_intent(message)
+        elif isinstance(message, AuditRecord):
+            self._on_audit(message)
+        elif isinstance(message, RunManifest):
+            self._manifests[message.run_id] = message
+            while len(self._manifests) > 64:  # keep the few recent ones a run may still ask for
+                self._manifests.pop(next(iter(self._manifests)))
+
+    def _run(self, run_id: str, what: str) -> _LiveRun | None:
+        run = self._runs.get(run_id)
+        if run is None and run_id not in self._ignored:
+            self._ignored.add(run_id)
+            log.warning("%s of run %s, whose first tick was not seen (or which is closed): not recorded", what,
+                        run_id)
+        return run
+
+    def _on_tick(self, tick: Tick) -> None:
+        if tick.run is not None:
+            self._start(tick.run)
+        run = self._run(tick.run_id, "tick")
+        if run is None or run.finished_at is not None:
+            return
+        if run.pending is not None:
+            self._flush_frame(run, run.pending)
+        run.pending = tick
+        if tick.final:
+            self._flush_frame(run, tick)
+            run.pending = None
+            run.recorder.end(tick.step)
+            run.finished_at = self._clock()
+            log.info("run %s: final tick at step %d", tick.run_id, tick.step)
+            if self.linger_s <= 0:
+                self._close(tick.run_id)
+
+    def _on_control(self, control: Control) -> None:
+        run = self._run(control.run_id, "control")
+        if run is None:
+            return
+        run.statuses.setdefault(control.step, {})[control.vehicle_id] = control.status
+        run.recorder.status(control.vehicle_id, control.step, control.status)
+
+    def _on_intent(self, request: IntentRequest) -> None:
+        from .content import Proposal
+
+        run = self._run(request.run_id, "intent")
+        if run is None:
+            return
+        run.recorder.proposal(Proposal(request.vehicle_id, request.request_id, request.step, request.sim_time_s,
+                                       request.plan, request.observation))
+
+    def _on_audit(self, record: AuditRecord) -> None:
+        run = self._run(record.run_id, "audit record")
+        if run is None:
+            return
+        run.recorder.decision(record)
+
+    # --- runs ----------------------------------------------------------------------------------
+
+    def _start(self, info: RunInfo) -> None:
+        from .content import RunRecorder, open_recording
+
+        if info.run_id in self._runs:
+            log.warning("run %s started again: its previous recording is closed and replaced", info.run_id)
+            self._close(info.run_id)
+        self._ignored.discard(info.run_id)
+        run_dir = self.out_dir / info.run_id
+        run_dir.mkdir(parents=True, exist_ok=True)
+        path = run_dir / RECORDING_FILE
+        rec = open_recording(info.run_id, self.sink.sinks(path), info.scenario)
+        recorder = RunRecorder(rec, info.run_id, info.scenario, mode=info.mode, seed=info.seed,
+                               manifest=self._manifests.get(info.run_id))
+        self._runs[info.run_id] = _LiveRun(info=info, path=path, rec=rec, recorder=recorder)
+        log.info("run %s: recording to %s%s", info.run_id, path,
+                 f" and {self.sink.url}" if self.sink.url else "")
+
+    def _flush_frame(self, run: _LiveRun, tick: Tick) -> None:
+        statuses = dict(run.last_status)
+        statuses.update(run.statuses.pop(tick.step, {}))
+        for old in [s for s in run.statuses if s < tick.step]:
+            del run.statuses[old]
+        run.last_status = statuses
+        run.recorder.frame(tick.step, tick.sim_time_s, tick.bsms, statuses)
+
+    def _close(self, run_id: str) -> None:
+        run = self._runs.pop(run_id)
+        if run.pending is not None:  # stopped mid-run: keep the last frame seen
+            self._flush_frame(run, run.pending)
+        try:
+            run.recorder.close(flush_timeout_s=STREAM_FLUSH_TIMEOUT_S if self.sink.url else None)
+        finally:
+            run.rec.disconnect()  # finalises the .rrd (footer) and closes any viewer stream
+        r = run.recorder
+        log.info("run %s: closed %s (%d frames, %d decisions, steps %s..%s)", run_id, run.path, r.frames,
+                 r.decisions, r.first_step, r.last_step)
+        self.closed.append(run.path)
+
+    def expire(self) -> None:
+        """Close the recordings of runs that finished more than `linger_s` ago."""
+        now = self._clock()
+        for run_id, run in list(self._runs.items()):
+            if run.finished_at is not None and now - run.finished_at >= self.linger_s:
+                self._close(run_id)
+
+    def close_all(self) -> None:
+        """Close every open recording (shutdown)."""
+        for run_id in list(self._runs):
+            try:
+                self._close(run_id)
+            except Exception:
+                log.exception("run %s: closing its recording failed", run_id)
+
+    @property
+    def open_runs(self) -> list[str]:
+        return list(self._runs)
+
+
+def spawn_viewer(port: int) -> None:
+    """Start a detached Rerun viewer listening on `port` (a no-op when one already listens there)."""
+    import rerun as rr
+
+    from .content import APPLICATION_ID
+
+    rr.RecordingStream(APPLICATION_ID).spawn(port=port, connect=False)
+
+
+def run_bridge(settings: ZenohSettings, out_dir: Path, sink: SinkSpec, *, linger_s: float) -> int:
+    """Subscribe, announce readiness, record until SIGTERM / SIGINT, close every recording; returns the exit code."""
+    events: queue.SimpleQueue[Any] = queue.SimpleQueue()
+
+    def _stop(*_: object) -> None:
+        events.put(_STOP)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, _stop)
+    keys = Keys(settings.region)
+    bridge = Bridge(out_dir, sink, linger_s=linger_s)
+    if sink.mode == "spawn":
+        assert sink.url is not None
+        spawn_viewer(int(sink.url.rsplit(":", 1)[1].split("/", 1)[0]))
+    try:
+        session = bus.open_session(settings)
+    except Exception as exc:  # zenoh raises ZError when the router is unreachable
+        sys.stderr.write(f"rerun-bridge: cannot reach the Zenoh router at {settings.zenoh_connect}: {exc}\n")
+        return 1
+    with session:
+        on_message = lambda message, _key: events.put(message)  # noqa: E731 - zenoh thread: enqueue only
+        subscribers = [
+            bus.subscribe(session, keys.manifest_all(), RunManifest, on_message),
+            bus.subscribe(session, keys.tick(), Tick, on_message),
+            bus.subscribe(session, keys.control_all(), Control, on_message),
+            bus.subscribe(session, keys.intent_all(), IntentRequest, on_message),
+            bus.subscribe(session, keys.audit_all(), AuditRecord, on_message),
+        ]
+        token = bus.declare_liveliness(session, keys.alive(SERVICE_NAME, "main")) if SERVICE_NAME in SERVICES else None
+        log.info("%s (router %s, region %s, out %s, rerun %s)", READY_LINE, settings.zenoh_connect, settings.region,
+                 out_dir, sink.mode if sink.url is None else f"{sink.mode} {sink.url}")
+        try:
+            while True:
+                try:
+                    message = events.get(timeout=0.5)
+                except queue.Empty:
+                    bridge.expire()
+                    continue
+                if message is _STOP:
+                    break
+                _handle(bridge, message)
+                bridge.expire()
+            # Whatever already arrived still goes into the recordings.
+            while True:
+                try:
+                    message = events.get_nowait()
+                except queue.Empty:
+                    break
+                if message is not _STOP:
+                    _handle(bridge, message)
+        finally:
+            if token is not None:
+                token.undeclare()
+            for sub in subscribers:
+                sub.undeclare()
+            bridge.close_all()
+    log.info("rerun-bridge stopped")
+    return 0
+
+
+def _handle(bridge: Bridge, message: Any) -> None:
+    try:
+        bridge.handle(message)
+    except Exception:  # one bad message must not end the recording of everything else
+        log.exception("failed to record %s", type(message).__name__)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mindcavs.rerun_bridge", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--connect", default="tcp/127.0.0.1:7447", help="Zenoh router endpoint(s), comma-separated")
+    parser.add_argument("--region", default="local", help="key-expression region to record")
+    parser.add_argument("--out-dir", type=Path, default=Path("runs"), help="recordings go to OUT_DIR/<run_id>/")
+    parser.add_argument("--rerun", default="save", help="save | spawn | connect=HOST:PORT (save is always done)")
+    parser.add_argument("--spawn-port", type=int, default=DEFAULT_SPAWN_PORT, help="viewer port for --rerun spawn")
+    parser.add_argument("--linger-s", type=float, default=DEFAULT_LINGER_S,
+                        help="seconds a finished run's recording stays open for late audit records")
+    parser.add_argument("--log-level", default="INFO")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), stream=sys.stdout,
+                        format="%(asctime)s rerun-bridge %(levelname)s %(message)s")
+    try:
+        sink = SinkSpec.parse(args.rerun, args.spawn_port)
+        settings = ZenohSettings(zenoh_connect=args.connect, region=args.region)
+    except (SinkError, ValueError) as exc:
+        sys.stderr.write(f"rerun-bridge: {exc}\n")
+        return 2
+    return run_bridge(settings, args.out_dir, sink, linger_s=args.linger_s)
