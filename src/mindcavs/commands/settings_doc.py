@@ -31,9 +31,9 @@ settings each of them sets.
 
 def _type_name(annotation: Any) -> str:
     if get_origin(annotation) is Literal:
-        return " \\| ".join(str(a) for a in get_args(annotation))
+        return " | ".join(str(a) for a in get_args(annotation))
     if get_origin(annotation) in (types.UnionType, typing.Union):
-        return " \\| ".join(_type_name(a) for a in get_args(annotation))
+        return " | ".join(_type_name(a) for a in get_args(annotation))
     if annotation is type(None):
         return "unset"
     return getattr(annotation, "__name__", str(annotation))
@@ -69,7 +69,7 @@ def model_rows(model: type) -> list[tuple[str, str, str, str]]:
     fields = [(n, f) for n, f in model.model_fields.items() if n not in shared]
     fields += [(n, f) for n, f in model.model_fields.items() if n in shared]
     return [
-        (f"{prefix}{name.upper()}", _type_name(info.annotation),
+        (f"`{prefix}{name.upper()}`", _type_name(info.annotation),
          _env_value(info.get_default(call_default_factory=True)), info.description or "")
         for name, info in fields
     ]
@@ -92,9 +92,8 @@ def render() -> str:
                                  database_url="sqlite:///<out>/audit.sqlite", api_host="127.0.0.1",
                                  api_port="<free port>", state_dir="<out>/arbiter-state")
     experiment = stackspec.Experiment("S2", load_scenario("S2"), "mind", 1, 0)
-    local = {s.type.service: s for s in (*_services(stackspec.build_stack([experiment], placeholder)),) if s.type}
-    compose = {s.type.service: s for s in _services(stackspec.build_stack([experiment], stackspec.COMPOSE_SITE))
-               if s.type}
+    local = _env_by_service(stackspec.build_stack([experiment], placeholder))
+    compose = _env_by_service(stackspec.build_stack([experiment], stackspec.COMPOSE_SITE))
     for service, kind in stackspec.SERVICE_TYPES.items():
         model = load_model(kind.settings_model)
         out += [f"## {service}", "",
@@ -103,9 +102,9 @@ def render() -> str:
         out += _table(("Variable", "Type", "Default", "Meaning"), model_rows(model))
         out += ["", f"Set by `mindcavs run` and by compose (for `{experiment.scenario_ref}`, "
                     f"`{experiment.mode}`; other values pass through unchanged):", ""]
-        launched, composed = dict(local[service].env), dict(compose[service].env)
+        launched, composed = local[service], compose[service]
         out += _table(("Variable", "mindcavs run", "compose.yaml"),
-                      [(f"`{k}`", f"`{launched[k]}`", f"`{composed[k]}`") for k in launched])
+                      [(f"`{k}`", _values(launched[k]), _values(composed[k])) for k in launched])
         out.append("")
     out += ["## compose.yaml variables", "",
             "Interpolated by compose from the shell or `.env` (documented in `.env.example`); they are not read by "
@@ -117,24 +116,34 @@ def render() -> str:
     return "\n".join(out).rstrip() + "\n"
 
 
-def _services(stack: Any) -> list[Any]:
-    return [*stack.services, *stack.conductors[:1]]
+def _env_by_service(stack: Any) -> dict[str, dict[str, list[str]]]:
+    """service -> variable -> the values its processes get (one per vehicle agent, in order)."""
+    found: dict[str, dict[str, list[str]]] = {}
+    for s in (*stack.services, *stack.conductors[:1]):
+        if s.type is not None:
+            for key, value in s.env.items():
+                values = found.setdefault(s.type.service, {}).setdefault(key, [])
+                if value not in values:
+                    values.append(value)
+    return found
+
+
+def _values(values: list[str]) -> str:
+    return ", ".join(f"`{v}`" for v in values) + (" (one agent per vehicle)" if len(values) > 1 else "")
 
 
 def _cli_rows() -> list[tuple[str, str, str]]:
-    """Environment variables the `mindcavs` sub-commands read (click options with an envvar)."""
-    import click
-
+    """Environment variables the `mindcavs` sub-commands read (options declared with an envvar)."""
     from ..cli import app
 
     rows = []
-    group = typer.main.get_command(app)
-    assert isinstance(group, click.Group)
-    for name in sorted(group.commands):
-        for param in group.commands[name].params:
+    commands = getattr(typer.main.get_command(app), "commands", {})
+    for name in sorted(commands):
+        for param in commands[name].params:
             for var in ([param.envvar] if isinstance(param.envvar, str) else param.envvar or []):
-                rows.append((f"`{var}`", _env_value(param.default),
-                             f"`mindcavs {name} --{param.name.replace('_', '-')}`: {getattr(param, 'help', '') or ''}"))
+                option = f"`mindcavs {name} --{param.name.replace('_', '-')}`"
+                help_text = getattr(param, "help", None)
+                rows.append((f"`{var}`", _env_value(param.default), f"{option}: {help_text}" if help_text else option))
     return rows
 
 

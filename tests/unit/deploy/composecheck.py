@@ -20,9 +20,10 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from mindcavs_proto import load_scenario
+
 from mindcavs import stackspec
 from mindcavs.commands.settings_doc import load_model  # noqa: F401 - also used by the tests
-from mindcavs_proto import load_scenario
 
 ROOT = Path(__file__).resolve().parents[3]
 COMPOSE = ROOT / "compose.yaml"

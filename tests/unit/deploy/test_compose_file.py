@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-from mindcavs import stackspec
 
+from mindcavs import stackspec
 
 
 def _load_helper():

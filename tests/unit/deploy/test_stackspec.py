@@ -8,8 +8,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from mindcavs import launcher, stackspec
 from mindcavs_proto import load_scenario
+
+from mindcavs import launcher, stackspec
 
 
 def _load_helper():
