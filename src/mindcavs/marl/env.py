@@ -76,6 +76,7 @@ class _Agent:
     start_speed_mps: float
     done: bool = False
     reached: bool = False
+    violation_frames: int = 0
 
 
 def _goal_distance_lanes(target: GoalTarget, y_m: float, lane_width_m: float) -> float:
@@ -219,6 +220,7 @@ class MarlHighwayEnv(ParallelEnv):
                 _goal_distance_lanes(st.target, b0.y_m, w) - _goal_distance_lanes(st.target, b1.y_m, w)
             )
             r -= p.gap_violation * violations[a]
+            st.violation_frames += violations[a]
             d_prox = 2 * spec.d_safe_m
             if nearest[a] < d_prox:
                 r -= p.proximity * (d_prox - nearest[a]) / spec.d_safe_m
@@ -276,14 +278,16 @@ class MarlHighwayEnv(ParallelEnv):
                 for b, n in zip(others, noise, strict=True)
             ]
         c = self._state[agent].controller
-        x = encode_observation(ego, others, spec.road, c.goal, c.target_lane, c.target_speed_mps,
-                               self.world.sim_time_s)
+        t_s = self.world.sim_time_s
+        x = encode_observation(ego, others, spec.road, c.goal, c.target_lane, c.target_speed_mps, t_s,
+                               c.since_change_s(t_s))
         return np.asarray(x, dtype=np.float32)
 
     def _info(self, agent: str) -> dict[str, Any]:
         st = self._state[agent]
         return {"goal": st.target.kind, "goal_lane": st.target.lane, "reached": st.reached,
-                "scenario": self.episode_scenario.name, "sim_time_s": self.world.sim_time_s}
+                "violation_frames": st.violation_frames, "scenario": self.episode_scenario.name,
+                "sim_time_s": self.world.sim_time_s}
 
     def episode_success(self) -> bool:
         """Whether every lane / exit goal of the current episode has been reached."""
