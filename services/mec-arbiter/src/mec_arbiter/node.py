@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import logging
 import queue
 import signal
@@ -12,22 +10,24 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import zenoh
-from mindcavs_proto import AuditRecord, Decision, IntentRequest, Keys, Tick, bus
-from mindcavs_proto.codec import DecodeError, decode
+from mindcavs_proto import AuditRecord, Decision, IntentRequest, Keys, Tick, bus, last_chunk
+from mindcavs_proto.codec import ENCODING, DecodeError, decode, encode
 from mindcavs_proto.settings import load_settings
 
-from .domain import Arbiter, make_reasoner
+from .domain import Arbiter, Outcome
+from .reasoners import make_reasoner
 from .settings import ArbiterSettings
+from .state import ReplayLog, StateJournal
 
 log = logging.getLogger("mec_arbiter")
 
 SERVICE = "mec-arbiter"
 _POLL_S = 0.1  # how often the worker looks at timeouts when nothing arrives
 _STOP = object()
+MAX_PAYLOAD_BYTES = 64 * 1024  # a request larger than this is refused unread (a 16-primitive request is ~5 kB)
 
 
 @dataclass
@@ -44,6 +44,13 @@ class _StatusQuery:
     query: zenoh.Query
 
 
+@dataclass(frozen=True)
+class _Gone:
+    """A vehicle agent's liveliness token disappeared."""
+
+    vehicle_id: str
+
+
 class ArbiterNode:
     """Wires an `Arbiter` to the bus: request and status queryables, tick subscriber, audit publisher.
 
@@ -55,13 +62,18 @@ class ArbiterNode:
         self.settings = settings
         self.session = session
         self.keys = Keys(settings.region)
+        self._journal = StateJournal(settings.state_dir, settings.mec_id) if settings.state_dir else None
+        self._replay_log = (
+            ReplayLog(settings.state_dir, settings.mec_id) if settings.state_dir and settings.replay_log else None
+        )
         self.arbiter = Arbiter(
             mec_id=settings.mec_id,
-            reasoner=make_reasoner(settings.reasoner),
+            reasoner=make_reasoner(settings),
             limits=settings.limits(),
             config_version=settings.config_version(),
             latency=settings.latency(),
             d_safe_from_scenario=settings.d_safe_m is None,
+            keep_replay=self._replay_log is not None,
         )
         self._audit_key = self.keys.audit(settings.mec_id)
         self._lock = threading.Lock()  # the status queryable reads the arbiter from a zenoh thread
@@ -76,39 +88,50 @@ class ArbiterNode:
         self._declared: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
 
-    @property
-    def _chain_path(self) -> Path | None:
-        if self.settings.state_dir is None:
-            return None
-        return self.settings.state_dir / f"{self.settings.mec_id}-chain.json"
-
-    def _load_chain(self) -> None:
-        """Continue the audit chain where a previous process of this MEC left it (seq stays gap-free)."""
-        path = self._chain_path
-        if path is None or not path.is_file():
+    def _recover(self) -> None:
+        """Rebuild D, the run and the audit chain position from the journal a previous process left."""
+        if self._journal is None:
             return
-        state = json.loads(path.read_text(encoding="utf-8"))
-        self.arbiter.next_seq = int(state["next_seq"])
-        self.arbiter.last_hash = str(state["last_hash"])
-        log.info("audit chain resumed at seq %d from %s", self.arbiter.next_seq, path)
+        entries = self._journal.load()
+        for entry in entries:
+            try:
+                self.arbiter.apply_entry(entry)
+            except Exception:
+                log.exception("could not apply journal entry %s", entry.get("op"))
+        if self.arbiter.run is not None:
+            self._seen_runs.add(self.arbiter.run.run_id)
+            self._last_step = self.arbiter.last_step
+            log.info(
+                "recovered run %s: %d active plan(s), audit chain at seq %d (%d journal entries)",
+                self.arbiter.run_id,
+                len(self.arbiter.db),
+                self.arbiter.next_seq,
+                len(entries),
+            )
+        elif entries:
+            log.info("audit chain resumed at seq %d", self.arbiter.next_seq)
+        self._journal.rewrite(self.arbiter.snapshot_entry())
 
-    def _save_chain(self) -> None:
-        path = self._chain_path
-        if path is None:
-            return
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"next_seq": self.arbiter.next_seq, "last_hash": self.arbiter.last_hash}))
-        os.replace(tmp, path)
+    def _journal_append(self, entry: dict[str, Any]) -> None:
+        if self._journal is not None:
+            self._journal.append(entry)
 
     def start(self) -> None:
         """Declare subscriber and queryables, start the worker, then announce liveliness."""
-        self._load_chain()
+        self._recover()
         self._worker.start()
+        # Audit bursts (a whole batch at once) must not be dropped: block instead of dropping when congested.
+        self._audit_pub = self.session.declare_publisher(
+            self._audit_key, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK
+        )
         self._declared = [
             bus.subscribe(self.session, self.keys.tick(), Tick, self._on_tick),
             self.session.declare_queryable(self.keys.arbiter_request_all(), self._on_request),
             self.session.declare_queryable(self.keys.arbiter_status(), self._on_status),
+            self.session.liveliness().declare_subscriber(
+                self.keys.alive_all("vehicle-agent"), self._on_liveliness, history=True
+            ),
+            self._audit_pub,
         ]
         # Peers that see the token can rely on the subscriber and queryables above.
         self._token = bus.declare_liveliness(self.session, self.keys.alive(SERVICE, self.settings.mec_id))
@@ -135,6 +158,13 @@ class ArbiterNode:
             self._answer_error(held, "internal_error", "mec-arbiter is shutting down")
         self._held.clear()
         self._early.clear()
+        if self._journal is not None:
+            self._journal.close()
+        if self._replay_log is not None:
+            self._replay_log.close()
+        close = getattr(self.arbiter.reasoner, "close", None)
+        if close is not None:
+            close()
 
     # --- zenoh callbacks: decode and enqueue only -------------------------------------------------
 
@@ -143,7 +173,10 @@ class ArbiterNode:
             payload = query.payload
             if payload is None:
                 raise DecodeError("empty payload: expected an IntentRequest")
-            request = decode(IntentRequest, payload.to_bytes())
+            raw = payload.to_bytes()
+            if len(raw) > MAX_PAYLOAD_BYTES:
+                raise DecodeError(f"payload of {len(raw)} bytes exceeds the limit of {MAX_PAYLOAD_BYTES} bytes")
+            request = decode(IntentRequest, raw)
         except DecodeError as exc:
             log.warning("malformed request on %s: %s", query.key_expr, exc)
             self._reply_error_now(query, "malformed_request", str(exc))
@@ -156,6 +189,10 @@ class ArbiterNode:
 
     def _on_tick(self, tick: Tick, _key: str) -> None:
         self._inbox.put(tick)
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._inbox.put(_Gone(last_chunk(sample.key_expr)))
 
     def _on_status(self, query: zenoh.Query) -> None:
         # Answered on the worker, after every tick received before it: the counts then include the
@@ -196,6 +233,8 @@ class ArbiterNode:
                     self._handle_tick(item)
                 elif isinstance(item, _StatusQuery):
                     self._answer_status(item.query)
+                elif isinstance(item, _Gone):
+                    self._drop_vehicle(item.vehicle_id)
                 self._expire_held()
             except Exception:  # a bug in one step must not stop the arbiter serving the next ones
                 log.exception("worker failed on %s", type(item).__name__)
@@ -223,11 +262,20 @@ class ArbiterNode:
         else:
             self._early[request.request_id] = held
 
+    def _drop_vehicle(self, vehicle_id: str) -> None:
+        with self._lock:
+            dropped = self.arbiter.drop_vehicle(vehicle_id)
+        if dropped:
+            self._journal_append({"op": "drop", "vehicle_id": vehicle_id})
+            log.info("vehicle %s is gone (liveliness): its active plan was dropped from D", vehicle_id)
+
     def _handle_tick(self, tick: Tick) -> None:
         if tick.run is not None and tick.run.run_id != self.arbiter.run_id:
             self._reject_all_held("the run ended before the request was decided")
             with self._lock:
                 self.arbiter.start_run(tick.run)
+            if self._journal is not None:
+                self._journal.rewrite(self.arbiter.snapshot_entry())
             self._seen_runs.add(tick.run.run_id)
             self._missed.clear()
             for request_id in [r for r, h in self._early.items() if h.request.run_id == tick.run.run_id]:
@@ -248,24 +296,30 @@ class ArbiterNode:
         if not batch:
             return
         started = time.perf_counter()
+        by_id = {h.request.request_id: h for h in batch}
+        outcomes: list[Outcome] = []
         try:
-            with self._lock:
-                results = self.arbiter.decide_batch([h.request for h in batch], decided_step=tick.step)
+            # Each decision is answered as soon as it is made (after its D change is journaled); the audit
+            # records are sealed and published after the whole batch, off the vehicles' critical path.
+            for outcome in self.arbiter.decide_iter([h.request for h in batch], decided_step=tick.step):
+                outcomes.append(outcome)
+                self._journal_append(outcome.change)
+                held = by_id.pop(outcome.request.request_id)
+                self._reply(held, outcome.decision)
         except Exception as exc:
             log.exception("deciding the batch of step %d failed", tick.step - 1)
-            for held in batch:
+            for held in by_id.values():
                 self._answer_error(held, "internal_error", f"arbitration failed: {exc}")
-            return
-        by_id = {h.request.request_id: h for h in batch}
-        for decision, record in results:
-            self._answer(by_id[decision.request_id], decision, record)
+        self._audit(outcomes)
         log.info(
             "step %d: decided %d request(s) in %.2f ms: %s",
             tick.step - 1,
-            len(results),
+            len(outcomes),
             (time.perf_counter() - started) * 1000.0,
-            ", ".join(f"{d.vehicle_id}={d.kind}" for d, _ in results),
+            ", ".join(f"{o.request.vehicle_id}={o.kind}" for o in outcomes),
         )
+        if self._journal is not None and self._journal.needs_compaction:
+            self._journal.rewrite(self.arbiter.snapshot_entry())
 
     def _collect(self, request_ids: tuple[str, ...]) -> list[Held]:
         """The held requests of a closed step, waiting (bounded) for listed ones that are still in flight."""
@@ -308,21 +362,37 @@ class ArbiterNode:
 
     def _reject(self, held: Held, reason: str) -> None:
         with self._lock:
-            decision, record = self.arbiter.reject(held.request, reason, decided_step=self._last_step)
-        self._answer(held, decision, record)
+            outcome = self.arbiter.reject_outcome(held.request, reason, decided_step=self._last_step)
+        self._journal_append(outcome.change)
+        self._reply(held, outcome.decision)
+        self._audit([outcome])
 
-    def _answer(self, held: Held, decision: Decision, record: AuditRecord) -> None:
-        self._save_chain()  # before anything leaves the process: a restart must not reuse this seq
+    def _reply(self, held: Held, decision: Decision) -> None:
         try:
             bus.reply(held.query, decision)
         except Exception:
             log.exception("could not reply to %s", held.request.request_id)
         finally:
             held.query.drop()
-        try:
-            bus.publish(self.session, self._audit_key, record)
-        except Exception:
-            log.exception("could not publish audit record %s", record.record_id)
+
+    def _audit(self, outcomes: list[Outcome]) -> None:
+        """Seal the outcomes' records in order, journal the chain position, then publish them (BLOCK)."""
+        if not outcomes:
+            return
+        with self._lock:
+            records: list[AuditRecord] = [self.arbiter.seal(o) for o in outcomes]
+        # before anything is published: a restart must not reuse a published seq
+        self._journal_append(self.arbiter.chain_entry())
+        for record in records:
+            try:
+                self._audit_pub.put(encode(record))
+            except Exception:
+                log.exception("could not publish audit record %s", record.record_id)
+        if self._replay_log is not None:
+            for outcome in outcomes:
+                if outcome.replay is not None:
+                    self._replay_log.append(outcome.replay.model_dump_json())
+            self._replay_log.flush()
 
     def _answer_error(self, held: Held, code: str, message: str) -> None:
         log.info("request %s: %s: %s", held.request.request_id, code, message)

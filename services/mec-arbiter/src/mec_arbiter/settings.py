@@ -8,11 +8,12 @@ from importlib import metadata
 from pathlib import Path
 from typing import Literal
 
+from mindcavs_proto import LANE_CHANGE_S, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M
 from mindcavs_proto.settings import ZenohSettings
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import SettingsConfigDict
 
-from .domain import LANE_CHANGE_S, ArbiterLimits, LatencyParams
+from .domain import MAX_CANDIDATES, ArbiterLimits, LatencyParams
 
 # Settings that change decisions; they make up the config_version stamped on every audit record.
 DECISION_SETTINGS = (
@@ -26,6 +27,15 @@ DECISION_SETTINGS = (
     "max_horizon_s",
     "lane_change_s",
     "speed_tolerance_mps",
+    "min_headway_s",
+    "vehicle_length_m",
+    "position_margin_m",
+    "max_revision_extension_s",
+    "max_candidates",
+    "llm_url",
+    "llm_model",
+    "llm_max_tokens",
+    "llm_timeout_s",
 )
 
 
@@ -35,7 +45,9 @@ class ArbiterSettings(ZenohSettings):
     model_config = SettingsConfigDict(env_prefix="ARBITER_")
 
     mec_id: str = Field(default="mec-1", description="This MEC's id: audit key chunk, record ids, liveliness")
-    reasoner: Literal["rules"] = Field(default="rules", description="Arbitration reasoner (rules: validator-based)")
+    reasoner: Literal["rules", "llm"] = Field(
+        default="rules", description="Arbitration reasoner: rules (deterministic search) or llm (chat endpoint)"
+    )
     batch_wait_s: float = Field(
         default=2.0, gt=0, description="Max wall time to wait for a request a tick lists but that has not arrived"
     )
@@ -59,7 +71,9 @@ class ArbiterSettings(ZenohSettings):
     d_safe_m: float | None = Field(
         default=None, gt=0, description="Minimum longitudinal gap in a shared lane; unset = the scenario's d_safe_m"
     )
-    accel_limit_mps2: float = Field(default=6.0, gt=0, description="Acceleration bound (both directions) of plans")
+    accel_limit_mps2: float = Field(
+        default=MAX_ACCEL_MPS2, gt=0, description="Acceleration bound (both directions) of plans and occupancy"
+    )
     max_horizon_s: float = Field(default=120.0, gt=0, description="Longest intent horizon / plan duration accepted")
     lane_change_s: float = Field(
         default=LANE_CHANGE_S, gt=0, description="Time a lane change occupies both lanes in the occupancy model"
@@ -67,9 +81,36 @@ class ArbiterSettings(ZenohSettings):
     speed_tolerance_mps: float = Field(
         default=0.25, ge=0, description="Slack on the per-primitive speed-change feasibility check (sensor noise)"
     )
+    min_headway_s: float = Field(
+        default=0.8,
+        ge=0,
+        description="Same-lane following: centre distance >= vehicle length + this * follower speed",
+    )
+    vehicle_length_m: float = Field(default=VEHICLE_LENGTH_M, gt=0, description="Vehicle length in the headway rule")
+    position_margin_m: float = Field(
+        default=0.5, ge=0, description="Model-error margin added to the Euclidean and headway thresholds"
+    )
+    max_revision_extension_s: float = Field(
+        default=10.0, ge=0, description="How much longer than the intent's horizon a revised plan may last"
+    )
+    max_candidates: int = Field(
+        default=MAX_CANDIDATES, ge=1, le=1024, description="Most candidate revisions validated per request"
+    )
+    llm_url: str = Field(
+        default="http://127.0.0.1:8000/v1",
+        description="OpenAI-compatible base URL (…/v1) or full …/chat/completions URL of the llm reasoner",
+    )
+    llm_model: str = Field(default="gpt-4o-mini", description="Model name sent to the llm endpoint")
+    llm_api_key: SecretStr = Field(default=SecretStr(""), description="Bearer token for the llm endpoint (optional)")
+    llm_timeout_s: float = Field(default=2.0, gt=0, description="Wall-clock bound of one llm call; then rules")
+    llm_max_tokens: int = Field(default=400, ge=16, le=8192, description="Token bound of one llm answer")
+    replay_log: bool = Field(
+        default=True,
+        description="Write the replay context of every decision to STATE_DIR/<mec_id>-replay.jsonl (needs STATE_DIR)",
+    )
     state_dir: Path | None = Field(
         default=None,
-        description="Folder where the audit chain position (next seq, last hash) survives restarts; unset = none",
+        description="Folder of the durable state (journal of D and the audit chain position); unset = none",
     )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(default="INFO", description="Logging level")
 
@@ -88,6 +129,10 @@ class ArbiterSettings(ZenohSettings):
             max_horizon_s=self.max_horizon_s,
             lane_change_s=self.lane_change_s,
             speed_tolerance_mps=self.speed_tolerance_mps,
+            min_headway_s=self.min_headway_s,
+            vehicle_length_m=self.vehicle_length_m,
+            position_margin_m=self.position_margin_m,
+            max_revision_extension_s=self.max_revision_extension_s,
         )
 
     def latency(self) -> LatencyParams:
@@ -105,5 +150,7 @@ class ArbiterSettings(ZenohSettings):
         except metadata.PackageNotFoundError:
             version = "0+unknown"
         relevant = {name: getattr(self, name) for name in DECISION_SETTINGS}
+        if self.reasoner != "llm":  # the llm settings only matter to the llm reasoner
+            relevant = {k: v for k, v in relevant.items() if not k.startswith("llm_")}
         digest = hashlib.sha256(json.dumps(relevant, sort_keys=True).encode("utf-8")).hexdigest()[:12]
         return f"{version}+{digest}"

@@ -6,9 +6,17 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 
-from mindcavs_proto import BSM, ActivePlan, IntentRequest, RoadSpec
+from mindcavs_proto import (
+    BSM,
+    LANE_CHANGE_S,
+    MAX_PLAN_PRIMITIVES,
+    VEHICLE_LENGTH_M,
+    ActivePlan,
+    IntentRequest,
+    RoadSpec,
+)
 
-from .occupancy import ACCEL_LIMIT_MPS2, LANE_CHANGE_S
+from .occupancy import ACCEL_LIMIT_MPS2, SPEED_TAU_S, Dynamics, Occupancy
 
 
 @dataclass(frozen=True)
@@ -22,6 +30,24 @@ class ArbiterLimits:
     # Plans are built from the vehicle's (noisy) observation, the check starts from the BSM at the
     # effective step: this slack keeps a sensor-noise-sized speed mismatch from failing feasibility.
     speed_tolerance_mps: float = 0.25
+    # Same-lane following: centre distance >= vehicle length + min_headway_s * follower speed. A centre
+    # distance of d_safe = 5 m between 5 m cars is a 0 m bumper gap; this keeps a time gap as well.
+    min_headway_s: float = 0.8
+    vehicle_length_m: float = VEHICLE_LENGTH_M
+    # Model error budget added to the Euclidean and headway thresholds (lateral path, controller lag).
+    position_margin_m: float = 0.5
+    max_primitives: int = MAX_PLAN_PRIMITIVES
+    # A revision (delay, gap-opening phase) may make the plan last this much longer than the intent's horizon.
+    max_revision_extension_s: float = 10.0
+    speed_tau_s: float = SPEED_TAU_S
+
+    def dynamics(self, lane_width_m: float) -> Dynamics:
+        return Dynamics(
+            accel_limit_mps2=self.accel_limit_mps2,
+            speed_tau_s=self.speed_tau_s,
+            lane_change_s=self.lane_change_s,
+            lane_width_m=lane_width_m,
+        )
 
 
 @dataclass(frozen=True)
@@ -40,7 +66,9 @@ class ArbitrationContext:
     """Inputs besides the request: the run, road, latest world state, D, and when a decision would apply.
 
     `effective_step` is the step from which an approval would be executed; the requested plan's
-    occupancy starts there. `bsms` are the latest BSMs by vehicle id (the tick of `decided_step`).
+    occupancy starts there. `revision_effective_step` is the same for a revised plan (PLAN has a longer
+    modelled latency). `bsms` are the latest BSMs by vehicle id (the tick of `decided_step`).
+    `allow_revision` is False in FCFS mode.
     """
 
     run_id: str
@@ -50,10 +78,20 @@ class ArbitrationContext:
     effective_step: int
     bsms: Mapping[str, BSM] = field(default_factory=lambda: MappingProxyType({}))
     active_plans: tuple[ActivePlan, ...] = ()
+    revision_effective_step: int | None = None
+    allow_revision: bool = True
+    # Occupancies of the plans in `active_plans`, by vehicle id, precomputed by the arbiter (a cache only).
+    plan_occupancies: Mapping[str, Occupancy] = field(default_factory=lambda: MappingProxyType({}))
 
     def at_effective_step(self, effective_step: int) -> ArbitrationContext:
         """The same context for a decision taking effect at another step (e.g. a PLAN's longer latency)."""
         return replace(self, effective_step=effective_step)
+
+    def for_revision(self) -> ArbitrationContext:
+        """The context a revised plan (PLAN) is validated against."""
+        if self.revision_effective_step is None:
+            return self
+        return replace(self, effective_step=self.revision_effective_step)
 
     def active_plan_of(self, vehicle_id: str) -> ActivePlan | None:
         for active in self.active_plans:

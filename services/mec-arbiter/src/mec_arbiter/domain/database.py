@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 from mindcavs_proto import ActivePlan, IntentRequest
 
+from .occupancy import Occupancy
+
 MAX_REJECTIONS = 10_000  # keep memory bounded on long runs; rejections are in the audit stream anyway
 
 
@@ -28,6 +30,7 @@ class ActivePlanDB:
         self.dt_s = dt_s
         self._plans: dict[str, ActivePlan] = {}
         self._end_steps: dict[str, int] = {}
+        self._occupancies: dict[str, Occupancy] = {}
         self._rejections: deque[Rejection] = deque(maxlen=MAX_REJECTIONS)
 
     def __len__(self) -> int:
@@ -36,7 +39,7 @@ class ActivePlanDB:
     def __contains__(self, vehicle_id: object) -> bool:
         return vehicle_id in self._plans
 
-    def add(self, plan: ActivePlan, end_step: int | None = None) -> None:
+    def add(self, plan: ActivePlan, end_step: int | None = None, occupancy: Occupancy | None = None) -> None:
         """Make `plan` the vehicle's active plan (replacing its previous one) until `end_step` inclusive.
 
         `end_step` defaults to the start step plus the plan's duration; pass the occupancy's end when a
@@ -46,6 +49,10 @@ class ActivePlanDB:
             end_step = plan.start_step + int(round(plan.plan.duration_s / self.dt_s + 1e-9))
         self._plans[plan.vehicle_id] = plan
         self._end_steps[plan.vehicle_id] = end_step
+        if occupancy is not None:
+            self._occupancies[plan.vehicle_id] = occupancy
+        else:
+            self._occupancies.pop(plan.vehicle_id, None)
 
     def get(self, vehicle_id: str) -> ActivePlan | None:
         return self._plans.get(vehicle_id)
@@ -62,10 +69,17 @@ class ActivePlanDB:
         """Forget a vehicle's plan (it left the coverage region); returns it, if it had one."""
         return self._pop(vehicle_id) if vehicle_id in self._plans else None
 
-    def record_rejection(self, request: IntentRequest, reason: str) -> None:
-        self._rejections.append(
-            Rejection(request.vehicle_id, request.request_id, request.step, request.sim_time_s, reason)
-        )
+    def occupancies(self) -> dict[str, Occupancy]:
+        """Cached occupancies of the active plans, by vehicle id (a cache: may lack some)."""
+        return dict(self._occupancies)
+
+    def record_rejection(self, request: IntentRequest, reason: str) -> Rejection:
+        rejection = Rejection(request.vehicle_id, request.request_id, request.step, request.sim_time_s, reason)
+        self._rejections.append(rejection)
+        return rejection
+
+    def restore_rejection(self, rejection: Rejection) -> None:
+        self._rejections.append(rejection)
 
     @property
     def rejections(self) -> tuple[Rejection, ...]:
@@ -78,8 +92,10 @@ class ActivePlanDB:
     def clear(self) -> None:
         self._plans.clear()
         self._end_steps.clear()
+        self._occupancies.clear()
         self._rejections.clear()
 
     def _pop(self, vehicle_id: str) -> ActivePlan:
         self._end_steps.pop(vehicle_id, None)
+        self._occupancies.pop(vehicle_id, None)
         return self._plans.pop(vehicle_id)

@@ -50,6 +50,7 @@ class LatencyModel:
     ) -> None:
         self.params = LatencyParams(ack_s=ack_s, plan_s=plan_s, nack_s=nack_s, jitter_s=jitter_s)
         self._rng = np.random.default_rng(seed)
+        self.draws = 0  # how many draws were consumed (a restarted arbiter skips this many)
 
     @classmethod
     def from_params(cls, seed: int, params: LatencyParams) -> LatencyModel:
@@ -59,7 +60,13 @@ class LatencyModel:
         """Consume one draw for the next decision."""
         half_width_s = self.params.jitter_s
         jitter_s = float(self._rng.uniform(-half_width_s, half_width_s)) if half_width_s > 0 else 0.0
+        self.draws += 1
         return LatencyDraw(self.params, jitter_s)
+
+    def skip(self, n: int) -> None:
+        """Consume `n` draws (resume the stream where a previous process of the same run left it)."""
+        for _ in range(n):
+            self.draw()
 
     def sample(self, kind: DecisionKind) -> float:
         """Modelled latency of the next decision, of the given kind (consumes one draw)."""

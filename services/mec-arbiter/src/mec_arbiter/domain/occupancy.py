@@ -1,31 +1,60 @@
-"""Time-indexed occupancy Omega(t') = (lanes(t'), s(t')) of a plan or of a vehicle's current state (paper §V-B)."""
+"""Time-indexed occupancy Omega(t') = (lanes, s, y) of a plan or of a vehicle's current state (paper §V-B)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from mindcavs_proto import BSM, Plan
+from mindcavs_proto import BSM, LANE_CHANGE_S, MAX_ACCEL_MPS2, Plan
 
-LANE_CHANGE_S = 4.0  # [s] time a lane change occupies both lanes; placeholder until the measured value lands
-ACCEL_LIMIT_MPS2 = 6.0  # [m/s^2] highway-env's acceleration bound, used in both directions
+ACCEL_LIMIT_MPS2 = MAX_ACCEL_MPS2  # [m/s^2] the world's bound on |acceleration| (mindcavs_proto.dynamics)
+# [s] time constant of the world's speed controller: highway-env's ControlledVehicle.TAU_ACC (acceleration =
+# (target - speed) / TAU, clipped at ACCEL_LIMIT_MPS2). Not in proto yet; see docs/arbitration.md.
+SPEED_TAU_S = 0.6
+SUBSTEPS = 2  # the world integrates at 20 Hz under the 10 Hz lockstep (forward Euler, targets fixed per step)
+LANE_WIDTH_M = 4.0  # [m] default; plans use the road's lane width
+_EPS = 1e-9
+
+
+def steps(duration_s: float, dt_s: float) -> int:
+    """Whole steps in `duration_s` (the epsilon keeps 0.30000000000000004 / 0.1 from becoming 4)."""
+    return int(round(duration_s / dt_s + _EPS))
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """What the occupancy model assumes the executing vehicle does (the world's controller, see module doc)."""
+
+    accel_limit_mps2: float = ACCEL_LIMIT_MPS2
+    speed_tau_s: float = SPEED_TAU_S
+    lane_change_s: float = LANE_CHANGE_S
+    lane_width_m: float = LANE_WIDTH_M
+
+
+DEFAULT_DYNAMICS = Dynamics()
 
 
 @dataclass(frozen=True)
 class OccupancySample:
-    """One sample: at sim time `t_s` the vehicle's centre is at `s_m` and it occupies `lanes`."""
+    """One sample: at sim time `t_s` the vehicle's centre is at `s_m`, laterally within [y_lo, y_hi], in `lanes`."""
 
     t_s: float
     lanes: frozenset[int]
     s_m: float
+    y_lo_m: float
+    y_hi_m: float
 
 
 @dataclass(frozen=True, eq=False)
 class Occupancy:
     """Samples at `dt_s` from step `start_step` on; lanes are a contiguous interval [lane_lo, lane_hi].
 
-    Stored as arrays (one entry per step) so conflict checks are vectorised; `samples` gives the
-    sample view. Time is absolute sim time, on the step grid, so occupancies of different plans align.
+    `y_lo_m`/`y_hi_m` bound the lateral position of the vehicle's centre: a lane centre when it is in a
+    lane, the whole span between the two lane centres while it changes lanes (the world's controller
+    moves most of the way within 0.4-1.8 s, so any single modelled position would be optimistic for one
+    of the two lanes). Arrays have one entry per step, so conflict checks are vectorised. Time is
+    absolute sim time on the step grid, so occupancies of different plans align exactly.
     """
 
     start_step: int
@@ -34,6 +63,11 @@ class Occupancy:
     speed_mps: np.ndarray
     lane_lo: np.ndarray
     lane_hi: np.ndarray
+    y_lo_m: np.ndarray
+    y_hi_m: np.ndarray
+    # (lane_lo, lane_hi, y_lo, y_hi) where the vehicle is before the plan acts (its lane at the start): a
+    # pair already too close there is a pre-existing situation, one made too close by the plan is not.
+    base: tuple[int, int, float, float] | None = None
 
     def __len__(self) -> int:
         return int(self.s_m.shape[0])
@@ -54,11 +88,36 @@ class Occupancy:
     def lanes_at(self, index: int) -> frozenset[int]:
         return frozenset(range(int(self.lane_lo[index]), int(self.lane_hi[index]) + 1))
 
+    def index_of(self, step: int) -> int:
+        """Index of `step` clamped into this occupancy."""
+        return min(max(step - self.start_step, 0), len(self) - 1)
+
     @property
     def samples(self) -> tuple[OccupancySample, ...]:
         return tuple(
-            OccupancySample(t_s=self.t_s(i), lanes=self.lanes_at(i), s_m=float(self.s_m[i])) for i in range(len(self))
+            OccupancySample(
+                t_s=self.t_s(i),
+                lanes=self.lanes_at(i),
+                s_m=float(self.s_m[i]),
+                y_lo_m=float(self.y_lo_m[i]),
+                y_hi_m=float(self.y_hi_m[i]),
+            )
+            for i in range(len(self))
         )
+
+    def _arrays(self) -> tuple[np.ndarray, ...]:
+        return (self.s_m, self.speed_mps, self.lane_lo, self.lane_hi, self.y_lo_m, self.y_hi_m)
+
+    def window(self, first_step: int, last_step: int) -> Occupancy:
+        """Samples of steps [first_step, last_step]: cut, and extended at constant final speed and lanes."""
+        extended = self.extended_to(last_step)
+        lo = max(0, first_step - extended.start_step)
+        hi = last_step - extended.start_step + 1
+        if lo == 0 and hi >= len(extended):
+            return extended
+        s, v, llo, lhi, ylo, yhi = (a[lo:hi] for a in extended._arrays())
+        base = self.base if lo == 0 else None
+        return Occupancy(extended.start_step + lo, self.dt_s, s, v, llo, lhi, ylo, yhi, base)
 
     def extended_to(self, end_step: int) -> Occupancy:
         """Continue at the final speed in the final lanes up to `end_step` (what a vehicle does after its plan)."""
@@ -74,6 +133,9 @@ class Occupancy:
             speed_mps=np.concatenate([self.speed_mps, np.full(extra, v)]),
             lane_lo=np.concatenate([self.lane_lo, np.full(extra, self.lane_lo[-1])]),
             lane_hi=np.concatenate([self.lane_hi, np.full(extra, self.lane_hi[-1])]),
+            y_lo_m=np.concatenate([self.y_lo_m, np.full(extra, self.y_lo_m[-1])]),
+            y_hi_m=np.concatenate([self.y_hi_m, np.full(extra, self.y_hi_m[-1])]),
+            base=self.base,
         )
 
     def followed_by(self, later: Occupancy) -> Occupancy:
@@ -82,45 +144,76 @@ class Occupancy:
         if keep == 0:
             return later
         return Occupancy(
-            start_step=self.start_step,
-            dt_s=self.dt_s,
-            s_m=np.concatenate([self.s_m[:keep], later.s_m]),
-            speed_mps=np.concatenate([self.speed_mps[:keep], later.speed_mps]),
-            lane_lo=np.concatenate([self.lane_lo[:keep], later.lane_lo]),
-            lane_hi=np.concatenate([self.lane_hi[:keep], later.lane_hi]),
+            self.start_step,
+            self.dt_s,
+            *(
+                np.concatenate([mine[:keep], theirs])
+                for mine, theirs in zip(self._arrays(), later._arrays(), strict=True)
+            ),
         )
 
-
-@dataclass(frozen=True)
-class Conflict:
-    """The first time two occupancies share a lane closer than d_safe."""
-
-    t_s: float
-    lane: int
-    gap_m: float
-
-
-def first_conflict(a: Occupancy, b: Occupancy, d_safe_m: float) -> Conflict | None:
-    """First common step where `a` and `b` share a lane and |s_a - s_b| < d_safe_m; None if never."""
-    lo_step = max(a.start_step, b.start_step)
-    hi_step = min(a.end_step, b.end_step)
-    if hi_step < lo_step:
-        return None
-    ia = slice(lo_step - a.start_step, hi_step - a.start_step + 1)
-    ib = slice(lo_step - b.start_step, hi_step - b.start_step + 1)
-    shared = (a.lane_lo[ia] <= b.lane_hi[ib]) & (b.lane_lo[ib] <= a.lane_hi[ia])
-    gap = np.abs(a.s_m[ia] - b.s_m[ib])
-    hits = np.flatnonzero(shared & (gap < d_safe_m))
-    if hits.size == 0:
-        return None
-    i = int(hits[0])
-    lane = int(max(a.lane_lo[ia][i], b.lane_lo[ib][i]))
-    return Conflict(t_s=(lo_step + i) * a.dt_s, lane=lane, gap_m=float(gap[i]))
+    def shifted_from(self, step: int, ds_m: float) -> Occupancy:
+        """The same occupancy with `ds_m` added to s from `step` on (re-anchoring a plan on a fresh BSM)."""
+        if ds_m == 0.0:
+            return self
+        s = self.s_m.copy()
+        s[max(0, step - self.start_step) :] += ds_m
+        return Occupancy(self.start_step, self.dt_s, s, *self._arrays()[1:], base=self.base)
 
 
-def _steps(duration_s: float, dt_s: float) -> int:
-    # Round to the step grid; the epsilon keeps 0.30000000000000004 / 0.1 from becoming 4 steps.
-    return int(round(duration_s / dt_s + 1e-9))
+def _lane_y(lane: np.ndarray | int, lane_width_m: float) -> np.ndarray | float:
+    return (lane - 1) * lane_width_m
+
+
+def speed_profile(v0: float, targets: list[tuple[float, int]], dt_s: float, dynamics: Dynamics) -> np.ndarray:
+    """Speeds and distances at every step boundary: shape (2, 1 + total steps), row 0 speed, row 1 distance.
+
+    `targets` is a list of (target speed, number of steps). The world tracks the target with
+    a = clip((target - v) / tau, +-accel_limit), integrated by forward Euler at SUBSTEPS per step
+    (position first, with the speed before the update). This is computed in closed form per segment:
+    a constant-acceleration phase while the demanded acceleration is clipped, then the geometric
+    approach of the linear controller.
+    """
+    h = dt_s / SUBSTEPS
+    tau, a_max = dynamics.speed_tau_s, dynamics.accel_limit_mps2
+    r = 1.0 - h / tau
+    merged: list[list[float]] = []
+    for target, n in targets:
+        if n <= 0:
+            continue
+        if merged and abs(merged[-1][0] - target) < _EPS:
+            merged[-1][1] += n
+        else:
+            merged.append([target, n])
+    total_sub = SUBSTEPS * sum(int(n) for _, n in merged)
+    v_sub = np.empty(total_sub + 1)
+    v_sub[0] = v0
+    j0 = 0
+    v = v0
+    band = a_max * tau
+    for target, n in merged:
+        m = SUBSTEPS * int(n)
+        gap = target - v
+        out = v_sub[j0 + 1 : j0 + m + 1]
+        if abs(gap) < 1e-12:
+            out[:] = v
+        elif abs(gap) > band + _EPS:
+            clipped = min(m, math.ceil((abs(gap) - band) / (a_max * h) - _EPS))
+            step = math.copysign(a_max * h, gap)
+            out[:clipped] = v + step * np.arange(1, clipped + 1)
+            v_c = v + step * clipped
+            out[clipped:] = target - (target - v_c) * r ** np.arange(1, m - clipped + 1)
+        else:
+            out[:] = target - gap * r ** np.arange(1, m + 1)
+        j0 += m
+        v = float(out[-1])
+    speeds = v_sub[::SUBSTEPS]
+    # distance at each step boundary: h * (sum of the substep speeds before it)
+    csum = np.cumsum(v_sub[:-1]) * h
+    dist = np.empty(speeds.shape[0])
+    dist[0] = 0.0
+    dist[1:] = csum[SUBSTEPS - 1 :: SUBSTEPS]
+    return np.vstack([speeds, dist])
 
 
 def plan_occupancy(
@@ -130,26 +223,24 @@ def plan_occupancy(
     start_speed_mps: float,
     start_time_s: float,
     dt_s: float,
-    accel_limit_mps2: float = ACCEL_LIMIT_MPS2,
-    *,
-    lane_change_s: float = LANE_CHANGE_S,
+    dynamics: Dynamics = DEFAULT_DYNAMICS,
 ) -> Occupancy:
     """Occupancy of `plan` executed from the given state at `start_time_s`.
 
-    Primitives run in order for their `hold_s`. Speed moves toward each primitive's `speed_mps` at
-    `accel_limit_mps2` (both directions). A primitive whose `target_lane` differs from the lane the
-    vehicle is heading to starts a lane change that occupies both lanes (every lane in between, for a
-    malformed jump) for `lane_change_s`, then the new lane. Lane changes are sequential: one that is
-    asked for while another is still running starts when that one ends. The occupancy covers the
-    plan's duration, or longer when the last lane change ends after it.
+    Primitives run in order for their `hold_s` (rounded cumulatively to the step grid, as the vehicle's
+    executor does); the world's speed controller tracks each primitive's `speed_mps` (see
+    `speed_profile`). A primitive whose `target_lane` differs from the lane the vehicle is heading to
+    starts a lane change that occupies both lanes (every lane in between, for a malformed jump) for
+    `dynamics.lane_change_s`, with the centre anywhere between the two lane centres, then the new lane.
+    Lane changes are sequential: one that is asked for while another is still running starts when that
+    one ends. The occupancy covers the plan's duration, or longer when the last lane change ends after it.
     """
-    start_step = _steps(start_time_s, dt_s)
-    bounds = np.cumsum([_steps(p.hold_s, dt_s) for p in plan.primitives])
+    start_step = steps(start_time_s, dt_s)
+    bounds = np.array([steps(c, dt_s) for c in np.cumsum([p.hold_s for p in plan.primitives])], dtype=np.int64)
     starts = np.concatenate([[0], bounds[:-1]])
-    change_steps = max(1, _steps(lane_change_s, dt_s))
+    change_steps = max(1, steps(dynamics.lane_change_s, dt_s))
 
-    # Lane changes as (first step, last step exclusive, from lane, to lane), sequential.
-    changes: list[tuple[int, int, int, int]] = []
+    changes: list[tuple[int, int, int, int]] = []  # (first step, end step exclusive, from lane, to lane)
     heading_lane = start_lane
     free_at = 0
     for primitive, first in zip(plan.primitives, starts, strict=True):
@@ -168,33 +259,51 @@ def plan_occupancy(
         lane_lo[end:] = to_lane
         lane_hi[end:] = to_lane
 
-    # Within each primitive the speed ramps linearly toward its target at the limit, then holds it;
-    # the last primitive's target also holds while a late lane change finishes.
-    v = np.empty(n_steps + 1)
-    v[0] = start_speed_mps
-    ends = np.append(bounds[:-1], n_steps)
-    dv_per_step = accel_limit_mps2 * dt_s
-    for primitive, first, end in zip(plan.primitives, starts, ends, strict=True):
-        first, end = int(first), int(end)
-        if end <= first:
-            continue
-        delta = primitive.speed_mps - v[first]
-        ramp = np.minimum(dv_per_step * np.arange(1, end - first + 1), abs(delta))
-        v[first + 1 : end + 1] = v[first] + np.copysign(ramp, delta)
-    # Trapezoidal integration: exact for constant acceleration within a step.
-    s = start_x_m + np.concatenate([[0.0], np.cumsum(0.5 * (v[:-1] + v[1:]) * dt_s)])
-    return Occupancy(start_step=start_step, dt_s=dt_s, s_m=s, speed_mps=v, lane_lo=lane_lo, lane_hi=lane_hi)
-
-
-def state_occupancy(bsm: BSM, horizon_s: float, dt_s: float) -> Occupancy:
-    """Constant speed in the current lane from the BSM's time for `horizon_s` (vehicles without an active plan)."""
-    n = _steps(horizon_s, dt_s)
-    k = np.arange(n + 1)
+    segments = [(p.speed_mps, int(b - a)) for p, a, b in zip(plan.primitives, starts, bounds, strict=True)]
+    if n_steps > bounds[-1]:  # the last target also holds while a late lane change finishes
+        segments.append((plan.primitives[-1].speed_mps, int(n_steps - bounds[-1])))
+    profile = speed_profile(start_speed_mps, segments, dt_s, dynamics)
+    w = dynamics.lane_width_m
+    y0 = (start_lane - 1) * w
     return Occupancy(
-        start_step=_steps(bsm.sim_time_s, dt_s),
+        start_step=start_step,
+        dt_s=dt_s,
+        s_m=start_x_m + profile[1],
+        speed_mps=profile[0],
+        lane_lo=lane_lo,
+        lane_hi=lane_hi,
+        y_lo_m=(lane_lo - 1) * w,
+        y_hi_m=(lane_hi - 1) * w,
+        base=(start_lane, start_lane, y0, y0),
+    )
+
+
+def state_occupancy(
+    bsm: BSM, horizon_s: float, dt_s: float, lane_width_m: float = LANE_WIDTH_M, lanes_count: int | None = None
+) -> Occupancy:
+    """Constant speed from the BSM's time for `horizon_s` (vehicles without an active plan).
+
+    Laterally the vehicle is where the BSM says; if that is off its lane's centre (it is changing lanes,
+    or drifting) it is counted anywhere between there and that centre, and in every lane its body
+    overlaps, for the whole prediction.
+    """
+    n = steps(horizon_s, dt_s)
+    k = np.arange(n + 1)
+    centre = _lane_y(bsm.lane, lane_width_m)
+    y_lo, y_hi = min(bsm.y_m, centre), max(bsm.y_m, centre)
+    half_lane, half_body = lane_width_m / 2, bsm.width_m / 2
+    lo = max(1, math.floor((y_lo - half_body + half_lane) / lane_width_m + _EPS) + 1)
+    hi = math.ceil((y_hi + half_body + half_lane) / lane_width_m - _EPS)
+    lo, hi = min(lo, bsm.lane), max(hi, bsm.lane)
+    if lanes_count is not None:
+        hi = max(bsm.lane, min(hi, lanes_count + 1))
+    return Occupancy(
+        start_step=steps(bsm.sim_time_s, dt_s),
         dt_s=dt_s,
         s_m=bsm.x_m + bsm.speed_mps * dt_s * k,
         speed_mps=np.full(n + 1, bsm.speed_mps),
-        lane_lo=np.full(n + 1, bsm.lane, dtype=np.int64),
-        lane_hi=np.full(n + 1, bsm.lane, dtype=np.int64),
+        lane_lo=np.full(n + 1, lo, dtype=np.int64),
+        lane_hi=np.full(n + 1, hi, dtype=np.int64),
+        y_lo_m=np.full(n + 1, y_lo),
+        y_hi_m=np.full(n + 1, y_hi),
     )

@@ -2,23 +2,35 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
-from mindcavs_proto import BSM, ActivePlan, IntentRequest, Plan, ValidatorVerdict
+import numpy as np
+from mindcavs_proto import BSM, SCHEMA_VERSION, ActivePlan, IntentRequest, Plan, ValidatorVerdict
 
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
-from .occupancy import Occupancy, first_conflict, plan_occupancy, state_occupancy
+from .occupancy import Occupancy, plan_occupancy, state_occupancy, steps
+from .traffic import Prediction, SafetyRules, Traffic
 
 _EPS = 1e-9
+MAX_REASONS = 8  # a verdict lists at most this many reasons (a garbage plan can have one per primitive)
+
+
+def rules_of(limits: ArbiterLimits) -> SafetyRules:
+    return SafetyRules(
+        d_safe_m=limits.d_safe_m,
+        min_headway_s=limits.min_headway_s,
+        vehicle_length_m=limits.vehicle_length_m,
+        margin_m=limits.position_margin_m,
+    )
 
 
 @dataclass(frozen=True)
-class Prediction:
-    """Predicted occupancy of another vehicle and where it came from ("plan" in D, or "state")."""
+class Check:
+    """Everything the validator worked out for one plan (the revision search reuses it)."""
 
-    vehicle_id: str
-    occupancy: Occupancy
-    source: str
+    verdict: ValidatorVerdict
+    occupancy: Occupancy | None = None
 
 
 def validate(
@@ -26,52 +38,90 @@ def validate(
     context: ArbitrationContext,
     limits: ArbiterLimits,
     plan: Plan | None = None,
+    *,
+    traffic: Traffic | None = None,
+    revised: bool = False,
 ) -> ValidatorVerdict:
     """Check `plan` (default: the request's own) for `request`'s vehicle against the context.
 
     Pure and deterministic. A plan that is not well-formed is refused with every reason found and is
-    not checked for conflicts (its occupancy would not mean anything). A well-formed plan conflicts
-    with another vehicle when, at some common step, they share a lane and |delta s| < d_safe; every
-    active plan in D and the constant-speed prediction of every other vehicle without one are checked.
+    not checked for conflicts (its occupancy would not mean anything). A well-formed plan is checked
+    against every active plan in D and the constant-speed prediction of every other vehicle without one,
+    with the rules of `SafetyRules` (same lane |delta s| < d_safe, same-lane headway, Euclidean distance).
+    `traffic` may be passed when it was already built for this context (the revision search does).
+    `revised` marks a plan the arbiter proposes instead of the vehicle's (it may outlast the horizon by
+    `limits.max_revision_extension_s`).
     """
-    plan = plan if plan is not None else request.plan
-    start = start_state(request, context)
-    reasons = _form_reasons(request, plan, start, context, limits)
-    if reasons:
-        return ValidatorVerdict(ok=False, reasons=tuple(reasons))
+    return check(request, context, limits, plan, traffic=traffic, revised=revised).verdict
 
-    own = plan_occupancy(
+
+def check(
+    request: IntentRequest,
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    plan: Plan | None = None,
+    *,
+    traffic: Traffic | None = None,
+    revised: bool = False,
+    plan_occupancies: dict[str, Occupancy] | None = None,
+) -> Check:
+    """`validate`, also returning the plan's occupancy."""
+    plan = plan if plan is not None else request.plan
+    request_reasons = request_form_reasons(request, context, limits)
+    if request_reasons:
+        return Check(ValidatorVerdict(ok=False, reasons=tuple(request_reasons[:MAX_REASONS])))
+    start = start_state(request, context)
+    extension = limits.max_revision_extension_s if revised else 0.0
+    reasons = plan_form_reasons(request, plan, start, context, limits, horizon_extension_s=extension)
+    if reasons:
+        return Check(ValidatorVerdict(ok=False, reasons=tuple(reasons[:MAX_REASONS])))
+    own = own_occupancy(plan, start, context, limits)
+    exit_reason = _exit_reason(own, context)
+    if exit_reason:
+        return Check(ValidatorVerdict(ok=False, reasons=(exit_reason,)), own)
+    if traffic is None:
+        traffic = build_traffic(context, limits, request.vehicle_id, own.start_step, own.end_step, plan_occupancies)
+    verdict = conflict_verdict(own, traffic, limits, start.sim_time_s)
+    return Check(verdict, own)
+
+
+def conflict_verdict(own: Occupancy, traffic: Traffic, limits: ArbiterLimits, start_time_s: float) -> ValidatorVerdict:
+    """OK, or the first conflict with each vehicle that has one."""
+    reach = _reach_m(limits, own, traffic)
+    s_lo = float(own.s_m[0]) - reach
+    s_hi = float(own.s_m[-1]) + reach
+    conflicts = traffic.near(s_lo, s_hi).conflicts(own, rules_of(limits))
+    if not conflicts:
+        return ValidatorVerdict(ok=True)
+    return ValidatorVerdict(
+        ok=False,
+        reasons=tuple(c.describe(start_time_s) for c in conflicts[:MAX_REASONS]),
+        conflicts_with=tuple(c.vehicle_id for c in conflicts),
+    )
+
+
+def _reach_m(limits: ArbiterLimits, own: Occupancy, traffic: Traffic) -> float:
+    # The largest centre distance at which any rule can bite: headway at the fastest speed, plus margins.
+    v_max = max(float(own.speed_mps.max()), traffic.v_max)
+    return limits.vehicle_length_m + limits.min_headway_s * v_max + limits.position_margin_m + limits.d_safe_m
+
+
+def own_occupancy(plan: Plan, start: StartState, context: ArbitrationContext, limits: ArbiterLimits) -> Occupancy:
+    """Occupancy of `plan` for the requester, from its start state at the effective step."""
+    return plan_occupancy(
         plan,
         start.x_m,
         start.lane,
         start.speed_mps,
         start.sim_time_s,
         context.dt_s,
-        limits.accel_limit_mps2,
-        lane_change_s=limits.lane_change_s,
+        limits.dynamics(context.road.lane_width_m),
     )
-    exit_reason = _exit_reason(own, context)
-    if exit_reason:
-        return ValidatorVerdict(ok=False, reasons=(exit_reason,))
-
-    conflict_reasons: list[str] = []
-    conflicts_with: list[str] = []
-    for other in predict_others(context, limits, exclude=request.vehicle_id, until_step=own.end_step):
-        hit = first_conflict(own, other.occupancy, limits.d_safe_m)
-        if hit is None:
-            continue
-        what = "the approved plan of " if other.source == "plan" else ""
-        conflict_reasons.append(
-            f"conflict with {what}{other.vehicle_id} in lane {hit.lane} at t=+{hit.t_s - start.sim_time_s:.1f} s "
-            f"(gap {hit.gap_m:.1f} m < {limits.d_safe_m:.1f} m)"
-        )
-        conflicts_with.append(other.vehicle_id)
-    if conflict_reasons:
-        return ValidatorVerdict(ok=False, reasons=tuple(conflict_reasons), conflicts_with=tuple(conflicts_with))
-    return ValidatorVerdict(ok=True)
 
 
-def active_plan_occupancy(active: ActivePlan, dt_s: float, limits: ArbiterLimits) -> Occupancy:
+def active_plan_occupancy(
+    active: ActivePlan, dt_s: float, limits: ArbiterLimits, lane_width_m: float = 4.0
+) -> Occupancy:
     """Occupancy of a plan in D from the state it was approved to start from."""
     return plan_occupancy(
         active.plan,
@@ -80,61 +130,141 @@ def active_plan_occupancy(active: ActivePlan, dt_s: float, limits: ArbiterLimits
         active.start_speed_mps,
         active.start_sim_time_s,
         dt_s,
-        limits.accel_limit_mps2,
-        lane_change_s=limits.lane_change_s,
+        limits.dynamics(lane_width_m),
     )
 
 
 def predict_others(
-    context: ArbitrationContext, limits: ArbiterLimits, exclude: str, until_step: int
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    exclude: str,
+    until_step: int,
+    plan_occupancies: dict[str, Occupancy] | None = None,
 ) -> list[Prediction]:
     """Predicted occupancy of every vehicle but `exclude` up to `until_step`, sorted by vehicle id.
 
-    A vehicle with a plan in D follows its latest BSM until the plan starts, then the plan, then
-    constant speed in its final lane. A vehicle without one keeps lane and speed from its latest BSM.
+    A vehicle with a plan in D follows its latest BSM until the plan starts, then the plan (shifted by
+    how far the vehicle is off its plan at the BSM, once the plan runs), then constant speed in its
+    final lane. A vehicle without one keeps lane and speed from its latest BSM.
+    `plan_occupancies` may hold precomputed plan occupancies by vehicle id (default: the context's cache).
     """
+    if plan_occupancies is None:
+        plan_occupancies = dict(context.plan_occupancies)
     predictions: list[Prediction] = []
     plans = {p.vehicle_id: p for p in context.active_plans if p.vehicle_id != exclude}
+    width = context.road.lane_width_m
     for vehicle_id in sorted(set(plans) | {v for v in context.bsms if v != exclude}):
         bsm = context.bsms.get(vehicle_id)
         active = plans.get(vehicle_id)
         if active is not None:
-            occupancy = active_plan_occupancy(active, context.dt_s, limits)
-            if bsm is not None and _bsm_step(bsm, context.dt_s) < occupancy.start_step:
-                occupancy = _from_bsm(bsm, until_step, context.dt_s).followed_by(occupancy)
+            occupancy = plan_occupancies.get(vehicle_id)
+            if occupancy is None or len(occupancy) == 0:
+                occupancy = active_plan_occupancy(active, context.dt_s, limits, width)
+            if bsm is not None:
+                bsm_step = _bsm_step(bsm, context.dt_s)
+                if bsm_step < occupancy.start_step:
+                    occupancy = _from_bsm(bsm, until_step, context).followed_by(occupancy)
+                elif bsm_step <= occupancy.end_step:
+                    drift = bsm.x_m - float(occupancy.s_m[bsm_step - occupancy.start_step])
+                    occupancy = occupancy.shifted_from(bsm_step, drift)
             predictions.append(Prediction(vehicle_id, occupancy.extended_to(until_step), "plan"))
         elif bsm is not None:
-            predictions.append(Prediction(vehicle_id, _from_bsm(bsm, until_step, context.dt_s), "state"))
+            predictions.append(Prediction(vehicle_id, _from_bsm(bsm, until_step, context), "state"))
     return predictions
 
 
+def build_traffic(
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    exclude: str,
+    first_step: int,
+    last_step: int,
+    plan_occupancies: dict[str, Occupancy] | None = None,
+) -> Traffic:
+    """The other vehicles' predictions packed over [first_step, last_step]."""
+    return Traffic(predict_others(context, limits, exclude, last_step, plan_occupancies), first_step, last_step)
+
+
 def _bsm_step(bsm: BSM, dt_s: float) -> int:
-    return int(round(bsm.sim_time_s / dt_s + _EPS))
+    return steps(bsm.sim_time_s, dt_s)
 
 
-def _from_bsm(bsm: BSM, until_step: int, dt_s: float) -> Occupancy:
-    horizon_s = max(0, until_step - _bsm_step(bsm, dt_s)) * dt_s
-    return state_occupancy(bsm, horizon_s, dt_s)
+def _from_bsm(bsm: BSM, until_step: int, context: ArbitrationContext) -> Occupancy:
+    horizon_s = max(0, until_step - _bsm_step(bsm, context.dt_s)) * context.dt_s
+    return state_occupancy(bsm, horizon_s, context.dt_s, context.road.lane_width_m, context.road.lanes_count)
 
 
-def _form_reasons(
-    request: IntentRequest, plan: Plan, start: StartState, context: ArbitrationContext, limits: ArbiterLimits
-) -> list[str]:
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def request_form_reasons(request: IntentRequest, context: ArbitrationContext, limits: ArbiterLimits) -> list[str]:
+    """What is wrong with the request itself (not its plan): run, versions, observation, intent numbers."""
     reasons: list[str] = []
+    if request.schema_version != SCHEMA_VERSION:
+        reasons.append(f"schema_version {request.schema_version} is not supported (expected {SCHEMA_VERSION})")
+    if request.observation.schema_version != SCHEMA_VERSION:
+        reasons.append(f"observation schema_version {request.observation.schema_version} is not supported")
     if request.run_id != context.run_id:
         reasons.append(f"request is for run {request.run_id!r}, the current run is {context.run_id!r}")
-    if request.observation.vehicle_id != request.vehicle_id:
+    obs = request.observation
+    if obs.vehicle_id != request.vehicle_id:
+        reasons.append(f"observation is of vehicle {obs.vehicle_id!r}, the request of {request.vehicle_id!r}")
+    if not _finite(obs.x_m, obs.y_m, obs.speed_mps, obs.heading_rad, obs.sim_time_s, request.sim_time_s):
+        reasons.append("observation has a non-finite number (NaN or infinity)")
+    elif obs.speed_mps < 0:
+        reasons.append(f"observation speed {obs.speed_mps:.2f} m/s is negative")
+    intent = request.intent
+    c = intent.constraints
+    if not _finite(intent.horizon_s, c.min_gap_m, c.max_accel_mps2, c.max_decel_mps2, c.max_speed_mps):
+        reasons.append("intent has a non-finite number (NaN or infinity)")
+    elif intent.horizon_s > limits.max_horizon_s + _EPS:
+        reasons.append(f"horizon {intent.horizon_s:.1f} s exceeds the maximum {limits.max_horizon_s:.1f} s")
+    if obs.lane not in context.valid_lanes:
         reasons.append(
-            f"observation is of vehicle {request.observation.vehicle_id!r}, the request of {request.vehicle_id!r}"
+            f"observed lane {obs.lane} is outside {context.valid_lanes.start}..{context.valid_lanes.stop - 1}"
         )
+    return reasons
+
+
+def plan_form_reasons(
+    request: IntentRequest,
+    plan: Plan,
+    start: StartState,
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    horizon_extension_s: float = 0.0,
+) -> list[str]:
+    """Well-formedness and kinematic feasibility of `plan` from `start` (empty: fine).
+
+    A revised plan may last up to `horizon_extension_s` longer than the intent's horizon (a delay
+    makes it longer); the vehicle's own plan may not.
+    """
+    reasons: list[str] = []
+    if len(plan.primitives) > limits.max_primitives:
+        reasons.append(f"plan has {len(plan.primitives)} primitives, more than the maximum {limits.max_primitives}")
+        return reasons
+    if not _finite(start.x_m, start.speed_mps):
+        reasons.append("the vehicle's state has a non-finite number (NaN or infinity)")
+        return reasons
+    for i, p in enumerate(plan.primitives, start=1):
+        if not _finite(p.speed_mps, p.hold_s):
+            reasons.append(f"primitive {i}: non-finite speed or hold (NaN or infinity)")
+        elif p.hold_s <= 0:
+            reasons.append(f"primitive {i}: hold {p.hold_s} s is not positive")
+        elif p.speed_mps < 0:
+            reasons.append(f"primitive {i}: speed {p.speed_mps} m/s is negative")
+    if reasons:
+        return reasons
 
     intent = request.intent
     constraints = intent.constraints
-    if intent.horizon_s > limits.max_horizon_s + _EPS:
-        reasons.append(f"horizon {intent.horizon_s:.1f} s exceeds the maximum {limits.max_horizon_s:.1f} s")
     duration_s = plan.duration_s
-    if duration_s > intent.horizon_s + context.dt_s + _EPS:
-        reasons.append(f"plan lasts {duration_s:.1f} s, longer than the intent's horizon {intent.horizon_s:.1f} s")
+    if duration_s > intent.horizon_s + horizon_extension_s + context.dt_s + _EPS:
+        extra = f" + {horizon_extension_s:.1f} s allowed for a revision" if horizon_extension_s else ""
+        reasons.append(
+            f"plan lasts {duration_s:.1f} s, longer than the intent's horizon {intent.horizon_s:.1f} s{extra}"
+        )
     if duration_s > limits.max_horizon_s + _EPS:
         reasons.append(f"plan lasts {duration_s:.1f} s, longer than the maximum {limits.max_horizon_s:.1f} s")
 
@@ -177,11 +307,12 @@ def _exit_reason(own: Occupancy, context: ArbitrationContext) -> str | None:
     if exit_spec is None or exit_lane is None:
         return None
     end_x_m = exit_spec.start_x_m + exit_spec.length_m
-    for i in range(len(own)):
-        entering = own.lane_hi[i] == exit_lane and own.lane_lo[i] < exit_lane
-        if entering and not exit_spec.start_x_m <= own.s_m[i] <= end_x_m:
-            return (
-                f"lane change into exit lane {exit_lane} at x={own.s_m[i]:.1f} m, "
-                f"but the exit lane only exists for x in [{exit_spec.start_x_m:.1f}, {end_x_m:.1f}] m"
-            )
+    entering = (own.lane_hi == exit_lane) & (own.lane_lo < exit_lane)
+    outside = entering & ((own.s_m < exit_spec.start_x_m) | (own.s_m > end_x_m))
+    if outside.any():
+        i = int(np.argmax(outside))
+        return (
+            f"lane change into exit lane {exit_lane} at x={own.s_m[i]:.1f} m, "
+            f"but the exit lane only exists for x in [{exit_spec.start_x_m:.1f}, {end_x_m:.1f}] m"
+        )
     return None

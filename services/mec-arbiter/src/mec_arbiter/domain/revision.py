@@ -1,0 +1,295 @@
+"""Plan revision (paper §V-B): candidate revisions of a conflicting plan, validated, scored by U = a*v - b*B - g*Phi."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+from mindcavs_proto import IntentRequest, Plan, PlanPrimitive, ReachLaneGoal, TakeExitGoal
+
+from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
+from .occupancy import Occupancy
+from .traffic import Traffic
+from .validator import build_traffic, conflict_verdict, own_occupancy, plan_form_reasons
+
+DELAY_STEP_S = 0.5  # [s] delay granularity of the first lane change
+MAX_DELAY_STEPS = 12  # up to 6 s of delay
+SPEED_DELTAS_MPS = (2.0, 4.0, -2.0, -4.0)  # gap-opening speed changes, clipped to [0, limit]
+OPEN_HOLDS_S = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0)  # how long the gap-opening phase lasts
+SPLIT_HOLDS_S = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0)  # hold in each intermediate lane of a multi-lane change
+PARTIAL_DELAYS_S = (0.0, 1.0, 2.0, 3.0)  # delays tried for plans that stop short of the goal
+PARTIAL_CRUISE_S = 2.0  # [s] hold in the lane a partial plan stops in
+MAX_CANDIDATES = 64
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class UtilityWeights:
+    """Weights of the paper's utility U = alpha * v - beta * B - gamma * Phi (docs/arbitration.md)."""
+
+    alpha: float = 1.0  # per m/s of mean speed over the common window
+    beta: float = 1.0  # per unnecessary-braking event (speed drop > delta_b within 1 s, nobody within d_conf)
+    gamma: float = 2.0  # per unit of proximity penalty Phi in [0, 1]
+    delta_b_mps: float = 5.0 / 3.6
+    d_conf_m: float = 50.0
+    braking_window_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One candidate revision: how it was made, the plan, and how far it gets toward the goal."""
+
+    index: int
+    family: str
+    label: str
+    primitives: tuple[PlanPrimitive, ...]
+    progress: int  # lane changes toward the requested plan's final lane that the candidate completes
+
+
+@dataclass(frozen=True)
+class Scored:
+    candidate: Candidate
+    plan: Plan
+    occupancy: Occupancy
+    utility: float
+    mean_speed_mps: float
+    braking: int
+    proximity: float
+    goal_time_s: float
+
+    def key(self) -> tuple[float, float, float, int]:
+        """Larger is better: progress, utility, earlier goal lane, earlier candidate (deterministic)."""
+        return (self.candidate.progress, round(self.utility, 9), -round(self.goal_time_s, 9), -self.candidate.index)
+
+
+@dataclass(frozen=True)
+class RevisionResult:
+    """The best validated revision (None: none passed), how many candidates were tried, and who blocked."""
+
+    best: Scored | None
+    tried: int
+    finalists: tuple[Scored, ...]
+    blocking: tuple[str, ...]
+
+
+def goal_lane(request: IntentRequest, lanes_count: int, exit_lane: int | None) -> int | None:
+    goal = request.intent.goal
+    if isinstance(goal, ReachLaneGoal):
+        return goal.target_lane(lanes_count)
+    if isinstance(goal, TakeExitGoal):
+        return exit_lane
+    return None
+
+
+def _prim(lane: int, speed: float, hold: float) -> PlanPrimitive:
+    # model_construct: candidates are built from already-valid numbers; the winner is rebuilt with validation.
+    return PlanPrimitive.model_construct(target_lane=lane, speed_mps=speed, hold_s=round(hold, 6))
+
+
+def generate(request: IntentRequest, start: StartState, context: ArbitrationContext) -> Iterator[Candidate]:
+    """Candidate revisions of the request's plan, family by family, each family in increasing deviation.
+
+    Families: delay the first lane change; change speed (+-2, +-4 m/s within the limits) for a gap-opening
+    phase, then change lanes at that speed; hold in each intermediate lane of a multi-lane change; stop
+    short of the final lane (partial progress, with delays). See docs/arbitration.md.
+    """
+    prims = request.plan.primitives
+    lane0 = start.lane
+    # lane-change primitives and the lane each leaves from
+    change_idx: list[int] = []
+    lane = lane0
+    for i, p in enumerate(prims):
+        if p.target_lane != lane:
+            change_idx.append(i)
+            lane = p.target_lane
+    n_changes = len(change_idx)
+    index = 0
+    limit = min(context.road.speed_limit_mps, request.intent.constraints.max_speed_mps)
+    first_speed = prims[change_idx[0]].speed_mps if change_idx else prims[0].speed_mps
+
+    def make(family: str, label: str, primitives: list[PlanPrimitive], progress: int) -> Candidate:
+        nonlocal index
+        index += 1
+        return Candidate(index, family, label, tuple(primitives), progress)
+
+    split_at = change_idx[0] if change_idx else 0
+    last_change = change_idx[-1] if change_idx else -1
+
+    # 1. delay the first lane change at its own speed
+    for k in range(1, MAX_DELAY_STEPS + 1):
+        hold = k * DELAY_STEP_S
+        yield make(
+            "delay",
+            f"delay first lane change by {hold:.1f} s",
+            [*prims[:split_at], _prim(lane0, first_speed, hold), *prims[split_at:]],
+            n_changes,
+        )
+    # 2. change speed to open a gap, then change lanes at that speed
+    seen: set[float] = set()
+    for delta in SPEED_DELTAS_MPS:
+        # rounded down to 0.1 mm/s so a speed at the limit stays within it
+        v = math.floor(min(limit, max(0.0, start.speed_mps + delta)) * 1e4) / 1e4
+        if abs(v - start.speed_mps) < 0.5 or v in seen:
+            continue
+        seen.add(v)
+        for hold in OPEN_HOLDS_S:
+            body = [
+                p.model_copy(update={"speed_mps": v}) if i <= last_change else p
+                for i, p in enumerate(prims)
+                if i >= split_at
+            ]
+            yield make(
+                f"speed {v:.2f}",
+                f"{v:.1f} m/s for {hold:.1f} s to open a gap, then change lanes",
+                [*prims[:split_at], _prim(lane0, v, hold), *body],
+                n_changes,
+            )
+    # 3. split a multi-lane change with holds in the intermediate lanes
+    if n_changes >= 2:
+        for hold in SPLIT_HOLDS_S:
+            out: list[PlanPrimitive] = []
+            for i, p in enumerate(prims):
+                out.append(p)
+                if i in change_idx[:-1]:
+                    out.append(_prim(p.target_lane, p.speed_mps, hold))
+            yield make("split", f"hold {hold:.1f} s in each intermediate lane", out, n_changes)
+    # 4. partial progress: stop m < n lane changes toward the goal, with delays
+    for m in range(n_changes - 1, 0, -1):
+        stop = change_idx[m - 1]
+        reached = prims[stop].target_lane
+        for delay in PARTIAL_DELAYS_S:
+            head = [*prims[:split_at], _prim(lane0, first_speed, delay)] if delay > 0 else list(prims[:split_at])
+            body = list(prims[split_at : stop + 1])
+            yield make(
+                "partial",
+                f"go {m} of {n_changes} lanes" + (f" after {delay:.1f} s" if delay else ""),
+                [*head, *body, _prim(reached, prims[stop].speed_mps, PARTIAL_CRUISE_S)],
+                m,
+            )
+
+
+def revise(
+    request: IntentRequest,
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    weights: UtilityWeights = UtilityWeights(),
+    *,
+    max_candidates: int = MAX_CANDIDATES,
+) -> RevisionResult:
+    """Search candidate revisions against `context` (already at the PLAN effective step); pick the best.
+
+    Within each family only the first candidate that passes the validator is kept (the least deviation
+    that works), and its utility is computed over one window common to all candidates. Families are
+    searched in a fixed order (faster first); a family whose best possible utility (alpha times the
+    highest speed it can reach) cannot beat the best finalist of the same progress is skipped, and
+    partial-progress families only run if no complete one passed. Finalists are ranked by `Scored.key`.
+    At most `max_candidates` candidates are validated.
+    """
+    start = start_state(request, context)
+    candidates = list(generate(request, start, context))
+    max_extension_s = limits.max_revision_extension_s
+    horizon_cap_s = request.intent.horizon_s + max_extension_s
+    max_len_s = max((sum(p.hold_s for p in c.primitives) for c in candidates), default=0.0)
+    first = start.step
+    window_end = first + int(round((max_len_s + limits.lane_change_s) / context.dt_s)) + 1
+    traffic = build_traffic(context, limits, request.vehicle_id, first, window_end)
+    families: dict[tuple[str, int], list[Candidate]] = {}
+    for cand in candidates:
+        families.setdefault((cand.family, cand.progress), []).append(cand)
+    order = sorted(families, key=lambda f: (-f[1], _family_rank(f[0]), f[0]))
+    finalists: list[Scored] = []
+    blocking: dict[str, None] = {}
+    tried = 0
+    best: Scored | None = None
+    for fam in order:
+        members = families[fam]
+        if best is not None:
+            if fam[1] < best.candidate.progress:
+                break  # a revision with more progress passed; less progress always ranks below it
+            bound = weights.alpha * max(start.speed_mps, *(p.speed_mps for c in members for p in c.primitives))
+            if bound < best.utility - 1e-9:
+                continue
+        for cand in members:
+            if tried >= max_candidates:
+                break
+            if len(cand.primitives) > limits.max_primitives:
+                continue
+            duration = sum(p.hold_s for p in cand.primitives)
+            if duration > horizon_cap_s + _EPS or duration > limits.max_horizon_s + _EPS:
+                continue
+            plan = Plan.model_construct(primitives=cand.primitives)
+            tried += 1
+            if plan_form_reasons(request, plan, start, context, limits, horizon_extension_s=max_extension_s):
+                continue
+            own = own_occupancy(plan, start, context, limits)
+            verdict = conflict_verdict(own, traffic, limits, start.sim_time_s)
+            if not verdict.ok:
+                for v in verdict.conflicts_with:
+                    blocking.setdefault(v, None)
+                continue
+            scored = _scored(cand, plan, own, traffic, weights, limits.d_safe_m, window_end)
+            finalists.append(scored)
+            if best is None or scored.key() > best.key():
+                best = scored
+            break
+    return RevisionResult(best, tried, tuple(finalists), tuple(blocking))
+
+
+def _family_rank(family: str) -> tuple[int, float]:
+    # speed-ups first (fastest first), then delay, split, slow-downs (mildest first), partial
+    if family.startswith("speed "):
+        v = float(family.split()[1])
+        return (0, -v) if v > 0 else (3, -v)
+    return {"delay": (1, 0.0), "split": (2, 0.0)}.get(family, (4, 0.0))
+
+
+def _scored(
+    cand: Candidate,
+    plan: Plan,
+    own: Occupancy,
+    traffic: Traffic,
+    w: UtilityWeights,
+    d_safe_m: float,
+    window_end: int,
+) -> Scored:
+    """U = alpha * mean speed - beta * unnecessary braking events - gamma * proximity, over the common window."""
+    occ = own.extended_to(window_end)
+    span_s = max(occ.dt_s, (len(occ) - 1) * occ.dt_s)
+    mean_v = float(occ.s_m[-1] - occ.s_m[0]) / span_s
+    d_min = traffic.min_distance(occ)
+    lag = max(1, int(round(w.braking_window_s / occ.dt_s)))
+    drops = np.zeros(len(occ), dtype=bool)
+    if len(occ) > lag:
+        drops[lag:] = (occ.speed_mps[:-lag] - occ.speed_mps[lag:]) > w.delta_b_mps + _EPS
+    braking = _count_events(drops & (d_min > w.d_conf_m))
+    phi = float(np.clip((2 * d_safe_m - d_min) / d_safe_m, 0.0, 1.0).mean())
+    utility = w.alpha * mean_v - w.beta * braking - w.gamma * phi
+    return Scored(cand, plan, own, utility, mean_v, braking, phi, _goal_time(own))
+
+
+def _goal_time(own: Occupancy) -> float:
+    # first sample from which the vehicle is in its final lane for good
+    final = int(own.lane_hi[-1])
+    single = (own.lane_lo == final) & (own.lane_hi == final)
+    not_there = np.flatnonzero(~single)
+    idx = int(not_there[-1]) + 1 if not_there.size else 0
+    return idx * own.dt_s
+
+
+def _count_events(mask: np.ndarray) -> int:
+    """Number of runs of True (one braking manoeuvre is one event, however many samples it spans)."""
+    if not mask.any():
+        return 0
+    return int(np.count_nonzero(mask[1:] & ~mask[:-1]) + int(mask[0]))
+
+
+def finalize(scored: Scored) -> Plan:
+    """The chosen candidate as a fully validated Plan model."""
+    return Plan(
+        primitives=tuple(
+            PlanPrimitive(target_lane=p.target_lane, speed_mps=p.speed_mps, hold_s=p.hold_s)
+            for p in scored.candidate.primitives
+        )
+    )

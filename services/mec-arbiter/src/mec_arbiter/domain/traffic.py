@@ -1,0 +1,246 @@
+"""Predicted occupancies of the other vehicles packed into arrays, and the pairwise safety rules against them."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .occupancy import Occupancy
+
+_GRACE_EPS_M = 0.05  # [m] how much "no worse than at the start" may wobble (sampling, float noise)
+
+
+@dataclass(frozen=True)
+class SafetyRules:
+    """When two occupancies are in conflict at a sample (docs/arbitration.md, "Validator").
+
+    - same lane: they share a lane and |delta s| < d_safe (the paper's rule);
+    - headway: they share a lane and |delta s| < vehicle_length + min_headway_s * follower speed + margin;
+    - Euclidean: the closest centre distance (lateral intervals) < d_safe + margin.
+    A pair already in conflict at its first common sample is tolerated while the conflict lasts
+    without getting worse (a plan cannot undo where the vehicles already are; it must not make it worse).
+    """
+
+    d_safe_m: float = 5.0
+    min_headway_s: float = 0.8
+    vehicle_length_m: float = 5.0
+    margin_m: float = 0.5
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Predicted occupancy of another vehicle and where it came from ("plan" in D, or "state")."""
+
+    vehicle_id: str
+    occupancy: Occupancy
+    source: str
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """The first sample where a pair breaks a rule: which rule, when, in which lane, how close."""
+
+    vehicle_id: str
+    source: str
+    rule: str  # "same_lane" | "headway" | "euclidean"
+    t_s: float
+    lane: int | None
+    distance_m: float
+    required_m: float
+
+    def describe(self, start_time_s: float) -> str:
+        what = "the approved plan of " if self.source == "plan" else ""
+        when = f"t=+{self.t_s - start_time_s:.1f} s"
+        if self.rule == "euclidean":
+            return (
+                f"conflict with {what}{self.vehicle_id} at {when} "
+                f"(centre distance {self.distance_m:.1f} m < {self.required_m:.1f} m)"
+            )
+        label = "gap" if self.rule == "same_lane" else "headway"
+        return (
+            f"conflict with {what}{self.vehicle_id} in lane {self.lane} at {when} "
+            f"({label} {self.distance_m:.1f} m < {self.required_m:.1f} m)"
+        )
+
+
+class Traffic:
+    """The other vehicles over one step window [first_step, last_step], as (vehicles x steps) arrays.
+
+    Built once per request and reused for every candidate plan the revision search checks.
+    """
+
+    def __init__(self, predictions: Sequence[Prediction], first_step: int, last_step: int) -> None:
+        self.first_step = first_step
+        self.last_step = last_step
+        self.ids = tuple(p.vehicle_id for p in predictions)
+        self.sources = tuple(p.source for p in predictions)
+        n, t = len(predictions), last_step - first_step + 1
+        self.s = np.empty((n, t))
+        self.v = np.empty((n, t))
+        self.llo = np.empty((n, t), dtype=np.int64)
+        self.lhi = np.empty((n, t), dtype=np.int64)
+        self.ylo = np.empty((n, t))
+        self.yhi = np.empty((n, t))
+        self.valid_from = np.zeros(n, dtype=np.int64)  # first column where the prediction exists
+        self._v_max: float | None = None
+        for i, p in enumerate(predictions):
+            occ = p.occupancy.window(first_step, last_step)
+            off = occ.start_step - first_step
+            self.valid_from[i] = max(0, off)
+            lo = max(0, -off)
+            cols = slice(max(0, off), max(0, off) + len(occ) - lo)
+            for target, source in (
+                (self.s, occ.s_m),
+                (self.v, occ.speed_mps),
+                (self.llo, occ.lane_lo),
+                (self.lhi, occ.lane_hi),
+                (self.ylo, occ.y_lo_m),
+                (self.yhi, occ.y_hi_m),
+            ):
+                target[i, cols] = source[lo:]
+                if off > 0:  # before the prediction exists: never conflicts (see `conflicts`)
+                    target[i, :off] = source[lo]
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def v_max(self) -> float:
+        """Fastest predicted speed of any vehicle in the window (0 when empty)."""
+        if self._v_max is None:
+            self._v_max = float(self.v.max()) if self.v.size else 0.0
+        return self._v_max
+
+    def subset(self, keep: np.ndarray) -> Traffic:
+        """Only the rows in `keep` (a boolean mask)."""
+        out = object.__new__(Traffic)
+        out.first_step, out.last_step = self.first_step, self.last_step
+        out.ids = tuple(i for i, k in zip(self.ids, keep, strict=True) if k)
+        out.sources = tuple(s for s, k in zip(self.sources, keep, strict=True) if k)
+        for name in ("s", "v", "llo", "lhi", "ylo", "yhi", "valid_from"):
+            setattr(out, name, getattr(self, name)[keep])
+        out._v_max = None
+        return out
+
+    def near(self, s_lo_m: float, s_hi_m: float) -> Traffic:
+        """Vehicles whose s range over the window comes within [s_lo, s_hi] (s is monotone: speeds >= 0)."""
+        if len(self) == 0:
+            return self
+        # s is non-decreasing along a row: its range is [first column, last column]
+        keep = (self.s[:, -1] >= s_lo_m) & (self.s[:, 0] <= s_hi_m)
+        return self if keep.all() else self.subset(keep)
+
+    def _cols(self, own: Occupancy) -> tuple[slice, slice] | None:
+        lo = max(own.start_step, self.first_step)
+        hi = min(own.end_step, self.last_step)
+        if hi < lo:
+            return None
+        return slice(lo - own.start_step, hi - own.start_step + 1), slice(
+            lo - self.first_step, hi - self.first_step + 1
+        )
+
+    def conflicts(self, own: Occupancy, rules: SafetyRules, first_only: bool = False) -> list[Conflict]:
+        """The first conflicting sample with every vehicle that has one, in vehicle order."""
+        if len(self) == 0:
+            return []
+        cols = self._cols(own)
+        if cols is None:
+            return []
+        oc, tc = cols
+        s_a, v_a = own.s_m[oc], own.speed_mps[oc]
+        llo_a, lhi_a, ylo_a, yhi_a = own.lane_lo[oc], own.lane_hi[oc], own.y_lo_m[oc], own.y_hi_m[oc]
+        s_b, v_b = self.s[:, tc], self.v[:, tc]
+        dx = s_b - s_a
+        adx = np.abs(dx)
+        # Fast exit: nobody ever comes within the largest distance at which any rule can bite.
+        reach = rules.vehicle_length_m + rules.min_headway_s * max(self.v_max, float(v_a.max())) + rules.margin_m
+        if not (adx < max(reach, rules.d_safe_m + rules.margin_m)).any():
+            return []
+        shared = (llo_a <= self.lhi[:, tc]) & (self.llo[:, tc] <= lhi_a)
+        follower_v = np.where(dx > 0, v_a, v_b)
+        headway_req = rules.vehicle_length_m + rules.min_headway_s * follower_v + rules.margin_m
+        dy = np.maximum(0.0, np.maximum(self.ylo[:, tc] - yhi_a, ylo_a - self.yhi[:, tc]))
+        dist = np.hypot(adx, dy)
+        eucl_req = rules.d_safe_m + rules.margin_m
+        # same lane |ds| < d_safe (the paper's rule) is part of the headway rule when length >= d_safe
+        lane_req = np.maximum(headway_req, rules.d_safe_m)
+        viol = (shared & (adx < lane_req)) | (dist < eucl_req)
+        exists = np.arange(viol.shape[1])[None, :] + tc.start >= self.valid_from[:, None]
+        viol &= exists
+        if not viol.any():
+            return []
+        first = np.argmax(exists, axis=1)
+        rows = np.arange(len(self))
+        hits = viol
+        # Grace for pairs already too close where the vehicles are now (own in its lane before the plan
+        # acts): the initial run of violating samples is tolerated while it is no worse than at the start.
+        # The plan's first sample is at least as wide as that configuration, so no violation there means
+        # no pre-existing one.
+        if viol[rows, first].any():
+            severity = np.maximum(np.where(shared, lane_req - adx, -np.inf), eucl_req - dist)
+            sev0 = severity[rows, first]
+            if own.base is not None and oc.start == 0:
+                b_lo, b_hi, b_ylo, b_yhi = own.base
+                f_llo, f_lhi = self.llo[:, tc][rows, first], self.lhi[:, tc][rows, first]
+                f_ylo, f_yhi = self.ylo[:, tc][rows, first], self.yhi[:, tc][rows, first]
+                shared0 = (b_lo <= f_lhi) & (f_llo <= b_hi)
+                adx0, req0 = adx[rows, first], lane_req[rows, first]
+                dy0 = np.maximum(0.0, np.maximum(f_ylo - b_yhi, b_ylo - f_yhi))
+                sev0 = np.maximum(np.where(shared0, req0 - adx0, -np.inf), eucl_req - np.hypot(adx0, dy0))
+            start_viol = sev0 > 0
+            if start_viol.any():
+                run_end = np.where(start_viol, _first_false_after(viol, first), first)
+                idx = np.arange(viol.shape[1])[None, :]
+                within = (idx >= first[:, None]) & (idx < run_end[:, None])
+                tolerated = within & start_viol[:, None] & (severity <= sev0[:, None] + _GRACE_EPS_M)
+                hits = viol & ~tolerated
+        out: list[Conflict] = []
+        for i in np.flatnonzero(hits.any(axis=1)):
+            j = int(np.argmax(hits[i]))
+            lane_hit = bool(shared[i, j]) and adx[i, j] < lane_req[i, j]
+            if lane_hit and adx[i, j] < rules.d_safe_m:
+                rule, dist_m, req = "same_lane", float(adx[i, j]), rules.d_safe_m
+            elif lane_hit:
+                rule, dist_m, req = "headway", float(adx[i, j]), float(headway_req[i, j])
+            else:
+                rule, dist_m, req = "euclidean", float(dist[i, j]), eucl_req
+            lane = int(max(llo_a[j], self.llo[i, tc][j])) if shared[i, j] else None
+            out.append(
+                Conflict(
+                    vehicle_id=self.ids[i],
+                    source=self.sources[i],
+                    rule=rule,
+                    t_s=(own.start_step + oc.start + j) * own.dt_s,
+                    lane=lane,
+                    distance_m=dist_m,
+                    required_m=req,
+                )
+            )
+            if first_only:
+                break
+        return out
+
+    def min_distance(self, own: Occupancy) -> np.ndarray:
+        """Closest Euclidean centre distance to any other vehicle at each of own's samples (inf where none)."""
+        out = np.full(len(own), np.inf)
+        if len(self) == 0:
+            return out
+        cols = self._cols(own)
+        if cols is None:
+            return out
+        oc, tc = cols
+        dx = np.abs(self.s[:, tc] - own.s_m[oc])
+        dy = np.maximum(0.0, np.maximum(self.ylo[:, tc] - own.y_hi_m[oc], own.y_lo_m[oc] - self.yhi[:, tc]))
+        out[oc] = np.hypot(dx, dy).min(axis=0)
+        return out
+
+
+def _first_false_after(viol: np.ndarray, first: np.ndarray) -> np.ndarray:
+    """Per row, the first column >= first[row] where viol is False (the row length if none)."""
+    n, t = viol.shape
+    idx = np.arange(t)[None, :]
+    false_after = (~viol) & (idx >= first[:, None])
+    has = false_after.any(axis=1)
+    return np.where(has, np.argmax(false_after, axis=1), t)

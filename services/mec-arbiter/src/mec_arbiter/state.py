@@ -1,0 +1,93 @@
+"""Durable local state of the arbiter: an append-only JSON-lines journal of D and the audit chain position."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+COMPACT_AFTER = 5000  # entries; then the journal is rewritten as one snapshot
+
+
+class StateJournal:
+    """`<dir>/<mec_id>-state.jsonl`: one JSON object per line, applied in order by `Arbiter.apply_entry`.
+
+    Entries: `snapshot` (everything, written at start, at every run start and on compaction), `decision`
+    (what one decision changed in D, written before the reply leaves the process), `chain` (the audit
+    chain position, written before the batch's records are published), `drop` (a vehicle left).
+    Appends are flushed to the OS (they survive the process being killed); a snapshot is written to a
+    temporary file, fsynced and renamed over the journal, so a crash leaves either the old or the new one.
+    A torn last line (the process died mid-write) is ignored on load.
+    """
+
+    def __init__(self, directory: Path, mec_id: str) -> None:
+        self.path = directory / f"{mec_id}-state.jsonl"
+        self._legacy = directory / f"{mec_id}-chain.json"
+        directory.mkdir(parents=True, exist_ok=True)
+        self._file = None
+        self._lines = 0
+
+    def load(self) -> list[dict[str, Any]]:
+        """Every readable entry, in order (a pre-journal chain file counts as one `chain` entry)."""
+        entries: list[dict[str, Any]] = []
+        if self._legacy.is_file() and not self.path.is_file():
+            state = json.loads(self._legacy.read_text(encoding="utf-8"))
+            entries.append({"op": "chain", "next_seq": state["next_seq"], "last_hash": state["last_hash"]})
+        if self.path.is_file():
+            with self.path.open(encoding="utf-8") as f:
+                for number, line in enumerate(f, start=1):
+                    try:
+                        entries.append(json.loads(line))
+                    except json.JSONDecodeError:
+                        log.warning("%s:%d: unreadable journal line ignored (torn write?)", self.path, number)
+        return entries
+
+    def rewrite(self, snapshot: dict[str, Any]) -> None:
+        """Replace the journal by one snapshot entry (atomically)."""
+        self.close()
+        tmp = self.path.with_suffix(".tmp")
+        with tmp.open("w", encoding="utf-8") as f:
+            f.write(json.dumps(snapshot, separators=(",", ":")) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        self._lines = 1
+
+    def append(self, entry: dict[str, Any]) -> None:
+        """Append one entry and flush it to the OS."""
+        if self._file is None:
+            self._file = self.path.open("a", encoding="utf-8")
+        self._file.write(json.dumps(entry, separators=(",", ":")) + "\n")
+        self._file.flush()
+        self._lines += 1
+
+    @property
+    def needs_compaction(self) -> bool:
+        return self._lines > COMPACT_AFTER
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+class ReplayLog:
+    """`<dir>/<mec_id>-replay.jsonl`: the ReplayContext of every decision, one JSON object per line."""
+
+    def __init__(self, directory: Path, mec_id: str) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        self.path = directory / f"{mec_id}-replay.jsonl"
+        self._file = self.path.open("a", encoding="utf-8")
+
+    def append(self, line: str) -> None:
+        self._file.write(line + "\n")
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
