@@ -186,6 +186,8 @@ class RunRecorder:
         self.first_step: int | None = None
         self.last_step: int | None = None
         self._pending_clears: dict[str, int] = {}
+        self._end_step: int | None = None
+        self._last_event_step: int | None = None
         self._status: dict[str, str] = {}
         self._proposals: set[str] = set()
         self._series: set[str] = set()
@@ -246,8 +248,6 @@ class RunRecorder:
         t = step * self.dt_s if sim_time_s is None else sim_time_s
         self.rec.set_time(TIMELINE_STEP, sequence=step)
         self.rec.set_time(TIMELINE_SIM_TIME, duration=t)
-        self.first_step = step if self.first_step is None else min(self.first_step, step)
-        self.last_step = step if self.last_step is None else max(self.last_step, step)
 
     def _show(self, path: str, archetype: Any, step: int, until_step: int | None) -> None:
         """Log `archetype` at `step`, replacing the entity's earlier content; clear it at `until_step`."""
@@ -282,6 +282,9 @@ class RunRecorder:
         self.advance(step)
         self._at(step, sim_time_s)
         self.frames += 1
+        self._seen(step)
+        self.first_step = step if self.first_step is None else min(self.first_step, step)
+        self.last_step = step if self.last_step is None else max(self.last_step, step)
         for v in vehicles:
             status = statuses.get(v.vehicle_id)
             crashed = bool(getattr(v, "crashed", False))
@@ -315,6 +318,7 @@ class RunRecorder:
             return
         self._status[vehicle_id] = status
         self._status_style(vehicle_id)
+        self._seen(step)
         self._at(step)
         self.rec.log(f"{STATUS}/{vehicle_id}", rr.StateChange(state=status))
 
@@ -323,6 +327,7 @@ class RunRecorder:
         if proposal.request_id in self._proposals:
             return
         self._proposals.add(proposal.request_id)
+        self._seen(proposal.step)
         obs = proposal.observation
         path = plan_path(
             proposal.plan, start_time_s=obs.sim_time_s, start_x_m=obs.x_m, start_lane=obs.lane,
@@ -341,6 +346,7 @@ class RunRecorder:
         self.proposal(Proposal(record.vehicle_id, record.request_id, record.observation.step,
                                record.observation.sim_time_s, record.plan, record.observation))
         self.advance(record.step)
+        self._seen(record.step)
         self._at(record.step, record.sim_time_s)
         self.decisions += 1
         delay_s = (record.effective_step - record.step) * self.dt_s
@@ -377,17 +383,24 @@ class RunRecorder:
             record.step, max(end_step, record.step + 1),
         )
 
+    def _seen(self, step: int) -> None:
+        self._last_event_step = step if self._last_event_step is None else max(self._last_event_step, step)
+
     def end(self, step: int) -> None:
-        """The run's last step was reached (final tick)."""
+        """The run's last step was reached (final tick): nothing of the run lies beyond it."""
+        self._end_step = step
         self.advance(step)
 
     def close(self, flush_timeout_s: float | None = None) -> None:
         """Log every pending clear and flush the stream (file sinks are finalised by the caller's disconnect).
 
+        Plans still shown end with the run: their clears are logged at the last step of the run (the final
+        tick, or the last thing recorded), so the recording's time range stays the run's.
         `flush_timeout_s` bounds the wait for a viewer stream that may be gone; None waits for the file.
         """
+        limit = self._end_step if self._end_step is not None else self._last_event_step
         for path, due in sorted(self._pending_clears.items()):
-            self._clear(path, due)
+            self._clear(path, due if limit is None else min(due, limit))
         self._pending_clears.clear()
         if flush_timeout_s is None:
             self.rec.flush()

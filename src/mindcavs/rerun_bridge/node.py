@@ -3,9 +3,10 @@ writes one recording per run to `<out_dir>/<run_id>/recording.rrd` (optionally s
 
 It only listens: it publishes nothing and nobody waits for it, so it cannot slow or change a run. Zenoh
 callbacks only put decoded messages on a queue; one worker (the main thread) does all the Rerun logging.
-A run starts with the Tick that carries `run` (step 0) and ends with its final Tick; its recording is
-closed `--linger-s` seconds later (so audit records decided on the final tick still get in), at SIGTERM /
-SIGINT, or when the same run id starts again.
+A run starts with the Tick that carries `run` (step 0) and ends with its final Tick. Its recording is
+closed when the conductor's RunResult for it arrives (published after the arbiter has answered for every
+decision of the run, so the audit records decided on the final tick are in), `--linger-s` seconds after
+the final tick if no RunResult comes, at SIGTERM / SIGINT, or when the same run id starts again.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mindcavs_proto import AuditRecord, Control, IntentRequest, Keys, RunInfo, RunManifest, Tick, bus
+from mindcavs_proto import AuditRecord, Control, IntentRequest, Keys, RunInfo, RunManifest, RunResult, Tick, bus
 from mindcavs_proto.keys import SERVICES
 from mindcavs_proto.settings import ZenohSettings
 
@@ -30,7 +31,7 @@ log = logging.getLogger("mindcavs.rerun_bridge")
 READY_LINE = "rerun-bridge ready"
 RECORDING_FILE = "recording.rrd"
 SERVICE_NAME = "rerun-bridge"  # liveliness service name, declared only once proto's SERVICES knows it
-DEFAULT_LINGER_S = 5.0  # [s] wall time a finished run's recording stays open for late audit records
+DEFAULT_LINGER_S = 10.0  # [s] wall time a finished run's recording waits for its RunResult before closing
 DEFAULT_SPAWN_PORT = 9876
 STREAM_FLUSH_TIMEOUT_S = 10.0  # [s] bound on waiting for a viewer when closing a streamed recording
 _STOP = object()
@@ -106,6 +107,8 @@ class Bridge:
 
     def handle(self, message: Any) -> None:
         """Route one decoded message."""
+        log.debug("received %s run=%s step=%s", type(message).__name__, getattr(message, "run_id", None),
+                  getattr(message, "step", None))
         if isinstance(message, Tick):
             self._on_tick(message)
         elif isinstance(message, Control):
@@ -114,6 +117,9 @@ class Bridge:
             self._on_intent(message)
         elif isinstance(message, AuditRecord):
             self._on_audit(message)
+        elif isinstance(message, RunResult):
+            if message.run_id in self._runs:
+                self._close(message.run_id)
         elif isinstance(message, RunManifest):
             self._manifests[message.run_id] = message
             while len(self._manifests) > 64:  # keep the few recent ones a run may still ask for
@@ -263,6 +269,7 @@ def run_bridge(settings: ZenohSettings, out_dir: Path, sink: SinkSpec, *, linger
             bus.subscribe(session, keys.control_all(), Control, on_message),
             bus.subscribe(session, keys.intent_all(), IntentRequest, on_message),
             bus.subscribe(session, keys.audit_all(), AuditRecord, on_message),
+            bus.subscribe(session, keys.run_result_all(), RunResult, on_message),
         ]
         token = bus.declare_liveliness(session, keys.alive(SERVICE_NAME, "main")) if SERVICE_NAME in SERVICES else None
         log.info("%s (router %s, region %s, out %s, rerun %s)", READY_LINE, settings.zenoh_connect, settings.region,
@@ -312,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rerun", default="save", help="save | spawn | connect=HOST:PORT (save is always done)")
     parser.add_argument("--spawn-port", type=int, default=DEFAULT_SPAWN_PORT, help="viewer port for --rerun spawn")
     parser.add_argument("--linger-s", type=float, default=DEFAULT_LINGER_S,
-                        help="seconds a finished run's recording stays open for late audit records")
+                        help="seconds after a run's final tick to wait for its RunResult before closing")
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stdout,

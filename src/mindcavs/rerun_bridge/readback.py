@@ -91,3 +91,21 @@ def summarize(path: str | Path) -> RecordingSummary:
                     decisions.append((int(step), row, (level or [""])[0], text[0]))
     summary.decisions = [(step, level, text) for step, _, level, text in sorted(decisions)]
     return summary
+
+
+def component_steps(path: str | Path, entity: str, component: str) -> list[int]:
+    """Steps at which `entity` has a value for `component` (e.g. "Clear:is_recursive"), sorted."""
+    from rerun.chunk import RrdReader
+
+    steps: list[int] = []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path != entity or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        if component not in batch.schema.names:
+            continue
+        for step, value in zip(batch.column(TIMELINE_STEP).to_pylist(), batch.column(component).to_pylist(),
+                               strict=True):
+            if value is not None:
+                steps.append(int(step))
+    return sorted(steps)
