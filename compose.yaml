@@ -12,11 +12,11 @@ x-app: &app
   image: mindcavs:local
   init: true # tini as PID 1: signals reach the service, zombies are reaped
 
-x-healthcheck: &healthcheck
-  interval: 2s
+x-healthcheck: &healthcheck # = stackspec.HEALTHCHECK_TIMING
+  interval: 5s
   timeout: 10s
-  retries: 30
-  start_period: 5s
+  retries: 12
+  start_period: 30s
 
 x-after-router: &after-router
   zenoh:

@@ -289,7 +289,9 @@ COMPOSE_EXTRA_NEEDS = {"cloud-audit": ("postgres",)}  # compose-only start-order
 COMPOSE_OUTPUT_DIRS = frozenset({"./runs"})  # bind-mounted host folders that a run creates
 
 
-HEALTHCHECK_TIMING = {"interval": "2s", "timeout": "10s", "retries": 30, "start_period": "5s"}
+# One `mindcavs health` check costs ~0.4 s of CPU (Python start-up and a Zenoh session): every 5 s is cheap
+# enough to leave running beside a run on two cores, and start-up still takes only seconds.
+HEALTHCHECK_TIMING = {"interval": "5s", "timeout": "10s", "retries": 12, "start_period": "30s"}
 
 
 def compose_agent(service: StackService) -> dict[str, Any]:

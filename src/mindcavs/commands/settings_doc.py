@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, get_args, get_origin
 
 import typer
+from pydantic import SecretBytes, SecretStr
 
 HEADER = """\
 # Settings
@@ -43,6 +44,8 @@ def _env_value(value: Any) -> str:
     """A default as one would write it in the environment."""
     if value is None:
         return "*unset*"
+    if isinstance(value, SecretStr | SecretBytes):
+        return "*secret*" if value.get_secret_value() else "*unset*"
     if isinstance(value, bool):
         return f"`{str(value).lower()}`"
     if value == "":
