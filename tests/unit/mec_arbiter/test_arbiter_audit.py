@@ -9,10 +9,10 @@ V = 11.1111
 
 
 def test_records_are_sequenced_and_hash_chained(build):
-    arb = build.arbiter(bsms=(build.bsm("V1", 1, 100.0), build.bsm("V2", 3, 100.0), build.bsm("V3", 4, 300.0)))
+    arb = build.arbiter(bsms=(build.bsm("V1", 1, 100.0), build.bsm("V2", 3, 108.0), build.bsm("V3", 4, 300.0)))
     batch = [
         build.request("V1", build.plan((2, V, 6.0)), 1, 100.0),
-        build.request("V2", build.plan((2, V, 6.0)), 3, 100.0),
+        build.request("V2", build.plan((2, V, 6.0)), 3, 108.0),
         build.request("V3", build.plan((4, V, 6.0)), 4, 300.0),
     ]
     records = [r for _, r in arb.decide_batch(batch, decided_step=1)]
@@ -23,7 +23,7 @@ def test_records_are_sequenced_and_hash_chained(build):
     for record in records:
         assert record.hash == compute_hash(record) and len(record.hash) == 64
         assert decode(AuditRecord, encode(record)) == record  # survives the wire unchanged
-    assert [r.kind for r in records] == ["ACK", "NACK", "ACK"]
+    assert [r.kind for r in records] == ["ACK", "PLAN", "ACK"]
 
 
 def test_record_carries_the_request_the_outcome_and_d_before_the_decision(build):

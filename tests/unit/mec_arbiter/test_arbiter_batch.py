@@ -4,16 +4,19 @@ from __future__ import annotations
 
 import pytest
 from mec_arbiter.domain import VALIDATOR_SUFFIX, NoRunError, Proposal, RulesReasoner
-from mindcavs_proto import AckDecision, NackDecision, PlanDecision
+from mindcavs_proto import AckDecision, PlanDecision
 
 V = 11.1111
 
 
 def _merging_pair(build, v2_emergency=False):
-    """V1 in lane 1 and V2 in lane 3, side by side, both asking for lane 2 in the same step."""
-    bsms = (build.bsm("V1", 1, 100.0), build.bsm("V2", 3, 100.0))
+    """V1 in lane 1 and V2 in lane 3, V2 8 m ahead, both asking for lane 2 in the same step.
+
+    Either alone may go (8.9 m Euclidean to the other in the outer lane); both in lane 2 is an 8 m headway.
+    """
+    bsms = (build.bsm("V1", 1, 100.0), build.bsm("V2", 3, 108.0))
     v1 = build.request("V1", build.plan((2, V, 6.0)), lane=1, x_m=100.0)
-    v2 = build.request("V2", build.plan((2, V, 6.0)), lane=3, x_m=100.0, emergency=v2_emergency)
+    v2 = build.request("V2", build.plan((2, V, 6.0)), lane=3, x_m=108.0, emergency=v2_emergency)
     return bsms, v1, v2
 
 
@@ -26,18 +29,19 @@ def test_conflicting_requests_of_one_step_higher_priority_wins_for_both_input_or
     (d1, _), (d2, _) = results
     assert (d1.vehicle_id, d1.kind) == ("V1", "ACK")  # same time: the smaller vehicle id wins
     assert isinstance(d1, AckDecision) and d1.approved_plan == v1.plan
-    assert (d2.vehicle_id, d2.kind) == ("V2", "NACK")
-    assert isinstance(d2, NackDecision) and d2.approved_plan is None
-    assert d2.verdict.conflicts_with == ("V1",)
-    assert "conflict with the approved plan of V1 in lane 2" in d2.rationale
-    assert arb.db.get("V1") is not None and arb.db.get("V2") is None
+    # V2 may not take lane 2 beside V1 as proposed; it gets a revision around V1's approved plan
+    assert (d2.vehicle_id, d2.kind) == ("V2", "PLAN")
+    assert isinstance(d2, PlanDecision) and d2.approved_plan != v2.plan
+    assert d2.verdict.ok  # the verdict is the validator's on the approved (revised) plan
+    assert "conflict with the approved plan of V1 in lane 2" in d2.rationale and d2.rationale.startswith("revised:")
+    assert arb.db.get("V1").plan == v1.plan and arb.db.get("V2").plan == d2.approved_plan
 
 
 def test_emergency_request_is_decided_first(build):
     bsms, v1, v2 = _merging_pair(build, v2_emergency=True)
     results = build.arbiter(bsms=bsms).decide_batch([v1, v2], decided_step=1)
-    assert [(d.vehicle_id, d.kind) for d, _ in results] == [("V2", "ACK"), ("V1", "NACK")]
-    assert results[1][0].verdict.conflicts_with == ("V2",)
+    assert [(d.vehicle_id, d.kind) for d, _ in results] == [("V2", "ACK"), ("V1", "PLAN")]
+    assert "conflict with the approved plan of V2" in results[1][0].rationale
 
 
 def test_approved_plan_enters_d_starting_at_the_effective_step(build):
@@ -49,6 +53,16 @@ def test_approved_plan_enters_d_starting_at_the_effective_step(build):
     assert active.request_id == req.request_id and active.start_step == decision.effective_step
     assert active.start_lane == 1 and active.start_sim_time_s == pytest.approx(decision.effective_step * 0.1)
     assert active.start_x_m == pytest.approx(100.0 + V * decision.effective_step * 0.1)  # BSM at step 0
+
+
+def test_fcfs_mode_never_revises(build):
+    bsms, v1, v2 = _merging_pair(build)
+    run = build.run_info().model_copy(update={"mode": "fcfs"})
+    results = build.arbiter(run=run, bsms=bsms).decide_batch([v1, v2], decided_step=1)
+    kinds = sorted(d.kind for d, _ in results)
+    assert kinds == ["ACK", "NACK"]
+    (nack,) = [d for d, _ in results if d.kind == "NACK"]
+    assert "FCFS: no revision" in nack.rationale
 
 
 def test_nack_is_recorded_as_a_rejection_and_keeps_the_previous_plan(build):
@@ -80,7 +94,7 @@ def test_validator_overrides_an_unsafe_ack_to_nack(build):
     arb = build.arbiter(bsms=bsms, reasoner=_AlwaysApprove())
     (d1, _), (d2, r2) = arb.decide_batch([v1, v2], decided_step=1)
     assert d1.kind == "ACK"
-    assert d2.kind == "NACK" and d2.rationale == "looks fine to me" + VALIDATOR_SUFFIX
+    assert d2.kind == "NACK" and d2.rationale.startswith("looks fine to me" + VALIDATOR_SUFFIX + ": conflict with")
     assert d2.verdict.conflicts_with == ("V1",) and d2.reasoner == "always" and r2.approved_plan is None
 
 
@@ -97,7 +111,7 @@ def test_a_valid_plan_revision_is_a_plan_decision_with_the_plan_latency(build):
 def test_an_invalid_plan_revision_is_refused(build):
     arb = build.arbiter(bsms=(build.bsm("V1", 1, 100.0),), reasoner=_AlwaysApprove(revised=build.plan((1, 30.0, 6.0))))
     ((decision, _),) = arb.decide_batch([build.request("V1", build.plan((1, V, 6.0)), 1, 100.0)], decided_step=1)
-    assert decision.kind == "NACK" and decision.rationale.endswith(VALIDATOR_SUFFIX)
+    assert decision.kind == "NACK" and VALIDATOR_SUFFIX in decision.rationale
     assert "exceeds the speed limit" in decision.verdict.reasons[0]
 
 

@@ -103,24 +103,75 @@ def test_conflict_with_a_vehicle_without_a_plan_uses_its_constant_speed_predicti
     verdict = _check(build, req, bsms=(build.bsm("V2", 2, 120.0, speed_mps=8.0),))
     assert not verdict.ok and verdict.conflicts_with == ("V2",)
     t_s = float(re.search(r"t=\+([0-9.]+) s", verdict.reasons[0]).group(1))
-    assert t_s == pytest.approx(15.0 / (V - 8.0), abs=0.15)  # gap 20 m closes to 5 m at 3.1 m/s
-    assert "lane 2" in verdict.reasons[0]
+    required_m = 5.0 + 0.8 * V + 0.5  # vehicle length + headway x follower (V1) speed + margin
+    assert t_s == pytest.approx((20.0 - required_m) / (V - 8.0), abs=0.15)
+    assert "lane 2" in verdict.reasons[0] and f"< {required_m:.1f} m" in verdict.reasons[0]
 
 
-def test_same_speed_six_metres_behind_is_not_a_conflict(build):
-    # S1's stagger: V2 6 m behind in lane 2 at the same speed never comes within d_safe.
-    req = build.request("V1", build.plan((2, V, 4.0), (3, V, 4.0), (4, V, 4.0)), lane=1, x_m=56.0)
-    assert _check(build, req, bsms=(build.bsm("V1", 1, 56.0), build.bsm("V2", 2, 50.0))).ok
+def test_same_speed_six_metres_behind_is_a_headway_conflict_but_not_a_d_safe_one(build):
+    # S2's stagger: V2 6 m behind in lane 2 at the same speed never comes within d_safe, but a change
+    # into lane 2 in front of it leaves a 1 m bumper gap at 40 km/h.
+    req = build.request("V1", build.plan((2, V, 2.5), (3, V, 2.5), (4, V, 2.5)), lane=1, x_m=56.0)
+    bsms = (build.bsm("V1", 1, 56.0), build.bsm("V2", 2, 50.0))
+    verdict = _check(build, req, bsms=bsms)
+    assert not verdict.ok and "headway 6.0 m < 14.4 m" in verdict.reasons[0]
+    paper_only = ArbiterLimits(min_headway_s=0.0, position_margin_m=0.0)
+    ctx = build.context(bsms=bsms)
+    assert validate(req, ctx, paper_only).ok
+
+
+def test_passing_beside_a_vehicle_in_the_next_lane_is_a_euclidean_conflict(build):
+    # V1 keeps lane 1 but speeds past V2 in lane 2 (4 m to the side): centre distance drops below d_safe.
+    req = build.request("V1", build.plan((1, 13.8, 1.0), (1, 13.8, 9.0)), lane=1, x_m=100.0)
+    verdict = _check(build, req, bsms=(build.bsm("V2", 2, 110.0),))
+    assert not verdict.ok and verdict.conflicts_with == ("V2",)
+    assert "centre distance" in verdict.reasons[0] and "< 5.5 m" in verdict.reasons[0]
+    keep_pace = build.request("V1", build.plan((1, V, 10.0)), lane=1, x_m=100.0)
+    assert _check(build, keep_pace, bsms=(build.bsm("V2", 2, 110.0),)).ok
+
+
+def test_an_existing_short_headway_may_be_kept_or_widened_but_not_made_worse(build):
+    # V1 already follows V2 at 9 m in lane 2 (below the 14.4 m headway): a plan cannot undo that.
+    bsms = (build.bsm("V1", 2, 100.0), build.bsm("V2", 2, 109.0))
+    keep = build.request("V1", build.plan((2, V, 5.0)), lane=2, x_m=100.0)
+    assert _check(build, keep, bsms=bsms).ok
+    widen = build.request("V1", build.plan((2, 8.0, 5.0)), lane=2, x_m=100.0)
+    assert _check(build, widen, bsms=bsms).ok
+    closer = build.request("V1", build.plan((2, 13.0, 5.0)), lane=2, x_m=100.0)
+    verdict = _check(build, closer, bsms=bsms)
+    assert not verdict.ok and "headway" in verdict.reasons[0]
+    cut_in = build.request("V1", build.plan((1, V, 5.0)), lane=2, x_m=100.0)  # leaving the lane is fine
+    assert _check(build, cut_in, bsms=bsms).ok
 
 
 def test_start_state_is_the_bsm_extrapolated_to_the_effective_step(build):
-    # At step 0 V2 is 20 m ahead in lane 2 at 8 m/s; V1 at 11.1 m/s. Starting 3 s later, the gap is ~10.7 m
-    # and a 3 s lane change closes it below d_safe, which it would not have done from t=0 over 3 s.
+    # At step 0 V2 is 30 m ahead in lane 2 at 8 m/s; V1 at 11.1 m/s. Starting 3 s later the gap is ~20.7 m
+    # and a 3 s lane change closes it below the headway, which it would not have done from t=0.
     req = build.request("V1", build.plan((2, V, 3.0)), lane=1, x_m=100.0)
-    bsms = (build.bsm("V1", 1, 100.0), build.bsm("V2", 2, 120.0, speed_mps=8.0))
+    bsms = (build.bsm("V1", 1, 100.0), build.bsm("V2", 2, 130.0, speed_mps=8.0))
     assert _check(build, req, bsms=bsms, effective_step=0).ok
     late = _check(build, req, bsms=bsms, effective_step=30)
     assert not late.ok and late.conflicts_with == ("V2",)
+
+
+def test_non_finite_numbers_and_schema_version_are_refused(build):
+    req = build.request("V1", build.plan((1, V, 4.0)), lane=1, x_m=100.0)
+    nan_obs = req.model_copy(update={"observation": req.observation.model_copy(update={"x_m": float("nan")})})
+    verdict = _check(build, nan_obs)
+    assert not verdict.ok and "non-finite" in verdict.reasons[0]
+    bad_prim = build.plan((1, V, 4.0)).primitives[0].model_copy(update={"speed_mps": float("inf")})
+    inf_plan = req.model_copy(update={"plan": req.plan.model_copy(update={"primitives": (bad_prim,)})})
+    verdict = _check(build, inf_plan)
+    assert not verdict.ok and "non-finite" in verdict.reasons[0]
+    old = req.model_copy(update={"schema_version": 0})
+    verdict = _check(build, old)
+    assert not verdict.ok and "schema_version 0 is not supported" in verdict.reasons[0]
+
+
+def test_too_many_primitives_are_refused(build):
+    req = build.request("V1", build.plan(*[(1, V, 1.0)] * 6), lane=1, x_m=100.0)
+    verdict = validate(req, build.context(), ArbiterLimits(max_primitives=5))
+    assert not verdict.ok and "more than the maximum 5" in verdict.reasons[0]
 
 
 def test_validation_is_deterministic(build):

@@ -1,0 +1,176 @@
+"""Property tests: no approved plan (ACK or PLAN) conflicts with D or the predicted traffic, by brute force.
+
+The checker below is written independently of the arbiter's occupancy and validator code: it simulates
+every vehicle with the world's controller at its own 20 Hz substep (a = clip((v* - v)/0.6, +-6), forward
+Euler), tracks lane changes as "both lanes for LANE_CHANGE_S" and checks every substep with the
+thresholds WITHOUT the arbiter's model margin: same lane |ds| >= d_safe, same-lane centre distance >=
+length + headway x follower speed, Euclidean centre distance (closest lateral point) >= d_safe.
+"""
+
+from __future__ import annotations
+
+import math
+
+from hypothesis import HealthCheck, assume, event, given, settings
+from hypothesis import strategies as st
+from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
+from mindcavs_proto import LANE_CHANGE_S, ActivePlan, Plan, PlanPrimitive, RoadSpec, RunInfo, ScenarioSpec
+
+DT, H, TAU, A_MAX, W = 0.1, 0.05, 0.6, 6.0, 4.0
+D_SAFE, LENGTH, HEADWAY = 5.0, 5.0, 0.8
+ROAD = RoadSpec(lanes_count=4, speed_limit_mps=13.8889)
+SPEC = ScenarioSpec.model_validate(
+    {
+        "name": "prop",
+        "road": ROAD.model_dump(),
+        "timeout_s": 60.0,
+        "vehicles": [{"vehicle_id": "R", "lane": 1, "x_m": 0.0, "speed_mps": 10.0, "goal": "keep lane"}],
+    }
+)
+
+
+def simulate(plan: Plan | None, x: float, lane: int, v: float, t0: float, t_end: float):
+    """Substep samples (t, x, v, lane_lo, lane_hi) from t0 to t_end; constant speed outside the plan."""
+    out = []
+    # lane-change intervals, sequential, in absolute time
+    changes = []
+    if plan is not None:
+        heading, t, free = lane, t0, t0
+        for p in plan.primitives:
+            if p.target_lane != heading:
+                begin = max(t, free)
+                changes.append((begin, begin + LANE_CHANGE_S, heading, p.target_lane))
+                heading, free = p.target_lane, begin + LANE_CHANGE_S
+            t += p.hold_s
+    bounds = []
+    if plan is not None:
+        acc = t0
+        for p in plan.primitives:
+            bounds.append((round(acc / DT), round((acc + p.hold_s) / DT), p.speed_mps))
+            acc += p.hold_s
+    n = int(round((t_end - t0) / H))
+    # the controller tracks the plan until its last primitive and its last lane change are over; after
+    # that the prediction goes on at constant speed
+    active_until = max([b1 for _, b1, _ in bounds] + [round(end / DT) for _, end, _, _ in changes] + [0])
+    for k in range(n + 1):
+        t = t0 + k * H
+        step = math.floor(t / DT + 1e-9)
+        cur = lane
+        for _begin, end, _a, b in changes:
+            if t >= end - 1e-9:
+                cur = b
+        lo = hi = cur
+        for begin, end, a, b in changes:
+            if begin - 1e-9 <= t < end - 1e-9:
+                lo, hi = min(a, b), max(a, b)
+        out.append((t, x, v, lo, hi))
+        a = 0.0
+        if plan is not None and step < active_until:
+            target = next((s for b0, b1, s in bounds if b0 <= step < b1), bounds[-1][2])
+            a = min(A_MAX, max(-A_MAX, (target - v) / TAU))
+        x += v * H
+        v += a * H
+    return out
+
+
+def _covered_s(plan: Plan, lane: int) -> float:
+    """How long an approved plan is the vehicle's commitment: its duration, or until its last lane change ends."""
+    t = free = 0.0
+    for p in plan.primitives:
+        if p.target_lane != lane:
+            free = max(t, free) + LANE_CHANGE_S
+            lane = p.target_lane
+        t += p.hold_s
+    return max(t, free)
+
+
+def violations(own, other):
+    bad = []
+    for (t, x1, v1, lo1, hi1), (_, x2, v2, lo2, hi2) in zip(own, other, strict=False):
+        dx = abs(x2 - x1)
+        dy = max(0.0, (lo2 - 1) * W - (hi1 - 1) * W, (lo1 - 1) * W - (hi2 - 1) * W)
+        shared = lo1 <= hi2 and lo2 <= hi1
+        follower_v = v1 if x2 > x1 else v2
+        if math.hypot(dx, dy) < D_SAFE - 1e-6:
+            bad.append((t, "euclidean", dx, dy))
+        if shared and dx < max(D_SAFE, LENGTH + HEADWAY * follower_v) - 1e-6:
+            bad.append((t, "lane", dx, follower_v))
+    return bad
+
+
+speeds = st.floats(min_value=6.0, max_value=13.5)
+holds = st.sampled_from([1.0, 2.0, 2.5, 3.0])
+
+
+@st.composite
+def plans(draw, lane):
+    prims, cur = [], lane
+    for _ in range(draw(st.integers(1, 4))):
+        nxt = min(4, max(1, cur + draw(st.sampled_from([-1, 0, 0, 1]))))
+        prims.append(PlanPrimitive(target_lane=nxt, speed_mps=draw(speeds), hold_s=draw(holds)))
+        cur = nxt
+    return Plan(primitives=tuple(prims))
+
+
+@st.composite
+def worlds(draw):
+    actives, states = [], []
+    for i in range(draw(st.integers(0, 4))):
+        lane = draw(st.integers(1, 4))
+        actives.append((f"P{i}", lane, draw(st.floats(40.0, 160.0)), draw(speeds), draw(plans(lane))))
+    for i in range(draw(st.integers(0, 3))):
+        states.append((f"S{i}", draw(st.integers(1, 4)), draw(st.floats(40.0, 160.0)), draw(speeds)))
+    lane = draw(st.integers(1, 4))
+    own = (lane, draw(st.floats(60.0, 140.0)), draw(speeds), draw(plans(lane)))
+    return actives, states, own
+
+
+@settings(
+    max_examples=150,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.filter_too_much],
+    derandomize=True,
+)
+@given(worlds())
+def test_no_approved_plan_conflicts_with_d_or_predicted_traffic(build, world):
+    actives, states, (lane, x, v, plan) = world
+    arb = Arbiter("mec-p", RulesReasoner(), ArbiterLimits(), "prop")
+    run = RunInfo(run_id="r1", scenario=SPEC, mode="mind", seed=0)
+    arb.start_run(run)
+    bsms = [build.bsm("R", lane, x, v, step=1)] + [build.bsm(i, ln, sx, sv, step=1) for i, ln, sx, sv in states]
+    arb.on_tick(build.tick(1, tuple(bsms), run_id="r1"))
+    for vid, alane, ax, av, aplan in actives:
+        arb.db.add(
+            ActivePlan(
+                vehicle_id=vid,
+                request_id=f"{vid}-r",
+                plan=aplan,
+                start_step=1,
+                start_sim_time_s=0.1,
+                start_x_m=ax,
+                start_lane=alane,
+                start_speed_mps=av,
+            )
+        )
+    req = build.request("R", plan, lane, x, v, step=0, horizon_s=plan.duration_s, max_accel_mps2=6.0)
+    ((decision, _),) = arb.decide_batch([req], decided_step=1)
+    event(decision.kind)
+    if decision.kind == "NACK":
+        return
+    t0 = decision.effective_step * DT
+    approved = decision.approved_plan
+    t_end = t0 + _covered_s(approved, lane)
+    x0 = x + v * (t0 - 0.1)  # the requester's BSM at step 1, at constant speed until the plan starts
+    own = simulate(approved, x0, lane, v, t0, t_end)
+    others = {}
+    for vid, alane, ax, av, aplan in actives:
+        full = simulate(aplan, ax, alane, av, 0.1, t_end + 30.0)
+        others[vid] = [s for s in full if s[0] >= t0 - 1e-9][: len(own)]
+    for vid, slane, sx, sv in states:
+        others[vid] = simulate(None, sx + sv * (t0 - 0.1), slane, sv, t0, t_end)
+    # only worlds where nobody is already too close to the requester in its current lane at the start
+    start_own = [(t0, x0, v, lane, lane)]
+    assume(all(not violations(start_own, traj[:1]) for traj in others.values()))
+    for vid, traj in others.items():
+        bad = violations(own, traj)
+        assert not bad, f"{decision.kind} {approved} conflicts with {vid}: {bad[:3]}"
