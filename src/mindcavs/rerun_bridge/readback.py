@@ -13,6 +13,7 @@ from .content import DECISIONS, TIMELINE_SIM_TIME, TIMELINE_STEP
 
 TEXT = "TextLog:text"
 LEVEL = "TextLog:level"
+ROW_ID = "rerun.controls.RowId"
 
 
 @dataclass
@@ -65,7 +66,7 @@ def summarize(path: str | Path) -> RecordingSummary:
         raise ValueError(f"{path}: no recording in this file")
     store = stores[0]
     summary = RecordingSummary(store.application_id, store.recording_id, blueprints=len(reader.blueprints()))
-    decisions: list[tuple[int, int, str, str]] = []
+    decisions: list[tuple[int, bytes, str, str]] = []
     for chunk in reader.stream(store=store):
         entity = chunk.entity_path
         if chunk.is_static:
@@ -86,9 +87,11 @@ def summarize(path: str | Path) -> RecordingSummary:
                 summary.rows[(entity, name)] += sum(1 for v in values if v is not None)
         if entity == f"/{DECISIONS}" and TEXT in columns:
             levels = columns.get(LEVEL, [None] * len(columns[TEXT]))
-            for row, (step, text, level) in enumerate(zip(columns[TIMELINE_STEP], columns[TEXT], levels, strict=True)):
+            # Row ids grow with logging order: entries of one step keep the order they were logged in.
+            row_ids = columns[ROW_ID]
+            for step, row_id, text, level in zip(columns[TIMELINE_STEP], row_ids, columns[TEXT], levels, strict=True):
                 if text is not None:
-                    decisions.append((int(step), row, (level or [""])[0], text[0]))
+                    decisions.append((int(step), row_id, (level or [""])[0], text[0]))
     summary.decisions = [(step, level, text) for step, _, level, text in sorted(decisions)]
     return summary
 
