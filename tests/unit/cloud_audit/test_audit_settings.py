@@ -13,6 +13,14 @@ def test_defaults() -> None:
     s = AuditSettings()
     assert (s.database_url, s.api_host, s.api_port) == ("sqlite:///audit.sqlite", "127.0.0.1", 8088)
     assert (s.batch_size, s.flush_interval_s, s.log_level_number) == (100, 0.2, logging.INFO)
+    assert (s.tokens, s.auto_migrate, s.ack_interval_s, s.replay_timeout_s) == ({}, True, 1.0, 2.0)
+
+
+def test_tokens_come_from_audit_api_tokens_and_stay_out_of_the_repr(monkeypatch) -> None:
+    monkeypatch.setenv("AUDIT_API_TOKENS", "s3cret-r:read,s3cret-a:admin")
+    s = AuditSettings()
+    assert s.tokens == {"s3cret-r": "read", "s3cret-a": "admin"}
+    assert "s3cret" not in repr(s)
 
 
 def test_every_field_has_a_description() -> None:
@@ -47,6 +55,10 @@ def test_environment_uses_the_audit_prefix_for_own_and_zenoh_fields(monkeypatch)
         ("AUDIT_DATABASE_URL", "not a url"),
         ("AUDIT_ZENOH_CONNECT", "localhost"),
         ("AUDIT_LOG_LEVEL", "chatty"),
+        ("AUDIT_API_TOKENS", "s3cret:root"),
+        ("AUDIT_ACK_INTERVAL_S", "0"),
+        ("AUDIT_REPLAY_TIMEOUT_S", "-2"),
+        ("AUDIT_AUTO_MIGRATE", "perhaps"),
     ],
 )
 def test_a_bad_value_exits_2_naming_the_setting(monkeypatch, capsys, env: str, value: str) -> None:
@@ -54,4 +66,5 @@ def test_a_bad_value_exits_2_naming_the_setting(monkeypatch, capsys, env: str, v
     with pytest.raises(SystemExit) as info:
         load_settings(AuditSettings, "cloud-audit")
     assert info.value.code == 2
-    assert env in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert env in err and "s3cret" not in err

@@ -7,10 +7,10 @@ import time
 
 import pytest
 from cloud_audit import writer as writer_module
-from cloud_audit.samples import sample_manifest, sample_records
-from cloud_audit.store import AppendResult, AuditStore, StoreError
+from cloud_audit.domain.chain import ChainMonitor
+from cloud_audit.samples import sample_frames, sample_manifest, sample_records, sample_result
+from cloud_audit.store import AuditStore, Batch, BatchResult, StoreError
 from cloud_audit.writer import AuditWriter
-from mindcavs_proto import AuditRecord
 
 
 def wait_for(condition, timeout_s: float = 5.0) -> bool:
@@ -23,7 +23,7 @@ def wait_for(condition, timeout_s: float = 5.0) -> bool:
 
 
 def test_stop_flushes_everything_accepted_even_before_the_interval(store: AuditStore) -> None:
-    writer = AuditWriter(store, batch_size=10_000, flush_interval_s=60.0)  # nothing would flush on its own
+    writer = AuditWriter(store, batch_size=100, flush_interval_s=60.0)  # only size or stop() flush
     writer.start()
     records = sample_records("run-1", 250)
     writer.submit(sample_manifest("run-1"))
@@ -36,6 +36,7 @@ def test_stop_flushes_everything_accepted_even_before_the_interval(store: AuditS
     assert store.get_run("run-1").manifest is not None
     stats = writer.stats
     assert (stats.received, stats.inserted, stats.runs, stats.dropped, stats.failed) == (251, 250, 1, 0, 0)
+    assert stats.batches == 3  # 251 items in batches of at most 100, all written by stop()
 
 
 def test_records_are_written_after_the_flush_interval_without_stopping(store: AuditStore) -> None:
@@ -50,13 +51,13 @@ def test_records_are_written_after_the_flush_interval_without_stopping(store: Au
 
 def test_full_batches_are_written_in_batch_size_transactions(store: AuditStore) -> None:
     batches: list[int] = []
-    real_append = store.append_records
+    real_write = store.write
 
-    def counting_append(records: list[AuditRecord]) -> AppendResult:
-        batches.append(len(records))
-        return real_append(records)
+    def counting_write(batch: Batch) -> BatchResult:
+        batches.append(len(batch.records))
+        return real_write(batch)
 
-    store.append_records = counting_append  # type: ignore[method-assign]
+    store.write = counting_write  # type: ignore[method-assign]
     writer = AuditWriter(store, batch_size=40, flush_interval_s=60.0)
     writer.start()
     for r in sample_records("run-1", 100):
@@ -105,15 +106,15 @@ def test_submissions_from_many_threads_all_land(store: AuditStore) -> None:
 def test_a_transient_database_error_is_retried_until_it_passes(store: AuditStore, monkeypatch) -> None:
     monkeypatch.setattr(writer_module, "RETRY_INITIAL_S", 0.01)
     failures = {"left": 2}
-    real_append = store.append_records
+    real_write = store.write
 
-    def flaky_append(records: list[AuditRecord]) -> AppendResult:
+    def flaky_write(batch: Batch) -> BatchResult:
         if failures["left"]:
             failures["left"] -= 1
             raise StoreError("database is locked", transient=True)
-        return real_append(records)
+        return real_write(batch)
 
-    store.append_records = flaky_append  # type: ignore[method-assign]
+    store.write = flaky_write  # type: ignore[method-assign]
     writer = AuditWriter(store, batch_size=10, flush_interval_s=0.01)
     writer.start()
     for r in sample_records("run-1", 10):
@@ -126,14 +127,14 @@ def test_a_transient_database_error_is_retried_until_it_passes(store: AuditStore
 def test_a_record_the_database_refuses_for_good_does_not_block_the_others(store: AuditStore) -> None:
     records = sample_records("run-1", 5)
     poison = records[2]
-    real_append = store.append_records
+    real_write = store.write
 
-    def picky_append(batch: list[AuditRecord]) -> AppendResult:
-        if poison in batch:
+    def picky_write(batch: Batch) -> BatchResult:
+        if poison in batch.records:
             raise StoreError("value out of range", transient=False)
-        return real_append(batch)
+        return real_write(batch)
 
-    store.append_records = picky_append  # type: ignore[method-assign]
+    store.write = picky_write  # type: ignore[method-assign]
     writer = AuditWriter(store, batch_size=100, flush_interval_s=60.0)
     writer.start()
     for r in records:
@@ -147,10 +148,10 @@ def test_a_record_the_database_refuses_for_good_does_not_block_the_others(store:
 def test_a_database_down_at_shutdown_gives_up_after_bounded_retries(store: AuditStore, monkeypatch) -> None:
     monkeypatch.setattr(writer_module, "RETRY_INITIAL_S", 0.01)
 
-    def down(_records: list[AuditRecord]) -> AppendResult:
+    def down(_batch: Batch) -> BatchResult:
         raise StoreError("connection refused", transient=True)
 
-    store.append_records = down  # type: ignore[method-assign]
+    store.write = down  # type: ignore[method-assign]
     writer = AuditWriter(store, batch_size=100, flush_interval_s=60.0)
     writer.start()
     for r in sample_records("run-1", 3):
@@ -169,3 +170,52 @@ def test_any_batch_size_stores_the_whole_stream(store: AuditStore, batch_size: i
         writer.submit(r)
     writer.stop()
     assert store.records("run-1") == records
+
+
+def test_results_and_telemetry_frames_are_written_with_the_records(store: AuditStore) -> None:
+    from cloud_audit.store import TelemetryItem
+
+    writer = AuditWriter(store, batch_size=1000, flush_interval_s=60.0)
+    writer.start()
+    writer.submit(sample_manifest("run-1"))
+    for frame in sample_frames("run-1", 30):
+        writer.submit(TelemetryItem("run-1", frame))
+    writer.submit(sample_result("run-1"))
+    writer.submit(sample_result("run-1"))  # a re-publication of the same result is stored once
+    for r in sample_records("run-1", 5):
+        writer.submit(r)
+    writer.stop()
+
+    run = store.get_run("run-1")
+    assert run is not None and run.telemetry_frames == 30 and run.metrics == sample_result("run-1")
+    assert (writer.stats.frames, writer.stats.results, writer.stats.inserted) == (30, 1, 5)
+
+
+def test_the_monitor_learns_stored_keys_and_gaps_and_the_callback_names_the_mecs(store: AuditStore, caplog) -> None:
+    records = sample_records("run-1", 10)
+    monitor = ChainMonitor()
+    touched: list[set[str]] = []
+    writer = AuditWriter(store, batch_size=3, flush_interval_s=60.0, monitor=monitor, on_stored=touched.append)
+    writer.start()
+    for r in records[:3] + records[6:]:  # seq 3..5 never arrive
+        writer.submit(r)
+    writer.stop()
+
+    state = monitor.state("mec-1")
+    assert (state.records, state.stored_through_seq, state.highest_seq, state.missing) == (7, 2, 9, ((3, 5),))
+    assert touched and set().union(*touched) == {"mec-1"}
+    assert "gap in the chain of mec-1: seq 3..5" in caplog.text
+
+
+def test_a_conflicting_copy_is_counted_logged_and_told_to_the_monitor(store: AuditStore, caplog) -> None:
+    original = sample_records("run-1", 2)
+    store.append_records(original)
+    monitor = ChainMonitor()
+    writer = AuditWriter(store, batch_size=10, flush_interval_s=60.0, monitor=monitor)
+    writer.start()
+    writer.submit(original[1].model_copy(update={"rationale": "rewritten"}))
+    writer.stop()
+
+    assert (writer.stats.conflicts, writer.stats.issues) == (1, 1)
+    assert monitor.state("mec-1").conflicts == (1,)
+    assert "chain issue conflict at mec-1/1" in caplog.text

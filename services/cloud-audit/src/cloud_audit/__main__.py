@@ -1,10 +1,16 @@
-"""Entrypoint of cloud-audit: open the store, ingest from Zenoh, serve the HTTP API until SIGTERM/SIGINT."""
+"""Entrypoint of cloud-audit: open the store, ingest from Zenoh, serve the HTTP API until SIGTERM/SIGINT.
+
+`cloud-audit` (or `cloud-audit serve`) runs the service; `cloud-audit migrate` migrates the database and exits.
+"""
 
 from __future__ import annotations
 
+import argparse
 import asyncio
+import ipaddress
 import logging
 import signal
+import sys
 from types import FrameType
 
 import uvicorn
@@ -13,7 +19,10 @@ from mindcavs_proto.bus import declare_liveliness, open_session
 from mindcavs_proto.settings import load_settings
 
 from .api import create_app
+from .domain.chain import ChainMonitor
 from .ingest import Ingest
+from .models import IngestHealth
+from .replay import ArbiterReplayer
 from .settings import AuditSettings
 from .store import AuditStore, StoreError
 from .writer import AuditWriter
@@ -82,23 +91,58 @@ def run(settings: AuditSettings) -> int:
         log.error("bad setting AUDIT_REGION: %s", exc)
         return 2
     try:
-        store = AuditStore(settings.database_url)
+        store = AuditStore(settings.database_url, migrate_schema=settings.auto_migrate)
     except StoreError as exc:
         log.error("AUDIT_DATABASE_URL: %s", exc)
         return 1
     try:
-        log.info("store %s (%s)", store.url, store.dialect)
+        log.info("store %s (%s, schema revision %s)", store.url, store.dialect, store.revision)
         return _run_with_store(settings, keys, store, shutdown)
     finally:
         store.close()
 
 
+def _loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
 def _run_with_store(settings: AuditSettings, keys: Keys, store: AuditStore, shutdown: _Shutdown) -> int:
     url = api_url(settings.api_host, settings.api_port)
-    server = uvicorn.Server(
-        uvicorn.Config(create_app(store), host=settings.api_host, port=settings.api_port, log_level="warning")
-    )
-    shutdown.server = server
+    tokens = settings.tokens
+    if not tokens:
+        level = logging.INFO if _loopback(settings.api_host) else logging.WARNING
+        log.log(level, "no AUDIT_API_TOKENS: reading is open to anyone who reaches %s, admin routes are disabled", url)
+    monitor = ChainMonitor()
+    try:
+        monitor.load(store.seq_islands())
+    except Exception as exc:
+        log.error("AUDIT_DATABASE_URL: cannot read the stored chains of %s: %s", store.url, exc)
+        return 1
+    for state in monitor.states():
+        if state.missing_count:
+            log.warning(
+                "chain of %s is missing %d record(s) (first gap %s)",
+                state.mec_id,
+                state.missing_count,
+                state.missing[0],
+            )
+    writer = AuditWriter(store, settings.batch_size, settings.flush_interval_s, monitor=monitor)
+
+    def ingest_health() -> IngestHealth:
+        stats = writer.stats
+        return IngestHealth(
+            received=stats.received,
+            inserted=stats.inserted,
+            duplicates=stats.duplicates,
+            conflicts=stats.conflicts,
+            dropped=stats.dropped,
+            failed=stats.failed,
+            pending=writer.pending,
+        )
+
     try:
         session = open_session(settings)
     except Exception as exc:  # zenoh raises its own ZError; the message is what the user needs
@@ -110,7 +154,18 @@ def _run_with_store(settings: AuditSettings, keys: Keys, store: AuditStore, shut
         return 1
     # Closing the session is what lets the process exit: zenoh's threads are not daemon threads.
     with session:
-        ingest = Ingest(session, keys, AuditWriter(store, settings.batch_size, settings.flush_interval_s))
+        app = create_app(
+            store,
+            tokens=tokens,
+            replayer=ArbiterReplayer(session, keys, settings.replay_timeout_s),
+            monitor=monitor,
+            ingest_health=ingest_health,
+        )
+        server = uvicorn.Server(
+            uvicorn.Config(app, host=settings.api_host, port=settings.api_port, log_level="warning")
+        )
+        shutdown.server = server
+        ingest = Ingest(session, keys, writer, ack_interval_s=settings.ack_interval_s)
         ingest.start()
         # Declared after the subscribers: a peer that sees the token can rely on records being ingested.
         token = declare_liveliness(session, keys.alive(SERVICE, INSTANCE))
@@ -124,21 +179,43 @@ def _run_with_store(settings: AuditSettings, keys: Keys, store: AuditStore, shut
             token.undeclare()
             stats = ingest.stop(STOP_TIMEOUT_S)
             log.info(
-                "stopped: %d records stored, %d duplicates, %d runs, %d dropped, %d failed",
+                "stopped: %d records stored, %d duplicates, %d issues, %d runs, %d results, %d frames, "
+                "%d dropped, %d failed",
                 stats.inserted,
                 stats.duplicates,
+                stats.issues,
                 stats.runs,
+                stats.results,
+                stats.frames,
                 stats.dropped,
                 stats.failed,
             )
     return status
 
 
-def main() -> None:
+def migrate_only(settings: AuditSettings) -> int:
+    """`cloud-audit migrate`: bring the database to the newest schema revision and exit."""
+    try:
+        with AuditStore(settings.database_url, migrate_schema=True) as store:
+            log.info("database %s is at schema revision %s", store.url, store.revision)
+    except StoreError as exc:
+        log.error("AUDIT_DATABASE_URL: %s", exc)
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> None:
     """Console script `cloud-audit` and `python -m cloud_audit`."""
+    parser = argparse.ArgumentParser(
+        prog="cloud-audit",
+        description=__doc__,
+        epilog="Settings come from AUDIT_* environment variables (see the service README).",
+    )
+    parser.add_argument("command", nargs="?", choices=("serve", "migrate"), default="serve")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     settings = load_settings(AuditSettings, SERVICE)
     logging.basicConfig(level=settings.log_level_number, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    raise SystemExit(run(settings))
+    raise SystemExit(migrate_only(settings) if args.command == "migrate" else run(settings))
 
 
 if __name__ == "__main__":

@@ -1,11 +1,25 @@
-"""Read models of the audit store, shared by the store and the HTTP API (not wire types)."""
+"""Read models of the audit store and answers of the HTTP API (not wire types)."""
 
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Any
 
-from mindcavs_proto import DecisionKind, RunManifest
+from mindcavs_proto import (
+    ActivePlan,
+    AuditRecord,
+    DecisionKind,
+    Intent,
+    Plan,
+    RunManifest,
+    RunResult,
+    TelemetryFrame,
+    ValidatorVerdict,
+    VehicleTelemetry,
+)
 from pydantic import BaseModel, ConfigDict, Field
+
+from .wire import SeqRange
 
 DECISION_KINDS: tuple[DecisionKind, ...] = ("ACK", "PLAN", "NACK")
 
@@ -30,9 +44,35 @@ class RunSummary(BaseModel):
 
 
 class RunDetail(RunSummary):
-    """A run with its full manifest (None when only records of the run were received)."""
+    """A run with its manifest and metrics (each None until received) and how many telemetry frames are stored."""
 
     manifest: RunManifest | None = None
+    metrics: RunResult | None = Field(default=None, description="The conductor's RunResult (latest received)")
+    telemetry_frames: int = Field(default=0, description="10 Hz telemetry frames stored for the run")
+
+
+class ChainHealth(BaseModel):
+    """One MEC's audit chain as stored: the numbers its AuditAck carries."""
+
+    mec_id: str
+    records: int
+    highest_seq: int | None
+    stored_through_seq: int = Field(description="End of the gap-free prefix from seq 0; -1 if seq 0 is missing")
+    missing: list[SeqRange] = Field(description="Sequence numbers not stored, within [0, highest_seq]")
+    missing_count: int
+    conflicts: list[int] = Field(description="Seqs for which a copy with different content was offered and refused")
+
+
+class IngestHealth(BaseModel):
+    """Counters of the ingest since the service started."""
+
+    received: int
+    inserted: int
+    duplicates: int
+    conflicts: int
+    dropped: int
+    failed: int
+    pending: int = Field(description="Items received but not written yet")
 
 
 class Health(BaseModel):
@@ -41,3 +81,148 @@ class Health(BaseModel):
     status: str = Field(description="ok, or unavailable when the database cannot be queried")
     database: str = Field(description="SQLAlchemy dialect of the store, e.g. sqlite or postgresql")
     records: int | None = Field(default=None, description="Audit records stored in total")
+    schema_revision: str | None = Field(default=None, description="Alembic revision of the database")
+    chains_ok: bool | None = Field(
+        default=None, description="False when any chain has a gap or an issue was detected on ingest"
+    )
+    chains: list[ChainHealth] = Field(default_factory=list)
+    issues: dict[str, int] = Field(
+        default_factory=dict, description="Issues detected on ingest, by kind (bad_hash, link_broken, conflict, ...)"
+    )
+    ingest: IngestHealth | None = None
+
+
+class RecordPage(BaseModel):
+    """A page of a run's audit records, in (mec_id, seq) order."""
+
+    run_id: str
+    total: int = Field(description="Records matching the filters, over all pages")
+    limit: int
+    offset: int
+    records: list[AuditRecord]
+
+
+class TelemetryPage(BaseModel):
+    """A page of a run's telemetry frames, in step order."""
+
+    run_id: str
+    total: int
+    limit: int
+    offset: int
+    frames: list[TelemetryFrame]
+
+
+class ChainProblem(BaseModel):
+    """Something wrong in a chain at one sequence number."""
+
+    mec_id: str
+    seq: int
+    problem: str = Field(description="bad_hash, not_canonical, unreadable, link_broken, bad_genesis or missing")
+    detail: str
+
+
+class MissingRange(BaseModel):
+    mec_id: str
+    first: int
+    last: int
+
+
+class VerifiedChain(BaseModel):
+    mec_id: str
+    records: int
+    first_seq: int
+    last_seq: int
+    head_hash: str = Field(description="Hash of the run's last record of this MEC: compare with the arbiter's")
+
+
+class VerifyReport(BaseModel):
+    """Answer of GET /runs/{run_id}/verify: the run's records re-hashed and their links and gaps checked."""
+
+    run_id: str
+    ok: bool
+    records: int
+    first_bad_seq: int | None = Field(description="Lowest sequence number with a problem (of first_bad_mec_id)")
+    first_bad_mec_id: str | None = None
+    deep: bool = Field(description="True when every record was parsed and re-hashed with compute_hash")
+    problems: list[ChainProblem]
+    problems_total: int
+    missing: list[MissingRange]
+    chains: list[VerifiedChain]
+
+
+class FieldDifference(BaseModel):
+    field: str
+    recorded: Any
+    replayed: Any
+
+
+class ReplayMismatch(BaseModel):
+    """A recorded decision the arbiter re-decided differently (or could not re-decide)."""
+
+    record_id: str
+    mec_id: str
+    seq: int
+    request_id: str
+    vehicle_id: str
+    step: int
+    differences: list[FieldDifference] = Field(default_factory=list)
+    error: str | None = Field(default=None, description="Set when the arbiter answered with an error")
+
+
+class ReplayReport(BaseModel):
+    """Answer of POST /runs/{run_id}/replay."""
+
+    run_id: str
+    total: int
+    matched: int
+    mismatches: list[ReplayMismatch]
+    compared_fields: list[str]
+
+
+class DecisionBrief(BaseModel):
+    """One recorded decision, with its times in seconds."""
+
+    record_id: str
+    mec_id: str
+    seq: int
+    request_id: str
+    kind: DecisionKind
+    decided_step: int
+    decided_time_s: float
+    effective_step: int
+    effective_time_s: float
+    rationale: str
+    reasoner: str
+    verdict: ValidatorVerdict
+    intent: Intent
+    plan: Plan = Field(description="The plan the vehicle proposed")
+    approved_plan: Plan | None
+
+
+class PlanInForce(BaseModel):
+    """The approved plan the vehicle follows at t_s (the latest ACK/PLAN in effect)."""
+
+    record_id: str
+    kind: DecisionKind
+    plan: Plan
+    since_s: float
+    until_s: float = Field(description="since_s plus the plan's duration")
+    running: bool = Field(description="False when the plan's primitives are all done by t_s")
+
+
+class Explanation(BaseModel):
+    """Answer of GET /runs/{run_id}/vehicles/{vehicle_id}/explain."""
+
+    run_id: str
+    vehicle_id: str
+    t_s: float
+    dt_s: float
+    summary: str = Field(description="One sentence: what the vehicle was told to do at t_s, and why")
+    decision: DecisionBrief | None = Field(description="The latest decision in effect at t_s")
+    rationale: str | None
+    conflicting_plans: list[ActivePlan] = Field(description="Active plans the decision conflicted with")
+    context_plans: list[ActivePlan] = Field(description="Every active plan the decision was taken against")
+    plan_in_force: PlanInForce | None
+    pending: list[DecisionBrief] = Field(description="Decisions taken by t_s that take effect later")
+    vehicle: VehicleTelemetry | None = Field(description="The vehicle in the telemetry frame at or before t_s")
+    telemetry: TelemetryFrame | None = Field(description="The telemetry frame at or before t_s")

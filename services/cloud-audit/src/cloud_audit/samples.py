@@ -13,8 +13,11 @@ from mindcavs_proto import (
     PlanPrimitive,
     ReachLaneGoal,
     RunManifest,
+    RunResult,
     SceneGrid,
+    TelemetryFrame,
     ValidatorVerdict,
+    VehicleTelemetry,
     load_scenario,
     seal,
 )
@@ -75,7 +78,11 @@ def sample_records(
         vehicle_id = vehicle_ids[i % len(vehicle_ids)]
         kind = KINDS[i % len(KINDS)]
         approved = {"ACK": proposed, "PLAN": revised, "NACK": None}[kind]
-        verdict = ValidatorVerdict(ok=True) if approved else ValidatorVerdict(ok=False, reasons=("gap below d_safe",))
+        verdict = (
+            ValidatorVerdict(ok=True)
+            if approved
+            else ValidatorVerdict(ok=False, reasons=("gap below d_safe",), conflicts_with=("V9",))
+        )
         context = (
             ActivePlan(
                 vehicle_id="V9",
@@ -109,10 +116,52 @@ def sample_records(
             observation=_observation(vehicle_id, step),
             rationale=f"{kind} for {vehicle_id}",
             verdict=verdict,
-            context=context if kind == "PLAN" else (),
+            context=context if kind != "ACK" else (),
             prev_hash=prev_hash,
         )
         sealed = seal(record)
         records.append(sealed)
         prev_hash = sealed.hash
     return records
+
+
+def sample_frames(run_id: str, count: int, vehicle_ids: tuple[str, ...] = ("V1", "V2")) -> list[TelemetryFrame]:
+    """`count` 10 Hz telemetry frames from step 0 (the run id is not part of a frame: it is its key's)."""
+    del run_id  # kept for symmetry with the other samples: frames of every run look alike
+    return [
+        TelemetryFrame(
+            step=step,
+            sim_time_s=round(step * DT_S, 9),
+            vehicles=tuple(
+                VehicleTelemetry(
+                    vehicle_id=vid,
+                    x_m=20.0 + 6.0 * i + 11.1 * step * DT_S,
+                    y_m=4.0 * i,
+                    speed_mps=11.1,
+                    lane=i + 1,
+                    heading_rad=0.0,
+                    status="cruising",
+                )
+                for i, vid in enumerate(vehicle_ids)
+            ),
+        )
+        for step in range(count)
+    ]
+
+
+def sample_result(run_id: str, scenario: str = "S1", mode: str = "mind", seed: int = 0) -> RunResult:
+    """A finished run's metrics as the conductor publishes them."""
+    return RunResult(
+        run_id=run_id,
+        scenario=scenario,
+        mode=mode,  # type: ignore[arg-type]
+        seed=seed,
+        completed=True,
+        completion_time_s=12.3,
+        gap_violations=0,
+        unnecessary_braking=0,
+        unnecessary_braking_windowed=1,
+        min_pair_distance_m=7.2,
+        decisions={"ACK": 2, "PLAN": 1, "NACK": 0},
+        steps=124,
+    )

@@ -5,10 +5,12 @@ from __future__ import annotations
 import logging
 
 from mindcavs_proto.settings import ZenohSettings
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
+
+from .auth import Scope, TokenFormatError, parse_tokens
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
@@ -32,6 +34,21 @@ class AuditSettings(ZenohSettings):
         default=0.2, gt=0, le=60, description="Longest time a received record waits before it is written [s]"
     )
     log_level: str = Field(default="INFO", description="Logging level: DEBUG, INFO, WARNING or ERROR")
+    api_tokens: SecretStr = Field(
+        default=SecretStr(""),
+        description="Comma-separated token:scope pairs (scopes read, admin; admin implies read). "
+        "Empty: reading is open and admin routes (replay) are disabled",
+    )
+    auto_migrate: bool = Field(
+        default=True,
+        description="Migrate the database schema to the newest revision at start (else run `cloud-audit migrate`)",
+    )
+    ack_interval_s: float = Field(
+        default=1.0, gt=0, le=3600, description="Period of the AuditAck re-publication of every MEC's chain [s]"
+    )
+    replay_timeout_s: float = Field(
+        default=2.0, gt=0, le=60, description="Wait for the arbiter's answer to one replay query [s]"
+    )
 
     @field_validator("database_url")
     @classmethod
@@ -43,6 +60,15 @@ class AuditSettings(ZenohSettings):
             raise ValueError("must be a URL like sqlite:///audit.sqlite or postgresql+psycopg://user@host/db") from None
         return value
 
+    @field_validator("api_tokens")
+    @classmethod
+    def _token_pairs(cls, value: SecretStr) -> SecretStr:
+        try:
+            parse_tokens(value.get_secret_value())
+        except TokenFormatError as exc:
+            raise ValueError(str(exc)) from None  # names the entry, never the token
+        return value
+
     @field_validator("log_level")
     @classmethod
     def _known_level(cls, value: str) -> str:
@@ -50,6 +76,11 @@ class AuditSettings(ZenohSettings):
         if level not in LOG_LEVELS:
             raise ValueError(f"must be one of {', '.join(LOG_LEVELS)}")
         return level
+
+    @property
+    def tokens(self) -> dict[str, Scope]:
+        """The configured tokens and their scopes."""
+        return parse_tokens(self.api_tokens.get_secret_value())
 
     @property
     def log_level_number(self) -> int:

@@ -1,31 +1,28 @@
-"""Append-only audit store on SQLAlchemy Core (SQLite or PostgreSQL): records are inserted, never changed."""
+"""Append-only audit store on SQLAlchemy Core (SQLite or PostgreSQL): rows are inserted, never changed.
+
+The schema comes from the Alembic migrations (`cloud_audit.migrate`); the database itself refuses UPDATE and
+DELETE on every table (triggers), and the indexed fields of a record are generated from its hashed body.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
-from mindcavs_proto import AuditRecord, RunManifest
+from mindcavs_proto import GENESIS_HASH, AuditRecord, RunManifest, RunResult, TelemetryFrame
 from sqlalchemy import (
-    BigInteger,
-    Column,
-    DateTime,
     Engine,
-    Float,
-    Index,
-    Integer,
-    MetaData,
-    String,
-    Table,
-    Text,
-    UniqueConstraint,
     create_engine,
     event,
+    exists,
     func,
+    or_,
     select,
     tuple_,
 )
@@ -43,7 +40,10 @@ from sqlalchemy.exc import (
 from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from sqlalchemy.pool import StaticPool
 
+from . import migrate
+from .domain.verify import ChainReport, ChainRow, body_hash_ok, verify_chains
 from .models import RunDetail, RunSummary, empty_counts
+from .schema import audit_records, chain_issues, run_results, runs, telemetry_frames
 
 log = logging.getLogger(__name__)
 
@@ -52,43 +52,9 @@ log = logging.getLogger(__name__)
 SQLITE_SYNCHRONOUS = "FULL"
 SQLITE_BUSY_TIMEOUT_MS = 5000  # the API reads while the writer commits; wait instead of failing "database is locked"
 POSTGRES_CONNECT_TIMEOUT_S = 10  # an unreachable host must fail start-up, not hang it
-
-metadata = MetaData()
-
-audit_records = Table(
-    "audit_records",
-    metadata,
-    Column("record_id", String(128), primary_key=True),
-    Column("mec_id", String(128), nullable=False),
-    Column("seq", BigInteger, nullable=False),
-    Column("run_id", String(128), nullable=False),
-    Column("vehicle_id", String(128), nullable=False),
-    Column("kind", String(8), nullable=False),
-    Column("step", Integer, nullable=False),
-    Column("sim_time_s", Float, nullable=False),
-    Column("wall_time_unix_s", Float, nullable=False),
-    Column("prev_hash", String(64), nullable=False),
-    Column("hash", String(64), nullable=False),
-    # Text, not JSON/JSONB: the exact canonical text is kept (JSONB would reorder keys), on every dialect alike.
-    Column("body", Text, nullable=False),
-    UniqueConstraint("mec_id", "seq", name="uq_audit_records_mec_seq"),
-    Index("ix_audit_records_run", "run_id", "mec_id", "seq"),
-    Index("ix_audit_records_run_kind", "run_id", "kind"),
-)
-
-runs = Table(
-    "runs",
-    metadata,
-    Column("run_id", String(128), primary_key=True),
-    Column("scenario", String(256), nullable=False),
-    Column("mode", String(16), nullable=False),
-    Column("seed", BigInteger, nullable=False),
-    Column("manifest", Text, nullable=False),
-    Column("created", DateTime(timezone=True), nullable=False),
-)
+EXPORT_CHUNK = 500  # rows fetched at a time while streaming an export
 
 RecordKey = tuple[str, int]
-_SUMMARY_COLUMNS = ("run_id", "scenario", "mode", "seed", "created")
 
 
 class StoreError(RuntimeError):
@@ -108,26 +74,74 @@ def _transient(exc: BaseException) -> bool:
 
 
 @dataclass(frozen=True)
+class Issue:
+    """Something wrong with a chain detected on ingest, kept in `chain_issues`.
+
+    Kinds: `bad_hash` (a record's hash does not match its content), `bad_genesis` (seq 0 not chained to the
+    genesis hash), `link_broken` (the record at `seq` does not hash to the prev_hash its successor sealed),
+    `conflict` (a copy with different content was offered for a stored key and refused). `found` is the
+    offending hash: the record's claimed hash, the successor's prev_hash, or the refused copy's hash.
+    """
+
+    mec_id: str
+    seq: int
+    kind: str
+    found: str
+    detail: str
+
+
+@dataclass(frozen=True)
 class AppendResult:
     """Outcome of one append: how many records were new and how many were already stored.
 
     `conflicts` lists the duplicates whose content differs from the stored record: the stored one is
     kept (append-only), but a MEC re-using a sequence number for other content is worth a look.
+    `stored` are the keys now known to be stored (new or already there); `issues` what ingest detected.
     """
 
     inserted: int = 0
     duplicates: int = 0
     conflicts: tuple[RecordKey, ...] = ()
+    stored: tuple[RecordKey, ...] = ()
+    issues: tuple[Issue, ...] = ()
 
 
-def canonical_json(record: AuditRecord) -> str:
-    """The full record (hash included) as sorted-key compact JSON: the `body` column."""
-    data = record.model_dump(mode="json")
+@dataclass(frozen=True)
+class TelemetryItem:
+    """A telemetry frame with the run it belongs to (the frame itself carries no run id)."""
+
+    run_id: str
+    frame: TelemetryFrame
+
+
+@dataclass
+class Batch:
+    """What the writer stores in one transaction."""
+
+    records: list[AuditRecord] = field(default_factory=list)
+    manifests: list[RunManifest] = field(default_factory=list)
+    results: list[RunResult] = field(default_factory=list)
+    frames: list[TelemetryItem] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.records) + len(self.manifests) + len(self.results) + len(self.frames)
+
+    def items(self) -> list[object]:
+        return [*self.manifests, *self.results, *self.frames, *self.records]
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    records: AppendResult = AppendResult()
+    runs: int = 0
+    results: int = 0
+    frames: int = 0
+
+
+def canonical_json(model: Any) -> str:
+    """A model (a record: hash included) as sorted-key compact JSON: the `body` column."""
+    data = model.model_dump(mode="json")
     return json.dumps(data, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
-
-
-def _manifest_json(manifest: RunManifest) -> str:
-    return json.dumps(manifest.model_dump(mode="json"), sort_keys=True, separators=(",", ":"), ensure_ascii=False)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -171,14 +185,55 @@ def _make_engine(url: URL) -> Engine:
     raise StoreError(f"unsupported database {backend!r}: use sqlite:///PATH or postgresql+psycopg://...")
 
 
+def _created(unix_s: float | None) -> datetime | None:
+    return datetime.fromtimestamp(unix_s, UTC) if unix_s is not None else None
+
+
+class _DbLookup:
+    """Neighbours of a run's records in their chains, read on one connection (for verify_chains)."""
+
+    _columns = (
+        audit_records.c.mec_id,
+        audit_records.c.seq,
+        audit_records.c.hash,
+        audit_records.c.prev_hash,
+        audit_records.c.body,
+        audit_records.c.run_id,
+    )
+
+    def __init__(self, conn: Connection) -> None:
+        self.conn = conn
+
+    def _one(self, stmt: Any) -> ChainRow | None:
+        row = self.conn.execute(stmt.limit(1)).first()
+        return ChainRow(*row) if row is not None else None
+
+    def below(self, mec_id: str, seq: int) -> ChainRow | None:
+        c = audit_records.c
+        return self._one(select(*self._columns).where(c.mec_id == mec_id, c.seq < seq).order_by(c.seq.desc()))
+
+    def above(self, mec_id: str, seq: int) -> ChainRow | None:
+        c = audit_records.c
+        return self._one(select(*self._columns).where(c.mec_id == mec_id, c.seq > seq).order_by(c.seq))
+
+    def between(self, mec_id: str, low: int, high: int) -> list[ChainRow]:
+        c = audit_records.c
+        stmt = select(*self._columns).where(c.mec_id == mec_id, c.seq > low, c.seq < high).order_by(c.seq)
+        return [ChainRow(*row) for row in self.conn.execute(stmt)]
+
+
 class AuditStore:
-    """The append-only store of audit records and run manifests.
+    """The append-only store of audit records, runs, run results and telemetry.
 
     Thread-safe: the ingest writer appends while API requests read, each on its own pooled connection.
     """
 
-    def __init__(self, database_url: str) -> None:
-        """Open (and create if needed) the store; raises StoreError with a one-line reason on failure."""
+    def __init__(self, database_url: str, *, migrate_schema: bool = True) -> None:
+        """Open the store and (by default) migrate its schema to the newest revision.
+
+        With `migrate_schema=False` a database that is not at the newest revision is refused. Raises StoreError
+        with a one-line reason on failure.
+        """
         try:
             url = _normalise_url(database_url)
         except ArgumentError as exc:
@@ -186,13 +241,18 @@ class AuditStore:
         self.url = url.render_as_string(hide_password=True)
         try:
             self.engine = _make_engine(url)
-            # Tables are created here until migrations (Alembic) take over schema changes.
-            with self.engine.begin() as conn:
-                metadata.create_all(conn)
+            self.revision = migrate.upgrade(self.engine) if migrate_schema else migrate.current_revision(self.engine)
         except StoreError:
             raise
         except (SQLAlchemyError, NoSuchModuleError, ImportError, OSError) as exc:
             raise StoreError(f"cannot open database {self.url}: {_one_line(exc)}", _transient(exc)) from None
+        head = migrate.head_revision()
+        if self.revision != head:
+            self.engine.dispose()
+            raise StoreError(
+                f"database {self.url} is at schema revision {self.revision or 'none'}, the code needs {head}: "
+                "run `cloud-audit migrate` (or set AUDIT_AUTO_MIGRATE=true)"
+            )
         self.dialect: str = self.engine.dialect.name
         self._insert = postgresql.insert if self.dialect == "postgresql" else sqlite.insert
 
@@ -206,8 +266,89 @@ class AuditStore:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _fail(self, what: str, exc: SQLAlchemyError) -> StoreError:
+        return StoreError(f"cannot {what} in {self.url}: {_one_line(exc)}", _transient(exc))
+
+    # --- writes ----------------------------------------------------------------------------------------------
+
+    def write(self, batch: Batch) -> BatchResult:
+        """Store a batch in one transaction (manifests, results, frames, then records); duplicates are skipped."""
+        try:
+            with self.engine.begin() as conn:
+                new_runs = sum(self._insert_run(conn, m) for m in batch.manifests)
+                new_results = sum(self._insert_result(conn, r) for r in batch.results)
+                new_frames = self._insert_frames(conn, batch.frames)
+                records = self._append(conn, batch.records) if batch.records else AppendResult()
+        except SQLAlchemyError as exc:
+            raise self._fail(f"store a batch of {len(batch)} items", exc) from None
+        return BatchResult(records=records, runs=new_runs, results=new_results, frames=new_frames)
+
     def append_records(self, records: Iterable[AuditRecord]) -> AppendResult:
-        """Insert a batch in one transaction; records whose (mec_id, seq) or record_id is stored are skipped."""
+        """Insert records in one transaction; records whose (mec_id, seq) or record_id is stored are skipped."""
+        return self.write(Batch(records=list(records))).records
+
+    def upsert_run(self, manifest: RunManifest) -> bool:
+        """Store a run's manifest if the run is not known yet; True when it was inserted (never overwrites)."""
+        return self.write(Batch(manifests=[manifest])).runs == 1
+
+    def add_result(self, result: RunResult) -> bool:
+        """Store a run's result (its metrics); False when this exact result is stored already."""
+        return self.write(Batch(results=[result])).results == 1
+
+    def add_frames(self, run_id: str, frames: Iterable[TelemetryFrame]) -> int:
+        """Store telemetry frames of a run; returns how many were new (a frame per step is kept, the first)."""
+        return self.write(Batch(frames=[TelemetryItem(run_id, f) for f in frames])).frames
+
+    def _insert_run(self, conn: Connection, manifest: RunManifest) -> int:
+        stmt = (
+            self._insert(runs)
+            .values(
+                run_id=manifest.run_id,
+                scenario=manifest.scenario,
+                mode=manifest.mode,
+                seed=manifest.seed,
+                manifest=canonical_json(manifest),
+                created_unix_s=time.time(),
+            )
+            .on_conflict_do_nothing()
+            .returning(runs.c.run_id)
+        )
+        return int(conn.execute(stmt).first() is not None)
+
+    def _insert_result(self, conn: Connection, result: RunResult) -> int:
+        body = canonical_json(result)
+        stmt = (
+            self._insert(run_results)
+            .values(
+                run_id=result.run_id,
+                body_sha256=hashlib.sha256(body.encode("utf-8")).hexdigest(),
+                body=body,
+                stored_unix_s=time.time(),
+            )
+            .on_conflict_do_nothing()
+            .returning(run_results.c.id)
+        )
+        return int(conn.execute(stmt).first() is not None)
+
+    def _insert_frames(self, conn: Connection, items: Sequence[TelemetryItem]) -> int:
+        if not items:
+            return 0
+        now = time.time()
+        unique = {(i.run_id, i.frame.step): i for i in reversed(items)}  # first one of a step wins
+        rows = [
+            {
+                "run_id": i.run_id,
+                "step": i.frame.step,
+                "sim_time_s": i.frame.sim_time_s,
+                "body": canonical_json(i.frame),
+                "stored_unix_s": now,
+            }
+            for _, i in sorted(unique.items())
+        ]
+        stmt = self._insert(telemetry_frames).on_conflict_do_nothing().returning(telemetry_frames.c.id)
+        return len(conn.execute(stmt, rows).all())
+
+    def _append(self, conn: Connection, records: Iterable[AuditRecord]) -> AppendResult:
         batch: dict[RecordKey, AuditRecord] = {}
         ids: set[str] = set()
         in_batch_duplicates = 0
@@ -224,133 +365,358 @@ class AuditStore:
             ids.add(record.record_id)
         if not batch:
             return AppendResult(duplicates=in_batch_duplicates, conflicts=tuple(sorted(in_batch_conflicts)))
-        rows = [
-            {
-                "record_id": r.record_id,
-                "mec_id": r.mec_id,
-                "seq": r.seq,
-                "run_id": r.run_id,
-                "vehicle_id": r.vehicle_id,
-                "kind": r.kind,
-                "step": r.step,
-                "sim_time_s": r.sim_time_s,
-                "wall_time_unix_s": r.wall_time_unix_s,
-                "prev_hash": r.prev_hash,
-                "hash": r.hash,
-                "body": canonical_json(r),
-            }
-            # Key order: concurrent writers of overlapping batches then lock rows in one order and cannot deadlock.
-            for _, r in sorted(batch.items())
+        now = time.time()
+        # Key order: concurrent writers of overlapping batches then lock rows in one order and cannot deadlock.
+        ordered = sorted(batch.items())
+        bodies = {key: canonical_json(r) for key, r in ordered}
+        rows = [{"body": bodies[key], "stored_unix_s": now} for key, _ in ordered]
+        # ON CONFLICT DO NOTHING (no target: the record id and (mec_id, seq) are both unique) never overwrites and
+        # never raises, even when another writer inserts the same record concurrently; RETURNING tells what was new.
+        c = audit_records.c
+        stmt = self._insert(audit_records).on_conflict_do_nothing().returning(c.mec_id, c.seq)
+        inserted = {(m, s) for m, s in conn.execute(stmt, rows)}
+        skipped = [r for key, r in ordered if key not in inserted]
+        conflicts, duplicates_stored = self._conflicts(conn, skipped, bodies) if skipped else ((), ())
+        all_conflicts = tuple(sorted({*conflicts, *in_batch_conflicts}))
+        issues = self._detect(conn, [batch[k] for k in sorted(inserted)], bodies)
+        issues += [
+            Issue(m, s, "conflict", batch[(m, s)].hash, "a copy with different content was offered and refused")
+            for m, s in conflicts
         ]
-        # ON CONFLICT DO NOTHING (no target: both the primary key and (mec_id, seq)) never overwrites and never
-        # raises, even when another writer inserts the same record concurrently; RETURNING tells what was new.
-        stmt = self._insert(audit_records).on_conflict_do_nothing().returning(audit_records.c.record_id)
-        try:
-            with self.engine.begin() as conn:
-                inserted_ids = set(conn.execute(stmt, rows).scalars())
-                skipped = [r for r in batch.values() if r.record_id not in inserted_ids]
-                conflicts = self._conflicts(conn, skipped) if skipped else ()
-        except SQLAlchemyError as exc:
-            raise StoreError(f"cannot append to {self.url}: {_one_line(exc)}", _transient(exc)) from None
+        if issues:
+            stmt_issues = self._insert(chain_issues).on_conflict_do_nothing()
+            conn.execute(
+                stmt_issues,
+                [
+                    {
+                        "mec_id": i.mec_id,
+                        "seq": i.seq,
+                        "kind": i.kind,
+                        "found": i.found,
+                        "detail": i.detail,
+                        "detected_unix_s": now,
+                    }
+                    for i in issues
+                ],
+            )
         return AppendResult(
-            inserted=len(inserted_ids),
+            inserted=len(inserted),
             duplicates=len(skipped) + in_batch_duplicates,
-            conflicts=tuple(sorted({*conflicts, *in_batch_conflicts})),
+            conflicts=all_conflicts,
+            stored=tuple(sorted({*inserted, *duplicates_stored, *conflicts})),
+            issues=tuple(issues),
         )
 
-    def _conflicts(self, conn: Connection, skipped: Sequence[AuditRecord]) -> tuple[RecordKey, ...]:
-        # Bodies, not hashes, are compared: a record can carry a stale or forged hash.
-        offered = {(r.mec_id, r.seq): canonical_json(r) for r in skipped}
-        stored = conn.execute(
-            select(audit_records.c.mec_id, audit_records.c.seq, audit_records.c.body).where(
-                tuple_(audit_records.c.mec_id, audit_records.c.seq).in_(list(offered))
-            )
-        ).all()
+    def _conflicts(
+        self, conn: Connection, skipped: Sequence[AuditRecord], bodies: dict[RecordKey, str]
+    ) -> tuple[tuple[RecordKey, ...], tuple[RecordKey, ...]]:
+        """Of records skipped as already stored: the keys stored with other content, and those stored identically."""
+        offered = {(r.mec_id, r.seq): bodies[(r.mec_id, r.seq)] for r in skipped}
+        c = audit_records.c
+        stored = conn.execute(select(c.mec_id, c.seq, c.body).where(tuple_(c.mec_id, c.seq).in_(list(offered)))).all()
         found = {(m, s): body for m, s, body in stored}
-        # A key absent from `found` was skipped for its record_id alone: another record owns that id.
-        return tuple(sorted(key for key, body in offered.items() if found.get(key) != body))
+        # Bodies, not hashes, are compared: a record can carry a stale or forged hash. A key absent from `found`
+        # was skipped for its record_id alone (another record owns that id): a conflict whose key is not stored.
+        conflicting = tuple(sorted(key for key, body in offered.items() if found.get(key) != body))
+        same = tuple(sorted(key for key, body in offered.items() if found.get(key) == body))
+        return conflicting, same
 
-    def upsert_run(self, manifest: RunManifest) -> bool:
-        """Store a run's manifest if the run is not known yet; True when it was inserted (never overwrites)."""
-        stmt = (
-            self._insert(runs)
-            .values(
-                run_id=manifest.run_id,
-                scenario=manifest.scenario,
-                mode=manifest.mode,
-                seed=manifest.seed,
-                manifest=_manifest_json(manifest),
-                created=datetime.now(UTC),
-            )
-            .on_conflict_do_nothing()
-            .returning(runs.c.run_id)
-        )
-        try:
-            with self.engine.begin() as conn:
-                return conn.execute(stmt).first() is not None
-        except SQLAlchemyError as exc:
-            message = f"cannot store run {manifest.run_id!r} in {self.url}: {_one_line(exc)}"
-            raise StoreError(message, _transient(exc)) from None
+    @staticmethod
+    def _detect(conn: Connection, new: Sequence[AuditRecord], bodies: dict[RecordKey, str]) -> list[Issue]:
+        """Hash and prev_hash links of newly inserted records, against their stored neighbours."""
+        issues: list[Issue] = []
+        if not new:
+            return issues
+        for r in new:
+            if not body_hash_ok(bodies[(r.mec_id, r.seq)], r.hash):
+                issues.append(Issue(r.mec_id, r.seq, "bad_hash", r.hash, "the hash does not match the content"))
+            if r.seq == 0 and r.prev_hash != GENESIS_HASH:
+                issues.append(Issue(r.mec_id, 0, "bad_genesis", r.prev_hash, "seq 0 does not follow the genesis hash"))
+        mine = {(r.mec_id, r.seq): (r.hash, r.prev_hash) for r in new}
+        wanted = {(m, s + d) for m, s in mine for d in (-1, 1) if s + d >= 0} - set(mine)
+        known = dict(mine)
+        if wanted:
+            c = audit_records.c
+            stmt = select(c.mec_id, c.seq, c.hash, c.prev_hash).where(tuple_(c.mec_id, c.seq).in_(sorted(wanted)))
+            known.update({(m, s): (h, p) for m, s, h, p in conn.execute(stmt)})
+        links = {(m, s) for m, s in mine if (m, s - 1) in known} | {(m, s + 1) for m, s in mine if (m, s + 1) in known}
+        for m, s in sorted(links):
+            lower_hash, upper_prev = known[(m, s - 1)][0], known[(m, s)][1]
+            if lower_hash != upper_prev:
+                detail = f"hash {lower_hash} differs from prev_hash {upper_prev} sealed in seq {s}"
+                issues.append(Issue(m, s - 1, "link_broken", upper_prev, detail))
+        return issues
+
+    # --- reads -----------------------------------------------------------------------------------------------
 
     def count_records(self) -> int:
         """Number of audit records stored, over all runs."""
         with self.engine.connect() as conn:
             return int(conn.execute(select(func.count()).select_from(audit_records)).scalar_one())
 
-    def list_runs(self) -> list[RunSummary]:
-        """Every run known from a manifest or from records, by run id, with record counts per kind."""
+    def seq_islands(self) -> list[tuple[str, int, int]]:
+        """The stored sequence numbers of every MEC as gap-free ranges (mec_id, first, last)."""
+        c = audit_records.c
+        numbered = select(
+            c.mec_id, c.seq, (c.seq - func.row_number().over(partition_by=c.mec_id, order_by=c.seq)).label("grp")
+        ).subquery()
+        stmt = (
+            select(numbered.c.mec_id, func.min(numbered.c.seq), func.max(numbered.c.seq))
+            .group_by(numbered.c.mec_id, numbered.c.grp)
+            .order_by(numbered.c.mec_id, func.min(numbered.c.seq))
+        )
         with self.engine.connect() as conn:
-            manifests = {row.run_id: row for row in conn.execute(select(runs.c[*_SUMMARY_COLUMNS]))}
+            return [(m, int(a), int(b)) for m, a, b in conn.execute(stmt)]
+
+    def issue_counts(self) -> dict[str, int]:
+        """Issues detected on ingest so far, by kind."""
+        stmt = select(chain_issues.c.kind, func.count()).group_by(chain_issues.c.kind)
+        with self.engine.connect() as conn:
+            return {kind: int(n) for kind, n in conn.execute(stmt)}
+
+    def issues(self, mec_id: str | None = None) -> list[Issue]:
+        """Every issue detected on ingest (of one MEC), by mec_id and seq."""
+        c = chain_issues.c
+        stmt = select(c.mec_id, c.seq, c.kind, c.found, c.detail).order_by(c.mec_id, c.seq, c.kind, c.id)
+        if mec_id is not None:
+            stmt = stmt.where(c.mec_id == mec_id)
+        with self.engine.connect() as conn:
+            return [Issue(m, int(s), k, f, d) for m, s, k, f, d in conn.execute(stmt)]
+
+    def record_hash(self, mec_id: str, seq: int) -> str | None:
+        """The stored hash of one chain position."""
+        c = audit_records.c
+        with self.engine.connect() as conn:
+            return conn.execute(select(c.hash).where(c.mec_id == mec_id, c.seq == seq)).scalar_one_or_none()
+
+    def _run_known(self, conn: Connection, run_id: str) -> bool:
+        found = or_(
+            *(
+                exists().where(table.c.run_id == run_id)
+                for table in (runs, audit_records, telemetry_frames, run_results)
+            )
+        )
+        return bool(conn.execute(select(found)).scalar_one())
+
+    def run_known(self, run_id: str) -> bool:
+        """Whether anything of the run is stored: manifest, records, telemetry or result."""
+        with self.engine.connect() as conn:
+            return self._run_known(conn, run_id)
+
+    def list_runs(self) -> list[RunSummary]:
+        """Every run known from a manifest, records, telemetry or result, by run id, with record counts per kind."""
+        with self.engine.connect() as conn:
+            manifests = {row.run_id: row for row in conn.execute(select(*_summary_columns()))}
             counts = self._counts(conn, None)
-        return [_summary(run_id, manifests.get(run_id), counts.get(run_id)) for run_id in sorted({*manifests, *counts})]
+            others = set(conn.execute(select(telemetry_frames.c.run_id).distinct()).scalars())
+            others |= set(conn.execute(select(run_results.c.run_id).distinct()).scalars())
+        ids = sorted({*manifests, *counts, *others})
+        return [_summary(run_id, manifests.get(run_id), counts.get(run_id)) for run_id in ids]
 
     def get_run(self, run_id: str) -> RunDetail | None:
-        """One run with its manifest and counts; None when neither a manifest nor a record of it is stored."""
+        """One run with its manifest, latest result and counts; None when nothing of it is stored."""
         with self.engine.connect() as conn:
-            row = conn.execute(
-                select(runs.c[*_SUMMARY_COLUMNS], runs.c.manifest).where(runs.c.run_id == run_id)
-            ).first()
+            if not self._run_known(conn, run_id):
+                return None
+            row = conn.execute(select(*_summary_columns(), runs.c.manifest).where(runs.c.run_id == run_id)).first()
             counts = self._counts(conn, run_id).get(run_id)
-        if row is None and counts is None:
-            return None
+            result = conn.execute(
+                select(run_results.c.body)
+                .where(run_results.c.run_id == run_id)
+                .order_by(run_results.c.id.desc())
+                .limit(1)
+            ).scalar_one_or_none()
+            frames = conn.execute(
+                select(func.count()).select_from(telemetry_frames).where(telemetry_frames.c.run_id == run_id)
+            ).scalar_one()
         summary = _summary(run_id, row, counts)
-        manifest = RunManifest.model_validate_json(row.manifest) if row is not None else None
-        return RunDetail(**summary.model_dump(), manifest=manifest)
+        return RunDetail(
+            **summary.model_dump(),
+            manifest=RunManifest.model_validate_json(row.manifest) if row is not None else None,
+            metrics=RunResult.model_validate_json(result) if result is not None else None,
+            telemetry_frames=int(frames),
+        )
+
+    def dt_s(self, run_id: str) -> float | None:
+        """The run's step from its manifest, if the manifest is stored."""
+        with self.engine.connect() as conn:
+            body = conn.execute(select(runs.c.manifest).where(runs.c.run_id == run_id)).scalar_one_or_none()
+        return RunManifest.model_validate_json(body).dt_s if body is not None else None
 
     def records(self, run_id: str) -> list[AuditRecord]:
         """A run's audit records in (mec_id, seq) order, parsed back into the wire model."""
-        stmt = (
-            select(audit_records.c.body)
-            .where(audit_records.c.run_id == run_id)
-            .order_by(audit_records.c.mec_id, audit_records.c.seq)
-        )
+        c = audit_records.c
+        stmt = select(c.body).where(c.run_id == run_id).order_by(c.mec_id, c.seq)
         with self.engine.connect() as conn:
             return [AuditRecord.model_validate_json(body) for body in conn.execute(stmt).scalars()]
 
+    def record_page(
+        self,
+        run_id: str,
+        *,
+        vehicle_id: str | None = None,
+        kind: str | None = None,
+        from_s: float | None = None,
+        to_s: float | None = None,
+        limit: int = 100,
+        offset: int = 0,
+    ) -> tuple[int, list[AuditRecord]]:
+        """(total matching, one page) of a run's records, filtered, in (mec_id, seq) order; times inclusive."""
+        c = audit_records.c
+        where = [c.run_id == run_id]
+        if vehicle_id is not None:
+            where.append(c.vehicle_id == vehicle_id)
+        if kind is not None:
+            where.append(c.kind == kind)
+        if from_s is not None:
+            where.append(c.sim_time_s >= from_s)
+        if to_s is not None:
+            where.append(c.sim_time_s <= to_s)
+        with self.engine.connect() as conn:
+            total = conn.execute(select(func.count()).select_from(audit_records).where(*where)).scalar_one()
+            bodies = conn.execute(
+                select(c.body).where(*where).order_by(c.mec_id, c.seq).limit(limit).offset(offset)
+            ).scalars()
+            return int(total), [AuditRecord.model_validate_json(b) for b in bodies]
+
+    def get_record(self, record_id: str) -> AuditRecord | None:
+        """One record by its id."""
+        c = audit_records.c
+        with self.engine.connect() as conn:
+            body = conn.execute(select(c.body).where(c.record_id == record_id)).scalar_one_or_none()
+        return AuditRecord.model_validate_json(body) if body is not None else None
+
+    def vehicle_records(self, run_id: str, vehicle_id: str) -> list[AuditRecord]:
+        """Every record of one vehicle in a run, in (mec_id, seq) order."""
+        c = audit_records.c
+        stmt = select(c.body).where(c.run_id == run_id, c.vehicle_id == vehicle_id).order_by(c.mec_id, c.seq)
+        with self.engine.connect() as conn:
+            return [AuditRecord.model_validate_json(b) for b in conn.execute(stmt).scalars()]
+
+    def telemetry_page(
+        self,
+        run_id: str,
+        *,
+        from_s: float | None = None,
+        to_s: float | None = None,
+        limit: int = 10_000,
+        offset: int = 0,
+    ) -> tuple[int, list[TelemetryFrame]]:
+        """(total matching, one page) of a run's telemetry frames in step order; times inclusive."""
+        c = telemetry_frames.c
+        where = [c.run_id == run_id]
+        if from_s is not None:
+            where.append(c.sim_time_s >= from_s)
+        if to_s is not None:
+            where.append(c.sim_time_s <= to_s)
+        with self.engine.connect() as conn:
+            total = conn.execute(select(func.count()).select_from(telemetry_frames).where(*where)).scalar_one()
+            bodies = conn.execute(select(c.body).where(*where).order_by(c.step).limit(limit).offset(offset)).scalars()
+            return int(total), [TelemetryFrame.model_validate_json(b) for b in bodies]
+
+    def frame_at(self, run_id: str, t_s: float, slack_s: float = 1e-9) -> TelemetryFrame | None:
+        """The run's last telemetry frame at or before `t_s`."""
+        c = telemetry_frames.c
+        stmt = (
+            select(c.body)
+            .where(c.run_id == run_id, c.sim_time_s <= t_s + slack_s)
+            .order_by(c.sim_time_s.desc(), c.step.desc())
+            .limit(1)
+        )
+        with self.engine.connect() as conn:
+            body = conn.execute(stmt).scalar_one_or_none()
+        return TelemetryFrame.model_validate_json(body) if body is not None else None
+
+    def vehicle_known(self, run_id: str, vehicle_id: str) -> bool:
+        """Whether the run has records of the vehicle, or the vehicle in its manifest's scenario or telemetry."""
+        c = audit_records.c
+        with self.engine.connect() as conn:
+            if conn.execute(select(c.id).where(c.run_id == run_id, c.vehicle_id == vehicle_id).limit(1)).first():
+                return True
+            manifest = conn.execute(select(runs.c.manifest).where(runs.c.run_id == run_id)).scalar_one_or_none()
+            if manifest is not None:
+                spec = RunManifest.model_validate_json(manifest).scenario_spec
+                if any(v.vehicle_id == vehicle_id for v in spec.vehicles):
+                    return True
+            first = conn.execute(
+                select(telemetry_frames.c.body).where(telemetry_frames.c.run_id == run_id).limit(1)
+            ).scalar_one_or_none()
+        return first is not None and any(
+            v.vehicle_id == vehicle_id for v in TelemetryFrame.model_validate_json(first).vehicles
+        )
+
+    def verify_run(self, run_id: str, deep: bool = False) -> ChainReport:
+        """Re-hash every record of a run and check every link and gap of its chains (see domain.verify)."""
+        c = audit_records.c
+        stmt = (
+            select(c.mec_id, c.seq, c.hash, c.prev_hash, c.body, c.run_id)
+            .where(c.run_id == run_id)
+            .order_by(c.mec_id, c.seq)
+        )
+        # Two connections: one streams the run's rows while the other looks up neighbours.
+        with self.engine.connect() as rows_conn, self.engine.connect() as lookup_conn:
+            result = rows_conn.execution_options(yield_per=EXPORT_CHUNK).execute(stmt)
+            return verify_chains((ChainRow(*row) for row in result), _DbLookup(lookup_conn), deep=deep)
+
+    def export_lines(self, run_id: str) -> Iterator[str]:
+        """The run as JSON lines: a header, the manifest, the result, every record (verbatim), every frame."""
+        with self.engine.connect() as conn:
+            detail = self.get_run(run_id)
+            header = {
+                "type": "header",
+                "format": "mindcavs-audit-export",
+                "version": 1,
+                "run_id": run_id,
+                "records": detail.records if detail else 0,
+                "telemetry_frames": detail.telemetry_frames if detail else 0,
+                "exported_unix_s": time.time(),
+            }
+            yield json.dumps(header, sort_keys=True, separators=(",", ":")) + "\n"
+            manifest = conn.execute(select(runs.c.manifest).where(runs.c.run_id == run_id)).scalar_one_or_none()
+            if manifest is not None:
+                yield f'{{"type":"manifest","manifest":{manifest}}}\n'
+            for body in conn.execute(
+                select(run_results.c.body).where(run_results.c.run_id == run_id).order_by(run_results.c.id)
+            ).scalars():
+                yield f'{{"type":"result","result":{body}}}\n'
+            c = audit_records.c
+            # Record bodies are written as stored: each line still verifies with mindcavs_proto.compute_hash.
+            records = conn.execution_options(yield_per=EXPORT_CHUNK).execute(
+                select(c.body).where(c.run_id == run_id).order_by(c.mec_id, c.seq)
+            )
+            for body in records.scalars():
+                yield f'{{"type":"record","record":{body}}}\n'
+            t = telemetry_frames.c
+            frames = conn.execution_options(yield_per=EXPORT_CHUNK).execute(
+                select(t.body).where(t.run_id == run_id).order_by(t.step)
+            )
+            for body in frames.scalars():
+                yield f'{{"type":"telemetry","frame":{body}}}\n'
+
     @staticmethod
     def _counts(conn: Connection, run_id: str | None) -> dict[str, dict[str, int]]:
-        stmt = select(audit_records.c.run_id, audit_records.c.kind, func.count()).group_by(
-            audit_records.c.run_id, audit_records.c.kind
-        )
+        c = audit_records.c
+        stmt = select(c.run_id, c.kind, func.count()).group_by(c.run_id, c.kind)
         if run_id is not None:
-            stmt = stmt.where(audit_records.c.run_id == run_id)
+            stmt = stmt.where(c.run_id == run_id)
         counts: dict[str, dict[str, int]] = {}
         for rid, kind, n in conn.execute(stmt):
             counts.setdefault(rid, {})[kind] = int(n)
         return counts
 
 
+def _summary_columns() -> tuple[Any, ...]:
+    return (runs.c.run_id, runs.c.scenario, runs.c.mode, runs.c.seed, runs.c.created_unix_s)
+
+
 def _summary(run_id: str, row: Any | None, counts: dict[str, int] | None) -> RunSummary:
     per_kind = empty_counts() | (counts or {})
-    created = row.created if row is not None else None
-    if created is not None and created.tzinfo is None:
-        created = created.replace(tzinfo=UTC)  # SQLite hands datetimes back naive; they were stored as UTC
     return RunSummary(
         run_id=run_id,
         scenario=row.scenario if row is not None else None,
         mode=row.mode if row is not None else None,
         seed=row.seed if row is not None else None,
-        created=created,
+        created=_created(row.created_unix_s) if row is not None else None,
         records=sum(per_kind.values()),
         counts=per_kind,
     )

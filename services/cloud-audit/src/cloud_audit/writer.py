@@ -1,4 +1,4 @@
-"""Batching writer: one thread drains a queue of records and manifests into the store (no Zenoh here)."""
+"""Batching writer: one thread drains a queue of records, manifests, results and frames into the store (no Zenoh)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,13 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-from mindcavs_proto import AuditRecord, RunManifest
+from mindcavs_proto import AuditRecord, RunManifest, RunResult
 
-from .store import AuditStore, StoreError
+from .domain.chain import ChainMonitor
+from .store import AuditStore, Batch, BatchResult, StoreError, TelemetryItem
 
 log = logging.getLogger(__name__)
 
@@ -19,7 +21,7 @@ RETRY_INITIAL_S = 0.2  # [s] first back-off after a transient database error
 RETRY_MAX_S = 5.0  # [s] longest back-off
 STOP_RETRIES = 3  # transient failures tolerated per batch once stopping, before the batch is given up
 
-Item = AuditRecord | RunManifest
+Item = AuditRecord | RunManifest | RunResult | TelemetryItem
 _STOP = object()
 
 
@@ -27,27 +29,40 @@ _STOP = object()
 class WriterStats:
     """Counters of one writer since it started."""
 
-    received: int = 0  # records and manifests accepted into the queue
+    received: int = 0  # items accepted into the queue
     inserted: int = 0  # records newly stored
     duplicates: int = 0  # records already stored (skipped)
     conflicts: int = 0  # duplicates whose content differs from the stored record
+    issues: int = 0  # chain issues detected on ingest (bad hash, broken link, conflict)
     runs: int = 0  # manifests newly stored
+    results: int = 0  # run results newly stored
+    frames: int = 0  # telemetry frames newly stored
     batches: int = 0  # transactions that stored records
     dropped: int = 0  # items refused because the queue was full or the writer stopped
     failed: int = 0  # items the database refused for good, or given up at shutdown
 
 
 class AuditWriter:
-    """Accepts records and manifests from any thread and writes them in batches on its own thread.
+    """Accepts items from any thread and writes them in batches (one transaction each) on its own thread.
 
-    A batch is written when it holds `batch_size` records or its oldest item has waited `flush_interval_s`.
-    `stop()` writes everything accepted before it, then returns.
+    A batch is written when it holds `batch_size` items or its oldest item has waited `flush_interval_s`.
+    `stop()` writes everything accepted before it, then returns. After each commit the chain monitor learns
+    the stored keys and `on_stored(mec_ids)` is called (the ingest publishes acknowledgements from it).
     """
 
-    def __init__(self, store: AuditStore, batch_size: int = 100, flush_interval_s: float = 0.2) -> None:
+    def __init__(
+        self,
+        store: AuditStore,
+        batch_size: int = 100,
+        flush_interval_s: float = 0.2,
+        monitor: ChainMonitor | None = None,
+        on_stored: Callable[[set[str]], None] | None = None,
+    ) -> None:
         self.store = store
         self.batch_size = batch_size
         self.flush_interval_s = flush_interval_s
+        self.monitor = monitor or ChainMonitor()
+        self.on_stored = on_stored
         self._queue: queue.Queue[object] = queue.Queue(maxsize=MAX_PENDING)
         self._lock = threading.Lock()
         self._stats = WriterStats()
@@ -113,8 +128,7 @@ class AuditWriter:
         return self._queue.qsize()
 
     def _run(self) -> None:
-        records: list[AuditRecord] = []
-        manifests: list[RunManifest] = []
+        batch = Batch()
         deadline: float | None = None
         while True:
             timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
@@ -124,65 +138,95 @@ class AuditWriter:
                 item = None  # the oldest item has waited flush_interval_s
             if item is _STOP:
                 self._stopping = True
-                self._flush(records, manifests)
+                self._flush(batch)
                 return
             if isinstance(item, AuditRecord):
-                records.append(item)
+                batch.records.append(item)
             elif isinstance(item, RunManifest):
-                manifests.append(item)
+                batch.manifests.append(item)
+            elif isinstance(item, RunResult):
+                batch.results.append(item)
+            elif isinstance(item, TelemetryItem):
+                batch.frames.append(item)
             if item is not None:
                 if deadline is None:
                     deadline = time.monotonic() + self.flush_interval_s
-                if len(records) < self.batch_size and time.monotonic() < deadline:
+                if len(batch) < self.batch_size and time.monotonic() < deadline:
                     continue
-            self._flush(records, manifests)
-            records, manifests, deadline = [], [], None
+            self._flush(batch)
+            batch, deadline = Batch(), None
 
-    def _flush(self, records: list[AuditRecord], manifests: list[RunManifest]) -> None:
-        if not records and not manifests:
+    def _flush(self, batch: Batch) -> None:
+        if not len(batch):
             return
         try:
-            self._write_with_retry(records, manifests)
+            self._write_with_retry(batch)
         except Exception as exc:  # not transient: find the items the database refuses, keep the rest
-            log.warning("batch of %d items refused (%s); writing them one by one", len(records) + len(manifests), exc)
-            for item in (*manifests, *records):
-                single = ([item], []) if isinstance(item, AuditRecord) else ([], [item])
+            log.warning("batch of %d items refused (%s); writing them one by one", len(batch), exc)
+            for item in batch.items():
+                single = Batch()
+                if isinstance(item, AuditRecord):
+                    single.records.append(item)
+                elif isinstance(item, RunManifest):
+                    single.manifests.append(item)
+                elif isinstance(item, RunResult):
+                    single.results.append(item)
+                elif isinstance(item, TelemetryItem):
+                    single.frames.append(item)
                 try:
-                    self._write_with_retry(*single)
+                    self._write_with_retry(single)
                 except Exception as item_exc:
                     self._count(failed=1)
                     log.error("could not store %s: %s", _describe(item), item_exc)
 
-    def _write_with_retry(self, records: list[AuditRecord], manifests: list[RunManifest]) -> None:
+    def _write_with_retry(self, batch: Batch) -> None:
         delay_s = RETRY_INITIAL_S
         attempt = 0
         while True:
             try:
-                self._write(records, manifests)
+                self._write(batch)
                 return
             except StoreError as exc:
                 if not exc.transient:
                     raise
                 attempt += 1
                 if self._stopping and attempt > STOP_RETRIES:
-                    self._count(failed=len(records) + len(manifests))
-                    log.error("giving up %d items at shutdown: %s", len(records) + len(manifests), exc)
+                    self._count(failed=len(batch))
+                    log.error("giving up %d items at shutdown: %s", len(batch), exc)
                     return
                 log.warning("database unavailable, retrying in %.1f s: %s", delay_s, exc)
                 time.sleep(delay_s)
                 delay_s = min(delay_s * 2, RETRY_MAX_S)
 
-    def _write(self, records: list[AuditRecord], manifests: list[RunManifest]) -> None:
-        # Manifests first, so a run shows up with its metadata no later than its first records.
-        new_runs = sum(1 for m in manifests if self.store.upsert_run(m))
-        if new_runs:
-            self._count(runs=new_runs)
-        if not records:
-            return
-        result = self.store.append_records(records)
-        self._count(inserted=result.inserted, duplicates=result.duplicates, conflicts=len(result.conflicts), batches=1)
-        for mec_id, seq in result.conflicts:
-            log.warning("record %s/%d differs from the stored one; the stored record is kept", mec_id, seq)
+    def _write(self, batch: Batch) -> None:
+        result: BatchResult = self.store.write(batch)
+        records = result.records
+        self._count(
+            runs=result.runs,
+            results=result.results,
+            frames=result.frames,
+            inserted=records.inserted,
+            duplicates=records.duplicates,
+            conflicts=len(records.conflicts),
+            issues=len(records.issues),
+            batches=1 if batch.records else 0,
+        )
+        for issue in records.issues:
+            log.warning("chain issue %s at %s/%d: %s", issue.kind, issue.mec_id, issue.seq, issue.detail)
+        for mec_id, seq in records.conflicts:
+            self.monitor.conflict(mec_id, seq)
+        for change in self.monitor.stored(records.stored):
+            span = f"{change.first}..{change.last}" if change.last > change.first else str(change.first)
+            if change.opened:
+                log.warning("gap in the chain of %s: seq %s not received (yet)", change.mec_id, span)
+            else:
+                log.info("missing seq %s of %s received: gap filled", span, change.mec_id)
+        touched = {mec_id for mec_id, _ in records.stored} | {mec_id for mec_id, _ in records.conflicts}
+        if touched and self.on_stored is not None:
+            try:
+                self.on_stored(touched)
+            except Exception:  # acknowledging is best effort: the periodic ack repeats it
+                log.exception("on_stored callback failed")
 
 
 def _describe(item: object) -> str:
@@ -190,4 +234,8 @@ def _describe(item: object) -> str:
         return f"audit record {item.mec_id}/{item.seq} ({item.record_id})"
     if isinstance(item, RunManifest):
         return f"manifest of run {item.run_id}"
+    if isinstance(item, RunResult):
+        return f"result of run {item.run_id}"
+    if isinstance(item, TelemetryItem):
+        return f"telemetry frame {item.frame.step} of run {item.run_id}"
     return repr(item)

@@ -1,0 +1,70 @@
+"""Dependencies of the routes: the store, access checks, validated parameters, error helpers."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import Depends, HTTPException, Path, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel
+
+from ..auth import AccessPolicy, Scope
+from ..store import AuditStore
+
+bearer = HTTPBearer(auto_error=False, description="A token of AUDIT_API_TOKENS")
+
+# PostgreSQL text cannot hold NUL: an id with one cannot be stored, and is refused before any query.
+ID_PATTERN = r"^[^\x00]+$"
+
+
+class ErrorOut(BaseModel):
+    """Body of 401, 403, 404 and 503 answers."""
+
+    detail: str
+
+
+def get_store(request: Request) -> AuditStore:
+    """The store the app was created with."""
+    return request.app.state.store
+
+
+StoreDep = Annotated[AuditStore, Depends(get_store)]
+RunId = Annotated[str, Path(pattern=ID_PATTERN, description="Run id, e.g. S2-mind-s0")]
+VehicleId = Annotated[str, Path(pattern=ID_PATTERN, description="Vehicle id, e.g. V2")]
+RecordId = Annotated[str, Path(pattern=ID_PATTERN, description="Audit record id")]
+
+
+def _require(needed: Scope):  # noqa: ANN202 - a FastAPI dependency factory
+    def check(request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
+        policy: AccessPolicy = request.app.state.access
+        denied = policy.check(credentials.credentials if credentials else None, needed)
+        if denied is not None:
+            headers = {"WWW-Authenticate": "Bearer"} if denied.status == 401 else None
+            raise HTTPException(status_code=denied.status, detail=denied.reason, headers=headers)
+
+    return check
+
+
+require_read = _require("read")
+require_admin = _require("admin")
+
+AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorOut, "description": "Missing or unknown bearer token"},
+    403: {"model": ErrorOut, "description": "The token lacks the route's scope"},
+}
+NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut, "description": "Unknown id"}}
+
+
+def not_found(what: str, value: str) -> HTTPException:
+    return HTTPException(status_code=404, detail=f"unknown {what} {value!r}")
+
+
+def bad_parameter(name: str, message: str) -> RequestValidationError:
+    """A 422 in FastAPI's own format, for checks that span parameters (e.g. from_s <= to_s)."""
+    return RequestValidationError([{"type": "value_error", "loc": ("query", name), "msg": message, "input": None}])
+
+
+def check_window(from_s: float | None, to_s: float | None) -> None:
+    if from_s is not None and to_s is not None and from_s > to_s:
+        raise bad_parameter("to_s", f"to_s ({to_s:g}) must not be before from_s ({from_s:g})")

@@ -1,0 +1,1 @@
+"""Routes of the audit API, one module per area."""

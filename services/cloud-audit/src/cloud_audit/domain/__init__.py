@@ -1,0 +1,1 @@
+"""Pure core of cloud-audit (no Zenoh, no database): chain bookkeeping, verification, replay comparison, explain."""
