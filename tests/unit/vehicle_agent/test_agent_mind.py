@@ -247,3 +247,105 @@ def test_fallback_ends_once_the_goal_is_met_and_nothing_is_left_to_ask(mk):
     assert outs[22].status == "fallback"  # still within the back-off
     assert outs[23].status == "cruising" and outs[23].request is None
     assert outs[29].target_speed_mps == pytest.approx(CRUISE)
+
+
+# --- direct proposals, exact execution of revised plans, arbiter loss, fcfs retries ---------------------------------
+
+
+def test_the_proposal_is_direct_even_with_a_neighbour_alongside(mk):
+    # S1 start: V2 is 6 m behind in Lane 2; the vehicle does not negotiate locally, the arbiter does
+    agent = _agent(mk)
+    out = agent.on_tick(mk.obs("V1", mk.s1()), 0, 0.0)
+    assert [p.target_lane for p in out.request.plan.primitives] == [2, 3, 4, 4]
+    assert all(p.speed_mps == pytest.approx(CRUISE) for p in out.request.plan.primitives)
+    assert (out.target_lane, out.status) == (1, "awaiting_approval")  # nothing moves before the answer
+
+
+def test_a_revised_plan_with_hold_and_speed_changes_is_executed_exactly(mk):
+    agent = _agent(mk)
+    _tick(agent, _alone(mk, 0))
+    revised = Plan(
+        primitives=(
+            PlanPrimitive(target_lane=1, speed_mps=13.5, hold_s=1.5),  # speed up in the own lane first
+            PlanPrimitive(target_lane=1, speed_mps=8.0, hold_s=0.7),  # then a yield phase
+            PlanPrimitive(target_lane=2, speed_mps=8.0, hold_s=2.5),
+            PlanPrimitive(target_lane=2, speed_mps=10.0, hold_s=2.0),
+        )
+    )
+    agent.on_decision(mk.decision("PLAN", "run:V1:0", decided_step=1, effective_step=8, latency_s=0.69, plan=revised))
+    # a slower car 15 m ahead in Lane 1 would make the governor slow down; the approved plan is executed as is
+    # (the node's safety filter is what guards the gap)
+    def obs(step):
+        x = 56.0 + CRUISE * step * 0.1
+        return mk.obs("V1", [mk.bsm("V1", x, 1, step=step), mk.bsm("L", x + 15.0, 1, 9.0, step=step)], step=step)
+
+    outs = {step: _tick(agent, obs(step)) for step in range(1, 75)}
+    expected = {8: (1, 13.5), 22: (1, 13.5), 23: (1, 8.0), 29: (1, 8.0), 30: (2, 8.0), 54: (2, 8.0), 55: (2, 10.0),
+                74: (2, 10.0)}
+    for step, (lane, speed) in expected.items():
+        assert (outs[step].target_lane, outs[step].target_speed_mps, outs[step].status) == (lane, speed, "executing")
+    assert outs[7].status == "awaiting_approval" and outs[7].target_lane == 1
+
+
+def test_arbiter_lost_during_a_plan_falls_back_at_once_and_retries(mk):
+    agent = _agent(mk, retry_backoff_s=1.0)
+    plan = _tick(agent, _alone(mk, 0)).request.plan
+    agent.on_decision(mk.decision("ACK", "run:V1:0", decided_step=1, effective_step=4, plan=plan))
+    for step in range(1, 10):
+        assert _tick(agent, _alone(mk, step)).status in ("awaiting_approval", "executing")
+    assert agent.executor is not None
+    assert agent.on_arbiter_lost(_alone(mk, 10), 10) is True
+    outs = {step: _tick(agent, _alone(mk, step)) for step in range(10, 25)}
+    assert agent.counters.arbiter_losses == 1 and agent.counters.plans_aborted == 1 and agent.counters.fallbacks == 1
+    assert all(outs[s].status == "fallback" and outs[s].target_lane == 1 for s in range(10, 20))
+    assert outs[10].target_speed_mps == pytest.approx(CRUISE - FALLBACK_SLOWDOWN_MPS)
+    assert [s for s, o in outs.items() if o.request is not None] == [20]  # retry after the back-off
+
+
+def test_arbiter_lost_with_a_request_pending_drops_it(mk):
+    agent = _agent(mk)
+    _tick(agent, _alone(mk, 0))
+    assert agent.on_arbiter_lost(_alone(mk, 1), 1)
+    assert agent.pending_request_id is None and agent.pending_request_needing_reply(2) is None
+    assert _tick(agent, _alone(mk, 1)).status == "fallback"
+    # a late answer to the dropped request changes nothing
+    agent.on_decision(mk.decision("ACK", "run:V1:0", decided_step=1, effective_step=3, plan=Plan(
+        primitives=(PlanPrimitive(target_lane=2, speed_mps=CRUISE, hold_s=2.5),))))
+    assert _tick(agent, _alone(mk, 3)).status == "fallback" and agent.counters.stale_decisions == 1
+
+
+def test_arbiter_lost_leaves_a_vehicle_alone_that_needs_nothing_from_it(mk):
+    agent = _agent(mk, goal=KeepLaneGoal())
+    _tick(agent, _alone(mk, 0))
+    assert agent.on_arbiter_lost(_alone(mk, 1), 1) is False
+    assert _tick(agent, _alone(mk, 1)).status == "cruising" and agent.counters.fallbacks == 0
+
+
+def _nack_retry_delay(mk, seed: int, vehicle_id: str = "V1", jitter_s: float = 1.0) -> int:
+    """Steps from a NACK taking effect to the next request, for one run seed."""
+    agent = MindAgent(vehicle_id, RIGHTMOST, mk.road4, 0.1, retry_backoff_s=1.0, retry_jitter_s=jitter_s)
+    agent.reset("run", seed)
+
+    def obs(step):
+        return mk.obs(vehicle_id, [mk.bsm(vehicle_id, 56.0 + CRUISE * step * 0.1, 1, step=step)], step=step)
+
+    first = agent.on_tick(obs(0), 0, 0.0).request
+    agent.on_decision(mk.decision("NACK", first.request_id, vehicle_id=vehicle_id, decided_step=1, effective_step=4))
+    for step in range(1, 60):
+        if agent.on_tick(obs(step), step, step * 0.1).request is not None:
+            return step - 4
+    raise AssertionError("no retry")
+
+
+def test_fcfs_retry_back_off_is_jittered_and_deterministic_per_seed(mk):
+    delays = [_nack_retry_delay(mk, seed) for seed in range(12)]
+    assert delays == [_nack_retry_delay(mk, seed) for seed in range(12)]  # same seed, same retry
+    assert all(10 <= d <= 20 for d in delays)  # back-off 1.0 s + jitter in [0, 1.0 s]
+    assert len(set(delays)) > 3  # the seed really matters
+    # two vehicles NACKed at the same step do not retry in lock-step (for most seeds)
+    v2 = [_nack_retry_delay(mk, seed, "V2") for seed in range(12)]
+    assert sum(a != b for a, b in zip(delays, v2, strict=True)) >= 8
+
+
+def test_without_jitter_the_retry_is_the_plain_back_off(mk):
+    assert {_nack_retry_delay(mk, seed, jitter_s=0.0) for seed in range(5)} == {10}
