@@ -14,36 +14,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mindcavs_proto import Keys, ScenarioSpec, bus, run_id
+from mindcavs_proto import Keys, bus
 from mindcavs_proto.settings import ZenohSettings
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from .supervisor import ServiceSpec, Supervisor, python_module
+from .stackspec import SERVICE_PREFIXES, Experiment, build_stack, free_port, local_site  # noqa: F401 (re-exported)
+from .supervisor import ServiceSpec, Supervisor
 
 log = logging.getLogger("mindcavs")
 BUILT_MODES = ("ia", "mind")
-SERVICE_PREFIXES = {"sim-conductor": "CONDUCTOR_", "vehicle-agent": "AGENT_", "mec-arbiter": "ARBITER_",
-                    "cloud-audit": "AUDIT_"}
 
 
 class LaunchError(RuntimeError):
     """The stack could not start or a run could not go on; the message names the service."""
-
-
-@dataclass(frozen=True)
-class Experiment:
-    """One scenario x mode with `runs` seeds starting at `seed`: one conductor invocation."""
-
-    scenario_ref: str  # what the user typed: a built-in name or a TOML path (passed to the conductor)
-    scenario: ScenarioSpec
-    mode: str
-    runs: int
-    seed: int
-
-    @property
-    def run_ids(self) -> list[str]:
-        return [run_id(self.scenario.name, self.mode, self.seed + i) for i in range(self.runs)]
 
 
 @dataclass(frozen=True)
@@ -58,54 +42,15 @@ class LaunchPlan:
     waits_for: tuple[tuple[str, str], ...]  # (service, instance) liveliness tokens to wait for
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def plan_launch(
     experiments: list[Experiment], out_dir: Path, *, region: str = "local", router_port: int | None = None,
     api_port: int | None = None, database_url: str | None = None, resume: bool = False,
 ) -> LaunchPlan:
-    """Decide the processes and their environment: shared services once, one conductor per experiment."""
-    endpoint = f"tcp/127.0.0.1:{router_port or free_port()}"
-    api_port = api_port or free_port()
-
-    def zenoh_env(service: str) -> dict[str, str]:
-        prefix = SERVICE_PREFIXES[service]
-        return {f"{prefix}ZENOH_CONNECT": endpoint, f"{prefix}ZENOH_MODE": "client", f"{prefix}REGION": region}
-
-    db_url = database_url or f"sqlite:///{(out_dir / 'audit.sqlite').resolve()}"
-    services = [
-        ServiceSpec("router", python_module("mindcavs.router", "--listen", endpoint)),
-        ServiceSpec(
-            "cloud-audit", python_module("cloud_audit"), restart=True,
-            env={**zenoh_env("cloud-audit"), "AUDIT_DATABASE_URL": db_url, "AUDIT_API_HOST": "127.0.0.1",
-                 "AUDIT_API_PORT": str(api_port)},
-        ),
-        ServiceSpec("mec-arbiter", python_module("mec_arbiter"), restart=True,
-                    env={**zenoh_env("mec-arbiter"), "ARBITER_MEC_ID": "mec-1",
-                         "ARBITER_STATE_DIR": str((out_dir / "arbiter-state").resolve())}),
-    ]
-    waits = [("cloud-audit", "main"), ("mec-arbiter", "mec-1")]
-    vehicle_ids = sorted({v.vehicle_id for e in experiments for v in e.scenario.vehicles})
-    for vehicle_id in vehicle_ids:
-        services.append(ServiceSpec(
-            f"vehicle-agent-{vehicle_id}", python_module("vehicle_agent"),
-            env={**zenoh_env("vehicle-agent"), "AGENT_VEHICLE_ID": vehicle_id},
-        ))
-        waits.append(("vehicle-agent", vehicle_id))
-    conductors = tuple(
-        ServiceSpec(
-            "sim-conductor", python_module("sim_conductor"),
-            env={**zenoh_env("sim-conductor"), "CONDUCTOR_SCENARIO": e.scenario_ref, "CONDUCTOR_MODE": e.mode,
-                 "CONDUCTOR_RUNS": str(e.runs), "CONDUCTOR_SEED": str(e.seed),
-                 "CONDUCTOR_OUT_DIR": str(out_dir.resolve()), "CONDUCTOR_RESUME": "true" if resume else "false"},
-        )
-        for e in experiments
-    )
-    return LaunchPlan(endpoint, f"http://127.0.0.1:{api_port}", region, tuple(services), conductors, tuple(waits))
+    """Decide the processes and their environment from the stack spec that compose.yaml follows too."""
+    site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url)
+    stack = build_stack(experiments, site, region=region, resume=resume)
+    return LaunchPlan(site.endpoint, site.api_url, stack.region, stack.process_specs(), stack.conductor_specs(),
+                      stack.waits_for)
 
 
 def _wait_for_port(endpoint: str, timeout_s: float) -> bool:
