@@ -140,6 +140,16 @@ def s1_run() -> RunInfo:
     return RunInfo(run_id="it-run-1", scenario=load_scenario("S1"), mode="mind", seed=11)
 
 
+@pytest.fixture
+def spaced_run() -> RunInfo:
+    """S1 with V2 46 m behind V1 instead of 6 m: V1's direct lane changes are safe as proposed (ACK)."""
+    spec = load_scenario("S1")
+    vehicles = tuple(v.model_copy(update={"x_m": 10.0}) if v.vehicle_id == "V2" else v for v in spec.vehicles)
+    return RunInfo(
+        run_id="it-run-spaced", scenario=spec.model_copy(update={"vehicles": vehicles}), mode="mind", seed=11
+    )
+
+
 def make_request(
     run: RunInfo,
     vehicle_id: str,
@@ -149,17 +159,17 @@ def make_request(
     speed_mps: float | None = None,
     **kw,
 ) -> IntentRequest:
-    """A request of a scenario vehicle to go through `lanes`, one 4 s primitive each (default: at its speed)."""
+    """A request of a scenario vehicle to go through `lanes`, one 2.5 s primitive each (default: at its speed)."""
     (state,) = [b for b in scenario_bsms(run, step) if b.vehicle_id == vehicle_id]
     speed_mps = state.speed_mps if speed_mps is None else speed_mps
-    primitives = tuple(PlanPrimitive(target_lane=lane, speed_mps=speed_mps, hold_s=4.0) for lane in lanes)
+    primitives = tuple(PlanPrimitive(target_lane=lane, speed_mps=speed_mps, hold_s=2.5) for lane in lanes)
     return IntentRequest(
         request_id=request_id or f"{vehicle_id}-{step}",
         run_id=kw.pop("run_id", run.run_id),
         vehicle_id=vehicle_id,
         step=step,
         sim_time_s=state.sim_time_s,
-        intent=Intent(goal="keep lane", maneuver="multi_lane_change", horizon_s=4.0 * len(lanes)),
+        intent=Intent(goal="keep lane", maneuver="multi_lane_change", horizon_s=2.5 * len(lanes)),
         plan=Plan(primitives=primitives),
         observation=Observation(
             vehicle_id=vehicle_id,

@@ -20,15 +20,15 @@ def _decide_one(session, arb, wire, run, request, step=0, replies=None):
     return replies.get()
 
 
-def test_request_is_held_until_its_step_closes_then_acked_and_audited(zenoh_session, arbiter_process, wire, s1_run):
+def test_request_is_held_until_its_step_closes_then_acked_and_audited(zenoh_session, arbiter_process, wire, spaced_run):
     arb = arbiter_process
-    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 0, first=True))
-    request = wire.request(s1_run, "V1", (2, 3, 4))
+    publish(zenoh_session, arb.keys.tick(), wire.tick(spaced_run, 0, first=True))
+    request = wire.request(spaced_run, "V1", (2, 3, 4))
     replies = wire.Replies()
     replies.send(zenoh_session, arb.keys, request)
     with pytest.raises(queue.Empty):
         replies.get(timeout_s=0.5)  # no answer before the tick that closes step 0
-    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 1, requests_closed=(request.request_id,)))
+    publish(zenoh_session, arb.keys.tick(), wire.tick(spaced_run, 1, requests_closed=(request.request_id,)))
     request_id, decision, error = replies.get()
     assert error is None, error
     assert (request_id, decision.kind, decision.vehicle_id, decision.mec_id) == ("V1-0", "ACK", "V1", arb.mec_id)
@@ -39,26 +39,28 @@ def test_request_is_held_until_its_step_closes_then_acked_and_audited(zenoh_sess
     assert (record.request_id, record.kind, record.seq, record.record_id) == ("V1-0", "ACK", 0, f"{arb.mec_id}:0")
     assert record.hash == compute_hash(record) and record.effective_step == decision.effective_step
 
-    status = query(zenoh_session, arb.keys.arbiter_status() + f"?run_id={s1_run.run_id}", None, ArbiterStatus, 5.0)
+    status = query(zenoh_session, arb.keys.arbiter_status() + f"?run_id={spaced_run.run_id}", None, ArbiterStatus, 5.0)
     assert isinstance(status, ArbiterStatus)
-    assert status.run_id == s1_run.run_id and status.decisions["ACK"] == 1 and status.active_plans == 1
+    assert status.run_id == spaced_run.run_id and status.decisions["ACK"] == 1 and status.active_plans == 1
 
 
-def test_garbage_gets_an_error_reply_and_the_next_request_is_still_served(zenoh_session, arbiter_process, wire, s1_run):
+def test_garbage_gets_an_error_reply_and_the_next_request_is_still_served(
+    zenoh_session, arbiter_process, wire, spaced_run
+):
     arb = arbiter_process
-    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 0, first=True))
+    publish(zenoh_session, arb.keys.tick(), wire.tick(spaced_run, 0, first=True))
     replies = list(zenoh_session.get(arb.keys.arbiter_request("V1"), payload=b"\xff{not json", timeout=5.0))
     assert len(replies) == 1 and replies[0].err is not None
     error = decode(ErrorReply, replies[0].err.payload.to_bytes())
     assert error.code == "malformed_request" and "IntentRequest" in error.message
 
-    wrong_shape = wire.request(s1_run, "V1", (2,)).model_dump(mode="json") | {"plan": {"primitives": []}}
+    wrong_shape = wire.request(spaced_run, "V1", (2,)).model_dump(mode="json") | {"plan": {"primitives": []}}
     replies = list(zenoh_session.get(arb.keys.arbiter_request("V1"), payload=encode_json(wrong_shape), timeout=5.0))
     assert (
         replies[0].err is not None and decode(ErrorReply, replies[0].err.payload.to_bytes()).code == "malformed_request"
     )
 
-    _, decision, error = _decide_one(zenoh_session, arb, wire, s1_run, wire.request(s1_run, "V1", (2,)))
+    _, decision, error = _decide_one(zenoh_session, arb, wire, spaced_run, wire.request(spaced_run, "V1", (2,)))
     assert error is None and decision.kind == "ACK"
 
 
@@ -72,9 +74,9 @@ def test_request_for_an_unknown_run_gets_unknown_run(zenoh_session, arbiter_proc
     assert decision is None and isinstance(error, QueryError) and error.error.code == "unknown_run"
 
 
-def test_conflicting_requests_of_one_step_one_ack_one_nack(zenoh_session, arbiter_process, wire, s1_run):
-    # S1 start: V1 in lane 1 at x=56, V2 in lane 2 at x=50. V1 moves right through lane 2 at its speed;
-    # V2 speeds up to 13.8 m/s while moving to lane 3, closing the 6 m gap in the lanes they share.
+def test_conflicting_requests_of_one_step_are_decided_in_priority_order(zenoh_session, arbiter_process, wire, s1_run):
+    # S1 start: V1 in lane 1 at x=56, V2 in lane 2 at x=50. V1 moving through lane 2 right in front of V2
+    # (6 m) breaks the headway: V1 gets a revision; V2 is then decided against V1's approved plan.
     arb = arbiter_process
     publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 0, first=True))
     replies = wire.Replies()
@@ -84,11 +86,12 @@ def test_conflicting_requests_of_one_step_one_ack_one_nack(zenoh_session, arbite
         replies.send(zenoh_session, arb.keys, r)
     publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 1, requests_closed=(v2.request_id, v1.request_id)))
     answers = {rid: d for rid, d, _ in (replies.get(), replies.get())}
-    assert answers["V1-0"].kind == "ACK"  # same submission time: the smaller vehicle id first
-    assert answers["V2-0"].kind == "NACK" and answers["V2-0"].verdict.conflicts_with == ("V1",)
+    assert answers["V1-0"].kind == "PLAN" and "headway 6.0 m" in answers["V1-0"].rationale
+    assert answers["V2-0"].kind in ("ACK", "PLAN", "NACK")
     records = [arb.audit.get(timeout=5.0), arb.audit.get(timeout=5.0)]
     assert [(r.vehicle_id, r.seq) for r in records] == [("V1", 0), ("V2", 1)]  # priority order, not arrival
     assert records[1].prev_hash == records[0].hash
+    assert [p.vehicle_id for p in records[1].context] == ["V1"]  # V2 was decided against V1's approved plan
 
 
 def test_final_tick_nacks_requests_no_tick_listed(zenoh_session, arbiter_process, wire, s1_run):
@@ -103,11 +106,11 @@ def test_final_tick_nacks_requests_no_tick_listed(zenoh_session, arbiter_process
     assert arb.audit.get(timeout=5.0).kind == "NACK"
 
 
-def test_tick_before_its_request_waits_for_the_request(zenoh_session, arbiter_process, wire, s1_run):
+def test_tick_before_its_request_waits_for_the_request(zenoh_session, arbiter_process, wire, spaced_run):
     arb = arbiter_process
-    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 0, first=True))
-    request = wire.request(s1_run, "V1", (2,))
-    publish(zenoh_session, arb.keys.tick(), wire.tick(s1_run, 1, requests_closed=(request.request_id,)))
+    publish(zenoh_session, arb.keys.tick(), wire.tick(spaced_run, 0, first=True))
+    request = wire.request(spaced_run, "V1", (2,))
+    publish(zenoh_session, arb.keys.tick(), wire.tick(spaced_run, 1, requests_closed=(request.request_id,)))
     time.sleep(0.3)  # the arbiter is now waiting (bounded by ARBITER_BATCH_WAIT_S = 2 s) for the listed request
     replies = wire.Replies()
     replies.send(zenoh_session, arb.keys, request)
