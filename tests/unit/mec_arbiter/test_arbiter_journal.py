@@ -1,0 +1,72 @@
+"""Durable state: the journal rebuilds D, counts, the audit chain and the latency stream of an arbiter."""
+
+from __future__ import annotations
+
+from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
+from mec_arbiter.state import StateJournal
+
+V = 11.1111
+
+
+def _fresh():
+    return Arbiter("mec-1", RulesReasoner(), ArbiterLimits(), config_version="test-config")
+
+
+def _run_steps(build, arb, journal, steps):
+    bsms = (build.bsm("V1", 1, 100.0), build.bsm("V2", 3, 160.0))
+    for k in steps:
+        arb.on_tick(build.tick(k, bsms))
+        req = build.request(
+            "V1" if k % 2 else "V2",
+            build.plan((2, V, 2.5), (2, V, 2.0)),
+            1 if k % 2 else 3,
+            100.0 if k % 2 else 160.0,
+            step=k - 1,
+            request_id=f"r{k}",
+        )
+        outcomes = list(arb.decide_iter([req], decided_step=k))
+        for o in outcomes:
+            journal.append(o.change)
+        records = [arb.seal(o) for o in outcomes]
+        journal.append(arb.chain_entry())
+        yield from zip(outcomes, records, strict=True)
+
+
+def test_a_restarted_arbiter_continues_exactly_where_the_journal_left_it(build, tmp_path):
+    run = build.run_info(seed=4)
+    original = build.arbiter(run=run)
+    journal = StateJournal(tmp_path, "mec-1")
+    journal.rewrite(original.snapshot_entry())
+    list(_run_steps(build, original, journal, range(1, 4)))
+    journal.close()
+
+    restarted = _fresh()
+    for entry in StateJournal(tmp_path, "mec-1").load():
+        restarted.apply_entry(entry)
+    assert restarted.run == original.run
+    assert restarted.db.snapshot() == original.db.snapshot()
+    assert [restarted.db.end_step(p.vehicle_id) for p in restarted.db.snapshot()] == [
+        original.db.end_step(p.vehicle_id) for p in original.db.snapshot()
+    ]
+    assert (restarted.next_seq, restarted.last_hash) == (original.next_seq, original.last_hash)
+    assert restarted.status() == original.status()
+    # the next decision is the same for both (same D, same position in the seeded latency stream)
+    ((a_outcome, a_record),) = list(_run_steps(build, original, StateJournal(tmp_path / "a", "m"), [4]))
+    ((b_outcome, b_record),) = list(_run_steps(build, restarted, StateJournal(tmp_path / "b", "m"), [4]))
+    assert a_outcome.decision == b_outcome.decision
+    assert a_record.prev_hash == b_record.prev_hash and a_record.seq == b_record.seq
+
+
+def test_a_torn_last_line_is_ignored(build, tmp_path):
+    journal = StateJournal(tmp_path, "mec-1")
+    arb = build.arbiter()
+    journal.rewrite(arb.snapshot_entry())
+    journal.append({"op": "chain", "next_seq": 7, "last_hash": "a" * 64})
+    journal.close()
+    with journal.path.open("a") as f:
+        f.write('{"op": "chain", "next_se')
+    entries = StateJournal(tmp_path, "mec-1").load()
+    restarted = _fresh()
+    for entry in entries:
+        restarted.apply_entry(entry)
+    assert restarted.next_seq == 7 and restarted.run == arb.run
