@@ -26,7 +26,7 @@ from mindcavs_proto import (
 from .domain.ia import IsolatedAutonomyPolicy
 from .domain.mind import MindAgent
 from .domain.perception import observe
-from .domain.safety_filter import FilterParams, SafetyFilter
+from .domain.safety_filter import FilterInfo, FilterParams, SafetyFilter
 
 log = logging.getLogger("vehicle_agent")
 
@@ -214,6 +214,29 @@ class AgentNode:
             self.vehicle_id, tick.bsms, run.scenario.road, tick.step, tick.sim_time_s,
             sensor_range_m=self._sensor_range_m,
         )
+        try:
+            target_lane, target_speed, status, request_id = self._policy(run, tick, obs)
+        except Exception:  # a policy bug must not leave the conductor without a control: keep lane, slow down
+            log.exception("%s: policy failed at step %d; keeping lane", self.vehicle_id, tick.step)
+            target_lane, target_speed, status, request_id = obs.lane, max(0.0, obs.speed_mps - 3.0), "fallback", None
+        lane, speed, info = self._safe(obs, int(target_lane), float(target_speed))
+        stats = self._stats
+        stats.steps += 1
+        stats.statuses[status] = stats.statuses.get(status, 0) + 1
+        stats.filter_speed_reductions += int(info.speed_reduced)
+        stats.filter_lane_holds += int(info.lane_held)
+        stats.filter_solves += int(info.active)
+        if info.lane_held:
+            log.info("%s: step %d lane change to %d held back (%s too close)", self.vehicle_id, tick.step,
+                     info.desired_lane, info.gate_blocker)
+        control = Control(
+            run_id=run.run_id, vehicle_id=self.vehicle_id, step=tick.step, target_lane=lane,
+            target_speed_mps=max(0.0, speed), status=status, request_id=request_id,
+        )
+        self._control_pub.put(control.model_dump_json())
+
+    def _policy(self, run: RunInfo, tick: Tick, obs: Observation) -> tuple[int, float, VehicleStatus, str | None]:
+        """The run mode's (target lane, target speed, status, request id sent this step)."""
         request_id = None
         status: VehicleStatus = "cruising"
         if self._mind is not None:
@@ -235,22 +258,18 @@ class AgentNode:
             target_lane, target_speed = self._marl.act(obs, tick.bsms, run.scenario.road)
         else:
             target_lane, target_speed = obs.lane, obs.speed_mps
+        return int(target_lane), float(target_speed), status, request_id
+
+    def _safe(self, obs: Observation, lane: int, speed: float) -> tuple[int, float, FilterInfo]:
+        """The safety filter under the policy's command; should it ever fail, brake in the current lane."""
         assert self._filter is not None
-        lane, speed, info = self._filter.filter(obs, int(target_lane), float(target_speed))
-        stats = self._stats
-        stats.steps += 1
-        stats.statuses[status] = stats.statuses.get(status, 0) + 1
-        stats.filter_speed_reductions += int(info.speed_reduced)
-        stats.filter_lane_holds += int(info.lane_held)
-        stats.filter_solves += int(info.active)
-        if info.lane_held:
-            log.info("%s: step %d lane change to %d held back (%s too close)", self.vehicle_id, tick.step,
-                     info.desired_lane, info.gate_blocker)
-        control = Control(
-            run_id=run.run_id, vehicle_id=self.vehicle_id, step=tick.step, target_lane=lane,
-            target_speed_mps=max(0.0, speed), status=status, request_id=request_id,
-        )
-        self._control_pub.put(control.model_dump_json())
+        try:
+            return self._filter.filter(obs, lane, speed)
+        except Exception:
+            log.exception("%s: safety filter failed at step %d; braking in lane", self.vehicle_id, obs.step)
+            p = self._filter.params
+            braking = max(0.0, obs.speed_mps - p.speed_tau_s * p.max_decel_mps2)
+            return obs.lane, braking, FilterInfo(desired_lane=lane, desired_speed_mps=speed, speed_reduced=True)
 
     def _check_arbiter(self, obs: Observation, step: int) -> None:
         """Deliver an arbiter loss (liveliness gone) to the state machine once, at the next step."""
