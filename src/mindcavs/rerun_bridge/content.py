@@ -88,7 +88,7 @@ class Proposal:
     observation: Observation
 
 
-def blueprint(scenario: ScenarioSpec) -> rrb.Blueprint:
+def blueprint(scenario: ScenarioSpec, time_panel: rrb.TimePanel | None = None) -> rrb.Blueprint:
     """Layout a recording opens with: the road (following the vehicles) on top, series, decisions and status below."""
     road = scenario.road
     top = -road.lane_width_m / 2 - 2.0
@@ -119,7 +119,7 @@ def blueprint(scenario: ScenarioSpec) -> rrb.Blueprint:
         rrb.Vertical(road_view, rrb.Horizontal(series, right, column_shares=[1, 1]), row_shares=[1, 1]),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="expanded", timeline=TIMELINE_SIM_TIME),
+        time_panel or rrb.TimePanel(state="expanded", timeline=TIMELINE_SIM_TIME),
     )
 
 

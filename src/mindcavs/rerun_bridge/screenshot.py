@@ -108,8 +108,26 @@ def _wait_http(url: str, timeout_s: float) -> None:
 
 def _click(devtools: _DevTools, session: str, x: float, y: float) -> None:
     """A left click at page coordinates (e.g. on the time panel's ruler, to pick the time shown)."""
+    devtools.call("Input.dispatchMouseEvent", session, type="mouseMoved", x=x, y=y)  # egui needs the hover first
+    time.sleep(0.3)
     for kind in ("mousePressed", "mouseReleased"):
         devtools.call("Input.dispatchMouseEvent", session, type=kind, x=x, y=y, button="left", clickCount=1)
+
+
+def _playing_blueprint(path: Path, scenario: str, fps: float) -> Path:
+    """The recording's layout with the `step` timeline playing from step 0 at `fps` steps per second, as .rbl.
+
+    The viewer offers no "current time" in a blueprint (and ignored a loop selection when this was
+    written), so a slow playback from the start is how a picture of an early moment is taken.
+    """
+    import rerun.blueprint as rrb
+    from mindcavs_proto import load_scenario
+
+    from .content import APPLICATION_ID, TIMELINE_STEP, blueprint
+
+    panel = rrb.TimePanel(state="expanded", timeline=TIMELINE_STEP, play_state="playing", loop_mode="off", fps=fps)
+    blueprint(load_scenario(scenario), time_panel=panel).save(APPLICATION_ID, path)
+    return path
 
 
 def screenshot(
@@ -121,30 +139,34 @@ def screenshot(
     settle_s: float = 25.0,
     chromium: str | None = None,
     rerun: str | None = None,
-    when: str | None = None,
     clicks: tuple[tuple[float, float], ...] = (),
+    play_fps: float | None = None,
+    scenario: str = "S1",
 ) -> Path:
     """Render `recording` in the web viewer and write a PNG to `out`; returns `out`.
 
-    `when` is passed as the data URL's `#when=` fragment (e.g. `step@120`); `clicks` are page coordinates
-    clicked once the viewer is drawn, e.g. a point on the time ruler to show that moment instead of the end.
+    The viewer shows the end of the recording unless `play_fps` is given: then the layout of `scenario`
+    is loaded with the step timeline playing from step 0 at `play_fps` steps per wall second, so the
+    picture shows about step `play_fps * settle_s`. `clicks` are page coordinates clicked once drawn.
     """
     chromium = chromium or shutil.which("chromium") or shutil.which("chromium-browser") or "chromium"
     rerun = rerun or str(Path(sys.executable).with_name("rerun"))
     web_port, grpc_port = _free_port(), _free_port()
+    profile = tempfile.mkdtemp(prefix="mindcavs-chromium-")
+    files = [str(recording)]
+    if play_fps is not None:
+        files.append(str(_playing_blueprint(Path(profile) / "playing.rbl", scenario, play_fps)))
     viewer = subprocess.Popen(
-        [rerun, str(recording), "--web-viewer", "--web-viewer-port", str(web_port), "--port", str(grpc_port),
+        [rerun, *files, "--web-viewer", "--web-viewer-port", str(web_port), "--port", str(grpc_port),
          "--bind", "127.0.0.1"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         env={**os.environ, "BROWSER": "true"},  # the CLI may try to open a browser itself; make that a no-op
     )
-    profile = tempfile.mkdtemp(prefix="mindcavs-chromium-")
     devtools = None
     try:
         base = f"http://127.0.0.1:{web_port}"
         _wait_http(base, 30.0)
-        data_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy" + (f"#when={when}" if when else "")
-        grpc = urllib.parse.quote(data_url, safe="")
+        grpc = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
         url = f"{base}/?url={grpc}&renderer=webgl"
         devtools = _DevTools(chromium, [
             "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
@@ -183,15 +205,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("out", type=Path)
     parser.add_argument("--width", type=int, default=1600)
     parser.add_argument("--height", type=int, default=1000)
-    parser.add_argument("--when", help="time to show, e.g. step@120 (default: the end)")
     parser.add_argument("--click", action="append", default=[], metavar="X,Y",
                         help="click at page coordinates after loading (repeatable), e.g. on the time ruler")
+    parser.add_argument("--play-fps", type=float, help="play the step timeline from 0 at this rate instead of showing "
+                        "the end (the picture shows about step play_fps * settle_s)")
+    parser.add_argument("--scenario", default="S1", help="scenario of the recording (layout for --play-fps)")
     parser.add_argument("--settle-s", type=float, default=25.0, help="wall time to let the viewer load and draw")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO)
     path = screenshot(args.recording, args.out, width=args.width, height=args.height, settle_s=args.settle_s,
-                      when=args.when,
-                      clicks=tuple(tuple(float(c) for c in xy.split(",")) for xy in args.click))
+                      clicks=tuple(tuple(float(c) for c in xy.split(",")) for xy in args.click),
+                      play_fps=args.play_fps, scenario=args.scenario)
     log.info("wrote %s", path)
     return 0
 
