@@ -81,7 +81,10 @@ def arbitrate(
     if kind in ("ACK", "PLAN"):
         assert plan is not None
         final_context = context if kind == "ACK" else context.for_revision()
-        verdict = validate(request, final_context, limits, plan=plan, revised=kind == "PLAN")
+        if getattr(reasoner, "validates_itself", False) and proposal.final_verdict is not None:
+            verdict = proposal.final_verdict  # the same validator already ran on this plan and context
+        else:
+            verdict = validate(request, final_context, limits, plan=plan, revised=kind == "PLAN")
         if verdict.ok:
             approved = plan
         else:

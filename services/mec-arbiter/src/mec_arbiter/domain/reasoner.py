@@ -22,6 +22,9 @@ class Proposal:
     verdict: ValidatorVerdict | None = None  # the validator verdict the reasoner based this on, if any
     reasoner: str | None = None  # who actually decided, when not the reasoner's own name (e.g. a fallback)
     raw_output: str | None = None  # what an LLM answered, verbatim (kept for replay)
+    # The deterministic validator's verdict on exactly `plan` at the step it would take effect, when the
+    # reasoner already ran it (only trusted for reasoners that declare `validates_itself`).
+    final_verdict: ValidatorVerdict | None = None
 
 
 class Reasoner(Protocol):
@@ -44,6 +47,7 @@ class RulesReasoner:
     """
 
     name = "rules"
+    validates_itself = True  # its ACK/PLAN verdicts come from this package's validator on the same inputs
 
     def __init__(self, weights: UtilityWeights | None = None, max_candidates: int = MAX_CANDIDATES) -> None:
         self.weights = weights or UtilityWeights()
@@ -58,6 +62,7 @@ class RulesReasoner:
                 plan=request.plan,
                 rationale=f"approved as proposed: well-formed and conflict-free against {len(others)} other vehicle(s)",
                 verdict=verdict,
+                final_verdict=verdict,
             )
         rejected = "rejected: " + "; ".join(verdict.reasons)
         if not verdict.conflicts_with:
@@ -86,6 +91,7 @@ class RulesReasoner:
                 f"validated among {result.tried} tried); the proposed plan had: {verdict.reasons[0]}"
             ),
             verdict=verdict,
+            final_verdict=ValidatorVerdict(ok=True),
         )
 
 

@@ -12,16 +12,15 @@ from mindcavs_proto import IntentRequest, Plan, PlanPrimitive, ReachLaneGoal, Ta
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
 from .occupancy import Occupancy
 from .traffic import Traffic
-from .validator import build_traffic, conflict_verdict, own_occupancy, plan_form_reasons
+from .validator import build_traffic, conflict_verdict, exit_reason, own_occupancy, plan_form_reasons, reach_m
 
-DELAY_STEP_S = 0.5  # [s] delay granularity of the first lane change
-MAX_DELAY_STEPS = 12  # up to 6 s of delay
+DELAYS_S = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0)  # delays of the first lane change
 SPEED_DELTAS_MPS = (2.0, 4.0, -2.0, -4.0)  # gap-opening speed changes, clipped to [0, limit]
-OPEN_HOLDS_S = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0)  # how long the gap-opening phase lasts
-SPLIT_HOLDS_S = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0)  # hold in each intermediate lane of a multi-lane change
-PARTIAL_DELAYS_S = (0.0, 1.0, 2.0, 3.0)  # delays tried for plans that stop short of the goal
+OPEN_HOLDS_S = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0)  # how long the gap-opening phase lasts
+SPLIT_HOLDS_S = (1.0, 2.0, 3.0)  # hold in each intermediate lane of a multi-lane change
+PARTIAL_DELAYS_S = (0.0, 1.0, 2.0)  # delays tried for plans that stop short of the goal
 PARTIAL_CRUISE_S = 2.0  # [s] hold in the lane a partial plan stops in
-MAX_CANDIDATES = 64
+MAX_CANDIDATES = 32
 _EPS = 1e-9
 
 
@@ -118,8 +117,7 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
     last_change = change_idx[-1] if change_idx else -1
 
     # 1. delay the first lane change at its own speed
-    for k in range(1, MAX_DELAY_STEPS + 1):
-        hold = k * DELAY_STEP_S
+    for hold in DELAYS_S:
         yield make(
             "delay",
             f"delay first lane change by {hold:.1f} s",
@@ -194,7 +192,10 @@ def revise(
     max_len_s = max((sum(p.hold_s for p in c.primitives) for c in candidates), default=0.0)
     first = start.step
     window_end = first + int(round((max_len_s + limits.lane_change_s) / context.dt_s)) + 1
-    traffic = build_traffic(context, limits, request.vehicle_id, first, window_end)
+    limit = max(context.road.speed_limit_mps, start.speed_mps)
+    reach = reach_m(limits, context, limit)
+    s_range = (start.x_m - reach, start.x_m + limit * (window_end - first) * context.dt_s + reach)
+    traffic = build_traffic(context, limits, request.vehicle_id, first, window_end, s_range=s_range)
     families: dict[tuple[str, int], list[Candidate]] = {}
     for cand in candidates:
         families.setdefault((cand.family, cand.progress), []).append(cand)
@@ -224,7 +225,9 @@ def revise(
             if plan_form_reasons(request, plan, start, context, limits, horizon_extension_s=max_extension_s):
                 continue
             own = own_occupancy(plan, start, context, limits)
-            verdict = conflict_verdict(own, traffic, limits, start.sim_time_s)
+            if exit_reason(own, context):
+                continue
+            verdict = conflict_verdict(own, traffic, limits, start.sim_time_s, details=False)
             if not verdict.ok:
                 for v in verdict.conflicts_with:
                     blocking.setdefault(v, None)

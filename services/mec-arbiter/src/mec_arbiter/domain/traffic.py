@@ -141,38 +141,84 @@ class Traffic:
             lo - self.first_step, hi - self.first_step + 1
         )
 
+    def conflicting(self, own: Occupancy, rules: SafetyRules) -> tuple[str, ...]:
+        """Ids of the vehicles `own` conflicts with (the same rules as `conflicts`, without the details)."""
+        found = self._hits(own, rules)
+        if found is None:
+            return ()
+        hits, rows_of = found[0], found[-1]
+        return tuple(rows_of.ids[i] for i in np.flatnonzero(hits.any(axis=1)))
+
     def conflicts(self, own: Occupancy, rules: SafetyRules, first_only: bool = False) -> list[Conflict]:
         """The first conflicting sample with every vehicle that has one, in vehicle order."""
-        if len(self) == 0:
+        found = self._hits(own, rules)
+        if found is None:
             return []
+        hits, oc, tc, adx, dist, shared, lane_req, headway_req, eucl_req, rows_of = found
+        llo_a = own.lane_lo[oc]
+        out: list[Conflict] = []
+        for i in np.flatnonzero(hits.any(axis=1)):
+            j = int(np.argmax(hits[i]))
+            lane_hit = bool(shared[i, j]) and adx[i, j] < lane_req[i, j]
+            if lane_hit and adx[i, j] < rules.d_safe_m:
+                rule, dist_m, req = "same_lane", float(adx[i, j]), rules.d_safe_m
+            elif lane_hit:
+                rule, dist_m, req = "headway", float(adx[i, j]), float(headway_req[i, j])
+            else:
+                rule, dist_m, req = "euclidean", float(dist[i, j]), eucl_req
+            lane = int(max(llo_a[j], rows_of.llo[i, tc][j])) if shared[i, j] else None
+            out.append(
+                Conflict(
+                    vehicle_id=rows_of.ids[i],
+                    source=rows_of.sources[i],
+                    rule=rule,
+                    t_s=(own.start_step + oc.start + j) * own.dt_s,
+                    lane=lane,
+                    distance_m=dist_m,
+                    required_m=req,
+                )
+            )
+            if first_only:
+                break
+        return out
+
+    def _hits(self, own: Occupancy, rules: SafetyRules):
+        if len(self) == 0:
+            return None
         cols = self._cols(own)
         if cols is None:
-            return []
+            return None
         oc, tc = cols
         s_a, v_a = own.s_m[oc], own.speed_mps[oc]
         llo_a, lhi_a, ylo_a, yhi_a = own.lane_lo[oc], own.lane_hi[oc], own.y_lo_m[oc], own.y_hi_m[oc]
-        s_b, v_b = self.s[:, tc], self.v[:, tc]
-        dx = s_b - s_a
+        dx = self.s[:, tc] - s_a
         adx = np.abs(dx)
-        # Fast exit: nobody ever comes within the largest distance at which any rule can bite.
+        # Only vehicles that ever come within the largest distance at which any rule can bite are checked.
         reach = rules.vehicle_length_m + rules.min_headway_s * max(self.v_max, float(v_a.max())) + rules.margin_m
-        if not (adx < max(reach, rules.d_safe_m + rules.margin_m)).any():
-            return []
-        shared = (llo_a <= self.lhi[:, tc]) & (self.llo[:, tc] <= lhi_a)
+        close = (adx < max(reach, rules.d_safe_m + rules.margin_m)).any(axis=1)
+        if not close.any():
+            return None
+        if close.all():
+            rows_of = self
+        else:
+            rows_of = self.subset(close)
+            dx, adx = dx[close], adx[close]
+        v_b = rows_of.v[:, tc]
+        shared = (llo_a <= rows_of.lhi[:, tc]) & (rows_of.llo[:, tc] <= lhi_a)
         follower_v = np.where(dx > 0, v_a, v_b)
         headway_req = rules.vehicle_length_m + rules.min_headway_s * follower_v + rules.margin_m
-        dy = np.maximum(0.0, np.maximum(self.ylo[:, tc] - yhi_a, ylo_a - self.yhi[:, tc]))
+        dy = np.maximum(0.0, np.maximum(rows_of.ylo[:, tc] - yhi_a, ylo_a - rows_of.yhi[:, tc]))
         dist = np.hypot(adx, dy)
         eucl_req = rules.d_safe_m + rules.margin_m
         # same lane |ds| < d_safe (the paper's rule) is part of the headway rule when length >= d_safe
         lane_req = np.maximum(headway_req, rules.d_safe_m)
         viol = (shared & (adx < lane_req)) | (dist < eucl_req)
-        exists = np.arange(viol.shape[1])[None, :] + tc.start >= self.valid_from[:, None]
+        exists = np.arange(viol.shape[1])[None, :] + tc.start >= rows_of.valid_from[:, None]
         viol &= exists
         if not viol.any():
-            return []
+            return None
         first = np.argmax(exists, axis=1)
-        rows = np.arange(len(self))
+        rows = np.arange(len(rows_of))
         hits = viol
         # Grace for pairs already too close where the vehicles are now (own in its lane before the plan
         # acts): the initial run of violating samples is tolerated while it is no worse than at the start.
@@ -183,8 +229,8 @@ class Traffic:
             sev0 = severity[rows, first]
             if own.base is not None and oc.start == 0:
                 b_lo, b_hi, b_ylo, b_yhi = own.base
-                f_llo, f_lhi = self.llo[:, tc][rows, first], self.lhi[:, tc][rows, first]
-                f_ylo, f_yhi = self.ylo[:, tc][rows, first], self.yhi[:, tc][rows, first]
+                f_llo, f_lhi = rows_of.llo[:, tc][rows, first], rows_of.lhi[:, tc][rows, first]
+                f_ylo, f_yhi = rows_of.ylo[:, tc][rows, first], rows_of.yhi[:, tc][rows, first]
                 shared0 = (b_lo <= f_lhi) & (f_llo <= b_hi)
                 adx0, req0 = adx[rows, first], lane_req[rows, first]
                 dy0 = np.maximum(0.0, np.maximum(f_ylo - b_yhi, b_ylo - f_yhi))
@@ -196,31 +242,7 @@ class Traffic:
                 within = (idx >= first[:, None]) & (idx < run_end[:, None])
                 tolerated = within & start_viol[:, None] & (severity <= sev0[:, None] + _GRACE_EPS_M)
                 hits = viol & ~tolerated
-        out: list[Conflict] = []
-        for i in np.flatnonzero(hits.any(axis=1)):
-            j = int(np.argmax(hits[i]))
-            lane_hit = bool(shared[i, j]) and adx[i, j] < lane_req[i, j]
-            if lane_hit and adx[i, j] < rules.d_safe_m:
-                rule, dist_m, req = "same_lane", float(adx[i, j]), rules.d_safe_m
-            elif lane_hit:
-                rule, dist_m, req = "headway", float(adx[i, j]), float(headway_req[i, j])
-            else:
-                rule, dist_m, req = "euclidean", float(dist[i, j]), eucl_req
-            lane = int(max(llo_a[j], self.llo[i, tc][j])) if shared[i, j] else None
-            out.append(
-                Conflict(
-                    vehicle_id=self.ids[i],
-                    source=self.sources[i],
-                    rule=rule,
-                    t_s=(own.start_step + oc.start + j) * own.dt_s,
-                    lane=lane,
-                    distance_m=dist_m,
-                    required_m=req,
-                )
-            )
-            if first_only:
-                break
-        return out
+        return hits, oc, tc, adx, dist, shared, lane_req, headway_req, eucl_req, rows_of
 
     def min_distance(self, own: Occupancy) -> np.ndarray:
         """Closest Euclidean centre distance to any other vehicle at each of own's samples (inf where none)."""

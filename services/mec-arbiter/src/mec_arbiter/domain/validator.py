@@ -76,21 +76,28 @@ def check(
     if reasons:
         return Check(ValidatorVerdict(ok=False, reasons=tuple(reasons[:MAX_REASONS])))
     own = own_occupancy(plan, start, context, limits)
-    exit_reason = _exit_reason(own, context)
-    if exit_reason:
-        return Check(ValidatorVerdict(ok=False, reasons=(exit_reason,)), own)
+    exit_problem = exit_reason(own, context)
+    if exit_problem:
+        return Check(ValidatorVerdict(ok=False, reasons=(exit_problem,)), own)
     if traffic is None:
-        traffic = build_traffic(context, limits, request.vehicle_id, own.start_step, own.end_step, plan_occupancies)
+        reach = reach_m(limits, context, float(own.speed_mps.max()))
+        s_range = (float(own.s_m[0]) - reach, float(own.s_m[-1]) + reach)
+        traffic = build_traffic(
+            context, limits, request.vehicle_id, own.start_step, own.end_step, plan_occupancies, s_range
+        )
     verdict = conflict_verdict(own, traffic, limits, start.sim_time_s)
     return Check(verdict, own)
 
 
-def conflict_verdict(own: Occupancy, traffic: Traffic, limits: ArbiterLimits, start_time_s: float) -> ValidatorVerdict:
-    """OK, or the first conflict with each vehicle that has one."""
-    reach = _reach_m(limits, own, traffic)
-    s_lo = float(own.s_m[0]) - reach
-    s_hi = float(own.s_m[-1]) + reach
-    conflicts = traffic.near(s_lo, s_hi).conflicts(own, rules_of(limits))
+def conflict_verdict(
+    own: Occupancy, traffic: Traffic, limits: ArbiterLimits, start_time_s: float, details: bool = True
+) -> ValidatorVerdict:
+    """OK, or the first conflict with each vehicle that has one (`details=False`: who, not why)."""
+    nearby = traffic  # rows that never come within reach are dropped inside the check itself
+    if not details:
+        ids = nearby.conflicting(own, rules_of(limits))
+        return ValidatorVerdict(ok=True) if not ids else ValidatorVerdict(ok=False, conflicts_with=ids)
+    conflicts = nearby.conflicts(own, rules_of(limits))
     if not conflicts:
         return ValidatorVerdict(ok=True)
     return ValidatorVerdict(
@@ -98,12 +105,6 @@ def conflict_verdict(own: Occupancy, traffic: Traffic, limits: ArbiterLimits, st
         reasons=tuple(c.describe(start_time_s) for c in conflicts[:MAX_REASONS]),
         conflicts_with=tuple(c.vehicle_id for c in conflicts),
     )
-
-
-def _reach_m(limits: ArbiterLimits, own: Occupancy, traffic: Traffic) -> float:
-    # The largest centre distance at which any rule can bite: headway at the fastest speed, plus margins.
-    v_max = max(float(own.speed_mps.max()), traffic.v_max)
-    return limits.vehicle_length_m + limits.min_headway_s * v_max + limits.position_margin_m + limits.d_safe_m
 
 
 def own_occupancy(plan: Plan, start: StartState, context: ArbitrationContext, limits: ArbiterLimits) -> Occupancy:
@@ -140,6 +141,7 @@ def predict_others(
     exclude: str,
     until_step: int,
     plan_occupancies: dict[str, Occupancy] | None = None,
+    near: tuple[int, float, float] | None = None,
 ) -> list[Prediction]:
     """Predicted occupancy of every vehicle but `exclude` up to `until_step`, sorted by vehicle id.
 
@@ -147,30 +149,92 @@ def predict_others(
     how far the vehicle is off its plan at the BSM, once the plan runs), then constant speed in its
     final lane. A vehicle without one keeps lane and speed from its latest BSM.
     `plan_occupancies` may hold precomputed plan occupancies by vehicle id (default: the context's cache).
+    `near = (from_step, s_lo, s_hi)` keeps only vehicles whose position over [from_step, until_step]
+    comes within [s_lo, s_hi] (positions are non-decreasing, so the ends of that span bound it); the
+    others are never built, which keeps a decision O(nearby vehicles) rather than O(region).
     """
     if plan_occupancies is None:
         plan_occupancies = dict(context.plan_occupancies)
     predictions: list[Prediction] = []
     plans = {p.vehicle_id: p for p in context.active_plans if p.vehicle_id != exclude}
     width = context.road.lane_width_m
-    for vehicle_id in sorted(set(plans) | {v for v in context.bsms if v != exclude}):
+    vehicle_ids = set(plans) | {v for v in context.bsms if v != exclude}
+    if near is not None and len(vehicle_ids) > 16:
+        vehicle_ids = _coarse_near(context, vehicle_ids, plans, until_step, near)
+    for vehicle_id in sorted(vehicle_ids):
         bsm = context.bsms.get(vehicle_id)
         active = plans.get(vehicle_id)
         if active is not None:
             occupancy = plan_occupancies.get(vehicle_id)
             if occupancy is None or len(occupancy) == 0:
                 occupancy = active_plan_occupancy(active, context.dt_s, limits, width)
+            drift = 0.0
             if bsm is not None:
                 bsm_step = _bsm_step(bsm, context.dt_s)
-                if bsm_step < occupancy.start_step:
-                    occupancy = _from_bsm(bsm, until_step, context).followed_by(occupancy)
-                elif bsm_step <= occupancy.end_step:
+                if occupancy.start_step <= bsm_step <= occupancy.end_step:
                     drift = bsm.x_m - float(occupancy.s_m[bsm_step - occupancy.start_step])
-                    occupancy = occupancy.shifted_from(bsm_step, drift)
+            if near is not None and not _plan_near(occupancy, bsm, drift, until_step, near, context.dt_s):
+                continue
+            if bsm is not None:
+                if _bsm_step(bsm, context.dt_s) < occupancy.start_step:
+                    occupancy = _from_bsm(bsm, until_step, context).followed_by(occupancy)
+                elif drift:
+                    occupancy = occupancy.shifted_from(_bsm_step(bsm, context.dt_s), drift)
             predictions.append(Prediction(vehicle_id, occupancy.extended_to(until_step), "plan"))
         elif bsm is not None:
+            if near is not None:
+                t0 = (near[0] - _bsm_step(bsm, context.dt_s)) * context.dt_s
+                t1 = (until_step - _bsm_step(bsm, context.dt_s)) * context.dt_s
+                if bsm.x_m + bsm.speed_mps * t1 < near[1] or bsm.x_m + bsm.speed_mps * t0 > near[2]:
+                    continue
             predictions.append(Prediction(vehicle_id, _from_bsm(bsm, until_step, context), "state"))
     return predictions
+
+
+def _coarse_near(
+    context: ArbitrationContext, vehicle_ids: set[str], plans: dict, until_step: int, near: tuple[int, float, float]
+) -> set[str]:
+    """A vectorised superset of the vehicles that can come within `near` (exact checks follow).
+
+    From its BSM a vehicle is somewhere in [x + v_lo t, x + v_hi t]: exactly its speed without a plan,
+    anywhere between standing and max(its speed, the speed limit) with one (plans are within the limit).
+    Vehicles without a BSM are always kept.
+    """
+    with_bsm = [v for v in vehicle_ids if v in context.bsms]
+    if not with_bsm:
+        return vehicle_ids
+    b = [context.bsms[v] for v in with_bsm]
+    x = np.fromiter((m.x_m for m in b), float, len(b))
+    v = np.fromiter((m.speed_mps for m in b), float, len(b))
+    t_b = np.fromiter((m.sim_time_s for m in b), float, len(b))
+    has_plan = np.fromiter((vid in plans for vid in with_bsm), bool, len(b))
+    v_hi = np.where(has_plan, np.maximum(v, context.road.speed_limit_mps), v)
+    v_lo = np.where(has_plan, 0.0, v)
+    t0 = np.maximum(0.0, near[0] * context.dt_s - t_b)
+    t1 = np.maximum(0.0, until_step * context.dt_s - t_b)
+    keep = (x + v_hi * t1 >= near[1]) & (x + v_lo * t0 <= near[2])
+    kept = {vid for vid, k in zip(with_bsm, keep, strict=True) if k}
+    return kept | (vehicle_ids - set(with_bsm))
+
+
+def _plan_near(
+    occ: Occupancy, bsm: BSM | None, drift: float, until_step: int, near: tuple[int, float, float], dt_s: float
+) -> bool:
+    from_step, s_lo, s_hi = near
+    if bsm is not None and _bsm_step(bsm, dt_s) < occ.start_step:
+        first = min(bsm.x_m, float(occ.s_m[0]))
+    else:
+        first = float(occ.s_m[occ.index_of(from_step)]) + drift
+    last = float(occ.s_m[occ.index_of(until_step)]) + drift
+    if until_step > occ.end_step:
+        last += float(occ.speed_mps[-1]) * (until_step - occ.end_step) * dt_s
+    return last >= s_lo and first <= s_hi
+
+
+def reach_m(limits: ArbiterLimits, context: ArbitrationContext, own_v_max_mps: float) -> float:
+    """Largest centre distance at which any rule can bite (headway at the fastest speed around, margins)."""
+    v_max = max([own_v_max_mps, context.road.speed_limit_mps, *(b.speed_mps for b in context.bsms.values())])
+    return limits.vehicle_length_m + limits.min_headway_s * v_max + limits.position_margin_m + limits.d_safe_m
 
 
 def build_traffic(
@@ -180,9 +244,13 @@ def build_traffic(
     first_step: int,
     last_step: int,
     plan_occupancies: dict[str, Occupancy] | None = None,
+    s_range: tuple[float, float] | None = None,
 ) -> Traffic:
-    """The other vehicles' predictions packed over [first_step, last_step]."""
-    return Traffic(predict_others(context, limits, exclude, last_step, plan_occupancies), first_step, last_step)
+    """The other vehicles' predictions packed over [first_step, last_step] (only those near `s_range`)."""
+    near = (first_step, s_range[0], s_range[1]) if s_range is not None else None
+    return Traffic(
+        predict_others(context, limits, exclude, last_step, plan_occupancies, near=near), first_step, last_step
+    )
 
 
 def _bsm_step(bsm: BSM, dt_s: float) -> int:
@@ -301,7 +369,7 @@ def plan_form_reasons(
     return reasons
 
 
-def _exit_reason(own: Occupancy, context: ArbitrationContext) -> str | None:
+def exit_reason(own: Occupancy, context: ArbitrationContext) -> str | None:
     # The exit lane exists only along [start_x, start_x + length]: a change into it must happen there.
     exit_spec, exit_lane = context.road.exit, context.road.exit_lane
     if exit_spec is None or exit_lane is None:

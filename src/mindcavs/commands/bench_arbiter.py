@@ -1,0 +1,356 @@
+"""`mindcavs bench arbiter`: arbitration compute, Zenoh round trip and throughput of the MEC arbiter.
+
+This benchmark composes services: it imports `mec_arbiter` to time one arbitration in-process, and it
+starts a real Zenoh router (`python -m mindcavs.router`) and the arbiter (`python -m mec_arbiter`) as
+subprocesses for the round trip and throughput, playing conductor and vehicles itself. Every process it
+starts is stopped before it returns (and dies with it, via PR_SET_PDEATHSIG).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from ._bench import attach
+
+SPEED_MPS = 11.1111
+COMPUTE_PLANS = (10, 50, 200)
+ROUNDTRIP_VEHICLES = (1, 50)
+
+
+def _percentiles(samples_ms: list[float]) -> dict[str, float]:
+    a = np.asarray(samples_ms)
+    return {"p50_ms": round(float(np.percentile(a, 50)), 4), "p99_ms": round(float(np.percentile(a, 99)), 4)}
+
+
+# --- compute: one arbitration in-process -------------------------------------------------------------
+
+
+def _scenario(n_vehicles: int, spacing_m: float = 40.0):
+    from mindcavs_proto import ScenarioSpec
+
+    vehicles = [
+        {
+            "vehicle_id": f"V{i}",
+            "lane": 1 + i % 4,
+            "x_m": 20.0 + spacing_m * (i // 4) + 7.0 * (i % 4),
+            "speed_mps": SPEED_MPS,
+            "goal": "keep lane",
+        }
+        for i in range(n_vehicles)
+    ]
+    return ScenarioSpec.model_validate(
+        {
+            "name": f"bench-{n_vehicles}",
+            "road": {"lanes_count": 4, "length_m": 20_000.0},
+            "vehicles": vehicles,
+            "timeout_s": 600.0,
+        }
+    )
+
+
+def _request(vehicle_id: str, lane: int, x_m: float, lanes: list[int], step: int, run_id: str, request_id: str):
+    from mindcavs_proto import Intent, IntentRequest, Observation, Plan, PlanPrimitive, SceneGrid
+
+    prims = [PlanPrimitive(target_lane=ln, speed_mps=SPEED_MPS, hold_s=2.5) for ln in lanes]
+    prims.append(PlanPrimitive(target_lane=lanes[-1] if lanes else lane, speed_mps=SPEED_MPS, hold_s=2.0))
+    plan = Plan(primitives=tuple(prims))
+    t = round(step * 0.1, 9)
+    return IntentRequest(
+        request_id=request_id,
+        run_id=run_id,
+        vehicle_id=vehicle_id,
+        step=step,
+        sim_time_s=t,
+        intent=Intent(goal="keep lane", maneuver="multi_lane_change", horizon_s=plan.duration_s),
+        plan=plan,
+        observation=Observation(
+            vehicle_id=vehicle_id,
+            step=step,
+            sim_time_s=t,
+            x_m=x_m,
+            y_m=(lane - 1) * 4.0,
+            heading_rad=0.0,
+            speed_mps=SPEED_MPS,
+            lane=lane,
+            scene=SceneGrid(cell_length_m=5.0, behind_m=50.0, ahead_m=50.0, rows=("....",) * 4),
+        ),
+    )
+
+
+def bench_compute(n_plans: int, samples: int, seed: int = 0) -> dict[str, Any]:
+    """p50/p99 of one full arbitration (validator + priority + revision) against `n_plans` active plans.
+
+    D holds `n_plans` vehicles on a 4-lane road (40 m apart per lane), each with an approved plan that
+    keeps its lane or changes one lane; the requester is a new vehicle among them asking for a direct
+    1-3 lane change at its speed, so the outcomes mix ACK, PLAN (revision search) and NACK.
+    """
+    from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
+    from mindcavs_proto import BSM, ActivePlan, Plan, PlanPrimitive, RunInfo, Tick
+
+    spec = _scenario(n_plans)
+    run = RunInfo(run_id=f"bench-compute-{n_plans}", scenario=spec, mode="mind", seed=seed)
+    arb = Arbiter("bench", RulesReasoner(), ArbiterLimits(), "bench", keep_replay=False)
+    arb.start_run(run)
+    rng = np.random.default_rng(seed)
+    bsms = [
+        BSM(
+            vehicle_id=v.vehicle_id,
+            step=1,
+            sim_time_s=0.1,
+            x_m=v.x_m,
+            y_m=(v.lane - 1) * 4.0,
+            speed_mps=v.speed_mps,
+            heading_rad=0.0,
+            lane=v.lane,
+        )
+        for v in spec.vehicles
+    ]
+    arb.on_tick(Tick(run_id=run.run_id, step=1, sim_time_s=0.1, bsms=tuple(bsms)))
+    for v in spec.vehicles:
+        target = int(np.clip(v.lane + rng.choice([-1, 0, 0, 1]), 1, 4))
+        plan = Plan(
+            primitives=(
+                PlanPrimitive(target_lane=target, speed_mps=SPEED_MPS, hold_s=2.5),
+                PlanPrimitive(target_lane=target, speed_mps=SPEED_MPS, hold_s=5.0),
+            )
+        )
+        active = ActivePlan(
+            vehicle_id=v.vehicle_id,
+            request_id=f"{v.vehicle_id}-0",
+            plan=plan,
+            start_step=1,
+            start_sim_time_s=0.1,
+            start_x_m=v.x_m,
+            start_lane=v.lane,
+            start_speed_mps=v.speed_mps,
+        )
+        arb._restore_plan(active, end_step=1 + 75)  # noqa: SLF001
+    x_max = max(v.x_m for v in spec.vehicles)
+    times_ms: list[float] = []
+    kinds: dict[str, int] = {"ACK": 0, "PLAN": 0, "NACK": 0}
+    for i in range(samples):
+        lane = int(rng.integers(1, 5))
+        goal = int(rng.integers(1, 5))
+        if goal == lane:
+            goal = lane % 4 + 1
+        step = 1 if goal > lane else -1
+        lanes = list(range(lane + step, goal + step, step))
+        x = float(rng.uniform(20.0, x_max))
+        req = _request("R", lane, x, lanes, 0, run.run_id, f"R-{i}")
+        started = time.perf_counter()
+        (outcome,) = list(arb.decide_iter([req], decided_step=1))
+        times_ms.append((time.perf_counter() - started) * 1000.0)
+        kinds[outcome.kind] += 1
+        arb.db.drop_vehicle("R")
+    return {**_percentiles(times_ms), "samples": samples, "kinds": kinds}
+
+
+# --- round trip and throughput over Zenoh ----------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _die_with_parent() -> None:
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+class _Stack:
+    """A router and an arbiter as subprocesses, plus a client session (the conductor and the vehicles)."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        self.workdir = workdir
+        self.procs: list[subprocess.Popen] = []
+        self.session = None
+
+    def __enter__(self) -> _Stack:
+        try:
+            return self._start()
+        except BaseException:
+            self.__exit__()
+            raise
+
+    def _start(self) -> _Stack:
+        from mindcavs_proto import Keys
+        from mindcavs_proto.bus import alive_instances, open_session
+        from mindcavs_proto.settings import ZenohSettings
+
+        env = {k: v for k, v in os.environ.items() if not k.startswith("ARBITER_")}
+        router = self._spawn([sys.executable, "-m", "mindcavs.router", "--listen", self.endpoint], env, "router.log")
+        deadline = time.monotonic() + 30.0
+        while self.session is None:
+            try:
+                self.session = open_session(ZenohSettings(zenoh_connect=self.endpoint, region="bench"))
+            except Exception:
+                if router.poll() is not None or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        self.keys = Keys("bench")
+        env.update(
+            ARBITER_ZENOH_CONNECT=self.endpoint,
+            ARBITER_REGION="bench",
+            ARBITER_MEC_ID="bench",
+            ARBITER_STATE_DIR=str(self.workdir / "state"),
+            ARBITER_LOG_LEVEL="WARNING",
+        )
+        arbiter = self._spawn([sys.executable, "-m", "mec_arbiter"], env, "arbiter.log")
+        key = self.keys.alive("mec-arbiter", "bench")
+        deadline = time.monotonic() + 30.0
+        while key not in alive_instances(self.session, key, timeout_s=0.5):
+            if arbiter.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"mec-arbiter did not come up: {(self.workdir / 'arbiter.log').read_text()[-2000:]}")
+            time.sleep(0.1)
+        return self
+
+    def _spawn(self, cmd: list[str], env: dict[str, str], log_name: str) -> subprocess.Popen:
+        with (self.workdir / log_name).open("wb") as log:
+            proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
+        self.procs.append(proc)
+        return proc
+
+    def __exit__(self, *exc: object) -> None:
+        if self.session is not None:
+            self.session.close()
+        for proc in reversed(self.procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+
+
+def _drive(
+    stack: _Stack, n_vehicles: int, steps: int, period_s: float | None, run_suffix: str
+) -> tuple[list[float], float]:
+    """Play `steps` lockstep steps with `n_vehicles` each sending one request per step.
+
+    Per step: every vehicle sends its request (an async `get`), then the tick closing the step is
+    published; the latency of a request is its `get` to its decision. With `period_s` the steps are paced
+    (10 Hz), without it they run back to back. Returns the latencies and the wall time of the whole run.
+    """
+    from mindcavs_proto import BSM, Decision, RunInfo, Tick
+    from mindcavs_proto.bus import publish, query_async
+
+    spec = _scenario(n_vehicles, spacing_m=60.0)
+    run = RunInfo(run_id=f"bench-{run_suffix}", scenario=spec, mode="mind", seed=0)
+
+    def tick(k: int, closed: tuple[str, ...] = ()) -> Tick:
+        bsms = tuple(
+            BSM(
+                vehicle_id=v.vehicle_id,
+                step=k,
+                sim_time_s=round(k * 0.1, 9),
+                x_m=v.x_m + SPEED_MPS * k * 0.1,
+                y_m=(v.lane - 1) * 4.0,
+                speed_mps=SPEED_MPS,
+                heading_rad=0.0,
+                lane=v.lane,
+            )
+            for v in spec.vehicles
+        )
+        return Tick(
+            run_id=run.run_id,
+            step=k,
+            sim_time_s=round(k * 0.1, 9),
+            bsms=bsms,
+            requests_closed=closed,
+            run=run if k == 0 else None,
+        )
+
+    publish(stack.session, stack.keys.tick(), tick(0))
+    time.sleep(0.3)  # let the arbiter take the run
+    latencies: list[float] = []
+    lock = threading.Lock()
+    done = threading.Semaphore(0)
+    started = time.perf_counter()
+    for k in range(steps):
+        step_start = time.perf_counter()
+        ids = []
+        for v in spec.vehicles:
+            x = v.x_m + SPEED_MPS * k * 0.1
+            req = _request(v.vehicle_id, v.lane, x, [], k, run.run_id, f"{v.vehicle_id}:{k}")
+            ids.append(req.request_id)
+            sent = time.perf_counter()
+
+            def on_reply(message, error, sent=sent):
+                with lock:
+                    if message is not None:
+                        latencies.append((time.perf_counter() - sent) * 1000.0)
+                done.release()
+
+            query_async(stack.session, stack.keys.arbiter_request(v.vehicle_id), req, Decision, 10.0, on_reply)
+        publish(stack.session, stack.keys.tick(), tick(k + 1, tuple(ids)))
+        if period_s is not None:
+            time.sleep(max(0.0, period_s - (time.perf_counter() - step_start)))
+    for _ in range(steps * n_vehicles):
+        done.acquire(timeout=15.0)
+    elapsed = time.perf_counter() - started
+    publish(stack.session, stack.keys.tick(), tick(steps + 1).model_copy(update={"final": True}))
+    return latencies, elapsed
+
+
+def bench_zenoh(seconds: float, throughput_batches: int) -> dict[str, Any]:
+    """Round trip at 1 and 50 vehicles (10 Hz) and back-to-back throughput, over a real router."""
+    out: dict[str, Any] = {"roundtrip": {}}
+    with tempfile.TemporaryDirectory(prefix="bench-arbiter-") as tmp, _Stack(Path(tmp)) as stack:
+        steps = max(5, int(round(seconds / 0.1)))
+        _drive(stack, 5, 10, 0.1, "warmup")
+        for n in ROUNDTRIP_VEHICLES:
+            latencies, _ = _drive(stack, n, steps, 0.1, f"rt{n}")
+            out["roundtrip"][f"vehicles_{n}"] = {**_percentiles(latencies), "samples": len(latencies)}
+        n_tp = 200
+        latencies, elapsed = _drive(stack, n_tp, throughput_batches, None, "throughput")
+        out["throughput_decisions_per_s"] = round(len(latencies) / elapsed, 1)
+        out["throughput_detail"] = {
+            "vehicles": n_tp,
+            "batches": throughput_batches,
+            "decisions": len(latencies),
+            "seconds": round(elapsed, 3),
+        }
+    return out
+
+
+def arbiter(
+    json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    samples: Annotated[int, typer.Option(min=10, help="arbitrations timed per D size")] = 400,
+    seconds: Annotated[float, typer.Option(min=0.5, help="duration of each 10 Hz round-trip run")] = 5.0,
+    batches: Annotated[int, typer.Option(min=1, help="back-to-back batches of 200 for the throughput")] = 10,
+) -> None:
+    """Arbitration compute p50/p99 at 10/50/200 active plans, Zenoh round trip at 1/50 vehicles, throughput."""
+    result: dict[str, Any] = {"compute": {}}
+    for n in COMPUTE_PLANS:
+        result["compute"][f"plans_{n}"] = bench_compute(n, samples)
+    result.update(bench_zenoh(seconds, batches))
+    result["machine"] = {"cpus": os.cpu_count(), "loadavg_1m": round(os.getloadavg()[0], 2)}
+    if json_out:
+        typer.echo(json.dumps(result))
+        return
+    typer.echo(json.dumps(result, indent=2))
+
+
+def register(app: typer.Typer) -> None:
+    """Add `mindcavs bench arbiter`."""
+    attach(app).command("arbiter")(arbiter)
