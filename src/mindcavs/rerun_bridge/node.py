@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import queue
 import signal
 import sys
@@ -33,7 +34,8 @@ RECORDING_FILE = "recording.rrd"
 SERVICE_NAME = "rerun-bridge"  # liveliness service name, declared only once proto's SERVICES knows it
 DEFAULT_LINGER_S = 10.0  # [s] wall time a finished run's recording waits for its RunResult before closing
 DEFAULT_SPAWN_PORT = 9876
-STREAM_FLUSH_TIMEOUT_S = 10.0  # [s] bound on waiting for a viewer when closing a streamed recording
+DEFAULT_NICENESS = 10  # the bridge yields the CPU to the simulation's processes
+STREAM_FLUSH_TIMEOUT_S = 3.0  # [s] bound on waiting for a viewer when closing a streamed recording
 _STOP = object()
 
 
@@ -239,11 +241,33 @@ def spawn_viewer(port: int) -> None:
 
     from .content import APPLICATION_ID
 
-    rr.RecordingStream(APPLICATION_ID).spawn(port=port, connect=False)
+    # The viewer binary ships with rerun-sdk next to this interpreter; the venv's bin may not be on PATH.
+    local = Path(sys.executable).with_name("rerun")
+    rr.spawn(port=port, connect=False, executable_path=str(local) if local.is_file() else None,
+             recording=rr.RecordingStream(APPLICATION_ID))
 
 
-def run_bridge(settings: ZenohSettings, out_dir: Path, sink: SinkSpec, *, linger_s: float) -> int:
+def warm_up() -> None:
+    """Import rerun and build a layout once before announcing readiness.
+
+    The first recording otherwise pays ~1.5 s of CPU (imports, blueprint types) right when a run starts,
+    competing with the simulation's processes for the machine's cores.
+    """
+    from mindcavs_proto import load_scenario
+
+    from .content import blueprint
+
+    blueprint(load_scenario("S1"))
+
+
+def run_bridge(
+    settings: ZenohSettings, out_dir: Path, sink: SinkSpec, *, linger_s: float, niceness: int = 0
+) -> int:
     """Subscribe, announce readiness, record until SIGTERM / SIGINT, close every recording; returns the exit code."""
+    if niceness:
+        # Below the simulation's processes: on a busy machine the recording falls behind, never the run.
+        os.nice(niceness)
+    warm_up()
     events: queue.SimpleQueue[Any] = queue.SimpleQueue()
 
     def _stop(*_: object) -> None:
@@ -255,7 +279,10 @@ def run_bridge(settings: ZenohSettings, out_dir: Path, sink: SinkSpec, *, linger
     bridge = Bridge(out_dir, sink, linger_s=linger_s)
     if sink.mode == "spawn":
         assert sink.url is not None
-        spawn_viewer(int(sink.url.rsplit(":", 1)[1].split("/", 1)[0]))
+        try:
+            spawn_viewer(int(sink.url.rsplit(":", 1)[1].split("/", 1)[0]))
+        except Exception as exc:  # no display, no viewer binary: the recording files are still written
+            log.warning("could not spawn a Rerun viewer (%s); recordings are still saved", exc)
     try:
         session = bus.open_session(settings)
     except Exception as exc:  # zenoh raises ZError when the router is unreachable
@@ -320,6 +347,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spawn-port", type=int, default=DEFAULT_SPAWN_PORT, help="viewer port for --rerun spawn")
     parser.add_argument("--linger-s", type=float, default=DEFAULT_LINGER_S,
                         help="seconds after a run's final tick to wait for its RunResult before closing")
+    parser.add_argument("--nice", type=int, default=DEFAULT_NICENESS,
+                        help="niceness increment of this process (lower CPU priority than the simulation)")
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stdout,
@@ -330,4 +359,4 @@ def main(argv: list[str] | None = None) -> int:
     except (SinkError, ValueError) as exc:
         sys.stderr.write(f"rerun-bridge: {exc}\n")
         return 2
-    return run_bridge(settings, args.out_dir, sink, linger_s=args.linger_s)
+    return run_bridge(settings, args.out_dir, sink, linger_s=args.linger_s, niceness=args.nice)

@@ -30,6 +30,7 @@ class BridgeProcess:
     """The bridge subprocess with its output collected line by line on a thread."""
 
     def __init__(self, endpoint: str, region: str, out_dir: Path, *extra: str) -> None:
+        # Later options win: a test may pass its own --rerun.
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "mindcavs.rerun_bridge", "--connect", endpoint, "--region", region,
              "--out-dir", str(out_dir), "--rerun", "save", "--log-level", "DEBUG", *extra],
@@ -188,3 +189,46 @@ def test_the_bridge_announces_itself_and_closes_a_run_on_its_result(bridge_proce
     assert bridge.stop() == 0
     summary = summarize(tmp_path / "out" / run.run_id / RECORDING_FILE)
     assert summary.time_range["step"] == (0, run.ticks[-1].step)
+
+
+def _rerun_binary() -> str:
+    import rerun_cli
+
+    return str(Path(rerun_cli.__file__).with_name("rerun"))
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # a streamed .rrd has none; it is read by a full scan
+def test_connect_streams_the_same_recording_to_a_running_viewer(bridge_process, zenoh_session, zenoh_settings,
+                                                                tmp_path, free_port):
+    """A `rerun --save FILE` gRPC server stands in for a viewer: what it receives equals the saved file."""
+    port = free_port()
+    streamed = tmp_path / "streamed.rrd"
+    viewer = subprocess.Popen([_rerun_binary(), "--port", str(port), "--save", str(streamed)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        bridge = bridge_process("--rerun", f"connect=127.0.0.1:{port}")
+        keys = Keys(zenoh_settings.region)
+        run = synthetic_run(40)
+        publishers = {k: zenoh_session.declare_publisher(k) for k in {_key_for(keys, m) for m in run.in_order()}}
+        try:
+            for publisher in publishers.values():
+                _wait_matching(publisher, str(publisher.key_expr))
+            for message in run.in_order():
+                publishers[_key_for(keys, message)].put(message.model_dump_json())
+            bridge.wait_for(f"run {run.run_id}: final tick")
+            assert bridge.stop() == 0, bridge.log()  # closing flushes the stream to the viewer
+        finally:
+            for publisher in publishers.values():
+                publisher.undeclare()
+    finally:
+        os.killpg(viewer.pid, signal.SIGINT)  # the saver finishes its file on Ctrl-C
+        try:
+            viewer.wait(timeout=WAIT_S)
+        except subprocess.TimeoutExpired:
+            os.killpg(viewer.pid, signal.SIGKILL)
+            viewer.wait()
+    saved = summarize(tmp_path / "out" / run.run_id / RECORDING_FILE)
+    received = summarize(streamed)
+    assert received.recording_id == saved.recording_id
+    assert received.decisions == saved.decisions and len(saved.decisions) == len(run.audits)
+    assert received.entities == saved.entities and received.time_range == saved.time_range
