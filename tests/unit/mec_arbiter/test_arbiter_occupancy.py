@@ -71,12 +71,21 @@ def test_lane_change_still_running_when_the_plan_ends_extends_the_occupancy(buil
 
 
 def test_speed_follows_the_worlds_first_order_controller(build):
-    p = build.plan((1, 13.0, 1.5), (2, 4.0, 0.7), (2, 9.0, 3.0), (3, 9.0, 0.3))
+    p = build.plan((1, 13.0, 1.5), (1, 4.0, 0.7), (1, 9.0, 3.0), (1, 9.0, 0.3))
     occ = plan_occupancy(p, 10.0, 1, 11.0, 0.0, DT)
     targets = [13.0] * 15 + [4.0] * 7 + [9.0] * (len(occ) - 1 - 22)
     v, x = _reference(11.0, targets)
     assert np.allclose(occ.speed_mps, v, atol=1e-9)
     assert np.allclose(occ.s_m, 10.0 + x, atol=1e-9)
+
+
+def test_a_lane_change_costs_the_measured_path_length(build):
+    # the world's vehicle drives a longer path while changing lanes: 7.7 / v metres behind a straight model
+    straight = plan_occupancy(build.plan((1, 11.0, 4.0)), 0.0, 1, 11.0, 0.0, DT)
+    changing = plan_occupancy(build.plan((2, 11.0, 4.0)), 0.0, 1, 11.0, 0.0, DT)
+    assert np.allclose(changing.speed_mps, straight.speed_mps)
+    assert straight.s_m[-1] - changing.s_m[-1] == pytest.approx(7.7 / 11.0, abs=0.01)
+    assert straight.s_m[3] - changing.s_m[3] == pytest.approx(7.7 / 11.0 * (1 - np.exp(-1.0)), abs=0.01)
 
 
 def test_large_speed_changes_are_bounded_by_the_acceleration_limit(build):

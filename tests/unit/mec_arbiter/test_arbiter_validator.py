@@ -104,7 +104,8 @@ def test_conflict_with_a_vehicle_without_a_plan_uses_its_constant_speed_predicti
     assert not verdict.ok and verdict.conflicts_with == ("V2",)
     t_s = float(re.search(r"t=\+([0-9.]+) s", verdict.reasons[0]).group(1))
     required_m = 5.0 + 0.8 * V + 0.5  # vehicle length + headway x follower (V1) speed + margin
-    assert t_s == pytest.approx((20.0 - required_m) / (V - 8.0), abs=0.15)
+    # (+ the ~0.7 m the lane change's longer path costs V1)
+    assert t_s == pytest.approx((20.0 - required_m) / (V - 8.0), abs=0.35)
     assert "lane 2" in verdict.reasons[0] and f"< {required_m:.1f} m" in verdict.reasons[0]
 
 
@@ -115,9 +116,11 @@ def test_same_speed_six_metres_behind_is_a_headway_conflict_but_not_a_d_safe_one
     bsms = (build.bsm("V1", 1, 56.0), build.bsm("V2", 2, 50.0))
     verdict = _check(build, req, bsms=bsms)
     assert not verdict.ok and "headway 6.0 m < 14.4 m" in verdict.reasons[0]
+    # by the paper's rule alone it passes (8 m: the three lane changes' longer path costs V1 ~2 m)
     paper_only = ArbiterLimits(min_headway_s=0.0, position_margin_m=0.0)
-    ctx = build.context(bsms=bsms)
-    assert validate(req, ctx, paper_only).ok
+    req8 = build.request("V1", build.plan((2, V, 2.5), (3, V, 2.5), (4, V, 2.5)), lane=1, x_m=58.0)
+    ctx = build.context(bsms=(build.bsm("V1", 1, 58.0), build.bsm("V2", 2, 50.0)))
+    assert validate(req8, ctx, paper_only).ok
 
 
 def test_passing_beside_a_vehicle_in_the_next_lane_is_a_euclidean_conflict(build):

@@ -14,6 +14,11 @@ ACCEL_LIMIT_MPS2 = MAX_ACCEL_MPS2  # [m/s^2] the world's bound on |acceleration|
 SPEED_TAU_S = 0.6
 SUBSTEPS = 2  # the world integrates at 20 Hz under the 10 Hz lockstep (forward Euler, targets fixed per step)
 LANE_WIDTH_M = 4.0  # [m] default; plans use the road's lane width
+# A lane change makes the path longer than the x progress: measured in the world (4 m lanes, 11.1 and
+# 13.9 m/s) the vehicle ends up 7.7 / v metres behind a straight-driving model, most of it within ~1 s
+# (time constant 0.3 s). The model subtracts that (tests/integration/mec_arbiter/test_arbiter_with_world.py).
+LANE_CHANGE_X_LOSS_M2PS = 7.7  # [m^2/s] loss * speed, for a 4 m lane (scales with width^2)
+LANE_CHANGE_X_LOSS_TAU_S = 0.3
 _EPS = 1e-9
 
 
@@ -265,10 +270,18 @@ def plan_occupancy(
     profile = speed_profile(start_speed_mps, segments, dt_s, dynamics)
     w = dynamics.lane_width_m
     y0 = (start_lane - 1) * w
+    s_m = start_x_m + profile[1]
+    if changes:
+        k = np.arange(n_steps + 1)
+        scale = LANE_CHANGE_X_LOSS_M2PS * (w / LANE_WIDTH_M) ** 2
+        for begin, _end, from_lane, to_lane in changes:
+            loss = scale * abs(to_lane - from_lane) / max(float(profile[0][begin]), 1.0)
+            after = k[begin:] - begin
+            s_m[begin:] -= min(loss, 2.0) * (1.0 - np.exp(-after * dt_s / LANE_CHANGE_X_LOSS_TAU_S))
     return Occupancy(
         start_step=start_step,
         dt_s=dt_s,
-        s_m=start_x_m + profile[1],
+        s_m=s_m,
         speed_mps=profile[0],
         lane_lo=lane_lo,
         lane_hi=lane_hi,
