@@ -90,7 +90,14 @@ def test_service_ingests_over_zenoh_serves_http_and_flushes_on_sigterm(
         assert runs[0]["run_id"] == "run-it" and runs[0]["counts"] == {"ACK": 2, "PLAN": 2, "NACK": 1}
         detail = httpx.get(f"{base}/runs/run-it", timeout=2.0).json()
         assert detail["manifest"]["seed"] == 11
-        assert httpx.get(f"{base}/health", timeout=2.0).json() == {"status": "ok", "database": "sqlite", "records": 5}
+        health = httpx.get(f"{base}/health", timeout=2.0).json()
+        assert (health["status"], health["database"], health["records"], health["chains_ok"]) == (
+            "ok",
+            "sqlite",
+            5,
+            True,
+        )
+        assert health["ingest"]["inserted"] == 5 and health["chains"][0]["stored_through_seq"] == 4
 
         # Records published right before SIGTERM must be flushed, not lost.
         late = sample_records("run-it", 3, mec_id="mec-1", start_seq=5, prev_hash=records[-1].hash)
@@ -182,3 +189,60 @@ def test_a_taken_api_port_exits_1_after_closing_zenoh(zenoh_settings: ZenohSetti
         )
     assert proc.returncode == 1, proc.stderr  # and it exited at all: the Zenoh session was closed
     assert "AUDIT_API_PORT" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_tokens_from_the_environment_guard_the_api(tmp_path: Path, zenoh_settings: ZenohSettings, free_port) -> None:
+    log_path = tmp_path / "cloud-audit.log"
+    port = free_port()
+    env = audit_env(
+        AUDIT_ZENOH_CONNECT=zenoh_settings.zenoh_connect,
+        AUDIT_DATABASE_URL=f"sqlite:///{tmp_path / 'audit.sqlite'}",
+        AUDIT_API_PORT=str(port),
+        AUDIT_API_TOKENS="s3cret-read:read,s3cret-admin:admin",
+    )
+    proc = start_service(env, log_path)
+    base = f"http://127.0.0.1:{port}"
+    try:
+
+        def answers() -> int | None:
+            try:
+                return httpx.get(f"{base}/health", timeout=1.0).status_code
+            except httpx.TransportError:
+                return None
+
+        assert wait_until(answers, START_TIMEOUT_S, "the API", proc, log_path) == 401
+        read = {"Authorization": "Bearer s3cret-read"}
+        admin = {"Authorization": "Bearer s3cret-admin"}
+        assert httpx.get(f"{base}/health", headers=read, timeout=2.0).status_code == 200
+        assert httpx.post(f"{base}/runs/none/replay", headers=read, timeout=2.0).status_code == 403
+        assert httpx.post(f"{base}/runs/none/replay", headers=admin, timeout=2.0).status_code == 404
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0, log_path.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert "s3cret" not in log_path.read_text()
+
+
+def test_migrate_command_and_a_refused_unmigrated_database(tmp_path: Path, zenoh_settings: ZenohSettings) -> None:
+    url = f"sqlite:///{tmp_path / 'audit.sqlite'}"
+    refused = subprocess.run(
+        [sys.executable, "-m", "cloud_audit"],
+        env=audit_env(AUDIT_DATABASE_URL=url, AUDIT_AUTO_MIGRATE="false"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert refused.returncode == 1 and "cloud-audit migrate" in refused.stderr, refused.stderr
+
+    migrated = subprocess.run(
+        [sys.executable, "-m", "cloud_audit", "migrate"],
+        env=audit_env(AUDIT_DATABASE_URL=url),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert migrated.returncode == 0, migrated.stderr
+    with AuditStore(url, migrate_schema=False) as store:
+        assert store.count_records() == 0

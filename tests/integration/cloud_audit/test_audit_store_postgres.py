@@ -13,7 +13,7 @@ from mindcavs_proto import compute_hash
 pytestmark = pytest.mark.postgres
 
 
-def test_dialect_is_postgresql_and_tables_live_in_the_session_schema(pg_store: AuditStore, postgres_url: str) -> None:
+def test_dialect_is_postgresql_and_tables_live_in_the_test_schema(pg_store: AuditStore, postgres_url: str) -> None:
     assert pg_store.dialect == "postgresql"
     schema = postgres_url.rsplit("%3D", 1)[1]
     with pg_store.engine.connect() as conn:
@@ -113,4 +113,5 @@ def test_the_batching_writer_on_postgresql(pg_store: AuditStore) -> None:
     writer.stop()
 
     assert pg_store.records("run-1") == records
-    assert (writer.stats.inserted, writer.stats.batches, writer.stats.runs) == (500, 5, 1)
+    # Batches count items: the manifest takes one place in the first of 6 transactions of at most 100.
+    assert (writer.stats.inserted, writer.stats.batches, writer.stats.runs) == (500, 6, 1)

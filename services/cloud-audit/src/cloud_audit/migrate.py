@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 from alembic import command
@@ -11,6 +12,9 @@ from alembic.script import ScriptDirectory
 from sqlalchemy import Engine
 
 MIGRATIONS_DIR = Path(__file__).with_name("migrations")
+# Alembic's `context` and `op` are process-wide proxies: two migrations in threads of one process would trample
+# each other. Across processes, PostgreSQL's advisory lock in env.py serialises them.
+_LOCK = threading.Lock()
 
 
 def alembic_config() -> Config:
@@ -36,7 +40,7 @@ def current_revision(engine: Engine) -> str | None:
 def upgrade(engine: Engine, revision: str = "head") -> str:
     """Migrate the database to `revision` in one transaction; returns the revision it is at afterwards."""
     config = alembic_config()
-    with engine.begin() as conn:
+    with _LOCK, engine.begin() as conn:
         config.attributes["connection"] = conn
         command.upgrade(config, revision)
     current = current_revision(engine)
