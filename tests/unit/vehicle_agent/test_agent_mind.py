@@ -349,3 +349,28 @@ def test_fcfs_retry_back_off_is_jittered_and_deterministic_per_seed(mk):
 
 def test_without_jitter_the_retry_is_the_plain_back_off(mk):
     assert {_nack_retry_delay(mk, seed, jitter_s=0.0) for seed in range(5)} == {10}
+
+
+def test_fcfs_proposes_direct_first_and_opens_the_gap_locally_after_a_nack(mk):
+    # An FCFS arbiter never revises: the same direct plan would be NACKed for ever while V2 stays alongside
+    agent = MindAgent("V1", RIGHTMOST, mk.road4, 0.1, retry_jitter_s=1.0, open_gap_after_nack=True)
+    agent.reset("run", 3)
+    first = agent.on_tick(mk.obs("V1", mk.s1()), 0, 0.0).request
+    assert first.plan.primitives[0].target_lane == 2  # direct
+    agent.on_decision(mk.decision("NACK", first.request_id, decided_step=1, effective_step=4))
+    retry = None
+    for step in range(1, 40):
+        out = agent.on_tick(mk.obs("V1", mk.s1(step), step=step), step, step * 0.1)
+        retry = retry or out.request
+    assert retry is not None
+    opening = retry.plan.primitives[0]
+    assert opening.target_lane == 1 and opening.speed_mps > CRUISE + 1.0  # speeds up past V2 before changing
+
+
+def test_mind_stays_direct_after_a_nack(mk):
+    agent = _agent(mk)
+    first = agent.on_tick(mk.obs("V1", mk.s1()), 0, 0.0).request
+    agent.on_decision(mk.decision("NACK", first.request_id, decided_step=1, effective_step=4))
+    retries = [agent.on_tick(mk.obs("V1", mk.s1(s), step=s), s, s * 0.1).request for s in range(1, 16)]
+    (retry,) = [r for r in retries if r is not None]
+    assert retry.step == 14 and retry.plan.primitives[0].target_lane == 2

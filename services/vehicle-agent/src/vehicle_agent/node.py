@@ -170,6 +170,8 @@ class AgentNode:
                 self.vehicle_id, goal, scenario.road, scenario.dt_s, delta_max_s=self._delta_max_s,
                 retry_backoff_s=self._retry_backoff_s,
                 retry_jitter_s=self._fcfs_retry_jitter_s if run.mode == "fcfs" else 0.0,
+                # fcfs never revises: once NACKed, a vehicle proposes plans that open the gap locally
+                open_gap_after_nack=run.mode == "fcfs",
                 priority_class=spec.priority_class,
             )
             self._mind.reset(run.run_id, run.seed)

@@ -88,7 +88,9 @@ class MindAgent:
     only what the edge approved, and fall back to a conservative policy when the answer does not come in time.
 
     Proposals are direct (planner default): the goal-directed plan at the cruise speed; conflicts are the edge's
-    to resolve. Behaviour at a step is one of: the approved plan's active primitive, lane and speed exactly as
+    to resolve. With `open_gap_after_nack=True` (fcfs: that arbiter never revises, so a conflicting direct plan
+    would be NACKed for ever) every proposal after a NACK lets the planner add a local gap-opening phase first.
+    Behaviour at a step is one of: the approved plan's active primitive, lane and speed exactly as
     approved ("executing"; revised plans with holds, yields and speed changes included), keep lane at the
     governor's speed ("cruising"), or keep lane `FALLBACK_SLOWDOWN_MPS` below cruise with a wider headway
     ("fallback"). The status is "awaiting_approval" while a request is pending, unless the vehicle is in
@@ -128,6 +130,7 @@ class MindAgent:
         delta_max_s: float = 1.0,
         retry_backoff_s: float = 1.0,
         retry_jitter_s: float = 0.0,
+        open_gap_after_nack: bool = False,
         constraints: Constraints = DEFAULT_CONSTRAINTS,
         priority_class: PriorityClass = "normal",
         cruise_speed_mps: float | None = None,
@@ -145,6 +148,7 @@ class MindAgent:
         if retry_jitter_s < 0:
             raise ValueError(f"retry_jitter_s must not be negative, got {retry_jitter_s}")
         self.retry_jitter_s = retry_jitter_s
+        self.open_gap_after_nack = open_gap_after_nack
         self.constraints = constraints
         self.priority_class: PriorityClass = priority_class
         self.governor = governor
@@ -368,7 +372,8 @@ class MindAgent:
             self.priority_class,
             cruise_speed_mps=self._cruise_mps,
             dt_s=self.dt_s,
-            open_gap=False,  # direct: the arbiter resolves conflicts (paper §V-B)
+            # mind: always direct, the arbiter resolves conflicts (paper §V-B); fcfs: direct until NACKed
+            open_gap=self.open_gap_after_nack and self.counters.nacks > 0,
         )
         if proposal is None:
             # Nothing plannable now (e.g. the exit was missed): cruise rather than fall back, and look again later
