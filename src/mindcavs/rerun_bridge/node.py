@@ -264,9 +264,6 @@ def run_bridge(
     settings: ZenohSettings, out_dir: Path, sink: SinkSpec, *, linger_s: float, niceness: int = 0
 ) -> int:
     """Subscribe, announce readiness, record until SIGTERM / SIGINT, close every recording; returns the exit code."""
-    if niceness:
-        # Below the simulation's processes: on a busy machine the recording falls behind, never the run.
-        os.nice(niceness)
     warm_up()
     events: queue.SimpleQueue[Any] = queue.SimpleQueue()
 
@@ -301,6 +298,11 @@ def run_bridge(
         token = bus.declare_liveliness(session, keys.alive(SERVICE_NAME, "main")) if SERVICE_NAME in SERVICES else None
         log.info("%s (router %s, region %s, out %s, rerun %s)", READY_LINE, settings.zenoh_connect, settings.region,
                  out_dir, sink.mode if sink.url is None else f"{sink.mode} {sink.url}")
+        if niceness:
+            # Only now, so start-up (which the launcher waits for) is not starved. On Linux this lowers the
+            # calling thread, which does all the Rerun logging, and the threads rerun starts later; Zenoh's
+            # threads, which only decode and enqueue, keep their priority so nothing backs up at the router.
+            os.nice(niceness)
         try:
             while True:
                 try:
