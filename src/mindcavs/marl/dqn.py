@@ -39,7 +39,7 @@ class DQNConfig:
     """Hyper-parameters of one training run (the defaults are what the shipped weights were trained with)."""
 
     seed: int = 0
-    env_steps: int = 150_000  # decisions (env.step calls); each yields one transition per live agent
+    env_steps: int = 120_000  # decisions (env.step calls); each yields one transition per live agent
     hidden_sizes: tuple[int, ...] = (128, 128)
     buffer_size: int = 200_000  # transitions
     batch_size: int = 128
@@ -157,10 +157,19 @@ def train(config: DQNConfig, progress: Callable[[int, dict[str, Any]], None] | N
     `progress(env_step, stats)` is called after every env step (stats: epsilon, episodes, recent return and
     success, last validation).
     """
-    started = time.perf_counter()
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
     torch.use_deterministic_algorithms(True)
+    try:
+        return _train(config, progress)
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)
+
+
+def _train(config: DQNConfig, progress: Callable[[int, dict[str, Any]], None] | None) -> TrainResult:
+    started = time.perf_counter()
+    torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     env = MarlHighwayEnv(config.scenarios, reward=config.reward, randomization=config.randomization,
                          perception_noise=config.perception_noise, seed=config.seed)

@@ -1,0 +1,45 @@
+"""DQN trainer smoke runs: a few hundred steps change the weights, and the same seed gives identical weights."""
+
+from __future__ import annotations
+
+import json
+
+import torch
+from mindcavs_proto import load_scenario
+from vehicle_agent.marl_policy import build_network, load_network, sidecar_path
+
+from mindcavs.marl.dqn import DQNConfig, save, train
+from mindcavs.marl.evaluate import EvalSettings, run_scenario
+
+SMOKE = DQNConfig(seed=7, env_steps=200, learning_starts=40, batch_size=32, buffer_size=2_000, target_update=50,
+                  hidden_sizes=(32, 32), eval_every=0)
+
+
+def _state(result) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in result.net.state_dict().items()}
+
+
+def test_training_changes_the_weights_and_is_deterministic_per_seed(tmp_path):
+    first = train(SMOKE)
+    second = train(SMOKE)
+    other = train(DQNConfig(**{**SMOKE.__dict__, "seed": 8}))
+    torch.manual_seed(SMOKE.seed)
+    initial = build_network(SMOKE.hidden_sizes).state_dict()
+    a, b, c = _state(first), _state(second), _state(other)
+    assert any(not torch.equal(a[k], initial[k]) for k in a)  # learning happened
+    assert all(torch.equal(a[k], b[k]) for k in a)  # same seed, identical weights
+    assert any(not torch.equal(a[k], c[k]) for k in a)  # another seed, other weights
+    assert first.transitions > SMOKE.env_steps and first.episodes > 0
+
+    weights = save(first, tmp_path)
+    assert (tmp_path / "learning_curve.png").stat().st_size > 0
+    meta = json.loads(sidecar_path(weights).read_text())
+    assert meta["training"]["seed"] == 7 and meta["training"]["env_steps"] == 200
+    net, _ = load_network(weights)
+    assert all(torch.equal(net.state_dict()[k], a[k]) for k in a)
+
+
+def test_shipped_weights_reach_the_s1_goal():
+    net, _ = load_network()
+    metrics = run_scenario(load_scenario("S1"), 0, net, EvalSettings())
+    assert metrics.completed and metrics.gap_violations == 0
