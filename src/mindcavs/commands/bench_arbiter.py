@@ -141,6 +141,7 @@ def bench_compute(n_plans: int, samples: int, seed: int = 0) -> dict[str, Any]:
         arb._restore_plan(active, end_step=1 + 75)  # noqa: SLF001
     x_max = max(v.x_m for v in spec.vehicles)
     times_ms: list[float] = []
+    cpu_ms: list[float] = []
     kinds: dict[str, int] = {"ACK": 0, "PLAN": 0, "NACK": 0}
     for i in range(samples):
         lane = int(rng.integers(1, 5))
@@ -151,12 +152,21 @@ def bench_compute(n_plans: int, samples: int, seed: int = 0) -> dict[str, Any]:
         lanes = list(range(lane + step, goal + step, step))
         x = float(rng.uniform(20.0, x_max))
         req = _request("R", lane, x, lanes, 0, run.run_id, f"R-{i}")
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.thread_time()
         (outcome,) = list(arb.decide_iter([req], decided_step=1))
         times_ms.append((time.perf_counter() - started) * 1000.0)
+        cpu_ms.append((time.thread_time() - cpu_started) * 1000.0)
         kinds[outcome.kind] += 1
         arb.db.drop_vehicle("R")
-    return {**_percentiles(times_ms), "samples": samples, "kinds": kinds}
+    cpu = _percentiles(cpu_ms)
+    # CPU time of the deciding thread: what one arbitration costs when the machine is busy with other work
+    return {
+        **_percentiles(times_ms),
+        "cpu_p50_ms": cpu["p50_ms"],
+        "cpu_p99_ms": cpu["p99_ms"],
+        "samples": samples,
+        "kinds": kinds,
+    }
 
 
 # --- round trip and throughput over Zenoh ----------------------------------------------------------

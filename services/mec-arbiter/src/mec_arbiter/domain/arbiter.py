@@ -36,7 +36,7 @@ from .latency import LatencyDraw, LatencyModel, LatencyParams, effective_step
 from .priority import in_priority_order
 from .reasoner import Reasoner
 from .replay import ReplayContext
-from .validator import active_plan_occupancy, validate
+from .validator import active_plan_occupancy, relevant_vehicles, validate
 
 log = logging.getLogger(__name__)
 
@@ -266,13 +266,23 @@ class Arbiter:
     def _decide(self, request: IntentRequest, decided_step: int, index: int, size: int) -> Outcome:
         started = time.perf_counter()
         assert self.run is not None
-        before = self.db.snapshot()
         draw = self._latency.draw()  # exactly one draw per decision, whatever its outcome
         context = self.context(
             decided_step,
             self._effective(draw, "ACK", decided_step, request),
             revision_effective_step=self._effective(draw, "PLAN", decided_step, request),
         )
+        # Decide (and record) against the vehicles that can matter to this request only: the others
+        # cannot change the outcome, and leaving them out keeps a decision and its audit record
+        # O(nearby vehicles) rather than O(region). `redecide` gets the same context from the record.
+        relevant = relevant_vehicles(request, context, self.limits)
+        context = replace(
+            context,
+            bsms=MappingProxyType({v: b for v, b in context.bsms.items() if v in relevant}),
+            active_plans=tuple(p for p in context.active_plans if p.vehicle_id in relevant),
+            plan_occupancies=MappingProxyType({v: o for v, o in context.plan_occupancies.items() if v in relevant}),
+        )
+        before = context.active_plans
         result = arbitrate(request, context, self.limits, self.reasoner)
         kind = result.kind
         latency_s = draw.latency_s(kind)

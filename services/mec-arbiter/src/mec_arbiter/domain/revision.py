@@ -10,9 +10,9 @@ import numpy as np
 from mindcavs_proto import IntentRequest, Plan, PlanPrimitive, ReachLaneGoal, TakeExitGoal
 
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
-from .occupancy import Occupancy
+from .occupancy import Occupancy, steps
 from .traffic import Traffic
-from .validator import build_traffic, conflict_verdict, exit_reason, own_occupancy, plan_form_reasons, reach_m
+from .validator import build_traffic, exit_reason, own_occupancy, plan_form_reasons, reach_m, rules_of
 
 DELAYS_S = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0)  # delays of the first lane change
 SPEED_DELTAS_MPS = (2.0, 4.0, -2.0, -4.0)  # gap-opening speed changes, clipped to [0, limit]
@@ -45,6 +45,10 @@ class Candidate:
     label: str
     primitives: tuple[PlanPrimitive, ...]
     progress: int  # lane changes toward the requested plan's final lane that the candidate completes
+    # Every later member of the family drives exactly like this one for the first `prefix_s` seconds
+    # (the same hold in the current lane at the same speed, only longer): a conflict of this one
+    # before then is a conflict of all of them.
+    prefix_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -108,10 +112,12 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
     limit = min(context.road.speed_limit_mps, request.intent.constraints.max_speed_mps)
     first_speed = prims[change_idx[0]].speed_mps if change_idx else prims[0].speed_mps
 
-    def make(family: str, label: str, primitives: list[PlanPrimitive], progress: int) -> Candidate:
+    head_s = sum(p.hold_s for p in prims[: change_idx[0]]) if change_idx else 0.0
+
+    def make(family: str, label: str, primitives: list[PlanPrimitive], progress: int, hold: float = 0.0) -> Candidate:
         nonlocal index
         index += 1
-        return Candidate(index, family, label, tuple(primitives), progress)
+        return Candidate(index, family, label, tuple(primitives), progress, head_s + hold)
 
     split_at = change_idx[0] if change_idx else 0
     last_change = change_idx[-1] if change_idx else -1
@@ -123,6 +129,7 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
             f"delay first lane change by {hold:.1f} s",
             [*prims[:split_at], _prim(lane0, first_speed, hold), *prims[split_at:]],
             n_changes,
+            hold,
         )
     # 2. change speed to open a gap, then change lanes at that speed
     seen: set[float] = set()
@@ -143,6 +150,7 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
                 f"{v:.1f} m/s for {hold:.1f} s to open a gap, then change lanes",
                 [*prims[:split_at], _prim(lane0, v, hold), *body],
                 n_changes,
+                hold,
             )
     # 3. split a multi-lane change with holds in the intermediate lanes
     if n_changes >= 2:
@@ -152,7 +160,8 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
                 out.append(p)
                 if i in change_idx[:-1]:
                     out.append(_prim(p.target_lane, p.speed_mps, hold))
-            yield make("split", f"hold {hold:.1f} s in each intermediate lane", out, n_changes)
+            first_change_s = prims[change_idx[0]].hold_s
+            yield make("split", f"hold {hold:.1f} s in each intermediate lane", out, n_changes, first_change_s + hold)
     # 4. partial progress: stop m < n lane changes toward the goal, with delays
     for m in range(n_changes - 1, 0, -1):
         stop = change_idx[m - 1]
@@ -165,6 +174,7 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
                 f"go {m} of {n_changes} lanes" + (f" after {delay:.1f} s" if delay else ""),
                 [*head, *body, _prim(reached, prims[stop].speed_mps, PARTIAL_CRUISE_S)],
                 m,
+                delay,
             )
 
 
@@ -200,6 +210,7 @@ def revise(
     for cand in candidates:
         families.setdefault((cand.family, cand.progress), []).append(cand)
     order = sorted(families, key=lambda f: (-f[1], _family_rank(f[0]), f[0]))
+    rules = rules_of(limits)
     finalists: list[Scored] = []
     blocking: dict[str, None] = {}
     tried = 0
@@ -227,10 +238,12 @@ def revise(
             own = own_occupancy(plan, start, context, limits)
             if exit_reason(own, context):
                 continue
-            verdict = conflict_verdict(own, traffic, limits, start.sim_time_s, details=False)
-            if not verdict.ok:
-                for v in verdict.conflicts_with:
+            ids, first_hit = traffic.conflicting(own, rules)
+            if ids:
+                for v in ids:
                     blocking.setdefault(v, None)
+                if first_hit is not None and first_hit < steps(cand.prefix_s, context.dt_s):
+                    break  # the later members drive the same way up to there: they conflict there too
                 continue
             scored = _scored(cand, plan, own, traffic, weights, limits.d_safe_m, window_end)
             finalists.append(scored)

@@ -141,13 +141,18 @@ class Traffic:
             lo - self.first_step, hi - self.first_step + 1
         )
 
-    def conflicting(self, own: Occupancy, rules: SafetyRules) -> tuple[str, ...]:
-        """Ids of the vehicles `own` conflicts with (the same rules as `conflicts`, without the details)."""
+    def conflicting(self, own: Occupancy, rules: SafetyRules) -> tuple[tuple[str, ...], int | None]:
+        """Ids of the vehicles `own` conflicts with (the rules of `conflicts`, without the details), and
+        the index into `own` of the earliest conflicting sample (None without conflicts)."""
         found = self._hits(own, rules)
         if found is None:
-            return ()
-        hits, rows_of = found[0], found[-1]
-        return tuple(rows_of.ids[i] for i in np.flatnonzero(hits.any(axis=1)))
+            return (), None
+        hits, oc, rows_of = found[0], found[1], found[-1]
+        rows = np.flatnonzero(hits.any(axis=1))
+        if rows.size == 0:
+            return (), None
+        first = int(np.argmax(hits.any(axis=0)))
+        return tuple(rows_of.ids[i] for i in rows), oc.start + first
 
     def conflicts(self, own: Occupancy, rules: SafetyRules, first_only: bool = False) -> list[Conflict]:
         """The first conflicting sample with every vehicle that has one, in vehicle order."""

@@ -95,7 +95,7 @@ def conflict_verdict(
     """OK, or the first conflict with each vehicle that has one (`details=False`: who, not why)."""
     nearby = traffic  # rows that never come within reach are dropped inside the check itself
     if not details:
-        ids = nearby.conflicting(own, rules_of(limits))
+        ids, _ = nearby.conflicting(own, rules_of(limits))
         return ValidatorVerdict(ok=True) if not ids else ValidatorVerdict(ok=False, conflicts_with=ids)
     conflicts = nearby.conflicts(own, rules_of(limits))
     if not conflicts:
@@ -215,6 +215,35 @@ def _coarse_near(
     keep = (x + v_hi * t1 >= near[1]) & (x + v_lo * t0 <= near[2])
     kept = {vid for vid, k in zip(with_bsm, keep, strict=True) if k}
     return kept | (vehicle_ids - set(with_bsm))
+
+
+def relevant_vehicles(request: IntentRequest, context: ArbitrationContext, limits: ArbiterLimits) -> set[str]:
+    """Every vehicle that any check of this request (its plan or any revision) could find in conflict.
+
+    A superset by construction: the window runs from the ACK effective step to the PLAN effective step
+    plus the longest plan a revision may make, the requester may be anywhere between standing and the
+    speed limit, other vehicles as in `_coarse_near`. Vehicles outside it cannot influence the decision,
+    so the arbiter decides (and records the context) with the relevant ones only.
+    """
+    own = context.bsms.get(request.vehicle_id)
+    x0, t_own = (
+        (own.x_m, own.sim_time_s) if own is not None else (request.observation.x_m, request.observation.sim_time_s)
+    )
+    if not math.isfinite(x0):
+        return set(context.bsms) | {p.vehicle_id for p in context.active_plans}
+    first = context.effective_step
+    plan_s = request.plan.duration_s if math.isfinite(request.plan.duration_s) else limits.max_horizon_s
+    span_s = min(plan_s, limits.max_horizon_s) + limits.max_revision_extension_s + 3 * limits.lane_change_s + 2.0
+    last = max(first, context.revision_effective_step or first) + steps(span_s, context.dt_s)
+    v_own = max(context.road.speed_limit_mps, own.speed_mps if own is not None else 0.0)
+    reach = reach_m(limits, context, v_own)
+    t_last = last * context.dt_s - t_own
+    near = (first, x0 - reach, x0 + v_own * max(0.0, t_last) + reach)
+    plans = {p.vehicle_id: p for p in context.active_plans}
+    everyone = (set(plans) | set(context.bsms)) - {request.vehicle_id}
+    kept = _coarse_near(context, everyone, plans, last, near)
+    # plan vehicles without a BSM: keep those whose plan can come near (their occupancy decides)
+    return kept | {request.vehicle_id}
 
 
 def _plan_near(
