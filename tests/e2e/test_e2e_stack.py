@@ -94,22 +94,23 @@ def test_s1_ia_reaches_lane_4_with_separate_processes_and_leaves_none(tmp_path):
 
 
 @pytest.mark.parametrize(("scenario", "mode"), [("S1", "mind"), ("S2", "ia"), ("S2", "mind"), ("S3", "ia"),
-                                                ("S3", "mind")])
+                                                ("S3", "mind"), ("S1", "fcfs"), ("S2", "fcfs"), ("S3", "fcfs")])
 def test_scenarios_run_end_to_end(tmp_path, scenario, mode):
     out = tmp_path / f"{scenario}-{mode}"
     proc = run_mindcavs("run", "--scenario", scenario, "--mode", mode, "--runs", "1", "--seed", "0", "--out", str(out))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     run = _check_contract(out, scenario, mode)
     assert run["completed"], run
-    if mode == "mind":
+    if mode in ("mind", "fcfs"):
         assert run["decisions"]["ACK"] + run["decisions"]["PLAN"] >= 1
+        assert run["gap_violations"] == 0
         assert (out / "audit.sqlite").is_file()
     assert not [n for n, pid in parse_pids(proc.stdout).items() if alive(pid)]
 
 
-def test_unbuilt_mode_exits_non_zero_with_a_message(tmp_path):
-    proc = run_mindcavs("run", "--scenario", "S1", "--mode", "marl", "--out", str(tmp_path))
-    assert proc.returncode == 2 and "not built yet" in proc.stdout
+def test_unknown_mode_exits_non_zero_with_a_message(tmp_path):
+    proc = run_mindcavs("run", "--scenario", "S1", "--mode", "teleport", "--out", str(tmp_path))
+    assert proc.returncode == 2 and "unknown mode" in proc.stdout
 
 
 def _start_launcher(out: Path, *args: str) -> subprocess.Popen[str]:
