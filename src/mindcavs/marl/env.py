@@ -46,7 +46,9 @@ class RewardParams:
     gap_violation: float = 1.0  # per 0.1 s frame in which the vehicle is closer than d_safe to another one
     proximity: float = 0.1  # at a decision, times (2 d_safe - d) / d_safe for a nearest vehicle closer than 2 d_safe
     braking: float = 0.2  # per SPEED_STEP_MPS (5 km/h) of speed lost over the decision
-    speed_deviation: float = 0.05  # keep-lane agents: per speed limit of |speed - start speed|
+    lane_change: float = 0.05  # per lane change started (no weaving for its own sake)
+    keep_lane_offset: float = 0.3  # keep-lane agents: per decision, per lane of lateral offset from the start lane
+    speed_deviation: float = 0.5  # keep-lane agents: per decision, per speed limit of |speed - start speed|
     goal_bonus: float = 5.0  # when the goal first holds
     missed_goal: float = 5.0  # an exit passed or a deadline missed: the goal can no longer be reached
     crash: float = 10.0  # bodies touched (highway-env's collision); the episode ends
@@ -188,9 +190,14 @@ class MarlHighwayEnv(ParallelEnv):
         live = list(self.agents)
         t_s = world.sim_time_s
         by_id = {b.vehicle_id: b for b in self._bsms}
+        changed: set[str] = set()
         for a in live:
             if a in actions:
-                self._state[a].controller.apply(int(actions[a]), by_id[a], t_s)
+                c = self._state[a].controller
+                started_before = c.change_started_s
+                c.apply(int(actions[a]), by_id[a], t_s)
+                if c.change_started_s != started_before:
+                    changed.add(a)
         before = {b.vehicle_id: b for b in self._bsms}
         violations = dict.fromkeys(self.possible_agents, 0)
         vehicles = list(zip(world.vehicle_ids, world.road.vehicles, strict=True))
@@ -225,8 +232,11 @@ class MarlHighwayEnv(ParallelEnv):
             if nearest[a] < d_prox:
                 r -= p.proximity * (d_prox - nearest[a]) / spec.d_safe_m
             r -= p.braking * max(0.0, b0.speed_mps - b1.speed_mps) / SPEED_STEP_MPS
+            if a in changed:
+                r -= p.lane_change
             done = False
             if st.target.kind == "keep_lane":
+                r -= p.keep_lane_offset * _goal_distance_lanes(st.target, b1.y_m, w)
                 r -= p.speed_deviation * abs(b1.speed_mps - st.start_speed_mps) / spec.road.speed_limit_mps
             else:
                 r -= p.time_cost
