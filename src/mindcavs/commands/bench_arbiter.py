@@ -143,6 +143,7 @@ def bench_compute(n_plans: int, samples: int, seed: int = 0) -> dict[str, Any]:
     times_ms: list[float] = []
     cpu_ms: list[float] = []
     kinds: dict[str, int] = {"ACK": 0, "PLAN": 0, "NACK": 0}
+    by_kind: dict[str, list[float]] = {"ACK": [], "PLAN": [], "NACK": []}
     for i in range(samples):
         lane = int(rng.integers(1, 5))
         goal = int(rng.integers(1, 5))
@@ -157,6 +158,7 @@ def bench_compute(n_plans: int, samples: int, seed: int = 0) -> dict[str, Any]:
         times_ms.append((time.perf_counter() - started) * 1000.0)
         cpu_ms.append((time.thread_time() - cpu_started) * 1000.0)
         kinds[outcome.kind] += 1
+        by_kind[outcome.kind].append(times_ms[-1])
         arb.db.drop_vehicle("R")
     cpu = _percentiles(cpu_ms)
     # CPU time of the deciding thread: what one arbitration costs when the machine is busy with other work
@@ -166,6 +168,7 @@ def bench_compute(n_plans: int, samples: int, seed: int = 0) -> dict[str, Any]:
         "cpu_p99_ms": cpu["p99_ms"],
         "samples": samples,
         "kinds": kinds,
+        "by_kind": {k: _percentiles(v) for k, v in by_kind.items() if v},
     }
 
 
