@@ -46,6 +46,22 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
+def _children_cpu_s() -> float:
+    """User + system CPU seconds of every child process waited for so far (the stack's processes)."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _bridge_cpu_from_log(path: Path) -> float:
+    """The CPU time the bridge reports in its last log line ("stopped (cpu U s user + S s system ...")."""
+    import re
+
+    match = re.search(r"cpu ([0-9.]+) s user \+ ([0-9.]+) s system", path.read_text(errors="replace"))
+    return float(match.group(1)) + float(match.group(2)) if match else float("nan")
+
+
 def _free_port() -> int:
     import socket
 
@@ -154,11 +170,14 @@ def bench_stack(scenario_ref: str, mode: str, runs: int) -> dict[str, Any]:
                         "--out-dir", str(out.resolve()), "--rerun", "save"))
                     plan = dataclasses.replace(plan, services=(*plan.services, bridge),
                                                waits_for=(*plan.waits_for, ("rerun-bridge", "main")))
-                t0 = time.perf_counter()
+                t0, cpu0 = time.perf_counter(), _children_cpu_s()
                 results = run_stack(plan, experiments, out, Console(file=io.StringIO()))
-                wall = time.perf_counter() - t0
+                wall, cpu = time.perf_counter() - t0, _children_cpu_s() - cpu0
                 (entry,) = results["runs"]
-                samples[variant].append({"wall_s": wall, "run_loop_s": entry["wall_time_s"]})
+                sample = {"wall_s": wall, "run_loop_s": entry["wall_time_s"], "stack_cpu_s": cpu}
+                if variant == "save":
+                    sample["bridge_cpu_s"] = _bridge_cpu_from_log(out / "logs" / "rerun-bridge.log")
+                samples[variant].append(sample)
                 telemetry[variant].add((out / entry["run_id"] / "telemetry.jsonl").read_bytes())
                 if variant == "save":
                     from .readback import summarize
@@ -175,8 +194,10 @@ def bench_stack(scenario_ref: str, mode: str, runs: int) -> dict[str, Any]:
 
     return {
         "scenario": scenario_ref, "mode": mode, "runs_each": runs,
-        "without_bridge": {k: stats([s[k] for s in samples["off"]]) for k in ("wall_s", "run_loop_s")},
-        "with_bridge": {k: stats([s[k] for s in samples["save"]]) for k in ("wall_s", "run_loop_s")},
+        "load_average_1min": round(os.getloadavg()[0], 2),
+        "without_bridge": {k: stats([s[k] for s in samples["off"]]) for k in ("wall_s", "run_loop_s", "stack_cpu_s")},
+        "with_bridge": {k: stats([s[k] for s in samples["save"]])
+                        for k in ("wall_s", "run_loop_s", "stack_cpu_s", "bridge_cpu_s")},
         "telemetry_identical": len(telemetry["off"] | telemetry["save"]) == 1,
         "recording_decisions_minus_arbiter_count": decisions,
     }

@@ -15,6 +15,7 @@ import argparse
 import logging
 import os
 import queue
+import resource
 import signal
 import sys
 import time
@@ -247,6 +248,26 @@ def spawn_viewer(port: int) -> None:
              recording=rr.RecordingStream(APPLICATION_ID))
 
 
+def lower_priority(niceness: int) -> None:
+    """Give this process's CPU share to the simulation when the machine is busy.
+
+    With Linux's autogroup scheduling (each session is a group, and the launcher starts every service in
+    its own session) a thread's nice value only matters inside its group, so when this process leads its
+    own session the group's nice is raised too (/proc/self/autogroup); os.nice covers the logging thread
+    and the threads rerun starts later.
+    """
+    try:
+        os.nice(niceness)
+    except OSError as exc:
+        log.debug("nice(%d) refused: %s", niceness, exc)
+    if os.getsid(0) != os.getpid():
+        return  # not our own session: its autogroup is shared (e.g. the user's terminal), leave it alone
+    try:
+        Path("/proc/self/autogroup").write_text(f"{niceness}\n")
+    except OSError as exc:  # no autogroup (other kernels, containers that hide it): os.nice is what there is
+        log.debug("autogroup nice not set: %s", exc)
+
+
 def warm_up() -> None:
     """Import rerun and build a layout once before announcing readiness.
 
@@ -299,10 +320,7 @@ def run_bridge(
         log.info("%s (router %s, region %s, out %s, rerun %s)", READY_LINE, settings.zenoh_connect, settings.region,
                  out_dir, sink.mode if sink.url is None else f"{sink.mode} {sink.url}")
         if niceness:
-            # Only now, so start-up (which the launcher waits for) is not starved. On Linux this lowers the
-            # calling thread, which does all the Rerun logging, and the threads rerun starts later; Zenoh's
-            # threads, which only decode and enqueue, keep their priority so nothing backs up at the router.
-            os.nice(niceness)
+            lower_priority(niceness)  # only now, so start-up (which the launcher waits for) is not starved
         try:
             while True:
                 try:
@@ -328,7 +346,9 @@ def run_bridge(
             for sub in subscribers:
                 sub.undeclare()
             bridge.close_all()
-    log.info("rerun-bridge stopped")
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    log.info("rerun-bridge stopped (cpu %.2f s user + %.2f s system, max rss %.0f MiB)", usage.ru_utime,
+             usage.ru_stime, usage.ru_maxrss / 1024)
     return 0
 
 
