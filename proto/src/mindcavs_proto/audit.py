@@ -9,7 +9,8 @@ from pydantic import Field
 
 from .base import SCHEMA_VERSION, WireModel
 from .intent import DecisionKind, Intent, Plan, ValidatorVerdict
-from .kinematics import Observation
+from .kinematics import BSM, Observation
+from .scenario import RoadSpec
 
 GENESIS_HASH = "0" * 64
 
@@ -25,6 +26,26 @@ class ActivePlan(WireModel):
     start_x_m: float
     start_lane: int
     start_speed_mps: float
+
+
+class ReplayContext(WireModel):
+    """What re-deciding a recorded request needs beyond I, P, o and D: the arbiter's inputs at decision time."""
+
+    request_step: int
+    request_sim_time_s: float
+    decided_step: int
+    bsms: tuple[BSM, ...] = Field(description="Latest states of the vehicles relevant to the decision")
+    road: RoadSpec
+    dt_s: float
+    mode: str
+    seed: int
+    limits: dict[str, float | int]
+    latency: dict[str, float]
+    jitter_s: float
+    reasoner: str
+    raw_output: str | None = Field(default=None, description="An LLM reasoner's verbatim answer, replayed as is")
+    batch_index: int = 0
+    batch_size: int = 1
 
 
 class AuditRecord(WireModel):
@@ -52,6 +73,7 @@ class AuditRecord(WireModel):
     rationale: str
     verdict: ValidatorVerdict
     context: tuple[ActivePlan, ...] = Field(default=(), description="Active plans the decision was taken against")
+    replay: ReplayContext | None = Field(default=None, description="Inputs needed to re-decide exactly (replay)")
     prev_hash: str
     hash: str = ""
 
