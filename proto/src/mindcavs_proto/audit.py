@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from .base import SCHEMA_VERSION, WireModel
 from .intent import DecisionKind, Intent, Plan, ValidatorVerdict
@@ -92,3 +92,38 @@ def compute_hash(record: AuditRecord) -> str:
 def seal(record: AuditRecord) -> AuditRecord:
     """Return the record with its `hash` filled in."""
     return record.model_copy(update={"hash": compute_hash(record)})
+
+
+class SeqRange(WireModel):
+    """An inclusive range of per-MEC sequence numbers."""
+
+    first: int = Field(ge=0)
+    last: int = Field(ge=0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "SeqRange":
+        if self.last < self.first:
+            raise ValueError("last must be >= first")
+        return self
+
+
+class AuditAck(WireModel):
+    """What the cloud has durably stored of one MEC's audit chain (published after commits and periodically).
+
+    Every seq <= `highest_seq` that is not inside one of `missing` is stored (committed), so the arbiter may drop
+    it from its spool. `missing` covers [0, highest_seq]; `stored_through_seq` is the end of the gap-free prefix
+    (-1 when seq 0 is missing) and `stored_through_hash` the hash stored for it, which the arbiter compares with
+    its own to detect a forked or altered chain. `conflicts` lists seqs for which a copy with different content
+    was offered: the stored one is kept, the offered one is refused and will never be acknowledged otherwise.
+    """
+
+    schema_version: int = SCHEMA_VERSION
+    mec_id: str
+    stored_through_seq: int = Field(ge=-1)
+    stored_through_hash: str | None = None
+    highest_seq: int | None = Field(default=None, ge=0, description="None while nothing of this MEC is stored")
+    missing: tuple[SeqRange, ...] = ()
+    missing_truncated: bool = Field(default=False, description="True when only the first ranges are listed")
+    conflicts: tuple[int, ...] = ()
+    records: int = Field(ge=0, description="Records of this MEC stored")
+    wall_time_unix_s: float

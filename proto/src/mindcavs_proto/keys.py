@@ -83,6 +83,13 @@ class Keys:
     def audit_all(self) -> str:
         return f"{self.prefix}/audit/*"
 
+    def audit_ack(self, mec_id: str) -> str:
+        """Where the cloud publishes (and answers queries for) what it stored of one MEC's chain."""
+        return f"{self.prefix}/audit-ack/{_chunk(mec_id, 'MEC id')}"
+
+    def audit_ack_all(self) -> str:
+        return f"{self.prefix}/audit-ack/*"
+
     def alive(self, service: str, instance: str) -> str:
         if service not in SERVICES:
             raise ValueError(f"unknown service {service!r}; known: {', '.join(SERVICES)}")
