@@ -1,6 +1,16 @@
 """MIND-CAVs wire contract: every message type, key expressions, codec and small Zenoh glue."""
 
-from .audit import GENESIS_HASH, ActivePlan, AuditAck, AuditRecord, ReplayContext, SeqRange, canonical_bytes, compute_hash, seal
+from .audit import (
+    GENESIS_HASH,
+    ActivePlan,
+    AuditAck,
+    AuditRecord,
+    ReplayContext,
+    SeqRange,
+    canonical_bytes,
+    compute_hash,
+    seal,
+)
 from .base import SCHEMA_VERSION, WireModel
 from .codec import DecodeError, decode, encode
 from .dynamics import LANE_CHANGE_S, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M

@@ -101,7 +101,7 @@ class SeqRange(WireModel):
     last: int = Field(ge=0)
 
     @model_validator(mode="after")
-    def _ordered(self) -> "SeqRange":
+    def _ordered(self) -> SeqRange:
         if self.last < self.first:
             raise ValueError("last must be >= first")
         return self
