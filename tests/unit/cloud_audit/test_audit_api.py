@@ -394,3 +394,12 @@ def test_openapi_documents_every_route(client: Client) -> None:
     assert set(paths["/runs/{run_id}/replay"]) == {"post"}
     assert {"401", "403", "404", "503"} <= set(paths["/runs/{run_id}/replay"]["post"]["responses"])
     assert paths["/runs"]["get"]["description"].startswith("Every known run")
+
+
+def test_unknown_or_repeated_query_parameters_are_422(client: Client, run: list[AuditRecord]) -> None:
+    typo = client.get("/runs/run-1/records", vehicle="V2")
+    assert typo.status_code == 422 and "unknown query parameter 'vehicle'" in typo.text
+    assert "vehicle_id" in typo.text  # the message lists what the route takes
+    twice = client.get("/runs/run-1/records?kind=ACK&kind=NACK")
+    assert twice.status_code == 422 and "more than once" in twice.text
+    assert client.get("/health", verbose=1).status_code == 422

@@ -96,7 +96,7 @@ def sample_records(
             ),
         )
         record = AuditRecord(
-            record_id=f"{mec_id}-{run_id}-{seq}",
+            record_id=f"{mec_id}:{seq}",  # the arbiter's own format
             mec_id=mec_id,
             seq=seq,
             run_id=run_id,

@@ -5,13 +5,14 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from importlib.metadata import PackageNotFoundError, version
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 
 from ..auth import AccessPolicy, Scope
 from ..domain.chain import ChainMonitor
 from ..models import IngestHealth
 from ..replay import ArbiterReplayer
 from ..store import AuditStore
+from .deps import BAD_PARAMETERS, reject_unknown_query
 from .routes import forensics, health, records, runs
 
 DESCRIPTION = """Append-only, hash-chained audit store of MIND-CAVs runs.
@@ -41,7 +42,13 @@ def create_app(
     `replayer` reaches the arbiter for POST /replay (503 without one); `monitor` is the ingest's live chain
     view for /health (without one it is read from the database on each call); `ingest_health` its counters.
     """
-    app = FastAPI(title="MIND-CAVs cloud audit", version=_version(), description=DESCRIPTION)
+    app = FastAPI(
+        title="MIND-CAVs cloud audit",
+        version=_version(),
+        description=DESCRIPTION,
+        dependencies=[Depends(reject_unknown_query)],
+        responses=BAD_PARAMETERS,
+    )
     app.state.store = store
     app.state.access = AccessPolicy(tokens or {})
     app.state.replayer = replayer

@@ -24,15 +24,27 @@ class ErrorOut(BaseModel):
     detail: str
 
 
+class ParameterError(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationErrorOut(BaseModel):
+    """Body of 422 answers: what is wrong with which parameter."""
+
+    detail: list[ParameterError]
+
+
 def get_store(request: Request) -> AuditStore:
     """The store the app was created with."""
     return request.app.state.store
 
 
 StoreDep = Annotated[AuditStore, Depends(get_store)]
-RunId = Annotated[str, Path(pattern=ID_PATTERN, description="Run id, e.g. S2-mind-s0")]
-VehicleId = Annotated[str, Path(pattern=ID_PATTERN, description="Vehicle id, e.g. V2")]
-RecordId = Annotated[str, Path(pattern=ID_PATTERN, description="Audit record id")]
+RunId = Annotated[str, Path(pattern=ID_PATTERN, description="Run id", examples=["S2-mind-s0"])]
+VehicleId = Annotated[str, Path(pattern=ID_PATTERN, description="Vehicle id", examples=["V2"])]
+RecordId = Annotated[str, Path(pattern=ID_PATTERN, description="Audit record id", examples=["mec-1:3"])]
 
 
 def _require(needed: Scope):  # noqa: ANN202 - a FastAPI dependency factory
@@ -49,11 +61,39 @@ def _require(needed: Scope):  # noqa: ANN202 - a FastAPI dependency factory
 require_read = _require("read")
 require_admin = _require("admin")
 
+
+def reject_unknown_query(request: Request) -> None:
+    """422 for a query parameter the route does not know, or one given twice: a typo (`?vehicle=V2`) must not
+    silently match everything, and `?kind=ACK&kind=NACK` must not silently mean NACK (every parameter is scalar)."""
+    route = request.scope.get("route")
+    dependant = getattr(route, "dependant", None)
+    if dependant is None:
+        return
+    known = {p.alias for p in _all_query_params(dependant)}
+    unknown = sorted(set(request.query_params) - known)
+    if unknown:
+        allowed = ", ".join(sorted(known)) or "none"
+        raise bad_parameter(unknown[0], f"unknown query parameter {unknown[0]!r} (this route takes: {allowed})")
+    repeated = sorted(name for name in known if len(request.query_params.getlist(name)) > 1)
+    if repeated:
+        raise bad_parameter(repeated[0], f"query parameter {repeated[0]!r} given more than once")
+
+
+def _all_query_params(dependant: Any) -> list[Any]:
+    params = list(dependant.query_params)
+    for sub in dependant.dependencies:
+        params += _all_query_params(sub)
+    return params
+
+
 AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
     401: {"model": ErrorOut, "description": "Missing or unknown bearer token"},
     403: {"model": ErrorOut, "description": "The token lacks the route's scope"},
 }
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut, "description": "Unknown id"}}
+BAD_PARAMETERS: dict[int | str, dict[str, Any]] = {
+    422: {"model": ValidationErrorOut, "description": "A bad or unknown query parameter, with the reason"}
+}
 
 
 def not_found(what: str, value: str) -> HTTPException:
