@@ -64,8 +64,9 @@ def run(
 def results_table(runs: list[dict[str, Any]]) -> Table:
     """The runs of one invocation as a table (the paper's metrics plus arbitration outcomes)."""
     table = Table(title="MIND-CAVs runs")
-    for column in ("run", "completed", "time (s)", "gap viol.", "brakes", "brakes 1 s", "ACK/PLAN/NACK"):
-        table.add_column(column, justify="right" if column != "run" else "left")
+    table.add_column("run", no_wrap=True)
+    for column in ("completed", "time (s)", "gap viol.", "brakes", "brakes 1 s", "ACK/PLAN/NACK"):
+        table.add_column(column, justify="right")
     for r in runs:
         d = r.get("decisions", {})
         table.add_row(

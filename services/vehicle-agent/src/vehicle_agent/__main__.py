@@ -34,7 +34,8 @@ def main(argv: list[str] | None = None) -> int:
                 session, keys, settings.vehicle_id, goal_override=settings.goal, delta_max_s=settings.delta_max_s,
                 reply_wait_wall_s=settings.reply_wait_wall_s, sensor_range_m=settings.sensor_range_m,
                 retry_backoff_s=settings.retry_backoff_s, fcfs_retry_jitter_s=settings.fcfs_retry_jitter_s,
-                preload_marl=settings.preload_marl,
+                preload_marl=settings.preload_marl, perception_noise_x_m=settings.perception_noise_x_m,
+                perception_noise_speed_mps=settings.perception_noise_speed_mps,
             )
         except GoalPhraseError as exc:
             sys.stderr.write(f"vehicle-agent: bad setting AGENT_GOAL: {exc}\n")

@@ -11,6 +11,7 @@ from typing import Any
 
 import zenoh
 from mindcavs_proto import (
+    BSM,
     Control,
     Decision,
     Goal,
@@ -25,7 +26,7 @@ from mindcavs_proto import (
 
 from .domain.ia import IsolatedAutonomyPolicy
 from .domain.mind import MindAgent
-from .domain.perception import observe
+from .domain.perception import observe, perceive, perception_rng
 from .domain.safety_filter import FilterInfo, FilterParams, SafetyFilter
 
 log = logging.getLogger("vehicle_agent")
@@ -66,6 +67,8 @@ class AgentNode:
         retry_backoff_s: float = 1.0,
         fcfs_retry_jitter_s: float = 1.0,
         preload_marl: bool = False,
+        perception_noise_x_m: float = 0.0,
+        perception_noise_speed_mps: float = 0.0,
     ) -> None:
         self._session = session
         self._keys = keys
@@ -74,6 +77,9 @@ class AgentNode:
         self._delta_max_s = delta_max_s
         self._reply_wait_wall_s = reply_wait_wall_s
         self._sensor_range_m = sensor_range_m
+        self._noise_x_m = perception_noise_x_m
+        self._noise_speed_mps = perception_noise_speed_mps
+        self._perception_rng = perception_rng(0, vehicle_id)
         self._retry_backoff_s = retry_backoff_s
         self._fcfs_retry_jitter_s = fcfs_retry_jitter_s
         self._ticks: queue.Queue[Tick | None] = queue.Queue()
@@ -153,6 +159,7 @@ class AgentNode:
         with self._alive_lock:
             self._losses_seen = self._arbiter_losses  # losses before this run are not this run's business
         scenario = run.scenario
+        self._perception_rng = perception_rng(run.seed, self.vehicle_id)
         spec = scenario.vehicle(self.vehicle_id)
         goal = self._goal_override or spec.goal
         self._mind = None
@@ -212,12 +219,15 @@ class AgentNode:
         if tick.final:
             self._end_run("final tick")
             return
+        # Every mode perceives the same way: others' states with seeded noise (issue 4, stochasticity).
+        bsms = perceive(self.vehicle_id, tick.bsms, self._perception_rng, x_sigma_m=self._noise_x_m,
+                        speed_sigma_mps=self._noise_speed_mps)
         obs = observe(
-            self.vehicle_id, tick.bsms, run.scenario.road, tick.step, tick.sim_time_s,
+            self.vehicle_id, bsms, run.scenario.road, tick.step, tick.sim_time_s,
             sensor_range_m=self._sensor_range_m,
         )
         try:
-            target_lane, target_speed, status, request_id = self._policy(run, tick, obs)
+            target_lane, target_speed, status, request_id = self._policy(run, tick, obs, bsms)
         except Exception:  # a policy bug must not leave the conductor without a control: keep lane, slow down
             log.exception("%s: policy failed at step %d; keeping lane", self.vehicle_id, tick.step)
             target_lane, target_speed, status, request_id = obs.lane, max(0.0, obs.speed_mps - 3.0), "fallback", None
@@ -237,7 +247,9 @@ class AgentNode:
         )
         self._control_pub.put(control.model_dump_json())
 
-    def _policy(self, run: RunInfo, tick: Tick, obs: Observation) -> tuple[int, float, VehicleStatus, str | None]:
+    def _policy(
+        self, run: RunInfo, tick: Tick, obs: Observation, bsms: tuple[BSM, ...]
+    ) -> tuple[int, float, VehicleStatus, str | None]:
         """The run mode's (target lane, target speed, status, request id sent this step)."""
         request_id = None
         status: VehicleStatus = "cruising"
@@ -257,7 +269,7 @@ class AgentNode:
         elif self._ia is not None:
             target_lane, target_speed = self._ia.act(obs)
         elif self._marl is not None:
-            target_lane, target_speed = self._marl.act(obs, tick.bsms, run.scenario.road)
+            target_lane, target_speed = self._marl.act(obs, bsms, run.scenario.road)
         else:
             target_lane, target_speed = obs.lane, obs.speed_mps
         return int(target_lane), float(target_speed), status, request_id

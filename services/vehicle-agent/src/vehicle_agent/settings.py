@@ -22,6 +22,12 @@ class AgentSettings(ZenohSettings):
     reply_wait_wall_s: float = Field(
         default=2.0, gt=0, description="Wall-clock wait for an arbiter reply that is due before falling back"
     )
+    perception_noise_x_m: float = Field(
+        default=0.3, ge=0, description="σ of the noise on other vehicles' perceived position along the road"
+    )
+    perception_noise_speed_mps: float = Field(
+        default=0.15, ge=0, description="σ of the noise on other vehicles' perceived speed"
+    )
     sensor_range_m: float = Field(default=100.0, gt=0, description="Range of local perception")
     retry_backoff_s: float = Field(
         default=1.0, gt=0, description="Wait (sim time) before a new request after a NACK, timeout or fallback"

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Sequence
 
+import numpy as np
 from mindcavs_proto import BSM, Observation, RoadSpec, SceneGrid
 
 from .lanes import bsm_lanes, row_lanes
@@ -97,3 +99,29 @@ def observe(
         scene=scene_grid(ego, neighbours, road),
         neighbours=neighbours,
     )
+
+
+def perception_rng(run_seed: int, vehicle_id: str) -> np.random.Generator:
+    """The per-run, per-vehicle generator of perception noise: seeded from the run seed only."""
+    return np.random.default_rng([run_seed, zlib.crc32(vehicle_id.encode("utf-8"))])
+
+
+def perceive(
+    ego_id: str, bsms: Sequence[BSM], rng: np.random.Generator, *, x_sigma_m: float, speed_sigma_mps: float
+) -> tuple[BSM, ...]:
+    """Other vehicles' states as this vehicle perceives them: Gaussian noise on position along the road and speed.
+
+    The ego's own state is exact (odometry); lanes stay exact (lane assignment is discrete). Draws happen in
+    vehicle-id order, two per other vehicle per step, so the noise depends only on the seed and the step.
+    """
+    perceived = []
+    for b in sorted(bsms, key=lambda b: b.vehicle_id):
+        if b.vehicle_id == ego_id or (x_sigma_m <= 0 and speed_sigma_mps <= 0):
+            perceived.append(b)
+            continue
+        dx, dv = rng.normal(0.0, 1.0, size=2)
+        perceived.append(b.model_copy(update={
+            "x_m": round(b.x_m + x_sigma_m * float(dx), 4),
+            "speed_mps": round(max(0.0, b.speed_mps + speed_sigma_mps * float(dv)), 4),
+        }))
+    return tuple(perceived)
