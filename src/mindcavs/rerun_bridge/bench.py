@@ -146,7 +146,7 @@ def bench_bridge_process(steps: int, tick_interval_s: float) -> dict[str, Any]:
             "publish_wall_s": round(publish_wall, 3), "recording_bytes": size}
 
 
-def bench_stack(scenario_ref: str, mode: str, runs: int) -> dict[str, Any]:
+def bench_stack(scenario_ref: str, mode: str, runs: int, keep_dir: Path | None = None) -> dict[str, Any]:
     """Whole stacks without and with a bridge process, alternating; wall times and telemetry identity."""
     from rich.console import Console
 
@@ -158,7 +158,7 @@ def bench_stack(scenario_ref: str, mode: str, runs: int) -> dict[str, Any]:
     samples: dict[str, list[dict[str, float]]] = {"off": [], "save": []}
     telemetry: dict[str, set[bytes]] = {"off": set(), "save": set()}
     decisions: list[int] = []
-    root = Path(tempfile.mkdtemp(prefix="rerun-bench-stack-"))
+    root = keep_dir or Path(tempfile.mkdtemp(prefix="rerun-bench-stack-"))
     try:
         for i in range(runs):
             for variant in ("off", "save"):
@@ -185,7 +185,8 @@ def bench_stack(scenario_ref: str, mode: str, runs: int) -> dict[str, Any]:
                     summary = summarize(out / entry["run_id"] / RECORDING_FILE)
                     decisions.append(len(summary.decisions) - sum(entry["decisions"].values()))
     finally:
-        shutil.rmtree(root, ignore_errors=True)
+        if keep_dir is None:
+            shutil.rmtree(root, ignore_errors=True)
 
     def stats(values: list[float]) -> dict[str, float]:
         return {"mean": round(statistics.mean(values), 3),
@@ -212,13 +213,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stack-runs", type=int, default=0, help="also run whole stacks K times each way")
     parser.add_argument("--scenario", default="S1")
     parser.add_argument("--mode", default="mind")
+    parser.add_argument("--keep-dir", type=Path, help="keep the stacks' output folders (logs) here")
+    parser.add_argument("--skip-synthetic", action="store_true", help="only the stack measurement")
     args = parser.parse_args(argv)
-    report: dict[str, Any] = {
-        "in_process": bench_in_process(args.steps),
-        "bridge_process": bench_bridge_process(args.steps, args.tick_interval_s),
-    }
+    report: dict[str, Any] = {}
+    if not args.skip_synthetic:
+        report["in_process"] = bench_in_process(args.steps)
+        report["bridge_process"] = bench_bridge_process(args.steps, args.tick_interval_s)
     if args.stack_runs:
-        report["stack"] = bench_stack(args.scenario, args.mode, args.stack_runs)
+        report["stack"] = bench_stack(args.scenario, args.mode, args.stack_runs, args.keep_dir)
     print(json.dumps(report, indent=2))
     return 0
 

@@ -268,6 +268,20 @@ def lower_priority(niceness: int) -> None:
         log.debug("autogroup nice not set: %s", exc)
 
 
+def restore_priority() -> None:
+    """Back to normal priority for shutdown, when permitted (root or CAP_SYS_NICE; otherwise a no-op).
+
+    Shutdown is off the simulation's path (the launcher stops the bridge after the runs), and a starved
+    bridge on a busy machine could otherwise outlive the launcher's grace period and lose its last data.
+    """
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+        if os.getsid(0) == os.getpid():
+            Path("/proc/self/autogroup").write_text("0\n")
+    except OSError:
+        pass
+
+
 def warm_up() -> None:
     """Import rerun and build a layout once before announcing readiness.
 
@@ -332,6 +346,7 @@ def run_bridge(
                     break
                 _handle(bridge, message)
                 bridge.expire()
+            restore_priority()
             # Whatever already arrived still goes into the recordings.
             while True:
                 try:
