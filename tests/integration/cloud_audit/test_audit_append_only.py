@@ -14,7 +14,7 @@ import httpx
 import pytest
 from cloud_audit.api import create_app
 from cloud_audit.samples import sample_frames, sample_manifest, sample_records, sample_result
-from cloud_audit.schema import APPEND_ONLY_TABLES
+from cloud_audit.schema import APPEND_ONLY_TABLES, physical_table
 from cloud_audit.store import AuditStore, canonical_json
 from mindcavs_proto import seal
 from sqlalchemy import text
@@ -47,11 +47,12 @@ def refusal(store: AuditStore, sql: str, **params: object) -> str:
 def triggers_off(store: AuditStore, table: str = "audit_records") -> Iterator[None]:
     """What an attacker with DDL rights does: take the triggers away, change rows, put the triggers back."""
     if store.dialect == "postgresql":
-        execute(store, f"ALTER TABLE {table} DISABLE TRIGGER USER")
+        physical = physical_table(store.dialect, table)
+        execute(store, f"ALTER TABLE {physical} DISABLE TRIGGER USER")
         try:
             yield
         finally:
-            execute(store, f"ALTER TABLE {table} ENABLE TRIGGER USER")
+            execute(store, f"ALTER TABLE {physical} ENABLE TRIGGER USER")
         return
     with store.engine.connect() as conn:
         triggers = conn.execute(
@@ -106,7 +107,8 @@ def test_a_targeted_update_of_one_record_is_refused(any_store: AuditStore) -> No
 def test_truncate_and_upserts_are_refused_on_postgresql(pg_store: AuditStore) -> None:
     filled(pg_store)
     for table in APPEND_ONLY_TABLES:
-        assert "append-only: TRUNCATE refused" in refusal(pg_store, f"TRUNCATE {table}")
+        message = refusal(pg_store, f"TRUNCATE {physical_table('postgresql', table)}")
+        assert f"{table} is append-only: TRUNCATE refused" in message
     upsert = (
         "INSERT INTO runs (run_id, scenario, mode, seed, manifest, created_unix_s) "
         "VALUES ('run-1', 'S1', 'mind', 9, '{}', 0) ON CONFLICT (run_id) DO UPDATE SET seed = excluded.seed"
@@ -130,7 +132,8 @@ def test_generated_columns_cannot_be_changed_even_without_triggers(any_store: Au
     filled(any_store)
     with triggers_off(any_store):
         message = refusal(any_store, "UPDATE audit_records SET kind = 'ACK' WHERE seq = 2")
-    assert "generated column" in message or "can only be updated to DEFAULT" in message
+    # SQLite: a generated column; PostgreSQL: a column of the view computed from the body.
+    assert "generated column" in message or "not updatable" in message
     assert any_store.records("run-1")[2].kind == "NACK"
 
 

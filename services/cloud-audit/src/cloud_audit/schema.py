@@ -1,9 +1,11 @@
 """Tables of the audit store as SQLAlchemy Core metadata (for queries); the DDL itself lives in the migrations.
 
 Every table is append-only: the migrations install triggers that make the database refuse UPDATE and
-DELETE (and TRUNCATE on PostgreSQL). The indexed fields of an audit record are *generated* columns,
-computed by the database from the record's canonical JSON `body`, so they can never disagree with it:
-not even someone who disables the triggers can change `kind` without changing the hashed body.
+DELETE (and TRUNCATE on PostgreSQL). The indexed fields of an audit record are computed by the database
+from the record's canonical JSON `body`, so they can never disagree with it: not even someone who disables
+the triggers can change `kind` without changing the hashed body. On SQLite they are generated columns of
+the table `audit_records`; on PostgreSQL `audit_records` is a view over `audit_record_rows`, whose one
+generated composite column holds them (see the migration). Queries read `audit_records` on both.
 """
 
 from __future__ import annotations
@@ -89,3 +91,9 @@ chain_issues = Table(
 )
 
 APPEND_ONLY_TABLES = ("audit_records", "runs", "run_results", "telemetry_frames", "chain_issues")
+_PG_PHYSICAL = {"audit_records": "audit_record_rows"}
+
+
+def physical_table(dialect: str, table: str) -> str:
+    """The table that holds the rows of `table` on `dialect` (its triggers live there)."""
+    return _PG_PHYSICAL.get(table, table) if dialect == "postgresql" else table

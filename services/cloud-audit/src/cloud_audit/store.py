@@ -18,13 +18,13 @@ from typing import Any
 from mindcavs_proto import GENESIS_HASH, AuditRecord, RunManifest, RunResult, TelemetryFrame
 from sqlalchemy import (
     Engine,
+    and_,
     create_engine,
     event,
     exists,
     func,
     or_,
     select,
-    tuple_,
 )
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import URL, Connection, make_url
@@ -122,6 +122,8 @@ class Batch:
     manifests: list[RunManifest] = field(default_factory=list)
     results: list[RunResult] = field(default_factory=list)
     frames: list[TelemetryItem] = field(default_factory=list)
+    # Canonical bodies already computed (by the writer's callers, off the writer thread), by record id.
+    bodies: dict[str, str] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.records) + len(self.manifests) + len(self.results) + len(self.frames)
@@ -183,6 +185,16 @@ def _make_engine(url: URL) -> Engine:
         connect_args = {} if "connect_timeout" in url.query else {"connect_timeout": POSTGRES_CONNECT_TIMEOUT_S}
         return create_engine(url, pool_pre_ping=True, connect_args=connect_args)
     raise StoreError(f"unsupported database {backend!r}: use sqlite:///PATH or postgresql+psycopg://...")
+
+
+def _keys_in(keys: Iterable[RecordKey]) -> Any:
+    """`(mec_id, seq) IN keys` as `mec_id = m AND seq IN (...)` per MEC: SQLite scans the whole table for a
+    row-value IN, but seeks the (mec_id, seq) index for this form (and so does PostgreSQL)."""
+    by_mec: dict[str, list[int]] = {}
+    for mec_id, seq in keys:
+        by_mec.setdefault(mec_id, []).append(seq)
+    c = audit_records.c
+    return or_(*(and_(c.mec_id == mec_id, c.seq.in_(sorted(seqs))) for mec_id, seqs in sorted(by_mec.items())))
 
 
 def _created(unix_s: float | None) -> datetime | None:
@@ -278,7 +290,7 @@ class AuditStore:
                 new_runs = sum(self._insert_run(conn, m) for m in batch.manifests)
                 new_results = sum(self._insert_result(conn, r) for r in batch.results)
                 new_frames = self._insert_frames(conn, batch.frames)
-                records = self._append(conn, batch.records) if batch.records else AppendResult()
+                records = self._append(conn, batch.records, batch.bodies) if batch.records else AppendResult()
         except SQLAlchemyError as exc:
             raise self._fail(f"store a batch of {len(batch)} items", exc) from None
         return BatchResult(records=records, runs=new_runs, results=new_results, frames=new_frames)
@@ -348,7 +360,9 @@ class AuditStore:
         stmt = self._insert(telemetry_frames).on_conflict_do_nothing().returning(telemetry_frames.c.id)
         return len(conn.execute(stmt, rows).all())
 
-    def _append(self, conn: Connection, records: Iterable[AuditRecord]) -> AppendResult:
+    def _append(
+        self, conn: Connection, records: Iterable[AuditRecord], known: dict[str, str] | None = None
+    ) -> AppendResult:
         batch: dict[RecordKey, AuditRecord] = {}
         ids: set[str] = set()
         in_batch_duplicates = 0
@@ -368,7 +382,8 @@ class AuditStore:
         now = time.time()
         # Key order: concurrent writers of overlapping batches then lock rows in one order and cannot deadlock.
         ordered = sorted(batch.items())
-        bodies = {key: canonical_json(r) for key, r in ordered}
+        known = known or {}
+        bodies = {key: known.get(r.record_id) or canonical_json(r) for key, r in ordered}
         rows = [{"body": bodies[key], "stored_unix_s": now} for key, _ in ordered]
         # ON CONFLICT DO NOTHING (no target: the record id and (mec_id, seq) are both unique) never overwrites and
         # never raises, even when another writer inserts the same record concurrently; RETURNING tells what was new.
@@ -413,7 +428,7 @@ class AuditStore:
         """Of records skipped as already stored: the keys stored with other content, and those stored identically."""
         offered = {(r.mec_id, r.seq): bodies[(r.mec_id, r.seq)] for r in skipped}
         c = audit_records.c
-        stored = conn.execute(select(c.mec_id, c.seq, c.body).where(tuple_(c.mec_id, c.seq).in_(list(offered)))).all()
+        stored = conn.execute(select(c.mec_id, c.seq, c.body).where(_keys_in(offered))).all()
         found = {(m, s): body for m, s, body in stored}
         # Bodies, not hashes, are compared: a record can carry a stale or forged hash. A key absent from `found`
         # was skipped for its record_id alone (another record owns that id): a conflict whose key is not stored.
@@ -437,7 +452,7 @@ class AuditStore:
         known = dict(mine)
         if wanted:
             c = audit_records.c
-            stmt = select(c.mec_id, c.seq, c.hash, c.prev_hash).where(tuple_(c.mec_id, c.seq).in_(sorted(wanted)))
+            stmt = select(c.mec_id, c.seq, c.hash, c.prev_hash).where(_keys_in(wanted))
             known.update({(m, s): (h, p) for m, s, h, p in conn.execute(stmt)})
         links = {(m, s) for m, s in mine if (m, s - 1) in known} | {(m, s + 1) for m, s in mine if (m, s + 1) in known}
         for m, s in sorted(links):

@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 from mindcavs_proto import AuditRecord, RunManifest, RunResult
 
 from .domain.chain import ChainMonitor
-from .store import AuditStore, Batch, BatchResult, StoreError, TelemetryItem
+from .store import AuditStore, Batch, BatchResult, StoreError, TelemetryItem, canonical_json
 
 log = logging.getLogger(__name__)
 
@@ -23,6 +23,15 @@ STOP_RETRIES = 3  # transient failures tolerated per batch once stopping, before
 
 Item = AuditRecord | RunManifest | RunResult | TelemetryItem
 _STOP = object()
+
+
+@dataclass(frozen=True)
+class _Encoded:
+    """A record with its canonical body, encoded by the submitting thread: while the writer thread waits on
+    the database, the next records are being encoded (~50 µs each), instead of after it."""
+
+    record: AuditRecord
+    body: str
 
 
 @dataclass(frozen=True)
@@ -96,7 +105,7 @@ class AuditWriter:
             log.warning("writer stopped: dropping %s", _describe(item))
             return False
         try:
-            self._queue.put_nowait(item)
+            self._queue.put_nowait(_Encoded(item, canonical_json(item)) if isinstance(item, AuditRecord) else item)
         except queue.Full:
             self._count(dropped=1)
             log.error("audit queue full (%d items): dropping %s", MAX_PENDING, _describe(item))
@@ -140,8 +149,9 @@ class AuditWriter:
                 self._stopping = True
                 self._flush(batch)
                 return
-            if isinstance(item, AuditRecord):
-                batch.records.append(item)
+            if isinstance(item, _Encoded):
+                batch.records.append(item.record)
+                batch.bodies[item.record.record_id] = item.body
             elif isinstance(item, RunManifest):
                 batch.manifests.append(item)
             elif isinstance(item, RunResult):
@@ -167,6 +177,7 @@ class AuditWriter:
                 single = Batch()
                 if isinstance(item, AuditRecord):
                     single.records.append(item)
+                    single.bodies = batch.bodies
                 elif isinstance(item, RunManifest):
                     single.manifests.append(item)
                 elif isinstance(item, RunResult):
