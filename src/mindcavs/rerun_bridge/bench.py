@@ -84,8 +84,11 @@ def _key(keys: Keys, message: Any) -> str:
 
 def bench_in_process(steps: int) -> dict[str, Any]:
     """CPU time of the shared content logger alone for a synthetic run of `steps` ticks."""
+    from .node import warm_up
+
     run = synthetic_run(steps)
     messages = run.in_order()
+    warm_up()  # imports and first layout are start-up cost, measured apart from the run
     with tempfile.TemporaryDirectory() as tmp:
         bridge = Bridge(Path(tmp), SinkSpec("save"), linger_s=0)
         t0, w0 = time.process_time(), time.perf_counter()
