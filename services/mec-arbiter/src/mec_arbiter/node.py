@@ -19,8 +19,9 @@ from mindcavs_proto.settings import load_settings
 
 from .domain import Arbiter, Outcome
 from .reasoners import make_reasoner
+from .replay import redecide_record
 from .settings import ArbiterSettings
-from .state import ReplayLog, StateJournal
+from .state import StateJournal
 
 log = logging.getLogger("mec_arbiter")
 
@@ -28,6 +29,9 @@ SERVICE = "mec-arbiter"
 _POLL_S = 0.1  # how often the worker looks at timeouts when nothing arrives
 _STOP = object()
 MAX_PAYLOAD_BYTES = 64 * 1024  # a request larger than this is refused unread (a 16-primitive request is ~5 kB)
+# An AuditRecord carries D and the BSMs of the relevant vehicles: ~1 kB per vehicle; 200 nearby is ~0.3 MB.
+MAX_REPLAY_PAYLOAD_BYTES = 8 * 1024 * 1024
+REPLAY_QUEUE = 1024  # replay queries waiting to be re-decided; more are refused (`internal_error`, busy)
 
 
 @dataclass
@@ -63,9 +67,6 @@ class ArbiterNode:
         self.session = session
         self.keys = Keys(settings.region)
         self._journal = StateJournal(settings.state_dir, settings.mec_id) if settings.state_dir else None
-        self._replay_log = (
-            ReplayLog(settings.state_dir, settings.mec_id) if settings.state_dir and settings.replay_log else None
-        )
         self.arbiter = Arbiter(
             mec_id=settings.mec_id,
             reasoner=make_reasoner(settings),
@@ -73,7 +74,6 @@ class ArbiterNode:
             config_version=settings.config_version(),
             latency=settings.latency(),
             d_safe_from_scenario=settings.d_safe_m is None,
-            keep_replay=self._replay_log is not None,
         )
         self._audit_key = self.keys.audit(settings.mec_id)
         self._lock = threading.Lock()  # the status queryable reads the arbiter from a zenoh thread
@@ -85,6 +85,9 @@ class ArbiterNode:
         self._missed: dict[str, int] = {}  # listed by a tick but absent when the batch was decided -> step
         self._last_step = 0
         self._worker = threading.Thread(target=self._work, name="arbiter-worker")
+        # Replays run on their own thread, never on the worker: they read nothing of the live arbiter.
+        self._replays: queue.Queue[Any] = queue.Queue(maxsize=REPLAY_QUEUE)
+        self._replayer = threading.Thread(target=self._replay_work, name="arbiter-replay")
         self._declared: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
 
@@ -120,6 +123,7 @@ class ArbiterNode:
         """Declare subscriber and queryables, start the worker, then announce liveliness."""
         self._recover()
         self._worker.start()
+        self._replayer.start()
         # Audit bursts (a whole batch at once) must not be dropped: block instead of dropping when congested.
         self._audit_pub = self.session.declare_publisher(
             self._audit_key, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK
@@ -128,6 +132,7 @@ class ArbiterNode:
             bus.subscribe(self.session, self.keys.tick(), Tick, self._on_tick),
             self.session.declare_queryable(self.keys.arbiter_request_all(), self._on_request),
             self.session.declare_queryable(self.keys.arbiter_status(), self._on_status),
+            self.session.declare_queryable(self.keys.arbiter_replay(), self._on_replay),
             self.session.liveliness().declare_subscriber(
                 self.keys.alive_all("vehicle-agent"), self._on_liveliness, history=True
             ),
@@ -154,14 +159,13 @@ class ArbiterNode:
         self._inbox.put(_STOP)
         if self._worker.is_alive():
             self._worker.join(timeout=10.0)
+        self._stop_replays()
         for held in [*self._held.values(), *self._early.values()]:
             self._answer_error(held, "internal_error", "mec-arbiter is shutting down")
         self._held.clear()
         self._early.clear()
         if self._journal is not None:
             self._journal.close()
-        if self._replay_log is not None:
-            self._replay_log.close()
         close = getattr(self.arbiter.reasoner, "close", None)
         if close is not None:
             close()
@@ -209,6 +213,66 @@ class ArbiterNode:
             log.exception("status query failed")
         finally:
             query.drop()
+
+    def _on_replay(self, query: zenoh.Query) -> None:
+        try:
+            self._replays.put_nowait(query)
+        except queue.Full:
+            self._reply_error_now(query, "internal_error", f"replay is busy ({REPLAY_QUEUE} queries waiting)")
+
+    # --- replay (own thread; pure re-decisions, the live arbiter is never read or written) -----------
+
+    def _replay_work(self) -> None:
+        while (query := self._replays.get()) is not _STOP:
+            self._answer_replay(query)
+
+    def _answer_replay(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload
+            if payload is None:
+                raise DecodeError("empty payload: expected an AuditRecord")
+            raw = payload.to_bytes()
+            if len(raw) > MAX_REPLAY_PAYLOAD_BYTES:
+                raise DecodeError(f"payload of {len(raw)} bytes exceeds the limit of {MAX_REPLAY_PAYLOAD_BYTES} bytes")
+            record = decode(AuditRecord, raw)
+            if record.replay is None:
+                raise DecodeError(
+                    f"record {record.record_id} carries no replay context: it cannot be re-decided exactly "
+                    "(use `python -m mec_arbiter.replay --replay-log` for records of older arbiters)"
+                )
+        except DecodeError as exc:
+            log.warning("replay query on %s refused: %s", query.key_expr, exc)
+            self._reply_error_now(query, "malformed_request", str(exc))
+            return
+        except Exception as exc:
+            log.exception("could not read replay query on %s", query.key_expr)
+            self._reply_error_now(query, "internal_error", f"could not read the record: {exc}")
+            return
+        try:
+            decision = redecide_record(record)
+        except Exception as exc:  # a record whose inputs break the arbiter is an answer, not a dead thread
+            log.exception("re-deciding %s failed", record.record_id)
+            self._reply_error_now(query, "internal_error", f"re-deciding {record.record_id} failed: {exc}")
+            return
+        try:
+            bus.reply(query, decision)
+        except Exception:
+            log.exception("could not send the replay of %s", record.record_id)
+        finally:
+            query.drop()
+
+    def _stop_replays(self) -> None:
+        if not self._replayer.is_alive():
+            return
+        while True:  # refuse what is still waiting, then stop the thread
+            try:
+                waiting = self._replays.get_nowait()
+            except queue.Empty:
+                break
+            if waiting is not _STOP:
+                self._reply_error_now(waiting, "internal_error", "mec-arbiter is shutting down")
+        self._replays.put(_STOP)
+        self._replayer.join(timeout=10.0)
 
     @staticmethod
     def _reply_error_now(query: zenoh.Query, code: str, message: str) -> None:
@@ -388,11 +452,6 @@ class ArbiterNode:
                 self._audit_pub.put(encode(record))
             except Exception:
                 log.exception("could not publish audit record %s", record.record_id)
-        if self._replay_log is not None:
-            for outcome in outcomes:
-                if outcome.replay is not None:
-                    self._replay_log.append(outcome.replay.model_dump_json())
-            self._replay_log.flush()
 
     def _answer_error(self, held: Held, code: str, message: str) -> None:
         log.info("request %s: %s: %s", held.request.request_id, code, message)

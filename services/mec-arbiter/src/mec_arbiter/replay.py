@@ -1,85 +1,98 @@
-"""`python -m mec_arbiter.replay < records.jsonl`: re-decide recorded requests and print JSON comparisons.
+"""Replay of recorded decisions: `redecide_record` (the node's replay queryable and this CLI use it) and the CLI.
 
-Input lines are AuditRecords (JSON), or objects {"record": AuditRecord, "replay": ReplayContext}. Replay
-contexts are also looked up by record id in `--replay-log` (default: $ARBITER_STATE_DIR/<mec>-replay.jsonl
-files), which the arbiter writes beside its audit stream until AuditRecord carries them (docs/arbitration.md).
-One JSON object per record is printed: the recorded and the re-decided kind, approved plan and effective
-step, whether they match, and whether the replay was exact (a replay context was available).
+`python -m mec_arbiter.replay < records.jsonl` re-decides AuditRecords (one JSON object per line, or objects
+{"record": AuditRecord, "replay": ReplayContext}) and prints one JSON comparison per record: the recorded and
+the re-decided kind, approved plan and effective step, whether they match, and whether the replay was exact
+(a replay context was available: `record.replay`, which the arbiter fills for every decision). Records written
+before records carried it can be paired with the old `<mec>-replay.jsonl` files via `--replay-log`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from mindcavs_proto import AuditRecord, Decision
+from mindcavs_proto import AuditRecord, Decision, ReplayContext
 
-from .domain import ArbiterLimits, ArbitrationContext, Proposal, ReplayContext, RulesReasoner, redecide
+from .domain import ArbiterLimits, ArbitrationContext, Proposal, Reasoner, redecide
+from .domain.replay import default_reasoner
+
+_LEGACY_KEYS = ("record_id", "record_hash")  # the old local replay log keyed contexts by record
 
 
 def load_replay_contexts(paths: Iterable[Path]) -> dict[str, ReplayContext]:
-    """Replay contexts by record id from replay-log files (later lines win)."""
+    """Replay contexts by record id from old replay-log files (later lines win); unreadable lines are skipped."""
     out: dict[str, ReplayContext] = {}
     for path in paths:
         if not path.is_file():
             continue
         with path.open(encoding="utf-8") as f:
             for line in f:
-                line = line.strip()
-                if not line:
-                    continue
                 try:
-                    ctx = ReplayContext.model_validate_json(line)
-                except ValueError:
+                    data = json.loads(line)
+                    record_id = data.pop("record_id")
+                    for key in _LEGACY_KEYS:
+                        data.pop(key, None)
+                    out[str(record_id)] = ReplayContext.model_validate(data)
+                except (ValueError, KeyError, TypeError, AttributeError):
                     continue
-                out[ctx.record_id] = ctx
     return out
 
 
 class _RecordedLLM:
     """Replays an llm decision from its recorded output (falls back to rules exactly as the client did)."""
 
-    def __init__(self, raw: str | None, name: str) -> None:
+    def __init__(self, raw: str | None, name: str, fallback: Reasoner) -> None:
         self.raw = raw
         self.name = name
+        self.fallback = fallback
 
     def propose(self, request, context: ArbitrationContext, limits: ArbiterLimits) -> Proposal:
         from .llm import proposal_from_output
 
         if self.raw is not None and self.name == "llm":
             return proposal_from_output(self.raw, "llm")
-        p = RulesReasoner().propose(request, context, limits)
+        p = self.fallback.propose(request, context, limits)
         return Proposal(p.kind, p.plan, p.rationale, p.verdict, reasoner=self.name)
 
 
-def compare(record: AuditRecord, replay: ReplayContext | None) -> dict[str, Any]:
-    """Re-decide one record and compare the outcome with what was recorded."""
+def redecide_record(record: AuditRecord, replay: ReplayContext | None = None) -> Decision:
+    """Re-decide one record with the reasoner it was decided by (an LLM's recorded answer is replayed, not asked)."""
+    replay = replay if replay is not None else record.replay
     reasoner = None
     if record.reasoner.startswith("llm"):
-        reasoner = _RecordedLLM(replay.raw_output if replay else None, record.reasoner)
-    decision: Decision = redecide(record, replay, reasoner)
-    approved = decision.approved_plan.model_dump(mode="json") if decision.approved_plan else None
-    recorded_plan = record.approved_plan.model_dump(mode="json") if record.approved_plan else None
-    same = (
-        decision.kind == record.kind and approved == recorded_plan and decision.effective_step == record.effective_step
-    )
+        reasoner = _RecordedLLM(replay.raw_output if replay else None, record.reasoner, default_reasoner(replay))
+    return redecide(record, replay, reasoner)
+
+
+def compare(record: AuditRecord, replay: ReplayContext | None = None) -> dict[str, Any]:
+    """Re-decide one record and compare kind, approved plan, effective step and verdict with what was recorded."""
+    replay = replay if replay is not None else record.replay
+    decision: Decision = redecide_record(record, replay)
+    recorded, replayed = _compared(record), _compared(decision)
     return {
         "record_id": record.record_id,
         "request_id": record.request_id,
         "exact": replay is not None,
-        "match": same,
-        "recorded": {"kind": record.kind, "effective_step": record.effective_step, "approved_plan": recorded_plan},
-        "replayed": {
-            "kind": decision.kind,
-            "effective_step": decision.effective_step,
-            "approved_plan": approved,
-            "rationale": decision.rationale,
-        },
+        "match": recorded == replayed,
+        "recorded": recorded,
+        "replayed": {**replayed, "rationale": decision.rationale},
+    }
+
+
+def _compared(decision: Any) -> dict[str, Any]:
+    # conflicts are a set of vehicle ids: their order carries no meaning
+    plan = decision.approved_plan
+    return {
+        "kind": decision.kind,
+        "effective_step": decision.effective_step,
+        "approved_plan": plan.model_dump(mode="json") if plan is not None else None,
+        "verdict_ok": decision.verdict.ok,
+        "conflicts_with": sorted(decision.verdict.conflicts_with),
     }
 
 
@@ -87,13 +100,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m mec_arbiter.replay", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--replay-log", type=Path, action="append", default=[], help="replay-log file(s)")
+    parser.add_argument(
+        "--replay-log", type=Path, action="append", default=[], help="old replay-log file(s) for records without one"
+    )
     args = parser.parse_args(argv)
-    logs = list(args.replay_log)
-    state_dir = os.environ.get("ARBITER_STATE_DIR")
-    if not logs and state_dir:
-        logs = sorted(Path(state_dir).glob("*-replay.jsonl"))
-    contexts = load_replay_contexts(logs)
+    contexts = load_replay_contexts(args.replay_log)
     status = 0
     for number, line in enumerate(sys.stdin, start=1):
         line = line.strip()
@@ -107,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 record = AuditRecord.model_validate(data)
                 replay = None
-            replay = replay or contexts.get(record.record_id)
+            replay = replay or record.replay or contexts.get(record.record_id)
             result = compare(record, replay)
         except Exception as exc:  # one bad line must not stop the others
             result = {"line": number, "error": f"{type(exc).__name__}: {exc}"}

@@ -104,13 +104,9 @@ class ArbiterSettings(ZenohSettings):
     llm_api_key: SecretStr = Field(default=SecretStr(""), description="Bearer token for the llm endpoint (optional)")
     llm_timeout_s: float = Field(default=2.0, gt=0, description="Wall-clock bound of one llm call; then rules")
     llm_max_tokens: int = Field(default=400, ge=16, le=8192, description="Token bound of one llm answer")
-    replay_log: bool = Field(
-        default=True,
-        description="Write the replay context of every decision to STATE_DIR/<mec_id>-replay.jsonl (needs STATE_DIR)",
-    )
     state_dir: Path | None = Field(
         default=None,
-        description="Folder of the durable state (journal of D and the audit chain position); unset = none",
+        description="Folder of the durable state (journal of D and audit chain position, audit spool); unset = none",
     )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(default="INFO", description="Logging level")
 

@@ -73,21 +73,3 @@ class StateJournal:
         if self._file is not None:
             self._file.close()
             self._file = None
-
-
-class ReplayLog:
-    """`<dir>/<mec_id>-replay.jsonl`: the ReplayContext of every decision, one JSON object per line."""
-
-    def __init__(self, directory: Path, mec_id: str) -> None:
-        directory.mkdir(parents=True, exist_ok=True)
-        self.path = directory / f"{mec_id}-replay.jsonl"
-        self._file = self.path.open("a", encoding="utf-8")
-
-    def append(self, line: str) -> None:
-        self._file.write(line + "\n")
-
-    def flush(self) -> None:
-        self._file.flush()
-
-    def close(self) -> None:
-        self._file.close()

@@ -24,6 +24,7 @@ from mindcavs_proto import (
     NackDecision,
     Plan,
     PlanDecision,
+    ReplayContext,
     RunInfo,
     Tick,
     ValidatorVerdict,
@@ -35,7 +36,7 @@ from .database import ActivePlanDB, Rejection
 from .latency import LatencyDraw, LatencyModel, LatencyParams, effective_step
 from .priority import in_priority_order
 from .reasoner import Reasoner
-from .replay import ReplayContext
+from .replay import ARBITER_REASONER, limits_dict
 from .validator import active_plan_occupancy, relevant_vehicles, validate
 
 log = logging.getLogger(__name__)
@@ -247,6 +248,7 @@ class Arbiter:
         change: dict[str, Any] = {"op": "decision", "kind": "NACK", "run_id": request.run_id, "draws": None}
         if current:
             self._reject_in_db(request, rationale, change)
+        replay = self._replay_context(request, decided_step, (), 0.0, ARBITER_REASONER, None, 0, 1)
         return self._outcome(
             request,
             decided_step,
@@ -257,10 +259,10 @@ class Arbiter:
             latency_s,
             eff,
             context_plans,
-            "arbiter",
+            ARBITER_REASONER,
             started,
             change,
-            None,
+            replay,
         )
 
     def _decide(self, request: IntentRequest, decided_step: int, index: int, size: int) -> Outcome:
@@ -298,26 +300,16 @@ class Arbiter:
             self._commit(request, result.plan, final_context, change)
         else:
             self._reject_in_db(request, result.rationale, change)
-        replay = None
-        if self.keep_replay:
-            replay = ReplayContext(
-                record_id="",
-                request_step=request.step,
-                request_sim_time_s=request.sim_time_s,
-                decided_step=decided_step,
-                bsms=tuple(context.bsms[v] for v in sorted(context.bsms)),
-                road=self.run.scenario.road,
-                dt_s=self.dt_s,
-                mode=self.run.mode,
-                seed=self.run.seed,
-                limits=asdict(self.limits),
-                latency=asdict(self.latency_params),
-                jitter_s=draw.jitter_s,
-                reasoner=result.reasoner or self.reasoner.name,
-                raw_output=result.raw_output,
-                batch_index=index,
-                batch_size=size,
-            )
+        replay = self._replay_context(
+            request,
+            decided_step,
+            tuple(context.bsms[v] for v in sorted(context.bsms)),
+            draw.jitter_s,
+            result.reasoner or self.reasoner.name,
+            result.raw_output,
+            index,
+            size,
+        )
         return self._outcome(
             request,
             decided_step,
@@ -333,6 +325,47 @@ class Arbiter:
             change,
             replay,
         )
+
+    def _replay_context(
+        self,
+        request: IntentRequest,
+        decided_step: int,
+        bsms: tuple[BSM, ...],
+        jitter_s: float,
+        reasoner: str,
+        raw_output: str | None,
+        index: int,
+        size: int,
+    ) -> ReplayContext | None:
+        """What re-deciding this decision needs beyond I, P, o and D (carried by its AuditRecord)."""
+        if not self.keep_replay or self.run is None:
+            return None
+        return ReplayContext(
+            request_step=request.step,
+            request_sim_time_s=request.sim_time_s,
+            decided_step=decided_step,
+            bsms=bsms,
+            road=self.run.scenario.road,
+            dt_s=self.dt_s,
+            mode=self.run.mode,
+            seed=self.run.seed,
+            limits=limits_dict(self.limits, self._max_candidates),
+            latency=asdict(self.latency_params),
+            jitter_s=jitter_s,
+            reasoner=reasoner,
+            raw_output=raw_output,
+            batch_index=index,
+            batch_size=size,
+        )
+
+    @property
+    def _max_candidates(self) -> int | None:
+        # the rules reasoner's search bound (an llm reasoner's rules fallback has one too)
+        for reasoner in (self.reasoner, getattr(self.reasoner, "fallback", None)):
+            bound = getattr(reasoner, "max_candidates", None)
+            if bound is not None:
+                return int(bound)
+        return None
 
     def _effective(self, draw: LatencyDraw, kind: DecisionKind, decided_step: int, request: IntentRequest) -> int:
         return effective_step(decided_step, draw.latency_s(kind), self.dt_s, request.step)
@@ -442,15 +475,12 @@ class Arbiter:
                 rationale=outcome.rationale,
                 verdict=outcome.verdict,
                 context=outcome.context_plans,
+                replay=outcome.replay,
                 prev_hash=self.last_hash,
             )
         )
         self.next_seq = seq + 1
         self.last_hash = record.hash
-        if outcome.replay is not None:
-            outcome.replay = outcome.replay.model_copy(
-                update={"record_id": record.record_id, "record_hash": record.hash}
-            )
         return record
 
     # --- read-outs -------------------------------------------------------------------------------

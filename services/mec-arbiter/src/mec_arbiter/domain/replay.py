@@ -1,74 +1,46 @@
-"""What re-deciding a recorded request needs beyond its AuditRecord, and the pure `redecide` entry point."""
+"""Re-deciding a recorded request from its AuditRecord alone (`redecide`, pure) and the record's replay limits."""
 
 from __future__ import annotations
 
 from dataclasses import asdict
 from types import MappingProxyType
+from typing import Any
 
 from mindcavs_proto import (
-    BSM,
     AckDecision,
     AuditRecord,
     Decision,
     IntentRequest,
-    Mode,
     NackDecision,
     PlanDecision,
+    ReplayContext,
     RoadSpec,
+    ValidatorVerdict,
 )
-from pydantic import BaseModel, ConfigDict
 
 from .context import ArbiterLimits, ArbitrationContext
 from .latency import LatencyDraw, LatencyParams, effective_step
-from .reasoner import Proposal, Reasoner, RulesReasoner
+from .reasoner import Reasoner, RulesReasoner
+from .revision import MAX_CANDIDATES
+
+ARBITER_REASONER = "arbiter"  # decisions the node made itself (late, unlisted, run over): no arbitration ran
+MAX_CANDIDATES_KEY = "max_candidates"  # the rules reasoner's search bound, carried in ReplayContext.limits
 
 
-class ReplayContext(BaseModel):
-    """Inputs of one decision that an AuditRecord (proto) does not carry yet; kept beside the audit stream.
-
-    With these and the record (its `context` = D before the decision, its observation, intent and plan)
-    `redecide` reproduces the decision exactly. See docs/arbitration.md, "Replay".
-    """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    record_id: str
-    record_hash: str = ""
-    request_step: int
-    request_sim_time_s: float
-    decided_step: int
-    bsms: tuple[BSM, ...]
-    road: RoadSpec
-    dt_s: float
-    mode: Mode
-    seed: int
-    limits: dict[str, float | int]
-    latency: dict[str, float]
-    jitter_s: float
-    reasoner: str
-    raw_output: str | None = None  # an LLM's verbatim answer: replayed instead of asking the LLM again
-    batch_index: int = 0
-    batch_size: int = 1
-
-
-class RecordedReasoner:
-    """Replays what a reasoner answered (an LLM's verbatim output), parsing it the way the LLM client does."""
-
-    def __init__(self, name: str, raw_output: str, parse) -> None:
-        self.name = name
-        self._raw = raw_output
-        self._parse = parse
-
-    def propose(self, request: IntentRequest, context: ArbitrationContext, limits: ArbiterLimits) -> Proposal:
-        return self._parse(self._raw, request, context, limits)
+def limits_dict(limits: ArbiterLimits, max_candidates: int | None) -> dict[str, float | int]:
+    """What `ReplayContext.limits` holds: every validator limit and the revision search bound."""
+    out: dict[str, float | int] = dict(asdict(limits))
+    if max_candidates is not None:
+        out[MAX_CANDIDATES_KEY] = max_candidates
+    return out
 
 
 def limits_from(values: dict[str, float | int]) -> ArbiterLimits:
     known = set(asdict(ArbiterLimits()))
-    return ArbiterLimits(**{k: v for k, v in values.items() if k in known})
+    return ArbiterLimits(**{k: v for k, v in values.items() if k in known})  # type: ignore[arg-type]
 
 
-def request_of(record: AuditRecord, replay: ReplayContext | None) -> IntentRequest:
+def request_of(record: AuditRecord, replay: ReplayContext | None = None) -> IntentRequest:
     """The request an audit record was decided for (submission step/time from the replay context if known)."""
     obs = record.observation
     return IntentRequest(
@@ -83,16 +55,26 @@ def request_of(record: AuditRecord, replay: ReplayContext | None) -> IntentReque
     )
 
 
+def default_reasoner(replay: ReplayContext | None) -> Reasoner:
+    """The rules reasoner with the search bound the decision was made with."""
+    bound = replay.limits.get(MAX_CANDIDATES_KEY) if replay is not None else None
+    return RulesReasoner(max_candidates=int(bound) if bound is not None else MAX_CANDIDATES)
+
+
 def redecide(record: AuditRecord, replay: ReplayContext | None = None, reasoner: Reasoner | None = None) -> Decision:
-    """Re-decide the request of `record` from its recorded context; pure (no clock, no I/O, no randomness).
+    """Re-decide the request of `record` from what the record carries; pure (no clock, no I/O, no randomness).
 
-    Without `replay` the record alone is used: D from `record.context`, the requester's own observation
-    as its state, no other vehicle's BSM, default limits, and the jitter implied by the recorded
-    effective step; such a re-decision is approximate. `reasoner` defaults to the rules reasoner (an LLM
-    decision replays its recorded output when `replay.raw_output` is set; see `mec_arbiter.replay`).
+    `replay` defaults to `record.replay` (the arbiter fills it for every decision); with it the re-decision is
+    exact: the same D (`record.context`), BSMs of the relevant vehicles, road, limits, latency draw, mode and
+    reasoner. Without one only an approximation is possible: D from `record.context`, the requester's own
+    observation as its state, no other vehicle's BSM, default limits, and the jitter implied by the recorded
+    effective step. `reasoner` defaults to the rules reasoner with the recorded search bound (an LLM decision
+    is replayed from its recorded output by the caller: see `mec_arbiter.replay`). A decision the node made
+    itself (`reasoner == "arbiter"`: late or unlisted request, run over) is reproduced as that NACK.
     """
-    from .arbiter import arbitrate  # the arbiter module imports this one for ReplayContext
+    from .arbiter import arbitrate  # the arbiter module imports this one
 
+    replay = replay if replay is not None else record.replay
     request = request_of(record, replay)
     if replay is not None:
         limits = limits_from(replay.limits)
@@ -101,6 +83,8 @@ def redecide(record: AuditRecord, replay: ReplayContext | None = None, reasoner:
         dt_s, road, bsms = replay.dt_s, replay.road, {b.vehicle_id: b for b in replay.bsms}
         allow_revision = replay.mode != "fcfs"
         decided_step = replay.decided_step
+        if replay.reasoner == ARBITER_REASONER:
+            return _node_nack(record, decided_step, params, dt_s, request.step)
     else:
         limits = ArbiterLimits()
         params = LatencyParams()
@@ -125,9 +109,11 @@ def redecide(record: AuditRecord, replay: ReplayContext | None = None, reasoner:
         revision_effective_step=plan_eff,
         allow_revision=allow_revision,
     )
-    outcome = arbitrate(request, context, limits, reasoner or RulesReasoner())
+    outcome = arbitrate(request, context, limits, reasoner or default_reasoner(replay))
     kind = outcome.kind
-    common = dict(
+    return decision_of(
+        kind,
+        outcome.plan,
         request_id=record.request_id,
         run_id=record.run_id,
         vehicle_id=record.vehicle_id,
@@ -139,8 +125,32 @@ def redecide(record: AuditRecord, replay: ReplayContext | None = None, reasoner:
         reasoner=outcome.reasoner or record.reasoner,
         verdict=outcome.verdict,
     )
+
+
+def _node_nack(record: AuditRecord, decided_step: int, params: LatencyParams, dt_s: float, step: int) -> Decision:
+    # The node NACKs such requests at the nominal NACK latency without a draw; the reason is the record's own.
+    latency_s = params.nack_s
+    reasons = record.verdict.reasons or (record.rationale,)
+    return decision_of(
+        "NACK",
+        None,
+        request_id=record.request_id,
+        run_id=record.run_id,
+        vehicle_id=record.vehicle_id,
+        mec_id=record.mec_id,
+        decided_step=decided_step,
+        effective_step=effective_step(decided_step, latency_s, dt_s, step),
+        modelled_latency_s=latency_s,
+        rationale=f"rejected: {reasons[0]}",
+        reasoner=ARBITER_REASONER,
+        verdict=ValidatorVerdict(ok=False, reasons=(reasons[0],)),
+    )
+
+
+def decision_of(kind: str, plan: Any, **fields: Any) -> Decision:
+    """The wire Decision of a kind (ACK/PLAN carry `plan`)."""
     if kind == "ACK":
-        return AckDecision(approved_plan=outcome.plan, **common)
+        return AckDecision(approved_plan=plan, **fields)
     if kind == "PLAN":
-        return PlanDecision(approved_plan=outcome.plan, **common)
-    return NackDecision(**common)
+        return PlanDecision(approved_plan=plan, **fields)
+    return NackDecision(**fields)
