@@ -6,11 +6,12 @@ import json
 from pathlib import Path
 
 import pytest
+import typer
 from mindcavs_proto import RunManifest, TelemetryFrame, VehicleTelemetry
 from sqlalchemy import Column, Float, Integer, MetaData, Table, Text, create_engine, insert
 from typer.testing import CliRunner
 
-from mindcavs.cli import app
+from mindcavs.commands import rerun_cmds
 from mindcavs.rerun_bridge.export import ExportError, export_run
 from mindcavs.rerun_bridge.readback import component_steps, summarize
 from mindcavs.rerun_bridge.synthetic import SyntheticRun
@@ -103,6 +104,9 @@ def test_export_of_an_unknown_run_names_the_runs_that_are_stored(s1_run, tmp_pat
 
 
 def test_export_rrd_command(s1_run, tmp_path):
+    app = typer.Typer()
+    rerun_cmds.register(app)
+    app.command("noop")(lambda: None)  # with two commands typer keeps the sub-command name on the line
     url = write_store(tmp_path / "audit.sqlite", s1_run, telemetry=True)
     out = tmp_path / "rec" / "s1.rrd"
     result = CliRunner().invoke(app, ["export-rrd", s1_run.run_id, "--db", url, "--out", str(out)])
