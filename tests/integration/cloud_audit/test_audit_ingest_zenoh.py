@@ -9,9 +9,8 @@ from pathlib import Path
 from cloud_audit.ingest import Ingest
 from cloud_audit.samples import sample_frames, sample_manifest, sample_records, sample_result
 from cloud_audit.store import AuditStore
-from cloud_audit.wire import AuditAck, SeqRange, audit_ack_all_key, audit_ack_key
 from cloud_audit.writer import AuditWriter
-from mindcavs_proto import Keys
+from mindcavs_proto import AuditAck, Keys, SeqRange
 from mindcavs_proto.bus import open_session, publish, query, subscribe
 from mindcavs_proto.settings import ZenohSettings
 
@@ -87,7 +86,7 @@ def test_acks_are_published_after_commits_and_answered_on_query(
         with lock:
             return next((a for a in reversed(acks) if predicate(a)), None)
 
-    listener = subscribe(zenoh_session, audit_ack_key(keys, "mec-7"), AuditAck, on_ack)
+    listener = subscribe(zenoh_session, keys.audit_ack("mec-7"), AuditAck, on_ack)
     try:
         with AuditStore(f"sqlite:///{tmp_path / 'audit.sqlite'}") as store, open_session(zenoh_settings) as session:
             ingest = Ingest(
@@ -104,9 +103,9 @@ def test_acks_are_published_after_commits_and_answered_on_query(
             assert (ack.stored_through_seq, ack.stored_through_hash) == (3, records[3].hash)
             assert (ack.missing, ack.records, ack.conflicts) == ((SeqRange(first=4, last=4),), 9, ())
 
-            answered = query(zenoh_session, audit_ack_key(keys, "mec-7"), None, AuditAck, 2.0)
+            answered = query(zenoh_session, keys.audit_ack("mec-7"), None, AuditAck, 2.0)
             assert answered is not None and answered.missing == ack.missing
-            unknown = query(zenoh_session, audit_ack_key(keys, "mec-nobody"), None, AuditAck, 2.0)
+            unknown = query(zenoh_session, keys.audit_ack("mec-nobody"), None, AuditAck, 2.0)
             assert unknown is not None and (unknown.records, unknown.stored_through_seq) == (0, -1)
 
             publish(zenoh_session, keys.audit("mec-7"), records[4])  # the resend fills the gap
@@ -116,7 +115,7 @@ def test_acks_are_published_after_commits_and_answered_on_query(
 
             every = [
                 r.ok.payload.to_bytes()
-                for r in zenoh_session.get(audit_ack_all_key(keys), timeout=2.0)
+                for r in zenoh_session.get(keys.audit_ack_all(), timeout=2.0)
                 if r.ok is not None
             ]
             assert sorted(AuditAck.model_validate_json(b).mec_id for b in every) == ["mec-7", "mec-8"]

@@ -19,8 +19,7 @@ import pytest
 import zenoh
 from cloud_audit.samples import sample_records
 from cloud_audit.store import AuditStore
-from cloud_audit.wire import AuditAck, audit_ack_key
-from mindcavs_proto import AuditRecord, Keys, encode
+from mindcavs_proto import AuditAck, AuditRecord, Keys, encode
 from mindcavs_proto.bus import alive_instances, query, subscribe
 from mindcavs_proto.settings import ZenohSettings
 
@@ -40,7 +39,7 @@ class ArbiterSpool:
         self.latest: AuditAck | None = None
         self.lock = threading.Lock()
         self.resent = 0
-        self._sub = subscribe(session, audit_ack_key(keys, mec_id), AuditAck, lambda ack, _key: self._acked(ack))
+        self._sub = subscribe(session, keys.audit_ack(mec_id), AuditAck, lambda ack, _key: self._acked(ack))
 
     def close(self) -> None:
         self._sub.undeclare()
@@ -67,7 +66,7 @@ class ArbiterSpool:
 
     def resend(self) -> int:
         """Ask the cloud what it has (the ack queryable), then republish everything it does not have."""
-        ack = query(self.session, audit_ack_key(self.keys, self.mec_id), None, AuditAck, 5.0)
+        ack = query(self.session, self.keys.audit_ack(self.mec_id), None, AuditAck, 5.0)
         if ack is not None:
             self._acked(ack)
         pending = self.unacknowledged()

@@ -7,12 +7,11 @@ import threading
 import time
 
 import zenoh
-from mindcavs_proto import AuditRecord, Keys, RunManifest, RunResult, TelemetryFrame, last_chunk
+from mindcavs_proto import AuditAck, AuditRecord, Keys, RunManifest, RunResult, SeqRange, TelemetryFrame, last_chunk
 from mindcavs_proto.bus import publish, subscribe
 
 from .domain.chain import ChainMonitor
 from .store import AuditStore, TelemetryItem
-from .wire import AuditAck, SeqRange, audit_ack_all_key, audit_ack_key
 from .writer import AuditWriter, WriterStats
 
 log = logging.getLogger(__name__)
@@ -92,7 +91,7 @@ class Ingest:
             subscribe(self.session, self.keys.manifest_all(), RunManifest, self._on_manifest),
             subscribe(self.session, self.keys.run_result_all(), RunResult, self._on_result),
             subscribe(self.session, self.keys.telemetry(), TelemetryFrame, self._on_frame),
-            self.session.declare_queryable(audit_ack_all_key(self.keys), self._on_ack_query),
+            self.session.declare_queryable(self.keys.audit_ack_all(), self._on_ack_query),
         ]
         # Not a daemon: stop() ends it; a daemon could be killed halfway through a put at interpreter exit.
         self._ack_thread = threading.Thread(target=self._ack_loop, name="audit-ack")
@@ -103,7 +102,7 @@ class Ingest:
             self.keys.manifest_all(),
             self.keys.run_result_all(),
             self.keys.telemetry(),
-            audit_ack_all_key(self.keys),
+            self.keys.audit_ack_all(),
         )
 
     def stop(self, timeout_s: float = 30.0) -> WriterStats:
@@ -148,7 +147,7 @@ class Ingest:
             mec_ids = self.monitor.mec_ids() if "*" in wanted else [wanted]
             for mec_id in mec_ids:
                 ack = self.acks.ack(mec_id)
-                query.reply(audit_ack_key(self.keys, mec_id), ack.model_dump_json().encode("utf-8"))
+                query.reply(self.keys.audit_ack(mec_id), ack.model_dump_json().encode("utf-8"))
         except Exception:  # a failed answer is a timeout for the asker, never a dead zenoh thread
             log.exception("could not answer the ack query on %s", query.key_expr)
         finally:
@@ -179,7 +178,7 @@ class Ingest:
 
     def _publish_ack(self, mec_id: str) -> None:
         try:
-            publish(self.session, audit_ack_key(self.keys, mec_id), self.acks.ack(mec_id))
+            publish(self.session, self.keys.audit_ack(mec_id), self.acks.ack(mec_id))
             self.acks_published += 1
         except Exception:  # the next period repeats it
             log.exception("could not publish the ack of %s", mec_id)

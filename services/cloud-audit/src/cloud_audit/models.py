@@ -13,13 +13,12 @@ from mindcavs_proto import (
     Plan,
     RunManifest,
     RunResult,
+    SeqRange,
     TelemetryFrame,
     ValidatorVerdict,
     VehicleTelemetry,
 )
 from pydantic import BaseModel, ConfigDict, Field
-
-from .wire import SeqRange
 
 DECISION_KINDS: tuple[DecisionKind, ...] = ("ACK", "PLAN", "NACK")
 

@@ -53,6 +53,7 @@ SQLITE_SYNCHRONOUS = "FULL"
 SQLITE_BUSY_TIMEOUT_MS = 5000  # the API reads while the writer commits; wait instead of failing "database is locked"
 POSTGRES_CONNECT_TIMEOUT_S = 10  # an unreachable host must fail start-up, not hang it
 EXPORT_CHUNK = 500  # rows fetched at a time while streaming an export
+VERIFY_CHUNK = 500  # rows fetched at a time while verifying (measured on PostgreSQL: 200..500 best, 5000 worse)
 
 RecordKey = tuple[str, int]
 
@@ -670,7 +671,7 @@ class AuditStore:
         )
         # Two connections: one streams the run's rows while the other looks up neighbours.
         with self.engine.connect() as rows_conn, self.engine.connect() as lookup_conn:
-            result = rows_conn.execution_options(yield_per=EXPORT_CHUNK).execute(stmt)
+            result = rows_conn.execution_options(yield_per=VERIFY_CHUNK).execute(stmt)
             return verify_chains((ChainRow(*row) for row in result), _DbLookup(lookup_conn), deep=deep)
 
     def export_lines(self, run_id: str) -> Iterator[str]:

@@ -6,10 +6,10 @@ import logging
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse
+from mindcavs_proto import SeqRange
 
 from ...domain.chain import ChainMonitor
 from ...models import ChainHealth, Health
-from ...wire import SeqRange
 from ..deps import AUTH_RESPONSES, StoreDep, require_read
 
 log = logging.getLogger(__name__)
