@@ -29,7 +29,12 @@ class AuditSettings(ZenohSettings):
     )
     api_host: str = Field(default="127.0.0.1", description="Interface the HTTP API binds to (0.0.0.0 in containers)")
     api_port: int = Field(default=8088, ge=1, le=65535, description="TCP port of the HTTP API")
-    batch_size: int = Field(default=100, ge=1, le=10_000, description="Most records written in one transaction")
+    batch_size: int = Field(
+        default=100,
+        ge=1,
+        le=10_000,
+        description="Most items (records, manifests, results, frames) written in one transaction",
+    )
     flush_interval_s: float = Field(
         default=0.2, gt=0, le=60, description="Longest time a received record waits before it is written [s]"
     )
