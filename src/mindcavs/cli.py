@@ -34,6 +34,7 @@ def run(
     runs: Annotated[int, typer.Option(min=1, help="number of runs; run i uses seed + i")] = 1,
     seed: Annotated[int, typer.Option(min=0, help="seed of the first run")] = 0,
     out: Annotated[Path, typer.Option(help="output folder (results.json, one folder per run, logs/)")] = Path("runs"),
+    rerun: Annotated[str, typer.Option(help="Rerun recording: save | spawn | connect=HOST:PORT | off")] = "save",
 ) -> None:
     """Start the router and every service as processes, run the scenario, tear down, print a table."""
     logging.basicConfig(level=logging.WARNING)
@@ -45,9 +46,16 @@ def run(
         spec = load_scenario(scenario)
     except ScenarioError as exc:
         _fail(str(exc))
+    if rerun != "off":
+        from .rerun_bridge.node import SinkSpec  # does not import rerun itself
+
+        try:
+            SinkSpec.parse(rerun)
+        except ValueError as exc:
+            _fail(f"--rerun: {exc}")
     install_sigterm_as_interrupt()
     experiments = [Experiment(scenario, spec, mode, runs, seed)]
-    plan = plan_launch(experiments, out)
+    plan = plan_launch(experiments, out, rerun=rerun)
     console.print(f"[bold]MIND-CAVs[/] {spec.name} ({spec.description}) · mode {mode} · {runs} run(s) from seed {seed}"
                   f" · output {out}/")
     try:
@@ -58,7 +66,9 @@ def run(
         console.print("[yellow]interrupted; every process has been stopped[/]")
         raise typer.Exit(130) from None
     console.print(results_table(results["runs"]))
-    console.print(f"Results: {out / 'results.json'} · telemetry: {out}/<run_id>/telemetry.jsonl · logs: {out}/logs/")
+    recording = f" · recording: {out}/<run_id>/recording.rrd" if rerun == "save" else ""
+    console.print(f"Results: {out / 'results.json'} · telemetry: {out}/<run_id>/telemetry.jsonl{recording} · "
+                  f"logs: {out}/logs/")
 
 
 def results_table(runs: list[dict[str, Any]]) -> Table:

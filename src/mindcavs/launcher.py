@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from .stackspec import SERVICE_PREFIXES, Experiment, build_stack, free_port, local_site  # noqa: F401 (re-exported)
-from .supervisor import ServiceSpec, Supervisor
+from .supervisor import ServiceSpec, Supervisor, python_module
 
 log = logging.getLogger("mindcavs")
 BUILT_MODES = ("ia", "fcfs", "mind")
@@ -44,13 +44,26 @@ class LaunchPlan:
 
 def plan_launch(
     experiments: list[Experiment], out_dir: Path, *, region: str = "local", router_port: int | None = None,
-    api_port: int | None = None, database_url: str | None = None, resume: bool = False,
+    api_port: int | None = None, database_url: str | None = None, resume: bool = False, rerun: str = "off",
 ) -> LaunchPlan:
-    """Decide the processes and their environment from the stack spec that compose.yaml follows too."""
+    """Decide the processes and their environment from the stack spec that compose.yaml follows too.
+
+    `rerun` other than "off" adds the Rerun bridge (a local observer on the wire, not part of the stack
+    compose runs): save | spawn | connect=HOST:PORT.
+    """
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url)
     stack = build_stack(experiments, site, region=region, resume=resume)
-    return LaunchPlan(site.endpoint, site.api_url, stack.region, stack.process_specs(), stack.conductor_specs(),
-                      stack.waits_for)
+    services, waits = stack.process_specs(), stack.waits_for
+    if rerun != "off":
+        bridge = ServiceSpec(
+            "rerun-bridge",
+            python_module("mindcavs.rerun_bridge", "--connect", site.endpoint, "--region", stack.region,
+                          "--out-dir", str(out_dir.resolve()), "--rerun", rerun),
+            restart=True,
+        )
+        services = (services[0], bridge, *services[1:])  # right after the router, before everything it records
+        waits = (*waits, ("rerun-bridge", "main"))
+    return LaunchPlan(site.endpoint, site.api_url, stack.region, services, stack.conductor_specs(), waits)
 
 
 def _wait_for_port(endpoint: str, timeout_s: float) -> bool:

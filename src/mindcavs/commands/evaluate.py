@@ -29,6 +29,7 @@ def evaluate(
     seed: Annotated[int, typer.Option(min=0, help="seed of the first run")] = 0,
     scenarios: Annotated[str, typer.Option(help="comma-separated scenarios")] = "S1,S2,S3",
     modes: Annotated[str | None, typer.Option(help="comma-separated modes (default: every built mode)")] = None,
+    rerun: Annotated[str, typer.Option(help="Rerun recording per run: save | off")] = "off",
 ) -> None:
     """Run every scenario x mode x seed on one local stack (resumable) and write the paper's Table I and figures."""
     from ..evaluation.report import load_results, write_figures, write_report, write_tables
@@ -51,7 +52,7 @@ def evaluate(
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     try:
-        run_stack(plan_launch(experiments, out, resume=True), experiments, out, console)
+        run_stack(plan_launch(experiments, out, resume=True, rerun=rerun), experiments, out, console)
     except LaunchError as exc:
         console.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from None
