@@ -338,6 +338,8 @@ def plot_learning_curve(result: TrainResult, path: Path, window: int = 100) -> N
         ax_r.plot(vs, [v["mean_return"] for v in result.validations], "o-", color="tab:orange",
                   label="greedy validation return")
         ax_s.axvline(result.selected_step, color="gray", ls="--", lw=1, label="selected weights")
+    if len(rets):  # a few crash episodes would otherwise squash the curve
+        ax_r.set_ylim(bottom=float(np.percentile(rets, 1)) - 2.0)
     ax_r.set_ylabel("return per agent")
     ax_r.legend(loc="lower right", fontsize=8)
     ax_r.grid(alpha=0.3)
