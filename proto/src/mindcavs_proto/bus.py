@@ -35,9 +35,17 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
     return zenoh.open(zenoh_config(settings))
 
 
-def publish(session: zenoh.Session, key: str, message: Any) -> None:
-    """Put one wire model on `key`."""
-    session.put(key, encode(message), encoding=ENCODING)
+def publish(session: zenoh.Session, key: str, message: Any, *, block: bool = False) -> None:
+    """Put one wire model on `key`; `block` waits instead of dropping when a link's queue is full."""
+    if block:
+        session.put(key, encode(message), encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK)
+    else:
+        session.put(key, encode(message), encoding=ENCODING)
+
+
+def declare_lockstep_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for messages the lockstep cannot lose (ticks, controls): never dropped under congestion."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
 def subscribe(

@@ -67,7 +67,7 @@ class Conductor:
         self._cond = threading.Condition()
         self._controls = _StepControls()
         self._alive_agents: set[str] = set()
-        self._tick_pub = session.declare_publisher(keys.tick())
+        self._tick_pub = bus.declare_lockstep_publisher(session, keys.tick())
         self._subscriber = bus.subscribe(session, keys.control_all(), Control, self._on_control)
         self._liveliness_sub = session.liveliness().declare_subscriber(
             keys.alive_all("vehicle-agent"), self._on_agent_liveliness, history=True
@@ -147,7 +147,7 @@ class Conductor:
         run_dir = out_dir / run_id
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json(run_dir / "manifest.json", manifest.model_dump(mode="json"))
-        bus.publish(self._session, self._keys.manifest(run_id), manifest)
+        bus.publish(self._session, self._keys.manifest(run_id), manifest, block=True)
 
         world = World(scenario, seed=seed)
         info = RunInfo(run_id=run_id, scenario=scenario, mode=mode, seed=seed)  # type: ignore[arg-type]
@@ -210,7 +210,7 @@ class Conductor:
         }
         write_json(run_dir / "metrics.json", entry)
         result = RunResult.model_validate({k: v for k, v in entry.items() if k in RunResult.model_fields})
-        bus.publish(self._session, self._keys.run_result(run_id), result)
+        bus.publish(self._session, self._keys.run_result(run_id), result, block=True)
         return entry
 
     def _record_frame(
@@ -222,7 +222,8 @@ class Conductor:
                 v.model_copy(update={"status": statuses.get(v.vehicle_id)}) for v in frame.vehicles
             )})
         frames.append(frame)
-        self._session.put(key, frame.model_dump_json(exclude_none=True))
+        self._session.put(key, frame.model_dump_json(exclude_none=True),
+                          congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _collect_controls(self, scenario: ScenarioSpec, failed: set[str]) -> dict[str, Control]:
         """Wait for the control of every live, non-failed vehicle for the armed step."""

@@ -103,7 +103,7 @@ class AgentNode:
         self._marl_lock = threading.Lock()
         if preload_marl:
             threading.Thread(target=self._load_marl_module, name="marl-preload", daemon=True).start()
-        self._control_pub = session.declare_publisher(keys.control(vehicle_id))
+        self._control_pub = bus.declare_lockstep_publisher(session, keys.control(vehicle_id))
         self._worker = threading.Thread(target=self._work, name=f"agent-{vehicle_id}", daemon=True)
         self._worker.start()
         self._alive_sub = session.liveliness().declare_subscriber(
