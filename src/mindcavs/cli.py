@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import secrets
 import sys
 from pathlib import Path
 from typing import Annotated, Any
@@ -55,7 +56,9 @@ def run(
             _fail(f"--rerun: {exc}")
     install_sigterm_as_interrupt()
     experiments = [Experiment(scenario, spec, mode, runs, seed)]
-    plan = plan_launch(experiments, out, rerun=rerun)
+    # A fresh admin token per launch: the local API is not open to other users of the machine, and
+    # admin routes (replay) work; it is printed next to the API URL.
+    plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16))
     console.print(f"[bold]MIND-CAVs[/] {spec.name} ({spec.description}) · mode {mode} · {runs} run(s) from seed {seed}"
                   f" · output {out}/")
     try:

@@ -36,6 +36,7 @@ class LaunchPlan:
 
     endpoint: str
     api_url: str
+    api_token: str  # admin token of this launch's audit API ("" = none set)
     region: str
     services: tuple[ServiceSpec, ...]
     conductors: tuple[ServiceSpec, ...]  # run one after another, one per experiment
@@ -45,13 +46,15 @@ class LaunchPlan:
 def plan_launch(
     experiments: list[Experiment], out_dir: Path, *, region: str = "local", router_port: int | None = None,
     api_port: int | None = None, database_url: str | None = None, resume: bool = False, rerun: str = "off",
+    api_token: str = "",
 ) -> LaunchPlan:
     """Decide the processes and their environment from the stack spec that compose.yaml follows too.
 
     `rerun` other than "off" adds the Rerun bridge (a local observer on the wire, not part of the stack
     compose runs): save | spawn | connect=HOST:PORT.
     """
-    site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url)
+    site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
+                      api_tokens=f"{api_token}:admin" if api_token else "")
     stack = build_stack(experiments, site, region=region, resume=resume)
     services, waits = stack.process_specs(), stack.waits_for
     if rerun != "off":
@@ -63,7 +66,7 @@ def plan_launch(
         )
         services = (services[0], bridge, *services[1:])  # right after the router, before everything it records
         waits = (*waits, ("rerun-bridge", "main"))
-    return LaunchPlan(site.endpoint, site.api_url, stack.region, services, stack.conductor_specs(), waits)
+    return LaunchPlan(site.endpoint, site.api_url, api_token, stack.region, services, stack.conductor_specs(), waits)
 
 
 def _wait_for_port(endpoint: str, timeout_s: float) -> bool:
@@ -113,6 +116,8 @@ def run_stack(
                     raise LaunchError("not alive after start-up: " + ", ".join(sorted(wanted - alive)))
                 time.sleep(0.1)
             console.print(f"All services alive. Audit API: [bold]{plan.api_url}[/] (docs at {plan.api_url}/docs)")
+            if plan.api_token:
+                console.print(f"[dim]API token (admin): Authorization: Bearer {plan.api_token}[/]")
             reported: set[str] = set()
             with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                           TimeElapsedColumn(), console=console, transient=False) as progress:

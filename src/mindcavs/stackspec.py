@@ -60,7 +60,9 @@ SERVICE_TYPES: dict[str, ServiceType] = {
 SERVICE_PREFIXES = {name: t.env_prefix for name, t in SERVICE_TYPES.items()}
 
 # Setting fields whose values depend on where the stack runs; all other settings are identical everywhere.
-SITE_SETTINGS = frozenset({"zenoh_connect", "database_url", "api_host", "api_port", "out_dir", "state_dir"})
+SITE_SETTINGS = frozenset(
+    {"zenoh_connect", "database_url", "api_host", "api_port", "api_tokens", "out_dir", "state_dir"}
+)
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,7 @@ class Site:
     api_host: str  # interface the audit API binds to
     api_port: str  # port of the audit API (inside the container under compose)
     state_dir: str  # the arbiter's audit-chain position
+    api_tokens: str = ""  # AUDIT_API_TOKENS (`token:scope` pairs); empty = open reading, admin routes off
 
     @property
     def api_url(self) -> str:
@@ -101,6 +104,7 @@ def free_port() -> int:
 
 def local_site(
     out_dir: Path, *, router_port: int | None = None, api_port: int | None = None, database_url: str | None = None,
+    api_tokens: str = "",
 ) -> Site:
     """The site of `mindcavs run`: a router on a free loopback port, SQLite in the output folder by default."""
     out = out_dir.resolve()
@@ -111,6 +115,7 @@ def local_site(
         api_host="127.0.0.1",
         api_port=str(api_port or free_port()),
         state_dir=str(out / "arbiter-state"),
+        api_tokens=api_tokens,
     )
 
 
@@ -219,7 +224,8 @@ def build_stack(
         StackService(
             "cloud-audit", "cloud-audit", audit.module, type=audit, restart=True,
             env={**_zenoh_env(audit, site, region), "AUDIT_DATABASE_URL": site.database_url,
-                 "AUDIT_API_HOST": site.api_host, "AUDIT_API_PORT": site.api_port},
+                 "AUDIT_API_HOST": site.api_host, "AUDIT_API_PORT": site.api_port,
+                 **({"AUDIT_API_TOKENS": site.api_tokens} if site.api_tokens else {})},
             liveliness=("cloud-audit", AUDIT_INSTANCE), needs=("router",),
         ),
         StackService(
