@@ -78,6 +78,16 @@ def wait_alive(session, keys: Keys, mec_id: str, proc: subprocess.Popen, timeout
     raise AssertionError(f"no liveliness token {key} within {timeout_s} s")
 
 
+def wait_gone(session, keys: Keys, mec_id: str, timeout_s: float = 20.0) -> None:
+    """Until the liveliness token of a killed arbiter is gone (the router notices a dead session a bit later)."""
+    key = keys.alive("mec-arbiter", mec_id)
+    deadline = time.monotonic() + timeout_s
+    while key in alive_instances(session, key, timeout_s=0.5):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the liveliness token {key} of a dead arbiter is still there after {timeout_s} s")
+        time.sleep(0.05)
+
+
 def stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)

@@ -14,13 +14,15 @@ from typing import Any
 
 import zenoh
 from mindcavs_proto import AuditRecord, Decision, IntentRequest, Keys, Tick, bus, last_chunk
-from mindcavs_proto.codec import ENCODING, DecodeError, decode, encode
+from mindcavs_proto.codec import ENCODING, DecodeError, decode
 from mindcavs_proto.settings import load_settings
 
 from .domain import Arbiter, Outcome
 from .reasoners import make_reasoner
 from .replay import redecide_record
 from .settings import ArbiterSettings
+from .shipper import AuditShipper
+from .spool import AuditSpool
 from .state import StateJournal
 
 log = logging.getLogger("mec_arbiter")
@@ -67,6 +69,9 @@ class ArbiterNode:
         self.session = session
         self.keys = Keys(settings.region)
         self._journal = StateJournal(settings.state_dir, settings.mec_id) if settings.state_dir else None
+        # Without a state folder the spool is in memory: acks and resends work, a restart loses what is unacked.
+        self._spool = AuditSpool(settings.state_dir / f"{settings.mec_id}-spool.sqlite" if settings.state_dir else None)
+        self._shipper: AuditShipper | None = None
         self.arbiter = Arbiter(
             mec_id=settings.mec_id,
             reasoner=make_reasoner(settings),
@@ -82,8 +87,12 @@ class ArbiterNode:
         self._held: dict[str, Held] = {}  # requests of the current run, by request id
         self._early: dict[str, Held] = {}  # requests of a run whose first tick has not been seen (yet)
         self._seen_runs: set[str] = set()
+        self._warned_runs: set[str] = set()  # unknown runs whose ticks were reported once
         self._missed: dict[str, int] = {}  # listed by a tick but absent when the batch was decided -> step
         self._last_step = 0
+        # First step of the current run this process saw a tick of: requests of earlier steps were sent to a
+        # previous process (or to nobody); a tick listing them is not waited on (they will never come).
+        self._first_step: int | None = None
         self._worker = threading.Thread(target=self._work, name="arbiter-worker")
         # Replays run on their own thread, never on the worker: they read nothing of the live arbiter.
         self._replays: queue.Queue[Any] = queue.Queue(maxsize=REPLAY_QUEUE)
@@ -92,7 +101,7 @@ class ArbiterNode:
         self._token: zenoh.LivelinessToken | None = None
 
     def _recover(self) -> None:
-        """Rebuild D, the run and the audit chain position from the journal a previous process left."""
+        """Rebuild D, the run and the audit chain position from the journal (and spool) a previous process left."""
         if self._journal is None:
             return
         entries = self._journal.load()
@@ -113,6 +122,11 @@ class ArbiterNode:
             )
         elif entries:
             log.info("audit chain resumed at seq %d", self.arbiter.next_seq)
+        spooled = self._spool.last()
+        if spooled is not None and spooled[0] >= self.arbiter.next_seq:
+            # The spool commit comes after the journal's chain entry; it can only be ahead if that entry was lost.
+            log.warning("the audit spool is ahead of the journal: the chain resumes after seq %d", spooled[0])
+            self.arbiter.next_seq, self.arbiter.last_hash = spooled[0] + 1, spooled[1]
         self._journal.rewrite(self.arbiter.snapshot_entry())
 
     def _journal_append(self, entry: dict[str, Any]) -> None:
@@ -128,6 +142,18 @@ class ArbiterNode:
         self._audit_pub = self.session.declare_publisher(
             self._audit_key, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK
         )
+        self._shipper = AuditShipper(
+            self.session,
+            self.keys,
+            self.settings.mec_id,
+            self._spool,
+            self._audit_pub,
+            resend_interval_s=self.settings.resend_interval_s,
+            resend_rate_per_s=self.settings.resend_rate_per_s,
+        )
+        self._shipper.start()
+        if not self._spool.durable:
+            log.warning("no ARBITER_STATE_DIR: unacknowledged audit records are kept in memory only")
         self._declared = [
             bus.subscribe(self.session, self.keys.tick(), Tick, self._on_tick),
             self.session.declare_queryable(self.keys.arbiter_request_all(), self._on_request),
@@ -136,7 +162,6 @@ class ArbiterNode:
             self.session.liveliness().declare_subscriber(
                 self.keys.alive_all("vehicle-agent"), self._on_liveliness, history=True
             ),
-            self._audit_pub,
         ]
         # Peers that see the token can rely on the subscriber and queryables above.
         self._token = bus.declare_liveliness(self.session, self.keys.alive(SERVICE, self.settings.mec_id))
@@ -149,7 +174,7 @@ class ArbiterNode:
         )
 
     def close(self) -> None:
-        """Withdraw the token and declarations, stop the worker, answer what is still held."""
+        """Withdraw the token and declarations, stop the worker, answer what is still held, then stop auditing."""
         if self._token is not None:
             self._token.undeclare()
             self._token = None
@@ -164,6 +189,13 @@ class ArbiterNode:
             self._answer_error(held, "internal_error", "mec-arbiter is shutting down")
         self._held.clear()
         self._early.clear()
+        # The worker is done: its last records are spooled and published before the publisher goes.
+        if self._shipper is not None:
+            self._shipper.close()
+        if getattr(self, "_audit_pub", None) is not None:
+            self._audit_pub.undeclare()
+            self._audit_pub = None
+        self._spool.close()
         if self._journal is not None:
             self._journal.close()
         close = getattr(self.arbiter.reasoner, "close", None)
@@ -342,21 +374,38 @@ class ArbiterNode:
                 self._journal.rewrite(self.arbiter.snapshot_entry())
             self._seen_runs.add(tick.run.run_id)
             self._missed.clear()
+            self._first_step = tick.step
             for request_id in [r for r, h in self._early.items() if h.request.run_id == tick.run.run_id]:
                 self._held[request_id] = self._early.pop(request_id)
         with self._lock:
             current = self.arbiter.on_tick(tick)
         if not current:
-            log.debug("ignoring tick of run %r (not the current run)", tick.run_id)
+            self._unknown_tick(tick)
             return
+        if self._first_step is None:
+            self._first_step = tick.step
         self._last_step = tick.step
         if tick.requests_closed:
             self._decide(tick)
         if tick.final:
             self._reject_all_held("the run ended (final tick) before the request was listed by a tick")
 
+    def _unknown_tick(self, tick: Tick) -> None:
+        if tick.run_id in self._seen_runs or tick.run_id in self._warned_runs:
+            log.debug("ignoring tick of run %r (not the current run)", tick.run_id)
+            return
+        self._warned_runs.add(tick.run_id)
+        log.warning(
+            "ticks of run %r, whose first tick (with the run's scenario, mode and seed) this arbiter never saw: "
+            "its requests are answered unknown_run",
+            tick.run_id,
+        )
+
     def _decide(self, tick: Tick) -> None:
-        batch = self._collect(tick.requests_closed)
+        # Requests of step k are sent after Tick(k): if this process never saw Tick(k), those it lacks went to a
+        # previous process or to nobody (a restart), and waiting for them would only stall the run.
+        wait = self._first_step is not None and self._first_step <= tick.step - 1
+        batch = self._collect(tick.requests_closed, wait)
         if not batch:
             return
         started = time.perf_counter()
@@ -385,10 +434,15 @@ class ArbiterNode:
         if self._journal is not None and self._journal.needs_compaction:
             self._journal.rewrite(self.arbiter.snapshot_entry())
 
-    def _collect(self, request_ids: tuple[str, ...]) -> list[Held]:
+    def _collect(self, request_ids: tuple[str, ...], wait: bool = True) -> list[Held]:
         """The held requests of a closed step, waiting (bounded) for listed ones that are still in flight."""
-        deadline = time.monotonic() + self.settings.batch_wait_s
+        deadline = time.monotonic() + (self.settings.batch_wait_s if wait else 0.0)
         missing = [r for r in request_ids if r not in self._held]
+        if missing and not wait:
+            log.info(
+                "%d request(s) listed for a step this process did not see open (restart): not waiting for them",
+                len(missing),
+            )
         while missing and (remaining := deadline - time.monotonic()) > 0:
             try:
                 item = self._inbox.get(timeout=remaining)
@@ -401,10 +455,11 @@ class ArbiterNode:
                 self._backlog.append(item)  # ticks keep their order; they are handled after this batch
                 if item is _STOP:
                     break
-        for request_id in missing:
+        for request_id in missing if wait else ():
             log.warning(
                 "request %s listed by the tick never arrived within %.1f s", request_id, self.settings.batch_wait_s
             )
+        for request_id in missing:
             self._missed[request_id] = self._last_step
         return [self._held.pop(r) for r in dict.fromkeys(request_ids) if r in self._held]
 
@@ -440,18 +495,15 @@ class ArbiterNode:
             held.query.drop()
 
     def _audit(self, outcomes: list[Outcome]) -> None:
-        """Seal the outcomes' records in order, journal the chain position, then publish them (BLOCK)."""
+        """Seal the outcomes' records in order, journal the chain position, spool (committed), then publish."""
         if not outcomes:
             return
         with self._lock:
             records: list[AuditRecord] = [self.arbiter.seal(o) for o in outcomes]
         # before anything is published: a restart must not reuse a published seq
         self._journal_append(self.arbiter.chain_entry())
-        for record in records:
-            try:
-                self._audit_pub.put(encode(record))
-            except Exception:
-                log.exception("could not publish audit record %s", record.record_id)
+        assert self._shipper is not None
+        self._shipper.ship(records)
 
     def _answer_error(self, held: Held, code: str, message: str) -> None:
         log.info("request %s: %s: %s", held.request.request_id, code, message)

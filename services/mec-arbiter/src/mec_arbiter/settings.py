@@ -104,6 +104,14 @@ class ArbiterSettings(ZenohSettings):
     llm_api_key: SecretStr = Field(default=SecretStr(""), description="Bearer token for the llm endpoint (optional)")
     llm_timeout_s: float = Field(default=2.0, gt=0, description="Wall-clock bound of one llm call; then rules")
     llm_max_tokens: int = Field(default=400, ge=16, le=8192, description="Token bound of one llm answer")
+    resend_interval_s: float = Field(
+        default=2.0,
+        gt=0,
+        description="While cloud-audit is alive, resend spooled records not acknowledged within this many seconds",
+    )
+    resend_rate_per_s: float = Field(
+        default=2000.0, gt=0, description="Most audit records resent per second (a resend never floods the link)"
+    )
     state_dir: Path | None = Field(
         default=None,
         description="Folder of the durable state (journal of D and audit chain position, audit spool); unset = none",

@@ -1,0 +1,245 @@
+"""Never lost, arbiter side: spool every audit record before publishing it, drop it when acknowledged, resend the rest.
+
+The worker calls `ship(records)` after a batch's replies have gone out: the records are committed to the spool,
+then published (BLOCK). The cloud publishes an `AuditAck` on `audit-ack/<mec_id>` after its commits and
+periodically; each one drops what it covers from the spool. Unacknowledged records are resent, in seq order and
+at a bounded rate, when cloud-audit's liveliness token appears (after asking it what it already has) and every
+`resend_interval_s` while it is alive (only those not sent within the interval). See docs/arbitration.md §8.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+from mindcavs_proto import AuditAck, AuditRecord, Keys, bus, last_chunk
+from mindcavs_proto.codec import encode
+
+from .spool import AuditSpool
+
+log = logging.getLogger(__name__)
+
+CLOUD_SERVICE = "cloud-audit"
+ACK_QUERY_TIMEOUT_S = 1.0  # asking the cloud what it has on reconnect; no answer = resend everything
+CHUNK = 64  # records read from the spool per resend step (acks are applied between chunks)
+_STOP = object()
+
+
+@dataclass(frozen=True)
+class _Cloud:
+    """cloud-audit's liveliness token appeared (alive) or went away."""
+
+    alive: bool
+    key: str
+
+
+@dataclass
+class ShipperStats:
+    published: int = 0
+    resent: int = 0
+    resend_passes: int = 0
+    acks: int = 0
+    dropped: int = 0
+    spool_failures: int = 0
+
+
+class AuditShipper:
+    """Spool, publish, acknowledge and resend the audit records of one MEC (thread-safe `ship`)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        mec_id: str,
+        spool: AuditSpool,
+        publisher: zenoh.Publisher,
+        resend_interval_s: float = 2.0,
+        resend_rate_per_s: float = 2000.0,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.mec_id = mec_id
+        self.spool = spool
+        self.publisher = publisher
+        self.resend_interval_s = resend_interval_s
+        self.resend_rate_per_s = resend_rate_per_s
+        self.stats = ShipperStats()
+        self._events: queue.Queue[Any] = queue.Queue()
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="audit-spool")
+        self._declared: list[Any] = []
+        self._clouds: set[str] = set()  # liveliness keys of the cloud-audit instances alive now
+        self._again = False  # a reconnect came during a resend pass: do another full pass after it
+
+    # --- lifecycle -----------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the spool thread, then subscribe to acks and to cloud-audit's liveliness (with history)."""
+        self._thread.start()
+        self._declared = [
+            bus.subscribe(self.session, self.keys.audit_ack(self.mec_id), AuditAck, self._on_ack),
+            self.session.liveliness().declare_subscriber(
+                self.keys.alive_all(CLOUD_SERVICE), self._on_cloud_liveliness, history=True
+            ),
+        ]
+        pending = self.spool.count()
+        if pending:
+            log.info("audit spool holds %d unacknowledged record(s) from before", pending)
+
+    def close(self) -> None:
+        """Stop listening, stop the spool thread (a resend in progress ends at its next record)."""
+        for declared in reversed(self._declared):
+            declared.undeclare()
+        self._declared = []
+        self._stopping.set()
+        self._events.put(_STOP)
+        if self._thread.is_alive():
+            self._thread.join(timeout=10.0)
+
+    # --- the worker's side ---------------------------------------------------------------------
+
+    def ship(self, records: list[AuditRecord]) -> None:
+        """Commit the records to the spool, then publish them (BLOCK), in order. Never raises."""
+        if not records:
+            return
+        bodies = [encode(r) for r in records]
+        try:
+            self.spool.put(records, bodies)
+        except Exception:  # still published: the cloud may store them; only the resend guarantee is lost
+            self.stats.spool_failures += 1
+            log.exception("could not spool audit records %d..%d", records[0].seq, records[-1].seq)
+        sent: list[int] = []
+        for record, body in zip(records, bodies, strict=True):
+            try:
+                self.publisher.put(body)
+                sent.append(record.seq)
+            except Exception:  # spooled: a resend will deliver it
+                log.exception("could not publish audit record %s", record.record_id)
+        self.spool.mark_sent(sent)
+        self.stats.published += len(sent)
+
+    # --- zenoh callbacks: enqueue only ---------------------------------------------------------
+
+    def _on_ack(self, ack: AuditAck, _key: str) -> None:
+        self._events.put(ack)
+
+    def _on_cloud_liveliness(self, sample: zenoh.Sample) -> None:
+        self._events.put(_Cloud(sample.kind == zenoh.SampleKind.PUT, str(sample.key_expr)))
+
+    # --- spool thread --------------------------------------------------------------------------
+
+    def _work(self) -> None:
+        next_periodic = time.monotonic() + self.resend_interval_s
+        while True:
+            try:
+                event = self._events.get(timeout=max(0.0, next_periodic - time.monotonic()))
+            except queue.Empty:
+                event = None
+            try:
+                if event is _STOP:
+                    return
+                if event is None:
+                    next_periodic = time.monotonic() + self.resend_interval_s
+                    if self._clouds:
+                        self._again = False
+                        self._resend(sent_before=time.monotonic() - self.resend_interval_s, why="periodic")
+                        if self._again and not self._stopping.is_set():
+                            self._reconnected()  # a cloud (re)appeared during the pass
+                elif self._handle(event) and not self._stopping.is_set():
+                    self._reconnected()
+            except Exception:  # the next event or period tries again
+                log.exception("audit spool thread failed on %s", type(event).__name__)
+
+    def _handle(self, event: Any) -> bool:
+        """Apply an ack or a liveliness change; True when a cloud-audit instance (re)appeared."""
+        if isinstance(event, AuditAck):
+            self._apply(event)
+        elif isinstance(event, _Cloud):
+            if event.alive:
+                log.info("cloud-audit %s is alive: resending what it has not acknowledged", last_chunk(event.key))
+                self._clouds.add(event.key)
+                return True
+            self._clouds.discard(event.key)
+            log.info("cloud-audit %s is gone: records stay spooled until it is back", last_chunk(event.key))
+        return False
+
+    def _reconnected(self) -> None:
+        # Ask first (the cloud answers `get` on audit-ack/<mec_id>): what it already stored is not resent.
+        try:
+            ack = bus.query(self.session, self.keys.audit_ack(self.mec_id), None, AuditAck, ACK_QUERY_TIMEOUT_S)
+        except bus.QueryError as exc:
+            log.warning("the cloud refused the ack query: %s", exc)
+            ack = None
+        if ack is not None:
+            self._apply(ack)
+        while True:
+            self._again = False
+            if not self._resend(sent_before=None, why="reconnect") or not self._again:
+                return
+
+    def _apply(self, ack: AuditAck) -> None:
+        if ack.mec_id != self.mec_id:
+            return
+        self.stats.acks += 1
+        result = self.spool.acknowledge(ack)
+        self.stats.dropped += result.dropped
+        if result.fork_at is not None:
+            log.error(
+                "the cloud stores a different record at seq %d than this arbiter wrote: the chains have forked",
+                result.fork_at,
+            )
+        if result.conflicts:
+            log.error(
+                "the cloud refused conflicting copies of seq %s; kept aside in the spool's conflicts table",
+                ", ".join(map(str, result.conflicts)),
+            )
+        if result.dropped:
+            log.debug("ack through seq %s: %d record(s) dropped from the spool", ack.highest_seq, result.dropped)
+
+    def _resend(self, sent_before: float | None, why: str) -> bool:
+        """Republish spooled records in seq order at the bounded rate; False if stopped or the cloud went away."""
+        cursor = -1
+        started = time.monotonic()
+        count = 0
+        while not self._stopping.is_set():
+            if not self._drain():
+                return False
+            batch = self.spool.pending(after_seq=cursor, limit=CHUNK, sent_before=sent_before)
+            if not batch:
+                break
+            for item in batch:
+                # bounded rate: the n-th record not before started + n / rate
+                delay = started + count / self.resend_rate_per_s - time.monotonic()
+                if delay > 0 and self._stopping.wait(delay):
+                    return False
+                try:
+                    self.publisher.put(item.body)
+                except Exception:
+                    log.exception("could not resend audit record seq %d", item.seq)
+                    return False
+                count += 1
+            self.spool.mark_sent([item.seq for item in batch])
+            cursor = batch[-1].seq
+        if count:
+            self.stats.resent += count
+            self.stats.resend_passes += 1
+            log.info("resent %d unacknowledged audit record(s) (%s)", count, why)
+        return not self._stopping.is_set()
+
+    def _drain(self) -> bool:
+        """Apply the events that came during a resend; False to stop the pass (stopping, or no cloud left)."""
+        while True:
+            try:
+                event = self._events.get_nowait()
+            except queue.Empty:
+                return bool(self._clouds)
+            if event is _STOP:
+                self._events.put(_STOP)
+                return False
+            if self._handle(event):
+                self._again = True
