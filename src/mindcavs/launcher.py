@@ -23,7 +23,7 @@ from .stackspec import SERVICE_PREFIXES, Experiment, build_stack, free_port, loc
 from .supervisor import ServiceSpec, Supervisor, python_module
 
 log = logging.getLogger("mindcavs")
-BUILT_MODES = ("ia", "fcfs", "mind")
+BUILT_MODES = ("ia", "fcfs", "marl", "mind")
 
 
 class LaunchError(RuntimeError):

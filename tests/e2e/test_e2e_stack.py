@@ -94,7 +94,8 @@ def test_s1_ia_reaches_lane_4_with_separate_processes_and_leaves_none(tmp_path):
 
 
 @pytest.mark.parametrize(("scenario", "mode"), [("S1", "mind"), ("S2", "ia"), ("S2", "mind"), ("S3", "ia"),
-                                                ("S3", "mind"), ("S1", "fcfs"), ("S2", "fcfs"), ("S3", "fcfs")])
+                                                ("S3", "mind"), ("S1", "fcfs"), ("S2", "fcfs"), ("S3", "fcfs"),
+                                                ("S1", "marl")])
 def test_scenarios_run_end_to_end(tmp_path, scenario, mode):
     out = tmp_path / f"{scenario}-{mode}"
     proc = run_mindcavs("run", "--scenario", scenario, "--mode", mode, "--runs", "1", "--seed", "0", "--out", str(out))

@@ -177,7 +177,9 @@ class Conductor:
             if final:
                 self._record_frame(frames, frame, statuses, telemetry_key)
                 break
-            controls = self._collect_controls(scenario, failed)
+            # Agents set up their policy on step 0 (a MARL agent imports torch then): wait longer for it.
+            timeout_s = self._start_timeout_s if step == 0 else self._control_timeout_s
+            controls = self._collect_controls(scenario, failed, timeout_s)
             statuses.update({vid: c.status for vid, c in controls.items()})
             self._record_frame(frames, frame, statuses, telemetry_key)
             requests = []
@@ -225,9 +227,9 @@ class Conductor:
         self._session.put(key, frame.model_dump_json(exclude_none=True),
                           congestion_control=zenoh.CongestionControl.BLOCK)
 
-    def _collect_controls(self, scenario: ScenarioSpec, failed: set[str]) -> dict[str, Control]:
+    def _collect_controls(self, scenario: ScenarioSpec, failed: set[str], timeout_s: float) -> dict[str, Control]:
         """Wait for the control of every live, non-failed vehicle for the armed step."""
-        deadline = time.monotonic() + self._control_timeout_s
+        deadline = time.monotonic() + timeout_s
         with self._cond:
             while True:
                 expected = {v.vehicle_id for v in scenario.vehicles} - failed

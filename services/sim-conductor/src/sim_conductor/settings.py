@@ -8,7 +8,7 @@ from mindcavs_proto.settings import ZenohSettings
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
-BUILT_MODES = ("ia", "fcfs", "mind")
+BUILT_MODES = ("ia", "fcfs", "marl", "mind")
 ALL_MODES = ("ia", "fcfs", "marl", "mind")
 
 
