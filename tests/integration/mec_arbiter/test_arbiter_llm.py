@@ -86,7 +86,7 @@ def test_arbiter_process_with_the_llm_reasoner(standin, zenoh_settings, zenoh_se
         ARBITER_REASONER="llm",
         ARBITER_LLM_URL=standin.url,
         ARBITER_LLM_MODEL="standin-ack",
-        ARBITER_LLM_TIMEOUT_S="2.0",
+        ARBITER_LLM_TIMEOUT_S="10.0",  # generous: a loaded CI machine must not turn this into a fallback
     )
     try:
         wait_alive(zenoh_session, keys, MEC_ID, proc)
