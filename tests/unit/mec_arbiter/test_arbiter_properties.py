@@ -5,6 +5,8 @@ every vehicle with the world's controller at its own 20 Hz substep (a = clip((v*
 Euler), tracks lane changes as "both lanes for LANE_CHANGE_S" and checks every substep with the
 thresholds WITHOUT the arbiter's model margin: same lane |ds| >= d_safe, same-lane centre distance >=
 length + headway x follower speed, Euclidean centre distance (closest lateral point) >= d_safe.
+A lane change's curved path leaves the vehicle 7.7 m^2/s / v behind a straight-driving model (measured in the
+world, docs/arbitration.md); the checker applies that measured lag too, or it would flag a gap the world keeps.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
 from mindcavs_proto import LANE_CHANGE_S, ActivePlan, Plan, PlanPrimitive, RoadSpec, RunInfo, ScenarioSpec
 
 DT, H, TAU, A_MAX, W = 0.1, 0.05, 0.6, 6.0, 4.0
+PATH_LAG_M2PS, PATH_LAG_TAU_S = 7.7, 0.3  # measured in the world for 4 m lanes
 D_SAFE, LENGTH, HEADWAY = 5.0, 5.0, 0.8
 ROAD = RoadSpec(lanes_count=4, speed_limit_mps=13.8889)
 SPEC = ScenarioSpec.model_validate(
@@ -52,6 +55,7 @@ def simulate(plan: Plan | None, x: float, lane: int, v: float, t0: float, t_end:
     # the controller tracks the plan until its last primitive and its last lane change are over; after
     # that the prediction goes on at constant speed
     active_until = max([b1 for _, b1, _ in bounds] + [round(end / DT) for _, end, _, _ in changes] + [0])
+    speed_at_change: dict[float, float] = {}
     for k in range(n + 1):
         t = t0 + k * H
         step = math.floor(t / DT + 1e-9)
@@ -63,7 +67,12 @@ def simulate(plan: Plan | None, x: float, lane: int, v: float, t0: float, t_end:
         for begin, end, a, b in changes:
             if begin - 1e-9 <= t < end - 1e-9:
                 lo, hi = min(a, b), max(a, b)
-        out.append((t, x, v, lo, hi))
+        lag = 0.0
+        for begin, _end, _a, _b in changes:
+            if t >= begin - 1e-9:
+                v_begin = speed_at_change.setdefault(begin, v)
+                lag += PATH_LAG_M2PS / max(v_begin, 1.0) * (1.0 - math.exp(-(t - begin) / PATH_LAG_TAU_S))
+        out.append((t, x - lag, v, lo, hi))
         a = 0.0
         if plan is not None and step < active_until:
             target = next((s for b0, b1, s in bounds if b0 <= step < b1), bounds[-1][2])
@@ -126,7 +135,7 @@ def worlds(draw):
 
 
 @settings(
-    max_examples=150,
+    max_examples=600,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.filter_too_much],
     derandomize=True,
