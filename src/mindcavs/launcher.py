@@ -24,6 +24,7 @@ from .supervisor import ServiceSpec, Supervisor, python_module
 
 log = logging.getLogger("mindcavs")
 BUILT_MODES = ("ia", "fcfs", "marl", "mind")
+BRIDGE_STOP_GRACE_S = 20.0  # > the bridge's own drain bound (rerun_bridge.node.STOP_DRAIN_MAX_S)
 
 
 class LaunchError(RuntimeError):
@@ -136,6 +137,8 @@ def run_stack(
                             f"sim-conductor exited with code {code}:\n{sup.log_tail('sim-conductor', 25)}"
                         )
                     sup.forget("sim-conductor")
+            # The bridge first, while the router still delivers: it finishes the recordings of what was sent.
+            sup.stop("rerun-bridge", grace_s=BRIDGE_STOP_GRACE_S)
     results = json.loads(results_path.read_text(encoding="utf-8"))
     results["runs"] = [r for r in results["runs"] if r["run_id"] in wanted_ids]
     return results

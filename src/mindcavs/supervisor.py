@@ -118,6 +118,19 @@ class Supervisor:
         """Stop supervising a process that has ended normally."""
         self._running.pop(name, None)
 
+    def stop(self, name: str, grace_s: float) -> None:
+        """SIGTERM one child and wait up to `grace_s` for it (SIGKILL after that); no-op if it is not running."""
+        running = self._running.pop(name, None)
+        if running is None or running.process.poll() is not None:
+            return
+        running.process.send_signal(signal.SIGTERM)
+        try:
+            running.process.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            self._report(f"{name} did not stop within {grace_s:.0f} s; killed", None)
+            running.process.kill()
+            running.process.wait()
+
     def stop_all(self, grace_s: float = 5.0) -> None:
         """SIGTERM every child (newest first), wait up to `grace_s`, then SIGKILL what is left."""
         running = list(self._running.values())[::-1]

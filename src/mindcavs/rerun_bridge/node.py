@@ -6,7 +6,8 @@ callbacks only put decoded messages on a queue; one worker (the main thread) doe
 A run starts with the Tick that carries `run` (step 0) and ends with its final Tick. Its recording is
 closed when the conductor's RunResult for it arrives (published after the arbiter has answered for every
 decision of the run, so the audit records decided on the final tick are in), `--linger-s` seconds after
-the final tick if no RunResult comes, at SIGTERM / SIGINT, or when the same run id starts again.
+the final tick if no RunResult comes, at SIGTERM / SIGINT (after recording what is still arriving for
+open runs, bounded), or when the same run id starts again.
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ SERVICE_NAME = "rerun-bridge"  # liveliness service name, declared only once pro
 DEFAULT_LINGER_S = 10.0  # [s] wall time a finished run's recording waits for its RunResult before closing
 DEFAULT_SPAWN_PORT = 9876
 DEFAULT_NICENESS = 10  # the bridge yields the CPU to the simulation's processes
+# At SIGTERM a niced bridge may still be behind the wire: it keeps recording until every open run has
+# ended, or nothing arrived for STOP_DRAIN_IDLE_S (a run cut off mid-way never ends), or STOP_DRAIN_MAX_S.
+STOP_DRAIN_IDLE_S = 1.0
+STOP_DRAIN_MAX_S = 10.0
 STREAM_FLUSH_TIMEOUT_S = 3.0  # [s] bound on waiting for a viewer when closing a streamed recording
 _STOP = object()
 
@@ -347,10 +352,10 @@ def run_bridge(
                 _handle(bridge, message)
                 bridge.expire()
             restore_priority()
-            # Whatever already arrived still goes into the recordings.
-            while True:
+            drain_until = time.monotonic() + STOP_DRAIN_MAX_S
+            while bridge.open_runs and (left_s := drain_until - time.monotonic()) > 0:
                 try:
-                    message = events.get_nowait()
+                    message = events.get(timeout=min(STOP_DRAIN_IDLE_S, left_s))
                 except queue.Empty:
                     break
                 if message is not _STOP:
