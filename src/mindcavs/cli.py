@@ -16,7 +16,15 @@ from rich.console import Console
 from rich.table import Table
 
 from .commands import register_all
-from .launcher import BUILT_MODES, Experiment, LaunchError, install_sigterm_as_interrupt, plan_launch, run_stack
+from .launcher import (
+    BUILT_MODES,
+    Experiment,
+    LaunchError,
+    install_sigterm_as_interrupt,
+    plan_launch,
+    run_stack,
+    serve_stack,
+)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 console = Console()
@@ -72,6 +80,30 @@ def run(
     recording = f" · recording: {out}/<run_id>/recording.rrd" if rerun == "save" else ""
     console.print(f"Results: {out / 'results.json'} · telemetry: {out}/<run_id>/telemetry.jsonl{recording} · "
                   f"logs: {out}/logs/")
+
+
+@app.command()
+def serve(
+    out: Annotated[Path, typer.Option(help="a `mindcavs run` output folder; its audit.sqlite")] = Path("runs"),
+    db: Annotated[str | None, typer.Option(help="audit store URL instead (sqlite:///…, postgresql…)")] = None,
+    api_port: Annotated[int | None, typer.Option(min=1, max=65535, help="API port (default: a free one)")] = None,
+    token: Annotated[str | None, typer.Option(help="admin token (default: a fresh one, printed)")] = None,
+    read_token: Annotated[str, typer.Option(help="also accept this read-only token")] = "",
+) -> None:
+    """Serve the audit API on a finished run's store (with an arbiter for /replay) until Ctrl-C."""
+    logging.basicConfig(level=logging.WARNING)
+    store = out / "audit.sqlite"
+    if db is None and not store.is_file():
+        _fail(f"no audit store at {store}; run `mindcavs run --out {out}` first or pass --db URL")
+    install_sigterm_as_interrupt()
+    plan = plan_launch([], out, api_port=api_port, database_url=db, api_token=token or secrets.token_urlsafe(16),
+                       read_token=read_token)
+    try:
+        serve_stack(plan, out, console)
+    except LaunchError as exc:
+        _fail(str(exc), code=1)
+    except KeyboardInterrupt:
+        console.print("stopped; every process has been stopped")
 
 
 def results_table(runs: list[dict[str, Any]]) -> Table:

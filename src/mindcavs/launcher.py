@@ -10,6 +10,8 @@ import logging
 import signal
 import socket
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,15 +49,16 @@ class LaunchPlan:
 def plan_launch(
     experiments: list[Experiment], out_dir: Path, *, region: str = "local", router_port: int | None = None,
     api_port: int | None = None, database_url: str | None = None, resume: bool = False, rerun: str = "off",
-    api_token: str = "",
+    api_token: str = "", read_token: str = "",
 ) -> LaunchPlan:
     """Decide the processes and their environment from the stack spec that compose.yaml follows too.
 
     `rerun` other than "off" adds the Rerun bridge (a local observer on the wire, not part of the stack
     compose runs): save | spawn | connect=HOST:PORT.
     """
+    tokens = [f"{api_token}:admin"] * bool(api_token) + [f"{read_token}:read"] * bool(read_token)
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
-                      api_tokens=f"{api_token}:admin" if api_token else "")
+                      api_tokens=",".join(tokens))
     stack = build_stack(experiments, site, region=region, resume=resume)
     services, waits = stack.process_specs(), stack.waits_for
     if rerun != "off":
@@ -88,15 +91,11 @@ def _raise_if_dead(sup: Supervisor, console: Console) -> None:
         raise LaunchError(f"{name} exited with code {code} during start-up:\n{sup.log_tail(name)}")
 
 
-def run_stack(
-    plan: LaunchPlan, experiments: list[Experiment], out_dir: Path, console: Console, *,
-    start_timeout_s: float = 60.0,
-) -> dict[str, Any]:
-    """Start everything, run every experiment, tear everything down; return results.json for these runs."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    results_path = out_dir / "results.json"
-    wanted_ids = [rid for e in experiments for rid in e.run_ids]
-    previous_mtime = results_path.stat().st_mtime_ns if results_path.exists() else None
+@contextmanager
+def started_stack(
+    plan: LaunchPlan, out_dir: Path, console: Console, *, start_timeout_s: float = 60.0,
+) -> Iterator[Supervisor]:
+    """Start the router and every long-running service, wait for their liveliness; stop them all on exit."""
     with Supervisor(out_dir / "logs") as sup:
         router, *others = plan.services
         sup.start(router)
@@ -119,29 +118,52 @@ def run_stack(
             console.print(f"All services alive. Audit API: [bold]{plan.api_url}[/] (docs at {plan.api_url}/docs)")
             if plan.api_token:
                 console.print(f"[dim]API token (admin): Authorization: Bearer {plan.api_token}[/]")
-            reported: set[str] = set()
-            with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                          TimeElapsedColumn(), console=console, transient=False) as progress:
-                task = progress.add_task("runs", total=len(wanted_ids))
-                for experiment, conductor in zip(experiments, plan.conductors, strict=True):
-                    progress.update(task, description=f"{experiment.scenario.name} · {experiment.mode}")
-                    sup.start(conductor)
-                    console.print(f"[dim]sim-conductor pid={sup.pid('sim-conductor')}[/]")
-                    while (code := sup.wait_exit("sim-conductor")) is None:
-                        progress.update(task, completed=_count_done(results_path, wanted_ids, previous_mtime))
-                        _report_deaths(sup, console, reported)
-                        time.sleep(0.1)
+            yield sup
+
+
+def run_stack(
+    plan: LaunchPlan, experiments: list[Experiment], out_dir: Path, console: Console, *,
+    start_timeout_s: float = 60.0,
+) -> dict[str, Any]:
+    """Start everything, run every experiment, tear everything down; return results.json for these runs."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results_path = out_dir / "results.json"
+    wanted_ids = [rid for e in experiments for rid in e.run_ids]
+    previous_mtime = results_path.stat().st_mtime_ns if results_path.exists() else None
+    with started_stack(plan, out_dir, console, start_timeout_s=start_timeout_s) as sup:
+        reported: set[str] = set()
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), console=console, transient=False) as progress:
+            task = progress.add_task("runs", total=len(wanted_ids))
+            for experiment, conductor in zip(experiments, plan.conductors, strict=True):
+                progress.update(task, description=f"{experiment.scenario.name} · {experiment.mode}")
+                sup.start(conductor)
+                console.print(f"[dim]sim-conductor pid={sup.pid('sim-conductor')}[/]")
+                while (code := sup.wait_exit("sim-conductor")) is None:
                     progress.update(task, completed=_count_done(results_path, wanted_ids, previous_mtime))
-                    if code != 0:
-                        raise LaunchError(
-                            f"sim-conductor exited with code {code}:\n{sup.log_tail('sim-conductor', 25)}"
-                        )
-                    sup.forget("sim-conductor")
-            # The bridge first, while the router still delivers: it finishes the recordings of what was sent.
-            sup.stop("rerun-bridge", grace_s=BRIDGE_STOP_GRACE_S)
+                    _report_deaths(sup, console, reported)
+                    time.sleep(0.1)
+                progress.update(task, completed=_count_done(results_path, wanted_ids, previous_mtime))
+                if code != 0:
+                    raise LaunchError(
+                        f"sim-conductor exited with code {code}:\n{sup.log_tail('sim-conductor', 25)}"
+                    )
+                sup.forget("sim-conductor")
+        # The bridge first, while the router still delivers: it finishes the recordings of what was sent.
+        sup.stop("rerun-bridge", grace_s=BRIDGE_STOP_GRACE_S)
     results = json.loads(results_path.read_text(encoding="utf-8"))
     results["runs"] = [r for r in results["runs"] if r["run_id"] in wanted_ids]
     return results
+
+
+def serve_stack(plan: LaunchPlan, out_dir: Path, console: Console, *, start_timeout_s: float = 60.0) -> None:
+    """Start the audit API (and the arbiter, which /replay asks) on a recorded store; serve until interrupted."""
+    with started_stack(plan, out_dir, console, start_timeout_s=start_timeout_s) as sup:
+        console.print("Serving; Ctrl-C stops.")
+        reported: set[str] = set()
+        while True:
+            _report_deaths(sup, console, reported)
+            time.sleep(0.2)
 
 
 def _report_deaths(sup: Supervisor, console: Console, reported: set[str]) -> None:

@@ -1,8 +1,10 @@
-"""Forensics end to end: record an S2 mind run, then ask the audit API to verify and replay it (real arbiter)."""
+"""Forensics end to end: record an S2 mind run, then `mindcavs serve` its store and ask the audit API to verify
+and replay it (the real arbiter re-decides), with token scopes; nothing is left running afterwards."""
 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -14,53 +16,55 @@ import pytest
 
 pytestmark = pytest.mark.e2e
 BIN = Path(sys.executable).parent
+ENV = {**os.environ, "COLUMNS": "200", "NO_COLOR": "1"}
 
 
-def _start(argv: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
-    with log.open("wb") as fh:
-        return subprocess.Popen(argv, env={**os.environ, **env}, stdout=fh, stderr=subprocess.STDOUT)
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
 
 
-def test_verify_and_replay_a_recorded_s2_run(tmp_path, free_port):
+def _read_until(proc: subprocess.Popen[str], marker: str, timeout_s: float = 90) -> str:
+    seen = ""
+    deadline = time.monotonic() + timeout_s
+    while marker not in seen:
+        assert time.monotonic() < deadline, f"no {marker!r} in:\n{seen}"
+        line = proc.stdout.readline()
+        assert line, f"serve ended before {marker!r}:\n{seen}"
+        seen += line
+    return seen
+
+
+def test_serve_verifies_and_replays_a_recorded_s2_run(tmp_path, free_port):
     out = tmp_path / "s2"
     proc = subprocess.run([str(BIN / "mindcavs"), "run", "--scenario", "S2", "--mode", "mind", "--rerun", "off",
-                           "--out", str(out)], capture_output=True, text=True, timeout=240)
+                           "--out", str(out)], capture_output=True, text=True, timeout=240, env=ENV)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    endpoint, api_port = f"tcp/127.0.0.1:{free_port()}", free_port()
-    zenoh = {"AUDIT_ZENOH_CONNECT": endpoint, "ARBITER_ZENOH_CONNECT": endpoint}
-    procs = [_start([sys.executable, "-m", "mindcavs.router", "--listen", endpoint], {}, tmp_path / "router.log")]
+    api_port = free_port()
+    serve = subprocess.Popen([str(BIN / "mindcavs"), "serve", "--out", str(out), "--api-port", str(api_port),
+                              "--read-token", "r"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             env=ENV)
     try:
-        time.sleep(0.5)
-        procs.append(_start([sys.executable, "-m", "mec_arbiter"], {**zenoh, "ARBITER_STATE_DIR": str(tmp_path / "st")},
-                            tmp_path / "arbiter.log"))
-        procs.append(_start([sys.executable, "-m", "cloud_audit"], {
-            **zenoh, "AUDIT_DATABASE_URL": f"sqlite:///{out / 'audit.sqlite'}", "AUDIT_API_PORT": str(api_port),
-            "AUDIT_API_TOKENS": "r:read,a:admin"}, tmp_path / "audit.log"))
+        seen = _read_until(serve, "Serving")
+        pids = {n: int(p) for n, p in re.findall(r"([\w-]+)=(\d+)", seen.split("processes:", 1)[1].split("\n")[0])}
+        assert {"router", "cloud-audit", "mec-arbiter"} <= set(pids), seen
+        admin_token = re.search(r"Bearer (\S+)", seen).group(1)
         base = f"http://127.0.0.1:{api_port}"
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{base}/health", headers={"Authorization": "Bearer r"}).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert time.monotonic() < deadline, (tmp_path / "audit.log").read_text()
-            time.sleep(0.2)
-        read, admin = {"Authorization": "Bearer r"}, {"Authorization": "Bearer a"}
+        assert base in seen
+        read, admin = {"Authorization": "Bearer r"}, {"Authorization": f"Bearer {admin_token}"}
         assert httpx.get(f"{base}/runs").status_code == 401
+        assert "S2-mind-s0" in {r["run_id"] for r in httpx.get(f"{base}/runs", headers=read).json()}
         verify = httpx.get(f"{base}/runs/S2-mind-s0/verify", headers=read).json()
         assert verify["ok"] and verify["records"] >= 2 and verify["first_bad_seq"] is None
         assert httpx.post(f"{base}/runs/S2-mind-s0/replay", headers=read).status_code == 403
-        time.sleep(1.0)  # the arbiter's replay queryable is declared before its liveliness; give it a moment
         replay = httpx.post(f"{base}/runs/S2-mind-s0/replay", headers=admin, timeout=60).json()
         assert replay["total"] == verify["records"] and replay["matched"] == replay["total"], replay
         assert replay["mismatches"] == []
     finally:
-        for p in reversed(procs):
-            p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                assert p.wait(timeout=15) == 0
-            except subprocess.TimeoutExpired:
-                p.kill()
-                raise
+        serve.send_signal(signal.SIGINT)
+        rest, _ = serve.communicate(timeout=30)
+    assert serve.returncode == 0, rest
+    assert not [n for n, pid in pids.items() if _alive(pid)]
