@@ -132,23 +132,28 @@ class Supervisor:
             running.process.wait()
 
     def stop_all(self, grace_s: float = 5.0) -> None:
-        """SIGTERM every child (newest first), wait up to `grace_s`, then SIGKILL what is left."""
-        running = list(self._running.values())[::-1]
-        for r in running:
-            if r.process.poll() is None:
-                try:
-                    r.process.send_signal(signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-        deadline = time.monotonic() + grace_s
-        for r in running:
-            try:
-                r.process.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                self._report(f"{r.spec.name} did not stop within {grace_s:.0f} s; killed", None)
-                r.process.kill()
-                r.process.wait()
+        """SIGTERM every child (newest first), wait up to `grace_s`, then SIGKILL what is left.
+
+        The oldest child (the router everything talks through) goes last, once the others have stopped:
+        services flush on SIGTERM (cloud-audit stores what it has received) and need the wire up for that.
+        """
+        running = list(self._running.values())
         self._running.clear()
+        for phase in (running[1:][::-1], running[:1]):
+            for r in phase:
+                if r.process.poll() is None:
+                    try:
+                        r.process.send_signal(signal.SIGTERM)
+                    except ProcessLookupError:
+                        pass
+            deadline = time.monotonic() + grace_s
+            for r in phase:
+                try:
+                    r.process.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self._report(f"{r.spec.name} did not stop within {grace_s:.0f} s; killed", None)
+                    r.process.kill()
+                    r.process.wait()
 
     def _report(self, message: str, on_event: Callable[[str], None] | None) -> None:
         self.events.append(message)

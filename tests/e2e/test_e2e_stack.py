@@ -182,3 +182,40 @@ def test_evaluate_writes_table_figures_report_and_resumes(tmp_path):
     again = run_mindcavs("evaluate", "--runs", "2", "--out", str(out), timeout_s=600)
     assert again.returncode == 0, again.stdout + again.stderr
     assert telemetry.stat().st_mtime_ns == before  # kept, not redone
+
+
+def _audit_rows(db: Path) -> list[tuple[str, str, int]]:
+    import sqlite3
+
+    with sqlite3.connect(db) as conn:
+        return conn.execute("SELECT run_id, mec_id, seq FROM audit_records").fetchall()
+
+
+def test_killed_audit_service_loses_no_record(tmp_path):
+    """SIGKILL cloud-audit mid-run: it is restarted, the arbiter resends what was not acknowledged, and the
+    store ends with every decision of every run exactly once and an intact chain."""
+    out = tmp_path / "audit-kill"
+    proc = _start_launcher(out, "--scenario", "S2", "--mode", "mind", "--runs", "6", "--rerun", "off")
+    seen = _read_until(proc, "sim-conductor pid=")
+    pids = parse_pids(seen)
+    time.sleep(0.8)  # into the runs: decisions are being made and published
+    os.kill(pids["cloud-audit"], signal.SIGKILL)
+    rest, _ = proc.communicate(timeout=180)
+    assert proc.returncode == 0, seen + rest
+    assert "cloud-audit exited" in rest and "restarting" in rest
+    decided = sum(sum(r["decisions"].values()) for r in read_results(out)["runs"])
+    assert decided >= 6 * 2  # S2 in mind mode: two decisions per run
+    rows = _audit_rows(out / "audit.sqlite")
+    assert len(rows) == len(set(rows)) == decided
+    seqs = sorted(seq for _, _, seq in rows)
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # no gap in the chain
+    from cloud_audit.store import AuditStore
+
+    store = AuditStore(f"sqlite:///{out / 'audit.sqlite'}", migrate_schema=False)
+    try:
+        for run_id in {r for r, _, _ in rows}:
+            report = store.verify_run(run_id)
+            assert report.ok and not report.missing, (run_id, report)
+    finally:
+        store.close()
+    assert not [n for n, pid in pids.items() if alive(pid)]

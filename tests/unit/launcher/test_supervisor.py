@@ -38,3 +38,23 @@ def test_stop_kills_a_service_that_ignores_sigterm_after_the_grace(tmp_path):
         sup.stop("stubborn", grace_s=0.5)
         assert time.monotonic() - started >= 0.5
         assert any("stubborn did not stop within" in e for e in sup.events)
+
+
+def test_stop_all_stops_the_oldest_child_last(tmp_path):
+    # each child appends its name to a shared file when SIGTERM arrives, after its flush time (the router has
+    # none: stopped together with the others, it would be first)
+    order = tmp_path / "order.txt"
+    child = ("import signal, sys, time\n"
+             "def bye(*_):\n"
+             "    time.sleep(float(sys.argv[2]))\n"
+             f"    open({str(order)!r}, 'a').write(sys.argv[1] + '\\n'); sys.exit(0)\n"
+             "signal.signal(signal.SIGTERM, bye)\n"
+             "print('ready', flush=True)\n"
+             "time.sleep(60)\n")
+    with Supervisor(tmp_path) as sup:
+        for name, flush_s in (("router", "0"), ("audit", "0.3"), ("agent", "0.3")):
+            sup.start(ServiceSpec(name, [sys.executable, "-c", child, name, flush_s]))
+        for name in ("router", "audit", "agent"):
+            _wait_ready(tmp_path / f"{name}.log")
+    lines = order.read_text().split()
+    assert sorted(lines) == ["agent", "audit", "router"] and lines[-1] == "router"
