@@ -1,13 +1,18 @@
 """Golden decisions: a fixed, seeded set of batches decided by the arbiter, to prove an optimisation changes nothing.
 
-`python tests/unit/mec_arbiter/golden.py` rewrites `golden_decisions.jsonl` from the current implementation;
+`python tests/unit/mec_arbiter/golden.py` rewrites `data/golden_decisions.jsonl` from the current implementation;
 do that only when a decision is *meant* to change (and say why in the commit). The cases mix what a run
 produces (keep lane, speed changes, one and several lane changes, exits, emergencies, several requests of
-one step, plans of D started earlier) with malformed and infeasible plans, in mind and FCFS mode.
+one step, plans of D started earlier) with malformed and infeasible plans, in mind and FCFS mode, plus the
+workload of `mindcavs bench arbiter` (a new vehicle among 10/50/200 planned ones asking for 1-3 lane changes).
+Each row holds the decision (kind, approved plan, effective step, rationale, verdict) and the audit record's
+`context` and `replay` fields: how many plans and BSMs they hold and a SHA-256 of their canonical JSON (the
+whole fields, so the file stays small while any change in them shows).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import sys
@@ -16,10 +21,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
+from mec_arbiter.domain import Arbiter, ArbiterLimits, Outcome, RulesReasoner
 from mindcavs_proto import (
     BSM,
     ActivePlan,
+    AuditRecord,
     Intent,
     IntentRequest,
     Observation,
@@ -31,7 +37,10 @@ from mindcavs_proto import (
     Tick,
 )
 
-GOLDEN = Path(__file__).with_name("golden_decisions.jsonl")
+GOLDEN = Path(__file__).with_name("data") / "golden_decisions.jsonl"
+# the same for every row: left out of the file to keep it small (`_row` checks them on the live decisions)
+CONSTANT_FIELDS = {"mec_id": "golden", "schema_version": 1, "reasoner": "rules"}
+DIGEST_HEX = 32  # 128 bits of SHA-256: enough to tell any two versions apart
 DT_S = 0.1
 LIMIT_MPS = 13.8889
 SCENE = SceneGrid(cell_length_m=5.0, behind_m=50.0, ahead_m=50.0, rows=("....E....",) * 4)
@@ -129,8 +138,7 @@ def traffic_case(
         vs.append(float(np.clip(lane_v[ln] + rng.normal(0.0, 0.6), 0.0, LIMIT_MPS)))
     spec = _spec(name, lanes, xs, vs, exit_at)
     run = RunInfo(run_id=name, scenario=spec, mode=mode, seed=seed)
-    arb = Arbiter("golden", RulesReasoner(), ArbiterLimits(), "golden", keep_replay=False)
-    arb.start_run(run)
+    arb = _arbiter(run)
     exit_lane = spec.road.exit_lane
 
     def state(i: int, step: int) -> tuple[int, float, float]:
@@ -204,7 +212,129 @@ def traffic_case(
                 )
             )
         for outcome in arb.decide_iter(requests, decided_step=step):
-            yield {"case": name, "decision": outcome.decision.model_dump(mode="json")}
+            yield _row(name, arb, outcome)
+
+
+def _arbiter(run: RunInfo) -> Arbiter:
+    arb = Arbiter("golden", RulesReasoner(), ArbiterLimits(), "golden", keep_replay=True, wall_clock=lambda: 0.0)
+    arb.start_run(run)
+    return arb
+
+
+def canonical(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def audit_fields(record: AuditRecord) -> dict[str, Any]:
+    """What a decision's audit record was taken against: D (`context`) and the replay context, as compared."""
+    context = [p.model_dump(mode="json") for p in record.context]
+    replay = record.replay.model_dump(mode="json") if record.replay is not None else None
+    return {
+        "context_plans": len(context),
+        "replay_bsms": len(replay["bsms"]) if replay else None,
+        "sha256": digest({"context": context, "replay": replay}),
+    }
+
+
+def digest(value: Any) -> str:
+    return hashlib.sha256(canonical(value).encode()).hexdigest()[:DIGEST_HEX]
+
+
+def _row(case: str, arb: Arbiter, outcome: Outcome) -> dict[str, Any]:
+    decision = outcome.decision.model_dump(mode="json")
+    for field, value in CONSTANT_FIELDS.items():
+        assert decision.pop(field) == value, field
+    assert decision.pop("run_id") == case
+    assert decision.pop("vehicle_id") == outcome.request.vehicle_id
+    # the reasons are (nearly) the rationale's text again: kept as a digest, the rationale shows them
+    verdict = decision["verdict"]
+    verdict["reasons_sha256"] = digest(verdict.pop("reasons"))
+    record = arb.seal(outcome)  # in decision order, as the node does
+    return {"case": case, "decision": decision, "audit": audit_fields(record), "record": record}
+
+
+BENCH_SPEED_MPS = 11.1111
+
+
+def bench_case(name: str, n_plans: int, samples: int, seed: int) -> Iterator[dict[str, Any]]:
+    """The workload of `mindcavs bench arbiter`'s compute part (copied, so the benchmark may change freely)."""
+    vehicles = [
+        {
+            "vehicle_id": f"V{i}",
+            "lane": 1 + i % 4,
+            "x_m": 20.0 + 40.0 * (i // 4) + 7.0 * (i % 4),
+            "speed_mps": BENCH_SPEED_MPS,
+            "goal": "keep lane",
+        }
+        for i in range(n_plans)
+    ]
+    spec = ScenarioSpec.model_validate(
+        {"name": name, "road": {"lanes_count": 4, "length_m": 20_000.0}, "vehicles": vehicles, "timeout_s": 600.0}
+    )
+    run = RunInfo(run_id=name, scenario=spec, mode="mind", seed=seed)
+    arb = _arbiter(run)
+    rng = np.random.default_rng(seed)
+    arb.on_tick(
+        Tick(
+            run_id=name,
+            step=1,
+            sim_time_s=0.1,
+            bsms=tuple(_bsm(v.vehicle_id, v.lane, v.x_m, v.speed_mps, 1) for v in spec.vehicles),
+        )
+    )
+    for v in spec.vehicles:
+        target = int(np.clip(v.lane + rng.choice([-1, 0, 0, 1]), 1, 4))
+        active = ActivePlan(
+            vehicle_id=v.vehicle_id,
+            request_id=f"{v.vehicle_id}-0",
+            plan=Plan(
+                primitives=(
+                    PlanPrimitive(target_lane=target, speed_mps=BENCH_SPEED_MPS, hold_s=2.5),
+                    PlanPrimitive(target_lane=target, speed_mps=BENCH_SPEED_MPS, hold_s=5.0),
+                )
+            ),
+            start_step=1,
+            start_sim_time_s=0.1,
+            start_x_m=v.x_m,
+            start_lane=v.lane,
+            start_speed_mps=v.speed_mps,
+        )
+        arb._restore_plan(active, end_step=1 + 75)  # noqa: SLF001
+    x_max = max(v.x_m for v in spec.vehicles)
+    for i in range(samples):
+        lane = int(rng.integers(1, 5))
+        goal = int(rng.integers(1, 5))
+        if goal == lane:
+            goal = lane % 4 + 1
+        step = 1 if goal > lane else -1
+        lanes = list(range(lane + step, goal + step, step))
+        x = float(rng.uniform(20.0, x_max))
+        prims = [PlanPrimitive(target_lane=ln, speed_mps=BENCH_SPEED_MPS, hold_s=2.5) for ln in lanes]
+        prims.append(PlanPrimitive(target_lane=lanes[-1], speed_mps=BENCH_SPEED_MPS, hold_s=2.0))
+        the_plan = Plan(primitives=tuple(prims))
+        request = IntentRequest(
+            request_id=f"R-{i}",
+            run_id=name,
+            vehicle_id="R",
+            step=0,
+            sim_time_s=0.0,
+            intent=Intent(goal="keep lane", maneuver="multi_lane_change", horizon_s=the_plan.duration_s),
+            plan=the_plan,
+            observation=Observation(
+                vehicle_id="R",
+                step=0,
+                sim_time_s=0.0,
+                x_m=x,
+                y_m=(lane - 1) * 4.0,
+                heading_rad=0.0,
+                speed_mps=BENCH_SPEED_MPS,
+                lane=lane,
+                scene=SceneGrid(cell_length_m=5.0, behind_m=50.0, ahead_m=50.0, rows=("....",) * 4),
+            ),
+        )
+        for outcome in arb.decide_iter([request], decided_step=1):
+            yield _row(name, arb, outcome)
+        arb.db.drop_vehicle("R")
 
 
 CASES = (
@@ -221,17 +351,26 @@ CASES = (
 )
 
 
-def generate() -> list[dict[str, Any]]:
-    """Every golden decision, in order."""
+BENCH_CASES = (("b-10", 10, 12, 11), ("b-50", 50, 26, 12), ("b-200", 200, 26, 13))
+
+
+def generate(with_records: bool = False) -> list[dict[str, Any]]:
+    """Every golden decision, in order (`with_records`: each row also holds its sealed AuditRecord)."""
     out: list[dict[str, Any]] = []
     for case in CASES:
         out.extend(traffic_case(*case))
+    for bench in BENCH_CASES:
+        out.extend(bench_case(*bench))
+    if not with_records:
+        for row in out:
+            del row["record"]
     return out
 
 
 def write(path: Path = GOLDEN) -> int:
     rows = generate()
-    path.write_text("".join(json.dumps(r, sort_keys=True, separators=(",", ":")) + "\n" for r in rows))
+    path.parent.mkdir(exist_ok=True)
+    path.write_text("".join(canonical(r) + "\n" for r in rows))
     return len(rows)
 
 
