@@ -133,6 +133,13 @@ def _read_until(proc: subprocess.Popen[str], marker: str, timeout_s: float = 60)
     return seen
 
 
+def _wait_for_frames(path: Path, frames: int, timeout_s: float = 60) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not path.exists() or path.read_text().count("\n") < frames:
+        assert time.monotonic() < deadline, f"{path} did not reach {frames} frames"
+        time.sleep(0.01)
+
+
 def test_ctrl_c_tears_everything_down(tmp_path):
     proc = _start_launcher(tmp_path / "int", "--scenario", "S3", "--mode", "mind")
     seen = _read_until(proc, "All services alive")
@@ -144,13 +151,22 @@ def test_ctrl_c_tears_everything_down(tmp_path):
 
 
 def test_killed_arbiter_is_restarted_and_the_run_finishes(tmp_path):
-    proc = _start_launcher(tmp_path / "kill", "--scenario", "S3", "--mode", "mind")
-    seen = _read_until(proc, "All services alive")
+    """SIGKILL the arbiter mid-run: vehicles fall back (visible in telemetry), nobody comes closer than d_safe,
+    the arbiter is restarted and every run still ends cleanly."""
+    out = tmp_path / "kill"
+    proc = _start_launcher(out, "--scenario", "S3", "--mode", "mind", "--runs", "3", "--rerun", "off")
+    seen = _read_until(proc, "sim-conductor pid=")
     pids = parse_pids(seen)
+    _wait_for_frames(out / "S3-mind-s0" / "telemetry.jsonl", 20)  # the first run is under way
     os.kill(pids["mec-arbiter"], signal.SIGKILL)
-    rest, _ = proc.communicate(timeout=120)
+    rest, _ = proc.communicate(timeout=180)
     assert proc.returncode == 0, seen + rest
     assert "mec-arbiter exited" in rest and "restarting" in rest
+    runs = read_results(out)["runs"]
+    assert len(runs) == 3 and all(r["gap_violations"] == 0 for r in runs), runs
+    statuses = {v.get("status") for r in runs for f in read_frames(Path(r["dir"]) / "telemetry.jsonl")
+                for v in f["vehicles"]}
+    assert "fallback" in statuses, statuses
     assert not [n for n, pid in pids.items() if alive(pid)]
 
 
