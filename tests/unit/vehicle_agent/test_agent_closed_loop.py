@@ -13,7 +13,7 @@ from mindcavs_proto import BSM, AckDecision, IntentRequest, ScenarioSpec, Valida
 from vehicle_agent.domain.ia import IsolatedAutonomyPolicy
 from vehicle_agent.domain.mind import MindAgent
 from vehicle_agent.domain.perception import observe
-from vehicle_agent.domain.planner import goal_lane
+from vehicle_agent.domain.planner import PLAN_HOLD_LOOKAHEAD_S, goal_lane
 from vehicle_agent.domain.safety_filter import SafetyFilter
 
 DT_S = 0.1
@@ -216,7 +216,17 @@ def test_mind_with_an_approving_arbiter_reaches_the_goal(name):
     assert reached is not None and reached < 40.0
     assert world.min_distance_m >= 5.0
     assert agents["V1"].counters.fallbacks == 0
-    assert len(arbiter.requests) == 1  # one multi-lane plan covers the whole manoeuvre
+    plans = [r.plan for r in arbiter.requests]
+    if name == "S1":
+        assert len(plans) == 1  # one multi-lane plan covers the whole manoeuvre
+    else:
+        # the exit is far: the rightmost lane is reached in one plan, the wait beside it in stages, the last
+        # stage takes the exit; no stage commits to a longer hold than the planner's lookahead
+        assert len(plans) >= 2
+        assert all(p.primitives[-1].target_lane == world.road.lanes_count for p in plans[:-1])
+        assert plans[-1].primitives[-1].target_lane == world.road.exit_lane
+        assert max(p.hold_s for plan in plans for p in plan.primitives) <= PLAN_HOLD_LOOKAHEAD_S
+    assert agents["V1"].counters.horizon_overruns == 0
     assert agents["V2"].counters.requests == 0  # keep lane: nothing to ask
 
 

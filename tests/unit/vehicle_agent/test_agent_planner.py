@@ -8,6 +8,7 @@ from mindcavs_proto import Constraints, KeepLaneGoal, ReachLaneGoal, TakeExitGoa
 from vehicle_agent.domain.lanes import LANE_CHANGE_S
 from vehicle_agent.domain.planner import (
     CRUISE_HOLD_S,
+    PLAN_HOLD_LOOKAHEAD_S,
     goal_satisfied,
     predict_primitive_starts,
     propose,
@@ -113,7 +114,8 @@ def test_satisfied_goal_and_keep_lane_give_none(mk):
 
 def test_exit_plan_ends_in_the_exit_lane_and_enters_it_only_beside_the_exit(mk):
     road = mk.road4_exit
-    obs = mk.obs("V1", mk.s1(), road)
+    # Lane 1 close enough to the exit (x 400-600 m) that the wait in the rightmost lane fits one plan
+    obs = mk.obs("V1", [mk.bsm("V1", 320.0, 1)], road)
     intent, plan = propose(TakeExitGoal(within_s=60.0), obs, road)
     assert intent.maneuver == "take_exit"
     assert plan.primitives[-1].target_lane == road.exit_lane
@@ -131,6 +133,15 @@ def test_exit_plan_ends_in_the_exit_lane_and_enters_it_only_beside_the_exit(mk):
     assert sum(p.hold_s for p in plan.primitives[: exit_index + 1]) <= 60.0
 
 
+def test_a_far_exit_is_planned_in_stages(mk):
+    road = mk.road4_exit
+    obs = mk.obs("V1", mk.s1(), road)  # Lane 1 at x = 56 m: the exit is ~30 s away
+    _, plan = propose(TakeExitGoal(within_s=60.0), obs, road)
+    assert _lane_changes(plan, 1) == [2, 3, 4]  # to the rightmost lane now ...
+    assert plan.primitives[-1].target_lane == road.lanes_count  # ... and wait there; the exit comes in a later plan
+    assert plan.primitives[-1].hold_s == pytest.approx(PLAN_HOLD_LOOKAHEAD_S)
+
+
 def test_exit_deadline_at_stake_holds_at_the_limit(mk):
     road = mk.road4_exit
     obs = mk.obs("V1", [mk.bsm("V1", 56.0, 4)], road)
@@ -138,7 +149,8 @@ def test_exit_deadline_at_stake_holds_at_the_limit(mk):
     _, hurried = propose(TakeExitGoal(within_s=30.0), obs, road)
     assert relaxed.primitives[0].speed_mps == pytest.approx(40 / 3.6)
     assert hurried.primitives[0].speed_mps == pytest.approx(road.speed_limit_mps)
-    assert hurried.duration_s < relaxed.duration_s
+    # both wait in the rightmost lane for at most one plan's lookahead (the exit is ~25-30 s away)
+    assert [p.target_lane for p in (*relaxed.primitives, *hurried.primitives)] == [road.lanes_count] * 2
 
 
 def test_exit_already_passed_gives_none(mk):

@@ -40,7 +40,11 @@ CRUISE_HOLD_S = 2.0  # [s] final primitive in the goal lane: slack for the last 
 SPEED_ADJUST_MPS = 10 / 3.6  # [m/s] how much faster/slower the ego drives to open a gap beside a neighbour
 MAX_GAP_OPEN_S = 10.0  # [s] longest gap-opening phase worth proposing; beyond it the arbiter may revise
 MIN_GAP_OPEN_S = 1.0  # [s] a gap-opening phase long enough for the speed change to be feasible
-MAX_HOLD_S = 60.0  # [s] longest wait in the rightmost lane for the exit that one plan covers
+MAX_HOLD_S = 60.0  # [s] longest wait in the rightmost lane for the exit that the planner looks ahead
+# [s] longest wait in the rightmost lane that one plan commits to: a farther exit is planned in stages (the
+# vehicle re-plans before the plan ends). A long time-based hold goes stale as soon as anything changes the
+# speed — e.g. a revision that speeds up to open a gap would carry the vehicle to the end of the exit lane.
+PLAN_HOLD_LOOKAHEAD_S = 6.0
 PLANNER_ACCEL_LIMIT_MPS2 = MAX_ACCEL_MPS2  # [m/s^2] world's bound; prediction uses the smaller of it and the intent's
 _EPS = 1e-9
 DEFAULT_CONSTRAINTS = Constraints()
@@ -294,6 +298,9 @@ def _exit_primitives(
         hold_mps = limit_mps  # the deadline is at stake: the limit is the fastest a plan may go
         hold_s, x_enter_m, v_enter = hold_until_window(hold_mps)
     part: list[PlanPrimitive] = []
+    if hold_s > PLAN_HOLD_LOOKAHEAD_S:
+        # the exit is farther than one plan commits to: wait in the rightmost lane, re-plan later
+        return [PlanPrimitive(target_lane=road.lanes_count, speed_mps=hold_mps, hold_s=PLAN_HOLD_LOOKAHEAD_S)]
     if hold_s > 0:
         part.append(PlanPrimitive(target_lane=road.lanes_count, speed_mps=hold_mps, hold_s=hold_s))
     if x_enter_m < enter_lo_m:
