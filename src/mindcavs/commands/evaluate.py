@@ -69,21 +69,42 @@ def evaluate(
     (out / "evaluation.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     md, csv_path = write_tables(results["summary"], out)
     figures = write_figures(results["runs"], out)
-    report = write_report(results, out, rationales=_example_rationales(out / "audit.sqlite"))
+    report = write_report(results, out, rationales=_example_rationales(out / "audit.sqlite"),
+                          decision_delays_s=_decision_delays_s(out / "audit.sqlite"))
     console.print(f"{len(results['runs'])} runs in {time.perf_counter() - started:.0f} s. Wrote {md}, {csv_path}, "
                   f"{report} and {', '.join(str(f) for f in figures)}")
 
 
 def _example_rationales(db_path: Path, per_kind: int = 3) -> dict[str, list[str]]:
-    """A few decision rationales per kind, read from the run's audit store (empty if unreadable)."""
+    """A few distinct decision rationales per kind, each with the run it is from (empty if unreadable)."""
     if not db_path.is_file():
         return {}
     found: dict[str, list[str]] = defaultdict(list)
+    seen: set[str] = set()
     try:
         with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True) as conn:
             for kind, body in conn.execute("SELECT kind, body FROM audit_records ORDER BY seq"):
-                if len(found[kind]) < per_kind:
-                    found[kind].append(json.loads(body).get("rationale", ""))
+                record = json.loads(body)
+                text = record.get("rationale", "")
+                if len(found[kind]) < per_kind and text not in seen:
+                    seen.add(text)
+                    found[kind].append(f"{text} ({record.get('run_id')}, {record.get('vehicle_id')})")
     except (sqlite3.Error, json.JSONDecodeError):
         return {}
     return dict(found)
+
+
+def _decision_delays_s(db_path: Path, dt_s: float = 0.1) -> dict[str, dict[str, float]]:
+    """Per scenario and mode: mean and max time from a request's step to its decision taking effect."""
+    if not db_path.is_file():
+        return {}
+    delays: dict[str, list[float]] = defaultdict(list)
+    try:
+        with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True) as conn:
+            for body, in conn.execute("SELECT body FROM audit_records"):
+                record = json.loads(body)
+                scenario, mode = str(record.get("run_id", "")).split("-")[:2]
+                delays[f"{scenario} {mode}"].append((record["effective_step"] - record["step"]) * dt_s)
+    except (sqlite3.Error, json.JSONDecodeError, KeyError, ValueError):
+        return {}
+    return {key: {"mean": sum(v) / len(v), "max": max(v), "n": len(v)} for key, v in delays.items() if v}

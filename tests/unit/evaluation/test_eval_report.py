@@ -45,8 +45,10 @@ def test_figures_and_report(tmp_path):
     results = _results()
     (png,) = write_figures(results["runs"], tmp_path)
     assert png.name == "S1_results.png" and png.read_bytes()[:4] == b"\x89PNG"
-    report = write_report(results, tmp_path, rationales={"PLAN": ["delayed the lane change by 1.0 s"]}).read_text()
+    report = write_report(results, tmp_path, rationales={"PLAN": ["delayed the lane change by 1.0 s"]},
+                          decision_delays_s={"S1 mind": {"mean": 0.75, "max": 0.8, "n": 4}}).read_text()
     assert "| MIND-CAVs | 1 | 2 | 1 |" in report  # ACK/PLAN/NACK totals over runs
     assert "29.10 ± 1.17" in report  # the paper's reference column
-    assert "fastest mode MIND-CAVs (10.5 s)" in report and "agrees with" in report
+    assert "fastest mode MIND-CAVs (10.5 s; all: MIND-CAVs 10.5 s, IA 13.0 s)" in report and "agrees with" in report
+    assert "| S1 | MIND-CAVs | 4 | 0.75 | 0.80 |" in report
     assert "delayed the lane change" in report
