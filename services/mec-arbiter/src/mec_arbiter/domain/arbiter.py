@@ -148,6 +148,8 @@ class Arbiter:
         self.dt_s = 0.1
         self.db = ActivePlanDB(self.dt_s)
         self._bsms: dict[str, BSM] = {}
+        # other vehicles' predictions, reused by the decisions of one tick (see `predict_others`)
+        self._predictions: dict[str, tuple] = {}
         self._latency = LatencyModel.from_params(0, self.latency_params)
         self._counts: dict[str, Counter[str]] = {}
         self.next_seq = 0
@@ -173,6 +175,7 @@ class Arbiter:
         )
         self.db = ActivePlanDB(self.dt_s)
         self._bsms = {}
+        self._predictions = {}
         self._latency = LatencyModel.from_params(run_info.seed, self.latency_params)
         self._counts[run_info.run_id] = Counter()
         self.last_step = 0
@@ -189,6 +192,7 @@ class Arbiter:
         if self.run is None or tick.run_id != self.run.run_id:
             return False
         self._bsms = {b.vehicle_id: b for b in tick.bsms}
+        self._predictions = {}  # every BSM is new: no prediction of the last tick is reused
         self.last_step = tick.step
         # The tick carries every vehicle of the region: one that is missing has left it.
         for vehicle_id in [p.vehicle_id for p in self.db.snapshot() if p.vehicle_id not in self._bsms]:
@@ -512,6 +516,7 @@ class Arbiter:
             revision_effective_step=revision_effective_step,
             allow_revision=self.run.mode != "fcfs",
             plan_occupancies=MappingProxyType(self.db.occupancies()),
+            prediction_cache=self._predictions,
         )
 
     # --- durable state ---------------------------------------------------------------------------

@@ -82,6 +82,9 @@ class ArbitrationContext:
     allow_revision: bool = True
     # Occupancies of the plans in `active_plans`, by vehicle id, precomputed by the arbiter (a cache only).
     plan_occupancies: Mapping[str, Occupancy] = field(default_factory=lambda: MappingProxyType({}))
+    # Other vehicles' predictions by vehicle id, kept by the arbiter for one tick (a cache only: an entry is
+    # used only while the BSM, plan and plan occupancy it was made from are the very same objects).
+    prediction_cache: dict | None = field(default=None, compare=False, repr=False)
 
     def at_effective_step(self, effective_step: int) -> ArbitrationContext:
         """The same context for a decision taking effect at another step (e.g. a PLAN's longer latency)."""

@@ -170,6 +170,38 @@ def _lane_y(lane: np.ndarray | int, lane_width_m: float) -> np.ndarray | float:
     return (lane - 1) * lane_width_m
 
 
+_POWERS: dict[float, np.ndarray] = {}  # r -> r ** [0, 1, 2, ...]: the geometric approach's factors
+_ARANGE = np.arange(0, 1 << 13)  # 0, 1, 2, ... as int64 (what np.arange(1, k + 1) would give, sliced)
+
+
+def _powers(r: float, n: int) -> np.ndarray:
+    """r ** [0 .. n] (elementwise, bit for bit what `r ** np.arange(...)` gives), cached per r."""
+    table = _POWERS.get(r)
+    if table is None or table.shape[0] <= n:
+        size = max(1 << 13, 1 << (n + 1).bit_length())
+        table = r ** np.arange(0, size)
+        _POWERS[r] = table
+    return table
+
+
+def _arange(n: int) -> np.ndarray:
+    """0 .. n - 1 (a view of a shared table; the same values as np.arange(n))."""
+    return _ARANGE[:n] if n <= _ARANGE.shape[0] else np.arange(n)
+
+
+_LOSS_SHAPES: dict[float, np.ndarray] = {}  # dt -> 1 - exp(-k dt / tau), k = 0, 1, ...: the lane change's x loss
+
+
+def _loss_shape(dt_s: float, n: int) -> np.ndarray:
+    """1 - exp(-k * dt / tau) for k in [0, n) (bit for bit what computing it on np.arange(n) gives), cached per dt."""
+    table = _LOSS_SHAPES.get(dt_s)
+    if table is None or table.shape[0] < n:
+        size = max(1 << 13, 1 << n.bit_length())
+        table = 1.0 - np.exp(-np.arange(size) * dt_s / LANE_CHANGE_X_LOSS_TAU_S)
+        _LOSS_SHAPES[dt_s] = table
+    return table[:n]
+
+
 def speed_profile(v0: float, targets: list[tuple[float, int]], dt_s: float, dynamics: Dynamics) -> np.ndarray:
     """Speeds and distances at every step boundary: shape (2, 1 + total steps), row 0 speed, row 1 distance.
 
@@ -191,6 +223,7 @@ def speed_profile(v0: float, targets: list[tuple[float, int]], dt_s: float, dyna
         else:
             merged.append([target, n])
     total_sub = SUBSTEPS * sum(int(n) for _, n in merged)
+    powers = _powers(r, total_sub)
     v_sub = np.empty(total_sub + 1)
     v_sub[0] = v0
     j0 = 0
@@ -205,11 +238,11 @@ def speed_profile(v0: float, targets: list[tuple[float, int]], dt_s: float, dyna
         elif abs(gap) > band + _EPS:
             clipped = min(m, math.ceil((abs(gap) - band) / (a_max * h) - _EPS))
             step = math.copysign(a_max * h, gap)
-            out[:clipped] = v + step * np.arange(1, clipped + 1)
+            out[:clipped] = v + step * _arange(clipped + 1)[1:]
             v_c = v + step * clipped
-            out[clipped:] = target - (target - v_c) * r ** np.arange(1, m - clipped + 1)
+            out[clipped:] = target - (target - v_c) * powers[1 : m - clipped + 1]
         else:
-            out[:] = target - gap * r ** np.arange(1, m + 1)
+            out[:] = target - gap * powers[1 : m + 1]
         j0 += m
         v = float(out[-1])
     speeds = v_sub[::SUBSTEPS]
@@ -241,43 +274,59 @@ def plan_occupancy(
     one ends. The occupancy covers the plan's duration, or longer when the last lane change ends after it.
     """
     start_step = steps(start_time_s, dt_s)
-    bounds = np.array([steps(c, dt_s) for c in np.cumsum([p.hold_s for p in plan.primitives])], dtype=np.int64)
-    starts = np.concatenate([[0], bounds[:-1]])
+    primitives = plan.primitives
+    # cumulative holds summed in order (what np.cumsum does), rounded to whole steps
+    bounds: list[int] = []
+    total_s = 0.0
+    for p in primitives:
+        total_s += p.hold_s
+        bounds.append(int(round(total_s / dt_s + _EPS)))
     change_steps = max(1, steps(dynamics.lane_change_s, dt_s))
 
     changes: list[tuple[int, int, int, int]] = []  # (first step, end step exclusive, from lane, to lane)
     heading_lane = start_lane
     free_at = 0
-    for primitive, first in zip(plan.primitives, starts, strict=True):
+    first = 0
+    for primitive, bound in zip(primitives, bounds, strict=True):
         if primitive.target_lane != heading_lane:
-            begin = max(int(first), free_at)
+            begin = max(first, free_at)
             changes.append((begin, begin + change_steps, heading_lane, primitive.target_lane))
             heading_lane = primitive.target_lane
             free_at = begin + change_steps
-    n_steps = max(int(bounds[-1]), free_at)
+        first = bound
+    n_steps = max(bounds[-1], free_at)
 
     lane_lo = np.full(n_steps + 1, start_lane, dtype=np.int64)
-    lane_hi = np.full(n_steps + 1, start_lane, dtype=np.int64)
-    for begin, end, from_lane, to_lane in changes:
-        lane_lo[begin:end] = min(from_lane, to_lane)
-        lane_hi[begin:end] = max(from_lane, to_lane)
-        lane_lo[end:] = to_lane
-        lane_hi[end:] = to_lane
+    if changes:
+        lane_hi = lane_lo.copy()
+        for begin, end, from_lane, to_lane in changes:
+            lane_lo[begin:end] = min(from_lane, to_lane)
+            lane_hi[begin:end] = max(from_lane, to_lane)
+            lane_lo[end:] = to_lane
+            lane_hi[end:] = to_lane
+    else:
+        lane_hi = lane_lo  # never written: one array serves both
 
-    segments = [(p.speed_mps, int(b - a)) for p, a, b in zip(plan.primitives, starts, bounds, strict=True)]
+    segments = []
+    prev = 0
+    for primitive, bound in zip(primitives, bounds, strict=True):
+        segments.append((primitive.speed_mps, bound - prev))
+        prev = bound
     if n_steps > bounds[-1]:  # the last target also holds while a late lane change finishes
-        segments.append((plan.primitives[-1].speed_mps, int(n_steps - bounds[-1])))
+        segments.append((primitives[-1].speed_mps, n_steps - bounds[-1]))
     profile = speed_profile(start_speed_mps, segments, dt_s, dynamics)
     w = dynamics.lane_width_m
     y0 = (start_lane - 1) * w
     s_m = start_x_m + profile[1]
     if changes:
-        k = np.arange(n_steps + 1)
         scale = LANE_CHANGE_X_LOSS_M2PS * (w / LANE_WIDTH_M) ** 2
         for begin, _end, from_lane, to_lane in changes:
             loss = scale * abs(to_lane - from_lane) / max(float(profile[0][begin]), 1.0)
-            after = k[begin:] - begin
-            s_m[begin:] -= min(loss, 2.0) * (1.0 - np.exp(-after * dt_s / LANE_CHANGE_X_LOSS_TAU_S))
+            s_m[begin:] -= min(loss, 2.0) * _loss_shape(dt_s, n_steps + 1 - begin)
+        y_lo = (lane_lo - 1) * w
+        y_hi = (lane_hi - 1) * w
+    else:
+        y_lo = y_hi = np.full(n_steps + 1, y0)  # (lane - 1) * w, computed once
     return Occupancy(
         start_step=start_step,
         dt_s=dt_s,
@@ -285,8 +334,8 @@ def plan_occupancy(
         speed_mps=profile[0],
         lane_lo=lane_lo,
         lane_hi=lane_hi,
-        y_lo_m=(lane_lo - 1) * w,
-        y_hi_m=(lane_hi - 1) * w,
+        y_lo_m=y_lo,
+        y_hi_m=y_hi,
         base=(start_lane, start_lane, y0, y0),
     )
 

@@ -140,8 +140,11 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
             continue
         seen.add(v)
         for hold in OPEN_HOLDS_S:
+            # model_construct rather than model_copy: the same fields, without pydantic's copy machinery
             body = [
-                p.model_copy(update={"speed_mps": v}) if i <= last_change else p
+                PlanPrimitive.model_construct(target_lane=p.target_lane, speed_mps=v, hold_s=p.hold_s)
+                if i <= last_change
+                else p
                 for i, p in enumerate(prims)
                 if i >= split_at
             ]

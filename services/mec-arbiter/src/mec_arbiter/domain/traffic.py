@@ -148,11 +148,13 @@ class Traffic:
         if found is None:
             return (), None
         hits, oc, rows_of = found[0], found[1], found[-1]
-        rows = np.flatnonzero(hits.any(axis=1))
+        by_row = hits.any(axis=1)
+        rows = np.flatnonzero(by_row)
         if rows.size == 0:
             return (), None
-        first = int(np.argmax(hits.any(axis=0)))
-        return tuple(rows_of.ids[i] for i in rows), oc.start + first
+        first = int(np.argmax(hits[rows].any(axis=0)))
+        ids = self.ids
+        return tuple(ids[rows_of[i]] for i in rows), oc.start + first
 
     def conflicts(self, own: Occupancy, rules: SafetyRules, first_only: bool = False) -> list[Conflict]:
         """The first conflicting sample with every vehicle that has one, in vehicle order."""
@@ -164,6 +166,7 @@ class Traffic:
         out: list[Conflict] = []
         for i in np.flatnonzero(hits.any(axis=1)):
             j = int(np.argmax(hits[i]))
+            row = int(rows_of[i])
             lane_hit = bool(shared[i, j]) and adx[i, j] < lane_req[i, j]
             if lane_hit and adx[i, j] < rules.d_safe_m:
                 rule, dist_m, req = "same_lane", float(adx[i, j]), rules.d_safe_m
@@ -171,11 +174,11 @@ class Traffic:
                 rule, dist_m, req = "headway", float(adx[i, j]), float(headway_req[i, j])
             else:
                 rule, dist_m, req = "euclidean", float(dist[i, j]), eucl_req
-            lane = int(max(llo_a[j], rows_of.llo[i, tc][j])) if shared[i, j] else None
+            lane = int(max(llo_a[j], self.llo[row, tc][j])) if shared[i, j] else None
             out.append(
                 Conflict(
-                    vehicle_id=rows_of.ids[i],
-                    source=rows_of.sources[i],
+                    vehicle_id=self.ids[row],
+                    source=self.sources[row],
                     rule=rule,
                     t_s=(own.start_step + oc.start + j) * own.dt_s,
                     lane=lane,
@@ -188,6 +191,7 @@ class Traffic:
         return out
 
     def _hits(self, own: Occupancy, rules: SafetyRules):
+        """Conflicting samples of `own` with the rows that come within reach; the last item holds those rows."""
         if len(self) == 0:
             return None
         cols = self._cols(own)
@@ -201,29 +205,34 @@ class Traffic:
         # Only vehicles that ever come within the largest distance at which any rule can bite are checked.
         reach = rules.vehicle_length_m + rules.min_headway_s * max(self.v_max, float(v_a.max())) + rules.margin_m
         close = (adx < max(reach, rules.d_safe_m + rules.margin_m)).any(axis=1)
-        if not close.any():
+        rows_of = np.flatnonzero(close)
+        if rows_of.size == 0:
             return None
-        if close.all():
-            rows_of = self
-        else:
-            rows_of = self.subset(close)
-            dx, adx = dx[close], adx[close]
-        v_b = rows_of.v[:, tc]
-        shared = (llo_a <= rows_of.lhi[:, tc]) & (rows_of.llo[:, tc] <= lhi_a)
+        if rows_of.size < close.shape[0]:
+            dx, adx = dx[rows_of], adx[rows_of]
+        # rows x window, copied once (a row index array with a column slice)
+        v_b = self.v[rows_of, tc]
+        llo_b, lhi_b = self.llo[rows_of, tc], self.lhi[rows_of, tc]
+        ylo_b, yhi_b = self.ylo[rows_of, tc], self.yhi[rows_of, tc]
+        valid_from = self.valid_from[rows_of]
+        shared = (llo_a <= lhi_b) & (llo_b <= lhi_a)
         follower_v = np.where(dx > 0, v_a, v_b)
         headway_req = rules.vehicle_length_m + rules.min_headway_s * follower_v + rules.margin_m
-        dy = np.maximum(0.0, np.maximum(rows_of.ylo[:, tc] - yhi_a, ylo_a - rows_of.yhi[:, tc]))
+        dy = np.maximum(0.0, np.maximum(ylo_b - yhi_a, ylo_a - yhi_b))
         dist = np.hypot(adx, dy)
         eucl_req = rules.d_safe_m + rules.margin_m
         # same lane |ds| < d_safe (the paper's rule) is part of the headway rule when length >= d_safe
         lane_req = np.maximum(headway_req, rules.d_safe_m)
         viol = (shared & (adx < lane_req)) | (dist < eucl_req)
-        exists = np.arange(viol.shape[1])[None, :] + tc.start >= rows_of.valid_from[:, None]
-        viol &= exists
+        if tc.start > 0 or valid_from.any():  # rows that start inside the window: no conflict before they exist
+            exists = np.arange(viol.shape[1])[None, :] + tc.start >= valid_from[:, None]
+            viol &= exists
+            first = np.argmax(exists, axis=1)
+        else:
+            first = np.zeros(viol.shape[0], dtype=np.int64)
         if not viol.any():
             return None
-        first = np.argmax(exists, axis=1)
-        rows = np.arange(len(rows_of))
+        rows = np.arange(rows_of.size)
         hits = viol
         # Grace for pairs already too close where the vehicles are now (own in its lane before the plan
         # acts): the initial run of violating samples is tolerated while it is no worse than at the start.
@@ -234,8 +243,8 @@ class Traffic:
             sev0 = severity[rows, first]
             if own.base is not None and oc.start == 0:
                 b_lo, b_hi, b_ylo, b_yhi = own.base
-                f_llo, f_lhi = rows_of.llo[:, tc][rows, first], rows_of.lhi[:, tc][rows, first]
-                f_ylo, f_yhi = rows_of.ylo[:, tc][rows, first], rows_of.yhi[:, tc][rows, first]
+                f_llo, f_lhi = llo_b[rows, first], lhi_b[rows, first]
+                f_ylo, f_yhi = ylo_b[rows, first], yhi_b[rows, first]
                 shared0 = (b_lo <= f_lhi) & (f_llo <= b_hi)
                 adx0, req0 = adx[rows, first], lane_req[rows, first]
                 dy0 = np.maximum(0.0, np.maximum(f_ylo - b_yhi, b_ylo - f_yhi))

@@ -135,6 +135,9 @@ def active_plan_occupancy(
     )
 
 
+PREDICTION_HEADROOM_STEPS = 200  # a cached prediction reaches this much further than asked, for later requests
+
+
 def predict_others(
     context: ArbitrationContext,
     limits: ArbiterLimits,
@@ -142,6 +145,8 @@ def predict_others(
     until_step: int,
     plan_occupancies: dict[str, Occupancy] | None = None,
     near: tuple[int, float, float] | None = None,
+    *,
+    cached: bool = False,
 ) -> list[Prediction]:
     """Predicted occupancy of every vehicle but `exclude` up to `until_step`, sorted by vehicle id.
 
@@ -152,9 +157,12 @@ def predict_others(
     `near = (from_step, s_lo, s_hi)` keeps only vehicles whose position over [from_step, until_step]
     comes within [s_lo, s_hi] (positions are non-decreasing, so the ends of that span bound it); the
     others are never built, which keeps a decision O(nearby vehicles) rather than O(region).
+    `cached`: use (and fill) `context.prediction_cache`; a prediction may then reach past `until_step`
+    (the same values up to it: every prediction is the same sample for sample however far it is extended).
     """
     if plan_occupancies is None:
-        plan_occupancies = dict(context.plan_occupancies)
+        plan_occupancies = context.plan_occupancies
+    cache = context.prediction_cache if cached else None
     predictions: list[Prediction] = []
     plans = {p.vehicle_id: p for p in context.active_plans if p.vehicle_id != exclude}
     width = context.road.lane_width_m
@@ -164,30 +172,55 @@ def predict_others(
     for vehicle_id in sorted(vehicle_ids):
         bsm = context.bsms.get(vehicle_id)
         active = plans.get(vehicle_id)
+        given = plan_occupancies.get(vehicle_id)
+        entry = cache.get(vehicle_id) if cache is not None else None
+        if entry is not None:
+            made_from, reach = entry[:4], entry[4]
+            same = all(a is b for a, b in zip(made_from, (active, bsm, given, limits), strict=True))
+            if not (same and reach >= until_step):
+                entry = None
         if active is not None:
-            occupancy = plan_occupancies.get(vehicle_id)
-            if occupancy is None or len(occupancy) == 0:
-                occupancy = active_plan_occupancy(active, context.dt_s, limits, width)
-            drift = 0.0
-            if bsm is not None:
-                bsm_step = _bsm_step(bsm, context.dt_s)
-                if occupancy.start_step <= bsm_step <= occupancy.end_step:
-                    drift = bsm.x_m - float(occupancy.s_m[bsm_step - occupancy.start_step])
+            if entry is not None:
+                occupancy, drift = entry[5], entry[6]
+            else:
+                occupancy = given
+                if occupancy is None or len(occupancy) == 0:
+                    occupancy = active_plan_occupancy(active, context.dt_s, limits, width)
+                drift = 0.0
+                if bsm is not None:
+                    bsm_step = _bsm_step(bsm, context.dt_s)
+                    if occupancy.start_step <= bsm_step <= occupancy.end_step:
+                        drift = bsm.x_m - float(occupancy.s_m[bsm_step - occupancy.start_step])
             if near is not None and not _plan_near(occupancy, bsm, drift, until_step, near, context.dt_s):
                 continue
+            if entry is not None:
+                predictions.append(Prediction(vehicle_id, entry[7], "plan"))
+                continue
+            until = until_step + (PREDICTION_HEADROOM_STEPS if cache is not None else 0)
+            predicted = occupancy
             if bsm is not None:
                 if _bsm_step(bsm, context.dt_s) < occupancy.start_step:
-                    occupancy = _from_bsm(bsm, until_step, context).followed_by(occupancy)
+                    predicted = _from_bsm(bsm, until, context).followed_by(occupancy)
                 elif drift:
-                    occupancy = occupancy.shifted_from(_bsm_step(bsm, context.dt_s), drift)
-            predictions.append(Prediction(vehicle_id, occupancy.extended_to(until_step), "plan"))
+                    predicted = occupancy.shifted_from(_bsm_step(bsm, context.dt_s), drift)
+            predicted = predicted.extended_to(until)
+            if cache is not None:
+                cache[vehicle_id] = (active, bsm, given, limits, until, occupancy, drift, predicted)
+            predictions.append(Prediction(vehicle_id, predicted, "plan"))
         elif bsm is not None:
             if near is not None:
                 t0 = (near[0] - _bsm_step(bsm, context.dt_s)) * context.dt_s
                 t1 = (until_step - _bsm_step(bsm, context.dt_s)) * context.dt_s
                 if bsm.x_m + bsm.speed_mps * t1 < near[1] or bsm.x_m + bsm.speed_mps * t0 > near[2]:
                     continue
-            predictions.append(Prediction(vehicle_id, _from_bsm(bsm, until_step, context), "state"))
+            if entry is not None:
+                predictions.append(Prediction(vehicle_id, entry[7], "state"))
+                continue
+            until = until_step + (PREDICTION_HEADROOM_STEPS if cache is not None else 0)
+            predicted = _from_bsm(bsm, until, context)
+            if cache is not None:
+                cache[vehicle_id] = (None, bsm, given, limits, until, None, 0.0, predicted)
+            predictions.append(Prediction(vehicle_id, predicted, "state"))
     return predictions
 
 
@@ -277,9 +310,8 @@ def build_traffic(
 ) -> Traffic:
     """The other vehicles' predictions packed over [first_step, last_step] (only those near `s_range`)."""
     near = (first_step, s_range[0], s_range[1]) if s_range is not None else None
-    return Traffic(
-        predict_others(context, limits, exclude, last_step, plan_occupancies, near=near), first_step, last_step
-    )
+    predictions = predict_others(context, limits, exclude, last_step, plan_occupancies, near=near, cached=True)
+    return Traffic(predictions, first_step, last_step)
 
 
 def _bsm_step(bsm: BSM, dt_s: float) -> int:
