@@ -214,7 +214,7 @@ def test_killed_audit_service_loses_no_record(tmp_path):
     proc = _start_launcher(out, "--scenario", "S2", "--mode", "mind", "--runs", "6", "--rerun", "off")
     seen = _read_until(proc, "sim-conductor pid=")
     pids = parse_pids(seen)
-    time.sleep(0.8)  # into the runs: decisions are being made and published
+    _wait_for_frames(out / "S2-mind-s0" / "telemetry.jsonl", 1)  # the first run is done, the others follow
     os.kill(pids["cloud-audit"], signal.SIGKILL)
     rest, _ = proc.communicate(timeout=180)
     assert proc.returncode == 0, seen + rest
@@ -232,6 +232,11 @@ def test_killed_audit_service_loses_no_record(tmp_path):
         for run_id in {r for r, _, _ in rows}:
             report = store.verify_run(run_id)
             assert report.ok and not report.missing, (run_id, report)
+        # the conductor resent what the store missed: every run inspectable from the store alone
+        for run in read_results(out)["runs"]:
+            detail = store.get_run(run["run_id"])
+            assert detail is not None and detail.manifest is not None and detail.metrics is not None, run["run_id"]
+            assert detail.telemetry_frames == run["steps"], run["run_id"]
     finally:
         store.close()
     assert not [n for n, pid in pids.items() if alive(pid)]

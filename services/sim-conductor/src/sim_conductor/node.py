@@ -20,10 +20,12 @@ from mindcavs_proto import (
     TelemetryFrame,
     Tick,
     bus,
+    encode,
     last_chunk,
     run_id,
 )
 
+from .backfill import WAIT_FOR_AUDIT_S, AuditBackfill
 from .domain.goals import all_goals_satisfied
 from .domain.metrics import compute_metrics
 from .domain.world import World
@@ -72,6 +74,7 @@ class Conductor:
         self._liveliness_sub = session.liveliness().declare_subscriber(
             keys.alive_all("vehicle-agent"), self._on_agent_liveliness, history=True
         )
+        self._backfill = AuditBackfill(session, keys)
 
     # --- Zenoh callbacks (zenoh threads): only record and notify -------------------------------
 
@@ -147,7 +150,7 @@ class Conductor:
         run_dir = out_dir / run_id
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json(run_dir / "manifest.json", manifest.model_dump(mode="json"))
-        bus.publish(self._session, self._keys.manifest(run_id), manifest, block=True)
+        self._backfill.put(run_id, self._keys.manifest(run_id), encode(manifest), bus.ENCODING)
 
         world = World(scenario, seed=seed)
         info = RunInfo(run_id=run_id, scenario=scenario, mode=mode, seed=seed)  # type: ignore[arg-type]
@@ -212,7 +215,7 @@ class Conductor:
         }
         write_json(run_dir / "metrics.json", entry)
         result = RunResult.model_validate({k: v for k, v in entry.items() if k in RunResult.model_fields})
-        bus.publish(self._session, self._keys.run_result(run_id), result, block=True)
+        self._backfill.put(run_id, self._keys.run_result(run_id), encode(result), bus.ENCODING)
         return entry
 
     def _record_frame(
@@ -224,8 +227,7 @@ class Conductor:
                 v.model_copy(update={"status": statuses.get(v.vehicle_id)}) for v in frame.vehicles
             )})
         frames.append(frame)
-        self._session.put(key, frame.model_dump_json(exclude_none=True),
-                          congestion_control=zenoh.CongestionControl.BLOCK)
+        self._backfill.put(last_chunk(key), key, frame.model_dump_json(exclude_none=True).encode())
 
     def _collect_controls(self, scenario: ScenarioSpec, failed: set[str], timeout_s: float) -> dict[str, Control]:
         """Wait for the control of every live, non-failed vehicle for the armed step."""
@@ -267,6 +269,8 @@ class Conductor:
         return {k: int(status.decisions.get(k, 0)) for k in ("ACK", "PLAN", "NACK")}
 
     def close(self) -> None:
+        # Stopped by a signal: no waiting for a cloud-audit that is down (the launcher is tearing down).
+        self._backfill.close(wait_for_audit_s=0.0 if self._stop.is_set() else WAIT_FOR_AUDIT_S)
         self._subscriber.undeclare()
         self._liveliness_sub.undeclare()
         self._tick_pub.undeclare()
