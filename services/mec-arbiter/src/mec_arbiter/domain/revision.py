@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from mindcavs_proto import IntentRequest, Plan, PlanPrimitive, ReachLaneGoal, TakeExitGoal
@@ -43,7 +44,7 @@ class Candidate:
     index: int
     family: str
     label: str
-    primitives: tuple[PlanPrimitive, ...]
+    primitives: tuple[PlanPrimitive | CandidatePrimitive, ...]
     progress: int  # lane changes toward the requested plan's final lane that the candidate completes
     # Every later member of the family drives exactly like this one for the first `prefix_s` seconds
     # (the same hold in the current lane at the same speed, only longer): a conflict of this one
@@ -86,9 +87,17 @@ def goal_lane(request: IntentRequest, lanes_count: int, exit_lane: int | None) -
     return None
 
 
-def _prim(lane: int, speed: float, hold: float) -> PlanPrimitive:
-    # model_construct: candidates are built from already-valid numbers; the winner is rebuilt with validation.
-    return PlanPrimitive.model_construct(target_lane=lane, speed_mps=speed, hold_s=round(hold, 6))
+class CandidatePrimitive(NamedTuple):
+    """A candidate's primitive: the fields of PlanPrimitive without pydantic (dozens are made per request)."""
+
+    target_lane: int
+    speed_mps: float
+    hold_s: float
+
+
+def _prim(lane: int, speed: float, hold: float) -> CandidatePrimitive:
+    # Candidates are built from already-valid numbers; the winner is rebuilt as a validated Plan (`finalize`).
+    return CandidatePrimitive(lane, speed, round(hold, 6))
 
 
 def generate(request: IntentRequest, start: StartState, context: ArbitrationContext) -> Iterator[Candidate]:
@@ -114,7 +123,9 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
 
     head_s = sum(p.hold_s for p in prims[: change_idx[0]]) if change_idx else 0.0
 
-    def make(family: str, label: str, primitives: list[PlanPrimitive], progress: int, hold: float = 0.0) -> Candidate:
+    def make(
+        family: str, label: str, primitives: list[PlanPrimitive | CandidatePrimitive], progress: int, hold: float = 0.0
+    ) -> Candidate:
         nonlocal index
         index += 1
         return Candidate(index, family, label, tuple(primitives), progress, head_s + hold)
@@ -140,11 +151,8 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
             continue
         seen.add(v)
         for hold in OPEN_HOLDS_S:
-            # model_construct rather than model_copy: the same fields, without pydantic's copy machinery
             body = [
-                PlanPrimitive.model_construct(target_lane=p.target_lane, speed_mps=v, hold_s=p.hold_s)
-                if i <= last_change
-                else p
+                CandidatePrimitive(p.target_lane, v, p.hold_s) if i <= last_change else p
                 for i, p in enumerate(prims)
                 if i >= split_at
             ]
@@ -158,7 +166,7 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
     # 3. split a multi-lane change with holds in the intermediate lanes
     if n_changes >= 2:
         for hold in SPLIT_HOLDS_S:
-            out: list[PlanPrimitive] = []
+            out: list[PlanPrimitive | CandidatePrimitive] = []
             for i, p in enumerate(prims):
                 out.append(p)
                 if i in change_idx[:-1]:
