@@ -150,6 +150,7 @@ class Arbiter:
         self._bsms: dict[str, BSM] = {}
         # other vehicles' predictions, reused by the decisions of one tick (see `predict_others`)
         self._predictions: dict[str, tuple] = {}
+        self._limits_cache: tuple[tuple, dict[str, float | int]] | None = None
         self._latency = LatencyModel.from_params(0, self.latency_params)
         self._counts: dict[str, Counter[str]] = {}
         self.next_seq = 0
@@ -353,7 +354,7 @@ class Arbiter:
             dt_s=self.dt_s,
             mode=self.run.mode,
             seed=self.run.seed,
-            limits=limits_dict(self.limits, self._max_candidates),
+            limits=self._replay_limits(),
             latency=asdict(self.latency_params),
             jitter_s=jitter_s,
             reasoner=reasoner,
@@ -361,6 +362,13 @@ class Arbiter:
             batch_index=index,
             batch_size=size,
         )
+
+    def _replay_limits(self) -> dict[str, float | int]:
+        # the same for every decision of a run: made once (dataclasses.asdict is slow), copied by ReplayContext
+        key = (self.limits, self._max_candidates)
+        if self._limits_cache is None or self._limits_cache[0] != key:
+            self._limits_cache = (key, limits_dict(self.limits, self._max_candidates))
+        return self._limits_cache[1]
 
     @property
     def _max_candidates(self) -> int | None:
