@@ -80,6 +80,11 @@ def run(
     recording = f" · recording: {out}/<run_id>/recording.rrd" if rerun == "save" else ""
     console.print(f"Results: {out / 'results.json'} · telemetry: {out}/<run_id>/telemetry.jsonl{recording} · "
                   f"logs: {out}/logs/")
+    first = results["runs"][0]["run_id"] if results["runs"] else "<run_id>"
+    hints = [f"ask the audit store: .venv/bin/mindcavs serve --out {out}"]
+    if rerun == "save":
+        hints.append(f"watch: .venv/bin/rerun {out}/{first}/recording.rrd")
+    console.print("Next: " + " · ".join(hints), highlight=False)
 
 
 @app.command()
