@@ -369,3 +369,224 @@ def state_occupancy(
         y_lo_m=np.full(n + 1, y_lo),
         y_hi_m=np.full(n + 1, y_hi),
     )
+
+
+@dataclass(frozen=True, eq=False)
+class OccupancyBatch:
+    """Occupancies of several plans from one start state as (plans x samples) arrays, padded to one length.
+
+    Row i holds exactly (bit for bit) what `plan_occupancy` gives for plan i in its first `lengths[i]`
+    columns; the rest of the row is padding that no check may read (`row` cuts it off).
+    """
+
+    start_step: int
+    dt_s: float
+    lengths: np.ndarray
+    s_m: np.ndarray
+    speed_mps: np.ndarray
+    lane_lo: np.ndarray
+    lane_hi: np.ndarray
+    y_lo_m: np.ndarray
+    y_hi_m: np.ndarray
+    base: tuple[int, int, float, float]
+
+    def __len__(self) -> int:
+        return int(self.lengths.shape[0])
+
+    def subset(self, keep: np.ndarray) -> OccupancyBatch:
+        """Only the rows in `keep` (indices)."""
+        return OccupancyBatch(
+            self.start_step,
+            self.dt_s,
+            self.lengths[keep],
+            self.s_m[keep],
+            self.speed_mps[keep],
+            self.lane_lo[keep],
+            self.lane_hi[keep],
+            self.y_lo_m[keep],
+            self.y_hi_m[keep],
+            self.base,
+        )
+
+    def row(self, i: int) -> Occupancy:
+        """Plan i's occupancy (views into the batch arrays)."""
+        n = int(self.lengths[i])
+        return Occupancy(
+            self.start_step,
+            self.dt_s,
+            self.s_m[i, :n],
+            self.speed_mps[i, :n],
+            self.lane_lo[i, :n],
+            self.lane_hi[i, :n],
+            self.y_lo_m[i, :n],
+            self.y_hi_m[i, :n],
+            self.base,
+        )
+
+
+def plan_occupancy_batch(
+    plans: list[tuple],
+    start_x_m: float,
+    start_lane: int,
+    start_speed_mps: float,
+    start_time_s: float,
+    dt_s: float,
+    dynamics: Dynamics = DEFAULT_DYNAMICS,
+) -> OccupancyBatch:
+    """`plan_occupancy` of every plan (a sequence of primitives each) from one start, in one set of arrays.
+
+    The same arithmetic as `plan_occupancy` and `speed_profile`, element for element and in the same order
+    (the per-segment and per-lane-change scalars in Python exactly as there, the elementwise parts over all
+    plans at once), so every value is bit-identical; a dozen numpy calls in all instead of dozens per plan.
+    """
+    h = dt_s / SUBSTEPS
+    tau, a_max = dynamics.speed_tau_s, dynamics.accel_limit_mps2
+    r = 1.0 - h / tau
+    band = a_max * tau
+    change_steps = max(1, steps(dynamics.lane_change_s, dt_s))
+    count = len(plans)
+    n_steps_of: list[int] = []
+    changes_of: list[list[tuple[int, int, int, int]]] = []
+    # speed segments of all plans, flattened: plan, first substep, substeps, and the closed form's scalars
+    seg_plan: list[int] = []
+    seg_j0: list[int] = []
+    seg_m: list[int] = []
+    seg_v: list[float] = []
+    seg_target: list[float] = []
+    seg_clipped: list[int] = []
+    seg_step: list[float] = []
+    seg_gap: list[float] = []
+    seg_flat: list[bool] = []
+    for c, primitives in enumerate(plans):
+        bounds: list[int] = []
+        total_s = 0.0
+        for p in primitives:
+            total_s += p.hold_s
+            bounds.append(int(round(total_s / dt_s + _EPS)))
+        changes: list[tuple[int, int, int, int]] = []
+        heading_lane = start_lane
+        free_at = 0
+        first = 0
+        for primitive, bound in zip(primitives, bounds, strict=True):
+            if primitive.target_lane != heading_lane:
+                begin = max(first, free_at)
+                changes.append((begin, begin + change_steps, heading_lane, primitive.target_lane))
+                heading_lane = primitive.target_lane
+                free_at = begin + change_steps
+            first = bound
+        n_steps = max(bounds[-1], free_at)
+        n_steps_of.append(n_steps)
+        changes_of.append(changes)
+        # the segments and their merging exactly as plan_occupancy + speed_profile make them
+        merged: list[list[float]] = []
+        prev = 0
+        raw = []
+        for primitive, bound in zip(primitives, bounds, strict=True):
+            raw.append((primitive.speed_mps, bound - prev))
+            prev = bound
+        if n_steps > bounds[-1]:
+            raw.append((primitives[-1].speed_mps, n_steps - bounds[-1]))
+        for target, n in raw:
+            if n <= 0:
+                continue
+            if merged and abs(merged[-1][0] - target) < _EPS:
+                merged[-1][1] += n
+            else:
+                merged.append([target, n])
+        j0 = 0
+        v = start_speed_mps
+        for target, n in merged:
+            m = SUBSTEPS * int(n)
+            gap = target - v
+            seg_plan.append(c)
+            seg_j0.append(j0)
+            seg_m.append(m)
+            seg_v.append(v)
+            seg_target.append(target)
+            if abs(gap) < 1e-12:
+                seg_flat.append(True)
+                seg_clipped.append(0)
+                seg_step.append(0.0)
+                seg_gap.append(0.0)
+                last = v
+            elif abs(gap) > band + _EPS:
+                clipped = min(m, math.ceil((abs(gap) - band) / (a_max * h) - _EPS))
+                step = math.copysign(a_max * h, gap)
+                v_c = v + step * clipped
+                seg_flat.append(False)
+                seg_clipped.append(clipped)
+                seg_step.append(step)
+                seg_gap.append(target - v_c)
+                powers = _powers(r, m)
+                last = v_c if clipped == m else float(target - (target - v_c) * powers[m - clipped])
+            else:
+                seg_flat.append(False)
+                seg_clipped.append(0)
+                seg_step.append(0.0)
+                seg_gap.append(gap)
+                last = float(target - gap * _powers(r, m)[m])
+            j0 += m
+            v = last
+    width = max(n_steps_of) + 1  # samples of the longest plan
+    sub_width = SUBSTEPS * (width - 1) + 1
+    powers = _powers(r, sub_width)
+    v_sub = np.zeros((count, sub_width))
+    v_sub[:, 0] = start_speed_mps
+    if seg_plan:
+        m_arr = np.asarray(seg_m)
+        g = np.repeat(np.arange(len(seg_m)), m_arr)  # segment of every substep
+        starts = np.cumsum(m_arr) - m_arr
+        k = _arange(g.shape[0] + 1)[1:] - np.repeat(starts, m_arr)  # 1 .. m within its segment
+        clipped_g = np.asarray(seg_clipped)[g]
+        v_g = np.asarray(seg_v)[g]
+        geometric = np.asarray(seg_target)[g] - np.asarray(seg_gap)[g] * powers[np.maximum(k - clipped_g, 0)]
+        ramp = v_g + np.asarray(seg_step)[g] * k
+        values = np.where(np.asarray(seg_flat)[g], v_g, np.where(k <= clipped_g, ramp, geometric))
+        flat_index = np.asarray(seg_plan)[g] * sub_width + np.asarray(seg_j0)[g] + k
+        v_sub.ravel()[flat_index] = values
+    speeds = np.ascontiguousarray(v_sub[:, ::SUBSTEPS])  # (flat-indexed by the batch check)
+    csum = np.cumsum(v_sub[:, :-1], axis=1) * h
+    dist = np.empty((count, width))
+    dist[:, 0] = 0.0
+    dist[:, 1:] = csum[:, SUBSTEPS - 1 :: SUBSTEPS]
+    s_m = start_x_m + dist
+    w = dynamics.lane_width_m
+    t = _arange(width)
+    n_changes = max(len(ch) for ch in changes_of)
+    if n_changes:
+        scale = LANE_CHANGE_X_LOSS_M2PS * (w / LANE_WIDTH_M) ** 2
+        shape = _loss_shape(dt_s, width)
+        begins = np.full((count, n_changes + 1), width, dtype=np.int64)  # `width`: no such change
+        ends = np.full((count, n_changes), width, dtype=np.int64)
+        lanes_after = np.full((count, n_changes + 1), start_lane, dtype=np.int64)
+        amounts = np.zeros((count, n_changes))
+        for c, changes in enumerate(changes_of):
+            for j, (begin, end, from_lane, to_lane) in enumerate(changes):
+                begins[c, j], ends[c, j] = begin, end
+                lanes_after[c, j + 1 :] = to_lane
+                loss = scale * abs(to_lane - from_lane) / max(float(speeds[c, begin]), 1.0)
+                amounts[c, j] = min(loss, 2.0)
+        for j in range(n_changes):
+            # before its begin the factor is shape[0] == 0.0, and s - 0.0 is s: only the change's own span moves
+            s_m -= amounts[:, j : j + 1] * shape[np.maximum(t[None, :] - begins[:, j : j + 1], 0)]
+        done = (ends[:, :, None] <= t[None, None, :]).sum(axis=1)  # lane changes finished by each step
+        lane_now = np.take_along_axis(lanes_after, done, axis=1)
+        changing = np.take_along_axis(begins, done, axis=1) <= t[None, :]
+        lane_next = np.take_along_axis(lanes_after, np.minimum(done + 1, n_changes), axis=1)
+        lane_lo = np.where(changing, np.minimum(lane_now, lane_next), lane_now)
+        lane_hi = np.where(changing, np.maximum(lane_now, lane_next), lane_now)
+    else:
+        lane_lo = lane_hi = np.full((count, width), start_lane, dtype=np.int64)
+    y0 = (start_lane - 1) * w
+    return OccupancyBatch(
+        start_step=steps(start_time_s, dt_s),
+        dt_s=dt_s,
+        lengths=np.asarray(n_steps_of, dtype=np.int64) + 1,
+        s_m=s_m,
+        speed_mps=speeds,
+        lane_lo=lane_lo,
+        lane_hi=lane_hi,
+        y_lo_m=(lane_lo - 1) * w,
+        y_hi_m=(lane_hi - 1) * w,
+        base=(start_lane, start_lane, y0, y0),
+    )

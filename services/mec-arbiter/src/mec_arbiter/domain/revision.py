@@ -11,9 +11,9 @@ import numpy as np
 from mindcavs_proto import IntentRequest, Plan, PlanPrimitive, ReachLaneGoal, TakeExitGoal
 
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
-from .occupancy import Occupancy, steps
-from .traffic import Traffic
-from .validator import build_traffic, exit_reason, own_occupancy, plan_form_reasons, reach_m, rules_of
+from .occupancy import Occupancy, plan_occupancy_batch, steps
+from .traffic import SafetyRules, Traffic
+from .validator import build_traffic, exit_reason, plan_form_reasons, reach_m, rules_of
 
 DELAYS_S = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0)  # delays of the first lane change
 SPEED_DELTAS_MPS = (2.0, 4.0, -2.0, -4.0)  # gap-opening speed changes, clipped to [0, limit]
@@ -222,6 +222,7 @@ def revise(
         families.setdefault((cand.family, cand.progress), []).append(cand)
     order = sorted(families, key=lambda f: (-f[1], _family_rank(f[0]), f[0]))
     rules = rules_of(limits)
+    outcomes = _Outcomes(request, families, order, start, context, limits, traffic, rules, horizon_cap_s)
     finalists: list[Scored] = []
     blocking: dict[str, None] = {}
     tried = 0
@@ -237,31 +238,143 @@ def revise(
         for cand in members:
             if tried >= max_candidates:
                 break
-            if len(cand.primitives) > limits.max_primitives:
+            if not outcomes.eligible(cand):
                 continue
-            duration = sum(p.hold_s for p in cand.primitives)
-            if duration > horizon_cap_s + _EPS or duration > limits.max_horizon_s + _EPS:
-                continue
-            plan = Plan.model_construct(primitives=cand.primitives)
             tried += 1
-            if plan_form_reasons(request, plan, start, context, limits, horizon_extension_s=max_extension_s):
-                continue
-            own = own_occupancy(plan, start, context, limits)
-            if exit_reason(own, context):
-                continue
-            ids, first_hit = traffic.conflicting(own, rules)
+            outcome = outcomes.get(cand, max_candidates - tried + 1)
+            if outcome is None:
+                continue  # not well-formed or feasible, or it enters the exit lane outside the exit
+            ids, first_hit, own = outcome
             if ids:
                 for v in ids:
                     blocking.setdefault(v, None)
                 if first_hit is not None and first_hit < steps(cand.prefix_s, context.dt_s):
                     break  # the later members drive the same way up to there: they conflict there too
                 continue
+            plan = Plan.model_construct(primitives=cand.primitives)
             scored = _scored(cand, plan, own, traffic, weights, limits.d_safe_m, window_end)
             finalists.append(scored)
             if best is None or scored.key() > best.key():
                 best = scored
             break
     return RevisionResult(best, tried, tuple(finalists), tuple(blocking))
+
+
+class _Outcomes:
+    """What checking each candidate gives (conflicting ids, first conflicting sample, occupancy), made on demand.
+
+    The search needs a candidate's outcome only when it tries it, but building and checking candidates
+    one by one repeats numpy's per-call overhead dozens of times. So outcomes are made in waves of
+    candidates built and checked together (`plan_occupancy_batch`, `Traffic.conflicting_batch`: the same
+    numbers bit for bit, so the same outcomes), and the search (order, early exits, skipped families,
+    the `tried` count) runs unchanged over them. A wave holds what the search is likely to try next:
+    the first member of each family not yet looked at (most families end at their first member, with
+    a conflict that all later members share), and all remaining members of each family whose members
+    so far conflicted without ending it, as far as the candidate budget reaches.
+    """
+
+    def __init__(
+        self,
+        request: IntentRequest,
+        families: dict[tuple[str, int], list[Candidate]],
+        order: list[tuple[str, int]],
+        start: StartState,
+        context: ArbitrationContext,
+        limits: ArbiterLimits,
+        traffic: Traffic,
+        rules: SafetyRules,
+        horizon_cap_s: float,
+    ) -> None:
+        self.request, self.start = request, start
+        self.context, self.limits, self.traffic, self.rules = context, limits, traffic, rules
+        self.horizon_cap_s = horizon_cap_s
+        self._order = order
+        self._family_of = {c.index: key for key, members in families.items() for c in members}
+        self._eligible = {c.index: self._is_eligible(c) for members in families.values() for c in members}
+        # the members the search may try, per family, in search order
+        self._members = {key: [c for c in members if self._eligible[c.index]] for key, members in families.items()}
+        self._done: dict[int, tuple[tuple[str, ...], int | None, Occupancy] | None] = {}
+
+    def _is_eligible(self, cand: Candidate) -> bool:
+        if len(cand.primitives) > self.limits.max_primitives:
+            return False
+        duration = sum(p.hold_s for p in cand.primitives)
+        return not (duration > self.horizon_cap_s + _EPS or duration > self.limits.max_horizon_s + _EPS)
+
+    def eligible(self, cand: Candidate) -> bool:
+        """Whether the search tries (and counts) this candidate at all."""
+        return self._eligible[cand.index]
+
+    def get(self, cand: Candidate, budget: int) -> tuple[tuple[str, ...], int | None, Occupancy] | None:
+        """The outcome of `cand`; `budget`: how many candidates the search may still try, this one included."""
+        if cand.index not in self._done:
+            self._evaluate(self._wave(cand, budget))
+        return self._done[cand.index]
+
+    def _ends_family(self, cand: Candidate) -> bool:
+        outcome = self._done[cand.index]
+        if outcome is None:
+            return False
+        ids, first_hit, _ = outcome
+        return not ids or (first_hit is not None and first_hit < steps(cand.prefix_s, self.context.dt_s))
+
+    def _wave(self, cand: Candidate, budget: int) -> list[Candidate]:
+        wave: list[Candidate] = []
+        key = self._family_of[cand.index]
+        count = 0
+        for fam in self._order[self._order.index(key) :]:
+            members = self._members[fam]
+            if fam == key:
+                members = members[members.index(cand) :]
+            opened = any(m.index in self._done for m in self._members[fam])
+            for m in members:
+                if count >= budget:
+                    return wave
+                count += 1
+                if m.index in self._done:
+                    if self._ends_family(m):
+                        break
+                    continue
+                wave.append(m)
+                if not opened:
+                    break  # only its first member for now
+        return wave
+
+    def _evaluate(self, todo: list[Candidate]) -> None:
+        request, start, context, limits = self.request, self.start, self.context, self.limits
+        formed: list[Candidate] = []
+        for cand in todo:
+            plan = Plan.model_construct(primitives=cand.primitives)
+            extension_s = limits.max_revision_extension_s
+            if plan_form_reasons(request, plan, start, context, limits, horizon_extension_s=extension_s):
+                self._done[cand.index] = None
+            else:
+                formed.append(cand)
+        if not formed:
+            return
+        batch = plan_occupancy_batch(
+            [c.primitives for c in formed],
+            start.x_m,
+            start.lane,
+            start.speed_mps,
+            start.sim_time_s,
+            context.dt_s,
+            limits.dynamics(context.road.lane_width_m),
+        )
+        owns = [batch.row(i) for i in range(len(formed))]
+        keep = [i for i, own in enumerate(owns) if not exit_reason(own, context)]
+        for cand in formed:
+            self._done[cand.index] = None
+        if not keep:
+            return
+        if batch.start_step == self.traffic.first_step:
+            if len(keep) < len(formed):
+                batch = batch.subset(np.asarray(keep))
+            results = self.traffic.conflicting_batch(batch, self.rules)
+        else:  # not the window the batch check assumes: one candidate at a time
+            results = [self.traffic.conflicting(owns[i], self.rules) for i in keep]
+        for i, (ids, first_hit) in zip(keep, results, strict=True):
+            self._done[formed[i].index] = (ids, first_hit, owns[i])
 
 
 def _family_rank(family: str) -> tuple[int, float]:

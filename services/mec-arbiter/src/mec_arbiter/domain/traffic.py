@@ -7,8 +7,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .occupancy import Occupancy
+from .occupancy import Occupancy, OccupancyBatch
 
+_ARANGE = np.arange(1 << 12)  # 0, 1, 2, ... (column indices, sliced)
+_CHUNK_ELEMENTS = 8192  # (pairs x columns) per chunk of the batch check: 64 kB float arrays
+_BLOCK = 8  # columns per block of the batch check's pair filter
 _GRACE_EPS_M = 0.05  # [m] how much "no worse than at the start" may wobble (sampling, float noise)
 
 
@@ -155,6 +158,137 @@ class Traffic:
         first = int(np.argmax(hits[rows].any(axis=0)))
         ids = self.ids
         return tuple(ids[rows_of[i]] for i in rows), oc.start + first
+
+    def conflicting_batch(self, batch: OccupancyBatch, rules: SafetyRules) -> list[tuple[tuple[str, ...], int | None]]:
+        """`conflicting` for every row of `batch`, in one pass over (close pairs x steps) arrays.
+
+        The same elementwise rules as `_hits`, so the same answers. `_hits` drops the rows that never come
+        within reach only to save work (such a row cannot break a rule), so this keeps every (plan, vehicle)
+        pair that comes within the largest reach of any plan in the batch. The batch must start at this
+        window's first step and its numbers must be finite (see `batchable`).
+        """
+        count = len(batch)
+        none: list[tuple[tuple[str, ...], int | None]] = [((), None)] * count
+        if len(self) == 0:
+            return none
+        width = min(batch.s_m.shape[1], self.s.shape[1])
+        cols = _ARANGE[:width] if width <= _ARANGE.shape[0] else np.arange(width)
+        valid = cols[None, :] < np.minimum(batch.lengths, self.s.shape[1])[:, None]
+        # padding columns get s = NaN: no comparison with NaN passes, so they never conflict
+        s_own = np.where(valid, batch.s_m[:, :width], np.nan)
+        # (padding speeds are 0 <= any real one: the largest reach of the batch, at least each plan's own)
+        reach = rules.vehicle_length_m + rules.min_headway_s * max(self.v_max, float(batch.speed_mps.max()))
+        reach += rules.margin_m
+        # Pairs that can come within reach, from each one's s range over blocks of columns: within a block
+        # |s_b - s_a| >= max(min s_b - max s_a, min s_a - max s_b) (rounding is monotone), so a pair whose
+        # bound stays beyond reach in every block cannot break a rule there. (The finite padding of
+        # `batch.s_m` only widens the last blocks' ranges: more pairs, each checked exactly below.)
+        starts = cols[::_BLOCK]
+        s_pad = batch.s_m[:, :width]
+        own_lo, own_hi = np.minimum.reduceat(s_pad, starts, axis=1), np.maximum.reduceat(s_pad, starts, axis=1)
+        s_b = self.s[:, :width]
+        b_lo, b_hi = np.minimum.reduceat(s_b, starts, axis=1), np.maximum.reduceat(s_b, starts, axis=1)
+        gap_lb = np.maximum(b_lo[None, :, :] - own_hi[:, None, :], own_lo[:, None, :] - b_hi[None, :, :])
+        close = (gap_lb < max(reach, rules.d_safe_m + rules.margin_m)).any(axis=2)
+        pc, pr = np.nonzero(close)  # (plan, vehicle) pairs, plan-major, vehicles in row order
+        if pc.size == 0:
+            return none
+        # Pairs are independent: checked in chunks that keep every temporary array small (allocations
+        # past malloc's mmap threshold cost page faults every time, more than the arithmetic).
+        chunk = max(1, _CHUNK_ELEMENTS // width)
+        out = list(none)
+        ids = self.ids
+        bound = max(reach, rules.d_safe_m + rules.margin_m)
+        for lo in range(0, pc.size, chunk):
+            c_idx, r_idx = pc[lo : lo + chunk], pr[lo : lo + chunk]
+            for c, r, j in self._sparse_pair_hits(batch, s_own, c_idx, r_idx, cols, rules, bound):
+                found, earliest = out[c]
+                out[c] = ((*found, ids[r]), j if earliest is None else min(earliest, j))
+        return out
+
+    def _sparse_pair_hits(
+        self,
+        batch: OccupancyBatch,
+        s_own: np.ndarray,
+        pc: np.ndarray,
+        pr: np.ndarray,
+        cols: np.ndarray,
+        rules: SafetyRules,
+        bound_m: float,
+    ) -> list[tuple[int, int, int]]:
+        """(plan, vehicle row, first conflicting column) of the pairs that conflict, as `_hits` finds them.
+
+        The rules are evaluated only at the samples where a pair is within `bound_m` (nowhere else can one
+        be broken), as flat lists of (pair, column) samples; the grace for pairs already too close at
+        their first column is worked out on those same samples.
+        """
+        width = cols.shape[0]
+        stride_a, stride_b = batch.s_m.shape[1], self.s.shape[1]
+        eucl_req = rules.d_safe_m + rules.margin_m
+        has_late = bool(self.valid_from.any())
+        first = np.minimum(self.valid_from[pr], width - 1) if has_late else np.zeros(pc.size, dtype=np.int64)
+        dx = (self.s[:, :width].take(pr, axis=0) - s_own.take(pc, axis=0)).ravel()
+        adx = np.abs(dx)
+        e = np.flatnonzero(adx < bound_m)  # samples within reach, in (pair, column) order
+        if e.size == 0:
+            return []
+        pe, ce = np.divmod(e, width)
+        ia = pc[pe] * stride_a + ce
+        ib = pr[pe] * stride_b + ce
+        dx_e, adx_e = dx[e], adx[e]
+        llo_a, lhi_a = batch.lane_lo.ravel().take(ia), batch.lane_hi.ravel().take(ia)
+        llo_b, lhi_b = self.llo.ravel().take(ib), self.lhi.ravel().take(ib)
+        ylo_a, yhi_a = batch.y_lo_m.ravel().take(ia), batch.y_hi_m.ravel().take(ia)
+        ylo_b, yhi_b = self.ylo.ravel().take(ib), self.yhi.ravel().take(ib)
+        shared = (llo_a <= lhi_b) & (llo_b <= lhi_a)
+        follower_v = np.where(dx_e > 0, batch.speed_mps.ravel().take(ia), self.v.ravel().take(ib))
+        headway_req = rules.vehicle_length_m + rules.min_headway_s * follower_v + rules.margin_m
+        lane_req = np.maximum(headway_req, rules.d_safe_m)
+        dy = np.maximum(0.0, np.maximum(ylo_b - yhi_a, ylo_a - yhi_b))
+        # hypot only where the Euclidean rule can bite (libm's hypot is slow; hypot >= |ds| elsewhere)
+        dist = adx_e.copy()
+        near = adx_e < eucl_req
+        dist[near] = np.hypot(adx_e[near], dy[near])
+        viol = (shared & (adx_e < lane_req)) | (dist < eucl_req)
+        if has_late:
+            viol &= ce >= self.valid_from[pr[pe]]
+        if not viol.any():
+            return []
+        hits = viol
+        # Grace (see `_hits`): a pair violating at its first column where the vehicles already are (own in
+        # its lane before the plan acts) may stay in that violation, no worse, for the initial run.
+        at_first = np.flatnonzero((ce == first[pe]) & viol)
+        if at_first.size:
+            p0 = pe[at_first]
+            b_lo, b_hi, b_ylo, b_yhi = batch.base
+            shared0 = (b_lo <= lhi_b[at_first]) & (llo_b[at_first] <= b_hi)
+            adx0, req0 = adx_e[at_first], lane_req[at_first]
+            dy0 = np.maximum(0.0, np.maximum(ylo_b[at_first] - b_yhi, b_ylo - yhi_b[at_first]))
+            sev0 = np.maximum(np.where(shared0, req0 - adx0, -np.inf), eucl_req - np.hypot(adx0, dy0))
+            keep = sev0 > 0
+            if keep.any():
+                graced_pairs, sev0 = p0[keep], sev0[keep]
+                slot = np.full(pc.size, -1, dtype=np.int64)
+                slot[graced_pairs] = np.arange(graced_pairs.size)
+                mine = np.flatnonzero(slot[pe] >= 0)  # samples of graced pairs
+                dense = np.zeros((graced_pairs.size, width), dtype=bool)
+                dense[slot[pe[mine]], ce[mine]] = viol[mine]
+                run_end = _first_false_after(dense, first[graced_pairs])
+                g = slot[pe[mine]]
+                severity = np.maximum(
+                    np.where(shared[mine], lane_req[mine] - adx_e[mine], -np.inf), eucl_req - dist[mine]
+                )
+                tolerated = (
+                    (ce[mine] >= first[graced_pairs][g])
+                    & (ce[mine] < run_end[g])
+                    & (severity <= sev0[g] + _GRACE_EPS_M)
+                )
+                hits = viol.copy()
+                hits[mine[tolerated]] = False
+        hit_p, at = np.unique(pe[hits], return_index=True)  # the first sample of a pair is its earliest
+        if hit_p.size == 0:
+            return []
+        return list(zip(pc[hit_p].tolist(), pr[hit_p].tolist(), ce[hits][at].tolist(), strict=True))
 
     def conflicts(self, own: Occupancy, rules: SafetyRules, first_only: bool = False) -> list[Conflict]:
         """The first conflicting sample with every vehicle that has one, in vehicle order."""

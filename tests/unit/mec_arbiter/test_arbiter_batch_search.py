@@ -1,0 +1,91 @@
+"""The revision search's batched occupancies and conflict check give exactly what the one-plan versions give."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from mec_arbiter.domain.occupancy import Dynamics, Occupancy, plan_occupancy, plan_occupancy_batch, state_occupancy
+from mec_arbiter.domain.revision import CandidatePrimitive
+from mec_arbiter.domain.traffic import Prediction, SafetyRules, Traffic
+from mindcavs_proto import BSM, Plan
+
+DT = 0.1
+DYNAMICS = (Dynamics(), Dynamics(lane_width_m=3.5, speed_tau_s=0.4, lane_change_s=2.0))
+
+
+def _random_plans(rng: np.random.Generator, count: int) -> list[tuple[CandidatePrimitive, ...]]:
+    plans = []
+    for _ in range(count):
+        lane = int(rng.integers(1, 5))
+        prims = []
+        for _ in range(int(rng.integers(1, 6))):
+            lane = int(np.clip(lane + rng.choice([-2, -1, 0, 0, 1, 2]), 1, 5))
+            speed = float(rng.choice([0.0, 5.0, 11.1111, 13.9, float(rng.uniform(0.0, 30.0))]))
+            hold = round(float(rng.choice([0.02, 0.5, 1.0, 2.5, float(rng.uniform(0.01, 6.0))])), 6)
+            prims.append(CandidatePrimitive(lane, speed, hold))
+        plans.append(tuple(prims))
+    return plans
+
+
+def _same(a: Occupancy, b: Occupancy) -> bool:
+    arrays = zip(a._arrays(), b._arrays(), strict=True)  # noqa: SLF001
+    return (a.start_step, len(a), a.base) == (b.start_step, len(b), b.base) and all(
+        x.dtype == y.dtype and np.array_equal(x, y) for x, y in arrays
+    )
+
+
+@pytest.mark.parametrize("dynamics", DYNAMICS)
+def test_batch_occupancy_rows_are_bit_identical_to_plan_occupancy(dynamics):
+    rng = np.random.default_rng(7)
+    for _ in range(150):
+        plans = _random_plans(rng, int(rng.integers(1, 14)))
+        x0, lane0, v0 = float(rng.uniform(0, 500)), int(rng.integers(1, 5)), float(rng.uniform(0, 25))
+        t0 = int(rng.integers(0, 200)) * DT
+        batch = plan_occupancy_batch(plans, x0, lane0, v0, t0, DT, dynamics)
+        for i, prims in enumerate(plans):
+            single = plan_occupancy(Plan.model_construct(primitives=prims), x0, lane0, v0, t0, DT, dynamics)
+            assert _same(single, batch.row(i)), prims
+
+
+def _traffic(rng: np.random.Generator, first: int, last: int, x0: float) -> Traffic:
+    predictions = []
+    for k in range(int(rng.integers(0, 12))):
+        lane = int(rng.integers(1, 5))
+        x = x0 + float(rng.uniform(-40, 60))
+        speed = float(rng.uniform(0, 20))
+        step = min(last, first + int(rng.choice([0, 0, 0, int(rng.integers(1, 60))])))  # some start later
+        t = step * DT
+        if rng.random() < 0.5:
+            plan = Plan.model_construct(primitives=_random_plans(rng, 1)[0])
+            occ = plan_occupancy(plan, x, lane, speed, t, DT)
+            source = "plan"
+        else:
+            y = (lane - 1) * 4.0 + float(rng.choice([0.0, 0.0, 1.3, -2.1]))
+            bsm = BSM.model_construct(
+                vehicle_id=f"O{k}", step=step, sim_time_s=t, x_m=x, y_m=y, speed_mps=speed, heading_rad=0.0, lane=lane
+            )
+            occ = state_occupancy(bsm, (last - step) * DT, DT, 4.0, 4)
+            source = "state"
+        predictions.append(Prediction(f"O{k}", occ.extended_to(last), source))
+    return Traffic(predictions, first, last)
+
+
+def test_batch_conflict_check_equals_the_one_plan_check():
+    rng = np.random.default_rng(11)
+    rules = SafetyRules()
+    checked = conflicting = 0
+    for _ in range(300):
+        first = int(rng.integers(0, 100))
+        x0, lane0, v0 = float(rng.uniform(0, 500)), int(rng.integers(1, 5)), float(rng.uniform(0, 20))
+        plans = _random_plans(rng, int(rng.integers(1, 20)))
+        batch = plan_occupancy_batch(plans, x0, lane0, v0, first * DT, DT)
+        # sometimes the window ends before the longest plan does
+        last = first + int(batch.lengths.max()) - 1 - int(rng.choice([0, 0, int(rng.integers(0, 40))]))
+        traffic = _traffic(rng, first, max(first, last), x0)
+        got = traffic.conflicting_batch(batch, rules)
+        for i in range(len(batch)):
+            want = traffic.conflicting(batch.row(i), rules)
+            assert got[i] == want
+            checked += 1
+            conflicting += bool(want[0])
+    assert conflicting > checked // 10  # the cases exercise conflicts, not only clear roads
