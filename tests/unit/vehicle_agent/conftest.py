@@ -68,6 +68,7 @@ class Builders:
         effective_step: int,
         latency_s: float = 0.3,
         plan: Plan | None = None,
+        conflicts_with: tuple[str, ...] = (),
     ):
         common = dict(
             request_id=request_id,
@@ -84,7 +85,8 @@ class Builders:
             return AckDecision(verdict=ValidatorVerdict(ok=True), approved_plan=plan, **common)
         if kind == "PLAN":
             return PlanDecision(verdict=ValidatorVerdict(ok=True), approved_plan=plan, **common)
-        return NackDecision(verdict=ValidatorVerdict(ok=False, reasons=("conflict",)), **common)
+        return NackDecision(verdict=ValidatorVerdict(ok=False, reasons=("conflict",), conflicts_with=conflicts_with),
+                            **common)
 
 
 @pytest.fixture

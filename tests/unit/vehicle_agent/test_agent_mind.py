@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 from mindcavs_proto import KeepLaneGoal, Plan, PlanPrimitive, ReachLaneGoal
-from vehicle_agent.domain.mind import FALLBACK_SLOWDOWN_MPS, MindAgent
+from vehicle_agent.domain.mind import FALLBACK_SLOWDOWN_MPS, SEEK_HOLD_S, MindAgent
+from vehicle_agent.domain.planner import SPEED_ADJUST_MPS
 
 RIGHTMOST = ReachLaneGoal(lane="rightmost")
 CRUISE = 40 / 3.6
@@ -367,10 +368,48 @@ def test_fcfs_proposes_direct_first_and_opens_the_gap_locally_after_a_nack(mk):
     assert opening.target_lane == 1 and opening.speed_mps > CRUISE + 1.0  # speeds up past V2 before changing
 
 
-def test_mind_stays_direct_after_a_nack(mk):
+def test_without_gap_seeking_the_retry_after_a_nack_is_the_direct_plan_again(mk):
     agent = _agent(mk)
     first = agent.on_tick(mk.obs("V1", mk.s1()), 0, 0.0).request
     agent.on_decision(mk.decision("NACK", first.request_id, decided_step=1, effective_step=4))
     retries = [agent.on_tick(mk.obs("V1", mk.s1(s), step=s), s, s * 0.1).request for s in range(1, 16)]
     (retry,) = [r for r in retries if r is not None]
     assert retry.step == 14 and retry.plan.primitives[0].target_lane == 2
+
+
+def _retry_after_nack(mk, bsms, conflicts_with):
+    agent = MindAgent("V1", RIGHTMOST, mk.road4, 0.1, seek_gap_after_nack=True)
+    agent.reset("run", 0)
+    first = agent.on_tick(mk.obs("V1", bsms(0)), 0, 0.0).request
+    agent.on_decision(mk.decision("NACK", first.request_id, decided_step=1, effective_step=4,
+                                  conflicts_with=conflicts_with))
+    for step in range(1, 40):
+        out = agent.on_tick(mk.obs("V1", bsms(step), step=step), step, step * 0.1)
+        if out.request is not None:
+            return agent, out.request
+    raise AssertionError("no retry")
+
+
+def test_mind_after_a_nack_asks_to_move_away_from_the_vehicle_it_named(mk):
+    # V2 level-behind in the target lane (S1's start): speed up past it
+    _, retry = _retry_after_nack(mk, mk.s1, ("V2",))
+    (seek,) = retry.plan.primitives
+    assert retry.intent.maneuver == "adjust_speed" and seek.target_lane == 1
+    assert seek.speed_mps == pytest.approx(CRUISE + SPEED_ADJUST_MPS) and seek.hold_s == SEEK_HOLD_S
+    # V2 ahead in the target lane: drop back behind it
+    ahead = lambda step: [mk.bsm("V1", 56.0, 1, step=step), mk.bsm("V2", 64.0, 2, step=step)]  # noqa: E731
+    _, retry = _retry_after_nack(mk, ahead, ("V2",))
+    assert retry.plan.primitives[0].speed_mps == pytest.approx(CRUISE - SPEED_ADJUST_MPS)
+
+
+def test_after_the_approved_speed_change_the_vehicle_asks_for_its_goal_again(mk):
+    agent, retry = _retry_after_nack(mk, mk.s1, ("V2",))
+    agent.on_decision(mk.decision("ACK", retry.request_id, decided_step=retry.step + 1,
+                                  effective_step=retry.step + 4, plan=retry.plan))
+    follow_up = None
+    for step in range(retry.step + 1, retry.step + 40):
+        out = agent.on_tick(mk.obs("V1", mk.s1(step), step=step), step, step * 0.1)
+        follow_up = follow_up or out.request
+    assert follow_up is not None and follow_up.plan.primitives[0].target_lane == 2  # goal-directed again
+    # asked while the speed change still runs (REPLAN_LEAD_S before its end), so nothing is left unplanned
+    assert follow_up.step < retry.step + 4 + round(SEEK_HOLD_S / 0.1)

@@ -179,6 +179,7 @@ class AgentNode:
                 retry_jitter_s=self._fcfs_retry_jitter_s if run.mode == "fcfs" else 0.0,
                 # fcfs never revises: once NACKed, a vehicle proposes plans that open the gap locally
                 open_gap_after_nack=run.mode == "fcfs",
+                seek_gap_after_nack=run.mode == "mind",
                 priority_class=spec.priority_class,
             )
             self._mind.reset(run.run_id, run.seed)

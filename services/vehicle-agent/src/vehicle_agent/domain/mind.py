@@ -13,8 +13,11 @@ from mindcavs_proto import (
     Constraints,
     Decision,
     Goal,
+    Intent,
     IntentRequest,
     Observation,
+    Plan,
+    PlanPrimitive,
     PriorityClass,
     RoadSpec,
     VehicleStatus,
@@ -23,9 +26,15 @@ from mindcavs_proto import (
 from .executor import PlanExecutor
 from .lanes import lane_available
 from .longitudinal import DEFAULT_GOVERNOR, FALLBACK_GOVERNOR, GovernorParams, governed_speed
-from .planner import DEFAULT_CONSTRAINTS, goal_lane, goal_satisfied, propose
+from .planner import DEFAULT_CONSTRAINTS, SPEED_ADJUST_MPS, gap_seeking_speed, goal_lane, goal_satisfied, propose
 
 FALLBACK_SLOWDOWN_MPS = 3.0  # [m/s] fallback drives this much below cruise (paper §IV-A: "reduce speed")
+# After a NACK (seek_gap_after_nack), the next request is a keep-lane speed change toward a gap, for SEEK_HOLD_S:
+# vehicles that block each other at equal speeds are otherwise NACKed for ever, since a plan that is never
+# approved never changes where anyone is. It is negotiated like any plan, so the others' predictions hold.
+# With no gap to aim for by the local check, it drifts NACK_DRIFT_MPS off cruise in a seeded random direction.
+NACK_DRIFT_MPS = SPEED_ADJUST_MPS / 2
+SEEK_HOLD_S = 3.0
 REPLAN_LEAD_S = 1.0  # [s] a plan that stops short of the goal is followed up this long before it ends
 _EPS = 1e-9
 
@@ -131,6 +140,7 @@ class MindAgent:
         retry_backoff_s: float = 1.0,
         retry_jitter_s: float = 0.0,
         open_gap_after_nack: bool = False,
+        seek_gap_after_nack: bool = False,
         constraints: Constraints = DEFAULT_CONSTRAINTS,
         priority_class: PriorityClass = "normal",
         cruise_speed_mps: float | None = None,
@@ -149,6 +159,7 @@ class MindAgent:
             raise ValueError(f"retry_jitter_s must not be negative, got {retry_jitter_s}")
         self.retry_jitter_s = retry_jitter_s
         self.open_gap_after_nack = open_gap_after_nack
+        self.seek_gap_after_nack = seek_gap_after_nack
         self.constraints = constraints
         self.priority_class: PriorityClass = priority_class
         self.governor = governor
@@ -158,6 +169,7 @@ class MindAgent:
         self._deadline_steps = max(2, 1 + int(round(delta_max_s / dt_s + _EPS)))
         self._run_id: str | None = None
         self._rng = random.Random(0)
+        self._drift_rng = random.Random(0)
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -168,6 +180,8 @@ class MindAgent:
         self._fallback = False
         self._retry_at_step = 0
         self._last_status: VehicleStatus = "cruising"
+        self._seek_drift_mps: float | None = None  # set by a NACK (seek_gap_after_nack) until the next approval
+        self._seek_away_from: tuple[str, ...] = ()  # the vehicles that NACK named
 
     # --- inputs ------------------------------------------------------------------------------------------------
 
@@ -179,6 +193,7 @@ class MindAgent:
         """
         self._run_id = run_id
         self._rng = random.Random(f"{seed}:{self.vehicle_id}:retry")
+        self._drift_rng = random.Random(f"{seed}:{self.vehicle_id}:drift")
         self._reset_state()
 
     def on_tick(self, obs: Observation, step: int, sim_time_s: float) -> AgentOutput:
@@ -322,7 +337,11 @@ class MindAgent:
             self.counters.nacks += 1
             self._fallback = False  # a valid answer ends fallback; a still-running approved plan goes on
             self._retry_at_step = apply_step + self._retry_steps()
+            if self.seek_gap_after_nack:
+                self._seek_drift_mps = self._drift_rng.choice((-NACK_DRIFT_MPS, NACK_DRIFT_MPS))
+                self._seek_away_from = decision.verdict.conflicts_with
             return
+        self._seek_drift_mps = None
         if decision.kind == "ACK":
             self.counters.acks += 1
         else:
@@ -364,7 +383,9 @@ class MindAgent:
             return None
         if self._executor is not None and not self._may_replan_during(self._executor, obs, step):
             return None
-        proposal = propose(
+        proposal = self._seek_proposal(obs) if self._seek_drift_mps is not None else None
+        self._seek_drift_mps = None  # one speed change per NACK; the request after it is goal-directed again
+        proposal = proposal or propose(
             self.goal,
             obs,
             self.road,
@@ -395,6 +416,27 @@ class MindAgent:
         self._pending = _Pending(request=request, submitted_step=step, deadline_step=step + self._deadline_steps)
         self.counters.requests += 1
         return request
+
+    def _seek_proposal(self, obs: Observation) -> tuple[Intent, Plan] | None:
+        """Keep lane at the speed that opens a gap toward the goal (or a seeded drift) for SEEK_HOLD_S."""
+        assert self._seek_drift_mps is not None
+        cruise = self._cruise_mps or 0.0
+        limit = min(self.road.speed_limit_mps, self.constraints.max_speed_mps)
+        # Away from the nearest vehicle the NACK named: drop back behind one ahead, pull ahead of one behind. The
+        # direction stays the same NACK after NACK while that vehicle does, so the gap grows instead of dithering.
+        named = [b for b in obs.neighbours if b.vehicle_id in self._seek_away_from]
+        if named:
+            nearest = min(named, key=lambda b: (abs(b.x_m - obs.x_m), b.vehicle_id))
+            seek: float | None = cruise - SPEED_ADJUST_MPS if nearest.x_m > obs.x_m else cruise + SPEED_ADJUST_MPS
+        else:
+            seek = gap_seeking_speed(self.goal, obs, self.road, self.constraints, cruise, self.dt_s)
+        speed = min(limit, max(0.0, seek if seek is not None else cruise + self._seek_drift_mps))
+        if abs(speed - obs.speed_mps) < 0.5:
+            return None  # at the limit or standing: a speed change cannot open anything; ask for the goal again
+        plan = Plan(primitives=(PlanPrimitive(target_lane=obs.lane, speed_mps=speed, hold_s=SEEK_HOLD_S),))
+        intent = Intent(goal=self.goal, maneuver="adjust_speed", horizon_s=SEEK_HOLD_S, constraints=self.constraints,
+                        priority_class=self.priority_class)
+        return intent, plan
 
     def _command(self, obs: Observation, step: int) -> tuple[int, float, VehicleStatus]:
         cruise = self._cruise_mps or 0.0

@@ -167,6 +167,26 @@ def _opening_phase(
     return speed, _on_grid(hold_s, kin.dt_s)
 
 
+def gap_seeking_speed(
+    goal: Goal, obs: Observation, road: RoadSpec, constraints: Constraints, cruise_mps: float, dt_s: float = 0.1,
+) -> float | None:
+    """The speed that opens a gap into the next lane toward `goal` (faster or slower than cruise), else None.
+
+    None when the goal needs no lane change, the next lane has a gap already by the local check, or neither
+    way opens one. Used by a NACKed vehicle while it waits to ask again (docs/vehicle.md).
+    """
+    target = goal_lane(goal, road)
+    if target is None or obs.lane == target:
+        return None
+    highway_target = road.lanes_count if isinstance(goal, TakeExitGoal) else target
+    path = _lane_path(obs.lane, highway_target) if obs.lane != highway_target else [target]
+    limit_mps = min(road.speed_limit_mps, constraints.max_speed_mps)
+    kin = _Kinematics(min(PLANNER_ACCEL_LIMIT_MPS2, constraints.max_accel_mps2),
+                      min(PLANNER_ACCEL_LIMIT_MPS2, constraints.max_decel_mps2), dt_s)
+    opening = _opening_phase(obs, path[0], road, cruise_mps, limit_mps, kin, DEFAULT_GAP)
+    return None if opening is None else opening[0]
+
+
 def _lane_path(from_lane: int, to_lane: int) -> list[int]:
     step = 1 if to_lane > from_lane else -1
     return list(range(from_lane + step, to_lane + step, step))
@@ -320,6 +340,7 @@ __all__ = [
     "MAX_PLAN_PRIMITIVES",
     "SPEED_ADJUST_MPS",
     "VEHICLE_LENGTH_M",
+    "gap_seeking_speed",
     "goal_lane",
     "goal_satisfied",
     "predict_primitive_starts",
