@@ -89,3 +89,54 @@ def test_batch_conflict_check_equals_the_one_plan_check():
             checked += 1
             conflicting += bool(want[0])
     assert conflicting > checked // 10  # the cases exercise conflicts, not only clear roads
+
+
+def test_plan_form_ok_agrees_with_plan_form_reasons():
+    from mec_arbiter.domain.context import ArbiterLimits, ArbitrationContext, StartState
+    from mec_arbiter.domain.validator import plan_form_ok, plan_form_reasons
+    from mindcavs_proto import Intent, IntentRequest, RoadSpec
+    from mindcavs_proto.intent import Constraints
+
+    rng = np.random.default_rng(5)
+    limits = ArbiterLimits()
+    odd = [float("nan"), float("inf"), -1.0, 0.0, 1e-9]
+    agree = {True: 0, False: 0}
+    for _ in range(6000):
+        road = RoadSpec(
+            lanes_count=int(rng.integers(2, 5)), length_m=5000.0, speed_limit_mps=float(rng.choice([13.9, 30.0]))
+        )
+        context = ArbitrationContext(run_id="r", road=road, dt_s=DT, decided_step=0, effective_step=0)
+        intent = Intent.model_construct(
+            goal="keep lane",
+            maneuver="keep_lane",
+            horizon_s=float(rng.choice([5.0, 12.0, 30.0])),
+            constraints=Constraints(
+                max_speed_mps=float(rng.choice([12.0, 20.0, 40.0])), max_accel_mps2=float(rng.uniform(0.5, 4))
+            ),
+        )
+        request = IntentRequest.model_construct(intent=intent)
+        prims = list(_random_plans(rng, 1)[0])
+        if rng.random() < 0.5:  # mostly feasible: the start lane, one-lane steps, gentle speeds
+            lane = int(rng.integers(1, 5))
+            prims = [CandidatePrimitive(lane, 11.0, 2.0)] + [
+                CandidatePrimitive(max(1, lane - (i % 2)), float(rng.uniform(9, 14)), float(rng.uniform(1, 4)))
+                for i in range(int(rng.integers(0, 4)))
+            ]
+        if rng.random() < 0.2:
+            k = int(rng.integers(0, len(prims)))
+            p = prims[k]
+            prims[k] = (
+                CandidatePrimitive(p.target_lane, float(rng.choice(odd)), p.hold_s)
+                if rng.random() < 0.5
+                else (CandidatePrimitive(p.target_lane, p.speed_mps, float(rng.choice(odd))))
+            )
+        prims = tuple(prims)
+        start = StartState(
+            0, 0.0, float(rng.choice([100.0, 100.0, float("nan")])), int(rng.integers(1, 5)), float(rng.uniform(0, 20))
+        )
+        extension_s = float(rng.choice([0.0, 10.0]))
+        plan = Plan.model_construct(primitives=prims)
+        want = not plan_form_reasons(request, plan, start, context, limits, horizon_extension_s=extension_s)
+        assert plan_form_ok(request, prims, start, context, limits, horizon_extension_s=extension_s) == want, prims
+        agree[want] += 1
+    assert min(agree.values()) > 300  # both answers are well represented

@@ -447,45 +447,35 @@ def plan_occupancy_batch(
     count = len(plans)
     n_steps_of: list[int] = []
     changes_of: list[list[tuple[int, int, int, int]]] = []
-    # speed segments of all plans, flattened: plan, first substep, substeps, and the closed form's scalars
-    seg_plan: list[int] = []
-    seg_j0: list[int] = []
-    seg_m: list[int] = []
-    seg_v: list[float] = []
-    seg_target: list[float] = []
-    seg_clipped: list[int] = []
-    seg_step: list[float] = []
-    seg_gap: list[float] = []
-    seg_flat: list[bool] = []
+    # speed segments of all plans, one row each: plan, first substep, substeps, start speed, target,
+    # clipped substeps, ramp step, gap of the geometric phase, flat (the closed form's scalars)
+    segments: list[tuple[int, int, int, float, float, int, float, float, bool]] = []
+    acc_h = a_max * h
     for c, primitives in enumerate(plans):
-        bounds: list[int] = []
+        # bounds, lane changes and speed segments exactly as plan_occupancy makes them
         total_s = 0.0
+        changes: list[tuple[int, int, int, int]] = []
+        raw: list[tuple[float, int]] = []
+        heading_lane = start_lane
+        free_at = first = prev = bound = 0
         for p in primitives:
             total_s += p.hold_s
-            bounds.append(int(round(total_s / dt_s + _EPS)))
-        changes: list[tuple[int, int, int, int]] = []
-        heading_lane = start_lane
-        free_at = 0
-        first = 0
-        for primitive, bound in zip(primitives, bounds, strict=True):
-            if primitive.target_lane != heading_lane:
+            bound = int(round(total_s / dt_s + _EPS))
+            if p.target_lane != heading_lane:
                 begin = max(first, free_at)
-                changes.append((begin, begin + change_steps, heading_lane, primitive.target_lane))
-                heading_lane = primitive.target_lane
+                changes.append((begin, begin + change_steps, heading_lane, p.target_lane))
+                heading_lane = p.target_lane
                 free_at = begin + change_steps
             first = bound
-        n_steps = max(bounds[-1], free_at)
+            raw.append((p.speed_mps, bound - prev))
+            prev = bound
+        n_steps = max(bound, free_at)
+        if n_steps > bound:  # the last target also holds while a late lane change finishes
+            raw.append((primitives[-1].speed_mps, n_steps - bound))
         n_steps_of.append(n_steps)
         changes_of.append(changes)
-        # the segments and their merging exactly as plan_occupancy + speed_profile make them
+        # speed_profile's merging of equal targets, then its closed form per segment
         merged: list[list[float]] = []
-        prev = 0
-        raw = []
-        for primitive, bound in zip(primitives, bounds, strict=True):
-            raw.append((primitive.speed_mps, bound - prev))
-            prev = bound
-        if n_steps > bounds[-1]:
-            raw.append((primitives[-1].speed_mps, n_steps - bounds[-1]))
         for target, n in raw:
             if n <= 0:
                 continue
@@ -498,41 +488,27 @@ def plan_occupancy_batch(
         for target, n in merged:
             m = SUBSTEPS * int(n)
             gap = target - v
-            seg_plan.append(c)
-            seg_j0.append(j0)
-            seg_m.append(m)
-            seg_v.append(v)
-            seg_target.append(target)
             if abs(gap) < 1e-12:
-                seg_flat.append(True)
-                seg_clipped.append(0)
-                seg_step.append(0.0)
-                seg_gap.append(0.0)
-                last = v
+                segments.append((c, j0, m, v, target, 0, 0.0, 0.0, True))
             elif abs(gap) > band + _EPS:
-                clipped = min(m, math.ceil((abs(gap) - band) / (a_max * h) - _EPS))
-                step = math.copysign(a_max * h, gap)
+                clipped = min(m, math.ceil((abs(gap) - band) / acc_h - _EPS))
+                step = math.copysign(acc_h, gap)
                 v_c = v + step * clipped
-                seg_flat.append(False)
-                seg_clipped.append(clipped)
-                seg_step.append(step)
-                seg_gap.append(target - v_c)
-                powers = _powers(r, m)
-                last = v_c if clipped == m else float(target - (target - v_c) * powers[m - clipped])
+                segments.append((c, j0, m, v, target, clipped, step, target - v_c, False))
+                v = v_c if clipped == m else float(target - (target - v_c) * _powers(r, m)[m - clipped])
             else:
-                seg_flat.append(False)
-                seg_clipped.append(0)
-                seg_step.append(0.0)
-                seg_gap.append(gap)
-                last = float(target - gap * _powers(r, m)[m])
+                segments.append((c, j0, m, v, target, 0, 0.0, gap, False))
+                v = float(target - gap * _powers(r, m)[m])
             j0 += m
-            v = last
     width = max(n_steps_of) + 1  # samples of the longest plan
     sub_width = SUBSTEPS * (width - 1) + 1
     powers = _powers(r, sub_width)
     v_sub = np.zeros((count, sub_width))
     v_sub[:, 0] = start_speed_mps
-    if seg_plan:
+    if segments:
+        seg_plan, seg_j0, seg_m, seg_v, seg_target, seg_clipped, seg_step, seg_gap, seg_flat = zip(
+            *segments, strict=True
+        )
         m_arr = np.asarray(seg_m)
         g = np.repeat(np.arange(len(seg_m)), m_arr)  # segment of every substep
         starts = np.cumsum(m_arr) - m_arr
@@ -570,9 +546,10 @@ def plan_occupancy_batch(
             # before its begin the factor is shape[0] == 0.0, and s - 0.0 is s: only the change's own span moves
             s_m -= amounts[:, j : j + 1] * shape[np.maximum(t[None, :] - begins[:, j : j + 1], 0)]
         done = (ends[:, :, None] <= t[None, None, :]).sum(axis=1)  # lane changes finished by each step
-        lane_now = np.take_along_axis(lanes_after, done, axis=1)
-        changing = np.take_along_axis(begins, done, axis=1) <= t[None, :]
-        lane_next = np.take_along_axis(lanes_after, np.minimum(done + 1, n_changes), axis=1)
+        rows = _arange(count)[:, None]
+        lane_now = lanes_after[rows, done]
+        changing = begins[rows, done] <= t[None, :]
+        lane_next = lanes_after[rows, np.minimum(done + 1, n_changes)]
         lane_lo = np.where(changing, np.minimum(lane_now, lane_next), lane_now)
         lane_hi = np.where(changing, np.maximum(lane_now, lane_next), lane_now)
     else:

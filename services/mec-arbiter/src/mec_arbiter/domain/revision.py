@@ -13,7 +13,7 @@ from mindcavs_proto import IntentRequest, Plan, PlanPrimitive, ReachLaneGoal, Ta
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
 from .occupancy import Occupancy, plan_occupancy_batch, steps
 from .traffic import SafetyRules, Traffic
-from .validator import build_traffic, exit_reason, plan_form_reasons, reach_m, rules_of
+from .validator import build_traffic, exit_reason, plan_form_ok, reach_m, rules_of
 
 DELAYS_S = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0)  # delays of the first lane change
 SPEED_DELTAS_MPS = (2.0, 4.0, -2.0, -4.0)  # gap-opening speed changes, clipped to [0, limit]
@@ -343,13 +343,12 @@ class _Outcomes:
     def _evaluate(self, todo: list[Candidate]) -> None:
         request, start, context, limits = self.request, self.start, self.context, self.limits
         formed: list[Candidate] = []
+        extension_s = limits.max_revision_extension_s
         for cand in todo:
-            plan = Plan.model_construct(primitives=cand.primitives)
-            extension_s = limits.max_revision_extension_s
-            if plan_form_reasons(request, plan, start, context, limits, horizon_extension_s=extension_s):
-                self._done[cand.index] = None
-            else:
+            if plan_form_ok(request, cand.primitives, start, context, limits, horizon_extension_s=extension_s):
                 formed.append(cand)
+            else:
+                self._done[cand.index] = None
         if not formed:
             return
         batch = plan_occupancy_batch(

@@ -80,14 +80,29 @@ class Traffic:
         self.ids = tuple(p.vehicle_id for p in predictions)
         self.sources = tuple(p.source for p in predictions)
         n, t = len(predictions), last_step - first_step + 1
+        self.valid_from = np.zeros(n, dtype=np.int64)  # first column where the prediction exists
+        self._v_max: float | None = None
+        # Predictions that cover the whole window (nearly all: they are cached with headroom) are rows cut
+        # straight out of their arrays, stacked in one call per array; the others are filled in below.
+        covering = [p.occupancy.start_step <= first_step and p.occupancy.end_step >= last_step for p in predictions]
+        if n and all(covering):
+            cuts = [
+                (p.occupancy, first_step - p.occupancy.start_step, last_step - p.occupancy.start_step + 1)
+                for p in predictions
+            ]
+            self.s = np.stack([o.s_m[lo:hi] for o, lo, hi in cuts])
+            self.v = np.stack([o.speed_mps[lo:hi] for o, lo, hi in cuts])
+            self.llo = np.stack([o.lane_lo[lo:hi] for o, lo, hi in cuts]).astype(np.int64, copy=False)
+            self.lhi = np.stack([o.lane_hi[lo:hi] for o, lo, hi in cuts]).astype(np.int64, copy=False)
+            self.ylo = np.stack([o.y_lo_m[lo:hi] for o, lo, hi in cuts]).astype(float, copy=False)
+            self.yhi = np.stack([o.y_hi_m[lo:hi] for o, lo, hi in cuts]).astype(float, copy=False)
+            return
         self.s = np.empty((n, t))
         self.v = np.empty((n, t))
         self.llo = np.empty((n, t), dtype=np.int64)
         self.lhi = np.empty((n, t), dtype=np.int64)
         self.ylo = np.empty((n, t))
         self.yhi = np.empty((n, t))
-        self.valid_from = np.zeros(n, dtype=np.int64)  # first column where the prediction exists
-        self._v_max: float | None = None
         for i, p in enumerate(predictions):
             occ = p.occupancy.window(first_step, last_step)
             off = occ.start_step - first_step

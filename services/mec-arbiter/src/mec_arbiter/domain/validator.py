@@ -430,6 +430,49 @@ def plan_form_reasons(
     return reasons
 
 
+def plan_form_ok(
+    request: IntentRequest,
+    primitives: tuple,
+    start: StartState,
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    horizon_extension_s: float = 0.0,
+) -> bool:
+    """`not plan_form_reasons(...)` for a plan given as its primitives, without writing the reasons.
+
+    The revision search checks dozens of candidates per request and only needs whether one is fine.
+    """
+    if len(primitives) > limits.max_primitives or not _finite(start.x_m, start.speed_mps):
+        return False
+    isfinite = math.isfinite
+    for p in primitives:
+        if not (isfinite(p.speed_mps) and isfinite(p.hold_s)) or p.hold_s <= 0 or p.speed_mps < 0:
+            return False
+    intent = request.intent
+    constraints = intent.constraints
+    duration_s = sum(p.hold_s for p in primitives)
+    if duration_s > intent.horizon_s + horizon_extension_s + context.dt_s + _EPS:
+        return False
+    if duration_s > limits.max_horizon_s + _EPS:
+        return False
+    lanes = context.valid_lanes
+    speed_cap_mps = min(context.road.speed_limit_mps, constraints.max_speed_mps) + _EPS
+    accel_mps2 = min(limits.accel_limit_mps2, constraints.max_accel_mps2)
+    decel_mps2 = min(limits.accel_limit_mps2, constraints.max_decel_mps2)
+    tol = limits.speed_tolerance_mps
+    lane, speed = start.lane, start.speed_mps
+    for p in primitives:
+        if p.target_lane not in lanes or abs(p.target_lane - lane) > 1:
+            return False
+        if p.speed_mps > speed_cap_mps:
+            return False
+        delta_mps = p.speed_mps - speed
+        if abs(delta_mps) > (accel_mps2 if delta_mps > 0 else decel_mps2) * p.hold_s + tol:
+            return False
+        lane, speed = p.target_lane, p.speed_mps
+    return True
+
+
 def exit_reason(own: Occupancy, context: ArbitrationContext) -> str | None:
     # The exit lane exists only along [start_x, start_x + length]: a change into it must happen there.
     exit_spec, exit_lane = context.road.exit, context.road.exit_lane
