@@ -14,14 +14,13 @@ from pathlib import Path
 import pytest
 
 MINDCAVS = str(Path(sys.executable).with_name("mindcavs"))
-PIDS_LINE = re.compile(r"processes: (.+)")
 
 
 def parse_pids(output: str) -> dict[str, int]:
-    """The `name=pid` pairs the launcher prints once every process has started."""
-    match = PIDS_LINE.search(output)
-    assert match, f"launcher printed no process list:\n{output}"
-    return {name: int(pid) for name, pid in (pair.split("=") for pair in match.group(1).strip().split(", "))}
+    """The `name=pid` pairs the launcher prints once every process has started (the console may wrap them)."""
+    assert "processes:" in output, f"launcher printed no process list:\n{output}"
+    listing = output.split("processes:", 1)[1].split("All services alive", 1)[0]
+    return {name: int(pid) for name, pid in re.findall(r"([\w-]+)=(\d+)", listing)}
 
 
 def alive(pid: int) -> bool:
@@ -107,6 +106,17 @@ def test_scenarios_run_end_to_end(tmp_path, scenario, mode):
         assert run["gap_violations"] == 0
         assert (out / "audit.sqlite").is_file()
     assert not [n for n, pid in parse_pids(proc.stdout).items() if alive(pid)]
+
+
+def test_s4_dense_weave_runs_six_agents_and_mind_keeps_every_gap(tmp_path):
+    """Six vehicle-agent processes; seed 3 is one of the S4 runs MIND-CAVs resolves (docs/evaluation.md)."""
+    out = tmp_path / "s4"
+    proc = run_mindcavs("run", "--scenario", "S4", "--mode", "mind", "--seed", "3", "--rerun", "off", "--out", str(out))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert {f"vehicle-agent-V{i}" for i in range(1, 7)} <= set(parse_pids(proc.stdout))
+    run = _check_contract(out, "S4", "mind")
+    assert run["completed"] and run["gap_violations"] == 0, run
+    assert run["decisions"]["NACK"] >= 1 and run["decisions"]["PLAN"] >= 1  # resolved by arbitration
 
 
 def test_unknown_mode_exits_non_zero_with_a_message(tmp_path):
