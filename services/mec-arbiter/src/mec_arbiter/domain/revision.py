@@ -11,7 +11,7 @@ import numpy as np
 from mindcavs_proto import IntentRequest, Plan, PlanPrimitive, ReachLaneGoal, TakeExitGoal
 
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
-from .occupancy import Occupancy, plan_occupancy_batch, steps
+from .occupancy import Occupancy, OccupancyBatch, plan_occupancy_batch, steps
 from .traffic import SafetyRules, Traffic
 from .validator import build_traffic, exit_reason, plan_form_ok, reach_m, rules_of
 
@@ -244,7 +244,7 @@ def revise(
             outcome = outcomes.get(cand, max_candidates - tried + 1)
             if outcome is None:
                 continue  # not well-formed or feasible, or it enters the exit lane outside the exit
-            ids, first_hit, own = outcome
+            ids, first_hit = outcome
             if ids:
                 for v in ids:
                     blocking.setdefault(v, None)
@@ -252,7 +252,7 @@ def revise(
                     break  # the later members drive the same way up to there: they conflict there too
                 continue
             plan = Plan.model_construct(primitives=cand.primitives)
-            scored = _scored(cand, plan, own, traffic, weights, limits.d_safe_m, window_end)
+            scored = _scored(cand, plan, outcomes.occupancy(cand), traffic, weights, limits.d_safe_m, window_end)
             finalists.append(scored)
             if best is None or scored.key() > best.key():
                 best = scored
@@ -261,7 +261,7 @@ def revise(
 
 
 class _Outcomes:
-    """What checking each candidate gives (conflicting ids, first conflicting sample, occupancy), made on demand.
+    """What checking each candidate gives (conflicting ids, first conflicting sample), made on demand.
 
     The search needs a candidate's outcome only when it tries it, but building and checking candidates
     one by one repeats numpy's per-call overhead dozens of times. So outcomes are made in waves of
@@ -293,7 +293,8 @@ class _Outcomes:
         self._eligible = {c.index: self._is_eligible(c) for members in families.values() for c in members}
         # the members the search may try, per family, in search order
         self._members = {key: [c for c in members if self._eligible[c.index]] for key, members in families.items()}
-        self._done: dict[int, tuple[tuple[str, ...], int | None, Occupancy] | None] = {}
+        self._done: dict[int, tuple[tuple[str, ...], int | None] | None] = {}
+        self._rows: dict[int, tuple[OccupancyBatch, int]] = {}  # where each checked candidate's occupancy is
 
     def _is_eligible(self, cand: Candidate) -> bool:
         if len(cand.primitives) > self.limits.max_primitives:
@@ -305,7 +306,7 @@ class _Outcomes:
         """Whether the search tries (and counts) this candidate at all."""
         return self._eligible[cand.index]
 
-    def get(self, cand: Candidate, budget: int) -> tuple[tuple[str, ...], int | None, Occupancy] | None:
+    def get(self, cand: Candidate, budget: int) -> tuple[tuple[str, ...], int | None] | None:
         """The outcome of `cand`; `budget`: how many candidates the search may still try, this one included."""
         if cand.index not in self._done:
             self._evaluate(self._wave(cand, budget))
@@ -315,7 +316,7 @@ class _Outcomes:
         outcome = self._done[cand.index]
         if outcome is None:
             return False
-        ids, first_hit, _ = outcome
+        ids, first_hit = outcome
         return not ids or (first_hit is not None and first_hit < steps(cand.prefix_s, self.context.dt_s))
 
     def _wave(self, cand: Candidate, budget: int) -> list[Candidate]:
@@ -360,8 +361,10 @@ class _Outcomes:
             context.dt_s,
             limits.dynamics(context.road.lane_width_m),
         )
-        owns = [batch.row(i) for i in range(len(formed))]
-        keep = [i for i, own in enumerate(owns) if not exit_reason(own, context)]
+        full = batch
+        keep = list(range(len(formed)))
+        if context.road.exit is not None and context.road.exit_lane is not None:
+            keep = [i for i in keep if not exit_reason(batch.row(i), context)]
         for cand in formed:
             self._done[cand.index] = None
         if not keep:
@@ -371,9 +374,15 @@ class _Outcomes:
                 batch = batch.subset(np.asarray(keep))
             results = self.traffic.conflicting_batch(batch, self.rules)
         else:  # not the window the batch check assumes: one candidate at a time
-            results = [self.traffic.conflicting(owns[i], self.rules) for i in keep]
+            results = [self.traffic.conflicting(full.row(i), self.rules) for i in keep]
         for i, (ids, first_hit) in zip(keep, results, strict=True):
-            self._done[formed[i].index] = (ids, first_hit, owns[i])
+            self._done[formed[i].index] = (ids, first_hit)
+            self._rows[formed[i].index] = (full, i)
+
+    def occupancy(self, cand: Candidate) -> Occupancy:
+        """The occupancy of a candidate whose outcome was made (and passed the exit check)."""
+        batch, i = self._rows[cand.index]
+        return batch.row(i)
 
 
 def _family_rank(family: str) -> tuple[int, float]:
