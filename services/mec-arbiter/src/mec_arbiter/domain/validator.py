@@ -175,9 +175,9 @@ def predict_others(
         given = plan_occupancies.get(vehicle_id)
         entry = cache.get(vehicle_id) if cache is not None else None
         if entry is not None:
-            made_from, reach = entry[:4], entry[4]
-            same = all(a is b for a, b in zip(made_from, (active, bsm, given, limits), strict=True))
-            if not (same and reach >= until_step):
+            # the very same inputs (identity, not equality: a cheap and certain test), reaching far enough
+            same = entry[0] is active and entry[1] is bsm and entry[2] is given and entry[3] is limits
+            if not (same and entry[4] >= until_step):
                 entry = None
         if active is not None:
             if entry is not None:
@@ -283,12 +283,14 @@ def _plan_near(
     occ: Occupancy, bsm: BSM | None, drift: float, until_step: int, near: tuple[int, float, float], dt_s: float
 ) -> bool:
     from_step, s_lo, s_hi = near
-    if bsm is not None and _bsm_step(bsm, dt_s) < occ.start_step:
-        first = min(bsm.x_m, float(occ.s_m[0]))
+    s_m, start_step = occ.s_m, occ.start_step
+    end_index = s_m.shape[0] - 1
+    if bsm is not None and _bsm_step(bsm, dt_s) < start_step:
+        first = min(bsm.x_m, float(s_m[0]))
     else:
-        first = float(occ.s_m[occ.index_of(from_step)]) + drift
-    last = float(occ.s_m[occ.index_of(until_step)]) + drift
-    if until_step > occ.end_step:
+        first = float(s_m[min(max(from_step - start_step, 0), end_index)]) + drift  # occ.index_of(from_step)
+    last = float(s_m[min(max(until_step - start_step, 0), end_index)]) + drift
+    if until_step > start_step + end_index:  # past occ.end_step
         last += float(occ.speed_mps[-1]) * (until_step - occ.end_step) * dt_s
     return last >= s_lo and first <= s_hi
 
