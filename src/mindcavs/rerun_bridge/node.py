@@ -4,8 +4,8 @@ writes one recording per run to `<out_dir>/<run_id>/recording.rrd` (optionally s
 It only listens: it publishes nothing and nobody waits for it, so it cannot slow or change a run. Zenoh
 callbacks only put decoded messages on a queue; one worker (the main thread) does all the Rerun logging.
 A run starts with the Tick that carries `run` (step 0) and ends with its final Tick. Its recording is
-closed when the conductor's RunResult for it arrives (published after the arbiter has answered for every
-decision of the run, so the audit records decided on the final tick are in), `--linger-s` seconds after
+closed once its final tick, the conductor's RunResult and every decision that result counts have arrived (they
+come on separate keys, in any order), `--linger-s` seconds after
 the final tick if no RunResult comes, at SIGTERM / SIGINT (after recording what is still arriving for
 open runs, bounded), or when the same run id starts again.
 """
@@ -93,6 +93,7 @@ class _LiveRun:
     statuses: dict[int, dict[str, str]] = field(default_factory=dict)
     last_status: dict[str, str] = field(default_factory=dict)
     finished_at: float | None = None  # monotonic time of the final tick
+    expected_decisions: int | None = None  # from the run's RunResult, once it has arrived
 
 
 class Bridge:
@@ -126,8 +127,10 @@ class Bridge:
         elif isinstance(message, AuditRecord):
             self._on_audit(message)
         elif isinstance(message, RunResult):
-            if message.run_id in self._runs:
-                self._close(message.run_id)
+            run = self._runs.get(message.run_id)
+            if run is not None:
+                run.expected_decisions = sum(message.decisions.values())
+                self._close_if_complete(message.run_id)
         elif isinstance(message, RunManifest):
             self._manifests[message.run_id] = message
             while len(self._manifests) > 64:  # keep the few recent ones a run may still ask for
@@ -158,6 +161,8 @@ class Bridge:
             log.info("run %s: final tick at step %d", tick.run_id, tick.step)
             if self.linger_s <= 0:
                 self._close(tick.run_id)
+            else:
+                self._close_if_complete(tick.run_id)
 
     def _on_control(self, control: Control) -> None:
         run = self._run(control.run_id, "control")
@@ -180,6 +185,7 @@ class Bridge:
         if run is None:
             return
         run.recorder.decision(record)
+        self._close_if_complete(record.run_id)
 
     # --- runs ----------------------------------------------------------------------------------
 
@@ -207,6 +213,16 @@ class Bridge:
             del run.statuses[old]
         run.last_status = statuses
         run.recorder.frame(tick.step, tick.sim_time_s, tick.bsms, statuses)
+
+    def _close_if_complete(self, run_id: str) -> None:
+        """Close once the final tick and the RunResult are in and so is every decision the result counts.
+
+        Messages on different keys can arrive in any order (separate subscriptions, a niced process under load),
+        so the RunResult alone does not mean the last ticks and audit records are in."""
+        run = self._runs.get(run_id)
+        if (run is not None and run.finished_at is not None and run.expected_decisions is not None
+                and run.recorder.decisions >= run.expected_decisions):
+            self._close(run_id)
 
     def _close(self, run_id: str) -> None:
         run = self._runs.pop(run_id)

@@ -145,3 +145,27 @@ def test_a_nack_clears_the_proposed_plan_and_draws_no_approved_one(make_bridge, 
     summary = summarize(path)
     assert summary.decisions[0][1] == "NACK"
     assert "gap below d_safe" in summary.decisions[0][2] and "V2" in summary.decisions[0][2]
+
+
+def test_a_run_result_that_overtakes_the_last_ticks_and_records_does_not_close_the_run(make_bridge, s1_run):
+    # separate subscriptions deliver in any order: seen under load, the RunResult came before the final ticks
+    bridge = make_bridge(linger_s=30.0)
+    messages = s1_run.in_order()
+    cut = len(messages) - 15
+    result = _result(s1_run.run_id, len(s1_run.ticks))
+    result = result.model_copy(update={"decisions": {"ACK": len(s1_run.audits), "PLAN": 0, "NACK": 0}})
+    late_audits = [m for m in messages[:cut] if m in s1_run.audits][-1:]
+    for message in messages[:cut]:
+        if message not in late_audits:
+            bridge.handle(message)
+    bridge.handle(result)
+    assert bridge.open_runs == [s1_run.run_id]  # the final tick is still to come
+    for message in messages[cut:]:
+        bridge.handle(message)
+    assert bridge.open_runs == [s1_run.run_id]  # final tick in, one decision the result counts still missing
+    for message in late_audits:
+        bridge.handle(message)
+    assert bridge.open_runs == []
+    summary = summarize(bridge.closed[0])
+    assert summary.time_range["step"] == (0, s1_run.ticks[-1].step)
+    assert len(summary.decisions) == len(s1_run.audits)
