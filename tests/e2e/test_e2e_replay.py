@@ -3,53 +3,26 @@ and replay it (the real arbiter re-decides), with token scopes; nothing is left 
 
 from __future__ import annotations
 
-import os
 import re
 import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import httpx
 import pytest
 
+from ._helpers import alive, parse_pids, read_until, run_mindcavs, start_mindcavs
+
 pytestmark = pytest.mark.e2e
-BIN = Path(sys.executable).parent
-ENV = {**os.environ, "COLUMNS": "200", "NO_COLOR": "1"}
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
-def _read_until(proc: subprocess.Popen[str], marker: str, timeout_s: float = 90) -> str:
-    seen = ""
-    deadline = time.monotonic() + timeout_s
-    while marker not in seen:
-        assert time.monotonic() < deadline, f"no {marker!r} in:\n{seen}"
-        line = proc.stdout.readline()
-        assert line, f"serve ended before {marker!r}:\n{seen}"
-        seen += line
-    return seen
 
 
 def test_serve_verifies_and_replays_a_recorded_s2_run(tmp_path, free_port):
     out = tmp_path / "s2"
-    proc = subprocess.run([str(BIN / "mindcavs"), "run", "--scenario", "S2", "--mode", "mind", "--rerun", "off",
-                           "--out", str(out)], capture_output=True, text=True, timeout=240, env=ENV)
+    proc = run_mindcavs("run", "--scenario", "S2", "--mode", "mind", "--rerun", "off", "--out", str(out))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     api_port = free_port()
-    serve = subprocess.Popen([str(BIN / "mindcavs"), "serve", "--out", str(out), "--api-port", str(api_port),
-                              "--read-token", "r"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                             env=ENV)
+    serve = start_mindcavs("serve", "--out", str(out), "--api-port", str(api_port), "--read-token", "r")
     try:
-        seen = _read_until(serve, "Serving")
-        pids = {n: int(p) for n, p in re.findall(r"([\w-]+)=(\d+)", seen.split("processes:", 1)[1].split("\n")[0])}
+        seen = read_until(serve, "Serving")
+        pids = parse_pids(seen)
         assert {"router", "cloud-audit", "mec-arbiter"} <= set(pids), seen
         admin_token = re.search(r"Bearer (\S+)", seen).group(1)
         base = f"http://127.0.0.1:{api_port}"
@@ -67,4 +40,4 @@ def test_serve_verifies_and_replays_a_recorded_s2_run(tmp_path, free_port):
         serve.send_signal(signal.SIGINT)
         rest, _ = serve.communicate(timeout=30)
     assert serve.returncode == 0, rest
-    assert not [n for n, pid in pids.items() if _alive(pid)]
+    assert not [n for n, pid in pids.items() if alive(pid)]

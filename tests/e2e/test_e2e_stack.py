@@ -4,37 +4,14 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-MINDCAVS = str(Path(sys.executable).with_name("mindcavs"))
-
-
-def parse_pids(output: str) -> dict[str, int]:
-    """The `name=pid` pairs the launcher prints once every process has started (the console may wrap them)."""
-    assert "processes:" in output, f"launcher printed no process list:\n{output}"
-    listing = output.split("processes:", 1)[1].split("All services alive", 1)[0]
-    return {name: int(pid) for name, pid in re.findall(r"([\w-]+)=(\d+)", listing)}
-
-
-def alive(pid: int) -> bool:
-    """True when `pid` exists and is not a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
-def run_mindcavs(*args: str, timeout_s: float = 240) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "COLUMNS": "200", "NO_COLOR": "1"}
-    return subprocess.run([MINDCAVS, *args], capture_output=True, text=True, timeout=timeout_s, env=env)
+from ._helpers import alive, parse_pids, read_until, run_mindcavs, start_mindcavs
 
 
 def read_results(out: Path) -> dict:
@@ -125,22 +102,7 @@ def test_unknown_mode_exits_non_zero_with_a_message(tmp_path):
 
 
 def _start_launcher(out: Path, *args: str) -> subprocess.Popen[str]:
-    env = {**os.environ, "COLUMNS": "200", "NO_COLOR": "1"}
-    return subprocess.Popen(
-        [MINDCAVS, "run", "--out", str(out), *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        env=env,
-    )
-
-
-def _read_until(proc: subprocess.Popen[str], marker: str, timeout_s: float = 60) -> str:
-    seen = ""
-    deadline = time.monotonic() + timeout_s
-    while marker not in seen:
-        assert time.monotonic() < deadline, f"no {marker!r} in:\n{seen}"
-        line = proc.stdout.readline()
-        assert line, f"launcher ended before {marker!r}:\n{seen}"
-        seen += line
-    return seen
+    return start_mindcavs("run", "--out", str(out), *args)
 
 
 def _wait_for_frames(path: Path, frames: int, timeout_s: float = 60) -> None:
@@ -152,7 +114,7 @@ def _wait_for_frames(path: Path, frames: int, timeout_s: float = 60) -> None:
 
 def test_ctrl_c_tears_everything_down(tmp_path):
     proc = _start_launcher(tmp_path / "int", "--scenario", "S3", "--mode", "mind")
-    seen = _read_until(proc, "All services alive")
+    seen = read_until(proc, "All services alive")
     pids = parse_pids(seen)
     proc.send_signal(signal.SIGINT)
     rest, _ = proc.communicate(timeout=30)
@@ -165,7 +127,7 @@ def test_killed_arbiter_is_restarted_and_the_run_finishes(tmp_path):
     the arbiter is restarted and every run still ends cleanly."""
     out = tmp_path / "kill"
     proc = _start_launcher(out, "--scenario", "S3", "--mode", "mind", "--runs", "3", "--rerun", "off")
-    seen = _read_until(proc, "sim-conductor pid=")
+    seen = read_until(proc, "sim-conductor pid=")
     pids = parse_pids(seen)
     _wait_for_frames(out / "S3-mind-s0" / "telemetry.jsonl", 20)  # the first run is under way
     os.kill(pids["mec-arbiter"], signal.SIGKILL)
@@ -182,9 +144,9 @@ def test_killed_arbiter_is_restarted_and_the_run_finishes(tmp_path):
 
 def test_killed_conductor_stops_the_run_with_a_clear_error(tmp_path):
     proc = _start_launcher(tmp_path / "cond", "--scenario", "S3", "--mode", "ia")
-    seen = _read_until(proc, "All services alive")
+    seen = read_until(proc, "All services alive")
     pids = parse_pids(seen)
-    seen += _read_until(proc, "sim-conductor pid=")
+    seen += read_until(proc, "sim-conductor pid=")
     conductor_pid = int(seen.rsplit("sim-conductor pid=", 1)[1].split()[0])
     assert conductor_pid, "conductor process not found"
     os.kill(conductor_pid, signal.SIGKILL)
@@ -222,7 +184,7 @@ def test_killed_audit_service_loses_no_record(tmp_path):
     store ends with every decision of every run exactly once and an intact chain."""
     out = tmp_path / "audit-kill"
     proc = _start_launcher(out, "--scenario", "S2", "--mode", "mind", "--runs", "6", "--rerun", "off")
-    seen = _read_until(proc, "sim-conductor pid=")
+    seen = read_until(proc, "sim-conductor pid=")
     pids = parse_pids(seen)
     _wait_for_frames(out / "S2-mind-s0" / "telemetry.jsonl", 1)  # the first run is done, the others follow
     os.kill(pids["cloud-audit"], signal.SIGKILL)
