@@ -39,6 +39,16 @@ class Prediction:
     vehicle_id: str
     occupancy: Occupancy
     source: str
+    # the occupancy's six arrays as one float (6 x samples) array (see `pack`): `Traffic` then cuts one
+    # slice per vehicle instead of six (lanes are small integers, exact as floats)
+    packed: np.ndarray | None = None
+
+
+def pack(occ: Occupancy) -> np.ndarray:
+    """s, speed, lane_lo, lane_hi, y_lo, y_hi of `occ` stacked as float rows (the order `Traffic` reads)."""
+    return np.stack([occ.s_m, occ.speed_mps, occ.lane_lo, occ.lane_hi, occ.y_lo_m, occ.y_hi_m]).astype(
+        float, copy=False
+    )
 
 
 @dataclass(frozen=True)
@@ -85,6 +95,17 @@ class Traffic:
         # Predictions that cover the whole window (nearly all: they are cached with headroom) are rows cut
         # straight out of their arrays, stacked in one call per array; the others are filled in below.
         covering = [p.occupancy.start_step <= first_step and p.occupancy.end_step >= last_step for p in predictions]
+        if n and all(covering) and all(p.packed is not None for p in predictions):
+            rows = np.stack(
+                [
+                    p.packed[:, first_step - p.occupancy.start_step : last_step - p.occupancy.start_step + 1]
+                    for p in predictions
+                ],
+                axis=1,
+            )  # (6, vehicles, steps): each array below is a contiguous block of it
+            self.s, self.v, self.ylo, self.yhi = rows[0], rows[1], rows[4], rows[5]
+            self.llo, self.lhi = rows[2].astype(np.int64), rows[3].astype(np.int64)
+            return
         if n and all(covering):
             cuts = [
                 (p.occupancy, first_step - p.occupancy.start_step, last_step - p.occupancy.start_step + 1)

@@ -10,7 +10,7 @@ from mindcavs_proto import BSM, SCHEMA_VERSION, ActivePlan, IntentRequest, Plan,
 
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
 from .occupancy import Occupancy, plan_occupancy, state_occupancy, steps
-from .traffic import Prediction, SafetyRules, Traffic
+from .traffic import Prediction, SafetyRules, Traffic, pack
 
 _EPS = 1e-9
 MAX_REASONS = 8  # a verdict lists at most this many reasons (a garbage plan can have one per primitive)
@@ -194,7 +194,7 @@ def predict_others(
             if near is not None and not _plan_near(occupancy, bsm, drift, until_step, near, context.dt_s):
                 continue
             if entry is not None:
-                predictions.append(Prediction(vehicle_id, entry[7], "plan"))
+                predictions.append(Prediction(vehicle_id, entry[7], "plan", entry[8]))
                 continue
             until = until_step + (PREDICTION_HEADROOM_STEPS if cache is not None else 0)
             predicted = occupancy
@@ -204,9 +204,11 @@ def predict_others(
                 elif drift:
                     predicted = occupancy.shifted_from(_bsm_step(bsm, context.dt_s), drift)
             predicted = predicted.extended_to(until)
+            packed = None
             if cache is not None:
-                cache[vehicle_id] = (active, bsm, given, limits, until, occupancy, drift, predicted)
-            predictions.append(Prediction(vehicle_id, predicted, "plan"))
+                packed = pack(predicted)  # once per vehicle and tick, cut by every window of the tick
+                cache[vehicle_id] = (active, bsm, given, limits, until, occupancy, drift, predicted, packed)
+            predictions.append(Prediction(vehicle_id, predicted, "plan", packed))
         elif bsm is not None:
             if near is not None:
                 t0 = (near[0] - _bsm_step(bsm, context.dt_s)) * context.dt_s
@@ -214,13 +216,15 @@ def predict_others(
                 if bsm.x_m + bsm.speed_mps * t1 < near[1] or bsm.x_m + bsm.speed_mps * t0 > near[2]:
                     continue
             if entry is not None:
-                predictions.append(Prediction(vehicle_id, entry[7], "state"))
+                predictions.append(Prediction(vehicle_id, entry[7], "state", entry[8]))
                 continue
             until = until_step + (PREDICTION_HEADROOM_STEPS if cache is not None else 0)
             predicted = _from_bsm(bsm, until, context)
+            packed = None
             if cache is not None:
-                cache[vehicle_id] = (None, bsm, given, limits, until, None, 0.0, predicted)
-            predictions.append(Prediction(vehicle_id, predicted, "state"))
+                packed = pack(predicted)
+                cache[vehicle_id] = (None, bsm, given, limits, until, None, 0.0, predicted, packed)
+            predictions.append(Prediction(vehicle_id, predicted, "state", packed))
     return predictions
 
 
