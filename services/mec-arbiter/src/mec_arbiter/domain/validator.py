@@ -107,32 +107,46 @@ def conflict_verdict(
     )
 
 
+# The latest `own_occupancy`: (its inputs, the occupancy). An approved plan goes into D with the occupancy
+# of exactly the plan and start state the check just used; this lets the commit reuse it.
+_last_own: tuple[tuple, Occupancy] | None = None
+
+
 def own_occupancy(plan: Plan, start: StartState, context: ArbitrationContext, limits: ArbiterLimits) -> Occupancy:
     """Occupancy of `plan` for the requester, from its start state at the effective step."""
-    return plan_occupancy(
-        plan,
-        start.x_m,
-        start.lane,
-        start.speed_mps,
-        start.sim_time_s,
-        context.dt_s,
-        limits.dynamics(context.road.lane_width_m),
-    )
+    global _last_own
+    dynamics = limits.dynamics(context.road.lane_width_m)
+    key = (plan, start.x_m, start.lane, start.speed_mps, start.sim_time_s, context.dt_s, dynamics)
+    occupancy = plan_occupancy(plan, *key[1:6], dynamics)
+    _last_own = (key, occupancy)
+    return occupancy
 
 
 def active_plan_occupancy(
     active: ActivePlan, dt_s: float, limits: ArbiterLimits, lane_width_m: float = 4.0
 ) -> Occupancy:
     """Occupancy of a plan in D from the state it was approved to start from."""
-    return plan_occupancy(
+    dynamics = limits.dynamics(lane_width_m)
+    key = (
         active.plan,
         active.start_x_m,
         active.start_lane,
         active.start_speed_mps,
         active.start_sim_time_s,
         dt_s,
-        limits.dynamics(lane_width_m),
+        dynamics,
     )
+    last = _last_own
+    if last is not None and _same_inputs(last[0], key):
+        return last[1]  # the very plan and start the check just computed (occupancies are never mutated)
+    return plan_occupancy(active.plan, *key[1:6], dynamics)
+
+
+def _same_inputs(a: tuple, b: tuple) -> bool:
+    # the plan by identity; numbers equal and of the same sign (0.0 == -0.0, but they are not the same input)
+    if a[0] is not b[0] or a[6] != b[6]:
+        return False
+    return all(x == y and math.copysign(1.0, x) == math.copysign(1.0, y) for x, y in zip(a[1:6], b[1:6], strict=True))
 
 
 PREDICTION_HEADROOM_STEPS = 200  # a cached prediction reaches this much further than asked, for later requests
