@@ -251,21 +251,56 @@ def _coarse_near(
     anywhere between standing and max(its speed, the speed limit) with one (plans are within the limit).
     Vehicles without a BSM are always kept.
     """
-    with_bsm = [v for v in vehicle_ids if v in context.bsms]
+    bsms = context.bsms
+    with_bsm = [v for v in vehicle_ids if v in bsms]
     if not with_bsm:
         return vehicle_ids
-    b = [context.bsms[v] for v in with_bsm]
-    x = np.fromiter((m.x_m for m in b), float, len(b))
-    v = np.fromiter((m.speed_mps for m in b), float, len(b))
-    t_b = np.fromiter((m.sim_time_s for m in b), float, len(b))
-    has_plan = np.fromiter((vid in plans for vid in with_bsm), bool, len(b))
+    x, v, t_b = _bsm_arrays(context, with_bsm)
+    has_plan = np.fromiter((vid in plans for vid in with_bsm), bool, len(with_bsm))
     v_hi = np.where(has_plan, np.maximum(v, context.road.speed_limit_mps), v)
     v_lo = np.where(has_plan, 0.0, v)
     t0 = np.maximum(0.0, near[0] * context.dt_s - t_b)
     t1 = np.maximum(0.0, until_step * context.dt_s - t_b)
     keep = (x + v_hi * t1 >= near[1]) & (x + v_lo * t0 <= near[2])
-    kept = {vid for vid, k in zip(with_bsm, keep, strict=True) if k}
+    kept = {with_bsm[k] for k in np.flatnonzero(keep).tolist()}
     return kept | (vehicle_ids - set(with_bsm))
+
+
+_BSM_TABLE = ("bsm table",)  # prediction-cache key of the tick's BSMs as arrays (vehicle ids are strings)
+
+
+def _bsm_arrays(context: ArbitrationContext, vehicle_ids: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, speed and time of the BSMs of `vehicle_ids` (all in `context.bsms`), as arrays in that order.
+
+    Taken from a table of the tick's BSMs kept in the prediction cache (made once per tick instead of
+    three attribute passes per call), row by row where the table holds the very same BSM object.
+    """
+    bsms = context.bsms
+    cache = context.prediction_cache
+    if cache is not None:
+        table = cache.get(_BSM_TABLE)
+        if table is None:
+            ids = list(bsms)
+            objs = [bsms[i] for i in ids]
+            table = (
+                {vid: k for k, vid in enumerate(ids)},
+                objs,
+                np.fromiter((m.x_m for m in objs), float, len(objs)),
+                np.fromiter((m.speed_mps for m in objs), float, len(objs)),
+                np.fromiter((m.sim_time_s for m in objs), float, len(objs)),
+            )
+            cache[_BSM_TABLE] = table
+        index, objs, x_all, v_all, t_all = table
+        rows = [index.get(vid, -1) for vid in vehicle_ids]
+        if all(k >= 0 and objs[k] is bsms[vid] for k, vid in zip(rows, vehicle_ids, strict=True)):
+            take = np.asarray(rows, dtype=np.int64)
+            return x_all[take], v_all[take], t_all[take]
+    b = [bsms[vid] for vid in vehicle_ids]
+    return (
+        np.fromiter((m.x_m for m in b), float, len(b)),
+        np.fromiter((m.speed_mps for m in b), float, len(b)),
+        np.fromiter((m.sim_time_s for m in b), float, len(b)),
+    )
 
 
 def relevant_vehicles(request: IntentRequest, context: ArbitrationContext, limits: ArbiterLimits) -> set[str]:
