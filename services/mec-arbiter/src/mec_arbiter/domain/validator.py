@@ -208,7 +208,7 @@ def predict_others(
             if near is not None and not _plan_near(occupancy, bsm, drift, until_step, near, context.dt_s):
                 continue
             if entry is not None:
-                predictions.append(Prediction(vehicle_id, entry[7], "plan", entry[8]))
+                predictions.append(entry[8])
                 continue
             until = until_step + (PREDICTION_HEADROOM_STEPS if cache is not None else 0)
             predicted = occupancy
@@ -218,11 +218,12 @@ def predict_others(
                 elif drift:
                     predicted = occupancy.shifted_from(_bsm_step(bsm, context.dt_s), drift)
             predicted = predicted.extended_to(until)
-            packed = None
+            # packed once per vehicle and tick (cut by every window of the tick); the Prediction kept whole
+            # (a frozen dataclass costs ~1 us to build, dozens are listed per call)
+            prediction = Prediction(vehicle_id, predicted, "plan", pack(predicted) if cache is not None else None)
             if cache is not None:
-                packed = pack(predicted)  # once per vehicle and tick, cut by every window of the tick
-                cache[vehicle_id] = (active, bsm, given, limits, until, occupancy, drift, predicted, packed)
-            predictions.append(Prediction(vehicle_id, predicted, "plan", packed))
+                cache[vehicle_id] = (active, bsm, given, limits, until, occupancy, drift, predicted, prediction)
+            predictions.append(prediction)
         elif bsm is not None:
             if near is not None:
                 t0 = (near[0] - _bsm_step(bsm, context.dt_s)) * context.dt_s
@@ -230,15 +231,14 @@ def predict_others(
                 if bsm.x_m + bsm.speed_mps * t1 < near[1] or bsm.x_m + bsm.speed_mps * t0 > near[2]:
                     continue
             if entry is not None:
-                predictions.append(Prediction(vehicle_id, entry[7], "state", entry[8]))
+                predictions.append(entry[8])
                 continue
             until = until_step + (PREDICTION_HEADROOM_STEPS if cache is not None else 0)
             predicted = _from_bsm(bsm, until, context)
-            packed = None
+            prediction = Prediction(vehicle_id, predicted, "state", pack(predicted) if cache is not None else None)
             if cache is not None:
-                packed = pack(predicted)
-                cache[vehicle_id] = (None, bsm, given, limits, until, None, 0.0, predicted, packed)
-            predictions.append(Prediction(vehicle_id, predicted, "state", packed))
+                cache[vehicle_id] = (None, bsm, given, limits, until, None, 0.0, predicted, prediction)
+            predictions.append(prediction)
     return predictions
 
 
