@@ -41,7 +41,12 @@ DEFAULT_NICENESS = 10  # the bridge yields the CPU to the simulation's processes
 # ended, or nothing arrived for STOP_DRAIN_IDLE_S (a run cut off mid-way never ends), or STOP_DRAIN_MAX_S.
 STOP_DRAIN_IDLE_S = 1.0
 STOP_DRAIN_MAX_S = 10.0
-STREAM_FLUSH_TIMEOUT_S = 3.0  # [s] bound on waiting for a viewer when closing a streamed recording
+STREAM_FLUSH_TIMEOUT_S = 3.0
+# Messages of a run whose first tick has not arrived yet (another subscription was faster) wait this long, and
+# at most this many per run, for it; at most EARLY_KEEP_RUNS such runs are kept.
+EARLY_KEEP_S = 10.0
+EARLY_KEEP_MESSAGES = 10_000
+EARLY_KEEP_RUNS = 8  # [s] bound on waiting for a viewer when closing a streamed recording
 _STOP = object()
 
 
@@ -110,6 +115,8 @@ class Bridge:
         self._runs: dict[str, _LiveRun] = {}
         self._manifests: dict[str, RunManifest] = {}
         self._ignored: set[str] = set()
+        self._closed_ids: set[str] = set()
+        self._early: dict[str, tuple[float, list[Any]]] = {}  # run id -> (first seen, messages before its start)
         self.closed: list[Path] = []
 
     # --- dispatch ------------------------------------------------------------------------------
@@ -136,18 +143,40 @@ class Bridge:
             while len(self._manifests) > 64:  # keep the few recent ones a run may still ask for
                 self._manifests.pop(next(iter(self._manifests)))
 
-    def _run(self, run_id: str, what: str) -> _LiveRun | None:
+    def _run(self, run_id: str, what: str, message: Any) -> _LiveRun | None:
+        """The live run of a message; a message of a run not started yet is kept for when its first tick comes.
+
+        Separate subscriptions deliver in any order, so an audit record or control of step 1 can arrive before
+        tick 0 (which starts the run); such messages wait EARLY_KEEP_S for it (bounded in number)."""
         run = self._runs.get(run_id)
-        if run is None and run_id not in self._ignored:
-            self._ignored.add(run_id)
-            log.warning("%s of run %s, whose first tick was not seen (or which is closed): not recorded", what,
-                        run_id)
-        return run
+        if run is not None:
+            return run
+        if run_id in self._closed_ids:
+            if run_id not in self._ignored:
+                self._ignored.add(run_id)
+                log.warning("%s of run %s, which is closed: not recorded", what, run_id)
+            return None
+        early = self._early.setdefault(run_id, (self._clock(), []))[1]
+        if len(early) < EARLY_KEEP_MESSAGES:
+            early.append(message)
+        while len(self._early) > EARLY_KEEP_RUNS:
+            self._drop_early(next(iter(self._early)))
+        return None
+
+    def _drop_early(self, run_id: str) -> None:
+        _, messages = self._early.pop(run_id)
+        log.warning("%d message(s) of run %s, whose first tick was not seen: not recorded", len(messages), run_id)
 
     def _on_tick(self, tick: Tick) -> None:
+        self._record_tick(tick)
+        if tick.run is not None:  # what came before the run's first tick goes in now, in arrival order
+            for message in self._early.pop(tick.run_id, (0.0, []))[1]:
+                self.handle(message)
+
+    def _record_tick(self, tick: Tick) -> None:
         if tick.run is not None:
             self._start(tick.run)
-        run = self._run(tick.run_id, "tick")
+        run = self._run(tick.run_id, "tick", tick)
         if run is None or run.finished_at is not None:
             return
         if run.pending is not None:
@@ -165,7 +194,7 @@ class Bridge:
                 self._close_if_complete(tick.run_id)
 
     def _on_control(self, control: Control) -> None:
-        run = self._run(control.run_id, "control")
+        run = self._run(control.run_id, "control", control)
         if run is None:
             return
         run.statuses.setdefault(control.step, {})[control.vehicle_id] = control.status
@@ -174,14 +203,14 @@ class Bridge:
     def _on_intent(self, request: IntentRequest) -> None:
         from .content import Proposal
 
-        run = self._run(request.run_id, "intent")
+        run = self._run(request.run_id, "intent", request)
         if run is None:
             return
         run.recorder.proposal(Proposal(request.vehicle_id, request.request_id, request.step, request.sim_time_s,
                                        request.plan, request.observation))
 
     def _on_audit(self, record: AuditRecord) -> None:
-        run = self._run(record.run_id, "audit record")
+        run = self._run(record.run_id, "audit record", record)
         if run is None:
             return
         run.recorder.decision(record)
@@ -196,6 +225,7 @@ class Bridge:
             log.warning("run %s started again: its previous recording is closed and replaced", info.run_id)
             self._close(info.run_id)
         self._ignored.discard(info.run_id)
+        self._closed_ids.discard(info.run_id)
         run_dir = self.out_dir / info.run_id
         run_dir.mkdir(parents=True, exist_ok=True)
         path = run_dir / RECORDING_FILE
@@ -236,10 +266,13 @@ class Bridge:
         log.info("run %s: closed %s (%d frames, %d decisions, steps %s..%s)", run_id, run.path, r.frames,
                  r.decisions, r.first_step, r.last_step)
         self.closed.append(run.path)
+        self._closed_ids.add(run_id)
 
     def expire(self) -> None:
-        """Close the recordings of runs that finished more than `linger_s` ago."""
+        """Close the recordings of runs that finished more than `linger_s` ago; drop stale early messages."""
         now = self._clock()
+        for run_id in [r for r, (first_s, _) in self._early.items() if now - first_s >= EARLY_KEEP_S]:
+            self._drop_early(run_id)
         for run_id, run in list(self._runs.items()):
             if run.finished_at is not None and now - run.finished_at >= self.linger_s:
                 self._close(run_id)

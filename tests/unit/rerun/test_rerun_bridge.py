@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from mindcavs_proto import AuditRecord, RunResult, ValidatorVerdict, load_scenario, seal
 
-from mindcavs.rerun_bridge.node import RECORDING_FILE
+from mindcavs.rerun_bridge.node import EARLY_KEEP_S, RECORDING_FILE
 from mindcavs.rerun_bridge.readback import component_steps, summarize
 from mindcavs.rerun_bridge.synthetic import synthetic_run
 
@@ -169,3 +169,26 @@ def test_a_run_result_that_overtakes_the_last_ticks_and_records_does_not_close_t
     summary = summarize(bridge.closed[0])
     assert summary.time_range["step"] == (0, s1_run.ticks[-1].step)
     assert len(summary.decisions) == len(s1_run.audits)
+
+
+def test_messages_that_overtake_the_first_tick_are_recorded_once_it_arrives(make_bridge, s1_run):
+    # an audit record (another subscription) delivered before tick 0, which starts the run
+    bridge = make_bridge()
+    messages = s1_run.in_order()
+    first_tick = messages[0]
+    early = [m for m in messages if m in s1_run.audits][:1]
+    for message in early + [m for m in messages if m not in early]:
+        bridge.handle(message)
+    assert first_tick is s1_run.ticks[0] and early
+    summary = summarize(bridge.closed[0])
+    assert len(summary.decisions) == len(s1_run.audits)
+
+
+def test_messages_of_a_run_that_never_starts_are_dropped_after_a_while(make_bridge, s1_run, clock):
+    bridge = make_bridge()
+    for message in s1_run.in_order()[1:]:  # tick 0 never comes
+        bridge.handle(message)
+    assert bridge._early  # kept for the first tick a while ...
+    clock.now += EARLY_KEEP_S + 0.1
+    bridge.expire()
+    assert not bridge._early and bridge.closed == []  # ... then dropped, nothing recorded
