@@ -29,10 +29,11 @@ from .longitudinal import DEFAULT_GOVERNOR, FALLBACK_GOVERNOR, GovernorParams, g
 from .planner import DEFAULT_CONSTRAINTS, SPEED_ADJUST_MPS, gap_seeking_speed, goal_lane, goal_satisfied, propose
 
 FALLBACK_SLOWDOWN_MPS = 3.0  # [m/s] fallback drives this much below cruise (paper §IV-A: "reduce speed")
-# After a NACK (seek_gap_after_nack), the next request is a keep-lane speed change toward a gap, for SEEK_HOLD_S:
+# After a NACK (seek_gap_after_nack), the next request is a keep-lane speed change for SEEK_HOLD_S, away from the
+# nearest vehicle the NACK named (else toward the local gap-opening speed):
 # vehicles that block each other at equal speeds are otherwise NACKed for ever, since a plan that is never
 # approved never changes where anyone is. It is negotiated like any plan, so the others' predictions hold.
-# With no gap to aim for by the local check, it drifts NACK_DRIFT_MPS off cruise in a seeded random direction.
+# With neither to aim for, it drifts NACK_DRIFT_MPS off cruise in a seeded random direction.
 NACK_DRIFT_MPS = SPEED_ADJUST_MPS / 2
 SEEK_HOLD_S = 3.0
 REPLAN_LEAD_S = 1.0  # [s] a plan that stops short of the goal is followed up this long before it ends
@@ -180,7 +181,7 @@ class MindAgent:
         self._fallback = False
         self._retry_at_step = 0
         self._last_status: VehicleStatus = "cruising"
-        self._seek_drift_mps: float | None = None  # set by a NACK (seek_gap_after_nack) until the next approval
+        self._seek_drift_mps: float | None = None  # set by a NACK (seek_gap_after_nack), used by the next request
         self._seek_away_from: tuple[str, ...] = ()  # the vehicles that NACK named
 
     # --- inputs ------------------------------------------------------------------------------------------------
