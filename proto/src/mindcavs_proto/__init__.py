@@ -5,6 +5,7 @@ from .audit import (
     ActivePlan,
     AuditAck,
     AuditRecord,
+    CanonicalFragments,
     ReplayContext,
     SeqRange,
     canonical_bytes,

@@ -78,20 +78,80 @@ class AuditRecord(WireModel):
     hash: str = ""
 
 
-def canonical_bytes(record: AuditRecord) -> bytes:
-    """Canonical encoding hashed into the chain: sorted-key compact JSON of all fields but `hash`."""
-    data = record.model_dump(mode="json", exclude={"hash"})
-    return json.dumps(data, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+def _canonical_json(data: object) -> str:
+    return json.dumps(data, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
 
 
-def compute_hash(record: AuditRecord) -> str:
+def canonical_bytes(record: AuditRecord, fragments: CanonicalFragments | None = None) -> bytes:
+    """Canonical encoding hashed into the chain: sorted-key compact JSON of all fields but `hash`.
+
+    With `fragments`, the context plans and replay BSMs are taken from that cache: the same bytes (JSON
+    encoding is compositional: a member's text does not depend on where it sits), built faster when many
+    records share those objects, as the records of one batch do.
+    """
+    if fragments is None:
+        return _canonical_json(record.model_dump(mode="json", exclude={"hash"})).encode("utf-8")
+    replay = record.replay
+    if replay is None:
+        replay_text = "null"
+    else:
+        bsms = "[" + ",".join(fragments.of(b) for b in replay.bsms) + "]"
+        replay_text = _splice(replay.model_dump(mode="json", exclude={"bsms"}), {"bsms": bsms})
+    plain = record.model_dump(mode="json", exclude={"hash", "context", "replay"})
+    context_text = "[" + ",".join(fragments.of(p) for p in record.context) + "]"
+    return _splice(plain, {"context": context_text, "replay": replay_text}).encode("utf-8")
+
+
+def _splice(plain: dict[str, object], encoded: dict[str, str]) -> str:
+    """`_canonical_json({**plain, **encoded})` where `encoded` values are already canonical JSON texts.
+
+    The plain members are encoded a run at a time (those between two encoded keys in sorted order), so
+    the keys come out in the order `json.dumps(sort_keys=True)` gives them.
+    """
+    parts: list[str] = []
+    lower: str | None = None
+    for upper in [*sorted(encoded), None]:
+        run = {k: v for k, v in plain.items() if (lower is None or k > lower) and (upper is None or k < upper)}
+        if run:
+            parts.append(_canonical_json(run)[1:-1])
+        if upper is not None:
+            parts.append(f"{_canonical_json(upper)}:{encoded[upper]}")
+        lower = upper
+    return "{" + ",".join(parts) + "}"
+
+
+class CanonicalFragments:
+    """Canonical JSON of immutable sub-models (active plans, BSMs), kept by identity while they are reused.
+
+    Every record of a batch lists the nearby vehicles' plans and BSMs; those are the same frozen objects
+    from record to record, so each is encoded once instead of once per record. An entry holds its object,
+    so its id cannot be reused while the entry exists; the cache is emptied when it reaches `max_items`.
+    """
+
+    def __init__(self, max_items: int = 8192) -> None:
+        self.max_items = max_items
+        self._by_id: dict[int, tuple[object, str]] = {}
+
+    def of(self, model: WireModel) -> str:
+        """The canonical JSON text of `model`."""
+        hit = self._by_id.get(id(model))
+        if hit is not None:  # the entry keeps its object alive, so this id is still that object
+            return hit[1]
+        text = _canonical_json(model.model_dump(mode="json"))
+        if len(self._by_id) >= self.max_items:
+            self._by_id.clear()
+        self._by_id[id(model)] = (model, text)
+        return text
+
+
+def compute_hash(record: AuditRecord, fragments: CanonicalFragments | None = None) -> str:
     """SHA-256 of the record's canonical encoding (which includes `prev_hash`)."""
-    return hashlib.sha256(canonical_bytes(record)).hexdigest()
+    return hashlib.sha256(canonical_bytes(record, fragments)).hexdigest()
 
 
-def seal(record: AuditRecord) -> AuditRecord:
-    """Return the record with its `hash` filled in."""
-    return record.model_copy(update={"hash": compute_hash(record)})
+def seal(record: AuditRecord, fragments: CanonicalFragments | None = None) -> AuditRecord:
+    """Return the record with its `hash` filled in (`fragments`: see `canonical_bytes`)."""
+    return record.model_copy(update={"hash": compute_hash(record, fragments)})
 
 
 class SeqRange(WireModel):

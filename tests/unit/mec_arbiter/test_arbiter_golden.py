@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 from mec_arbiter.domain import redecide
+from mindcavs_proto import compute_hash
 
 from .golden import GOLDEN, generate
 
@@ -19,6 +20,8 @@ def test_decisions_are_the_golden_ones():
     assert kinds == {"ACK", "PLAN", "NACK"}  # the set exercises every outcome
     for number, (got, want) in enumerate(zip(actual, expected, strict=True), start=1):
         assert got == want, f"decision {number} ({want['case']}, {want['decision']['request_id']}) differs"
+    # The arbiter seals with shared canonical fragments: every hash is the plain canonical encoding's.
+    assert all(record.hash == compute_hash(record) for record in records)
     # Each record alone re-decides to the same decision (redecide has no occupancy cache: the uncached path).
     for record in records:
         replayed = redecide(record)

@@ -18,6 +18,7 @@ from mindcavs_proto import (
     ActivePlan,
     ArbiterStatus,
     AuditRecord,
+    CanonicalFragments,
     Decision,
     DecisionKind,
     IntentRequest,
@@ -156,6 +157,8 @@ class Arbiter:
         self.next_seq = 0
         self.last_hash = GENESIS_HASH
         self.last_step = 0
+        # canonical JSON of the plans and BSMs that consecutive audit records share (same bytes, made once)
+        self._fragments = CanonicalFragments()
 
     @property
     def run_id(self) -> str | None:
@@ -489,7 +492,8 @@ class Arbiter:
                 context=outcome.context_plans,
                 replay=outcome.replay,
                 prev_hash=self.last_hash,
-            )
+            ),
+            self._fragments,
         )
         self.next_seq = seq + 1
         self.last_hash = record.hash
