@@ -31,38 +31,84 @@ def _plan(lane: int, speed_mps: float) -> Plan:
 
 def _bsm(i: int, step: int) -> BSM:
     return BSM(
-        vehicle_id=f"V{i}", step=step, sim_time_s=round(step * 0.1, 9), x_m=20.0 + 7.3 * i + 1.1 * step,
-        y_m=0.0, speed_mps=11.1 + i / 3, heading_rad=0.0, lane=1 + i % 3,
+        vehicle_id=f"V{i}",
+        step=step,
+        sim_time_s=round(step * 0.1, 9),
+        x_m=20.0 + 7.3 * i + 1.1 * step,
+        y_m=0.0,
+        speed_mps=11.1 + i / 3,
+        heading_rad=0.0,
+        lane=1 + i % 3,
     )
 
 
 def _active(i: int) -> ActivePlan:
     return ActivePlan(
-        vehicle_id=f"V{i}", request_id=f"r:V{i}:0", plan=_plan(1 + i % 3, 10.0 + i / 7), start_step=i,
-        start_sim_time_s=i / 10, start_x_m=20.0 + 7.3 * i, start_lane=1 + i % 3, start_speed_mps=10.0 + i / 7,
+        vehicle_id=f"V{i}",
+        request_id=f"r:V{i}:0",
+        plan=_plan(1 + i % 3, 10.0 + i / 7),
+        start_step=i,
+        start_sim_time_s=i / 10,
+        start_x_m=20.0 + 7.3 * i,
+        start_lane=1 + i % 3,
+        start_speed_mps=10.0 + i / 7,
     )
 
 
 def _record(seq: int, context: tuple[ActivePlan, ...], bsms: tuple[BSM, ...] | None, rationale: str) -> AuditRecord:
     plan = _plan(2, 12.0)
     observation = Observation(
-        vehicle_id="V0", step=3, sim_time_s=0.3, x_m=60.0, y_m=0.0, heading_rad=0.0, speed_mps=11.1, lane=1,
+        vehicle_id="V0",
+        step=3,
+        sim_time_s=0.3,
+        x_m=60.0,
+        y_m=0.0,
+        heading_rad=0.0,
+        speed_mps=11.1,
+        lane=1,
         scene=SceneGrid(cell_length_m=5.0, behind_m=10.0, ahead_m=10.0, rows=("..E.", "x...")),
     )
     replay = None
     if bsms is not None:
         replay = ReplayContext(
-            request_step=3, request_sim_time_s=0.3, decided_step=4, bsms=bsms, road=RoadSpec(lanes_count=3), dt_s=0.1,
-            mode="mind", seed=seq, limits={"d_safe_m": 5.0, "max_candidates": 32}, latency={"ack_s": 0.1},
-            jitter_s=1e-05, reasoner="rules", raw_output=None if seq % 2 else "{\"kind\": \"ACK\"}",
+            request_step=3,
+            request_sim_time_s=0.3,
+            decided_step=4,
+            bsms=bsms,
+            road=RoadSpec(lanes_count=3),
+            dt_s=0.1,
+            mode="mind",
+            seed=seq,
+            limits={"d_safe_m": 5.0, "max_candidates": 32},
+            latency={"ack_s": 0.1},
+            jitter_s=1e-05,
+            reasoner="rules",
+            raw_output=None if seq % 2 else '{"kind": "ACK"}',
         )
     return AuditRecord(
-        record_id=f"mec:{seq}", mec_id="mec", seq=seq, run_id="r", request_id=f"r:V0:{seq}", vehicle_id="V0",
-        kind="NACK", step=4, sim_time_s=0.4, effective_step=7, wall_time_unix_s=1.7e9 + seq / 3,
-        arbitration_latency_ms=0.123456789, reasoner="rules", config_version="v1",
-        intent=Intent(goal="keep lane", maneuver="keep_lane", horizon_s=2.5), plan=plan, approved_plan=None,
-        observation=observation, rationale=rationale, verdict=ValidatorVerdict(ok=False, conflicts_with=("V1",)),
-        context=context, replay=replay, prev_hash=GENESIS_HASH,
+        record_id=f"mec:{seq}",
+        mec_id="mec",
+        seq=seq,
+        run_id="r",
+        request_id=f"r:V0:{seq}",
+        vehicle_id="V0",
+        kind="NACK",
+        step=4,
+        sim_time_s=0.4,
+        effective_step=7,
+        wall_time_unix_s=1.7e9 + seq / 3,
+        arbitration_latency_ms=0.123456789,
+        reasoner="rules",
+        config_version="v1",
+        intent=Intent(goal="keep lane", maneuver="keep_lane", horizon_s=2.5),
+        plan=plan,
+        approved_plan=None,
+        observation=observation,
+        rationale=rationale,
+        verdict=ValidatorVerdict(ok=False, conflicts_with=("V1",)),
+        context=context,
+        replay=replay,
+        prev_hash=GENESIS_HASH,
     )
 
 

@@ -38,7 +38,7 @@ from .latency import LatencyDraw, LatencyModel, LatencyParams, effective_step
 from .priority import in_priority_order
 from .reasoner import Reasoner
 from .replay import ARBITER_REASONER, limits_dict
-from .validator import active_plan_occupancy, relevant_vehicles, validate
+from .validator import BSM_TABLE_KEY, BsmTable, active_plan_occupancy, relevant_vehicles, validate
 
 log = logging.getLogger(__name__)
 
@@ -159,6 +159,7 @@ class Arbiter:
         self.last_step = 0
         # canonical JSON of the plans and BSMs that consecutive audit records share (same bytes, made once)
         self._fragments = CanonicalFragments()
+        self._table: tuple[dict[str, BSM], BsmTable] | None = None  # (the BSMs it was made of, the table)
 
     @property
     def run_id(self) -> str | None:
@@ -277,20 +278,11 @@ class Arbiter:
         started = time.perf_counter()
         assert self.run is not None
         draw = self._latency.draw()  # exactly one draw per decision, whatever its outcome
-        context = self.context(
+        context = self._context_of_relevant(
+            request,
             decided_step,
             self._effective(draw, "ACK", decided_step, request),
-            revision_effective_step=self._effective(draw, "PLAN", decided_step, request),
-        )
-        # Decide (and record) against the vehicles that can matter to this request only: the others
-        # cannot change the outcome, and leaving them out keeps a decision and its audit record
-        # O(nearby vehicles) rather than O(region). `redecide` gets the same context from the record.
-        relevant = relevant_vehicles(request, context, self.limits)
-        context = replace(
-            context,
-            bsms=MappingProxyType({v: b for v, b in context.bsms.items() if v in relevant}),
-            active_plans=tuple(p for p in context.active_plans if p.vehicle_id in relevant),
-            plan_occupancies=MappingProxyType({v: o for v, o in context.plan_occupancies.items() if v in relevant}),
+            self._effective(draw, "PLAN", decided_step, request),
         )
         before = context.active_plans
         result = arbitrate(request, context, self.limits, self.reasoner)
@@ -333,6 +325,49 @@ class Arbiter:
             change,
             replay,
         )
+
+    def _context_of_relevant(
+        self, request: IntentRequest, decided_step: int, effective_step_: int, revision_effective_step: int
+    ) -> ArbitrationContext:
+        """`context(...)` narrowed to the vehicles `relevant_vehicles` finds for `request`.
+
+        Decide (and record) against the vehicles that can matter to this request only: the others
+        cannot change the outcome, and leaving them out keeps a decision and its audit record
+        O(nearby vehicles) rather than O(region). `redecide` gets the same context from the record.
+        The region-wide pass works on the tick's BSM table and on D's own mapping (no per-decision copy
+        of either); the narrowed context keeps their orders: BSMs as the tick lists them, plans by id.
+        """
+        assert self.run is not None
+        plans = self.db.plans_by_vehicle()
+        region = ArbitrationContext(
+            run_id=self.run.run_id,
+            road=self.run.scenario.road,
+            dt_s=self.dt_s,
+            decided_step=decided_step,
+            effective_step=effective_step_,
+            bsms=MappingProxyType(self._bsms),
+            active_plans=(),
+            revision_effective_step=revision_effective_step,
+            allow_revision=self.run.mode != "fcfs",
+            prediction_cache=self._predictions,
+        )
+        table = self._bsm_table()
+        relevant = relevant_vehicles(request, region, self.limits, table=table, plans=plans)
+        rows = sorted(k for v in relevant if (k := table.index.get(v)) is not None)
+        occupancies = self.db.occupancies_by_vehicle()
+        return replace(
+            region,
+            bsms=MappingProxyType({table.ids[k]: table.objs[k] for k in rows}),
+            active_plans=tuple(plans[v] for v in sorted(relevant) if v in plans),
+            plan_occupancies=MappingProxyType({v: occupancies[v] for v in relevant if v in occupancies}),
+        )
+
+    def _bsm_table(self) -> BsmTable:
+        """The current tick's BSMs as arrays, made on first use and shared with the predictions of the tick."""
+        if self._table is None or self._table[0] is not self._bsms:
+            self._table = (self._bsms, BsmTable.of(self._bsms))
+            self._predictions[BSM_TABLE_KEY] = self._table[1]
+        return self._table[1]
 
     def _replay_context(
         self,

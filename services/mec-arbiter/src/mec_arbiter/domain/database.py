@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 from mindcavs_proto import ActivePlan, IntentRequest
 
@@ -72,6 +74,14 @@ class ActivePlanDB:
     def occupancies(self) -> dict[str, Occupancy]:
         """Cached occupancies of the active plans, by vehicle id (a cache: may lack some)."""
         return dict(self._occupancies)
+
+    def plans_by_vehicle(self) -> Mapping[str, ActivePlan]:
+        """A read-only live view of the active plans by vehicle id (no copy: read it before D changes)."""
+        return MappingProxyType(self._plans)
+
+    def occupancies_by_vehicle(self) -> Mapping[str, Occupancy]:
+        """A read-only live view of `occupancies()` (no copy)."""
+        return MappingProxyType(self._occupancies)
 
     def record_rejection(self, request: IntentRequest, reason: str) -> Rejection:
         rejection = Rejection(request.vehicle_id, request.request_id, request.step, request.sim_time_s, reason)

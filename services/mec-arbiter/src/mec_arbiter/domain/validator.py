@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -266,7 +267,40 @@ def _coarse_near(
     return kept | (vehicle_ids - set(with_bsm))
 
 
-_BSM_TABLE = ("bsm table",)  # prediction-cache key of the tick's BSMs as arrays (vehicle ids are strings)
+BSM_TABLE_KEY = ("bsm table",)  # prediction-cache key of the tick's BSMs as arrays (vehicle ids are strings)
+
+
+@dataclass(frozen=True)
+class BsmTable:
+    """A tick's BSMs as arrays, made once per tick (kept in the prediction cache under `BSM_TABLE_KEY`)."""
+
+    index: dict[str, int]  # vehicle id -> row, rows in the mapping's order
+    ids: list[str]
+    objs: list[BSM]
+    x_m: np.ndarray
+    speed_mps: np.ndarray
+    time_s: np.ndarray
+
+    @classmethod
+    def of(cls, bsms: Mapping[str, BSM]) -> BsmTable:
+        ids = list(bsms)
+        objs = [bsms[i] for i in ids]
+        return cls(
+            {vid: k for k, vid in enumerate(ids)},
+            ids,
+            objs,
+            np.fromiter((m.x_m for m in objs), float, len(objs)),
+            np.fromiter((m.speed_mps for m in objs), float, len(objs)),
+            np.fromiter((m.sim_time_s for m in objs), float, len(objs)),
+        )
+
+    def top_speed_mps(self, floor_mps: float) -> float:
+        """`max([floor_mps, *speeds])`, as Python's max takes it (a NaN speed never wins), cached per floor."""
+        cache = self.__dict__.setdefault("_top", {})
+        top = cache.get(floor_mps)
+        if top is None:
+            top = cache[floor_mps] = max([floor_mps, *(m.speed_mps for m in self.objs)])
+        return top
 
 
 def _bsm_arrays(context: ArbitrationContext, vehicle_ids: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -278,23 +312,14 @@ def _bsm_arrays(context: ArbitrationContext, vehicle_ids: list[str]) -> tuple[np
     bsms = context.bsms
     cache = context.prediction_cache
     if cache is not None:
-        table = cache.get(_BSM_TABLE)
+        table = cache.get(BSM_TABLE_KEY)
         if table is None:
-            ids = list(bsms)
-            objs = [bsms[i] for i in ids]
-            table = (
-                {vid: k for k, vid in enumerate(ids)},
-                objs,
-                np.fromiter((m.x_m for m in objs), float, len(objs)),
-                np.fromiter((m.speed_mps for m in objs), float, len(objs)),
-                np.fromiter((m.sim_time_s for m in objs), float, len(objs)),
-            )
-            cache[_BSM_TABLE] = table
-        index, objs, x_all, v_all, t_all = table
+            table = cache[BSM_TABLE_KEY] = BsmTable.of(bsms)
+        index, objs = table.index, table.objs
         rows = [index.get(vid, -1) for vid in vehicle_ids]
         if all(k >= 0 and objs[k] is bsms[vid] for k, vid in zip(rows, vehicle_ids, strict=True)):
             take = np.asarray(rows, dtype=np.int64)
-            return x_all[take], v_all[take], t_all[take]
+            return table.x_m[take], table.speed_mps[take], table.time_s[take]
     b = [bsms[vid] for vid in vehicle_ids]
     return (
         np.fromiter((m.x_m for m in b), float, len(b)),
@@ -303,33 +328,67 @@ def _bsm_arrays(context: ArbitrationContext, vehicle_ids: list[str]) -> tuple[np
     )
 
 
-def relevant_vehicles(request: IntentRequest, context: ArbitrationContext, limits: ArbiterLimits) -> set[str]:
+def relevant_vehicles(
+    request: IntentRequest,
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    *,
+    table: BsmTable | None = None,
+    plans: Mapping[str, ActivePlan] | None = None,
+) -> set[str]:
     """Every vehicle that any check of this request (its plan or any revision) could find in conflict.
 
     A superset by construction: the window runs from the ACK effective step to the PLAN effective step
     plus the longest plan a revision may make, the requester may be anywhere between standing and the
     speed limit, other vehicles as in `_coarse_near`. Vehicles outside it cannot influence the decision,
     so the arbiter decides (and records the context) with the relevant ones only.
+    `table` (made from exactly `context.bsms`) and `plans` (D by vehicle id, else `context.active_plans`)
+    let the arbiter do this region-wide pass in a few array operations per decision: the same set.
     """
     own = context.bsms.get(request.vehicle_id)
     x0, t_own = (
         (own.x_m, own.sim_time_s) if own is not None else (request.observation.x_m, request.observation.sim_time_s)
     )
+    if plans is None:
+        plans = {p.vehicle_id: p for p in context.active_plans}
     if not math.isfinite(x0):
-        return set(context.bsms) | {p.vehicle_id for p in context.active_plans}
+        return set(context.bsms) | set(plans)
     first = context.effective_step
     plan_s = request.plan.duration_s if math.isfinite(request.plan.duration_s) else limits.max_horizon_s
     span_s = min(plan_s, limits.max_horizon_s) + limits.max_revision_extension_s + 3 * limits.lane_change_s + 2.0
     last = max(first, context.revision_effective_step or first) + steps(span_s, context.dt_s)
     v_own = max(context.road.speed_limit_mps, own.speed_mps if own is not None else 0.0)
-    reach = reach_m(limits, context, v_own)
+    if table is None:
+        reach = reach_m(limits, context, v_own)
+    else:
+        reach = _reach_at(limits, max(v_own, table.top_speed_mps(context.road.speed_limit_mps)))
     t_last = last * context.dt_s - t_own
     near = (first, x0 - reach, x0 + v_own * max(0.0, t_last) + reach)
-    plans = {p.vehicle_id: p for p in context.active_plans}
-    everyone = (set(plans) | set(context.bsms)) - {request.vehicle_id}
-    kept = _coarse_near(context, everyone, plans, last, near)
-    # plan vehicles without a BSM: keep those whose plan can come near (their occupancy decides)
+    if table is None:
+        everyone = (set(plans) | set(context.bsms)) - {request.vehicle_id}
+        kept = _coarse_near(context, everyone, plans, last, near)
+    else:
+        kept = _near_in_table(table, plans, context, last, near)
+        kept.discard(request.vehicle_id)
+    # plan vehicles without a BSM: kept whatever their plan (their occupancy decides)
     return kept | {request.vehicle_id}
+
+
+def _near_in_table(
+    table: BsmTable, plans: Mapping[str, ActivePlan], context: ArbitrationContext, until_step: int, near: tuple
+) -> set[str]:
+    """`_coarse_near` over every vehicle of the table and of `plans`: the same arithmetic, all rows at once."""
+    has_plan = np.zeros(len(table.ids), dtype=bool)
+    has_plan[[k for vid in plans if (k := table.index.get(vid)) is not None]] = True
+    x, v, t_b = table.x_m, table.speed_mps, table.time_s
+    v_hi = np.where(has_plan, np.maximum(v, context.road.speed_limit_mps), v)
+    v_lo = np.where(has_plan, 0.0, v)
+    t0 = np.maximum(0.0, near[0] * context.dt_s - t_b)
+    t1 = np.maximum(0.0, until_step * context.dt_s - t_b)
+    keep = (x + v_hi * t1 >= near[1]) & (x + v_lo * t0 <= near[2])
+    ids = table.ids
+    kept = {ids[k] for k in np.flatnonzero(keep).tolist()}
+    return kept | (plans.keys() - table.index.keys())
 
 
 def _plan_near(
@@ -351,7 +410,11 @@ def _plan_near(
 def reach_m(limits: ArbiterLimits, context: ArbitrationContext, own_v_max_mps: float) -> float:
     """Largest centre distance at which any rule can bite (headway at the fastest speed around, margins)."""
     v_max = max([own_v_max_mps, context.road.speed_limit_mps, *(b.speed_mps for b in context.bsms.values())])
-    return limits.vehicle_length_m + limits.min_headway_s * v_max + limits.position_margin_m + limits.d_safe_m
+    return _reach_at(limits, v_max)
+
+
+def _reach_at(limits: ArbiterLimits, v_max_mps: float) -> float:
+    return limits.vehicle_length_m + limits.min_headway_s * v_max_mps + limits.position_margin_m + limits.d_safe_m
 
 
 def build_traffic(
