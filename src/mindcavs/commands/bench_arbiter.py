@@ -325,11 +325,49 @@ def _drive(
     return latencies, elapsed
 
 
+def _echo_floor(stack: _Stack, steps: int, period_s: float) -> list[float]:
+    """Round trips of the same request to a bare echo queryable (another process, the same router and client).
+
+    What a round trip costs with no arbitration at all: serialising and sending the request, three router
+    hops, the reply, and decoding it on a Zenoh thread of this process.
+    """
+    from mindcavs_proto import IntentRequest
+    from mindcavs_proto.bus import alive_instances, query_async
+
+    key = "bench/echo"
+    env = dict(os.environ)
+    echo = stack._spawn([sys.executable, "-m", "mindcavs.commands._zenoh_echo", stack.endpoint, key], env, "echo.log")
+    deadline = time.monotonic() + 30.0
+    while f"{key}/alive" not in alive_instances(stack.session, f"{key}/alive", timeout_s=0.5):
+        if echo.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"echo queryable did not come up: {(stack.workdir / 'echo.log').read_text()[-2000:]}")
+        time.sleep(0.1)
+    latencies: list[float] = []
+    done = threading.Semaphore(0)
+    for k in range(steps):
+        step_start = time.perf_counter()
+        req = _request("V0", 1, 20.0 + SPEED_MPS * k * 0.1, [], k, "bench-echo", f"V0:{k}")
+        sent = time.perf_counter()
+
+        def on_reply(message, error, sent=sent):
+            if message is not None:
+                latencies.append((time.perf_counter() - sent) * 1000.0)
+            done.release()
+
+        query_async(stack.session, key, req, IntentRequest, 10.0, on_reply)
+        done.acquire(timeout=15.0)
+        time.sleep(max(0.0, period_s - (time.perf_counter() - step_start)))
+    return latencies
+
+
 def bench_zenoh(seconds: float, throughput_batches: int) -> dict[str, Any]:
-    """Round trip at 1 and 50 vehicles (10 Hz) and back-to-back throughput, over a real router."""
+    """Round trip at 1 and 50 vehicles (10 Hz), its transport floor, and back-to-back throughput, over a real router."""
     out: dict[str, Any] = {"roundtrip": {}}
     with tempfile.TemporaryDirectory(prefix="bench-arbiter-") as tmp, _Stack(Path(tmp)) as stack:
         steps = max(5, int(round(seconds / 0.1)))
+        _echo_floor(stack, 10, 0.1)  # warm-up
+        floor = _echo_floor(stack, steps, 0.1)
+        out["roundtrip"]["transport_floor"] = {**_percentiles(floor), "samples": len(floor)}
         _drive(stack, 5, 10, 0.1, "warmup")
         for n in ROUNDTRIP_VEHICLES:
             latencies, _ = _drive(stack, n, steps, 0.1, f"rt{n}")
@@ -346,18 +384,42 @@ def bench_zenoh(seconds: float, throughput_batches: int) -> dict[str, Any]:
     return out
 
 
+def _python_reference_ms() -> float:
+    """Best of 5 of a fixed pure-Python loop: how fast this machine runs Python right now.
+
+    The arbiter is Python; its timings scale with this figure, which lets runs on different days (or
+    machines, or under other load) be compared.
+    """
+    best = float("inf")
+    for _ in range(5):
+        started = time.perf_counter()
+        total = 0
+        for i in range(200_000):
+            total += i % 7
+        best = min(best, time.perf_counter() - started)
+    return round(best * 1000.0, 2)
+
+
 def arbiter(
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     samples: Annotated[int, typer.Option(min=10, help="arbitrations timed per D size")] = 400,
     seconds: Annotated[float, typer.Option(min=0.5, help="duration of each 10 Hz round-trip run")] = 5.0,
     batches: Annotated[int, typer.Option(min=1, help="back-to-back batches of 200 for the throughput")] = 10,
 ) -> None:
-    """Arbitration compute p50/p99 at 10/50/200 active plans, Zenoh round trip at 1/50 vehicles, throughput."""
+    """Arbitration compute p50/p99 at 10/50/200 active plans, Zenoh round trip at 1/50 vehicles, throughput.
+
+    `roundtrip.transport_floor` is the same request answered by a bare echo queryable (no arbiter);
+    `machine.python_reference_ms` is a fixed pure-Python loop, for comparing runs made at different times.
+    """
     result: dict[str, Any] = {"compute": {}}
     for n in COMPUTE_PLANS:
         result["compute"][f"plans_{n}"] = bench_compute(n, samples)
     result.update(bench_zenoh(seconds, batches))
-    result["machine"] = {"cpus": os.cpu_count(), "loadavg_1m": round(os.getloadavg()[0], 2)}
+    result["machine"] = {
+        "cpus": os.cpu_count(),
+        "loadavg_1m": round(os.getloadavg()[0], 2),
+        "python_reference_ms": _python_reference_ms(),
+    }
     if json_out:
         typer.echo(json.dumps(result))
         return

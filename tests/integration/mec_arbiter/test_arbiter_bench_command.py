@@ -1,0 +1,27 @@
+"""`mindcavs bench arbiter --json` runs end to end (real router, arbiter and echo processes) and prints its figures."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+MINDCAVS = str(Path(sys.executable).with_name("mindcavs"))
+
+
+def test_bench_arbiter_prints_every_documented_figure():
+    cmd = [MINDCAVS, "bench", "arbiter", "--json", "--samples", "10", "--seconds", "0.5"]
+    done = subprocess.run([*cmd, "--batches", "1"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout)
+    for n in (10, 50, 200):
+        compute = result["compute"][f"plans_{n}"]
+        assert compute["samples"] == 10 and sum(compute["kinds"].values()) == 10
+        assert 0 < compute["p50_ms"] <= compute["p99_ms"]
+    roundtrip = result["roundtrip"]
+    assert set(roundtrip) == {"transport_floor", "vehicles_1", "vehicles_50"}
+    assert roundtrip["vehicles_50"]["samples"] == 50 * 5  # every request of 5 steps was answered
+    assert roundtrip["transport_floor"]["samples"] == 5
+    assert result["throughput_detail"]["decisions"] == 200 and result["throughput_decisions_per_s"] > 0
+    assert result["machine"]["python_reference_ms"] > 0
