@@ -11,6 +11,7 @@ from .audit import (
     canonical_bytes,
     compute_hash,
     seal,
+    seal_encoded,
 )
 from .base import SCHEMA_VERSION, WireModel
 from .codec import DecodeError, decode, encode

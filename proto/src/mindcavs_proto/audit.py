@@ -91,32 +91,54 @@ def canonical_bytes(record: AuditRecord, fragments: CanonicalFragments | None = 
     """
     if fragments is None:
         return _canonical_json(record.model_dump(mode="json", exclude={"hash"})).encode("utf-8")
+    segments, texts = _segments(record, fragments)
+    return _join(segments, texts).encode("utf-8")
+
+
+def _segments(record: AuditRecord, fragments: CanonicalFragments) -> tuple[list[str | None], dict[str | None, str]]:
+    """The record's canonical members in key order: runs of plain members, and the keys encoded apart.
+
+    Returns the segment list (a key, or None for the next run of plain members) and the texts: each
+    encoded key's value, and under None the runs in order (a list joined by `_join`). The `hash` member
+    has its place in the order but no text yet: canonical bytes leave it out, the stored body fills it.
+    """
     replay = record.replay
     if replay is None:
         replay_text = "null"
     else:
         bsms = "[" + ",".join(fragments.of(b) for b in replay.bsms) + "]"
-        replay_text = _splice(replay.model_dump(mode="json", exclude={"bsms"}), {"bsms": bsms})
-    plain = record.model_dump(mode="json", exclude={"hash", "context", "replay"})
-    context_text = "[" + ",".join(fragments.of(p) for p in record.context) + "]"
-    return _splice(plain, {"context": context_text, "replay": replay_text}).encode("utf-8")
+        inner_segments, inner_texts = _split(replay.model_dump(mode="json", exclude={"bsms"}), ["bsms"])
+        inner_texts["bsms"] = bsms
+        replay_text = _join(inner_segments, inner_texts)
+    segments, texts = _split(record.model_dump(mode="json", exclude={"hash", "context", "replay"}), _APART)
+    texts["context"] = "[" + ",".join(fragments.of(p) for p in record.context) + "]"
+    texts["replay"] = replay_text
+    return segments, texts
 
 
-def _splice(plain: dict[str, object], encoded: dict[str, str]) -> str:
-    """`_canonical_json({**plain, **encoded})` where `encoded` values are already canonical JSON texts.
+_APART = ["context", "hash", "replay"]  # the record's members encoded apart from the plain ones (sorted)
 
-    The plain members are encoded a run at a time (those between two encoded keys in sorted order), so
-    the keys come out in the order `json.dumps(sort_keys=True)` gives them.
-    """
-    parts: list[str] = []
+
+def _split(plain: dict[str, object], apart: list[str]) -> tuple[list[str | None], dict]:
+    """Segments of `{**plain, **apart members}` in sorted key order; plain runs encoded a run at a time."""
+    segments: list[str | None] = []
+    runs: list[str] = []
     lower: str | None = None
-    for upper in [*sorted(encoded), None]:
+    for upper in [*apart, None]:
         run = {k: v for k, v in plain.items() if (lower is None or k > lower) and (upper is None or k < upper)}
         if run:
-            parts.append(_canonical_json(run)[1:-1])
+            segments.append(None)
+            runs.append(_canonical_json(run)[1:-1])
         if upper is not None:
-            parts.append(f"{_canonical_json(upper)}:{encoded[upper]}")
+            segments.append(upper)
         lower = upper
+    return segments, {None: runs}
+
+
+def _join(segments: list[str | None], texts: dict) -> str:
+    """A JSON object from `_split`'s segments: plain runs as encoded, apart members whose text is given."""
+    runs = iter(texts[None])
+    parts = [next(runs) if key is None else f'"{key}":{texts[key]}' for key in segments if key is None or key in texts]
     return "{" + ",".join(parts) + "}"
 
 
@@ -152,6 +174,18 @@ def compute_hash(record: AuditRecord, fragments: CanonicalFragments | None = Non
 def seal(record: AuditRecord, fragments: CanonicalFragments | None = None) -> AuditRecord:
     """Return the record with its `hash` filled in (`fragments`: see `canonical_bytes`)."""
     return record.model_copy(update={"hash": compute_hash(record, fragments)})
+
+
+def seal_encoded(record: AuditRecord, fragments: CanonicalFragments) -> tuple[AuditRecord, bytes]:
+    """The sealed record and its stored form: sorted-key compact JSON of every field, `hash` included.
+
+    The body is the canonical bytes with the `"hash"` member in its sorted place, made from the same
+    segments (no second encoding of the whole record): what cloud-audit stores and verifies.
+    """
+    segments, texts = _segments(record, fragments)
+    digest = hashlib.sha256(_join(segments, texts).encode("utf-8")).hexdigest()
+    texts["hash"] = f'"{digest}"'
+    return record.model_copy(update={"hash": digest}), _join(segments, texts).encode("utf-8")
 
 
 class SeqRange(WireModel):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -22,6 +23,7 @@ from mindcavs_proto import (
     canonical_bytes,
     compute_hash,
     seal,
+    seal_encoded,
 )
 
 
@@ -127,6 +129,11 @@ def test_fragments_give_the_plain_canonical_bytes(max_items):
     for record in cases:
         assert canonical_bytes(record, fragments) == canonical_bytes(record)
         assert seal(record, fragments).hash == compute_hash(record)
+        sealed, body = seal_encoded(record, fragments)
+        assert sealed.hash == compute_hash(record) and sealed == seal(record)
+        # the stored form: every field, hash included, sorted-key compact JSON (as cloud-audit's body column)
+        plain = json.dumps(sealed.model_dump(mode="json"), sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+        assert body == plain.encode("utf-8")
 
 
 def test_a_changed_object_is_encoded_anew_not_served_from_the_cache():

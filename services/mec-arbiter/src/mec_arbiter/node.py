@@ -499,11 +499,11 @@ class ArbiterNode:
         if not outcomes:
             return
         with self._lock:
-            records: list[AuditRecord] = [self.arbiter.seal(o) for o in outcomes]
+            sealed = [self.arbiter.seal_encoded(o) for o in outcomes]
         # before anything is published: a restart must not reuse a published seq
         self._journal_append(self.arbiter.chain_entry())
         assert self._shipper is not None
-        self._shipper.ship(records)
+        self._shipper.ship([record for record, _ in sealed], [body for _, body in sealed])
 
     def _answer_error(self, held: Held, code: str, message: str) -> None:
         log.info("request %s: %s: %s", held.request.request_id, code, message)

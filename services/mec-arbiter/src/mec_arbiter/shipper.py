@@ -103,11 +103,15 @@ class AuditShipper:
 
     # --- the worker's side ---------------------------------------------------------------------
 
-    def ship(self, records: list[AuditRecord]) -> None:
-        """Commit the records to the spool, then publish them (BLOCK), in order. Never raises."""
+    def ship(self, records: list[AuditRecord], bodies: list[bytes] | None = None) -> None:
+        """Commit the records to the spool, then publish them (BLOCK), in order. Never raises.
+
+        `bodies`: the records already encoded (any JSON of the record; the arbiter gives their stored form).
+        """
         if not records:
             return
-        bodies = [encode(r) for r in records]
+        if bodies is None:
+            bodies = [encode(r) for r in records]
         try:
             self.spool.put(records, bodies)
         except Exception:  # still published: the cloud may store them; only the resend guarantee is lost

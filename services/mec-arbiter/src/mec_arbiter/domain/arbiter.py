@@ -29,7 +29,7 @@ from mindcavs_proto import (
     RunInfo,
     Tick,
     ValidatorVerdict,
-    seal,
+    seal_encoded,
 )
 
 from .context import ArbiterLimits, ArbitrationContext, start_state
@@ -500,9 +500,13 @@ class Arbiter:
 
     def seal(self, outcome: Outcome) -> AuditRecord:
         """The outcome's audit record, next in the hash chain (call in decision order)."""
+        return self.seal_encoded(outcome)[0]
+
+    def seal_encoded(self, outcome: Outcome) -> tuple[AuditRecord, bytes]:
+        """`seal`, with the record's stored form (sorted-key JSON, hash included) made from the same pieces."""
         request = outcome.request
         seq = self.next_seq
-        record = seal(
+        record, body = seal_encoded(
             AuditRecord(
                 record_id=f"{self.mec_id}:{seq}",
                 mec_id=self.mec_id,
@@ -532,7 +536,7 @@ class Arbiter:
         )
         self.next_seq = seq + 1
         self.last_hash = record.hash
-        return record
+        return record, body
 
     # --- read-outs -------------------------------------------------------------------------------
 
