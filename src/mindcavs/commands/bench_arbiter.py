@@ -91,7 +91,9 @@ def _request(vehicle_id: str, lane: int, x_m: float, lanes: list[int], step: int
     )
 
 
-def bench_compute(n_plans: int, samples: int, seed: int = 0) -> dict[str, Any]:
+def bench_compute(
+    n_plans: int, samples: int, seed: int = 0, raw: dict[str, list[float]] | None = None, tick: Any = None
+) -> dict[str, Any]:
     """p50/p99 of one full arbitration (validator + priority + revision) against `n_plans` active plans.
 
     D holds `n_plans` vehicles on a 4-lane road (40 m apart per lane), each with an approved plan that
@@ -160,6 +162,10 @@ def bench_compute(n_plans: int, samples: int, seed: int = 0) -> dict[str, Any]:
         kinds[outcome.kind] += 1
         by_kind[outcome.kind].append(times_ms[-1])
         arb.db.drop_vehicle("R")
+        if tick is not None:
+            tick()
+    if raw is not None:
+        raw[f"plans_{n_plans}"] = cpu_ms
     cpu = _percentiles(cpu_ms)
     # CPU time of the deciding thread: what one arbitration costs when the machine is busy with other work
     return {
@@ -360,18 +366,30 @@ def _echo_floor(stack: _Stack, steps: int, period_s: float) -> list[float]:
     return latencies
 
 
-def bench_zenoh(seconds: float, throughput_batches: int) -> dict[str, Any]:
-    """Round trip at 1 and 50 vehicles (10 Hz), its transport floor, and back-to-back throughput, over a real router."""
+def bench_zenoh(
+    seconds: float, throughput_batches: int, raw: dict[str, list[float]] | None = None, stage: Any = None
+) -> dict[str, Any]:
+    """Round trip at 1 and 50 vehicles (10 Hz), its transport floor, and back-to-back throughput, over a real router.
+
+    `raw` receives every round-trip latency by part; `stage(name)` is called as each part starts.
+    """
     out: dict[str, Any] = {"roundtrip": {}}
+    raw = raw if raw is not None else {}
+    stage = stage or (lambda name: None)
     with tempfile.TemporaryDirectory(prefix="bench-arbiter-") as tmp, _Stack(Path(tmp)) as stack:
         steps = max(5, int(round(seconds / 0.1)))
+        stage("round trip: transport floor")
         _echo_floor(stack, 10, 0.1)  # warm-up
         floor = _echo_floor(stack, steps, 0.1)
+        raw["transport_floor"] = floor
         out["roundtrip"]["transport_floor"] = {**_percentiles(floor), "samples": len(floor)}
         _drive(stack, 5, 10, 0.1, "warmup")
         for n in ROUNDTRIP_VEHICLES:
+            stage(f"round trip: {n} vehicle(s) at 10 Hz")
             latencies, _ = _drive(stack, n, steps, 0.1, f"rt{n}")
+            raw[f"vehicles_{n}"] = latencies
             out["roundtrip"][f"vehicles_{n}"] = {**_percentiles(latencies), "samples": len(latencies)}
+        stage("throughput: batches of 200")
         n_tp = 200
         latencies, elapsed = _drive(stack, n_tp, throughput_batches, None, "throughput")
         out["throughput_decisions_per_s"] = round(len(latencies) / elapsed, 1)
@@ -405,25 +423,86 @@ def arbiter(
     samples: Annotated[int, typer.Option(min=10, help="arbitrations timed per D size")] = 400,
     seconds: Annotated[float, typer.Option(min=0.5, help="duration of each 10 Hz round-trip run")] = 5.0,
     batches: Annotated[int, typer.Option(min=1, help="back-to-back batches of 200 for the throughput")] = 10,
+    plot: Annotated[
+        Path | None, typer.Option(help="also write the latency distributions as a PNG to this file", dir_okay=False)
+    ] = None,
 ) -> None:
     """Arbitration compute p50/p99 at 10/50/200 active plans, Zenoh round trip at 1/50 vehicles, throughput.
 
     `roundtrip.transport_floor` is the same request answered by a bare echo queryable (no arbiter);
     `machine.python_reference_ms` is a fixed pure-Python loop, for comparing runs made at different times.
     """
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
     result: dict[str, Any] = {"compute": {}}
-    for n in COMPUTE_PLANS:
-        result["compute"][f"plans_{n}"] = bench_compute(n, samples)
-    result.update(bench_zenoh(seconds, batches))
+    compute_raw: dict[str, list[float]] = {}
+    roundtrip_raw: dict[str, list[float]] = {}
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    # progress on stderr: stdout carries only the result
+    with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
+        for n in COMPUTE_PLANS:
+            task = bar.add_task(f"compute: {n} active plans", total=samples)
+            result["compute"][f"plans_{n}"] = bench_compute(
+                n, samples, raw=compute_raw, tick=lambda task=task: bar.advance(task)
+            )
+        stages = ["round trip: transport floor", *(f"round trip: {n} vehicle(s) at 10 Hz" for n in ROUNDTRIP_VEHICLES)]
+        stages.append("throughput: batches of 200")
+        task = bar.add_task("zenoh: starting router and arbiter", total=len(stages))
+
+        def stage(name: str) -> None:
+            bar.update(task, description=name, completed=stages.index(name) if name in stages else 0)
+
+        result.update(bench_zenoh(seconds, batches, roundtrip_raw, stage))
+        bar.update(task, completed=len(stages))
     result["machine"] = {
         "cpus": os.cpu_count(),
         "loadavg_1m": round(os.getloadavg()[0], 2),
         "python_reference_ms": _python_reference_ms(),
     }
+    if plot is not None:
+        _plot(plot, compute_raw, roundtrip_raw, result["machine"])
     if json_out:
         typer.echo(json.dumps(result))
         return
     typer.echo(json.dumps(result, indent=2))
+
+
+def _plot(path: Path, compute_ms: dict[str, list[float]], roundtrip_ms: dict[str, list[float]], machine: dict) -> None:
+    """Two CDFs: arbitration compute per D size, and round trip (with its transport floor), with the targets."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for name, values in compute_ms.items():
+        xs = np.sort(values)
+        left.step(xs, np.arange(1, len(xs) + 1) / len(xs), where="post", label=name.replace("_", " ") + " in D")
+    left.axvline(1.0, color="grey", ls="--", lw=0.8, label="target p99 @ 50 plans (1 ms)")
+    left.axvline(5.0, color="grey", ls=":", lw=0.8, label="target p99 @ 200 plans (5 ms)")
+    left.set(xscale="log", xlabel="one arbitration, CPU time [ms]", ylabel="fraction of requests", title="compute")
+    for name, values in roundtrip_ms.items():
+        if not values:
+            continue
+        xs = np.sort(values)
+        label = "bare echo (transport floor)" if name == "transport_floor" else name.replace("_", " ")
+        right.step(xs, np.arange(1, len(xs) + 1) / len(xs), where="post", label=label)
+    right.axvline(1.0, color="grey", ls="--", lw=0.8, label="target p50 (1 ms)")
+    right.axvline(10.0, color="grey", ls=":", lw=0.8, label="target p99 (10 ms)")
+    right.set(xscale="log", xlabel="vehicle get to decision [ms]", title="round trip over Zenoh (10 Hz)")
+    for ax in (left, right):
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    fig.suptitle(
+        f"mindcavs bench arbiter — {machine['cpus']} CPUs, loadavg {machine['loadavg_1m']}, "
+        f"Python reference {machine['python_reference_ms']} ms",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def register(app: typer.Typer) -> None:

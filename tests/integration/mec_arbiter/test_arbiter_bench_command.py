@@ -10,9 +10,10 @@ from pathlib import Path
 MINDCAVS = str(Path(sys.executable).with_name("mindcavs"))
 
 
-def test_bench_arbiter_prints_every_documented_figure():
+def test_bench_arbiter_prints_every_documented_figure(tmp_path):
     cmd = [MINDCAVS, "bench", "arbiter", "--json", "--samples", "10", "--seconds", "0.5"]
-    done = subprocess.run([*cmd, "--batches", "1"], capture_output=True, text=True, timeout=600)
+    png = tmp_path / "bench.png"
+    done = subprocess.run([*cmd, "--batches", "1", "--plot", str(png)], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(done.stdout)
     for n in (10, 50, 200):
@@ -25,3 +26,4 @@ def test_bench_arbiter_prints_every_documented_figure():
     assert roundtrip["transport_floor"]["samples"] == 5
     assert result["throughput_detail"]["decisions"] == 200 and result["throughput_decisions_per_s"] > 0
     assert result["machine"]["python_reference_ms"] > 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
