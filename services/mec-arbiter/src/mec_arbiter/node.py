@@ -86,6 +86,7 @@ class ArbiterNode:
         self._backlog: deque[Any] = deque()
         self._held: dict[str, Held] = {}  # requests of the current run, by request id
         self._early: dict[str, Held] = {}  # requests of a run whose first tick has not been seen (yet)
+        self._next_expiry_scan_s = 0.0  # monotonic time from which `_expire_held` looks again
         self._seen_runs: set[str] = set()
         self._warned_runs: set[str] = set()  # unknown runs whose ticks were reported once
         self._missed: dict[str, int] = {}  # listed by a tick but absent when the batch was decided -> step
@@ -464,7 +465,12 @@ class ArbiterNode:
         return [self._held.pop(r) for r in dict.fromkeys(request_ids) if r in self._held]
 
     def _expire_held(self) -> None:
+        # Looked at every _POLL_S at most: the scan is O(held), and a batch of 200 requests arriving one by
+        # one would otherwise scan 20 000 times; the timeouts are seconds, so 0.1 s late is nothing.
         now = time.monotonic()
+        if now < self._next_expiry_scan_s:
+            return
+        self._next_expiry_scan_s = now + _POLL_S
         for request_id, held in list(self._early.items()):
             if now - held.received_s > self.settings.unknown_run_wait_s:
                 del self._early[request_id]
