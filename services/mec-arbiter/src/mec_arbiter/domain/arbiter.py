@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, replace
 from types import MappingProxyType
 from typing import Any
@@ -35,6 +35,7 @@ from mindcavs_proto import (
 from .context import ArbiterLimits, ArbitrationContext, start_state
 from .database import ActivePlanDB, Rejection
 from .latency import LatencyDraw, LatencyModel, LatencyParams, effective_step
+from .occupancy import Occupancy
 from .priority import in_priority_order
 from .reasoner import Reasoner
 from .replay import ARBITER_REASONER, limits_dict
@@ -337,19 +338,9 @@ class Arbiter:
         The region-wide pass works on the tick's BSM table and on D's own mapping (no per-decision copy
         of either); the narrowed context keeps their orders: BSMs as the tick lists them, plans by id.
         """
-        assert self.run is not None
         plans = self.db.plans_by_vehicle()
-        region = ArbitrationContext(
-            run_id=self.run.run_id,
-            road=self.run.scenario.road,
-            dt_s=self.dt_s,
-            decided_step=decided_step,
-            effective_step=effective_step_,
-            bsms=MappingProxyType(self._bsms),
-            active_plans=(),
-            revision_effective_step=revision_effective_step,
-            allow_revision=self.run.mode != "fcfs",
-            prediction_cache=self._predictions,
+        region = self._context_with(
+            decided_step, effective_step_, revision_effective_step, MappingProxyType(self._bsms), (), {}
         )
         table = self._bsm_table()
         relevant = relevant_vehicles(request, region, self.limits, table=table, plans=plans)
@@ -555,6 +546,24 @@ class Arbiter:
         self, decided_step: int, effective_step_: int, revision_effective_step: int | None = None
     ) -> ArbitrationContext:
         """The context a decision at `decided_step` taking effect at `effective_step_` is taken against."""
+        return self._context_with(
+            decided_step,
+            effective_step_,
+            revision_effective_step,
+            MappingProxyType(dict(self._bsms)),
+            self.db.snapshot(),
+            self.db.occupancies(),
+        )
+
+    def _context_with(
+        self,
+        decided_step: int,
+        effective_step_: int,
+        revision_effective_step: int | None,
+        bsms: Mapping[str, BSM],
+        active_plans: tuple[ActivePlan, ...],
+        plan_occupancies: dict[str, Occupancy],
+    ) -> ArbitrationContext:
         assert self.run is not None
         return ArbitrationContext(
             run_id=self.run.run_id,
@@ -562,11 +571,11 @@ class Arbiter:
             dt_s=self.dt_s,
             decided_step=decided_step,
             effective_step=effective_step_,
-            bsms=MappingProxyType(dict(self._bsms)),
-            active_plans=self.db.snapshot(),
+            bsms=bsms,
+            active_plans=active_plans,
             revision_effective_step=revision_effective_step,
             allow_revision=self.run.mode != "fcfs",
-            plan_occupancies=MappingProxyType(self.db.occupancies()),
+            plan_occupancies=MappingProxyType(plan_occupancies),
             prediction_cache=self._predictions,
         )
 
