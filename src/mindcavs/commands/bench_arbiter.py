@@ -399,6 +399,12 @@ def bench_zenoh(
             "decisions": len(latencies),
             "seconds": round(elapsed, 3),
         }
+    # A round trip whose vehicles offer more requests per second than the arbiter decides is saturated: its
+    # queue grows for as long as the run lasts, so its latencies say how long the run was, not how fast it is.
+    for n in ROUNDTRIP_VEHICLES:
+        entry = out["roundtrip"][f"vehicles_{n}"]
+        entry["offered_per_s"] = n * 10.0
+        entry["saturated"] = n * 10.0 > out["throughput_decisions_per_s"]
     return out
 
 

@@ -26,4 +26,8 @@ def test_bench_arbiter_prints_every_documented_figure(tmp_path):
     assert roundtrip["transport_floor"]["samples"] == 5
     assert result["throughput_detail"]["decisions"] == 200 and result["throughput_decisions_per_s"] > 0
     assert result["machine"]["python_reference_ms"] > 0
+    for n in (1, 50):  # saturated exactly when the vehicles offer more than the measured throughput
+        entry = roundtrip[f"vehicles_{n}"]
+        assert entry["saturated"] == (entry["offered_per_s"] > result["throughput_decisions_per_s"])
+    assert roundtrip["vehicles_1"]["offered_per_s"] == 10.0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
