@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from mindcavs_proto import BSM, SCHEMA_VERSION, ActivePlan, IntentRequest, Plan, ValidatorVerdict
@@ -258,13 +258,26 @@ def _coarse_near(
         return vehicle_ids
     x, v, t_b = _bsm_arrays(context, with_bsm)
     has_plan = np.fromiter((vid in plans for vid in with_bsm), bool, len(with_bsm))
+    keep = _can_come_near(x, v, t_b, has_plan, context, until_step, near)
+    kept = {with_bsm[k] for k in np.flatnonzero(keep).tolist()}
+    return kept | (vehicle_ids - set(with_bsm))
+
+
+def _can_come_near(
+    x: np.ndarray,
+    v: np.ndarray,
+    t_b: np.ndarray,
+    has_plan: np.ndarray,
+    context: ArbitrationContext,
+    until_step: int,
+    near: tuple[int, float, float],
+) -> np.ndarray:
+    """Per BSM (position, speed, time; with a plan or not): can it be within `near` (see `_coarse_near`)."""
     v_hi = np.where(has_plan, np.maximum(v, context.road.speed_limit_mps), v)
     v_lo = np.where(has_plan, 0.0, v)
     t0 = np.maximum(0.0, near[0] * context.dt_s - t_b)
     t1 = np.maximum(0.0, until_step * context.dt_s - t_b)
-    keep = (x + v_hi * t1 >= near[1]) & (x + v_lo * t0 <= near[2])
-    kept = {with_bsm[k] for k in np.flatnonzero(keep).tolist()}
-    return kept | (vehicle_ids - set(with_bsm))
+    return (x + v_hi * t1 >= near[1]) & (x + v_lo * t0 <= near[2])
 
 
 BSM_TABLE_KEY = ("bsm table",)  # prediction-cache key of the tick's BSMs as arrays (vehicle ids are strings)
@@ -280,6 +293,7 @@ class BsmTable:
     x_m: np.ndarray
     speed_mps: np.ndarray
     time_s: np.ndarray
+    _top_speeds: dict[float, float] = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def of(cls, bsms: Mapping[str, BSM]) -> BsmTable:
@@ -296,10 +310,9 @@ class BsmTable:
 
     def top_speed_mps(self, floor_mps: float) -> float:
         """`max([floor_mps, *speeds])`, as Python's max takes it (a NaN speed never wins), cached per floor."""
-        cache = self.__dict__.setdefault("_top", {})
-        top = cache.get(floor_mps)
+        top = self._top_speeds.get(floor_mps)
         if top is None:
-            top = cache[floor_mps] = max([floor_mps, *(m.speed_mps for m in self.objs)])
+            top = self._top_speeds[floor_mps] = max([floor_mps, *(m.speed_mps for m in self.objs)])
         return top
 
 
@@ -380,12 +393,7 @@ def _near_in_table(
     """`_coarse_near` over every vehicle of the table and of `plans`: the same arithmetic, all rows at once."""
     has_plan = np.zeros(len(table.ids), dtype=bool)
     has_plan[[k for vid in plans if (k := table.index.get(vid)) is not None]] = True
-    x, v, t_b = table.x_m, table.speed_mps, table.time_s
-    v_hi = np.where(has_plan, np.maximum(v, context.road.speed_limit_mps), v)
-    v_lo = np.where(has_plan, 0.0, v)
-    t0 = np.maximum(0.0, near[0] * context.dt_s - t_b)
-    t1 = np.maximum(0.0, until_step * context.dt_s - t_b)
-    keep = (x + v_hi * t1 >= near[1]) & (x + v_lo * t0 <= near[2])
+    keep = _can_come_near(table.x_m, table.speed_mps, table.time_s, has_plan, context, until_step, near)
     ids = table.ids
     kept = {ids[k] for k in np.flatnonzero(keep).tolist()}
     return kept | (plans.keys() - table.index.keys())
