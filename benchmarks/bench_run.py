@@ -12,6 +12,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from mindcavs.commands._bench import machine
+
 MINDCAVS = str(Path(sys.executable).with_name("mindcavs"))
 
 
@@ -57,7 +59,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         results = [whole_run(mode, Path(tmp) / mode) for mode in ("ia", "mind")]
         results += [whole_run(mode, Path(tmp) / f"full-{mode}", str(FULL_LENGTH_SCENARIO)) for mode in ("ia", "mind")]
-    print(json.dumps({"benchmark": "whole_run", "runs": results, **world_only()}, indent=2))
+    print(json.dumps({"benchmark": "whole_run", "runs": results, **world_only(), "machine": machine()}, indent=2))
 
 
 if __name__ == "__main__":

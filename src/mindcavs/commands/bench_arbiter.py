@@ -24,7 +24,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from ._bench import attach
+from ._bench import attach, machine
 
 SPEED_MPS = 11.1111
 COMPUTE_PLANS = (10, 50, 200)
@@ -408,22 +408,6 @@ def bench_zenoh(
     return out
 
 
-def _python_reference_ms() -> float:
-    """Best of 5 of a fixed pure-Python loop: how fast this machine runs Python right now.
-
-    The arbiter is Python; its timings scale with this figure, which lets runs on different days (or
-    machines, or under other load) be compared.
-    """
-    best = float("inf")
-    for _ in range(5):
-        started = time.perf_counter()
-        total = 0
-        for i in range(200_000):
-            total += i % 7
-        best = min(best, time.perf_counter() - started)
-    return round(best * 1000.0, 2)
-
-
 def arbiter(
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     samples: Annotated[int, typer.Option(min=10, help="arbitrations timed per D size")] = 400,
@@ -461,11 +445,7 @@ def arbiter(
 
         result.update(bench_zenoh(seconds, batches, roundtrip_raw, stage))
         bar.update(task, completed=len(stages))
-    result["machine"] = {
-        "cpus": os.cpu_count(),
-        "loadavg_1m": round(os.getloadavg()[0], 2),
-        "python_reference_ms": _python_reference_ms(),
-    }
+    result["machine"] = machine()
     if plot is not None:
         _plot(plot, compute_raw, roundtrip_raw, result["machine"])
     if json_out:
@@ -474,7 +454,9 @@ def arbiter(
     typer.echo(json.dumps(result, indent=2))
 
 
-def _plot(path: Path, compute_ms: dict[str, list[float]], roundtrip_ms: dict[str, list[float]], machine: dict) -> None:
+def _plot(
+    path: Path, compute_ms: dict[str, list[float]], roundtrip_ms: dict[str, list[float]], machine_info: dict
+) -> None:
     """Two CDFs: arbitration compute per D size, and round trip (with its transport floor), with the targets."""
     import matplotlib
 
@@ -501,8 +483,8 @@ def _plot(path: Path, compute_ms: dict[str, list[float]], roundtrip_ms: dict[str
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7, loc="best")
     fig.suptitle(
-        f"mindcavs bench arbiter — {machine['cpus']} CPUs, loadavg {machine['loadavg_1m']}, "
-        f"Python reference {machine['python_reference_ms']} ms",
+        f"mindcavs bench arbiter — {machine_info['cpus']} CPUs, loadavg {machine_info['loadavg_1m']}, "
+        f"Python reference {machine_info['python_reference_ms']} ms",
         fontsize=9,
     )
     fig.tight_layout()

@@ -12,7 +12,6 @@ is not counted in it).
 from __future__ import annotations
 
 import json
-import os
 import statistics
 import tempfile
 import time
@@ -22,7 +21,7 @@ from typing import Annotated, Any
 
 import typer
 
-from ._bench import attach
+from ._bench import attach, machine
 
 TARGET_INGEST_REC_PER_S = 5_000  # issue 5
 TARGET_VERIFY_REC_PER_S = 100_000
@@ -187,7 +186,7 @@ def audit(
             summary[f"{engine}_verify_rec_per_s"] = result[engine]["verify"]["fast"]["rec_per_s"]
     summary["targets"] = {"ingest_rec_per_s": TARGET_INGEST_REC_PER_S, "verify_rec_per_s": TARGET_VERIFY_REC_PER_S}
     result["summary"] = summary
-    result["machine"] = {"cpus": os.cpu_count(), "loadavg_1m": round(os.getloadavg()[0], 2)}
+    result["machine"] = machine()
     typer.echo(json.dumps(result) if json_out else json.dumps(result, indent=2))
 
 
