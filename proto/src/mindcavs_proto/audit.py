@@ -166,14 +166,14 @@ class CanonicalFragments:
         return text
 
 
-def compute_hash(record: AuditRecord, fragments: CanonicalFragments | None = None) -> str:
+def compute_hash(record: AuditRecord) -> str:
     """SHA-256 of the record's canonical encoding (which includes `prev_hash`)."""
-    return hashlib.sha256(canonical_bytes(record, fragments)).hexdigest()
+    return hashlib.sha256(canonical_bytes(record)).hexdigest()
 
 
-def seal(record: AuditRecord, fragments: CanonicalFragments | None = None) -> AuditRecord:
-    """Return the record with its `hash` filled in (`fragments`: see `canonical_bytes`)."""
-    return record.model_copy(update={"hash": compute_hash(record, fragments)})
+def seal(record: AuditRecord) -> AuditRecord:
+    """Return the record with its `hash` filled in (the arbiter uses `seal_encoded`, which is faster)."""
+    return record.model_copy(update={"hash": compute_hash(record)})
 
 
 def seal_encoded(record: AuditRecord, fragments: CanonicalFragments) -> tuple[AuditRecord, bytes]:

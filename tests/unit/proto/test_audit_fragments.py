@@ -128,7 +128,6 @@ def test_fragments_give_the_plain_canonical_bytes(max_items):
     ]
     for record in cases:
         assert canonical_bytes(record, fragments) == canonical_bytes(record)
-        assert seal(record, fragments).hash == compute_hash(record)
         sealed, body = seal_encoded(record, fragments)
         assert sealed.hash == compute_hash(record) and sealed == seal(record)
         # the stored form: every field, hash included, sorted-key compact JSON (as cloud-audit's body column)
