@@ -29,6 +29,7 @@ from ._bench import attach, machine
 SPEED_MPS = 11.1111
 COMPUTE_PLANS = (10, 50, 200)
 ROUNDTRIP_VEHICLES = (1, 50)
+THROUGHPUT_VEHICLES = 200  # keep-lane requests per back-to-back batch
 
 
 def _percentiles(samples_ms: list[float]) -> dict[str, float]:
@@ -261,6 +262,80 @@ class _Stack:
                     proc.wait()
 
 
+def _tick(spec: Any, run: Any, k: int, closed: tuple[str, ...] = ()) -> Any:
+    """Tick(k) of the lockstep workload: every vehicle of `spec` in its lane at SPEED_MPS, `closed` listed."""
+    from mindcavs_proto import BSM, Tick
+
+    bsms = tuple(
+        BSM(
+            vehicle_id=v.vehicle_id,
+            step=k,
+            sim_time_s=round(k * 0.1, 9),
+            x_m=v.x_m + SPEED_MPS * k * 0.1,
+            y_m=(v.lane - 1) * 4.0,
+            speed_mps=SPEED_MPS,
+            heading_rad=0.0,
+            lane=v.lane,
+        )
+        for v in spec.vehicles
+    )
+    return Tick(
+        run_id=run.run_id,
+        step=k,
+        sim_time_s=round(k * 0.1, 9),
+        bsms=bsms,
+        requests_closed=closed,
+        run=run if k == 0 else None,
+    )
+
+
+def _keep_lane_requests(spec: Any, run: Any, k: int) -> list[Any]:
+    """Every vehicle's keep-lane request of step k (what the round trips and the throughput send)."""
+    return [
+        _request(v.vehicle_id, v.lane, v.x_m + SPEED_MPS * k * 0.1, [], k, run.run_id, f"{v.vehicle_id}:{k}")
+        for v in spec.vehicles
+    ]
+
+
+def bench_worker(n_vehicles: int, batches: int) -> dict[str, Any]:
+    """The throughput workload decided in this process: what the arbiter's worker costs with no transport.
+
+    The same batches the throughput sends over Zenoh (`n_vehicles` keep-lane requests per step, 60 m
+    apart), given straight to one `Arbiter`: `decide_ms` is `decide_iter` per decision and `seal_ms` the
+    audit seal and stored form (`seal_encoded`), both mean wall time. What the node adds on top (request
+    decoding on Zenoh threads, replies, the journal, the spool, publishing) is the gap between
+    `decisions_per_s` here and `throughput_decisions_per_s` over Zenoh.
+    """
+    from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
+    from mindcavs_proto import RunInfo
+
+    spec = _scenario(n_vehicles, spacing_m=60.0)
+    run = RunInfo(run_id="bench-worker", scenario=spec, mode="mind", seed=0)
+    arb = Arbiter("bench", RulesReasoner(), ArbiterLimits(), "bench")
+    arb.start_run(run)
+    arb.on_tick(_tick(spec, run, 0))
+    decide_s = seal_s = 0.0
+    decisions = 0
+    for k in range(batches):
+        requests = _keep_lane_requests(spec, run, k)
+        arb.on_tick(_tick(spec, run, k + 1, tuple(r.request_id for r in requests)))
+        started = time.perf_counter()
+        outcomes = list(arb.decide_iter(requests, decided_step=k + 1))
+        decided = time.perf_counter()
+        for outcome in outcomes:
+            arb.seal_encoded(outcome)
+        decide_s += decided - started
+        seal_s += time.perf_counter() - decided
+        decisions += len(outcomes)
+    decide_ms, seal_ms = decide_s * 1000.0 / decisions, seal_s * 1000.0 / decisions
+    return {
+        "decisions": decisions,
+        "decide_ms": round(decide_ms, 4),
+        "seal_ms": round(seal_ms, 4),
+        "decisions_per_s": round(1000.0 / (decide_ms + seal_ms), 1),
+    }
+
+
 def _drive(
     stack: _Stack, n_vehicles: int, steps: int, period_s: float | None, run_suffix: str
 ) -> tuple[list[float], float]:
@@ -270,36 +345,12 @@ def _drive(
     published; the latency of a request is its `get` to its decision. With `period_s` the steps are paced
     (10 Hz), without it they run back to back. Returns the latencies and the wall time of the whole run.
     """
-    from mindcavs_proto import BSM, Decision, RunInfo, Tick
+    from mindcavs_proto import Decision, RunInfo
     from mindcavs_proto.bus import publish, query_async
 
     spec = _scenario(n_vehicles, spacing_m=60.0)
     run = RunInfo(run_id=f"bench-{run_suffix}", scenario=spec, mode="mind", seed=0)
-
-    def tick(k: int, closed: tuple[str, ...] = ()) -> Tick:
-        bsms = tuple(
-            BSM(
-                vehicle_id=v.vehicle_id,
-                step=k,
-                sim_time_s=round(k * 0.1, 9),
-                x_m=v.x_m + SPEED_MPS * k * 0.1,
-                y_m=(v.lane - 1) * 4.0,
-                speed_mps=SPEED_MPS,
-                heading_rad=0.0,
-                lane=v.lane,
-            )
-            for v in spec.vehicles
-        )
-        return Tick(
-            run_id=run.run_id,
-            step=k,
-            sim_time_s=round(k * 0.1, 9),
-            bsms=bsms,
-            requests_closed=closed,
-            run=run if k == 0 else None,
-        )
-
-    publish(stack.session, stack.keys.tick(), tick(0))
+    publish(stack.session, stack.keys.tick(), _tick(spec, run, 0))
     time.sleep(0.3)  # let the arbiter take the run
     latencies: list[float] = []
     lock = threading.Lock()
@@ -308,9 +359,7 @@ def _drive(
     for k in range(steps):
         step_start = time.perf_counter()
         ids = []
-        for v in spec.vehicles:
-            x = v.x_m + SPEED_MPS * k * 0.1
-            req = _request(v.vehicle_id, v.lane, x, [], k, run.run_id, f"{v.vehicle_id}:{k}")
+        for v, req in zip(spec.vehicles, _keep_lane_requests(spec, run, k), strict=True):
             ids.append(req.request_id)
             sent = time.perf_counter()
 
@@ -321,13 +370,13 @@ def _drive(
                 done.release()
 
             query_async(stack.session, stack.keys.arbiter_request(v.vehicle_id), req, Decision, 10.0, on_reply)
-        publish(stack.session, stack.keys.tick(), tick(k + 1, tuple(ids)))
+        publish(stack.session, stack.keys.tick(), _tick(spec, run, k + 1, tuple(ids)))
         if period_s is not None:
             time.sleep(max(0.0, period_s - (time.perf_counter() - step_start)))
     for _ in range(steps * n_vehicles):
         done.acquire(timeout=15.0)
     elapsed = time.perf_counter() - started
-    publish(stack.session, stack.keys.tick(), tick(steps + 1).model_copy(update={"final": True}))
+    publish(stack.session, stack.keys.tick(), _tick(spec, run, steps + 1).model_copy(update={"final": True}))
     return latencies, elapsed
 
 
@@ -390,7 +439,7 @@ def bench_zenoh(
             raw[f"vehicles_{n}"] = latencies
             out["roundtrip"][f"vehicles_{n}"] = {**_percentiles(latencies), "samples": len(latencies)}
         stage("throughput: batches of 200")
-        n_tp = 200
+        n_tp = THROUGHPUT_VEHICLES
         latencies, elapsed = _drive(stack, n_tp, throughput_batches, None, "throughput")
         out["throughput_decisions_per_s"] = round(len(latencies) / elapsed, 1)
         out["throughput_detail"] = {
@@ -445,6 +494,8 @@ def arbiter(
 
         result.update(bench_zenoh(seconds, batches, roundtrip_raw, stage))
         bar.update(task, completed=len(stages))
+        bar.add_task("throughput in-process: the same batches, no transport", total=None)
+        result["throughput_detail"]["in_process"] = bench_worker(THROUGHPUT_VEHICLES, batches)
     result["machine"] = machine()
     if plot is not None:
         _plot(plot, compute_raw, roundtrip_raw, result["machine"])

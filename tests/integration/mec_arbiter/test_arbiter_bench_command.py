@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 MINDCAVS = str(Path(sys.executable).with_name("mindcavs"))
 
 
@@ -25,6 +27,10 @@ def test_bench_arbiter_prints_every_documented_figure(tmp_path):
     assert roundtrip["vehicles_50"]["samples"] == 50 * 5  # every request of 5 steps was answered
     assert roundtrip["transport_floor"]["samples"] == 5
     assert result["throughput_detail"]["decisions"] == 200 and result["throughput_decisions_per_s"] > 0
+    in_process = result["throughput_detail"]["in_process"]  # the same batch decided with no transport
+    assert in_process["decisions"] == 200 and in_process["decide_ms"] > 0 and in_process["seal_ms"] > 0
+    per_decision_ms = in_process["decide_ms"] + in_process["seal_ms"]  # each rounded to 0.1 us
+    assert in_process["decisions_per_s"] == pytest.approx(1000.0 / per_decision_ms, rel=1e-3, abs=0.1)
     assert result["machine"]["python_reference_ms"] > 0
     for n in (1, 50):  # saturated exactly when the vehicles offer more than the measured throughput
         entry = roundtrip[f"vehicles_{n}"]
