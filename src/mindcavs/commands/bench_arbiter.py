@@ -380,16 +380,10 @@ def _drive(
     return latencies, elapsed
 
 
-def _echo_floor(stack: _Stack, steps: int, period_s: float) -> list[float]:
-    """Round trips of the same request to a bare echo queryable (another process, the same router and client).
+def _start_echo(stack: _Stack, key: str) -> None:
+    """A bare echo queryable on `key` in another process, through the stack's router (stopped with the stack)."""
+    from mindcavs_proto.bus import alive_instances
 
-    What a round trip costs with no arbitration at all: serialising and sending the request, three router
-    hops, the reply, and decoding it on a Zenoh thread of this process.
-    """
-    from mindcavs_proto import IntentRequest
-    from mindcavs_proto.bus import alive_instances, query_async
-
-    key = "bench/echo"
     env = dict(os.environ)
     echo = stack._spawn([sys.executable, "-m", "mindcavs.commands._zenoh_echo", stack.endpoint, key], env, "echo.log")
     deadline = time.monotonic() + 30.0
@@ -397,20 +391,39 @@ def _echo_floor(stack: _Stack, steps: int, period_s: float) -> list[float]:
         if echo.poll() is not None or time.monotonic() > deadline:
             raise RuntimeError(f"echo queryable did not come up: {(stack.workdir / 'echo.log').read_text()[-2000:]}")
         time.sleep(0.1)
+
+
+def _echo_floor(stack: _Stack, key: str, steps: int, period_s: float, *, decoded: bool = True) -> list[float]:
+    """Round trips of the same request to the bare echo queryable on `key` (another process, the same router).
+
+    `decoded`: what a round trip costs with no arbitration at all, sent and received the way `_drive` does
+    (`query_async`, the reply decoded on a Zenoh thread of this process). Not `decoded`: Zenoh alone, a
+    synchronous `get` of the request's bytes whose reply is taken as bytes (no pydantic on either side).
+    """
+    from mindcavs_proto import IntentRequest
+    from mindcavs_proto.bus import query_async
+
     latencies: list[float] = []
     done = threading.Semaphore(0)
     for k in range(steps):
         step_start = time.perf_counter()
         req = _request("V0", 1, 20.0 + SPEED_MPS * k * 0.1, [], k, "bench-echo", f"V0:{k}")
-        sent = time.perf_counter()
+        if decoded:
+            sent = time.perf_counter()
 
-        def on_reply(message, error, sent=sent):
-            if message is not None:
+            def on_reply(message, error, sent=sent):
+                if message is not None:
+                    latencies.append((time.perf_counter() - sent) * 1000.0)
+                done.release()
+
+            query_async(stack.session, key, req, IntentRequest, 10.0, on_reply)
+            done.acquire(timeout=15.0)
+        else:
+            payload = req.model_dump_json().encode("utf-8")
+            sent = time.perf_counter()
+            replies = [r.ok.payload.to_bytes() for r in stack.session.get(key, payload=payload, timeout=10.0) if r.ok]
+            if replies:
                 latencies.append((time.perf_counter() - sent) * 1000.0)
-            done.release()
-
-        query_async(stack.session, key, req, IntentRequest, 10.0, on_reply)
-        done.acquire(timeout=15.0)
         time.sleep(max(0.0, period_s - (time.perf_counter() - step_start)))
     return latencies
 
@@ -428,10 +441,13 @@ def bench_zenoh(
     with tempfile.TemporaryDirectory(prefix="bench-arbiter-") as tmp, _Stack(Path(tmp)) as stack:
         steps = max(5, int(round(seconds / 0.1)))
         stage("round trip: transport floor")
-        _echo_floor(stack, 10, 0.1)  # warm-up
-        floor = _echo_floor(stack, steps, 0.1)
-        raw["transport_floor"] = floor
-        out["roundtrip"]["transport_floor"] = {**_percentiles(floor), "samples": len(floor)}
+        echo_key = "bench/echo"
+        _start_echo(stack, echo_key)
+        for name, decoded in (("transport_floor", True), ("transport_floor_raw", False)):
+            _echo_floor(stack, echo_key, 10, 0.1, decoded=decoded)  # warm-up
+            floor = _echo_floor(stack, echo_key, steps, 0.1, decoded=decoded)
+            raw[name] = floor
+            out["roundtrip"][name] = {**_percentiles(floor), "samples": len(floor)}
         _drive(stack, 5, 10, 0.1, "warmup")
         for n in ROUNDTRIP_VEHICLES:
             stage(f"round trip: {n} vehicle(s) at 10 Hz")
@@ -468,7 +484,8 @@ def arbiter(
 ) -> None:
     """Arbitration compute p50/p99 at 10/50/200 active plans, Zenoh round trip at 1/50 vehicles, throughput.
 
-    `roundtrip.transport_floor` is the same request answered by a bare echo queryable (no arbiter);
+    `roundtrip.transport_floor` is the same request answered by a bare echo queryable (no arbiter), and
+    `transport_floor_raw` the same as bytes with a synchronous `get` (Zenoh alone, no decoding);
     `machine.python_reference_ms` is a fixed pure-Python loop, for comparing runs made at different times.
     """
     from rich.console import Console
@@ -505,6 +522,12 @@ def arbiter(
     typer.echo(json.dumps(result, indent=2))
 
 
+_FLOOR_LABELS = {
+    "transport_floor": "bare echo (transport floor)",
+    "transport_floor_raw": "bare echo, bytes only (Zenoh alone)",
+}
+
+
 def _plot(
     path: Path, compute_ms: dict[str, list[float]], roundtrip_ms: dict[str, list[float]], machine_info: dict
 ) -> None:
@@ -525,7 +548,7 @@ def _plot(
         if not values:
             continue
         xs = np.sort(values)
-        label = "bare echo (transport floor)" if name == "transport_floor" else name.replace("_", " ")
+        label = _FLOOR_LABELS.get(name, name.replace("_", " "))
         right.step(xs, np.arange(1, len(xs) + 1) / len(xs), where="post", label=label)
     right.axvline(1.0, color="grey", ls="--", lw=0.8, label="target p50 (1 ms)")
     right.axvline(10.0, color="grey", ls=":", lw=0.8, label="target p99 (10 ms)")

@@ -23,9 +23,9 @@ def test_bench_arbiter_prints_every_documented_figure(tmp_path):
         assert compute["samples"] == 10 and sum(compute["kinds"].values()) == 10
         assert 0 < compute["p50_ms"] <= compute["p99_ms"]
     roundtrip = result["roundtrip"]
-    assert set(roundtrip) == {"transport_floor", "vehicles_1", "vehicles_50"}
+    assert set(roundtrip) == {"transport_floor", "transport_floor_raw", "vehicles_1", "vehicles_50"}
     assert roundtrip["vehicles_50"]["samples"] == 50 * 5  # every request of 5 steps was answered
-    assert roundtrip["transport_floor"]["samples"] == 5
+    assert roundtrip["transport_floor"]["samples"] == roundtrip["transport_floor_raw"]["samples"] == 5
     assert result["throughput_detail"]["decisions"] == 200 and result["throughput_decisions_per_s"] > 0
     in_process = result["throughput_detail"]["in_process"]  # the same batch decided with no transport
     assert in_process["decisions"] == 200 and in_process["decide_ms"] > 0 and in_process["seal_ms"] > 0
