@@ -183,3 +183,57 @@ def test_no_approved_plan_conflicts_with_d_or_predicted_traffic(build, world):
     for vid, traj in others.items():
         bad = violations(own, traj)
         assert not bad, f"{decision.kind} {approved} conflicts with {vid}: {bad[:3]}"
+
+
+@settings(
+    max_examples=600,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.filter_too_much],
+    derandomize=True,
+)
+@given(worlds())
+def test_no_approval_leaves_a_committed_plan_running_into_the_requester_after_its_plan(build, world):
+    """A plan in D is executed as approved (no car following): after the new plan ends, the requester goes on
+    at its final speed in its final lane, and that continuation must not conflict with any plan of D that is
+    still running. (The requester is governed again by then; the committed plan is not.)"""
+    actives, states, (lane, x, v, plan) = world
+    arb = Arbiter("mec-p", RulesReasoner(), ArbiterLimits(), "prop")
+    arb.start_run(RunInfo(run_id="r1", scenario=SPEC, mode="mind", seed=0))
+    bsms = [build.bsm("R", lane, x, v, step=1)] + [build.bsm(i, ln, sx, sv, step=1) for i, ln, sx, sv in states]
+    arb.on_tick(build.tick(1, tuple(bsms), run_id="r1"))
+    for vid, alane, ax, av, aplan in actives:
+        arb.db.add(
+            ActivePlan(
+                vehicle_id=vid,
+                request_id=f"{vid}-r",
+                plan=aplan,
+                start_step=1,
+                start_sim_time_s=0.1,
+                start_x_m=ax,
+                start_lane=alane,
+                start_speed_mps=av,
+            )
+        )
+    req = build.request("R", plan, lane, x, v, step=0, horizon_s=plan.duration_s, max_accel_mps2=6.0)
+    ((decision, _),) = arb.decide_batch([req], decided_step=1)
+    event(decision.kind)
+    if decision.kind == "NACK":
+        return
+    t0 = decision.effective_step * DT
+    approved = decision.approved_plan
+    plan_end = t0 + _covered_s(approved, lane)
+    x0 = x + v * (t0 - 0.1)
+    committed = {vid: 0.1 + _covered_s(aplan, alane) for vid, alane, _ax, _av, aplan in actives}
+    t_end = max([plan_end, *committed.values()])
+    assume(t_end > plan_end + DT)  # some plan of D runs on after the requester's
+    own = simulate(approved, x0, lane, v, t0, t_end)  # constant speed once the plan is over
+    for vid, alane, ax, av, aplan in actives:
+        if committed[vid] <= plan_end:
+            continue
+        traj = [s for s in simulate(aplan, ax, alane, av, 0.1, t_end + 30.0) if s[0] >= t0 - 1e-9]
+        # only the part after the requester's plan and while the committed plan still runs
+        tail = [(a, b) for a, b in zip(own, traj, strict=False) if plan_end - 1e-9 <= a[0] <= committed[vid] + 1e-9]
+        start_bad = violations([own[0]], traj[:1])
+        assume(not start_bad)
+        bad = violations([a for a, _ in tail], [b for _, b in tail])
+        assert not bad, f"{decision.kind} {approved} leaves the committed plan of {vid} conflicting: {bad[:3]}"

@@ -13,7 +13,7 @@ from mindcavs_proto import IntentRequest, Plan, PlanPrimitive, ReachLaneGoal, Ta
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
 from .occupancy import Occupancy, OccupancyBatch, plan_occupancy_batch, steps
 from .traffic import SafetyRules, Traffic
-from .validator import build_traffic, exit_reason, plan_form_ok, reach_m, rules_of
+from .validator import build_traffic, committed_tail_conflicts, exit_reason, plan_form_ok, reach_m, rules_of
 
 DELAYS_S = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0)  # delays of the first lane change
 SPEED_DELTAS_MPS = (2.0, 4.0, -2.0, -4.0)  # gap-opening speed changes, clipped to [0, limit]
@@ -251,8 +251,14 @@ def revise(
                 if first_hit is not None and first_hit < steps(cand.prefix_s, context.dt_s):
                     break  # the later members drive the same way up to there: they conflict there too
                 continue
+            own = outcomes.occupancy(cand)
+            tail = committed_tail_conflicts(own, context, limits, request.vehicle_id)
+            if tail:  # conflict-free itself, but it would end in the way of a plan of D still running
+                for c in tail:
+                    blocking.setdefault(c.vehicle_id, None)
+                continue
             plan = Plan.model_construct(primitives=cand.primitives)
-            scored = _scored(cand, plan, outcomes.occupancy(cand), traffic, weights, limits.d_safe_m, window_end)
+            scored = _scored(cand, plan, own, traffic, weights, limits.d_safe_m, window_end)
             finalists.append(scored)
             if best is None or scored.key() > best.key():
                 best = scored

@@ -11,7 +11,7 @@ from mindcavs_proto import BSM, SCHEMA_VERSION, ActivePlan, IntentRequest, Plan,
 
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
 from .occupancy import Occupancy, plan_occupancy, state_occupancy, steps
-from .traffic import Prediction, SafetyRules, Traffic, pack
+from .traffic import Conflict, Prediction, SafetyRules, Traffic, pack
 
 _EPS = 1e-9
 MAX_REASONS = 8  # a verdict lists at most this many reasons (a garbage plan can have one per primitive)
@@ -87,7 +87,67 @@ def check(
             context, limits, request.vehicle_id, own.start_step, own.end_step, plan_occupancies, s_range
         )
     verdict = conflict_verdict(own, traffic, limits, start.sim_time_s)
+    if verdict.ok:
+        tail = committed_tail_conflicts(own, context, limits, request.vehicle_id, plan_occupancies)
+        if tail:
+            verdict = tail_verdict(tail, start.sim_time_s)
     return Check(verdict, own)
+
+
+def committed_tail_conflicts(
+    own: Occupancy,
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    exclude: str,
+    plan_occupancies: Mapping[str, Occupancy] | None = None,
+) -> list[Conflict]:
+    """Conflicts of `own`'s continuation with the plans of D that are still running when `own` ends.
+
+    After its plan the requester goes on at its final speed in its final lanes (what every prediction
+    assumes of a vehicle whose plan is over). A plan in D is executed as approved, without car following,
+    so it cannot make room for a vehicle whose plan ended in its way: every plan of D that ends later is
+    checked against that continuation up to its own end (one window per end step). Vehicles without a plan
+    are not: after its plan the requester is governed again, and so are they.
+    """
+    if plan_occupancies is None:
+        plan_occupancies = context.plan_occupancies
+    first = own.end_step
+    ending_at: dict[int, list[str]] = {}
+    for active in context.active_plans:
+        if active.vehicle_id == exclude:
+            continue
+        occupancy = plan_occupancies.get(active.vehicle_id)
+        if occupancy is None or len(occupancy) == 0:
+            occupancy = active_plan_occupancy(active, context.dt_s, limits, context.road.lane_width_m)
+        if occupancy.end_step > first:
+            ending_at.setdefault(occupancy.end_step, []).append(active.vehicle_id)
+    if not ending_at:
+        return []
+    last = max(ending_at)
+    tail = own.extended_to(last).window(first, last)
+    reach = reach_m(limits, context, float(tail.speed_mps.max()))
+    near = (first, float(tail.s_m[0]) - reach, float(tail.s_m[-1]) + reach)
+    predicted = {
+        p.vehicle_id: p
+        for p in predict_others(context, limits, exclude, last, plan_occupancies, near=near, cached=True)
+        if p.source == "plan"
+    }
+    rules = rules_of(limits)
+    found: list[Conflict] = []
+    for end in sorted(ending_at):
+        running = [predicted[v] for v in sorted(ending_at[end]) if v in predicted]
+        if running:
+            found.extend(Traffic(running, first, end).conflicts(tail, rules))
+    return sorted(found, key=lambda c: c.vehicle_id)
+
+
+def tail_verdict(tail: list[Conflict], start_time_s: float) -> ValidatorVerdict:
+    """The verdict on a plan whose continuation conflicts with plans of D (`committed_tail_conflicts`)."""
+    return ValidatorVerdict(
+        ok=False,
+        reasons=tuple(f"{c.describe(start_time_s)} after this plan ends" for c in tail[:MAX_REASONS]),
+        conflicts_with=tuple(c.vehicle_id for c in tail),
+    )
 
 
 def conflict_verdict(
