@@ -413,3 +413,61 @@ def test_after_the_approved_speed_change_the_vehicle_asks_for_its_goal_again(mk)
     assert follow_up is not None and follow_up.plan.primitives[0].target_lane == 2  # goal-directed again
     # asked while the speed change still runs (REPLAN_LEAD_S before its end), so nothing is left unplanned
     assert follow_up.step < retry.step + 4 + round(SEEK_HOLD_S / 0.1)
+
+
+def _between(mk, step: int) -> list:
+    """V1 in Lane 1 with V2 level-behind and V3 8 m ahead in Lane 2, all at 40 km/h (moving together)."""
+    dx = CRUISE * 0.1 * step
+    return [mk.bsm("V1", 56.0 + dx, 1, step=step), mk.bsm("V2", 50.0 + dx, 2, step=step),
+            mk.bsm("V3", 64.0 + dx, 2, step=step)]
+
+
+def _next_request(mk, agent, after_step: int):
+    for step in range(after_step + 1, after_step + 80):
+        out = agent.on_tick(mk.obs("V1", _between(mk, step), step=step), step, step * 0.1)
+        if out.request is not None:
+            return out.request
+    raise AssertionError("no request")
+
+
+def _answer(mk, agent, request, kind, **kwargs):
+    agent.on_decision(mk.decision(kind, request.request_id, decided_step=request.step + 1,
+                                  effective_step=request.step + 4, **kwargs))
+
+
+def _first_seek(mk):
+    agent = MindAgent("V1", RIGHTMOST, mk.road4, 0.1, seek_gap_after_nack=True)
+    agent.reset("run", 0)
+    goal = agent.on_tick(mk.obs("V1", _between(mk, 0)), 0, 0.0).request
+    _answer(mk, agent, goal, "NACK", conflicts_with=("V2",))  # the nearest named is level-behind: pull ahead
+    seek = _next_request(mk, agent, 0)
+    assert seek.intent.maneuver == "adjust_speed"
+    assert seek.plan.primitives[0].speed_mps == pytest.approx(CRUISE + SPEED_ADJUST_MPS)
+    return agent, seek
+
+
+def test_later_nacks_of_the_same_goal_keep_the_seek_direction(mk):
+    # Between a blocker behind and one ahead, "away from the nearest" would flip at every NACK and the vehicle
+    # would dither in place (S4); the direction chosen at the first NACK stays until the goal is approved.
+    agent, seek = _first_seek(mk)
+    _answer(mk, agent, seek, "ACK", plan=seek.plan)
+    goal = _next_request(mk, agent, seek.step)
+    assert goal.intent.maneuver != "adjust_speed"  # goal-directed again
+    _answer(mk, agent, goal, "NACK", conflicts_with=("V3",))  # now the nearest named is ahead
+    again = _next_request(mk, agent, goal.step)
+    assert again.plan.primitives[0].speed_mps == pytest.approx(CRUISE + SPEED_ADJUST_MPS)
+
+
+@pytest.mark.parametrize("answer", ["PLAN", "NACK"])
+def test_a_seek_the_arbiter_revises_or_refuses_turns_the_sweep_around(mk, answer):
+    agent, seek = _first_seek(mk)
+    revised = Plan(primitives=(PlanPrimitive(target_lane=1, speed_mps=CRUISE - 2.0, hold_s=1.0), *seek.plan.primitives))
+    # (a refused seek names V2, behind: "away from the nearest" alone would pull ahead again)
+    _answer(mk, agent, seek, answer, **({"plan": revised} if answer == "PLAN" else {"conflicts_with": ("V2",)}))
+    goal = _next_request(mk, agent, seek.step)
+    if goal.intent.maneuver == "adjust_speed":  # a refused seek is followed by the next seek at once
+        seek_after = goal
+    else:
+        _answer(mk, agent, goal, "NACK", conflicts_with=("V2",))  # behind: the first NACK's rule would pull ahead
+        seek_after = _next_request(mk, agent, goal.step)
+    assert seek_after.plan.primitives[0].speed_mps == pytest.approx(CRUISE - SPEED_ADJUST_MPS)

@@ -81,6 +81,7 @@ class _Pending:
     deadline_step: int  # the latest effective step an in-time answer (latency <= delta_max) can have
     decision: Decision | None = None
     timed_out: bool = False
+    seek: bool = False  # a gap-seeking speed change (_seek_proposal), not a goal-directed plan
 
     @property
     def request_id(self) -> str:
@@ -183,6 +184,9 @@ class MindAgent:
         self._last_status: VehicleStatus = "cruising"
         self._seek_drift_mps: float | None = None  # set by a NACK (seek_gap_after_nack), used by the next request
         self._seek_away_from: tuple[str, ...] = ()  # the vehicles that NACK named
+        # +1 (pull ahead) or -1 (drop back): chosen at the first NACK of a goal, kept until a goal-directed plan
+        # is approved, so the vehicle sweeps along the traffic instead of dithering between two blockers
+        self._seek_direction: int | None = None
 
     # --- inputs ------------------------------------------------------------------------------------------------
 
@@ -336,6 +340,8 @@ class MindAgent:
         self._pending = None
         if decision.kind == "NACK":
             self.counters.nacks += 1
+            if p.seek and self._seek_direction is not None:
+                self._seek_direction = -self._seek_direction  # the sweep cannot go on this way
             self._fallback = False  # a valid answer ends fallback; a still-running approved plan goes on
             self._retry_at_step = apply_step + self._retry_steps()
             if self.seek_gap_after_nack:
@@ -343,6 +349,10 @@ class MindAgent:
                 self._seek_away_from = decision.verdict.conflicts_with
             return
         self._seek_drift_mps = None
+        if not p.seek:
+            self._seek_direction = None  # a goal-directed plan was approved: the next NACK chooses afresh
+        elif decision.kind == "PLAN" and self._seek_direction is not None:
+            self._seek_direction = -self._seek_direction  # the arbiter had to change the sweep: it is blocked
         if decision.kind == "ACK":
             self.counters.acks += 1
         else:
@@ -386,6 +396,7 @@ class MindAgent:
             return None
         proposal = self._seek_proposal(obs) if self._seek_drift_mps is not None else None
         self._seek_drift_mps = None  # one speed change per NACK; the request after it is goal-directed again
+        seek = proposal is not None
         proposal = proposal or propose(
             self.goal,
             obs,
@@ -414,7 +425,9 @@ class MindAgent:
             plan=plan,
             observation=obs,
         )
-        self._pending = _Pending(request=request, submitted_step=step, deadline_step=step + self._deadline_steps)
+        self._pending = _Pending(
+            request=request, submitted_step=step, deadline_step=step + self._deadline_steps, seek=seek
+        )
         self.counters.requests += 1
         return request
 
@@ -423,12 +436,16 @@ class MindAgent:
         assert self._seek_drift_mps is not None
         cruise = self._cruise_mps or 0.0
         limit = min(self.road.speed_limit_mps, self.constraints.max_speed_mps)
-        # Away from the nearest vehicle the NACK named: drop back behind one ahead, pull ahead of one behind. The
-        # direction stays the same NACK after NACK while that vehicle does, so the gap grows instead of dithering.
+        # Away from the nearest vehicle the first NACK named: drop back behind one ahead, pull ahead of one behind.
+        # Later NACKs of the same goal keep that direction: between two blockers (one behind in the goal lane, one
+        # ahead in a lane on the way) "away from the nearest" flips at every NACK, and the vehicle dithered in
+        # place for the rest of the run (S4); a steady sweep passes every gap there is.
         named = [b for b in obs.neighbours if b.vehicle_id in self._seek_away_from]
         if named:
-            nearest = min(named, key=lambda b: (abs(b.x_m - obs.x_m), b.vehicle_id))
-            seek: float | None = cruise - SPEED_ADJUST_MPS if nearest.x_m > obs.x_m else cruise + SPEED_ADJUST_MPS
+            if self._seek_direction is None:
+                nearest = min(named, key=lambda b: (abs(b.x_m - obs.x_m), b.vehicle_id))
+                self._seek_direction = -1 if nearest.x_m > obs.x_m else 1
+            seek: float | None = cruise + self._seek_direction * SPEED_ADJUST_MPS
         else:
             seek = gap_seeking_speed(self.goal, obs, self.road, self.constraints, cruise, self.dt_s)
         speed = min(limit, max(0.0, seek if seek is not None else cruise + self._seek_drift_mps))
