@@ -86,9 +86,9 @@ def test_scenarios_run_end_to_end(tmp_path, scenario, mode):
 
 
 def test_s4_dense_weave_runs_six_agents_and_mind_keeps_every_gap(tmp_path):
-    """Six vehicle-agent processes; seed 3 is one of the S4 runs MIND-CAVs resolves (docs/evaluation.md)."""
+    """Six vehicle-agent processes; seed 7 is one of the S4 runs MIND-CAVs resolves (docs/evaluation.md)."""
     out = tmp_path / "s4"
-    proc = run_mindcavs("run", "--scenario", "S4", "--mode", "mind", "--seed", "3", "--rerun", "off", "--out", str(out))
+    proc = run_mindcavs("run", "--scenario", "S4", "--mode", "mind", "--seed", "7", "--rerun", "off", "--out", str(out))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert {f"vehicle-agent-V{i}" for i in range(1, 7)} <= set(parse_pids(proc.stdout))
     run = _check_contract(out, "S4", "mind")

@@ -233,7 +233,38 @@ def test_no_approval_leaves_a_committed_plan_running_into_the_requester_after_it
         traj = [s for s in simulate(aplan, ax, alane, av, 0.1, t_end + 30.0) if s[0] >= t0 - 1e-9]
         # only the part after the requester's plan and while the committed plan still runs
         tail = [(a, b) for a, b in zip(own, traj, strict=False) if plan_end - 1e-9 <= a[0] <= committed[vid] + 1e-9]
+        lane_after = tail[0][0][3] if tail else lane
+        if tail and tail[0][1][1] > tail[0][0][1] and all(b[3] == b[4] == lane_after for _, b in tail):
+            continue  # it leads in the requester's lane throughout: following it is the requester's governor's job
         start_bad = violations([own[0]], traj[:1])
         assume(not start_bad)
         bad = violations([a for a, _ in tail], [b for _, b in tail])
         assert not bad, f"{decision.kind} {approved} leaves the committed plan of {vid} conflicting: {bad[:3]}"
+
+
+def test_a_long_committed_plan_far_behind_is_seen_and_keeps_the_continuation_clear(build):
+    """R slows to 5 m/s for 2 s; P's plan, 600 m behind at 13.8 m/s for 100 s, reaches R's continuation after
+    ~68 s: far outside the window a 2 s plan is looked at over, so only the committed-plan rule finds it."""
+    arb = Arbiter("mec-p", RulesReasoner(), ArbiterLimits(), "prop")
+    arb.start_run(RunInfo(run_id="r1", scenario=SPEC, mode="mind", seed=0))
+    bsms = (build.bsm("R", 1, 0.0, 10.0, step=1), build.bsm("P", 1, -600.0, 13.8, step=1))
+    arb.on_tick(build.tick(1, bsms, run_id="r1"))
+    long_plan = Plan(primitives=(PlanPrimitive(target_lane=1, speed_mps=13.8, hold_s=100.0),))
+    arb.db.add(
+        ActivePlan(
+            vehicle_id="P",
+            request_id="P-r",
+            plan=long_plan,
+            start_step=1,
+            start_sim_time_s=0.1,
+            start_x_m=-600.0,
+            start_lane=1,
+            start_speed_mps=13.8,
+        )
+    )
+    slow = Plan(primitives=(PlanPrimitive(target_lane=1, speed_mps=5.0, hold_s=2.0),))
+    req = build.request("R", slow, 1, 0.0, 10.0, step=0, horizon_s=2.0, max_accel_mps2=6.0)
+    ((decision, record),) = arb.decide_batch([req], decided_step=1)
+    assert "P" in {p.vehicle_id for p in record.context}  # in the record: replay sees it too
+    assert decision.kind != "ACK"
+    assert "P" in decision.verdict.conflicts_with and "after this plan ends" in decision.rationale

@@ -343,7 +343,9 @@ class Arbiter:
             decided_step, effective_step_, revision_effective_step, MappingProxyType(self._bsms), (), {}
         )
         table = self._bsm_table()
-        relevant = relevant_vehicles(request, region, self.limits, table=table, plans=plans)
+        relevant = relevant_vehicles(
+            request, region, self.limits, table=table, plans=plans, plan_end_steps=self.db.end_steps_by_vehicle()
+        )
         rows = sorted(k for v in relevant if (k := table.index.get(v)) is not None)
         occupancies = self.db.occupancies_by_vehicle()
         return replace(

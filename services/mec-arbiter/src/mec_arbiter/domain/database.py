@@ -79,6 +79,10 @@ class ActivePlanDB:
         """A read-only live view of the active plans by vehicle id (no copy: read it before D changes)."""
         return MappingProxyType(self._plans)
 
+    def end_steps_by_vehicle(self) -> Mapping[str, int]:
+        """A read-only live view of each active plan's last step (no copy)."""
+        return MappingProxyType(self._end_steps)
+
     def occupancies_by_vehicle(self) -> Mapping[str, Occupancy]:
         """A read-only live view of `occupancies()` (no copy)."""
         return MappingProxyType(self._occupancies)

@@ -107,7 +107,9 @@ def committed_tail_conflicts(
     assumes of a vehicle whose plan is over). A plan in D is executed as approved, without car following,
     so it cannot make room for a vehicle whose plan ended in its way: every plan of D that ends later is
     checked against that continuation up to its own end (one window per end step). Vehicles without a plan
-    are not: after its plan the requester is governed again, and so are they.
+    are not: after its plan the requester is governed again, and so are they. Nor is a plan that leads in
+    the requester's final lane, in that one lane, all the way: the requester then follows it, and
+    following is its governor's job (docs/vehicle.md).
     """
     if plan_occupancies is None:
         plan_occupancies = context.plan_occupancies
@@ -135,10 +137,23 @@ def committed_tail_conflicts(
     rules = rules_of(limits)
     found: list[Conflict] = []
     for end in sorted(ending_at):
-        running = [predicted[v] for v in sorted(ending_at[end]) if v in predicted]
+        running = [
+            predicted[v] for v in sorted(ending_at[end]) if v in predicted and not _leads(predicted[v], tail, end)
+        ]
         if running:
             found.extend(Traffic(running, first, end).conflicts(tail, rules))
     return sorted(found, key=lambda c: c.vehicle_id)
+
+
+def _leads(prediction: Prediction, tail: Occupancy, end_step: int) -> bool:
+    """Whether `prediction` is ahead of `tail` at its start and stays in `tail`'s one lane up to `end_step`."""
+    lane = int(tail.lane_lo[0])
+    if int(tail.lane_hi[0]) != lane:
+        return False
+    other = prediction.occupancy.window(tail.start_step, end_step)
+    if other.start_step != tail.start_step or float(other.s_m[0]) <= float(tail.s_m[0]):
+        return False
+    return bool((other.lane_lo == lane).all() and (other.lane_hi == lane).all())
 
 
 def tail_verdict(tail: list[Conflict], start_time_s: float) -> ValidatorVerdict:
@@ -408,6 +423,7 @@ def relevant_vehicles(
     *,
     table: BsmTable | None = None,
     plans: Mapping[str, ActivePlan] | None = None,
+    plan_end_steps: Mapping[str, int] | None = None,
 ) -> set[str]:
     """Every vehicle that any check of this request (its plan or any revision) could find in conflict.
 
@@ -417,6 +433,8 @@ def relevant_vehicles(
     so the arbiter decides (and records the context) with the relevant ones only.
     `table` (made from exactly `context.bsms`) and `plans` (D by vehicle id, else `context.active_plans`)
     let the arbiter do this region-wide pass in a few array operations per decision: the same set.
+    `plan_end_steps` (D's last step per vehicle, default: a bound from each plan) extends the window for
+    plans that run on past it: the committed-plan check follows the requester's continuation up to their end.
     """
     own = context.bsms.get(request.vehicle_id)
     x0, t_own = (
@@ -443,8 +461,26 @@ def relevant_vehicles(
     else:
         kept = _near_in_table(table, plans, context, last, near)
         kept.discard(request.vehicle_id)
+    # Plans of D that run on past the window: `committed_tail_conflicts` checks them against the requester's
+    # continuation up to their own end, so they are looked at over the longer window (the same test).
+    if plan_end_steps is None:
+        plan_end_steps = {v: _plan_end_bound(p, context.dt_s, limits) for v, p in plans.items()}
+    running_on = {v: end for v, end in plan_end_steps.items() if end > last and v != request.vehicle_id}
+    if running_on:
+        tail_last = max(running_on.values())
+        t_tail = tail_last * context.dt_s - t_own
+        near_tail = (first, x0 - reach, x0 + v_own * max(0.0, t_tail) + reach)
+        kept |= _coarse_near(context, set(running_on), plans, tail_last, near_tail)
     # plan vehicles without a BSM: kept whatever their plan (their occupancy decides)
     return kept | {request.vehicle_id}
+
+
+def _plan_end_bound(active: ActivePlan, dt_s: float, limits: ArbiterLimits) -> int:
+    """A last step no occupancy of `active` goes past (its duration, plus a full lane change per primitive)."""
+    duration_s = active.plan.duration_s + len(active.plan.primitives) * limits.lane_change_s
+    if not math.isfinite(duration_s):
+        return active.start_step + steps(limits.max_horizon_s + limits.max_revision_extension_s, dt_s)
+    return active.start_step + steps(duration_s, dt_s) + 1
 
 
 def _near_in_table(
