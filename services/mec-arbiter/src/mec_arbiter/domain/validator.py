@@ -114,46 +114,51 @@ def committed_tail_conflicts(
     if plan_occupancies is None:
         plan_occupancies = context.plan_occupancies
     first = own.end_step
-    ending_at: dict[int, list[str]] = {}
+    end_of: dict[str, int] = {}
     for active in context.active_plans:
-        if active.vehicle_id == exclude:
+        vehicle_id = active.vehicle_id
+        if vehicle_id == exclude:
             continue
-        occupancy = plan_occupancies.get(active.vehicle_id)
+        occupancy = plan_occupancies.get(vehicle_id)
         if occupancy is None or len(occupancy) == 0:
             occupancy = active_plan_occupancy(active, context.dt_s, limits, context.road.lane_width_m)
-        if occupancy.end_step > first:
-            ending_at.setdefault(occupancy.end_step, []).append(active.vehicle_id)
-    if not ending_at:
+        end = occupancy.start_step + len(occupancy) - 1
+        if end > first:
+            end_of[vehicle_id] = end
+    if not end_of:
         return []
-    last = max(ending_at)
+    last = max(end_of.values())
     tail = own.extended_to(last).window(first, last)
     reach = reach_m(limits, context, float(tail.speed_mps.max()))
     near = (first, float(tail.s_m[0]) - reach, float(tail.s_m[-1]) + reach)
-    predicted = {
-        p.vehicle_id: p
-        for p in predict_others(context, limits, exclude, last, plan_occupancies, near=near, cached=True)
-        if p.source == "plan"
-    }
+    predictions = predict_others(
+        context, limits, exclude, last, plan_occupancies, near=near, cached=True, only=set(end_of)
+    )
+    ending_at: dict[int, list[Prediction]] = {}
+    for p in predictions:  # sorted by vehicle id
+        if p.source == "plan":
+            ending_at.setdefault(end_of[p.vehicle_id], []).append(p)
     rules = rules_of(limits)
     found: list[Conflict] = []
     for end in sorted(ending_at):
-        running = [
-            predicted[v] for v in sorted(ending_at[end]) if v in predicted and not _leads(predicted[v], tail, end)
-        ]
-        if running:
-            found.extend(Traffic(running, first, end).conflicts(tail, rules))
+        traffic = _not_leading(Traffic(ending_at[end], first, end), tail)
+        if len(traffic):
+            found.extend(traffic.conflicts(tail, rules))
     return sorted(found, key=lambda c: c.vehicle_id)
 
 
-def _leads(prediction: Prediction, tail: Occupancy, end_step: int) -> bool:
-    """Whether `prediction` is ahead of `tail` at its start and stays in `tail`'s one lane up to `end_step`."""
+def _not_leading(traffic: Traffic, tail: Occupancy) -> Traffic:
+    """`traffic` without the rows that lead `tail` in its one lane, in that lane, over the whole window."""
     lane = int(tail.lane_lo[0])
-    if int(tail.lane_hi[0]) != lane:
-        return False
-    other = prediction.occupancy.window(tail.start_step, end_step)
-    if other.start_step != tail.start_step or float(other.s_m[0]) <= float(tail.s_m[0]):
-        return False
-    return bool((other.lane_lo == lane).all() and (other.lane_hi == lane).all())
+    if len(traffic) == 0 or int(tail.lane_hi[0]) != lane:
+        return traffic
+    leads = (
+        (traffic.valid_from == 0)
+        & (traffic.s[:, 0] > float(tail.s_m[0]))
+        & (traffic.llo == lane).all(axis=1)
+        & (traffic.lhi == lane).all(axis=1)
+    )
+    return traffic.subset(~leads) if leads.any() else traffic
 
 
 def tail_verdict(tail: list[Conflict], start_time_s: float) -> ValidatorVerdict:
@@ -237,6 +242,7 @@ def predict_others(
     near: tuple[int, float, float] | None = None,
     *,
     cached: bool = False,
+    only: set[str] | None = None,
 ) -> list[Prediction]:
     """Predicted occupancy of every vehicle but `exclude` up to `until_step`, sorted by vehicle id.
 
@@ -249,6 +255,7 @@ def predict_others(
     others are never built, which keeps a decision O(nearby vehicles) rather than O(region).
     `cached`: use (and fill) `context.prediction_cache`; a prediction may then reach past `until_step`
     (the same values up to it: every prediction is the same sample for sample however far it is extended).
+    `only`: predict these vehicles and no others.
     """
     if plan_occupancies is None:
         plan_occupancies = context.plan_occupancies
@@ -257,6 +264,8 @@ def predict_others(
     plans = {p.vehicle_id: p for p in context.active_plans if p.vehicle_id != exclude}
     width = context.road.lane_width_m
     vehicle_ids = set(plans) | {v for v in context.bsms if v != exclude}
+    if only is not None:
+        vehicle_ids &= only
     if near is not None and len(vehicle_ids) > 16:
         vehicle_ids = _coarse_near(context, vehicle_ids, plans, until_step, near)
     for vehicle_id in sorted(vehicle_ids):
