@@ -134,42 +134,57 @@ def worlds(draw):
     return actives, states, own
 
 
-@settings(
-    max_examples=600,
-    deadline=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.filter_too_much],
-    derandomize=True,
-)
-@given(worlds())
-def test_no_approved_plan_conflicts_with_d_or_predicted_traffic(build, world):
+def over_worlds(test):
+    """Run a property over 600 derandomized `worlds()` (the build fixture is the same for every example)."""
+    return settings(
+        max_examples=600,
+        deadline=None,
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.filter_too_much],
+        derandomize=True,
+    )(given(worlds())(test))
+
+
+def _approved_in(build, world):
+    """The arbiter's approval of the requester's plan in `world` (D and the others' BSMs at step 1), as
+    (decision, plan start time, requester x at that time); None for a NACK."""
     actives, states, (lane, x, v, plan) = world
     arb = Arbiter("mec-p", RulesReasoner(), ArbiterLimits(), "prop")
-    run = RunInfo(run_id="r1", scenario=SPEC, mode="mind", seed=0)
-    arb.start_run(run)
+    arb.start_run(RunInfo(run_id="r1", scenario=SPEC, mode="mind", seed=0))
     bsms = [build.bsm("R", lane, x, v, step=1)] + [build.bsm(i, ln, sx, sv, step=1) for i, ln, sx, sv in states]
     arb.on_tick(build.tick(1, tuple(bsms), run_id="r1"))
     for vid, alane, ax, av, aplan in actives:
-        arb.db.add(
-            ActivePlan(
-                vehicle_id=vid,
-                request_id=f"{vid}-r",
-                plan=aplan,
-                start_step=1,
-                start_sim_time_s=0.1,
-                start_x_m=ax,
-                start_lane=alane,
-                start_speed_mps=av,
-            )
-        )
+        arb.db.add(_active(vid, aplan, ax, alane, av))
     req = build.request("R", plan, lane, x, v, step=0, horizon_s=plan.duration_s, max_accel_mps2=6.0)
     ((decision, _),) = arb.decide_batch([req], decided_step=1)
     event(decision.kind)
     if decision.kind == "NACK":
-        return
+        return None
     t0 = decision.effective_step * DT
+    return decision, t0, x + v * (t0 - 0.1)  # the requester's BSM at step 1, at constant speed until it starts
+
+
+def _active(vehicle_id: str, plan: Plan, x_m: float, lane: int, speed_mps: float) -> ActivePlan:
+    """`plan` approved for `vehicle_id` from step 1 (t = 0.1 s) at that state."""
+    return ActivePlan(
+        vehicle_id=vehicle_id,
+        request_id=f"{vehicle_id}-r",
+        plan=plan,
+        start_step=1,
+        start_sim_time_s=0.1,
+        start_x_m=x_m,
+        start_lane=lane,
+        start_speed_mps=speed_mps,
+    )
+
+
+@over_worlds
+def test_no_approved_plan_conflicts_with_d_or_predicted_traffic(build, world):
+    actives, states, (lane, _x, v, _plan) = world
+    if (approval := _approved_in(build, world)) is None:
+        return
+    decision, t0, x0 = approval
     approved = decision.approved_plan
     t_end = t0 + _covered_s(approved, lane)
-    x0 = x + v * (t0 - 0.1)  # the requester's BSM at step 1, at constant speed until the plan starts
     own = simulate(approved, x0, lane, v, t0, t_end)
     others = {}
     for vid, alane, ax, av, aplan in actives:
@@ -185,44 +200,17 @@ def test_no_approved_plan_conflicts_with_d_or_predicted_traffic(build, world):
         assert not bad, f"{decision.kind} {approved} conflicts with {vid}: {bad[:3]}"
 
 
-@settings(
-    max_examples=600,
-    deadline=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.filter_too_much],
-    derandomize=True,
-)
-@given(worlds())
+@over_worlds
 def test_no_approval_leaves_a_committed_plan_running_into_the_requester_after_its_plan(build, world):
     """A plan in D is executed as approved (no car following): after the new plan ends, the requester goes on
     at its final speed in its final lane, and that continuation must not conflict with any plan of D that is
     still running. (The requester is governed again by then; the committed plan is not.)"""
-    actives, states, (lane, x, v, plan) = world
-    arb = Arbiter("mec-p", RulesReasoner(), ArbiterLimits(), "prop")
-    arb.start_run(RunInfo(run_id="r1", scenario=SPEC, mode="mind", seed=0))
-    bsms = [build.bsm("R", lane, x, v, step=1)] + [build.bsm(i, ln, sx, sv, step=1) for i, ln, sx, sv in states]
-    arb.on_tick(build.tick(1, tuple(bsms), run_id="r1"))
-    for vid, alane, ax, av, aplan in actives:
-        arb.db.add(
-            ActivePlan(
-                vehicle_id=vid,
-                request_id=f"{vid}-r",
-                plan=aplan,
-                start_step=1,
-                start_sim_time_s=0.1,
-                start_x_m=ax,
-                start_lane=alane,
-                start_speed_mps=av,
-            )
-        )
-    req = build.request("R", plan, lane, x, v, step=0, horizon_s=plan.duration_s, max_accel_mps2=6.0)
-    ((decision, _),) = arb.decide_batch([req], decided_step=1)
-    event(decision.kind)
-    if decision.kind == "NACK":
+    actives, _states, (lane, _x, v, _plan) = world
+    if (approval := _approved_in(build, world)) is None:
         return
-    t0 = decision.effective_step * DT
+    decision, t0, x0 = approval
     approved = decision.approved_plan
     plan_end = t0 + _covered_s(approved, lane)
-    x0 = x + v * (t0 - 0.1)
     committed = {vid: 0.1 + _covered_s(aplan, alane) for vid, alane, _ax, _av, aplan in actives}
     t_end = max([plan_end, *committed.values()])
     assume(t_end > plan_end + DT)  # some plan of D runs on after the requester's
@@ -250,18 +238,7 @@ def test_a_long_committed_plan_far_behind_is_seen_and_keeps_the_continuation_cle
     bsms = (build.bsm("R", 1, 0.0, 10.0, step=1), build.bsm("P", 1, -600.0, 13.8, step=1))
     arb.on_tick(build.tick(1, bsms, run_id="r1"))
     long_plan = Plan(primitives=(PlanPrimitive(target_lane=1, speed_mps=13.8, hold_s=100.0),))
-    arb.db.add(
-        ActivePlan(
-            vehicle_id="P",
-            request_id="P-r",
-            plan=long_plan,
-            start_step=1,
-            start_sim_time_s=0.1,
-            start_x_m=-600.0,
-            start_lane=1,
-            start_speed_mps=13.8,
-        )
-    )
+    arb.db.add(_active("P", long_plan, -600.0, 1, 13.8))
     slow = Plan(primitives=(PlanPrimitive(target_lane=1, speed_mps=5.0, hold_s=2.0),))
     req = build.request("R", slow, 1, 0.0, 10.0, step=0, horizon_s=2.0, max_accel_mps2=6.0)
     ((decision, record),) = arb.decide_batch([req], decided_step=1)
