@@ -115,7 +115,8 @@ def results_table(runs: list[dict[str, Any]]) -> Table:
     """The runs of one invocation as a table (the paper's metrics plus arbitration outcomes)."""
     table = Table(title="MIND-CAVs runs")
     table.add_column("run", no_wrap=True)
-    for column in ("completed", "time (s)", "gap viol.", "brakes", "brakes 1 s", "ACK/PLAN/NACK"):
+    # "ACK / PLAN / NACK" with spaces: on a narrow terminal rich wraps it instead of cutting it to "ACK/PLA…"
+    for column in ("completed", "time (s)", "gap viol.", "brakes", "brakes 1 s", "ACK / PLAN / NACK"):
         table.add_column(column, justify="right")
     for r in runs:
         d = r.get("decisions", {})
