@@ -30,6 +30,7 @@ SPEED_MPS = 11.1111
 COMPUTE_PLANS = (10, 50, 200)
 ROUNDTRIP_VEHICLES = (1, 50)
 THROUGHPUT_VEHICLES = 200  # keep-lane requests per back-to-back batch
+THROUGHPUT_STAGE = f"throughput: batches of {THROUGHPUT_VEHICLES}"
 
 
 def _percentiles(samples_ms: list[float]) -> dict[str, float]:
@@ -454,7 +455,7 @@ def bench_zenoh(
             latencies, _ = _drive(stack, n, steps, 0.1, f"rt{n}")
             raw[f"vehicles_{n}"] = latencies
             out["roundtrip"][f"vehicles_{n}"] = {**_percentiles(latencies), "samples": len(latencies)}
-        stage("throughput: batches of 200")
+        stage(THROUGHPUT_STAGE)
         n_tp = THROUGHPUT_VEHICLES
         latencies, elapsed = _drive(stack, n_tp, throughput_batches, None, "throughput")
         out["throughput_decisions_per_s"] = round(len(latencies) / elapsed, 1)
@@ -503,7 +504,7 @@ def arbiter(
                 n, samples, raw=compute_raw, tick=lambda task=task: bar.advance(task)
             )
         stages = ["round trip: transport floor", *(f"round trip: {n} vehicle(s) at 10 Hz" for n in ROUNDTRIP_VEHICLES)]
-        stages.append("throughput: batches of 200")
+        stages.append(THROUGHPUT_STAGE)
         task = bar.add_task("zenoh: starting router and arbiter", total=len(stages))
 
         def stage(name: str) -> None:

@@ -122,9 +122,8 @@ def committed_tail_conflicts(
         occupancy = plan_occupancies.get(vehicle_id)
         if occupancy is None or len(occupancy) == 0:
             occupancy = active_plan_occupancy(active, context.dt_s, limits, context.road.lane_width_m)
-        end = occupancy.start_step + len(occupancy) - 1
-        if end > first:
-            end_of[vehicle_id] = end
+        if occupancy.end_step > first:
+            end_of[vehicle_id] = occupancy.end_step
     if not end_of:
         return []
     last = max(end_of.values())
