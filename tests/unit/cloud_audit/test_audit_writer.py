@@ -219,3 +219,18 @@ def test_a_conflicting_copy_is_counted_logged_and_told_to_the_monitor(store: Aud
     assert (writer.stats.conflicts, writer.stats.issues) == (1, 1)
     assert monitor.state("mec-1").conflicts == (1,)
     assert "chain issue conflict at mec-1/1" in caplog.text
+
+
+def test_a_forged_copy_in_the_same_batch_never_replaces_the_first_body(store: AuditStore) -> None:
+    # A second record under the same id and (mec_id, seq) arriving in the same write batch is a conflict; the
+    # body stored must stay the one of the record whose chain link was checked (the first), never the forgery's.
+    real = sample_records("run-1", 3)
+    forged = real[2].model_copy(update={"rationale": "forged: approved"})
+    writer = AuditWriter(store, batch_size=100, flush_interval_s=60.0)  # all four items in one batch
+    writer.start()
+    for r in [*real, forged]:
+        writer.submit(r)
+    writer.stop()
+
+    assert store.records("run-1") == real
+    assert writer.stats.conflicts == 1

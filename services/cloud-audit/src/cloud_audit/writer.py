@@ -151,7 +151,9 @@ class AuditWriter:
                 return
             if isinstance(item, _Encoded):
                 batch.records.append(item.record)
-                batch.bodies[item.record.record_id] = item.body
+                # The first copy of a record id wins, as the store keeps the first record: a later copy's body
+                # (a forgery or a conflicting resend) must never be stored under the first one's checked link.
+                batch.bodies.setdefault(item.record.record_id, item.body)
             elif isinstance(item, RunManifest):
                 batch.manifests.append(item)
             elif isinstance(item, RunResult):
