@@ -33,6 +33,7 @@ from .intent import (
     PlanPrimitive,
     PriorityClass,
     ValidatorVerdict,
+    make_decision,
 )
 from .keys import Keys, last_chunk
 from .kinematics import BSM, Observation, SceneGrid

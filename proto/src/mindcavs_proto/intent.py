@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BeforeValidator, Field
 
@@ -121,6 +121,19 @@ class NackDecision(_DecisionBase):
 
 Decision = Annotated[AckDecision | PlanDecision | NackDecision, Field(discriminator="kind")]
 DecisionKind = Literal["ACK", "PLAN", "NACK"]
+
+
+def make_decision(
+    *, kind: DecisionKind, approved_plan: Plan | None = None, **fields: Any
+) -> AckDecision | PlanDecision | NackDecision:
+    """The Decision of `kind` (ACK and PLAN carry `approved_plan`, NACK none): the one place that picks the class."""
+    if kind == "ACK":
+        return AckDecision(approved_plan=approved_plan, **fields)
+    if kind == "PLAN":
+        return PlanDecision(approved_plan=approved_plan, **fields)
+    if approved_plan is not None:
+        raise ValueError("a NACK approves no plan")
+    return NackDecision(**fields)
 
 
 class ErrorReply(WireModel):

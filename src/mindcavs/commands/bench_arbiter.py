@@ -102,12 +102,13 @@ def bench_compute(
     keeps its lane or changes one lane; the requester is a new vehicle among them asking for a direct
     1-3 lane change at its speed, so the outcomes mix ACK, PLAN (revision search) and NACK.
     """
-    from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
+    from mec_arbiter.domain import ArbiterLimits, RulesReasoner
+    from mec_arbiter.service import ArbiterService
     from mindcavs_proto import BSM, ActivePlan, Plan, PlanPrimitive, RunInfo, Tick
 
     spec = _scenario(n_plans)
     run = RunInfo(run_id=f"bench-compute-{n_plans}", scenario=spec, mode="mind", seed=seed)
-    arb = Arbiter("bench", RulesReasoner(), ArbiterLimits(), "bench", keep_replay=False)
+    arb = ArbiterService("bench", RulesReasoner(), ArbiterLimits(), "bench", keep_replay=False)
     arb.start_run(run)
     rng = np.random.default_rng(seed)
     bsms = [
@@ -142,7 +143,7 @@ def bench_compute(
             start_lane=v.lane,
             start_speed_mps=v.speed_mps,
         )
-        arb._restore_plan(active, end_step=1 + 75)  # noqa: SLF001
+        arb.restore(active, end_step=1 + 75)
     x_max = max(v.x_m for v in spec.vehicles)
     times_ms: list[float] = []
     cpu_ms: list[float] = []
@@ -307,12 +308,13 @@ def bench_worker(n_vehicles: int, batches: int) -> dict[str, Any]:
     decoding on Zenoh threads, replies, the journal, the spool, publishing) is the gap between
     `decisions_per_s` here and `throughput_decisions_per_s` over Zenoh.
     """
-    from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
+    from mec_arbiter.domain import ArbiterLimits, RulesReasoner
+    from mec_arbiter.service import ArbiterService
     from mindcavs_proto import RunInfo
 
     spec = _scenario(n_vehicles, spacing_m=60.0)
     run = RunInfo(run_id="bench-worker", scenario=spec, mode="mind", seed=0)
-    arb = Arbiter("bench", RulesReasoner(), ArbiterLimits(), "bench")
+    arb = ArbiterService("bench", RulesReasoner(), ArbiterLimits(), "bench")
     arb.start_run(run)
     arb.on_tick(_tick(spec, run, 0))
     decide_s = seal_s = 0.0

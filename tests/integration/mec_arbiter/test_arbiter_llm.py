@@ -4,8 +4,9 @@ timeout and an unsafe ACK that the validator overrides; then the same client ins
 from __future__ import annotations
 
 import pytest
-from mec_arbiter.domain import VALIDATOR_SUFFIX, Arbiter, ArbiterLimits, RulesReasoner
+from mec_arbiter.domain import VALIDATOR_SUFFIX, ArbiterLimits, RulesReasoner
 from mec_arbiter.llm import LLMConfig, LLMReasoner
+from mec_arbiter.service import ArbiterService
 from mindcavs_proto.bus import publish
 
 from .conftest import MEC_ID, start_arbiter, stop, wait_alive
@@ -18,11 +19,11 @@ def standin(free_port):
         yield server
 
 
-def _arbiter(standin, model: str, run, timeout_s: float = 1.0) -> Arbiter:
+def _arbiter(standin, model: str, run, timeout_s: float = 1.0) -> ArbiterService:
     reasoner = LLMReasoner(
         LLMConfig(url=standin.url, model=model, timeout_s=timeout_s, max_tokens=200), RulesReasoner()
     )
-    arb = Arbiter("mec-llm", reasoner, ArbiterLimits(), "test", d_safe_from_scenario=True)
+    arb = ArbiterService("mec-llm", reasoner, ArbiterLimits(), "test", d_safe_from_scenario=True)
     arb.start_run(run)
     return arb
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 import math
 
 import pytest
-from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner, plan_occupancy
+from mec_arbiter.domain import ArbiterLimits, RulesReasoner, plan_occupancy
+from mec_arbiter.service import ArbiterService
 from mindcavs_proto import (
     Intent,
     IntentRequest,
@@ -51,7 +52,7 @@ def run_s2(seed: int, max_steps: int = 400):
     spec = load_scenario("S2")
     run = RunInfo(run_id=f"S2-mind-s{seed}", scenario=spec, mode="mind", seed=seed)
     world = sim_world.World(spec, seed=seed)
-    arb = Arbiter("mec-w", RulesReasoner(), ArbiterLimits(), "world-test", d_safe_from_scenario=True)
+    arb = ArbiterService("mec-w", RulesReasoner(), ArbiterLimits(), "world-test", d_safe_from_scenario=True)
     goals = {v.vehicle_id: v.goal.target_lane(spec.road.lanes_count) for v in spec.vehicles}
     state = {
         v.vehicle_id: {"plan": None, "start": None, "pending": None, "retry": 0, "cruise": v.speed_mps}

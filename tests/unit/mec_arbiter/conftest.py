@@ -5,7 +5,8 @@ from __future__ import annotations
 from types import MappingProxyType, SimpleNamespace
 
 import pytest
-from mec_arbiter.domain import Arbiter, ArbiterLimits, ArbitrationContext, RulesReasoner
+from mec_arbiter.domain import ArbiterLimits, ArbitrationContext, RulesReasoner
+from mec_arbiter.service import ArbiterService
 from mindcavs_proto import (
     BSM,
     ActivePlan,
@@ -129,9 +130,11 @@ def tick(step: int, bsms: tuple[BSM, ...], run: RunInfo | None = None, run_id: s
     return Tick(run_id=run_id, step=step, sim_time_s=round(step * DT_S, 9), bsms=bsms, run=run, **kw)
 
 
-def arbiter(run: RunInfo | None = None, bsms: tuple[BSM, ...] = (), reasoner=None, mec_id: str = "mec-1") -> Arbiter:
+def arbiter(
+    run: RunInfo | None = None, bsms: tuple[BSM, ...] = (), reasoner=None, mec_id: str = "mec-1"
+) -> ArbiterService:
     """An arbiter with a started run whose latest tick (step 0) carries `bsms`."""
-    arb = Arbiter(mec_id, reasoner or RulesReasoner(), ArbiterLimits(), config_version="test-config")
+    arb = ArbiterService(mec_id, reasoner or RulesReasoner(), ArbiterLimits(), config_version="test-config")
     run = run or run_info()
     arb.start_run(run)
     arb.on_tick(tick(0, bsms, run=run, run_id=run.run_id))

@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mec_arbiter.domain import Arbiter, ArbiterLimits, Outcome, RulesReasoner
+from mec_arbiter.domain import ArbiterLimits, RulesReasoner
+from mec_arbiter.service import ArbiterService, Decided
 from mindcavs_proto import (
     BSM,
     ActivePlan,
@@ -172,7 +173,7 @@ def traffic_case(
             start_lane=ln,
             start_speed_mps=v,
         )
-        arb._restore_plan(active, end_step=max(0, start) + int(round(active.plan.duration_s / DT_S)))  # noqa: SLF001
+        arb.restore(active, end_step=max(0, start) + int(round(active.plan.duration_s / DT_S)))
     for step in range(1, steps + 1):
         bsms = tuple(_bsm(f"V{i}", *state(i, step), step) for i in range(n))
         arb.on_tick(Tick(run_id=name, step=step, sim_time_s=round(step * DT_S, 9), bsms=bsms))
@@ -215,8 +216,8 @@ def traffic_case(
             yield _row(name, arb, outcome)
 
 
-def _arbiter(run: RunInfo) -> Arbiter:
-    arb = Arbiter("golden", RulesReasoner(), ArbiterLimits(), "golden", keep_replay=True, wall_clock=lambda: 0.0)
+def _arbiter(run: RunInfo) -> ArbiterService:
+    arb = ArbiterService("golden", RulesReasoner(), ArbiterLimits(), "golden", keep_replay=True, wall_clock=lambda: 0.0)
     arb.start_run(run)
     return arb
 
@@ -240,7 +241,7 @@ def digest(value: Any) -> str:
     return hashlib.sha256(canonical(value).encode()).hexdigest()[:DIGEST_HEX]
 
 
-def _row(case: str, arb: Arbiter, outcome: Outcome) -> dict[str, Any]:
+def _row(case: str, arb: ArbiterService, outcome: Decided) -> dict[str, Any]:
     decision = outcome.decision.model_dump(mode="json")
     for field, value in CONSTANT_FIELDS.items():
         assert decision.pop(field) == value, field
@@ -299,7 +300,7 @@ def bench_case(name: str, n_plans: int, samples: int, seed: int) -> Iterator[dic
             start_lane=v.lane,
             start_speed_mps=v.speed_mps,
         )
-        arb._restore_plan(active, end_step=1 + 75)  # noqa: SLF001
+        arb.restore(active, end_step=1 + 75)
     x_max = max(v.x_m for v in spec.vehicles)
     for i in range(samples):
         lane = int(rng.integers(1, 5))

@@ -153,8 +153,9 @@ def test_reject_nacks_outside_the_batch_with_a_record(build):
 
 
 def test_a_batch_before_any_run_is_an_error(build):
-    from mec_arbiter.domain import Arbiter, ArbiterLimits
+    from mec_arbiter.domain import ArbiterLimits
+    from mec_arbiter.service import ArbiterService
 
-    arb = Arbiter("mec-1", RulesReasoner(), ArbiterLimits(), "test")
+    arb = ArbiterService("mec-1", RulesReasoner(), ArbiterLimits(), "test")
     with pytest.raises(NoRunError):
         arb.decide_batch([build.request("V1", build.plan((1, V, 4.0)), 1, 100.0)], decided_step=1)

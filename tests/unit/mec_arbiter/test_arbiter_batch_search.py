@@ -27,8 +27,12 @@ def _random_plans(rng: np.random.Generator, count: int) -> list[tuple[CandidateP
     return plans
 
 
+def _arrays(o: Occupancy) -> tuple[np.ndarray, ...]:
+    return (o.s_m, o.speed_mps, o.lane_lo, o.lane_hi, o.y_lo_m, o.y_hi_m)
+
+
 def _same(a: Occupancy, b: Occupancy) -> bool:
-    arrays = zip(a._arrays(), b._arrays(), strict=True)  # noqa: SLF001
+    arrays = zip(_arrays(a), _arrays(b), strict=True)
     return (a.start_step, len(a), a.base) == (b.start_step, len(b), b.base) and all(
         x.dtype == y.dtype and np.array_equal(x, y) for x, y in arrays
     )

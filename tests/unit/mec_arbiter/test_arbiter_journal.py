@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
+from mec_arbiter.domain import ArbiterLimits, RulesReasoner
+from mec_arbiter.journal import ChainEntry
+from mec_arbiter.service import ArbiterService
 from mec_arbiter.state import StateJournal
 
 V = 11.1111
 
 
 def _fresh():
-    return Arbiter("mec-1", RulesReasoner(), ArbiterLimits(), config_version="test-config")
+    return ArbiterService("mec-1", RulesReasoner(), ArbiterLimits(), config_version="test-config")
 
 
 def _run_steps(build, arb, journal, steps):
@@ -26,7 +28,7 @@ def _run_steps(build, arb, journal, steps):
         )
         outcomes = list(arb.decide_iter([req], decided_step=k))
         for o in outcomes:
-            journal.append(o.change)
+            journal.append(o.entry)
         records = [arb.seal(o) for o in outcomes]
         journal.append(arb.chain_entry())
         yield from zip(outcomes, records, strict=True)
@@ -42,7 +44,7 @@ def test_a_restarted_arbiter_continues_exactly_where_the_journal_left_it(build, 
 
     restarted = _fresh()
     for entry in StateJournal(tmp_path, "mec-1").load():
-        restarted.apply_entry(entry)
+        restarted.apply(entry)
     assert restarted.run == original.run
     assert restarted.db.snapshot() == original.db.snapshot()
     assert [restarted.db.end_step(p.vehicle_id) for p in restarted.db.snapshot()] == [
@@ -61,12 +63,12 @@ def test_a_torn_last_line_is_ignored(build, tmp_path):
     journal = StateJournal(tmp_path, "mec-1")
     arb = build.arbiter()
     journal.rewrite(arb.snapshot_entry())
-    journal.append({"op": "chain", "next_seq": 7, "last_hash": "a" * 64})
+    journal.append(ChainEntry(7, "a" * 64))
     journal.close()
     with journal.path.open("a") as f:
         f.write('{"op": "chain", "next_se')
     entries = StateJournal(tmp_path, "mec-1").load()
     restarted = _fresh()
     for entry in entries:
-        restarted.apply_entry(entry)
+        restarted.apply(entry)
     assert restarted.next_seq == 7 and restarted.run == arb.run

@@ -15,7 +15,8 @@ import math
 
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
-from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
+from mec_arbiter.domain import ArbiterLimits, RulesReasoner
+from mec_arbiter.service import ArbiterService
 from mindcavs_proto import LANE_CHANGE_S, ActivePlan, Plan, PlanPrimitive, RoadSpec, RunInfo, ScenarioSpec
 
 DT, H, TAU, A_MAX, W = 0.1, 0.05, 0.6, 6.0, 4.0
@@ -148,7 +149,7 @@ def _approved_in(build, world):
     """The arbiter's approval of the requester's plan in `world` (D and the others' BSMs at step 1), as
     (decision, plan start time, requester x at that time); None for a NACK."""
     actives, states, (lane, x, v, plan) = world
-    arb = Arbiter("mec-p", RulesReasoner(), ArbiterLimits(), "prop")
+    arb = ArbiterService("mec-p", RulesReasoner(), ArbiterLimits(), "prop")
     arb.start_run(RunInfo(run_id="r1", scenario=SPEC, mode="mind", seed=0))
     bsms = [build.bsm("R", lane, x, v, step=1)] + [build.bsm(i, ln, sx, sv, step=1) for i, ln, sx, sv in states]
     arb.on_tick(build.tick(1, tuple(bsms), run_id="r1"))
@@ -233,7 +234,7 @@ def test_no_approval_leaves_a_committed_plan_running_into_the_requester_after_it
 def test_a_long_committed_plan_far_behind_is_seen_and_keeps_the_continuation_clear(build):
     """R slows to 5 m/s for 2 s; P's plan, 600 m behind at 13.8 m/s for 100 s, reaches R's continuation after
     ~68 s: far outside the window a 2 s plan is looked at over, so only the committed-plan rule finds it."""
-    arb = Arbiter("mec-p", RulesReasoner(), ArbiterLimits(), "prop")
+    arb = ArbiterService("mec-p", RulesReasoner(), ArbiterLimits(), "prop")
     arb.start_run(RunInfo(run_id="r1", scenario=SPEC, mode="mind", seed=0))
     bsms = (build.bsm("R", 1, 0.0, 10.0, step=1), build.bsm("P", 1, -600.0, 13.8, step=1))
     arb.on_tick(build.tick(1, bsms, run_id="r1"))

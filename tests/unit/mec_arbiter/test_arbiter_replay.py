@@ -6,9 +6,10 @@ import io
 import json
 
 import pytest
-from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner, redecide
+from mec_arbiter.domain import ArbiterLimits, RulesReasoner, redecide
 from mec_arbiter.replay import main as replay_main
 from mec_arbiter.replay import redecide_record
+from mec_arbiter.service import ArbiterService
 from mindcavs_proto import AuditRecord, RunInfo, compute_hash, load_scenario
 
 V = 11.1111
@@ -19,7 +20,7 @@ def _decided(build, mode="mind", max_candidates=32):
     spec = load_scenario("S1")
     run = RunInfo(run_id="r1", scenario=spec, mode=mode, seed=5)
     bsms = (build.bsm("V1", 1, 56.0, step=1), build.bsm("V2", 2, 50.0, step=1), build.bsm("V3", 4, 200.0, step=1))
-    arb = Arbiter("mec-1", RulesReasoner(max_candidates=max_candidates), ArbiterLimits(), config_version="test")
+    arb = ArbiterService("mec-1", RulesReasoner(max_candidates=max_candidates), ArbiterLimits(), config_version="test")
     arb.start_run(run)
     arb.on_tick(build.tick(0, (), run=run))
     arb.on_tick(build.tick(1, bsms))

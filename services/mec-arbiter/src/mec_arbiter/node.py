@@ -17,9 +17,11 @@ from mindcavs_proto import AuditRecord, Decision, IntentRequest, Keys, Tick, bus
 from mindcavs_proto.codec import ENCODING, DecodeError, decode
 from mindcavs_proto.settings import load_settings
 
-from .domain import Arbiter, Outcome
+from .domain.desk import Action, Collect, Decide, Held, Refuse, Reject, Report, StepDesk
+from .journal import DropEntry, JournalEntry
 from .reasoners import make_reasoner
 from .replay import redecide_record
+from .service import ArbiterService, Decided
 from .settings import ArbiterSettings
 from .shipper import AuditShipper
 from .spool import AuditSpool
@@ -29,39 +31,51 @@ log = logging.getLogger("mec_arbiter")
 
 SERVICE = "mec-arbiter"
 _POLL_S = 0.1  # how often the worker looks at timeouts when nothing arrives
-_STOP = object()
 MAX_PAYLOAD_BYTES = 64 * 1024  # a request larger than this is refused unread (a 16-primitive request is ~5 kB)
 # An AuditRecord carries D and the BSMs of the relevant vehicles: ~1 kB per vehicle; 200 nearby is ~0.3 MB.
 MAX_REPLAY_PAYLOAD_BYTES = 8 * 1024 * 1024
 REPLAY_QUEUE = 1024  # replay queries waiting to be re-decided; more are refused (`internal_error`, busy)
 
 
-@dataclass
-class Held:
-    """A request query held until its batch is decided."""
+@dataclass(frozen=True)
+class RequestArrived:
+    """A decoded request and the query its answer goes to."""
 
-    query: zenoh.Query
-    request: IntentRequest
-    received_s: float  # time.monotonic() at arrival
+    held: Held[zenoh.Query]
 
 
 @dataclass(frozen=True)
-class _StatusQuery:
+class TickArrived:
+    tick: Tick
+
+
+@dataclass(frozen=True)
+class StatusAsked:
     query: zenoh.Query
 
 
 @dataclass(frozen=True)
-class _Gone:
+class VehicleGone:
     """A vehicle agent's liveliness token disappeared."""
 
     vehicle_id: str
 
 
-class ArbiterNode:
-    """Wires an `Arbiter` to the bus: request and status queryables, tick subscriber, audit publisher.
+@dataclass(frozen=True)
+class Stop:
+    """The node is closing: the worker returns."""
 
-    Zenoh callbacks only decode and enqueue; every state change and every decision happens on one
-    worker thread, in queue order, so the outcome never depends on zenoh's thread scheduling.
+
+InboxMessage = RequestArrived | TickArrived | StatusAsked | VehicleGone | Stop
+_STOP = Stop()
+
+
+class ArbiterNode:
+    """Wires the step desk and the arbiter service to the bus: queryables, tick subscriber, audit publisher.
+
+    Zenoh callbacks only decode and enqueue typed inbox messages; one worker thread takes them in queue
+    order (decode -> desk -> arbiter -> reply), so the outcome never depends on zenoh's thread scheduling.
+    The desk (`domain.desk`) holds the batch protocol; this class only carries out the actions it returns.
     """
 
     def __init__(self, settings: ArbiterSettings, session: zenoh.Session) -> None:
@@ -72,7 +86,7 @@ class ArbiterNode:
         # Without a state folder the spool is in memory: acks and resends work, a restart loses what is unacked.
         self._spool = AuditSpool(settings.state_dir / f"{settings.mec_id}-spool.sqlite" if settings.state_dir else None)
         self._shipper: AuditShipper | None = None
-        self.arbiter = Arbiter(
+        self.arbiter = ArbiterService(
             mec_id=settings.mec_id,
             reasoner=make_reasoner(settings),
             limits=settings.limits(),
@@ -82,21 +96,17 @@ class ArbiterNode:
         )
         self._audit_key = self.keys.audit(settings.mec_id)
         self._lock = threading.Lock()  # the status queryable reads the arbiter from a zenoh thread
-        self._inbox: queue.Queue[Any] = queue.Queue()
-        self._backlog: deque[Any] = deque()
-        self._held: dict[str, Held] = {}  # requests of the current run, by request id
-        self._early: dict[str, Held] = {}  # requests of a run whose first tick has not been seen (yet)
-        self._next_expiry_scan_s = 0.0  # monotonic time from which `_expire_held` looks again
-        self._seen_runs: set[str] = set()
-        self._warned_runs: set[str] = set()  # unknown runs whose ticks were reported once
-        self._missed: dict[str, int] = {}  # listed by a tick but absent when the batch was decided -> step
-        self._last_step = 0
-        # First step of the current run this process saw a tick of: requests of earlier steps were sent to a
-        # previous process (or to nobody); a tick listing them is not waited on (they will never come).
-        self._first_step: int | None = None
+        self._inbox: queue.Queue[InboxMessage] = queue.Queue()
+        self._backlog: deque[InboxMessage] = deque()  # what arrived while a batch was being collected
+        self.desk: StepDesk[zenoh.Query] = StepDesk(
+            batch_wait_s=settings.batch_wait_s,
+            unknown_run_wait_s=settings.unknown_run_wait_s,
+            unlisted_timeout_s=settings.unlisted_timeout_s,
+            expiry_scan_interval_s=_POLL_S,
+        )
         self._worker = threading.Thread(target=self._work, name="arbiter-worker")
         # Replays run on their own thread, never on the worker: they read nothing of the live arbiter.
-        self._replays: queue.Queue[Any] = queue.Queue(maxsize=REPLAY_QUEUE)
+        self._replays: queue.Queue[zenoh.Query | Stop] = queue.Queue(maxsize=REPLAY_QUEUE)
         self._replayer = threading.Thread(target=self._replay_work, name="arbiter-replay")
         self._declared: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
@@ -108,12 +118,11 @@ class ArbiterNode:
         entries = self._journal.load()
         for entry in entries:
             try:
-                self.arbiter.apply_entry(entry)
+                self.arbiter.apply(entry)
             except Exception:
-                log.exception("could not apply journal entry %s", entry.get("op"))
+                log.exception("could not apply journal entry %s", type(entry).__name__)
         if self.arbiter.run is not None:
-            self._seen_runs.add(self.arbiter.run.run_id)
-            self._last_step = self.arbiter.last_step
+            self.desk.resume(self.arbiter.run.run_id, self.arbiter.last_step)
             log.info(
                 "recovered run %s: %d active plan(s), audit chain at seq %d (%d journal entries)",
                 self.arbiter.run_id,
@@ -130,7 +139,7 @@ class ArbiterNode:
             self.arbiter.next_seq, self.arbiter.last_hash = spooled[0] + 1, spooled[1]
         self._journal.rewrite(self.arbiter.snapshot_entry())
 
-    def _journal_append(self, entry: dict[str, Any]) -> None:
+    def _journal_append(self, entry: JournalEntry) -> None:
         if self._journal is not None:
             self._journal.append(entry)
 
@@ -186,10 +195,8 @@ class ArbiterNode:
         if self._worker.is_alive():
             self._worker.join(timeout=10.0)
         self._stop_replays()
-        for held in [*self._held.values(), *self._early.values()]:
+        for held in self.desk.close():
             self._answer_error(held, "internal_error", "mec-arbiter is shutting down")
-        self._held.clear()
-        self._early.clear()
         # The worker is done: its last records are spooled and published before the publisher goes.
         if self._shipper is not None:
             self._shipper.close()
@@ -222,19 +229,19 @@ class ArbiterNode:
             log.exception("could not read request on %s", query.key_expr)
             self._reply_error_now(query, "internal_error", f"could not read request: {exc}")
             return
-        self._inbox.put(Held(query, request, time.monotonic()))
+        self._inbox.put(RequestArrived(Held(query, request, time.monotonic())))
 
     def _on_tick(self, tick: Tick, _key: str) -> None:
-        self._inbox.put(tick)
+        self._inbox.put(TickArrived(tick))
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
-            self._inbox.put(_Gone(last_chunk(sample.key_expr)))
+            self._inbox.put(VehicleGone(last_chunk(sample.key_expr)))
 
     def _on_status(self, query: zenoh.Query) -> None:
         # Answered on the worker, after every tick received before it: the counts then include the
         # batch decided on a run's final tick, which the conductor asks about right after publishing it.
-        self._inbox.put(_StatusQuery(query))
+        self._inbox.put(StatusAsked(query))
 
     def _answer_status(self, query: zenoh.Query) -> None:
         try:
@@ -316,27 +323,28 @@ class ArbiterNode:
         finally:
             query.drop()
 
-    # --- worker ----------------------------------------------------------------------------------
+    # --- worker: decode -> desk -> arbiter -> reply ------------------------------------------------
 
     def _work(self) -> None:
         while True:
-            item = self._next(_POLL_S)
-            if item is _STOP:
+            message = self._next(_POLL_S)
+            if isinstance(message, Stop):
                 return
             try:
-                if isinstance(item, Held):
-                    self._accept(item)
-                elif isinstance(item, Tick):
-                    self._handle_tick(item)
-                elif isinstance(item, _StatusQuery):
-                    self._answer_status(item.query)
-                elif isinstance(item, _Gone):
-                    self._drop_vehicle(item.vehicle_id)
-                self._expire_held()
+                match message:
+                    case RequestArrived(held):
+                        self._do(self.desk.receive(held))
+                    case TickArrived(tick):
+                        self._handle_tick(tick)
+                    case StatusAsked(query):
+                        self._answer_status(query)
+                    case VehicleGone(vehicle_id):
+                        self._drop_vehicle(vehicle_id)
+                self._do(self.desk.expire(time.monotonic()))
             except Exception:  # a bug in one step must not stop the arbiter serving the next ones
-                log.exception("worker failed on %s", type(item).__name__)
+                log.exception("worker failed on %s", type(message).__name__)
 
-    def _next(self, timeout_s: float) -> Any:
+    def _next(self, timeout_s: float) -> InboxMessage | None:
         if self._backlog:
             return self._backlog.popleft()
         try:
@@ -344,90 +352,76 @@ class ArbiterNode:
         except queue.Empty:
             return None
 
-    def _accept(self, held: Held) -> None:
-        request = held.request
-        if request.request_id in self._held or request.request_id in self._early:
-            self._answer_error(held, "malformed_request", f"duplicate request id {request.request_id!r}")
-        elif request.run_id == self.arbiter.run_id:
-            if request.request_id in self._missed:
-                step = self._missed.pop(request.request_id)
-                self._reject(held, f"arrived after its batch was decided at step {step}")
+    def _handle_tick(self, tick: Tick) -> None:
+        if tick.run is not None and tick.run.run_id != self.desk.run_id:
+            self._do(self.desk.start_run(tick.run.run_id, tick.step))  # the old run's rejections come first
+            with self._lock:
+                self.arbiter.start_run(tick.run)
+            if self._journal is not None:
+                self._journal.rewrite(self.arbiter.snapshot_entry())
+        with self._lock:
+            current = self.arbiter.on_tick(tick)
+        for action in self.desk.tick(tick, current):
+            if isinstance(action, Collect):
+                self._do(self._collect(action))
             else:
-                self._held[request.request_id] = held
-        elif request.run_id in self._seen_runs:
-            self._answer_error(held, "unknown_run", f"run {request.run_id!r} is over")
-        else:
-            self._early[request.request_id] = held
+                self._do([action])
+
+    def _collect(self, collect: Collect) -> list[Action[zenoh.Query]]:
+        """Wait (bounded) for the listed requests still in flight, taking in requests as they come; then the batch."""
+        deadline = time.monotonic() + collect.wait_s
+        while self.desk.missing(collect) and (remaining := deadline - time.monotonic()) > 0:
+            try:
+                message = self._inbox.get(timeout=remaining)
+            except queue.Empty:
+                break
+            if isinstance(message, RequestArrived):
+                self._do(self.desk.receive(message.held))
+            else:
+                self._backlog.append(message)  # ticks keep their order; they are handled after this batch
+                if isinstance(message, Stop):
+                    break
+        return self.desk.collected(collect)
+
+    def _do(self, actions: list[Action[zenoh.Query]]) -> None:
+        for action in actions:
+            match action:
+                case Decide(decided_step, batch):
+                    self._decide(decided_step, batch)
+                case Reject(held, reason, decided_step):
+                    self._reject(held, reason, decided_step)
+                case Refuse(held, code, message):
+                    self._answer_error(held, code, message)
+                case Report(level, message):
+                    log.log(level, "%s", message)
 
     def _drop_vehicle(self, vehicle_id: str) -> None:
         with self._lock:
             dropped = self.arbiter.drop_vehicle(vehicle_id)
         if dropped:
-            self._journal_append({"op": "drop", "vehicle_id": vehicle_id})
+            self._journal_append(DropEntry(vehicle_id))
             log.info("vehicle %s is gone (liveliness): its active plan was dropped from D", vehicle_id)
 
-    def _handle_tick(self, tick: Tick) -> None:
-        if tick.run is not None and tick.run.run_id != self.arbiter.run_id:
-            self._reject_all_held("the run ended before the request was decided")
-            with self._lock:
-                self.arbiter.start_run(tick.run)
-            if self._journal is not None:
-                self._journal.rewrite(self.arbiter.snapshot_entry())
-            self._seen_runs.add(tick.run.run_id)
-            self._missed.clear()
-            self._first_step = tick.step
-            for request_id in [r for r, h in self._early.items() if h.request.run_id == tick.run.run_id]:
-                self._held[request_id] = self._early.pop(request_id)
-        with self._lock:
-            current = self.arbiter.on_tick(tick)
-        if not current:
-            self._unknown_tick(tick)
-            return
-        if self._first_step is None:
-            self._first_step = tick.step
-        self._last_step = tick.step
-        if tick.requests_closed:
-            self._decide(tick)
-        if tick.final:
-            self._reject_all_held("the run ended (final tick) before the request was listed by a tick")
-
-    def _unknown_tick(self, tick: Tick) -> None:
-        if tick.run_id in self._seen_runs or tick.run_id in self._warned_runs:
-            log.debug("ignoring tick of run %r (not the current run)", tick.run_id)
-            return
-        self._warned_runs.add(tick.run_id)
-        log.warning(
-            "ticks of run %r, whose first tick (with the run's scenario, mode and seed) this arbiter never saw: "
-            "its requests are answered unknown_run",
-            tick.run_id,
-        )
-
-    def _decide(self, tick: Tick) -> None:
-        # Requests of step k are sent after Tick(k): if this process never saw Tick(k), those it lacks went to a
-        # previous process or to nobody (a restart), and waiting for them would only stall the run.
-        wait = self._first_step is not None and self._first_step <= tick.step - 1
-        batch = self._collect(tick.requests_closed, wait)
-        if not batch:
-            return
+    def _decide(self, decided_step: int, batch: tuple[Held[zenoh.Query], ...]) -> None:
         started = time.perf_counter()
         by_id = {h.request.request_id: h for h in batch}
-        outcomes: list[Outcome] = []
+        outcomes: list[Decided] = []
         try:
             # Each decision is answered as soon as it is made (after its D change is journaled); the audit
             # records are sealed and published after the whole batch, off the vehicles' critical path.
-            for outcome in self.arbiter.decide_iter([h.request for h in batch], decided_step=tick.step):
+            for outcome in self.arbiter.decide_iter([h.request for h in batch], decided_step=decided_step):
                 outcomes.append(outcome)
-                self._journal_append(outcome.change)
+                self._journal_append(outcome.entry)
                 held = by_id.pop(outcome.request.request_id)
                 self._reply(held, outcome.decision)
         except Exception as exc:
-            log.exception("deciding the batch of step %d failed", tick.step - 1)
+            log.exception("deciding the batch of step %d failed", decided_step - 1)
             for held in by_id.values():
                 self._answer_error(held, "internal_error", f"arbitration failed: {exc}")
         self._audit(outcomes)
         log.info(
             "step %d: decided %d request(s) in %.2f ms: %s",
-            tick.step - 1,
+            decided_step - 1,
             len(outcomes),
             (time.perf_counter() - started) * 1000.0,
             ", ".join(f"{o.request.vehicle_id}={o.kind}" for o in outcomes),
@@ -435,72 +429,22 @@ class ArbiterNode:
         if self._journal is not None and self._journal.needs_compaction:
             self._journal.rewrite(self.arbiter.snapshot_entry())
 
-    def _collect(self, request_ids: tuple[str, ...], wait: bool = True) -> list[Held]:
-        """The held requests of a closed step, waiting (bounded) for listed ones that are still in flight."""
-        deadline = time.monotonic() + (self.settings.batch_wait_s if wait else 0.0)
-        missing = [r for r in request_ids if r not in self._held]
-        if missing and not wait:
-            log.info(
-                "%d request(s) listed for a step this process did not see open (restart): not waiting for them",
-                len(missing),
-            )
-        while missing and (remaining := deadline - time.monotonic()) > 0:
-            try:
-                item = self._inbox.get(timeout=remaining)
-            except queue.Empty:
-                break
-            if isinstance(item, Held):
-                self._accept(item)
-                missing = [r for r in missing if r not in self._held]
-            else:
-                self._backlog.append(item)  # ticks keep their order; they are handled after this batch
-                if item is _STOP:
-                    break
-        for request_id in missing if wait else ():
-            log.warning(
-                "request %s listed by the tick never arrived within %.1f s", request_id, self.settings.batch_wait_s
-            )
-        for request_id in missing:
-            self._missed[request_id] = self._last_step
-        return [self._held.pop(r) for r in dict.fromkeys(request_ids) if r in self._held]
-
-    def _expire_held(self) -> None:
-        # Looked at every _POLL_S at most: the scan is O(held), and a batch of 200 requests arriving one by
-        # one would otherwise scan 20 000 times; the timeouts are seconds, so 0.1 s late is nothing.
-        now = time.monotonic()
-        if now < self._next_expiry_scan_s:
-            return
-        self._next_expiry_scan_s = now + _POLL_S
-        for request_id, held in list(self._early.items()):
-            if now - held.received_s > self.settings.unknown_run_wait_s:
-                del self._early[request_id]
-                self._answer_error(held, "unknown_run", f"no run {held.request.run_id!r} is known to this arbiter")
-        for request_id, held in list(self._held.items()):
-            if now - held.received_s > self.settings.unlisted_timeout_s:
-                del self._held[request_id]
-                self._reject(held, f"no tick listed the request within {self.settings.unlisted_timeout_s:.1f} s")
-
-    def _reject_all_held(self, reason: str) -> None:
-        for held in list(self._held.values()):
-            self._reject(held, reason)
-        self._held.clear()
-
-    def _reject(self, held: Held, reason: str) -> None:
+    def _reject(self, held: Held[zenoh.Query], reason: str, decided_step: int) -> None:
         with self._lock:
-            outcome = self.arbiter.reject_outcome(held.request, reason, decided_step=self._last_step)
-        self._journal_append(outcome.change)
+            outcome = self.arbiter.reject_outcome(held.request, reason, decided_step=decided_step)
+        self._journal_append(outcome.entry)
         self._reply(held, outcome.decision)
         self._audit([outcome])
 
-    def _reply(self, held: Held, decision: Decision) -> None:
+    def _reply(self, held: Held[zenoh.Query], decision: Decision) -> None:
         try:
-            bus.reply(held.query, decision)
+            bus.reply(held.handle, decision)
         except Exception:
             log.exception("could not reply to %s", held.request.request_id)
         finally:
-            held.query.drop()
+            held.handle.drop()
 
-    def _audit(self, outcomes: list[Outcome]) -> None:
+    def _audit(self, outcomes: list[Decided]) -> None:
         """Seal the outcomes' records in order, journal the chain position, spool (committed), then publish."""
         if not outcomes:
             return
@@ -511,9 +455,9 @@ class ArbiterNode:
         assert self._shipper is not None
         self._shipper.ship([record for record, _ in sealed], [body for _, body in sealed])
 
-    def _answer_error(self, held: Held, code: str, message: str) -> None:
+    def _answer_error(self, held: Held[zenoh.Query], code: str, message: str) -> None:
         log.info("request %s: %s: %s", held.request.request_id, code, message)
-        self._reply_error_now(held.query, code, message)
+        self._reply_error_now(held.handle, code, message)
 
 
 def _env_help() -> str:

@@ -6,7 +6,8 @@ import json
 import logging
 import os
 from pathlib import Path
-from typing import Any
+
+from .journal import ChainEntry, JournalEntry, JournalError, SnapshotEntry, from_json, to_json
 
 log = logging.getLogger(__name__)
 
@@ -14,11 +15,11 @@ COMPACT_AFTER = 5000  # entries; then the journal is rewritten as one snapshot
 
 
 class StateJournal:
-    """`<dir>/<mec_id>-state.jsonl`: one JSON object per line, applied in order by `Arbiter.apply_entry`.
+    """`<dir>/<mec_id>-state.jsonl`: one entry (`mec_arbiter.journal`) per line, applied in order by the service.
 
-    Entries: `snapshot` (everything, written at start, at every run start and on compaction), `decision`
-    (what one decision changed in D, written before the reply leaves the process), `chain` (the audit
-    chain position, written before the batch's records are published), `drop` (a vehicle left).
+    Entries: `SnapshotEntry` (everything, written at start, at every run start and on compaction),
+    `DecisionEntry` (what one decision changed in D, written before the reply leaves the process), `ChainEntry`
+    (the audit chain position, written before the batch's records are published), `DropEntry` (a vehicle left).
     Appends are flushed to the OS (they survive the process being killed); a snapshot is written to a
     temporary file, fsynced and renamed over the journal, so a crash leaves either the old or the new one.
     A torn last line (the process died mid-write) is ignored on load.
@@ -31,37 +32,39 @@ class StateJournal:
         self._file = None
         self._lines = 0
 
-    def load(self) -> list[dict[str, Any]]:
-        """Every readable entry, in order (a pre-journal chain file counts as one `chain` entry)."""
-        entries: list[dict[str, Any]] = []
+    def load(self) -> list[JournalEntry]:
+        """Every readable entry, in order (a pre-journal chain file counts as one `ChainEntry`)."""
+        entries: list[JournalEntry] = []
         if self._legacy.is_file() and not self.path.is_file():
             state = json.loads(self._legacy.read_text(encoding="utf-8"))
-            entries.append({"op": "chain", "next_seq": state["next_seq"], "last_hash": state["last_hash"]})
+            entries.append(ChainEntry(int(state["next_seq"]), str(state["last_hash"])))
         if self.path.is_file():
             with self.path.open(encoding="utf-8") as f:
                 for number, line in enumerate(f, start=1):
                     try:
-                        entries.append(json.loads(line))
+                        entries.append(from_json(json.loads(line)))
                     except json.JSONDecodeError:
                         log.warning("%s:%d: unreadable journal line ignored (torn write?)", self.path, number)
+                    except JournalError as exc:
+                        log.warning("%s:%d: journal line ignored: %s", self.path, number, exc)
         return entries
 
-    def rewrite(self, snapshot: dict[str, Any]) -> None:
+    def rewrite(self, snapshot: SnapshotEntry) -> None:
         """Replace the journal by one snapshot entry (atomically)."""
         self.close()
         tmp = self.path.with_suffix(".tmp")
         with tmp.open("w", encoding="utf-8") as f:
-            f.write(json.dumps(snapshot, separators=(",", ":")) + "\n")
+            f.write(json.dumps(to_json(snapshot), separators=(",", ":")) + "\n")
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
         self._lines = 1
 
-    def append(self, entry: dict[str, Any]) -> None:
+    def append(self, entry: JournalEntry) -> None:
         """Append one entry and flush it to the OS."""
         if self._file is None:
             self._file = self.path.open("a", encoding="utf-8")
-        self._file.write(json.dumps(entry, separators=(",", ":")) + "\n")
+        self._file.write(json.dumps(to_json(entry), separators=(",", ":")) + "\n")
         self._file.flush()
         self._lines += 1
 

@@ -1,8 +1,10 @@
-"""Pure arbitration core of the MEC (no Zenoh): occupancy, validator, priority, revision, latency, D, arbiter."""
+"""Pure arbitration core of the MEC (no I/O): the step desk, D, occupancy, validator, revision, latency, arbiter."""
 
-from .arbiter import VALIDATOR_SUFFIX, Arbiter, Arbitration, NoRunError, Outcome, arbitrate
+from .active_plans import ActivePlans, Rejection
+from .arbiter import Arbiter, NoRunError, Outcome
+from .arbitration import ARBITER_REASONER, VALIDATOR_SUFFIX, Arbitration, arbitrate
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
-from .database import ActivePlanDB, Rejection
+from .desk import StepDesk
 from .latency import LatencyDraw, LatencyModel, LatencyParams, effective_step
 from .occupancy import (
     ACCEL_LIMIT_MPS2,

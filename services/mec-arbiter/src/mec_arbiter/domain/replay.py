@@ -4,26 +4,23 @@ from __future__ import annotations
 
 from dataclasses import asdict
 from types import MappingProxyType
-from typing import Any
 
 from mindcavs_proto import (
-    AckDecision,
     AuditRecord,
     Decision,
     IntentRequest,
-    NackDecision,
-    PlanDecision,
     ReplayContext,
     RoadSpec,
     ValidatorVerdict,
+    make_decision,
 )
 
+from .arbitration import ARBITER_REASONER, arbitrate
 from .context import ArbiterLimits, ArbitrationContext
 from .latency import LatencyDraw, LatencyParams, effective_step
 from .reasoner import Reasoner, RulesReasoner
 from .revision import MAX_CANDIDATES
 
-ARBITER_REASONER = "arbiter"  # decisions the node made itself (late, unlisted, run over): no arbitration ran
 MAX_CANDIDATES_KEY = "max_candidates"  # the rules reasoner's search bound, carried in ReplayContext.limits
 
 
@@ -72,8 +69,6 @@ def redecide(record: AuditRecord, replay: ReplayContext | None = None, reasoner:
     is replayed from its recorded output by the caller: see `mec_arbiter.replay`). A decision the node made
     itself (`reasoner == "arbiter"`: late or unlisted request, run over) is reproduced as that NACK.
     """
-    from .arbiter import arbitrate  # the arbiter module imports this one
-
     replay = replay if replay is not None else record.replay
     request = request_of(record, replay)
     if replay is not None:
@@ -109,11 +104,11 @@ def redecide(record: AuditRecord, replay: ReplayContext | None = None, reasoner:
         revision_effective_step=plan_eff,
         allow_revision=allow_revision,
     )
-    outcome = arbitrate(request, context, limits, reasoner or default_reasoner(replay))
-    kind = outcome.kind
-    return decision_of(
-        kind,
-        outcome.plan,
+    arbitration = arbitrate(request, context, limits, reasoner or default_reasoner(replay))
+    kind = arbitration.kind
+    return make_decision(
+        kind=kind,
+        approved_plan=arbitration.plan,
         request_id=record.request_id,
         run_id=record.run_id,
         vehicle_id=record.vehicle_id,
@@ -121,9 +116,9 @@ def redecide(record: AuditRecord, replay: ReplayContext | None = None, reasoner:
         decided_step=decided_step,
         effective_step=effective_step(decided_step, draw.latency_s(kind), dt_s, request.step),
         modelled_latency_s=draw.latency_s(kind),
-        rationale=outcome.rationale,
-        reasoner=outcome.reasoner or record.reasoner,
-        verdict=outcome.verdict,
+        rationale=arbitration.rationale,
+        reasoner=arbitration.reasoner or record.reasoner,
+        verdict=arbitration.verdict,
     )
 
 
@@ -131,9 +126,8 @@ def _node_nack(record: AuditRecord, decided_step: int, params: LatencyParams, dt
     # The node NACKs such requests at the nominal NACK latency without a draw; the reason is the record's own.
     latency_s = params.nack_s
     reasons = record.verdict.reasons or (record.rationale,)
-    return decision_of(
-        "NACK",
-        None,
+    return make_decision(
+        kind="NACK",
         request_id=record.request_id,
         run_id=record.run_id,
         vehicle_id=record.vehicle_id,
@@ -145,12 +139,3 @@ def _node_nack(record: AuditRecord, decided_step: int, params: LatencyParams, dt
         reasoner=ARBITER_REASONER,
         verdict=ValidatorVerdict(ok=False, reasons=(reasons[0],)),
     )
-
-
-def decision_of(kind: str, plan: Any, **fields: Any) -> Decision:
-    """The wire Decision of a kind (ACK/PLAN carry `plan`)."""
-    if kind == "ACK":
-        return AckDecision(approved_plan=plan, **fields)
-    if kind == "PLAN":
-        return PlanDecision(approved_plan=plan, **fields)
-    return NackDecision(**fields)

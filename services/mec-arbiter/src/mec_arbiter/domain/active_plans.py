@@ -1,4 +1,4 @@
-"""The MEC's database D of active approved plans, plus the metadata of rejected requests (Alg. 1)."""
+"""D, the MEC's in-memory table of active approved plans (one per vehicle) and of rejected requests (Alg. 1)."""
 
 from __future__ import annotations
 
@@ -25,8 +25,8 @@ class Rejection:
     reason: str
 
 
-class ActivePlanDB:
-    """In-memory D: at most one active plan per vehicle, dropped once past its end step."""
+class ActivePlans:
+    """D: at most one active plan per vehicle, dropped once past its end step."""
 
     def __init__(self, dt_s: float = 0.1) -> None:
         self.dt_s = dt_s

@@ -1,0 +1,269 @@
+"""The arbiter's service layer: times the core's decisions, seals the audit chain, writes and applies the journal."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+
+from mindcavs_proto import (
+    GENESIS_HASH,
+    ActivePlan,
+    ArbiterStatus,
+    AuditRecord,
+    CanonicalFragments,
+    Decision,
+    DecisionKind,
+    IntentRequest,
+    RunInfo,
+    Tick,
+    seal_encoded,
+)
+
+from .domain import ActivePlans, Arbiter, ArbiterLimits, ArbitrationContext, LatencyParams, Outcome, Reasoner
+from .journal import ChainEntry, DecisionEntry, DropEntry, JournalEntry, PlanInD, SnapshotEntry
+
+SNAPSHOT_REJECTIONS = 100  # the latest rejections a snapshot keeps (D's memory of them is informative only)
+
+
+@dataclass(frozen=True)
+class Decided:
+    """A core outcome with its timing: what the node replies, journals, then seals into an audit record."""
+
+    outcome: Outcome
+    arbitration_ms: float  # wall time the core took for it
+    wall_time_unix_s: float  # when it was made
+
+    @property
+    def request(self) -> IntentRequest:
+        return self.outcome.request
+
+    @property
+    def decision(self) -> Decision:
+        return self.outcome.decision
+
+    @property
+    def kind(self) -> DecisionKind:
+        return self.outcome.kind
+
+    @property
+    def entry(self) -> DecisionEntry:
+        """The journal entry of what it changed in D."""
+        o = self.outcome
+        changed = o.committed is not None or o.rejection is not None
+        return DecisionEntry(
+            kind=o.kind,
+            run_id=o.request.run_id,
+            draws=o.draws,
+            vehicle_id=o.request.vehicle_id if changed else None,
+            active=o.committed,
+            end_step=o.end_step,
+            rejection=o.rejection,
+        )
+
+
+class ArbiterService:
+    """One MEC's arbiter as the node uses it: the decision core (`core`) plus timing, the audit chain and the journal.
+
+    The audit sequence number and hash chain run for the lifetime of the MEC (across runs and, with the node's
+    journal, restarts). Not thread-safe: the node drives it from a single worker thread.
+    """
+
+    def __init__(
+        self,
+        mec_id: str,
+        reasoner: Reasoner,
+        limits: ArbiterLimits,
+        config_version: str,
+        latency: LatencyParams | None = None,
+        *,
+        d_safe_from_scenario: bool = False,
+        wall_clock: Callable[[], float] = time.time,
+        keep_replay: bool = True,
+    ) -> None:
+        self.core = Arbiter(
+            mec_id, reasoner, limits, latency, d_safe_from_scenario=d_safe_from_scenario, keep_replay=keep_replay
+        )
+        self.mec_id = mec_id
+        self.config_version = config_version
+        self._wall_clock = wall_clock
+        self.next_seq = 0
+        self.last_hash = GENESIS_HASH
+        # canonical JSON of the plans and BSMs that consecutive audit records share (same bytes, made once)
+        self._fragments = CanonicalFragments()
+
+    # --- the core, as the node and the tests reach it ----------------------------------------------
+
+    @property
+    def reasoner(self) -> Reasoner:
+        return self.core.reasoner
+
+    @property
+    def run(self) -> RunInfo | None:
+        return self.core.run
+
+    @property
+    def run_id(self) -> str | None:
+        return self.core.run_id
+
+    @property
+    def db(self) -> ActivePlans:
+        return self.core.db
+
+    @property
+    def limits(self) -> ArbiterLimits:
+        return self.core.limits
+
+    @property
+    def last_step(self) -> int:
+        return self.core.last_step
+
+    def start_run(self, run_info: RunInfo) -> None:
+        self.core.start_run(run_info)
+
+    def on_tick(self, tick: Tick) -> bool:
+        return self.core.on_tick(tick)
+
+    def drop_vehicle(self, vehicle_id: str) -> bool:
+        return self.core.drop_vehicle(vehicle_id)
+
+    def restore(self, active: ActivePlan, end_step: int) -> None:
+        """Seed D with an approved plan (see `Arbiter.restore`)."""
+        self.core.restore(active, end_step)
+
+    def order(self, requests: Iterable[IntentRequest], decided_step: int) -> list[IntentRequest]:
+        return self.core.order(requests, decided_step)
+
+    def context(
+        self, decided_step: int, ack_effective_step: int, revision_effective_step: int | None = None
+    ) -> ArbitrationContext:
+        return self.core.context(decided_step, ack_effective_step, revision_effective_step)
+
+    def status(self, run_id: str | None = None) -> ArbiterStatus:
+        return self.core.status(run_id)
+
+    # --- deciding, timed ---------------------------------------------------------------------------
+
+    def decide_iter(self, requests: Iterable[IntentRequest], decided_step: int) -> Iterator[Decided]:
+        """The core's decisions of one step, one at a time, timed (seal each, in order, with `seal`)."""
+        decisions = self.core.decide_iter(requests, decided_step)
+        while True:
+            started = time.perf_counter()
+            outcome = next(decisions, None)
+            if outcome is None:
+                return
+            yield self._timed(outcome, started)
+
+    def decide_batch(self, requests: Iterable[IntentRequest], decided_step: int) -> list[tuple[Decision, AuditRecord]]:
+        """Decide the requests of one step in order, each with its sealed audit record."""
+        return [(d.decision, self.seal(d)) for d in self.decide_iter(requests, decided_step)]
+
+    def reject_outcome(self, request: IntentRequest, reason: str, decided_step: int) -> Decided:
+        """NACK a request outside the normal batch path (see `Arbiter.reject`), timed, not sealed."""
+        started = time.perf_counter()
+        return self._timed(self.core.reject(request, reason, decided_step), started)
+
+    def reject(self, request: IntentRequest, reason: str, decided_step: int) -> tuple[Decision, AuditRecord]:
+        """`reject_outcome`, with its sealed record."""
+        decided = self.reject_outcome(request, reason, decided_step)
+        return decided.decision, self.seal(decided)
+
+    def _timed(self, outcome: Outcome, started: float) -> Decided:
+        return Decided(outcome, (time.perf_counter() - started) * 1000.0, self._wall_clock())
+
+    # --- sealing -----------------------------------------------------------------------------------
+
+    def seal(self, decided: Decided) -> AuditRecord:
+        """The decision's audit record, next in the hash chain (call in decision order)."""
+        return self.seal_encoded(decided)[0]
+
+    def seal_encoded(self, decided: Decided) -> tuple[AuditRecord, bytes]:
+        """`seal`, with the record's stored form (sorted-key JSON, hash included) made from the same pieces."""
+        outcome = decided.outcome
+        request, decision = outcome.request, outcome.decision
+        seq = self.next_seq
+        record, body = seal_encoded(
+            AuditRecord(
+                record_id=f"{self.mec_id}:{seq}",
+                mec_id=self.mec_id,
+                seq=seq,
+                run_id=request.run_id,
+                request_id=request.request_id,
+                vehicle_id=request.vehicle_id,
+                kind=decision.kind,
+                step=decision.decided_step,
+                sim_time_s=round(decision.decided_step * self.core.dt_s, 9),
+                effective_step=decision.effective_step,
+                wall_time_unix_s=decided.wall_time_unix_s,
+                arbitration_latency_ms=decided.arbitration_ms,
+                reasoner=decision.reasoner,
+                config_version=self.config_version,
+                intent=request.intent,
+                plan=request.plan,
+                approved_plan=decision.approved_plan,
+                observation=request.observation,
+                rationale=decision.rationale,
+                verdict=decision.verdict,
+                context=outcome.context_plans,
+                replay=outcome.replay,
+                prev_hash=self.last_hash,
+            ),
+            self._fragments,
+        )
+        self.next_seq = seq + 1
+        self.last_hash = record.hash
+        return record, body
+
+    # --- the journal -------------------------------------------------------------------------------
+
+    def chain_entry(self) -> ChainEntry:
+        return ChainEntry(self.next_seq, self.last_hash)
+
+    def snapshot_entry(self) -> SnapshotEntry:
+        """Everything needed to resume: chain, run, D (with end steps), rejections, counts, latency draws."""
+        core = self.core
+        if core.run is None:
+            return SnapshotEntry(self.next_seq, self.last_hash, draws=core.draws, last_step=core.last_step)
+        ends = core.db.end_steps_by_vehicle()
+        plans = tuple(PlanInD(p, ends[p.vehicle_id]) for p in core.db.snapshot())
+        return SnapshotEntry(
+            next_seq=self.next_seq,
+            last_hash=self.last_hash,
+            run=core.run,
+            plans=plans,
+            rejections=core.db.rejections[-SNAPSHOT_REJECTIONS:],
+            counts={rid: dict(c) for rid, c in core.counts.items()},
+            draws=core.draws,
+            last_step=core.last_step,
+        )
+
+    def apply(self, entry: JournalEntry) -> None:
+        """Replay one journal entry onto this arbiter (a restart rebuilds D, counts, chain and latency stream)."""
+        core = self.core
+        match entry:
+            case ChainEntry(next_seq, last_hash):
+                self.next_seq, self.last_hash = next_seq, last_hash
+            case SnapshotEntry():
+                self.next_seq, self.last_hash = entry.next_seq, entry.last_hash
+                if entry.run is not None:
+                    core.start_run(entry.run)
+                    for plan in entry.plans:
+                        core.restore(plan.active, plan.end_step)
+                    for rejection in entry.rejections:
+                        core.restore_rejection(rejection)
+                    core.counts = {rid: Counter(c) for rid, c in entry.counts.items()}
+                    core.skip_draws(entry.draws)
+                    core.last_step = entry.last_step
+            case DecisionEntry():
+                if core.run is None or entry.run_id != core.run.run_id:
+                    return
+                core.counts.setdefault(core.run.run_id, Counter())[entry.kind] += 1
+                if entry.active is not None and entry.end_step is not None:
+                    core.restore(entry.active, entry.end_step)
+                if entry.rejection is not None:
+                    core.restore_rejection(entry.rejection)
+                if entry.draws is not None:
+                    core.skip_draws(entry.draws)
+            case DropEntry(vehicle_id):
+                core.drop_vehicle(vehicle_id)
