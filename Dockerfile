@@ -1,5 +1,5 @@
 # One image for every MIND-CAVs service; compose picks the service by its command
-# (cloud-audit, mec-arbiter, vehicle-agent, sim-conductor, mindcavs, rerun). Build: docker compose build.
+# (cloud-audit, mec-arbiter, vehicle-agent, sim-conductor, rerun-bridge, mindcavs, rerun). Build: docker compose build.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -25,17 +25,20 @@ COPY services/sim-conductor/pyproject.toml services/sim-conductor/
 COPY services/vehicle-agent/pyproject.toml services/vehicle-agent/
 COPY services/mec-arbiter/pyproject.toml services/mec-arbiter/
 COPY services/cloud-audit/pyproject.toml services/cloud-audit/
+COPY services/rerun-bridge/pyproject.toml services/rerun-bridge/
 RUN mkdir -p src proto/src services/sim-conductor/src services/vehicle-agent/src services/mec-arbiter/src \
-        services/cloud-audit/src \
+        services/cloud-audit/src services/rerun-bridge/src \
     && pip install --extra-index-url "$TORCH_INDEX_URL" -c constraints.txt \
-        ./proto ./services/sim-conductor ./services/vehicle-agent ./services/mec-arbiter ./services/cloud-audit .
+        ./proto ./services/sim-conductor ./services/vehicle-agent ./services/mec-arbiter ./services/cloud-audit \
+        ./services/rerun-bridge .
 
 # 2. The packages' code (fast: no dependency is resolved again).
 COPY proto/ proto/
 COPY services/ services/
 COPY src/ src/
 RUN pip install --no-deps --force-reinstall \
-        ./proto ./services/sim-conductor ./services/vehicle-agent ./services/mec-arbiter ./services/cloud-audit . \
+        ./proto ./services/sim-conductor ./services/vehicle-agent ./services/mec-arbiter ./services/cloud-audit \
+        ./services/rerun-bridge . \
     && rm -rf /opt/mindcavs/*
 
 USER mindcavs

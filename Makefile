@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-PACKAGES := -e ./proto -e ./services/sim-conductor -e ./services/vehicle-agent -e ./services/mec-arbiter -e ./services/cloud-audit -e '.[test]'
+PACKAGES := -e ./proto -e ./services/sim-conductor -e ./services/vehicle-agent -e ./services/mec-arbiter -e ./services/cloud-audit -e ./services/rerun-bridge -e '.[test]'
 
 SCENARIO ?= S2
 MODE ?= mind

@@ -56,7 +56,7 @@ def run(
     except ScenarioError as exc:
         _fail(str(exc))
     if rerun != "off":
-        from .rerun_bridge.node import SinkSpec  # does not import rerun itself
+        from rerun_bridge.sink import SinkSpec  # the bridge's public setting parser; does not import rerun
 
         try:
             SinkSpec.parse(rerun)

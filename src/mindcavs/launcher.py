@@ -22,7 +22,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from .stackspec import SERVICE_PREFIXES, Experiment, build_stack, free_port, local_site  # noqa: F401 (re-exported)
-from .supervisor import ServiceSpec, Supervisor, python_module
+from .supervisor import ServiceSpec, Supervisor
 
 log = logging.getLogger("mindcavs")
 BUILT_MODES = ("ia", "fcfs", "marl", "mind")
@@ -59,17 +59,8 @@ def plan_launch(
     tokens = [f"{api_token}:admin"] * bool(api_token) + [f"{read_token}:read"] * bool(read_token)
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
                       api_tokens=",".join(tokens))
-    stack = build_stack(experiments, site, region=region, resume=resume)
+    stack = build_stack(experiments, site, region=region, resume=resume, rerun=rerun)
     services, waits = stack.process_specs(), stack.waits_for
-    if rerun != "off":
-        bridge = ServiceSpec(
-            "rerun-bridge",
-            python_module("mindcavs.rerun_bridge", "--connect", site.endpoint, "--region", stack.region,
-                          "--out-dir", str(out_dir.resolve()), "--rerun", rerun),
-            restart=True,
-        )
-        services = (services[0], bridge, *services[1:])  # right after the router, before everything it records
-        waits = (*waits, ("rerun-bridge", "main"))
     return LaunchPlan(site.endpoint, site.api_url, api_token, stack.region, services, stack.conductor_specs(), waits)
 
 

@@ -55,8 +55,10 @@ SERVICE_TYPES: dict[str, ServiceType] = {
                     "AGENT_"),
         ServiceType("sim-conductor", "sim_conductor", "sim-conductor", "sim_conductor.settings:ConductorSettings",
                     "CONDUCTOR_"),
+        ServiceType("rerun-bridge", "rerun_bridge", "rerun-bridge", "rerun_bridge.settings:BridgeSettings", "BRIDGE_"),
     )
 }
+BRIDGE_INSTANCE = "main"  # liveliness instance of the rerun bridge
 SERVICE_PREFIXES = {name: t.env_prefix for name, t in SERVICE_TYPES.items()}
 
 # Setting fields whose values depend on where the stack runs; all other settings are identical everywhere.
@@ -214,13 +216,27 @@ def _zenoh_env(kind: ServiceType, site: Site, region: str) -> dict[str, str]:
 
 def build_stack(
     experiments: Sequence[ExperimentLike], site: Site, *, region: str = REGION, resume: bool = False,
+    rerun: str = "off",
 ) -> Stack:
-    """The processes of one launch and the environment of each: shared services once, one conductor per experiment."""
-    audit, arbiter, agent, conductor = (SERVICE_TYPES[n] for n in
-                                        ("cloud-audit", "mec-arbiter", "vehicle-agent", "sim-conductor"))
+    """The processes of one launch and the environment of each: shared services once, one conductor per experiment.
+
+    `rerun` other than "off" (save | spawn | connect=HOST:PORT) adds the Rerun bridge right after the router,
+    before everything it records: an observer on the wire that `mindcavs run` starts and compose does not.
+    """
+    audit, arbiter, agent, conductor, bridge = (SERVICE_TYPES[n] for n in
+                                                ("cloud-audit", "mec-arbiter", "vehicle-agent", "sim-conductor",
+                                                 "rerun-bridge"))
     router = StackService("router", "zenoh", "mindcavs.router", ("--listen", site.endpoint))
+    observers = [] if rerun == "off" else [
+        StackService(
+            "rerun-bridge", "rerun-bridge", bridge.module, type=bridge, restart=True,
+            env={**_zenoh_env(bridge, site, region), "BRIDGE_OUT_DIR": site.out_dir, "BRIDGE_RERUN": rerun},
+            liveliness=("rerun-bridge", BRIDGE_INSTANCE), needs=("router",),
+        )
+    ]
     services = [
         router,
+        *observers,
         StackService(
             "cloud-audit", "cloud-audit", audit.module, type=audit, restart=True,
             env={**_zenoh_env(audit, site, region), "AUDIT_DATABASE_URL": site.database_url,

@@ -17,7 +17,7 @@ def export_rrd(
     out: Annotated[Path, typer.Option(help="recording file to write (.rrd); overwritten")],
 ) -> None:
     """Rebuild RUN_ID's recording (road, decisions, plans, vehicles) from the audit store into OUT."""
-    from mindcavs.rerun_bridge.export import ExportError, export_run  # rerun is heavy: import on use
+    from rerun_bridge.export import ExportError, export_run  # rerun is heavy: import on use
 
     try:
         result = export_run(db, run_id, out)

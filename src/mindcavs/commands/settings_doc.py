@@ -95,7 +95,8 @@ def render() -> str:
                                  database_url="sqlite:///<out>/audit.sqlite", api_host="127.0.0.1",
                                  api_port="<free port>", state_dir="<out>/arbiter-state")
     experiment = stackspec.Experiment("S2", load_scenario("S2"), "mind", 1, 0)
-    local = _env_by_service(stackspec.build_stack([experiment], placeholder))
+    # The bridge runs with `mindcavs run --rerun save|spawn|connect=...` only; compose has no bridge.
+    local = _env_by_service(stackspec.build_stack([experiment], placeholder, rerun="save"))
     compose = _env_by_service(stackspec.build_stack([experiment], stackspec.COMPOSE_SITE))
     for service, kind in stackspec.SERVICE_TYPES.items():
         model = load_model(kind.settings_model)
@@ -103,9 +104,15 @@ def render() -> str:
                 f"Prefix `{kind.env_prefix}`; model `{kind.settings_model.replace(':', '.')}`; "
                 f"runs as `{kind.script}` or `python -m {kind.module}`.", ""]
         out += _table(("Variable", "Type", "Default", "Meaning"), model_rows(model))
+        launched = local[service]
+        if service not in compose:
+            out += ["", "Set by `mindcavs run --rerun save` (and spawn / connect=...); compose does not run it:", ""]
+            out += _table(("Variable", "mindcavs run"), [(f"`{k}`", _values(v)) for k, v in launched.items()])
+            out.append("")
+            continue
         out += ["", f"Set by `mindcavs run` and by compose (for `{experiment.scenario_ref}`, "
                     f"`{experiment.mode}`; other values pass through unchanged):", ""]
-        launched, composed = local[service], compose[service]
+        composed = compose[service]
         out += _table(("Variable", "mindcavs run", "compose.yaml"),
                       [(f"`{k}`", _values(launched[k]), _values(composed[k])) for k in launched])
         out.append("")

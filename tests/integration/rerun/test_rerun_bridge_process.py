@@ -1,4 +1,4 @@
-"""`python -m mindcavs.rerun_bridge` as a real subprocess on a real router: a published run becomes a recording.
+"""`python -m rerun_bridge` as a real subprocess on a real router: a published run becomes a recording.
 
 The test publishes a small synthetic run itself (Tick with RunInfo(S1) at step 0, ticks with BSMs,
 Controls, one IntentRequest, two AuditRecords, the final tick), stops the bridge with SIGTERM and reads
@@ -18,10 +18,9 @@ from pathlib import Path
 
 import pytest
 from mindcavs_proto import AuditRecord, Control, IntentRequest, Keys, RunManifest, RunResult, Tick, bus
-
-from mindcavs.rerun_bridge.node import READY_LINE, RECORDING_FILE
-from mindcavs.rerun_bridge.readback import summarize
-from mindcavs.rerun_bridge.synthetic import synthetic_run
+from rerun_bridge.node import READY_LINE, RECORDING_FILE
+from rerun_bridge.readback import summarize
+from rerun_bridge.synthetic import synthetic_run
 
 WAIT_S = 60.0  # guard against a hung bridge, not a timing assertion
 
@@ -29,12 +28,14 @@ WAIT_S = 60.0  # guard against a hung bridge, not a timing assertion
 class BridgeProcess:
     """The bridge subprocess with its output collected line by line on a thread."""
 
-    def __init__(self, endpoint: str, region: str, out_dir: Path, *extra: str) -> None:
-        # Later options win: a test may pass its own --rerun.
+    def __init__(self, endpoint: str, region: str, out_dir: Path, **settings: str) -> None:
+        # A test's own settings (BRIDGE_<NAME>) win over these.
+        env = {"BRIDGE_ZENOH_CONNECT": endpoint, "BRIDGE_REGION": region, "BRIDGE_OUT_DIR": str(out_dir),
+               "BRIDGE_RERUN": "save", "BRIDGE_LOG_LEVEL": "DEBUG",
+               **{f"BRIDGE_{name.upper()}": value for name, value in settings.items()}}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "mindcavs.rerun_bridge", "--connect", endpoint, "--region", region,
-             "--out-dir", str(out_dir), "--rerun", "save", "--log-level", "DEBUG", *extra],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            [sys.executable, "-m", "rerun_bridge"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1", **env},
         )
         self.lines: queue.Queue[str | None] = queue.Queue()
         self.output: list[str] = []
@@ -81,8 +82,8 @@ class BridgeProcess:
 def bridge_process(zenoh_endpoint, zenoh_settings, tmp_path):
     started: list[BridgeProcess] = []
 
-    def _start(*extra: str) -> BridgeProcess:
-        bp = BridgeProcess(zenoh_endpoint, zenoh_settings.region, tmp_path / "out", *extra)
+    def _start(**settings: str) -> BridgeProcess:
+        bp = BridgeProcess(zenoh_endpoint, zenoh_settings.region, tmp_path / "out", **settings)
         started.append(bp)
         bp.wait_for(READY_LINE)
         return bp
@@ -162,7 +163,7 @@ def test_sigterm_mid_run_leaves_a_readable_recording(bridge_process, zenoh_sessi
 
 def test_the_bridge_announces_itself_and_closes_a_run_on_its_result(bridge_process, zenoh_session, zenoh_settings,
                                                                    tmp_path):
-    bridge = bridge_process("--linger-s", "600")
+    bridge = bridge_process(linger_s="600")
     keys = Keys(zenoh_settings.region)
     token = keys.alive("rerun-bridge", "main")
     deadline = time.monotonic() + WAIT_S  # the launcher polls for the token the same way
@@ -206,7 +207,7 @@ def test_connect_streams_the_same_recording_to_a_running_viewer(bridge_process, 
     viewer = subprocess.Popen([_rerun_binary(), "--port", str(port), "--save", str(streamed)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        bridge = bridge_process("--rerun", f"connect=127.0.0.1:{port}")
+        bridge = bridge_process(rerun=f"connect=127.0.0.1:{port}")
         keys = Keys(zenoh_settings.region)
         run = synthetic_run(40)
         publishers = {k: zenoh_session.declare_publisher(k) for k in {_key_for(keys, m) for m in run.in_order()}}

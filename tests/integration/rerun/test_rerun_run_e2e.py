@@ -1,7 +1,5 @@
 """`mindcavs run --rerun save|off` end to end: every run leaves a recording that tells its story, and recording
 never changes the simulation (telemetry.jsonl is byte-identical with and without it).
-
-Skipped until the launcher has the `--rerun` option (checked with `mindcavs run --help`).
 """
 
 from __future__ import annotations
@@ -14,10 +12,9 @@ from pathlib import Path
 
 import pytest
 from mindcavs_proto import load_scenario, run_id
+from rerun_bridge.node import RECORDING_FILE
+from rerun_bridge.readback import summarize
 from sqlalchemy import create_engine, text
-
-from mindcavs.rerun_bridge.node import RECORDING_FILE
-from mindcavs.rerun_bridge.readback import summarize
 
 MINDCAVS = str(Path(sys.executable).with_name("mindcavs"))
 
@@ -27,18 +24,7 @@ def run_mindcavs(*args: str, timeout_s: float = 300) -> subprocess.CompletedProc
     return subprocess.run([MINDCAVS, *args], capture_output=True, text=True, timeout=timeout_s, env=env)
 
 
-def _launcher_has_rerun_option() -> bool:
-    try:
-        help_text = run_mindcavs("run", "--help", timeout_s=60).stdout
-    except (OSError, subprocess.SubprocessError):
-        return False
-    return "--rerun" in help_text
-
-
-pytestmark = [
-    pytest.mark.e2e,
-    pytest.mark.skipif(not _launcher_has_rerun_option(), reason="`mindcavs run` has no --rerun option yet"),
-]
+pytestmark = pytest.mark.e2e
 
 
 def audit_record_count(db_path: Path, rid: str) -> int:

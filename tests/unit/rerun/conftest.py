@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from mindcavs.rerun_bridge.node import Bridge, SinkSpec
-from mindcavs.rerun_bridge.synthetic import SyntheticRun, synthetic_run
+from rerun_bridge.node import Bridge
+from rerun_bridge.sink import SinkSpec
+from rerun_bridge.synthetic import SyntheticRun, synthetic_run
 
 
 class FakeClock:

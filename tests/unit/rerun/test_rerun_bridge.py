@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 from mindcavs_proto import AuditRecord, RunResult, ValidatorVerdict, load_scenario, seal
-
-from mindcavs.rerun_bridge.node import EARLY_KEEP_S, RECORDING_FILE
-from mindcavs.rerun_bridge.readback import component_steps, summarize
-from mindcavs.rerun_bridge.synthetic import synthetic_run
+from rerun_bridge.node import EARLY_KEEP_S, RECORDING_FILE
+from rerun_bridge.readback import component_steps, summarize
+from rerun_bridge.synthetic import synthetic_run
 
 
 def _result(run_id: str, steps: int) -> RunResult:

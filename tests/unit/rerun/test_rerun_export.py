@@ -8,13 +8,13 @@ from pathlib import Path
 import pytest
 import typer
 from mindcavs_proto import RunManifest, TelemetryFrame, VehicleTelemetry
+from rerun_bridge.export import ExportError, export_run
+from rerun_bridge.readback import component_steps, summarize
+from rerun_bridge.synthetic import SyntheticRun
 from sqlalchemy import Column, Float, Integer, MetaData, Table, Text, create_engine, insert
 from typer.testing import CliRunner
 
 from mindcavs.commands import rerun_cmds
-from mindcavs.rerun_bridge.export import ExportError, export_run
-from mindcavs.rerun_bridge.readback import component_steps, summarize
-from mindcavs.rerun_bridge.synthetic import SyntheticRun
 
 
 def manifest_of(run: SyntheticRun) -> RunManifest:

@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 from mindcavs_proto import LANE_CHANGE_S, MAX_ACCEL_MPS2, Plan, PlanPrimitive, load_scenario
-
-from mindcavs.rerun_bridge.geometry import (
+from rerun_bridge.geometry import (
     dashed,
     lane_center_y,
     min_pair_distance,

@@ -1,6 +1,6 @@
 """Developer tool: a PNG of a recording in Rerun's web viewer, rendered by headless Chromium (docs/img/rerun.png).
 
-`python -m mindcavs.rerun_bridge.screenshot RECORDING.rrd OUT.png` starts `rerun RECORDING --web-viewer` on free
+`python -m rerun_bridge.screenshot RECORDING.rrd OUT.png` starts `rerun RECORDING --web-viewer` on free
 ports, opens the viewer in headless Chromium (software WebGL), waits until the viewer has drawn, and
 captures the page through the DevTools protocol over a pipe (no third-party client needed). Every
 process it starts is stopped before it returns.
@@ -25,7 +25,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-log = logging.getLogger("mindcavs.rerun_bridge.screenshot")
+log = logging.getLogger("rerun_bridge.screenshot")
 
 
 def _free_port() -> int:
@@ -200,7 +200,7 @@ def screenshot(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mindcavs.rerun_bridge.screenshot", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m rerun_bridge.screenshot", description=__doc__)
     parser.add_argument("recording", type=Path)
     parser.add_argument("out", type=Path)
     parser.add_argument("--width", type=int, default=1600)

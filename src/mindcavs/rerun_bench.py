@@ -1,4 +1,4 @@
-"""Benchmark of the recording cost; prints JSON (`python -m mindcavs.rerun_bridge.bench`).
+"""Benchmark of the recording cost; prints JSON (`python -m mindcavs.rerun_bench`).
 
 Two measurements:
 
@@ -16,7 +16,6 @@ Two measurements:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import io
 import json
 import os
@@ -32,9 +31,9 @@ from typing import Any
 
 from mindcavs_proto import AuditRecord, Control, IntentRequest, Keys, Tick, bus, load_scenario
 from mindcavs_proto.settings import ZenohSettings
-
-from .node import READY_LINE, RECORDING_FILE, Bridge, SinkSpec
-from .synthetic import synthetic_run
+from rerun_bridge.node import READY_LINE, RECORDING_FILE, Bridge
+from rerun_bridge.sink import SinkSpec
+from rerun_bridge.synthetic import synthetic_run
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -84,7 +83,7 @@ def _key(keys: Keys, message: Any) -> str:
 
 def bench_in_process(steps: int) -> dict[str, Any]:
     """CPU time of the shared content logger alone for a synthetic run of `steps` ticks."""
-    from .node import warm_up
+    from rerun_bridge.node import warm_up
 
     run = synthetic_run(steps)
     messages = run.in_order()
@@ -108,10 +107,11 @@ def bench_bridge_process(steps: int, tick_interval_s: float) -> dict[str, Any]:
     keys = Keys(region)
     out = Path(tempfile.mkdtemp(prefix="rerun-bench-"))
     router = bus.open_session(ZenohSettings(zenoh_mode="router", zenoh_listen=endpoint))
+    bridge_env = {"BRIDGE_ZENOH_CONNECT": endpoint, "BRIDGE_REGION": region, "BRIDGE_OUT_DIR": str(out),
+                  "BRIDGE_RERUN": "save", "BRIDGE_LINGER_S": "0"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "mindcavs.rerun_bridge", "--connect", endpoint, "--region", region, "--out-dir",
-         str(out), "--rerun", "save", "--linger-s", "0"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        [sys.executable, "-m", "rerun_bridge"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1", **bridge_env},
     )
     try:
         assert proc.stdout is not None
@@ -154,7 +154,6 @@ def bench_stack(scenario_ref: str, mode: str, runs: int, keep_dir: Path | None =
     from rich.console import Console
 
     from mindcavs.launcher import Experiment, plan_launch, run_stack
-    from mindcavs.supervisor import ServiceSpec, python_module
 
     spec = load_scenario(scenario_ref)
     experiments = [Experiment(scenario_ref, spec, mode, 1, 0)]
@@ -166,13 +165,7 @@ def bench_stack(scenario_ref: str, mode: str, runs: int, keep_dir: Path | None =
         for i in range(runs):
             for variant in ("off", "save"):
                 out = root / f"{variant}-{i}"
-                plan = plan_launch(experiments, out)
-                if variant == "save":
-                    bridge = ServiceSpec("rerun-bridge", python_module(
-                        "mindcavs.rerun_bridge", "--connect", plan.endpoint, "--region", plan.region,
-                        "--out-dir", str(out.resolve()), "--rerun", "save"))
-                    plan = dataclasses.replace(plan, services=(*plan.services, bridge),
-                                               waits_for=(*plan.waits_for, ("rerun-bridge", "main")))
+                plan = plan_launch(experiments, out, rerun=variant)
                 t0, cpu0 = time.perf_counter(), _children_cpu_s()
                 results = run_stack(plan, experiments, out, Console(file=io.StringIO()))
                 wall, cpu = time.perf_counter() - t0, _children_cpu_s() - cpu0
@@ -183,7 +176,7 @@ def bench_stack(scenario_ref: str, mode: str, runs: int, keep_dir: Path | None =
                 samples[variant].append(sample)
                 telemetry[variant].add((out / entry["run_id"] / "telemetry.jsonl").read_bytes())
                 if variant == "save":
-                    from .readback import summarize
+                    from rerun_bridge.readback import summarize
 
                     summary = summarize(out / entry["run_id"] / RECORDING_FILE)
                     decisions.append(len(summary.decisions) - sum(entry["decisions"].values()))
@@ -208,7 +201,7 @@ def bench_stack(scenario_ref: str, mode: str, runs: int, keep_dir: Path | None =
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mindcavs.rerun_bridge.bench", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m mindcavs.rerun_bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=600, help="ticks of the synthetic run")
     parser.add_argument("--tick-interval-s", type=float, default=0.0,

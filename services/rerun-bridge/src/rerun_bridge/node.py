@@ -5,7 +5,7 @@ It only listens: it publishes nothing and nobody waits for it, so it cannot slow
 callbacks only put decoded messages on a queue; one worker (the main thread) does all the Rerun logging.
 A run starts with the Tick that carries `run` (step 0) and ends with its final Tick. Its recording is
 closed once its final tick, the conductor's RunResult and every decision that result counts have arrived (they
-come on separate keys, in any order), `--linger-s` seconds after
+come on separate keys, in any order), `BRIDGE_LINGER_S` seconds after
 the final tick if no RunResult comes, at SIGTERM / SIGINT (after recording what is still arriving for
 open runs, bounded), or when the same run id starts again.
 """
@@ -27,16 +27,16 @@ from typing import Any
 
 from mindcavs_proto import AuditRecord, Control, IntentRequest, Keys, RunInfo, RunManifest, RunResult, Tick, bus
 from mindcavs_proto.keys import SERVICES
-from mindcavs_proto.settings import ZenohSettings
+from mindcavs_proto.settings import load_settings
 
-log = logging.getLogger("mindcavs.rerun_bridge")
+from .settings import DEFAULT_LINGER_S, BridgeSettings
+from .sink import SinkSpec
+
+log = logging.getLogger("rerun_bridge")
 
 READY_LINE = "rerun-bridge ready"
 RECORDING_FILE = "recording.rrd"
 SERVICE_NAME = "rerun-bridge"  # liveliness service name, declared only once proto's SERVICES knows it
-DEFAULT_LINGER_S = 10.0  # [s] wall time a finished run's recording waits for its RunResult before closing
-DEFAULT_SPAWN_PORT = 9876
-DEFAULT_NICENESS = 10  # the bridge yields the CPU to the simulation's processes
 # At SIGTERM a niced bridge may still be behind the wire: it keeps recording until every open run has
 # ended, or nothing arrived for STOP_DRAIN_IDLE_S (a run cut off mid-way never ends), or STOP_DRAIN_MAX_S.
 STOP_DRAIN_IDLE_S = 1.0
@@ -48,42 +48,6 @@ EARLY_KEEP_S = 10.0
 EARLY_KEEP_MESSAGES = 10_000
 EARLY_KEEP_RUNS = 8  # [s] bound on waiting for a viewer when closing a streamed recording
 _STOP = object()
-
-
-class SinkError(ValueError):
-    """A `--rerun` value that is not save, spawn or connect=HOST:PORT."""
-
-
-@dataclass(frozen=True)
-class SinkSpec:
-    """Where recordings go: always the run's recording.rrd, plus a viewer for spawn / connect."""
-
-    mode: str  # save | spawn | connect
-    url: str | None = None  # gRPC proxy URL of the viewer for spawn / connect
-
-    @classmethod
-    def parse(cls, value: str, spawn_port: int = DEFAULT_SPAWN_PORT) -> SinkSpec:
-        """`save`, `spawn`, `connect=HOST:PORT` or `connect=rerun+http://HOST:PORT/proxy`."""
-        if value == "save":
-            return cls("save")
-        if value == "spawn":
-            return cls("spawn", f"rerun+http://127.0.0.1:{spawn_port}/proxy")
-        if value.startswith("connect="):
-            target = value.removeprefix("connect=").strip()
-            if target.startswith(("rerun://", "rerun+http://", "rerun+https://")):
-                return cls("connect", target)
-            host, _, port = target.rpartition(":")
-            if host and port.isdigit():
-                return cls("connect", f"rerun+http://{host}:{port}/proxy")
-        raise SinkError(f"--rerun {value!r}: use save, spawn, or connect=HOST:PORT")
-
-    def sinks(self, path: Path) -> list[Any]:
-        import rerun as rr
-
-        sinks: list[Any] = [rr.FileSink(str(path))]
-        if self.url is not None:
-            sinks.append(rr.GrpcSink(self.url))
-        return sinks
 
 
 @dataclass
@@ -349,10 +313,9 @@ def warm_up() -> None:
     blueprint(load_scenario("S1"))
 
 
-def run_bridge(
-    settings: ZenohSettings, out_dir: Path, sink: SinkSpec, *, linger_s: float, niceness: int = 0
-) -> int:
+def run_bridge(settings: BridgeSettings) -> int:
     """Subscribe, announce readiness, record until SIGTERM / SIGINT, close every recording; returns the exit code."""
+    out_dir, sink, niceness = settings.out_dir, settings.sink(), settings.niceness
     warm_up()
     events: queue.SimpleQueue[Any] = queue.SimpleQueue()
 
@@ -362,7 +325,7 @@ def run_bridge(
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, _stop)
     keys = Keys(settings.region)
-    bridge = Bridge(out_dir, sink, linger_s=linger_s)
+    bridge = Bridge(out_dir, sink, linger_s=settings.linger_s)
     if sink.mode == "spawn":
         assert sink.url is not None
         try:
@@ -428,26 +391,19 @@ def _handle(bridge: Bridge, message: Any) -> None:
         log.exception("failed to record %s", type(message).__name__)
 
 
+def _env_help() -> str:
+    lines = ["settings (environment variables):"]
+    for name, info in BridgeSettings.model_fields.items():
+        lines.append(f"  BRIDGE_{name.upper():<24} {info.description or ''} (default: {info.default!r})")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mindcavs.rerun_bridge", description=__doc__,
+    """Entry point: read BRIDGE_* settings, record until SIGTERM / SIGINT, return the exit status."""
+    parser = argparse.ArgumentParser(prog=SERVICE_NAME, description=__doc__, epilog=_env_help(),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--connect", default="tcp/127.0.0.1:7447", help="Zenoh router endpoint(s), comma-separated")
-    parser.add_argument("--region", default="local", help="key-expression region to record")
-    parser.add_argument("--out-dir", type=Path, default=Path("runs"), help="recordings go to OUT_DIR/<run_id>/")
-    parser.add_argument("--rerun", default="save", help="save | spawn | connect=HOST:PORT (save is always done)")
-    parser.add_argument("--spawn-port", type=int, default=DEFAULT_SPAWN_PORT, help="viewer port for --rerun spawn")
-    parser.add_argument("--linger-s", type=float, default=DEFAULT_LINGER_S,
-                        help="seconds after a run's final tick to wait for its RunResult before closing")
-    parser.add_argument("--nice", type=int, default=DEFAULT_NICENESS,
-                        help="niceness increment of this process (lower CPU priority than the simulation)")
-    parser.add_argument("--log-level", default="INFO")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stdout,
+    parser.parse_args(argv)
+    settings = load_settings(BridgeSettings, SERVICE_NAME)
+    logging.basicConfig(level=settings.log_level, stream=sys.stdout,
                         format="%(asctime)s rerun-bridge %(levelname)s %(message)s")
-    try:
-        sink = SinkSpec.parse(args.rerun, args.spawn_port)
-        settings = ZenohSettings(zenoh_connect=args.connect, region=args.region)
-    except (SinkError, ValueError) as exc:
-        sys.stderr.write(f"rerun-bridge: {exc}\n")
-        return 2
-    return run_bridge(settings, args.out_dir, sink, linger_s=args.linger_s, niceness=args.nice)
+    return run_bridge(settings)
