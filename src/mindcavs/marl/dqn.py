@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
-from vehicle_agent.marl_policy import (
+from vehicle_agent.public import (
     ACTIONS,
     DECISION_STEPS,
     EGO_FEATURES,

@@ -1,4 +1,8 @@
-"""PettingZoo ParallelEnv over the conductor's World: the scenario vehicles as agents of the MARL baseline."""
+"""PettingZoo ParallelEnv over the conductor's World: the scenario vehicles as agents of the MARL baseline.
+
+It uses the services in-process through their public module APIs only: `sim_conductor.public` (World, goals)
+and `vehicle_agent.public` (the MARL policy's actions, observation encoding and controller).
+"""
 
 from __future__ import annotations
 
@@ -20,9 +24,8 @@ from mindcavs_proto import (
     load_scenario,
 )
 from pettingzoo import ParallelEnv
-from sim_conductor.domain.goals import vehicle_goal_satisfied
-from sim_conductor.domain.world import World, frame_from_bsms
-from vehicle_agent.marl_policy import (
+from sim_conductor.public import World, frame_from_bsms, vehicle_goal_satisfied
+from vehicle_agent.public import (
     ACTIONS,
     DECISION_STEPS,
     OBS_CLIP,

@@ -9,12 +9,9 @@ from typing import Any
 
 import numpy as np
 from mindcavs_proto import BSM, ScenarioSpec, load_scenario
-from sim_conductor.domain.goals import all_goals_satisfied
-from sim_conductor.domain.metrics import RunMetrics, compute_metrics
-from sim_conductor.domain.world import World
+from sim_conductor.public import RunMetrics, World, all_goals_satisfied, compute_metrics
 from torch import nn
-from vehicle_agent.domain.perception import observe
-from vehicle_agent.marl_policy import MarlPolicy, load_network
+from vehicle_agent.public import MarlPolicy, load_network, observe
 
 GOAL_BAR = 8  # of 10 S1 runs (issue 4: "MARL reaches the goal in at least 8 of 10 S1 runs")
 
