@@ -1,6 +1,6 @@
 """Research prototype, not part of the product: the batch conflict check as a numba kernel, against numpy.
 
-It answers one question for a project decision (issue 3's compute targets): how much would compiling the
+It answers one question for a project decision (the arbiter's compute targets): how much would compiling the
 hottest kernel of the revision search buy, with results identical to today's? numba is not among the
 project's chosen packages, so this runs in a separate environment:
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 VEHICLE_LENGTH_M = 5.0  # [m] highway-env's default vehicle length
 VEHICLE_WIDTH_M = 2.0  # [m]
 MAX_ACCEL_MPS2 = 6.0  # [m/s²] bound on |acceleration| enforced by the conductor's world, in every mode
-# [s] time a lane change occupies both lanes. Measured in the world (issue 2): the reported lane
+# [s] time a lane change occupies both lanes. Measured in the world: the reported lane
 # switches 0.4 s after the command and the offset to the new centre is < 0.2 m after 1.8 s at
 # 40-50 km/h; 2.5 s covers that with margin and is what plans hold per lane and occupancy assumes.
 LANE_CHANGE_S = 2.5
 SPEED_TAU_S = 0.6  # [s] the world's speed controller: a = (v_target - v) / SPEED_TAU_S, then bounded
 SUBSTEPS_PER_STEP = 2  # physics sub-steps per 0.1 s simulation step in the world
-# [m²/s] a lane change costs about this / speed of forward progress against a straight path (measured, issue 3)
+# [m²/s] a lane change costs about this / speed of forward progress against a straight path (measured)
 LANE_CHANGE_X_LOSS_M2PS = 7.7

@@ -23,7 +23,7 @@ import typer
 
 from ._bench import attach, machine
 
-TARGET_INGEST_REC_PER_S = 5_000  # issue 5
+TARGET_INGEST_REC_PER_S = 5_000  # the ingest rate the audit store is built to sustain
 TARGET_VERIFY_REC_PER_S = 100_000
 RUN_ID = "bench-audit"
 

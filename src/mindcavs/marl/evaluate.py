@@ -13,7 +13,7 @@ from sim_conductor.public import RunMetrics, World, all_goals_satisfied, compute
 from torch import nn
 from vehicle_agent.public import MarlPolicy, load_network, observe
 
-GOAL_BAR = 8  # of 10 S1 runs (issue 4: "MARL reaches the goal in at least 8 of 10 S1 runs")
+GOAL_BAR = 8  # of 10 S1 runs: the bar the MARL baseline must reach to count as trained (docs/marl.md)
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from cloud_audit.api import create_app
 from cloud_audit.replay import ArbiterReplayer
 from cloud_audit.samples import sample_manifest, sample_records
 from cloud_audit.store import AuditStore
-from mindcavs_proto import AckDecision, AuditRecord, Keys, NackDecision, PlanDecision, decode
+from mindcavs_proto import AuditRecord, Keys, decode, make_decision
 from mindcavs_proto.bus import open_session, reply, reply_error
 from mindcavs_proto.settings import ZenohSettings
 
@@ -33,11 +33,7 @@ def redecide(record: AuditRecord):
         reasoner=record.reasoner,
         verdict=record.verdict,
     )
-    if record.kind == "ACK":
-        return AckDecision(approved_plan=record.approved_plan, **fields)
-    if record.kind == "PLAN":
-        return PlanDecision(approved_plan=record.approved_plan, **fields)
-    return NackDecision(**fields)
+    return make_decision(kind=record.kind, approved_plan=record.approved_plan, **fields)
 
 
 class FakeArbiter:

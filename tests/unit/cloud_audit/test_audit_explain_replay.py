@@ -6,7 +6,7 @@ import pytest
 from cloud_audit.domain.explain import explain
 from cloud_audit.domain.replay import COMPARED_FIELDS, compare
 from cloud_audit.samples import sample_frames, sample_records
-from mindcavs_proto import AckDecision, AuditRecord, NackDecision, Plan, PlanDecision, PlanPrimitive, seal
+from mindcavs_proto import AuditRecord, Plan, PlanPrimitive, make_decision, seal
 
 DT = 0.1
 
@@ -46,12 +46,8 @@ def as_decision(record: AuditRecord, **changes):
     )
     kind = changes.pop("kind", record.kind)
     fields.update(changes)
-    if kind == "ACK":
-        return AckDecision(approved_plan=fields.pop("approved_plan", record.approved_plan), **fields)
-    if kind == "PLAN":
-        return PlanDecision(approved_plan=fields.pop("approved_plan", record.approved_plan), **fields)
-    fields.pop("approved_plan", None)
-    return NackDecision(**fields)
+    approved_plan = fields.pop("approved_plan", record.approved_plan)
+    return make_decision(kind=kind, approved_plan=approved_plan if kind != "NACK" else None, **fields)
 
 
 def test_the_decision_in_force_is_the_latest_that_took_effect() -> None:

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 from mec_arbiter.domain import ArbiterLimits, RulesReasoner
-from mec_arbiter.service import ArbiterService, Decided
+from mec_arbiter.service import ArbiterService, TimedOutcome
 from mindcavs_proto import (
     BSM,
     ActivePlan,
@@ -241,7 +241,7 @@ def digest(value: Any) -> str:
     return hashlib.sha256(canonical(value).encode()).hexdigest()[:DIGEST_HEX]
 
 
-def _row(case: str, arb: ArbiterService, outcome: Decided) -> dict[str, Any]:
+def _row(case: str, arb: ArbiterService, outcome: TimedOutcome) -> dict[str, Any]:
     decision = outcome.decision.model_dump(mode="json")
     for field, value in CONSTANT_FIELDS.items():
         assert decision.pop(field) == value, field

@@ -20,6 +20,7 @@ from mindcavs_proto import (
     NackDecision,
     Observation,
     Plan,
+    PlanDecision,
     PlanPrimitive,
     ReachLaneGoal,
     ScenarioError,
@@ -31,6 +32,7 @@ from mindcavs_proto import (
     decode,
     encode,
     load_scenario,
+    make_decision,
     parse_goal_phrase,
     seal,
 )
@@ -70,6 +72,19 @@ def test_decision_union_decodes_by_kind():
     assert isinstance(decode(Decision, encode(ack)), AckDecision)
     decoded_nack = decode(Decision, encode(nack))
     assert isinstance(decoded_nack, NackDecision) and decoded_nack.approved_plan is None
+
+
+def test_make_decision_picks_the_class_of_its_kind_and_refuses_a_nack_with_a_plan():
+    common = dict(
+        request_id="r:V1:3", run_id="r", vehicle_id="V1", mec_id="mec-1", decided_step=4, effective_step=7,
+        modelled_latency_s=0.335, rationale="clear", reasoner="rules", verdict=ValidatorVerdict(ok=True),
+    )
+    plan = _request().plan
+    assert make_decision(kind="ACK", approved_plan=plan, **common) == AckDecision(approved_plan=plan, **common)
+    assert isinstance(make_decision(kind="PLAN", approved_plan=plan, **common), PlanDecision)
+    assert make_decision(kind="NACK", **common) == NackDecision(**common)
+    with pytest.raises(ValueError, match="NACK"):
+        make_decision(kind="NACK", approved_plan=plan, **common)
 
 
 def test_decode_rejects_unknown_fields_and_names_the_field():

@@ -21,7 +21,7 @@ from .domain.desk import Action, Collect, Decide, Held, Refuse, Reject, Report, 
 from .journal import DropEntry, JournalEntry
 from .reasoners import make_reasoner
 from .replay import redecide_record
-from .service import ArbiterService, Decided
+from .service import ArbiterService, TimedOutcome
 from .settings import ArbiterSettings
 from .shipper import AuditShipper
 from .spool import AuditSpool
@@ -405,7 +405,7 @@ class ArbiterNode:
     def _decide(self, decided_step: int, batch: tuple[Held[zenoh.Query], ...]) -> None:
         started = time.perf_counter()
         by_id = {h.request.request_id: h for h in batch}
-        outcomes: list[Decided] = []
+        outcomes: list[TimedOutcome] = []
         try:
             # Each decision is answered as soon as it is made (after its D change is journaled); the audit
             # records are sealed and published after the whole batch, off the vehicles' critical path.
@@ -444,7 +444,7 @@ class ArbiterNode:
         finally:
             held.handle.drop()
 
-    def _audit(self, outcomes: list[Decided]) -> None:
+    def _audit(self, outcomes: list[TimedOutcome]) -> None:
         """Seal the outcomes' records in order, journal the chain position, spool (committed), then publish."""
         if not outcomes:
             return

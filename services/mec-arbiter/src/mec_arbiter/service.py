@@ -28,7 +28,7 @@ SNAPSHOT_REJECTIONS = 100  # the latest rejections a snapshot keeps (D's memory 
 
 
 @dataclass(frozen=True)
-class Decided:
+class TimedOutcome:
     """A core outcome with its timing: what the node replies, journals, then seals into an audit record."""
 
     outcome: Outcome
@@ -145,7 +145,7 @@ class ArbiterService:
 
     # --- deciding, timed ---------------------------------------------------------------------------
 
-    def decide_iter(self, requests: Iterable[IntentRequest], decided_step: int) -> Iterator[Decided]:
+    def decide_iter(self, requests: Iterable[IntentRequest], decided_step: int) -> Iterator[TimedOutcome]:
         """The core's decisions of one step, one at a time, timed (seal each, in order, with `seal`)."""
         decisions = self.core.decide_iter(requests, decided_step)
         while True:
@@ -157,30 +157,30 @@ class ArbiterService:
 
     def decide_batch(self, requests: Iterable[IntentRequest], decided_step: int) -> list[tuple[Decision, AuditRecord]]:
         """Decide the requests of one step in order, each with its sealed audit record."""
-        return [(d.decision, self.seal(d)) for d in self.decide_iter(requests, decided_step)]
+        return [(t.decision, self.seal(t)) for t in self.decide_iter(requests, decided_step)]
 
-    def reject_outcome(self, request: IntentRequest, reason: str, decided_step: int) -> Decided:
+    def reject_outcome(self, request: IntentRequest, reason: str, decided_step: int) -> TimedOutcome:
         """NACK a request outside the normal batch path (see `Arbiter.reject`), timed, not sealed."""
         started = time.perf_counter()
         return self._timed(self.core.reject(request, reason, decided_step), started)
 
     def reject(self, request: IntentRequest, reason: str, decided_step: int) -> tuple[Decision, AuditRecord]:
         """`reject_outcome`, with its sealed record."""
-        decided = self.reject_outcome(request, reason, decided_step)
-        return decided.decision, self.seal(decided)
+        timed = self.reject_outcome(request, reason, decided_step)
+        return timed.decision, self.seal(timed)
 
-    def _timed(self, outcome: Outcome, started: float) -> Decided:
-        return Decided(outcome, (time.perf_counter() - started) * 1000.0, self._wall_clock())
+    def _timed(self, outcome: Outcome, started: float) -> TimedOutcome:
+        return TimedOutcome(outcome, (time.perf_counter() - started) * 1000.0, self._wall_clock())
 
     # --- sealing -----------------------------------------------------------------------------------
 
-    def seal(self, decided: Decided) -> AuditRecord:
+    def seal(self, timed: TimedOutcome) -> AuditRecord:
         """The decision's audit record, next in the hash chain (call in decision order)."""
-        return self.seal_encoded(decided)[0]
+        return self.seal_encoded(timed)[0]
 
-    def seal_encoded(self, decided: Decided) -> tuple[AuditRecord, bytes]:
+    def seal_encoded(self, timed: TimedOutcome) -> tuple[AuditRecord, bytes]:
         """`seal`, with the record's stored form (sorted-key JSON, hash included) made from the same pieces."""
-        outcome = decided.outcome
+        outcome = timed.outcome
         request, decision = outcome.request, outcome.decision
         seq = self.next_seq
         record, body = seal_encoded(
@@ -195,8 +195,8 @@ class ArbiterService:
                 step=decision.decided_step,
                 sim_time_s=round(decision.decided_step * self.core.dt_s, 9),
                 effective_step=decision.effective_step,
-                wall_time_unix_s=decided.wall_time_unix_s,
-                arbitration_latency_ms=decided.arbitration_ms,
+                wall_time_unix_s=timed.wall_time_unix_s,
+                arbitration_latency_ms=timed.arbitration_ms,
                 reasoner=decision.reasoner,
                 config_version=self.config_version,
                 intent=request.intent,

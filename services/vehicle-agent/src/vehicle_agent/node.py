@@ -220,7 +220,7 @@ class AgentNode:
         if tick.final:
             self._end_run("final tick")
             return
-        # Every mode perceives the same way: others' states with seeded noise (issue 4, stochasticity).
+        # Every mode perceives the same way: others' states with seeded noise (see docs/decisions.md, Stochasticity).
         bsms = perceive(self.vehicle_id, tick.bsms, self._perception_rng, x_sigma_m=self._noise_x_m,
                         speed_sigma_mps=self._noise_speed_mps)
         obs = observe(
