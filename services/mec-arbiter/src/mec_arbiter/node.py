@@ -10,7 +10,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 from mindcavs_proto import AuditRecord, Decision, IntentRequest, Keys, Tick, bus, last_chunk
@@ -28,6 +28,7 @@ from .spool import AuditSpool
 from .state import StateJournal
 
 log = logging.getLogger("mec_arbiter")
+M = TypeVar("M", IntentRequest, AuditRecord)
 
 SERVICE = "mec-arbiter"
 _POLL_S = 0.1  # how often the worker looks at timeouts when nothing arrives
@@ -68,6 +69,17 @@ class Stop:
 
 InboxMessage = RequestArrived | TickArrived | StatusAsked | VehicleGone | Stop
 _STOP = Stop()
+
+
+def _decode_query(query: zenoh.Query, model: type[M], limit_bytes: int) -> M:
+    """The query's payload as `model`; DecodeError if it is missing, larger than `limit_bytes` or invalid."""
+    payload = query.payload
+    if payload is None:
+        raise DecodeError(f"empty payload: expected an {model.__name__}")
+    raw = payload.to_bytes()
+    if len(raw) > limit_bytes:
+        raise DecodeError(f"payload of {len(raw)} bytes exceeds the limit of {limit_bytes} bytes")
+    return decode(model, raw)
 
 
 class ArbiterNode:
@@ -214,13 +226,7 @@ class ArbiterNode:
 
     def _on_request(self, query: zenoh.Query) -> None:
         try:
-            payload = query.payload
-            if payload is None:
-                raise DecodeError("empty payload: expected an IntentRequest")
-            raw = payload.to_bytes()
-            if len(raw) > MAX_PAYLOAD_BYTES:
-                raise DecodeError(f"payload of {len(raw)} bytes exceeds the limit of {MAX_PAYLOAD_BYTES} bytes")
-            request = decode(IntentRequest, raw)
+            request = _decode_query(query, IntentRequest, MAX_PAYLOAD_BYTES)
         except DecodeError as exc:
             log.warning("malformed request on %s: %s", query.key_expr, exc)
             self._reply_error_now(query, "malformed_request", str(exc))
@@ -268,13 +274,7 @@ class ArbiterNode:
 
     def _answer_replay(self, query: zenoh.Query) -> None:
         try:
-            payload = query.payload
-            if payload is None:
-                raise DecodeError("empty payload: expected an AuditRecord")
-            raw = payload.to_bytes()
-            if len(raw) > MAX_REPLAY_PAYLOAD_BYTES:
-                raise DecodeError(f"payload of {len(raw)} bytes exceeds the limit of {MAX_REPLAY_PAYLOAD_BYTES} bytes")
-            record = decode(AuditRecord, raw)
+            record = _decode_query(query, AuditRecord, MAX_REPLAY_PAYLOAD_BYTES)
             if record.replay is None:
                 raise DecodeError(
                     f"record {record.record_id} carries no replay context: it cannot be re-decided exactly "
