@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from mec_arbiter.domain import ArbiterLimits, RulesReasoner
-from mec_arbiter.journal import ChainEntry
+from mec_arbiter.domain import ArbiterLimits, Rejection, RulesReasoner
+from mec_arbiter.journal import ChainEntry, DecisionEntry, DropEntry, from_json, to_json
 from mec_arbiter.service import ArbiterService
 from mec_arbiter.state import StateJournal
 
@@ -72,3 +72,26 @@ def test_a_torn_last_line_is_ignored(build, tmp_path):
     for entry in entries:
         restarted.apply(entry)
     assert restarted.next_seq == 7 and restarted.run == arb.run
+
+
+def test_every_entry_reads_back_as_it_was_written_and_an_unknown_op_is_skipped(build, tmp_path):
+    arb = build.arbiter(bsms=(build.bsm("V1", 1, 100.0),))
+    (outcome,) = arb.decide_iter([build.request("V1", build.plan((1, V, 2.0)), 1, 100.0)], decided_step=1)
+    entries = [arb.snapshot_entry(), outcome.entry, arb.chain_entry(), DropEntry("V1")]
+    assert outcome.entry.active is not None  # an approval: the entry carries the plan put into D
+    journal = StateJournal(tmp_path, "mec-1")
+    for entry in entries:
+        journal.append(entry)
+    journal.close()
+    with journal.path.open("a") as f:
+        f.write('{"op": "step", "step": 3}\n')  # no arbiter writes this: it is ignored, not applied
+    assert StateJournal(tmp_path, "mec-1").load() == entries
+
+
+def test_a_decision_line_of_the_earlier_untyped_journal_still_loads():
+    line = {"op": "decision", "kind": "NACK", "run_id": "r1", "draws": 3, "vehicle_id": "V1",
+            "rejection": {"vehicle_id": "V1", "request_id": "V1-0", "step": 0, "sim_time_s": 0.0, "reason": "no"}}
+    entry = from_json(line)
+    assert entry == DecisionEntry(kind="NACK", run_id="r1", draws=3, vehicle_id="V1",
+                                  rejection=Rejection("V1", "V1-0", 0, 0.0, "no"))
+    assert to_json(entry) == line
