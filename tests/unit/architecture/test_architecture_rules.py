@@ -68,6 +68,42 @@ def test_a_services_domain_imports_no_io(package):
     assert not found, "domain/ is pure (no Zenoh, database, HTTP or Rerun):\n" + "\n".join(sorted(found))
 
 
+def relative_imports(path: Path) -> set[str]:
+    """Sibling modules a file imports with `from .x import ...` (at the top or inside a function)."""
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+        if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module:
+            names.add(node.module.split(".", 1)[0])
+    return names
+
+
+def cycle_in(graph: dict[str, set[str]]) -> list[str] | None:
+    """A cycle of the import graph (as a path of module names), or None."""
+    state: dict[str, int] = {}  # 1 = on the current path, 2 = done
+
+    def visit(node: str, path: list[str]) -> list[str] | None:
+        state[node] = 1
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return [*path, node, nxt]
+            if nxt in graph and state.get(nxt) is None and (found := visit(nxt, [*path, node])):
+                return found
+        state[node] = 2
+        return None
+
+    for start in sorted(graph):
+        if state.get(start) is None and (found := visit(start, [])):
+            return found
+    return None
+
+
+@pytest.mark.parametrize("package", sorted(SERVICES))
+def test_a_services_domain_has_no_import_circle(package):
+    folder = ROOT / "services" / SERVICES[package] / "src" / package / "domain"
+    graph = {p.stem: relative_imports(p) for p in folder.glob("*.py") if p.stem != "__init__"}
+    assert cycle_in(graph) is None, " -> ".join(cycle_in(graph) or [])
+
+
 def test_the_marl_tools_use_services_through_their_public_modules_only():
     found = {
         f"{path.relative_to(ROOT)}: {module}"
@@ -76,6 +112,12 @@ def test_the_marl_tools_use_services_through_their_public_modules_only():
         if top(module) in SERVICES and module != f"{top(module)}.{PUBLIC_MODULE}"
     }
     assert not found, "\n".join(sorted(found))
+
+
+def test_a_circle_is_found():
+    circle = {"arbiter": {"replay"}, "replay": {"arbiter"}, "context": set()}
+    assert cycle_in(circle) == ["arbiter", "replay", "arbiter"]
+    assert cycle_in({"arbiter": {"replay"}, "replay": {"context"}, "context": set()}) is None
 
 
 def test_the_rules_see_a_violation(tmp_path):
