@@ -66,10 +66,10 @@ def run(
     experiments = [Experiment(scenario, spec, mode, runs, seed)]
     # A fresh admin token per launch: the local API is not open to other users of the machine, and
     # admin routes (replay) work; it is printed next to the API URL.
-    plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16))
     console.print(f"[bold]MIND-CAVs[/] {spec.name} ({spec.description}) · mode {mode} · {runs} run(s) from seed {seed}"
                   f" · output {out}/")
     try:
+        plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16))
         results = run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         _fail(str(exc), code=1)

@@ -59,7 +59,10 @@ def plan_launch(
     tokens = [f"{api_token}:admin"] * bool(api_token) + [f"{read_token}:read"] * bool(read_token)
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
                       api_tokens=",".join(tokens))
-    stack = build_stack(experiments, site, region=region, resume=resume)
+    try:
+        stack = build_stack(experiments, site, region=region, resume=resume)
+    except ValueError as exc:  # experiments that cannot share one launch
+        raise LaunchError(str(exc)) from None
     services, waits = stack.process_specs(), stack.waits_for
     if rerun != "off":
         bridge = ServiceSpec(

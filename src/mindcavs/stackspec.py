@@ -207,6 +207,23 @@ def agent_compose_name(vehicle_id: str) -> str:
     return f"vehicle-agent-{vehicle_id.lower()}"
 
 
+def agent_vehicle_ids(experiments: Sequence[ExperimentLike]) -> set[str]:
+    """The vehicles that get an agent process: every connected vehicle of the experiments.
+
+    Background vehicles (`connected = false`) have none. An id that is connected in one experiment and background
+    in another cannot share one launch (its agent would take part in the other's runs): ValueError naming both.
+    """
+    connected = {v.vehicle_id: e.scenario_ref for e in experiments for v in e.scenario.vehicles if v.connected}
+    for e in experiments:
+        for v in e.scenario.vehicles:
+            if not v.connected and v.vehicle_id in connected:
+                raise ValueError(
+                    f"vehicle {v.vehicle_id} is connected in {connected[v.vehicle_id]} but background traffic in "
+                    f"{e.scenario_ref}: run them in separate launches, or give background vehicles their own ids"
+                )
+    return set(connected)
+
+
 def _zenoh_env(kind: ServiceType, site: Site, region: str) -> dict[str, str]:
     p = kind.env_prefix
     return {f"{p}ZENOH_CONNECT": site.endpoint, f"{p}ZENOH_MODE": "client", f"{p}REGION": region}
@@ -234,7 +251,7 @@ def build_stack(
             liveliness=("mec-arbiter", MEC_ID), needs=("router",),
         ),
     ]
-    for vehicle_id in sorted({v.vehicle_id for e in experiments for v in e.scenario.vehicles}):
+    for vehicle_id in sorted(agent_vehicle_ids(experiments)):
         services.append(StackService(
             f"vehicle-agent-{vehicle_id}", agent_compose_name(vehicle_id), agent.module, type=agent,
             env={**_zenoh_env(agent, site, region), "AGENT_VEHICLE_ID": vehicle_id},

@@ -38,6 +38,7 @@ from .keys import Keys, last_chunk
 from .kinematics import BSM, Observation, SceneGrid
 from .scenario import (
     ExitSpec,
+    JitterSpec,
     RoadSpec,
     ScenarioError,
     ScenarioSpec,

@@ -22,6 +22,11 @@ class BSM(WireModel):
     length_m: float = 5.0
     width_m: float = 2.0
     crashed: bool = False
+    # Omitted while true, so the BSMs (and the audit records quoting them) of connected vehicles keep their bytes.
+    connected: bool = Field(
+        default=True, exclude_if=lambda value: value is True,
+        description="False: background traffic (highway-env IDM/MOBIL), which has no agent and sends no intents",
+    )
 
 
 class SceneGrid(WireModel):

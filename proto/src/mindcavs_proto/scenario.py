@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 import tomllib
 from pathlib import Path
 from typing import Annotated
@@ -9,7 +10,7 @@ from typing import Annotated
 from pydantic import BeforeValidator, Field, ValidationError, model_validator
 
 from .base import WireModel
-from .goals import Goal, TakeExitGoal, coerce_goal
+from .goals import Goal, KeepLaneGoal, TakeExitGoal, coerce_goal
 from .intent import PriorityClass
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
@@ -50,6 +51,25 @@ class VehicleSpec(WireModel):
     speed_mps: float = Field(ge=0)
     goal: Annotated[Goal, BeforeValidator(coerce_goal)]
     priority_class: PriorityClass = "normal"
+    # Omitted from serialised forms while true, so scenarios, manifests and config hashes of all-connected
+    # traffic keep their bytes.
+    connected: bool = Field(
+        default=True,
+        exclude_if=lambda value: value is True,
+        description="False: background traffic, driven by highway-env's IDM/MOBIL model, with no agent",
+    )
+
+
+class JitterSpec(WireModel):
+    """Per-run random offsets of every vehicle's initial state, drawn from the run seed (uniform in ±bound)."""
+
+    position_m: float = Field(default=0.0, ge=0, description="Bound of the longitudinal offset")
+    speed_mps: float = Field(default=0.0, ge=0, description="Bound of the initial-speed offset")
+
+
+# Salt of the jitter draws, so they never share a stream with another seeded source of the run.
+_JITTER_SALT = "mindcavs-scenario-jitter"
+_JITTER_DECIMALS = 4
 
 
 class ScenarioSpec(WireModel):
@@ -65,6 +85,7 @@ class ScenarioSpec(WireModel):
     d_conf_m: float = Field(default=50.0, gt=0)
     delta_b_kmh: float = Field(default=5.0, gt=0)
     braking_window_s: float = Field(default=1.0, gt=0)
+    jitter: JitterSpec | None = Field(default=None, exclude_if=lambda value: value is None)
 
     @model_validator(mode="after")
     def _check_consistency(self) -> ScenarioSpec:
@@ -79,7 +100,33 @@ class ScenarioSpec(WireModel):
             lane_goal = getattr(v.goal, "lane", None)
             if isinstance(lane_goal, int) and not 1 <= lane_goal <= self.road.lanes_count:
                 raise ValueError(f"vehicle {v.vehicle_id}: goal lane {lane_goal} is outside 1..{self.road.lanes_count}")
+            if not v.connected and not isinstance(v.goal, KeepLaneGoal):
+                raise ValueError(
+                    f"vehicle {v.vehicle_id}: a non-connected vehicle is driven by highway-env's IDM/MOBIL model "
+                    f"and cannot pursue goal {v.goal.kind!r}; give it goal = \"keep lane\""
+                )
         return self
+
+    def realised(self, seed: int) -> ScenarioSpec:
+        """The scenario as run with `seed`: the `[jitter]` offsets applied and the table dropped.
+
+        Per vehicle in file order, a position offset then a speed offset, each uniform in ±bound, from a
+        generator seeded with (salt, seed); positions and speeds are clipped at 0 and rounded to 0.1 mm(/s).
+        Without a jitter table the scenario itself is returned, unchanged.
+        """
+        if self.jitter is None:
+            return self
+        rng = random.Random(f"{_JITTER_SALT}:{seed}")
+        bound_x_m, bound_v_mps = self.jitter.position_m, self.jitter.speed_mps
+        vehicles = []
+        for v in self.vehicles:
+            dx_m = rng.uniform(-bound_x_m, bound_x_m)
+            dv_mps = rng.uniform(-bound_v_mps, bound_v_mps)
+            vehicles.append(v.model_copy(update={
+                "x_m": round(max(0.0, v.x_m + dx_m), _JITTER_DECIMALS) + 0.0,
+                "speed_mps": round(max(0.0, v.speed_mps + dv_mps), _JITTER_DECIMALS) + 0.0,
+            }))
+        return self.model_copy(update={"vehicles": tuple(vehicles), "jitter": None})
 
     def vehicle(self, vehicle_id: str) -> VehicleSpec:
         """The spec of one vehicle; KeyError if absent."""
@@ -87,6 +134,11 @@ class ScenarioSpec(WireModel):
             if v.vehicle_id == vehicle_id:
                 return v
         raise KeyError(vehicle_id)
+
+    @property
+    def connected_vehicle_ids(self) -> tuple[str, ...]:
+        """Vehicles that run an agent (every vehicle not marked `connected = false`)."""
+        return tuple(v.vehicle_id for v in self.vehicles if v.connected)
 
     @property
     def target_vehicle_ids(self) -> tuple[str, ...]:

@@ -69,6 +69,14 @@ class VehicleTelemetry(WireModel):
     lane: int
     heading_rad: float
     status: VehicleStatus | None = Field(default=None, description="From the vehicle's control for this step")
+    # Both omitted at their defaults, so telemetry of all-connected, crash-free runs keeps its bytes.
+    connected: bool = Field(
+        default=True, exclude_if=lambda value: value is True,
+        description="False: background traffic (highway-env IDM/MOBIL), no agent",
+    )
+    crashed: bool = Field(
+        default=False, exclude_if=lambda value: value is False, description="highway-env's crash flag",
+    )
 
 
 class TelemetryFrame(WireModel):

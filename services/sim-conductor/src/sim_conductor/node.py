@@ -101,8 +101,8 @@ class Conductor:
     # --- experiment -------------------------------------------------------------------------
 
     def wait_for_peers(self, scenario: ScenarioSpec, mode: str) -> None:
-        """Block until every scenario vehicle's agent (and the arbiter in mind mode) is alive."""
-        wanted = {v.vehicle_id for v in scenario.vehicles}
+        """Block until every connected vehicle's agent (and the arbiter in mind mode) is alive."""
+        wanted = set(scenario.connected_vehicle_ids)
         deadline = time.monotonic() + self._start_timeout_s
         with self._cond:
             while not wanted <= self._alive_agents:
@@ -153,7 +153,9 @@ class Conductor:
         self._backfill.put(run_id, self._keys.manifest(run_id), encode(manifest), bus.ENCODING)
 
         world = World(scenario, seed=seed)
-        info = RunInfo(run_id=run_id, scenario=scenario, mode=mode, seed=seed)  # type: ignore[arg-type]
+        # Everyone sees the scenario as realised for this seed (jitter applied), as the world was built from it
+        info = RunInfo(run_id=run_id, scenario=world.scenario, mode=mode, seed=seed)  # type: ignore[arg-type]
+        connected = set(world.scenario.connected_vehicle_ids)
         frames: list[TelemetryFrame] = []
         failed: set[str] = set()
         requests_closed: tuple[str, ...] = ()
@@ -187,6 +189,8 @@ class Conductor:
             self._record_frame(frames, frame, statuses, telemetry_key)
             requests = []
             for vehicle_id, control in sorted(controls.items()):
+                if vehicle_id not in connected:
+                    continue  # background traffic drives itself; a stray agent of that id is not listened to
                 world.apply_control(vehicle_id, control.target_lane, control.target_speed_mps)
                 if control.request_id:
                     requests.append(control.request_id)
@@ -195,7 +199,7 @@ class Conductor:
         wall_s = time.perf_counter() - wall_start
 
         write_telemetry(run_dir / "telemetry.jsonl", frames)
-        metrics = compute_metrics(scenario, frames)
+        metrics = compute_metrics(world.scenario, frames)
         decisions = self._decision_counts(run_id) if mode in ("mind", "fcfs") else {"ACK": 0, "PLAN": 0, "NACK": 0}
         entry = {
             "run_id": run_id,
@@ -234,7 +238,7 @@ class Conductor:
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while True:
-                expected = {v.vehicle_id for v in scenario.vehicles} - failed
+                expected = set(scenario.connected_vehicle_ids) - failed
                 expected &= self._alive_agents | set(self._controls.received)
                 if expected <= set(self._controls.received):
                     break
@@ -247,10 +251,10 @@ class Conductor:
                     failed |= late
                     break
                 self._cond.wait(remaining)
-            for v in scenario.vehicles:
-                if v.vehicle_id not in self._alive_agents and v.vehicle_id not in failed:
-                    log.error("vehicle-agent %s is not alive: marked failed for this run", v.vehicle_id)
-                    failed.add(v.vehicle_id)
+            for vehicle_id in scenario.connected_vehicle_ids:
+                if vehicle_id not in self._alive_agents and vehicle_id not in failed:
+                    log.error("vehicle-agent %s is not alive: marked failed for this run", vehicle_id)
+                    failed.add(vehicle_id)
             return dict(self._controls.received)
 
     def _decision_counts(self, run_id: str) -> dict[str, int]:

@@ -6,6 +6,7 @@ import numpy as np
 from highway_env import utils
 from highway_env.road.lane import LineType, StraightLane
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from mindcavs_proto import BSM, MAX_ACCEL_MPS2, ScenarioSpec, TelemetryFrame, VehicleTelemetry
 
@@ -50,26 +51,36 @@ class World:
 
     Lanes are in the paper's numbering everywhere in this API: 1 = leftmost (highway-env lane index 0, y = 0),
     `lanes_count + 1` = the auxiliary exit lane where the road has one.
+
+    Connected vehicles follow the controls applied to them. Vehicles marked `connected = false` are background
+    traffic: highway-env's own `IDMVehicle` (IDM car following, MOBIL lane changes) with the scenario speed as
+    its desired speed; they take no controls. The world is built from `scenario.realised(seed)`, so a
+    `[jitter]` table gives each seed its own initial states.
     """
 
     def __init__(self, scenario: ScenarioSpec, seed: int = 0) -> None:
+        scenario = scenario.realised(seed)
         self._scenario = scenario
         self._seed = seed
         self._dt_s = scenario.dt_s
         self._step = 0
         self._exit_lanes: set[LaneIndex] = set()
         self._network = self._build_network()
-        # highway-env's dynamics are deterministic; the generator only feeds its random route choices
+        # highway-env's dynamics are deterministic; this generator (the run seed) feeds its only random choices:
+        # route choices at a fork, for connected and background vehicles alike
         self._road = Road(network=self._network, np_random=np.random.RandomState(seed), record_history=False)
-        self._vehicles: dict[str, ConductedVehicle] = {}
+        self._vehicles: dict[str, ControlledVehicle] = {}
+        self._background: set[str] = set()
         width_m = scenario.road.lane_width_m
         for spec in scenario.vehicles:
-            vehicle = ConductedVehicle(
-                self._road,
-                np.array([spec.x_m, (spec.lane - 1) * width_m], dtype=np.float64),
-                heading=0.0,
-                speed=spec.speed_mps,
-            )
+            position = np.array([spec.x_m, (spec.lane - 1) * width_m], dtype=np.float64)
+            vehicle: ControlledVehicle
+            if spec.connected:
+                vehicle = ConductedVehicle(self._road, position, heading=0.0, speed=spec.speed_mps)
+            else:
+                # highway-env's defaults throughout; its MOBIL decision timer starts from the position (no draw)
+                vehicle = IDMVehicle(self._road, position, heading=0.0, speed=spec.speed_mps)
+                self._background.add(spec.vehicle_id)
             # ControlledVehicle treats target_speed=0 as "use current speed"; set it explicitly
             vehicle.target_speed = spec.speed_mps
             self._road.vehicles.append(vehicle)
@@ -177,9 +188,11 @@ class World:
 
         `target_lane` is paper-numbered and clipped to the lanes of the road segment the vehicle is on (the exit
         lane exists only where the exit runs); the speed is clipped to [0, MAX_TARGET_SPEED_MPS].
-        Raises KeyError for an unknown vehicle id.
+        Raises KeyError for an unknown vehicle id, ValueError for a background vehicle (it takes no controls).
         """
         vehicle = self._vehicles[vehicle_id]
+        if vehicle_id in self._background:
+            raise ValueError(f"vehicle {vehicle_id} is background traffic (connected = false): it takes no controls")
         # The target lane's segment is the one highway-env's follow_road keeps current ahead of the vehicle
         _from, _to, _ = vehicle.target_lane_index
         lanes_here = len(self._network.graph[_from][_to])
@@ -197,6 +210,11 @@ class World:
 
     # --- read-out -------------------------------------------------------------------------------------------------
 
+    @property
+    def background_vehicle_ids(self) -> tuple[str, ...]:
+        """Ids of the background (non-connected) vehicles, in scenario order."""
+        return tuple(vid for vid in self._vehicles if vid in self._background)
+
     def bsms(self) -> tuple[BSM, ...]:
         """Every vehicle's Basic Safety Message for the current step, in scenario order."""
         step, t_s = self._step, self.sim_time_s
@@ -213,6 +231,7 @@ class World:
                 length_m=float(v.LENGTH),
                 width_m=float(v.WIDTH),
                 crashed=bool(v.crashed),
+                connected=vid not in self._background,
             )
             for vid, v in self._vehicles.items()
         )
@@ -235,6 +254,8 @@ def frame_from_bsms(step: int, sim_time_s: float, bsms: tuple[BSM, ...]) -> Tele
                 speed_mps=b.speed_mps,
                 lane=b.lane,
                 heading_rad=b.heading_rad,
+                connected=b.connected,
+                crashed=b.crashed,
             )
             for b in bsms
         ),
