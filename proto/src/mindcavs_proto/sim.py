@@ -115,6 +115,15 @@ class RunResult(WireModel):
     unnecessary_braking: int
     unnecessary_braking_windowed: int
     min_pair_distance_m: float | None = None
+    # Traffic metrics (docs/metrics.md); the defaults are what a run without them reads as
+    goal_reach_rate: float = Field(default=1.0, ge=0, le=1, description="Share of target vehicles at their goal")
+    mean_vehicle_completion_time_s: float = 0.0
+    mean_speed_mps: float | None = Field(default=None, description="Over connected vehicles and frames")
+    background_mean_speed_mps: float | None = None
+    mean_delay_s: float | None = Field(default=None, description="Per connected vehicle, against free flow")
+    standstill_vehicle_s: float = Field(default=0.0, ge=0, description="Connected vehicles under 2 m/s")
+    crashed_vehicles: int = Field(default=0, ge=0, description="Vehicles with highway-env's crash flag set")
+    lane_conflict_frames: int = Field(default=0, ge=0, description="Frames with a lane-aware conflict")
     decisions: dict[DecisionKind, int]
     failed_agents: tuple[str, ...] = ()
     steps: int

@@ -202,6 +202,14 @@ def test_compute_metrics_gives_every_field(s1: ScenarioSpec) -> None:
         "unnecessary_braking": 0,
         "unnecessary_braking_windowed": 0,
         "min_pair_distance_m": pytest.approx(math.hypot(10.0, 4.0), abs=1e-4),
+        "goal_reach_rate": 1.0,
+        "mean_vehicle_completion_time_s": 0.0,
+        "mean_speed_mps": 11.0,
+        "background_mean_speed_mps": None,
+        "mean_delay_s": pytest.approx(0.2 - 0.0, abs=1e-4),  # 0.2 s standing still instead of 2.2 m of progress
+        "standstill_vehicle_s": 0.0,
+        "crashed_vehicles": 0,
+        "lane_conflict_frames": 0,
     }
 
 

@@ -28,6 +28,12 @@ from mindcavs_proto import (
 from .backfill import WAIT_FOR_AUDIT_S, AuditBackfill
 from .domain.goals import all_goals_satisfied
 from .domain.metrics import compute_metrics
+
+# The traffic metrics of a run (docs/metrics.md), in results.json after the paper's
+TRAFFIC_FIELDS = (
+    "goal_reach_rate", "mean_vehicle_completion_time_s", "mean_speed_mps", "background_mean_speed_mps",
+    "mean_delay_s", "standstill_vehicle_s", "crashed_vehicles", "lane_conflict_frames",
+)
 from .domain.world import World
 from .runfiles import build_manifest, finished_run_ids, merge_results, write_json, write_telemetry
 
@@ -211,6 +217,7 @@ class Conductor:
                 "unnecessary_braking_windowed",
             )},
             "min_pair_distance_m": metrics.as_dict().get("min_pair_distance_m"),
+            **{k: metrics.as_dict()[k] for k in TRAFFIC_FIELDS},
             "decisions": decisions,
             "failed_agents": sorted(failed),
             "steps": len(frames),
