@@ -26,14 +26,18 @@ def evaluate(
     out: Annotated[Path, typer.Option(help="output folder; runs already in it are kept, not redone")] = Path(
         "runs/evaluation"
     ),
-    seed: Annotated[int, typer.Option(min=0, help="seed of the first run")] = 0,
-    scenarios: Annotated[str, typer.Option(help="comma-separated scenarios")] = "S1,S2,S3",
+    seed: Annotated[int | None, typer.Option(min=0, help="seed of the first run (default: 0; traffic suite: "
+                                             "100, seeds never used in development)")] = None,
+    scenarios: Annotated[str, typer.Option(help="comma-separated scenarios (paper suite)")] = "S1,S2,S3",
     modes: Annotated[str | None, typer.Option(help="comma-separated modes (default: every built mode)")] = None,
     rerun: Annotated[str, typer.Option(help="Rerun recording per run: save | off")] = "off",
+    suite: Annotated[str, typer.Option(help="paper: Table I over --scenarios | traffic: generated traffic at "
+                                       "several densities and connected shares")] = "paper",
+    densities: Annotated[str, typer.Option(help="traffic suite: comma-separated vehicle counts")] = "8,16,32",
+    shares: Annotated[str, typer.Option(help="traffic suite: comma-separated connected shares")] = "1.0,0.5",
 ) -> None:
-    """Run every scenario x mode x seed on one local stack (resumable) and write the paper's Table I and figures."""
-    from ..evaluation.report import load_results, write_figures, write_report, write_tables
-    from ..launcher import BUILT_MODES, Experiment, LaunchError, install_sigterm_as_interrupt, plan_launch, run_stack
+    """Run every scenario x mode x seed on local stacks (resumable): the paper's Table I, or the traffic suite."""
+    from ..launcher import BUILT_MODES
 
     wanted_modes = [m.strip() for m in modes.split(",") if m.strip()] if modes else list(BUILT_MODES)
     unknown = [m for m in wanted_modes if m not in ALL_MODES]
@@ -44,6 +48,20 @@ def evaluate(
     if missing:
         console.print(f"[red]error:[/] mode(s) {', '.join(missing)} not built yet (built: {', '.join(BUILT_MODES)})")
         raise typer.Exit(2)
+    if suite == "traffic":
+        _traffic_suite(runs, out, seed, wanted_modes, rerun, densities, shares)
+    elif suite == "paper":
+        _paper_suite(runs, out, 0 if seed is None else seed, scenarios, wanted_modes, rerun)
+    else:
+        console.print(f"[red]error:[/] --suite {suite!r}: choose paper or traffic")
+        raise typer.Exit(2)
+
+
+def _paper_suite(runs: int, out: Path, seed: int, scenarios: str, wanted_modes: list[str], rerun: str) -> None:
+    """The paper's Table I: S1-S3 (or --scenarios) x modes x seeds on one stack."""
+    from ..evaluation.report import load_results, write_figures, write_report, write_tables
+    from ..launcher import Experiment, LaunchError, install_sigterm_as_interrupt, plan_launch, run_stack
+
     experiments = []
     for name in (s.strip() for s in scenarios.split(",") if s.strip()):
         spec = load_scenario(name)
@@ -73,6 +91,92 @@ def evaluate(
                           decision_delays_s=_decision_delays_s(out / "audit.sqlite"))
     console.print(f"{len(results['runs'])} runs in {time.perf_counter() - started:.0f} s. Wrote {md}, {csv_path}, "
                   f"{report} and {', '.join(str(f) for f in figures)}")
+
+
+def _parse_list(option: str, text: str, kind: type) -> list:
+    try:
+        values = [kind(part.strip()) for part in text.split(",") if part.strip()]
+    except ValueError:
+        values = []
+    if not values:
+        console.print(f"[red]error:[/] {option} {text!r}: give a comma-separated list of numbers")
+        raise typer.Exit(2)
+    return values
+
+
+def _traffic_suite(runs: int, out: Path, seed: int | None, wanted_modes: list[str], rerun: str, densities: str,
+                   shares: str) -> None:
+    """Generated traffic: densities x connected shares x seeds, every mode; one stack per density (its agents)."""
+    from ..evaluation import traffic_suite as ts
+    from ..evaluation.report import load_results
+    from ..launcher import Experiment, LaunchError, install_sigterm_as_interrupt, plan_launch, run_stack
+
+    density_list = _parse_list("--densities", densities, int)
+    share_list = _parse_list("--shares", shares, float)
+    bad = [d for d in density_list if d < 1] + [p for p in share_list if not 0.0 <= p <= 1.0]
+    if bad:
+        console.print(f"[red]error:[/] --densities must be >= 1 and --shares in [0, 1]; got {bad}")
+        raise typer.Exit(2)
+    first_seed = ts.FIRST_SEED if seed is None else seed
+    cells = ts.suite_cells(density_list, share_list, runs, first_seed)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = ts.write_scenarios(cells, out / "scenarios")
+    install_sigterm_as_interrupt()
+    started = time.perf_counter()
+    done = _finished_run_ids(out)
+    wanted: set[str] = set()
+    ran_something = False
+    for density in density_list:
+        experiments = []
+        for cell in (c for c in cells if c.vehicles == density):
+            spec = load_scenario(paths[cell])
+            for mode in wanted_modes:
+                experiment = Experiment(str(paths[cell].resolve()), spec, mode, 1, cell.seed)
+                wanted.update(experiment.run_ids)
+                if not set(experiment.run_ids) <= done:
+                    experiments.append(experiment)
+        if not experiments:
+            console.print(f"[dim]{density} vehicles: every run is already in {out}[/]")
+            continue
+        console.print(f"[bold]Traffic suite[/] · {density} vehicles · {len(experiments)} runs to do")
+        ran_something = True
+        try:
+            run_stack(plan_launch(experiments, out, resume=True, rerun=rerun), experiments, out, console)
+        except LaunchError as exc:
+            console.print(f"[red]error:[/] {exc}")
+            raise typer.Exit(1) from None
+        except KeyboardInterrupt:
+            console.print("[yellow]interrupted; finished runs are kept and a re-run resumes from them[/]")
+            raise typer.Exit(130) from None
+    wall_s = time.perf_counter() - started
+    suite_file = out / "traffic_suite.json"
+    try:  # a resumed suite reports the time of every invocation that ran something, not only of this one
+        earlier_s = float(json.loads(suite_file.read_text(encoding="utf-8")).get("wall_s", 0.0))
+    except (OSError, json.JSONDecodeError, AttributeError, TypeError, ValueError):
+        earlier_s = 0.0
+    total_wall_s = earlier_s + wall_s if ran_something else earlier_s
+    results = load_results(out / "results.json")
+    suite_runs = [r for r in results["runs"] if r["run_id"] in wanted]
+    summary = ts.summarize_suite(suite_runs)
+    suite_file.write_text(json.dumps(
+        {"wall_s": round(total_wall_s, 1), "runs": suite_runs, "summary": [{"vehicles": d, "connected_share": p, "modes": by_mode}
+                                         for (d, p), by_mode in summary.items()]}, indent=2) + "\n",
+        encoding="utf-8")
+    md, csv_path = ts.write_tables(summary, out)
+    figures = ts.write_figures(summary, out)
+    report = ts.write_report(suite_runs, summary, out, wall_s=total_wall_s,
+                             seeds=sorted({c.seed for c in cells}), figures=figures)
+    console.print(f"{len(suite_runs)} runs ({wall_s:.0f} s this time). Wrote {md}, {csv_path}, {report} and "
+                  f"{', '.join(str(f) for f in figures)}")
+
+
+def _finished_run_ids(out: Path) -> set[str]:
+    """Runs recorded in out/results.json whose telemetry exists (what a resumed suite does not start again)."""
+    try:
+        recorded = json.loads((out / "results.json").read_text(encoding="utf-8")).get("runs", [])
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return set()
+    return {r["run_id"] for r in recorded if (out / r["run_id"] / "telemetry.jsonl").is_file()}
 
 
 def _example_rationales(db_path: Path, per_kind: int = 3) -> dict[str, list[str]]:
