@@ -60,7 +60,7 @@ def evaluate(
 def _paper_suite(runs: int, out: Path, seed: int, scenarios: str, wanted_modes: list[str], rerun: str) -> None:
     """The paper's Table I: S1-S3 (or --scenarios) x modes x seeds on one stack."""
     from ..evaluation.report import load_results, write_figures, write_report, write_tables
-    from ..launcher import Experiment, LaunchError, install_sigterm_as_interrupt, plan_launch, run_stack
+    from ..launcher import Experiment, install_sigterm_as_interrupt
 
     experiments = []
     for name in (s.strip() for s in scenarios.split(",") if s.strip()):
@@ -69,14 +69,7 @@ def _paper_suite(runs: int, out: Path, seed: int, scenarios: str, wanted_modes: 
     install_sigterm_as_interrupt()
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    try:
-        run_stack(plan_launch(experiments, out, resume=True, rerun=rerun), experiments, out, console)
-    except LaunchError as exc:
-        console.print(f"[red]error:[/] {exc}")
-        raise typer.Exit(1) from None
-    except KeyboardInterrupt:
-        console.print("[yellow]interrupted; finished runs are kept and a re-run resumes from them[/]")
-        raise typer.Exit(130) from None
+    _run_resumably(experiments, out, rerun)
     results = load_results(out / "results.json")
     wanted = {rid for e in experiments for rid in e.run_ids}
     results["runs"] = [r for r in results["runs"] if r["run_id"] in wanted]
@@ -107,9 +100,12 @@ def _parse_list(option: str, text: str, kind: type) -> list:
 def _traffic_suite(runs: int, out: Path, seed: int | None, wanted_modes: list[str], rerun: str, densities: str,
                    shares: str) -> None:
     """Generated traffic: densities x connected shares x seeds, every mode; one stack per density (its agents)."""
+    # the conductor's own rule for which runs a resume keeps (a pure file reader, no Zenoh)
+    from sim_conductor.runfiles import finished_run_ids
+
     from ..evaluation import traffic_suite as ts
     from ..evaluation.report import load_results
-    from ..launcher import Experiment, LaunchError, install_sigterm_as_interrupt, plan_launch, run_stack
+    from ..launcher import Experiment, install_sigterm_as_interrupt
 
     density_list = _parse_list("--densities", densities, int)
     share_list = _parse_list("--shares", shares, float)
@@ -123,7 +119,7 @@ def _traffic_suite(runs: int, out: Path, seed: int | None, wanted_modes: list[st
     paths = ts.write_scenarios(cells, out / "scenarios")
     install_sigterm_as_interrupt()
     started = time.perf_counter()
-    done = _finished_run_ids(out)
+    done = finished_run_ids(out)
     wanted: set[str] = set()
     ran_something = False
     for density in density_list:
@@ -140,14 +136,7 @@ def _traffic_suite(runs: int, out: Path, seed: int | None, wanted_modes: list[st
             continue
         console.print(f"[bold]Traffic suite[/] · {density} vehicles · {len(experiments)} runs to do")
         ran_something = True
-        try:
-            run_stack(plan_launch(experiments, out, resume=True, rerun=rerun), experiments, out, console)
-        except LaunchError as exc:
-            console.print(f"[red]error:[/] {exc}")
-            raise typer.Exit(1) from None
-        except KeyboardInterrupt:
-            console.print("[yellow]interrupted; finished runs are kept and a re-run resumes from them[/]")
-            raise typer.Exit(130) from None
+        _run_resumably(experiments, out, rerun)
     wall_s = time.perf_counter() - started
     suite_file = out / "traffic_suite.json"
     try:  # a resumed suite reports the time of every invocation that ran something, not only of this one
@@ -158,10 +147,9 @@ def _traffic_suite(runs: int, out: Path, seed: int | None, wanted_modes: list[st
     results = load_results(out / "results.json")
     suite_runs = [r for r in results["runs"] if r["run_id"] in wanted]
     summary = ts.summarize_suite(suite_runs)
-    suite_file.write_text(json.dumps(
-        {"wall_s": round(total_wall_s, 1), "runs": suite_runs, "summary": [{"vehicles": d, "connected_share": p, "modes": by_mode}
-                                         for (d, p), by_mode in summary.items()]}, indent=2) + "\n",
-        encoding="utf-8")
+    groups = [{"vehicles": d, "connected_share": p, "modes": by_mode} for (d, p), by_mode in summary.items()]
+    suite_file.write_text(json.dumps({"wall_s": round(total_wall_s, 1), "runs": suite_runs, "summary": groups},
+                                     indent=2) + "\n", encoding="utf-8")
     md, csv_path = ts.write_tables(summary, out)
     figures = ts.write_figures(summary, out)
     report = ts.write_report(suite_runs, summary, out, wall_s=total_wall_s,
@@ -170,13 +158,18 @@ def _traffic_suite(runs: int, out: Path, seed: int | None, wanted_modes: list[st
                   f"{', '.join(str(f) for f in figures)}")
 
 
-def _finished_run_ids(out: Path) -> set[str]:
-    """Runs recorded in out/results.json whose telemetry exists (what a resumed suite does not start again)."""
+def _run_resumably(experiments: list, out: Path, rerun: str) -> None:
+    """Run the experiments on one local stack, keeping runs already in `out`; exit 1 or 130 on failure or Ctrl-C."""
+    from ..launcher import LaunchError, plan_launch, run_stack
+
     try:
-        recorded = json.loads((out / "results.json").read_text(encoding="utf-8")).get("runs", [])
-    except (OSError, json.JSONDecodeError, AttributeError):
-        return set()
-    return {r["run_id"] for r in recorded if (out / r["run_id"] / "telemetry.jsonl").is_file()}
+        run_stack(plan_launch(experiments, out, resume=True, rerun=rerun), experiments, out, console)
+    except LaunchError as exc:
+        console.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(1) from None
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted; finished runs are kept and a re-run resumes from them[/]")
+        raise typer.Exit(130) from None
 
 
 def _example_rationales(db_path: Path, per_kind: int = 3) -> dict[str, list[str]]:

@@ -31,7 +31,8 @@ def generate(
     jitter_speed_mps: Annotated[float, typer.Option(min=0.0, help="[jitter] bound on each run's speed offset")] = 0.3,
 ) -> None:
     """Write a physically sensible highway scenario: safe same-lane headways, lanes staggered beyond d_safe."""
-    from ..traffic import TrafficParams, generate as generate_scenario, to_toml
+    from ..traffic import TrafficParams, to_toml
+    from ..traffic import generate as generate_scenario
 
     params = TrafficParams(vehicles=vehicles, connected_share=connected_share, goal_share=goal_share, lanes=lanes,
                            seed=seed, jitter_position_m=jitter_position_m, jitter_speed_mps=jitter_speed_mps)

@@ -94,6 +94,7 @@ def test_an_id_connected_in_one_experiment_and_background_in_another_cannot_shar
         elif v["vehicle_id"] == "V1":
             v["vehicle_id"] = "X1"
     other = type(mixed).model_validate(data)
-    experiments = [launcher.Experiment("a.toml", mixed, "mind", 1, 0), launcher.Experiment("b.toml", other, "mind", 1, 0)]
+    experiments = [launcher.Experiment("a.toml", mixed, "mind", 1, 0),
+                   launcher.Experiment("b.toml", other, "mind", 1, 0)]
     with pytest.raises(launcher.LaunchError, match="V1 is connected in a.toml but background traffic in b.toml"):
         launcher.plan_launch(experiments, tmp_path)

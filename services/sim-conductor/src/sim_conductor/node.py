@@ -28,16 +28,16 @@ from mindcavs_proto import (
 from .backfill import WAIT_FOR_AUDIT_S, AuditBackfill
 from .domain.goals import all_goals_satisfied
 from .domain.metrics import compute_metrics
+from .domain.world import World
+from .runfiles import build_manifest, finished_run_ids, merge_results, write_json, write_telemetry
+
+log = logging.getLogger("sim_conductor")
 
 # The traffic metrics of a run (docs/metrics.md), in results.json after the paper's
 TRAFFIC_FIELDS = (
     "goal_reach_rate", "mean_vehicle_completion_time_s", "mean_speed_mps", "background_mean_speed_mps",
     "mean_delay_s", "standstill_vehicle_s", "crashed_vehicles", "lane_conflict_frames",
 )
-from .domain.world import World
-from .runfiles import build_manifest, finished_run_ids, merge_results, write_json, write_telemetry
-
-log = logging.getLogger("sim_conductor")
 
 
 class ConductorError(RuntimeError):

@@ -246,8 +246,8 @@ def occupied_lanes(scenario: ScenarioSpec, v: VehicleTelemetry) -> frozenset[int
                      + VEHICLE_LENGTH_M / 2 * abs(math.sin(v.heading_rad)))
     lanes = {v.lane}
     for lane in range(1, top_lane + 1):
-        centre_m = (lane - 1) * width_m
-        if v.y_m + half_extent_m > centre_m - width_m / 2 + _EPS and v.y_m - half_extent_m < centre_m + width_m / 2 - _EPS:
+        band_lo_m, band_hi_m = (lane - 1.5) * width_m, (lane - 0.5) * width_m  # centre (lane - 1) * width ± w / 2
+        if v.y_m + half_extent_m > band_lo_m + _EPS and v.y_m - half_extent_m < band_hi_m - _EPS:
             lanes.add(lane)
     lateral_mps = v.speed_mps * math.sin(v.heading_rad)
     if abs(lateral_mps) > LATERAL_MOTION_MPS:
