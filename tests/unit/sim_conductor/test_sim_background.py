@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 from highway_env.vehicle.behavior import IDMVehicle
-from mindcavs_proto import ScenarioSpec
+from mindcavs_proto import ScenarioSpec, load_scenario
 from sim_conductor.domain.world import ConductedVehicle, World
 
 
@@ -77,3 +79,12 @@ def test_mixed_traffic_repeats_exactly_for_a_seed_and_jitter_differs_between_see
     assert first == trace(4)
     assert first[0] != trace(5)[0]
     assert '"connected":false' in first[-1]
+
+
+@pytest.mark.parametrize("name", ["S1", "S2", "S3", "S4"])
+def test_frames_and_bsms_of_all_connected_scenarios_carry_no_new_keys(name: str) -> None:
+    world = World(load_scenario(name), seed=3)
+    world.advance()
+    keys = {key for v in json.loads(world.frame().model_dump_json(exclude_none=True))["vehicles"] for key in v}
+    assert keys == {"vehicle_id", "x_m", "y_m", "speed_mps", "lane", "heading_rad"}
+    assert all("connected" not in b.model_dump_json() for b in world.bsms())
