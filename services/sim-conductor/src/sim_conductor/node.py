@@ -191,7 +191,7 @@ class Conductor:
             # Agents set up their policy on step 0 (a MARL agent imports torch then): wait longer for it.
             timeout_s = self._start_timeout_s if step == 0 else self._control_timeout_s
             controls = self._collect_controls(scenario, failed, timeout_s)
-            statuses.update({vid: c.status for vid, c in controls.items()})
+            statuses.update({vid: c.status for vid, c in controls.items() if vid in connected})
             self._record_frame(frames, frame, statuses, telemetry_key)
             requests = []
             for vehicle_id, control in sorted(controls.items()):
