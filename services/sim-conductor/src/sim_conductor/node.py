@@ -33,6 +33,12 @@ from .runfiles import build_manifest, finished_run_ids, merge_results, write_jso
 
 log = logging.getLogger("sim_conductor")
 
+# The traffic metrics of a run (docs/metrics.md), in results.json after the paper's
+TRAFFIC_FIELDS = (
+    "goal_reach_rate", "mean_vehicle_completion_time_s", "mean_speed_mps", "background_mean_speed_mps",
+    "mean_delay_s", "standstill_vehicle_s", "crashed_vehicles", "lane_conflict_frames",
+)
+
 
 class ConductorError(RuntimeError):
     """The experiment cannot go on (peers missing, stopped); the message says which and why."""
@@ -101,8 +107,8 @@ class Conductor:
     # --- experiment -------------------------------------------------------------------------
 
     def wait_for_peers(self, scenario: ScenarioSpec, mode: str) -> None:
-        """Block until every scenario vehicle's agent (and the arbiter in mind mode) is alive."""
-        wanted = {v.vehicle_id for v in scenario.vehicles}
+        """Block until every connected vehicle's agent (and the arbiter in mind mode) is alive."""
+        wanted = set(scenario.connected_vehicle_ids)
         deadline = time.monotonic() + self._start_timeout_s
         with self._cond:
             while not wanted <= self._alive_agents:
@@ -153,7 +159,9 @@ class Conductor:
         self._backfill.put(run_id, self._keys.manifest(run_id), encode(manifest), bus.ENCODING)
 
         world = World(scenario, seed=seed)
-        info = RunInfo(run_id=run_id, scenario=scenario, mode=mode, seed=seed)  # type: ignore[arg-type]
+        # Everyone sees the scenario as realised for this seed (jitter applied), as the world was built from it
+        info = RunInfo(run_id=run_id, scenario=world.scenario, mode=mode, seed=seed)  # type: ignore[arg-type]
+        connected = set(world.scenario.connected_vehicle_ids)
         frames: list[TelemetryFrame] = []
         failed: set[str] = set()
         requests_closed: tuple[str, ...] = ()
@@ -183,10 +191,12 @@ class Conductor:
             # Agents set up their policy on step 0 (a MARL agent imports torch then): wait longer for it.
             timeout_s = self._start_timeout_s if step == 0 else self._control_timeout_s
             controls = self._collect_controls(scenario, failed, timeout_s)
-            statuses.update({vid: c.status for vid, c in controls.items()})
+            statuses.update({vid: c.status for vid, c in controls.items() if vid in connected})
             self._record_frame(frames, frame, statuses, telemetry_key)
             requests = []
             for vehicle_id, control in sorted(controls.items()):
+                if vehicle_id not in connected:
+                    continue  # background traffic drives itself; a stray agent of that id is not listened to
                 world.apply_control(vehicle_id, control.target_lane, control.target_speed_mps)
                 if control.request_id:
                     requests.append(control.request_id)
@@ -195,7 +205,7 @@ class Conductor:
         wall_s = time.perf_counter() - wall_start
 
         write_telemetry(run_dir / "telemetry.jsonl", frames)
-        metrics = compute_metrics(scenario, frames)
+        metrics = compute_metrics(world.scenario, frames)
         decisions = self._decision_counts(run_id) if mode in ("mind", "fcfs") else {"ACK": 0, "PLAN": 0, "NACK": 0}
         entry = {
             "run_id": run_id,
@@ -207,6 +217,7 @@ class Conductor:
                 "unnecessary_braking_windowed",
             )},
             "min_pair_distance_m": metrics.as_dict().get("min_pair_distance_m"),
+            **{k: metrics.as_dict()[k] for k in TRAFFIC_FIELDS},
             "decisions": decisions,
             "failed_agents": sorted(failed),
             "steps": len(frames),
@@ -234,7 +245,7 @@ class Conductor:
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while True:
-                expected = {v.vehicle_id for v in scenario.vehicles} - failed
+                expected = set(scenario.connected_vehicle_ids) - failed
                 expected &= self._alive_agents | set(self._controls.received)
                 if expected <= set(self._controls.received):
                     break
@@ -247,10 +258,10 @@ class Conductor:
                     failed |= late
                     break
                 self._cond.wait(remaining)
-            for v in scenario.vehicles:
-                if v.vehicle_id not in self._alive_agents and v.vehicle_id not in failed:
-                    log.error("vehicle-agent %s is not alive: marked failed for this run", v.vehicle_id)
-                    failed.add(v.vehicle_id)
+            for vehicle_id in scenario.connected_vehicle_ids:
+                if vehicle_id not in self._alive_agents and vehicle_id not in failed:
+                    log.error("vehicle-agent %s is not alive: marked failed for this run", vehicle_id)
+                    failed.add(vehicle_id)
             return dict(self._controls.received)
 
     def _decision_counts(self, run_id: str) -> dict[str, int]:
