@@ -471,3 +471,45 @@ def test_a_seek_the_arbiter_revises_or_refuses_turns_the_sweep_around(mk, answer
         _answer(mk, agent, goal, "NACK", conflicts_with=("V2",))  # behind: the first NACK's rule would pull ahead
         seek_after = _next_request(mk, agent, goal.step)
     assert seek_after.plan.primitives[0].speed_mps == pytest.approx(CRUISE - SPEED_ADJUST_MPS)
+
+
+def _infeasible_steps(plan, start_speed_mps: float, accel_mps2: float = 3.0) -> list[str]:
+    """The arbiter's feasibility rule (validator.plan_form_reasons), with no tolerance: each primitive's speed is
+    within accel * hold of the one before, the first of the start speed."""
+    bad, previous = [], start_speed_mps
+    for i, p in enumerate(plan.primitives, start=1):
+        if abs(p.speed_mps - previous) > accel_mps2 * p.hold_s + 1e-9:
+            bad.append(f"primitive {i}: {previous:.2f} -> {p.speed_mps:.2f} m/s in {p.hold_s} s")
+        previous = p.speed_mps
+    return bad
+
+
+def _stopped(mk, step: int) -> list:
+    """V1 standing in Lane 1, V2 standing beside it in Lane 2 (the collapse's picture)."""
+    return [mk.bsm("V1", 60.0, 1, speed_mps=0.0, step=step), mk.bsm("V2", 57.5, 2, speed_mps=0.0, step=step)]
+
+
+def test_a_stopped_vehicle_proposes_a_ramp_it_can_drive_not_its_cruise_speed_at_once(mk):
+    agent = MindAgent("V1", RIGHTMOST, mk.road4, 0.1, seek_gap_after_nack=True)
+    agent.reset("run", 0)
+    agent.on_tick(_alone(mk, 0), 0, 0.0)  # cruise speed = the first observed speed, 40 km/h
+    agent.on_decision(mk.decision("NACK", "run:V1:0", decided_step=1, effective_step=4))
+    requests = []
+    for step in range(1, 200):
+        out = agent.on_tick(mk.obs("V1", _stopped(mk, step), step=step), step, step * 0.1)
+        if out.request is not None:
+            requests.append(out.request)
+            agent.on_decision(mk.decision("NACK", out.request.request_id, decided_step=step + 1,
+                                          effective_step=step + 4, conflicts_with=("V2",)))
+    assert len(requests) >= 5
+    for request in requests:
+        # from 0 m/s: at most accel * hold minus one step's worth of margin, never 13.84 m/s in 3 s
+        assert _infeasible_steps(request.plan, 0.0) == [], request.plan
+        assert _infeasible_steps(request.plan, 0.6) == []  # a step later the arbiter's BSM may show more
+    assert any(r.plan.primitives[0].speed_mps > 0 for r in requests)  # it does ask to move off
+
+
+def test_a_plan_that_is_drivable_already_is_proposed_unchanged(mk):
+    agent = _agent(mk)
+    request = _tick(agent, _alone(mk, 0)).request
+    assert all(p.speed_mps == pytest.approx(CRUISE) for p in request.plan.primitives)

@@ -169,3 +169,18 @@ def test_already_in_the_exit_lane_is_satisfied(mk):
 def test_planning_is_deterministic(mk):
     obs = mk.obs("V1", mk.s1())
     assert propose(RIGHTMOST, obs, mk.road4) == propose(RIGHTMOST, obs, mk.road4)
+
+
+def test_drivable_ramps_speeds_within_the_intent_acceleration():
+    from mindcavs_proto import Plan, PlanPrimitive
+    from vehicle_agent.domain.planner import drivable
+
+    plan = Plan(primitives=(PlanPrimitive(target_lane=2, speed_mps=13.84, hold_s=2.5),
+                            PlanPrimitive(target_lane=2, speed_mps=13.84, hold_s=2.0)))
+    ramp = drivable(plan, 0.0, Constraints(max_accel_mps2=3.0))
+    assert [p.speed_mps for p in ramp.primitives] == pytest.approx([3.0 * 2.5 - 0.6, 7.5 - 0.6 + 3.0 * 2.0 - 0.6])
+    assert [p.target_lane for p in ramp.primitives] == [2, 2] and [p.hold_s for p in ramp.primitives] == [2.5, 2.0]
+    slowing = drivable(Plan(primitives=(PlanPrimitive(target_lane=1, speed_mps=0.0, hold_s=1.0),)), 13.0,
+                       Constraints(max_decel_mps2=3.0))
+    assert slowing.primitives[0].speed_mps == pytest.approx(13.0 - 2.4)
+    assert drivable(plan, 13.84, Constraints()) is plan

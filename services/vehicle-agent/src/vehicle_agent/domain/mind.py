@@ -26,7 +26,15 @@ from mindcavs_proto import (
 from .executor import PlanExecutor
 from .lanes import lane_available
 from .longitudinal import DEFAULT_GOVERNOR, FALLBACK_GOVERNOR, GovernorParams, governed_speed
-from .planner import DEFAULT_CONSTRAINTS, SPEED_ADJUST_MPS, gap_seeking_speed, goal_lane, goal_satisfied, propose
+from .planner import (
+    DEFAULT_CONSTRAINTS,
+    SPEED_ADJUST_MPS,
+    drivable,
+    gap_seeking_speed,
+    goal_lane,
+    goal_satisfied,
+    propose,
+)
 
 FALLBACK_SLOWDOWN_MPS = 3.0  # [m/s] fallback drives this much below cruise (paper §IV-A: "reduce speed")
 # After a NACK (seek_gap_after_nack), the next request is a keep-lane speed change for SEEK_HOLD_S, away from the
@@ -414,6 +422,9 @@ class MindAgent:
             self._retry_at_step = step + self._backoff_steps
             return None
         intent, plan = proposal
+        # Only what can be driven from here: a slowed (or stopped) vehicle asks for a ramp, not for cruise speed
+        # at once, which the arbiter refuses as infeasible every time it is asked
+        plan = drivable(plan, obs.speed_mps, self.constraints, self.dt_s)
         assert self._run_id is not None
         request = IntentRequest(
             request_id=f"{self._run_id}:{self.vehicle_id}:{step}",

@@ -187,6 +187,34 @@ def gap_seeking_speed(
     return None if opening is None else opening[0]
 
 
+def drivable(plan: Plan, speed_mps: float, constraints: Constraints, dt_s: float = 0.1) -> Plan:
+    """`plan` with every primitive's speed brought within reach of the one before (the first: of `speed_mps`).
+
+    The arbiter refuses a primitive whose speed differs from the previous one by more than the intent's
+    acceleration (or deceleration) times its hold; a plan proposed at cruise speed by a vehicle that has just
+    been slowed down (or stopped) would be refused for ever. Speeds are clamped toward the previous one by that
+    bound less a margin, so the vehicle asks for a ramp instead. The margin is what the speed can change in one
+    step at the world's bound: the arbiter checks from the requester's latest BSM, a step after the observation.
+    A plan that is drivable already is returned as it is (the same object).
+    """
+    margin_mps = PLANNER_ACCEL_LIMIT_MPS2 * dt_s
+    accel = min(PLANNER_ACCEL_LIMIT_MPS2, constraints.max_accel_mps2)
+    decel = min(PLANNER_ACCEL_LIMIT_MPS2, constraints.max_decel_mps2)
+    previous = max(0.0, speed_mps)
+    out: list[PlanPrimitive] = []
+    changed = False
+    for primitive in plan.primitives:
+        lo = previous - max(0.0, decel * primitive.hold_s - margin_mps)
+        hi = previous + max(0.0, accel * primitive.hold_s - margin_mps)
+        speed = primitive.speed_mps
+        if speed > hi + _EPS or speed < lo - _EPS:
+            speed = round(min(max(speed, lo), hi), 4)
+            changed = True
+        out.append(PlanPrimitive(target_lane=primitive.target_lane, speed_mps=max(0.0, speed), hold_s=primitive.hold_s))
+        previous = out[-1].speed_mps
+    return Plan(primitives=tuple(out)) if changed else plan
+
+
 def _lane_path(from_lane: int, to_lane: int) -> list[int]:
     step = 1 if to_lane > from_lane else -1
     return list(range(from_lane + step, to_lane + step, step))
@@ -340,6 +368,7 @@ __all__ = [
     "MAX_PLAN_PRIMITIVES",
     "SPEED_ADJUST_MPS",
     "VEHICLE_LENGTH_M",
+    "drivable",
     "gap_seeking_speed",
     "goal_lane",
     "goal_satisfied",
