@@ -163,18 +163,65 @@ def test_while_straddling_both_lanes_are_watched(mk):
     assert info.active and speed < 13.8889 - 0.5
 
 
-def test_a_slower_vehicle_in_the_next_lane_is_not_passed(mk):
-    # 4 m lanes, 5 m Euclidean d_safe: drawing level with a car one lane over is already a violation
+def test_a_vehicle_in_the_next_lane_at_about_the_ego_speed_is_not_passed(mk):
+    # 4 m lanes, 5 m Euclidean d_safe: drawing level with a car one lane over counts as a violation, and passing one
+    # that is barely slower would stay level for seconds: the ego settles behind it instead
     flt = SafetyFilter(mk.road4)
-    ego, beside = _Car("E", 0.0, 1, 13.8889), _Car("N", 12.0, 2, CRUISE - 2.0)
-    min_gap, _ = _follow(mk, flt, ego, beside, 13.8889, steps=150)
+    ego, beside = _Car("E", 0.0, 1, CRUISE), _Car("N", 12.0, 2, CRUISE - 1.0)
+    min_gap, _ = _follow(mk, flt, ego, beside, CRUISE, steps=300)
     assert min_gap >= DEFAULT_FILTER.d_safe_m
     assert ego.x_m < beside.x_m
+    assert ego.speed_mps == pytest.approx(CRUISE - 1.0, abs=0.05)  # following it, 1 m/s below what it wants
     far = _Car("F", 12.0, 3, CRUISE - 2.0)  # two lanes over (8 m): passing it is fine
     flt.reset()
     _, speed, info = flt.filter(_obs(mk, _Car("E", 0.0, 1, 13.8889), [far]), 1, 13.8889)
-    assert speed == 13.8889 and info.leaders == 0
+    assert speed == 13.8889 and info.leaders == 0 and info.side_holder is None
 
+
+def test_a_much_slower_vehicle_in_the_next_lane_is_passed_on_lateral_clearance(mk):
+    # A neighbour one lane over that has slowed to 3 m/s (its plan, its leader): the ego does not slow down with it
+    flt = SafetyFilter(mk.road4)
+    ego, beside = _Car("E", 0.0, 1, CRUISE), _Car("N", 12.0, 2, 3.0)
+    _, commands = _follow(mk, flt, ego, beside, CRUISE, steps=100)
+    assert ego.x_m > beside.x_m + 10.0  # passed
+    assert min(speed for _, speed in commands) > CRUISE - DEFAULT_FILTER.pass_speed_margin_mps - 1e-6
+
+
+def test_a_neighbour_drifting_toward_the_ego_lane_is_still_not_passed(mk):
+    # 2.8 m sideways: 0.8 m between the bodies, less than the clearance passing needs
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 0.0, 1, CRUISE)
+    drifting = _Car("N", 3.0, 2, 3.0)
+    drifting.y_m = 2.8
+    _, speed, info = flt.filter(_obs(mk, ego, [drifting]), 1, CRUISE)
+    assert info.active and speed < CRUISE - 1.0
+
+
+def _two_level(mk, dx_m: float, steps: int = 150):
+    """Two cars level-ish in Lanes 1 and 2, each filtered, each seeing the other `dx_m` ahead (perception noise
+    around dx = 0 does exactly that); returns their speed histories."""
+    filters = {"A": SafetyFilter(mk.road4), "B": SafetyFilter(mk.road4)}
+    cars = {"A": _Car("A", 0.0, 1, CRUISE), "B": _Car("B", 0.0, 2, CRUISE)}
+    speeds = {"A": [], "B": []}
+    for step in range(steps):
+        for vid, car in cars.items():
+            other = cars["B" if vid == "A" else "A"]
+            seen = _Car(other.vehicle_id, car.x_m + dx_m, other.lane, other.speed_mps)
+            _, speed, _ = filters[vid].filter(_obs(mk, car, [seen], step), car.lane, CRUISE)
+            car.target_speed_mps = speed
+        for vid, car in cars.items():
+            car.advance()
+            speeds[vid].append(car.speed_mps)
+    return speeds
+
+
+@pytest.mark.parametrize("dx_m", [0.3, 2.5])
+def test_two_vehicles_side_by_side_do_not_brake_each_other_to_a_standstill(mk, dx_m):
+    # Each sees the other ahead in the next lane (noise around level, or 2.5 m: the collapse's 4.7 m centre distance).
+    # The old "never pass" rule braked both as hard as it could, at the same rate, so they stayed level down to 0.
+    speeds = _two_level(mk, dx_m)
+    for vid in ("A", "B"):
+        assert min(speeds[vid]) >= CRUISE - DEFAULT_FILTER.pass_speed_margin_mps - 1e-3, vid
 
 def test_gate_holds_the_lane_when_the_target_lane_is_occupied_alongside(mk):
     flt = SafetyFilter(mk.road4)

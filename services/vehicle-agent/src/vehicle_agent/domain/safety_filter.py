@@ -17,10 +17,17 @@ half the two lengths) + margin, h a time headway), and at k = N also above D_j +
 linear, conservative stand-in for the braking distance (v_N - v_j)^2 / (2 b) that lets a 1 s horizon see a slow
 leader early (c_T = max closing speed / (2 b), valid for closing speeds up to that bound).
 
-Side rows: lanes are 4 m apart and d_safe is a 5 m *Euclidean* centre distance, so drawing level with a vehicle in
-the next lane is already a gap violation. A vehicle ahead whose lateral offset dy is below d_safe + margin, in a
-lane the ego neither occupies nor steers into, must therefore stay ahead by sqrt((d_safe + margin)^2 - dy^2): the
-ego does not pass it (no headway term, it is not a car to follow).
+Side vehicles: lanes are 4 m apart and d_safe is a 5 m *Euclidean* centre distance, so drawing level with a vehicle
+in the next lane counts as a gap violation although the two bodies are 2 m apart sideways. Passing in the next lane
+is therefore decided on lateral clearance, and kept short:
+- a vehicle ahead whose body is closer sideways than `min_lateral_clearance_m` (it drifts toward the ego's lane)
+  must stay ahead by sqrt((d_safe + margin)^2 - dy^2): a side row, the ego does not pass it;
+- one settled in its lane (clearance kept) is followed at a distance (the ego's desired speed is capped so that it
+  settles that far behind, `side_close_s`) only while that costs at most `pass_speed_margin_mps` of the ego's
+  desired speed and the ego is clearly behind it (`level_tolerance_m`, a few sigma of perception noise); a slower
+  one is passed, and one already level is not braked for. Why: a hard "never pass" made a vehicle brake to
+  whatever its neighbour did, so one slowed vehicle slowed every lane beside it, and two vehicles level with
+  each other (each, with noise, seeing the other ahead) braked each other to a standstill.
 
 Since only the right-hand sides depend on which vehicles are ahead, all leaders fold into one row per step and kind
 (the tightest bound), so the constraint matrix never changes: OSQP factorises once and each step only updates q, l
@@ -43,12 +50,12 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from mindcavs_proto import MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, Observation, RoadSpec
+from mindcavs_proto import MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M, Observation, RoadSpec
 
 from .lanes import bsm_lanes, ego_lanes
 
@@ -75,9 +82,14 @@ class FilterParams:
     w_smooth: float = 0.5  # per (m/s)^2 of u_k - u_{k-1}
     w_slack_lin: float = 1.0e3  # per m of gap violation (exact penalty)
     w_slack_quad: float = 1.0e2  # per m^2 of gap violation
+    min_lateral_clearance_m: float = 1.0  # [m] between the bodies of two vehicles one lane apart: passing is fine
+    pass_speed_margin_mps: float = 10 / 3.6  # [m/s] a side vehicle slower than desired by more than this is passed
+    level_tolerance_m: float = 1.0  # [m] a side vehicle less than this ahead is level: not followed (noise is 0.3 m)
+    side_close_s: float = 2.0  # [s] time constant of settling behind a side vehicle that is followed
     gate_margin_m: float = 0.5  # [m] on top of d_safe for the lateral gate
     gate_horizon_s: float = 1.0  # [s] "immediate": constant-speed look-ahead of the lateral gate
     ego_length_m: float = VEHICLE_LENGTH_M
+    ego_width_m: float = VEHICLE_WIDTH_M
 
     @property
     def terminal_coeff_s(self) -> float:
@@ -98,6 +110,7 @@ class FilterInfo:
     leaders: int = 0  # vehicles ahead that were constraints
     active: bool = False  # the QP was solved (the desired command would have broken a gap row)
     speed_reduced: bool = False  # the output speed is below the desired one
+    side_holder: str | None = None  # settled vehicle in the next lane the ego stays behind (desired speed capped)
     lane_held: bool = False  # the lateral gate kept the current lane instead of starting a change
     gate_blocker: str | None = None  # vehicle that made the gate hold the lane
     max_slack_m: float = 0.0  # largest gap violation the answer accepts (0 when the gaps can be kept)
@@ -215,16 +228,41 @@ class SafetyFilter:
             self.lane_holds += 1
         lanes = set(ego_lanes(obs, road)) | _lanes_between(obs.lane, lane)
         leaders = self._leaders(obs, road, lanes)
+        wanted, holder = self._side_cap(obs, road, lanes, desired)
         base = FilterInfo(
             desired_lane=int(target_lane), desired_speed_mps=desired, leaders=len(leaders),
-            lane_held=blocker is not None, gate_blocker=blocker,
+            lane_held=blocker is not None, gate_blocker=blocker, side_holder=holder,
+            speed_reduced=wanted < desired - 10 ** -_SPEED_DECIMALS,
         )
-        if not leaders or self._keeps_gaps(obs.speed_mps, desired, leaders):
-            return lane, desired, base
-        speed, info = self._solve(obs.speed_mps, desired, leaders, base)
+        if not leaders or self._keeps_gaps(obs.speed_mps, wanted, leaders):
+            speed, info = wanted, base
+        else:
+            speed, info = self._solve(obs.speed_mps, wanted, leaders, base)
+            info = replace(info, desired_speed_mps=desired, speed_reduced=speed < desired - 10 ** -_SPEED_DECIMALS)
         if info.speed_reduced:
             self.interventions += 1
         return lane, speed, info
+
+    def _side_cap(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> tuple[float, str | None]:
+        """The desired speed capped to stay behind settled vehicles in the next lanes (see the module doc)."""
+        p = self.params
+        keep = p.d_safe_m + p.margin_m
+        floor = desired - p.pass_speed_margin_mps
+        cap, holder = desired, None
+        for b in obs.neighbours:
+            dx = b.x_m - obs.x_m
+            dy = abs(b.y_m - obs.y_m)
+            if dx < p.level_tolerance_m or dy >= keep or bsm_lanes(b, road) & lanes:
+                continue
+            if dy - (p.ego_width_m + b.width_m) / 2 < p.min_lateral_clearance_m or b.speed_mps < floor:
+                continue  # too close sideways (a side row of the QP), or slow enough to pass
+            behind_m = math.sqrt(keep**2 - dy**2)
+            bound = max(floor, b.speed_mps + (dx - behind_m) / p.side_close_s)
+            if bound < cap:
+                cap, holder = bound, b.vehicle_id
+        if holder is None:
+            return desired, None
+        return max(0.0, round(cap, _SPEED_DECIMALS)), holder
 
     def _leaders(self, obs: Observation, road: RoadSpec, lanes: set[int]) -> list[_Leader]:
         p = self.params
@@ -239,7 +277,7 @@ class SafetyFilter:
                 out.append(_Leader(b.vehicle_id, dx, max(0.0, b.speed_mps), gap))
                 continue
             dy = abs(b.y_m - obs.y_m)
-            if dy < keep:
+            if dy < keep and dy - (p.ego_width_m + b.width_m) / 2 < p.min_lateral_clearance_m:
                 out.append(_Leader(b.vehicle_id, dx, max(0.0, b.speed_mps), math.sqrt(keep**2 - dy**2), side=True))
         return out
 
