@@ -513,3 +513,16 @@ def test_a_plan_that_is_drivable_already_is_proposed_unchanged(mk):
     agent = _agent(mk)
     request = _tick(agent, _alone(mk, 0)).request
     assert all(p.speed_mps == pytest.approx(CRUISE) for p in request.plan.primitives)
+
+
+def test_a_plan_the_vehicle_has_fallen_two_lanes_behind_is_abandoned(mk):
+    # Approved 1 -> 2 -> 3 -> 4, but the filter kept the vehicle in Lane 1 (someone close behind in Lane 2): by the
+    # time the plan names Lane 3 its validated occupancy is fiction; the vehicle falls back and asks again.
+    agent = _agent(mk)
+    first = _tick(agent, _alone(mk, 0)).request
+    plan = Plan(primitives=tuple(PlanPrimitive(target_lane=lane, speed_mps=CRUISE, hold_s=2.5) for lane in (2, 3, 4)))
+    agent.on_decision(mk.decision("ACK", first.request_id, decided_step=1, effective_step=4, plan=plan))
+    statuses = [_tick(agent, _alone(mk, step)).status for step in range(1, 40)]
+    assert statuses[27] == "executing"  # step 28: still the Lane 2 primitive (steps 4..28)
+    assert statuses[28] == "fallback"  # step 29: Lane 3 is due, the vehicle is still in Lane 1
+    assert agent.counters.plans_abandoned == 1

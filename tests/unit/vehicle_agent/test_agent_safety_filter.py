@@ -254,3 +254,16 @@ def test_gate_only_guards_the_start_of_a_change(mk):
     # one step later someone is alongside: the change is under way, the gate does not yank it back
     lane, _, info = flt.filter(_obs(mk, ego, [_Car("N", 101.0, 2, CRUISE)], step=1), 2, CRUISE)
     assert lane == 2 and not info.lane_held
+
+
+def test_a_lane_two_over_is_approached_one_lane_at_a_time_and_the_one_between_is_checked(mk):
+    # A plan whose change was held back runs on to its next primitive (Lane 3) while the ego is still in Lane 1, with
+    # a car 5 m behind in Lane 2: steering for Lane 3 at once would cut through Lane 2 in front of it (a crash in
+    # the collapse run). The filter names Lane 2 first, and the gate holds it.
+    flt = SafetyFilter(mk.road4)
+    ego, behind = _Car("E", 100.0, 1, CRUISE), _Car("B", 95.0, 2, CRUISE)
+    lane, _, info = flt.filter(_obs(mk, ego, [behind]), 3, CRUISE)
+    assert lane == 1 and info.lane_held and info.gate_blocker == "B"
+    flt.reset()
+    lane, _, info = flt.filter(_obs(mk, ego, []), 3, CRUISE)
+    assert lane == 2 and not info.lane_held

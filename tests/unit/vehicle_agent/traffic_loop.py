@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
 from mindcavs_proto import Decision, IntentRequest, RunInfo, ScenarioSpec, Tick
-from sim_conductor.domain.world import World
+from sim_conductor.domain.goals import vehicle_goal_satisfied
+from sim_conductor.domain.world import World, frame_from_bsms
 from vehicle_agent.domain.mind import MindAgent
 from vehicle_agent.domain.perception import observe, perceive, perception_rng
 from vehicle_agent.domain.safety_filter import FilterParams, SafetyFilter
@@ -30,6 +31,9 @@ class LoopResult:
 
     steps: int = 0
     min_distance_m: float = math.inf
+    gap_frames: int = 0  # frames with some pair closer than d_safe (the paper's Euclidean metric)
+    reached: set[str] = field(default_factory=set)  # target vehicles that reached their goal
+    close_pairs: list[tuple] = field(default_factory=list)  # (step, a, b, distance) of every pair under d_safe
     min_speed_mps: dict[str, float] = field(default_factory=dict)
     standstill_steps: dict[str, int] = field(default_factory=dict)
     crashed: set[str] = field(default_factory=set)
@@ -98,15 +102,24 @@ def run_closed_loop(scenario: ScenarioSpec, mode: str = "mind", seed: int = 0, s
         closed = tuple(sent)
         world.advance()
         result.steps += 1
-        _record(world, result)
+        _record(world, scenario, result)
     return result
 
 
-def _record(world: World, result: LoopResult) -> None:
+def _record(world: World, scenario: ScenarioSpec, result: LoopResult) -> None:
     cars = world.bsms()
+    frame = frame_from_bsms(world.step, world.sim_time_s, cars)
+    result.reached |= {vid for vid in scenario.target_vehicle_ids if vehicle_goal_satisfied(scenario, vid, frame)}
+    closest = math.inf
     for i, a in enumerate(cars):
         for b in cars[i + 1:]:
-            result.min_distance_m = min(result.min_distance_m, math.hypot(a.x_m - b.x_m, a.y_m - b.y_m))
+            distance = math.hypot(a.x_m - b.x_m, a.y_m - b.y_m)
+            closest = min(closest, distance)
+            if distance < scenario.d_safe_m:
+                result.close_pairs.append((world.step, a.vehicle_id, b.vehicle_id, round(distance, 2)))
+    result.min_distance_m = min(result.min_distance_m, closest)
+    result.gap_frames += int(closest < scenario.d_safe_m)
+    for a in cars:
         result.min_speed_mps[a.vehicle_id] = min(result.min_speed_mps.get(a.vehicle_id, math.inf), a.speed_mps)
         slow = int(a.speed_mps < STANDSTILL_MPS)
         result.standstill_steps[a.vehicle_id] = result.standstill_steps.get(a.vehicle_id, 0) + slow

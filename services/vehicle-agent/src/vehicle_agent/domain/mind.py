@@ -76,6 +76,7 @@ class AgentCounters:
     plans_started: int = 0
     plans_completed: int = 0
     plans_aborted: int = 0  # approved plans cut short because the arbiter went away
+    plans_abandoned: int = 0  # approved plans dropped because the vehicle fell two lanes behind their schedule
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain mapping."""
@@ -372,7 +373,18 @@ class MindAgent:
 
     def _finish_plan(self, obs: Observation, step: int) -> None:
         ex = self._executor
-        if ex is None or not ex.done(step):
+        if ex is None:
+            return
+        active = ex.primitive(step)
+        if active is not None and abs(active.target_lane - obs.lane) > 1:
+            # Two lanes short of where the plan is by now (the filter held a change back): the occupancy the arbiter
+            # validated is not what is happening, so the rest of the plan is not safe to follow. Fall back and ask
+            # again from where the vehicle really is.
+            self._executor = None
+            self.counters.plans_abandoned += 1
+            self._enter_fallback(step)
+            return
+        if not ex.done(step):
             return
         self._executor = None
         self.counters.plans_completed += 1

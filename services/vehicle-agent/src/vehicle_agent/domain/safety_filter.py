@@ -18,16 +18,17 @@ linear, conservative stand-in for the braking distance (v_N - v_j)^2 / (2 b) tha
 leader early (c_T = max closing speed / (2 b), valid for closing speeds up to that bound).
 
 Side vehicles: lanes are 4 m apart and d_safe is a 5 m *Euclidean* centre distance, so drawing level with a vehicle
-in the next lane counts as a gap violation although the two bodies are 2 m apart sideways. Passing in the next lane
-is therefore decided on lateral clearance, and kept short:
-- a vehicle ahead whose body is closer sideways than `min_lateral_clearance_m` (it drifts toward the ego's lane)
-  must stay ahead by sqrt((d_safe + margin)^2 - dy^2): a side row, the ego does not pass it;
-- one settled in its lane (clearance kept) is followed at a distance (the ego's desired speed is capped so that it
-  settles that far behind, `side_close_s`) only while that costs at most `pass_speed_margin_mps` of the ego's
-  desired speed and the ego is clearly behind it (`level_tolerance_m`, a few sigma of perception noise); a slower
-  one is passed, and one already level is not braked for. Why: a hard "never pass" made a vehicle brake to
-  whatever its neighbour did, so one slowed vehicle slowed every lane beside it, and two vehicles level with
-  each other (each, with noise, seeing the other ahead) braked each other to a standstill.
+in the next lane counts as a gap violation although the two bodies are 2 m apart sideways. Whether the ego may pass
+a vehicle ahead of it one lane over (dy < d_safe + margin) is decided on lateral clearance and on what not passing
+would cost (`_side`); it is kept ahead by sqrt((d_safe + margin)^2 - dy^2):
+- body closer sideways than `min_lateral_clearance_m` (it drifts toward the ego's lane): a side row, never passed;
+- slower than the ego's desired speed by more than `pass_speed_margin_mps`: passed (no constraint);
+- otherwise, the ego outside that distance: a side row (it is not passed); inside it and clearly behind
+  (`level_tolerance_m`, a few sigma of perception noise): the desired speed is capped so the ego drops back at
+  most `pass_speed_margin_mps` below its desired speed; level within the tolerance: nothing.
+Why: a hard "never pass" braked a vehicle to whatever its neighbour did, so one slowed vehicle slowed every lane
+beside it, and two vehicles level with each other (each, with noise, seeing the other ahead) braked each other to a
+standstill, as hard as the slack allowed.
 
 Since only the right-hand sides depend on which vehicles are ahead, all leaders fold into one row per step and kind
 (the tightest bound), so the constraint matrix never changes: OSQP factorises once and each step only updates q, l
@@ -41,7 +42,8 @@ The accelerations are bounded by rows |u_k - v_k| <= tau * a_max. The objective 
 Fast path: when the desired command kept for the whole horizon already satisfies every row (in particular when
 nothing is ahead), the desired speed is returned unchanged without solving, so free driving is not affected at all.
 
-Lateral part (gate): a lane change is never *started* into a lane where a vehicle there would come within
+Lateral part: the commanded lane is at most one from the reported lane (a policy naming a lane two over gets the
+next one first). Gate: a lane change is never *started* into a lane where a vehicle there would come within
 d_safe + gate margin (centre distance, constant speeds over `gate_horizon_s`) or, ahead, could not be braked for:
 the command keeps the current lane for that step instead, and the policy's status is left as it is.
 """
@@ -55,7 +57,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from mindcavs_proto import MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M, Observation, RoadSpec
+from mindcavs_proto import BSM, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M, Observation, RoadSpec
 
 from .lanes import bsm_lanes, ego_lanes
 
@@ -222,12 +224,15 @@ class SafetyFilter:
         """The (lane, speed) to command instead of the policy's: unchanged unless safety needs otherwise."""
         road = self.road
         desired = max(0.0, float(target_speed_mps))
-        lane, blocker = self._gate(obs, road, int(target_lane), desired)
+        # One lane at a time: a policy that is behind its plan's schedule (its change was held back) may name a lane
+        # two over, and the world would steer straight through the one in between
+        step_lane = obs.lane + max(-1, min(1, int(target_lane) - obs.lane))
+        lane, blocker = self._gate(obs, road, step_lane, desired)
         self._last_lane = lane
         if blocker is not None:
             self.lane_holds += 1
         lanes = set(ego_lanes(obs, road)) | _lanes_between(obs.lane, lane)
-        leaders = self._leaders(obs, road, lanes)
+        leaders = self._leaders(obs, road, lanes, desired)
         wanted, holder = self._side_cap(obs, road, lanes, desired)
         base = FilterInfo(
             desired_lane=int(target_lane), desired_speed_mps=desired, leaders=len(leaders),
@@ -243,28 +248,42 @@ class SafetyFilter:
             self.interventions += 1
         return lane, speed, info
 
-    def _side_cap(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> tuple[float, str | None]:
-        """The desired speed capped to stay behind settled vehicles in the next lanes (see the module doc)."""
+    def _side(self, b: BSM, obs: Observation, desired: float) -> tuple[str, float]:
+        """How a vehicle one lane over, ahead by dx and dy to the side (dy < d_safe + margin), is treated, and the
+        distance ahead it is kept at: "row" (never draw level: a QP side row), "drop" (the ego is inside that
+        distance and clearly behind: it drops back, desired speed capped), or "pass"."""
         p = self.params
         keep = p.d_safe_m + p.margin_m
+        dx, dy = b.x_m - obs.x_m, abs(b.y_m - obs.y_m)
+        behind_m = math.sqrt(keep**2 - dy**2)
+        if dy - (p.ego_width_m + b.width_m) / 2 < p.min_lateral_clearance_m:
+            return "row", behind_m  # too close sideways to pass at all
+        if b.speed_mps < desired - p.pass_speed_margin_mps:
+            return "pass", behind_m  # staying behind would cost more than the margin: pass it
+        if dx >= behind_m:
+            return "row", behind_m
+        return ("drop" if dx >= p.level_tolerance_m else "pass"), behind_m
+
+    def _side_cap(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> tuple[float, str | None]:
+        """The desired speed capped so the ego drops back behind side vehicles it is level with (module doc)."""
+        p = self.params
         floor = desired - p.pass_speed_margin_mps
         cap, holder = desired, None
         for b in obs.neighbours:
             dx = b.x_m - obs.x_m
-            dy = abs(b.y_m - obs.y_m)
-            if dx < p.level_tolerance_m or dy >= keep or bsm_lanes(b, road) & lanes:
+            if dx <= 0 or abs(b.y_m - obs.y_m) >= p.d_safe_m + p.margin_m or bsm_lanes(b, road) & lanes:
                 continue
-            if dy - (p.ego_width_m + b.width_m) / 2 < p.min_lateral_clearance_m or b.speed_mps < floor:
-                continue  # too close sideways (a side row of the QP), or slow enough to pass
-            behind_m = math.sqrt(keep**2 - dy**2)
-            bound = max(floor, b.speed_mps + (dx - behind_m) / p.side_close_s)
+            kind, behind_m = self._side(b, obs, desired)
+            if kind != "drop":
+                continue
+            bound = max(floor, b.speed_mps - (behind_m - dx) / p.side_close_s)
             if bound < cap:
                 cap, holder = bound, b.vehicle_id
         if holder is None:
             return desired, None
         return max(0.0, round(cap, _SPEED_DECIMALS)), holder
 
-    def _leaders(self, obs: Observation, road: RoadSpec, lanes: set[int]) -> list[_Leader]:
+    def _leaders(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> list[_Leader]:
         p = self.params
         keep = p.d_safe_m + p.margin_m
         out = []
@@ -276,9 +295,11 @@ class SafetyFilter:
                 gap = max(p.d_safe_m, (p.ego_length_m + b.length_m) / 2) + p.margin_m
                 out.append(_Leader(b.vehicle_id, dx, max(0.0, b.speed_mps), gap))
                 continue
-            dy = abs(b.y_m - obs.y_m)
-            if dy < keep and dy - (p.ego_width_m + b.width_m) / 2 < p.min_lateral_clearance_m:
-                out.append(_Leader(b.vehicle_id, dx, max(0.0, b.speed_mps), math.sqrt(keep**2 - dy**2), side=True))
+            if abs(b.y_m - obs.y_m) >= keep:
+                continue
+            kind, behind_m = self._side(b, obs, desired)
+            if kind == "row":
+                out.append(_Leader(b.vehicle_id, dx, max(0.0, b.speed_mps), behind_m, side=True))
         return out
 
     def _bounds_rhs(self, leaders: list[_Leader]) -> tuple[np.ndarray, float, np.ndarray]:
