@@ -184,7 +184,7 @@ def test_a_much_slower_vehicle_in_the_next_lane_is_passed_on_lateral_clearance(m
     ego, beside = _Car("E", 0.0, 1, CRUISE), _Car("N", 12.0, 2, 3.0)
     _, commands = _follow(mk, flt, ego, beside, CRUISE, steps=100)
     assert ego.x_m > beside.x_m + 10.0  # passed
-    assert min(speed for _, speed in commands) > CRUISE - DEFAULT_FILTER.pass_speed_margin_mps - 1e-6
+    assert min(speed for _, speed in commands) > CRUISE * DEFAULT_FILTER.pass_below_share - 1e-6
 
 
 def test_a_neighbour_drifting_toward_the_ego_lane_is_still_not_passed(mk):
@@ -221,7 +221,7 @@ def test_two_vehicles_side_by_side_do_not_brake_each_other_to_a_standstill(mk, d
     # The old "never pass" rule braked both as hard as it could, at the same rate, so they stayed level down to 0.
     speeds = _two_level(mk, dx_m)
     for vid in ("A", "B"):
-        assert min(speeds[vid]) >= CRUISE - DEFAULT_FILTER.pass_speed_margin_mps - 1e-3, vid
+        assert min(speeds[vid]) >= CRUISE * DEFAULT_FILTER.pass_below_share - 1e-3, vid
 
 def test_gate_holds_the_lane_when_the_target_lane_is_occupied_alongside(mk):
     flt = SafetyFilter(mk.road4)

@@ -22,10 +22,10 @@ in the next lane counts as a gap violation although the two bodies are 2 m apart
 a vehicle ahead of it one lane over (dy < d_safe + margin) is decided on lateral clearance and on what not passing
 would cost (`_side`); it is kept ahead by sqrt((d_safe + margin)^2 - dy^2):
 - body closer sideways than `min_lateral_clearance_m` (it drifts toward the ego's lane): a side row, never passed;
-- slower than the ego's desired speed by more than `pass_speed_margin_mps`: passed (no constraint);
+- slower than `pass_below_share` (half) of the ego's desired speed: passed (no constraint);
 - otherwise, the ego outside that distance: a side row (it is not passed); inside it and clearly behind
   (`level_tolerance_m`, a few sigma of perception noise): the desired speed is capped so the ego drops back at
-  most `pass_speed_margin_mps` below its desired speed; level within the tolerance: nothing.
+  most to that share of its desired speed; level within the tolerance: nothing.
 Why: a hard "never pass" braked a vehicle to whatever its neighbour did, so one slowed vehicle slowed every lane
 beside it, and two vehicles level with each other (each, with noise, seeing the other ahead) braked each other to a
 standstill, as hard as the slack allowed.
@@ -85,7 +85,9 @@ class FilterParams:
     w_slack_lin: float = 1.0e3  # per m of gap violation (exact penalty)
     w_slack_quad: float = 1.0e2  # per m^2 of gap violation
     min_lateral_clearance_m: float = 1.0  # [m] between the bodies of two vehicles one lane apart: passing is fine
-    pass_speed_margin_mps: float = 10 / 3.6  # [m/s] a side vehicle slower than desired by more than this is passed
+    # a side vehicle slower than this share of the ego's desired speed is passed, and dropping back behind one never
+    # asks for less than it: one slowed vehicle cannot drag the lanes beside it below half their speed
+    pass_below_share: float = 0.5
     level_tolerance_m: float = 1.0  # [m] a side vehicle less than this ahead is level: not followed (noise is 0.3 m)
     side_close_s: float = 2.0  # [s] time constant of settling behind a side vehicle that is followed
     gate_margin_m: float = 0.5  # [m] on top of d_safe for the lateral gate
@@ -258,8 +260,8 @@ class SafetyFilter:
         behind_m = math.sqrt(keep**2 - dy**2)
         if dy - (p.ego_width_m + b.width_m) / 2 < p.min_lateral_clearance_m:
             return "row", behind_m  # too close sideways to pass at all
-        if b.speed_mps < desired - p.pass_speed_margin_mps:
-            return "pass", behind_m  # staying behind would cost more than the margin: pass it
+        if b.speed_mps < desired * p.pass_below_share:
+            return "pass", behind_m  # staying behind would halve the ego's speed: pass it
         if dx >= behind_m:
             return "row", behind_m
         return ("drop" if dx >= p.level_tolerance_m else "pass"), behind_m
@@ -267,7 +269,7 @@ class SafetyFilter:
     def _side_cap(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> tuple[float, str | None]:
         """The desired speed capped so the ego drops back behind side vehicles it is level with (module doc)."""
         p = self.params
-        floor = desired - p.pass_speed_margin_mps
+        floor = desired * p.pass_below_share
         cap, holder = desired, None
         for b in obs.neighbours:
             dx = b.x_m - obs.x_m
