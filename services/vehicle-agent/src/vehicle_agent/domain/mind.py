@@ -26,7 +26,15 @@ from mindcavs_proto import (
 from .executor import PlanExecutor
 from .lanes import lane_available
 from .longitudinal import DEFAULT_GOVERNOR, FALLBACK_GOVERNOR, GovernorParams, governed_speed
-from .planner import DEFAULT_CONSTRAINTS, SPEED_ADJUST_MPS, gap_seeking_speed, goal_lane, goal_satisfied, propose
+from .planner import (
+    DEFAULT_CONSTRAINTS,
+    SPEED_ADJUST_MPS,
+    drivable,
+    gap_seeking_speed,
+    goal_lane,
+    goal_satisfied,
+    propose,
+)
 
 FALLBACK_SLOWDOWN_MPS = 3.0  # [m/s] fallback drives this much below cruise (paper §IV-A: "reduce speed")
 # After a NACK (seek_gap_after_nack), the next request is a keep-lane speed change for SEEK_HOLD_S, away from the
@@ -68,6 +76,7 @@ class AgentCounters:
     plans_started: int = 0
     plans_completed: int = 0
     plans_aborted: int = 0  # approved plans cut short because the arbiter went away
+    plans_abandoned: int = 0  # approved plans dropped because the vehicle fell two lanes behind their schedule
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain mapping."""
@@ -364,7 +373,18 @@ class MindAgent:
 
     def _finish_plan(self, obs: Observation, step: int) -> None:
         ex = self._executor
-        if ex is None or not ex.done(step):
+        if ex is None:
+            return
+        active = ex.primitive(step)
+        if active is not None and abs(active.target_lane - obs.lane) > 1:
+            # Two lanes short of where the plan is by now (the filter held a change back): the occupancy the arbiter
+            # validated is not what is happening, so the rest of the plan is not safe to follow. Fall back and ask
+            # again from where the vehicle really is.
+            self._executor = None
+            self.counters.plans_abandoned += 1
+            self._enter_fallback(step)
+            return
+        if not ex.done(step):
             return
         self._executor = None
         self.counters.plans_completed += 1
@@ -414,6 +434,9 @@ class MindAgent:
             self._retry_at_step = step + self._backoff_steps
             return None
         intent, plan = proposal
+        # Only what can be driven from here: a slowed (or stopped) vehicle asks for a ramp, not for cruise speed
+        # at once, which the arbiter refuses as infeasible every time it is asked
+        plan = drivable(plan, obs.speed_mps, self.constraints, self.dt_s)
         assert self._run_id is not None
         request = IntentRequest(
             request_id=f"{self._run_id}:{self.vehicle_id}:{step}",
