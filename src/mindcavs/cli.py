@@ -18,6 +18,7 @@ from rich.table import Table
 from .commands import register_all
 from .launcher import (
     BUILT_MODES,
+    LATENCY_PROFILES,
     Experiment,
     LaunchError,
     install_sigterm_as_interrupt,
@@ -44,6 +45,8 @@ def run(
     seed: Annotated[int, typer.Option(min=0, help="seed of the first run")] = 0,
     out: Annotated[Path, typer.Option(help="output folder (results.json, one folder per run, logs/)")] = Path("runs"),
     rerun: Annotated[str, typer.Option(help="Rerun recording: save | spawn | connect=HOST:PORT | off")] = "save",
+    latency_profile: Annotated[str, typer.Option(help="modelled edge latency: paper-vlm (the paper's VLM "
+                                                 "figures) | rules-5g (the rules reasoner over 5G)")] = "paper-vlm",
 ) -> None:
     """Start the router and every service as processes, run the scenario, tear down, print a table."""
     logging.basicConfig(level=logging.WARNING)
@@ -51,6 +54,8 @@ def run(
         _fail(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
     if mode not in BUILT_MODES:
         _fail(f"mode {mode!r} is not built yet (built: {', '.join(BUILT_MODES)})")
+    if latency_profile not in LATENCY_PROFILES:
+        _fail(f"--latency-profile {latency_profile!r}: choose one of {', '.join(LATENCY_PROFILES)}")
     try:
         spec = load_scenario(scenario)
     except ScenarioError as exc:
@@ -69,7 +74,8 @@ def run(
     console.print(f"[bold]MIND-CAVs[/] {spec.name} ({spec.description}) · mode {mode} · {runs} run(s) from seed {seed}"
                   f" · output {out}/")
     try:
-        plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16))
+        plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16),
+                           latency_profile=latency_profile)
         results = run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         _fail(str(exc), code=1)

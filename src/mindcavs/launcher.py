@@ -21,7 +21,15 @@ from mindcavs_proto.settings import ZenohSettings
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from .stackspec import SERVICE_PREFIXES, Experiment, build_stack, free_port, local_site  # noqa: F401 (re-exported)
+from .stackspec import (  # noqa: F401 (re-exported)
+    DEFAULT_LATENCY_PROFILE,
+    LATENCY_PROFILES,
+    SERVICE_PREFIXES,
+    Experiment,
+    build_stack,
+    free_port,
+    local_site,
+)
 from .supervisor import ServiceSpec, Supervisor
 
 log = logging.getLogger("mindcavs")
@@ -49,18 +57,19 @@ class LaunchPlan:
 def plan_launch(
     experiments: list[Experiment], out_dir: Path, *, region: str = "local", router_port: int | None = None,
     api_port: int | None = None, database_url: str | None = None, resume: bool = False, rerun: str = "off",
-    api_token: str = "", read_token: str = "",
+    api_token: str = "", read_token: str = "", latency_profile: str = DEFAULT_LATENCY_PROFILE,
 ) -> LaunchPlan:
     """Decide the processes and their environment from the stack spec that compose.yaml follows too.
 
     `rerun` other than "off" adds the Rerun bridge (a local observer on the wire, not part of the stack
-    compose runs): save | spawn | connect=HOST:PORT.
+    compose runs): save | spawn | connect=HOST:PORT. `latency_profile` is the arbiter's modelled latency profile.
     """
     tokens = [f"{api_token}:admin"] * bool(api_token) + [f"{read_token}:read"] * bool(read_token)
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
                       api_tokens=",".join(tokens))
     try:
-        stack = build_stack(experiments, site, region=region, resume=resume, rerun=rerun)
+        stack = build_stack(experiments, site, region=region, resume=resume, rerun=rerun,
+                            latency_profile=latency_profile)
     except ValueError as exc:  # experiments that cannot share one launch
         raise LaunchError(str(exc)) from None
     services, waits = stack.process_specs(), stack.waits_for

@@ -27,6 +27,9 @@ from .supervisor import ServiceSpec, python_module
 
 REGION = "local"  # key-expression region of the stack (one MEC coverage area)
 MEC_ID = "mec-1"  # the one MEC arbiter of the stack
+# The arbiter's latency profiles (ARBITER_LATENCY_PROFILE); the paper's is Table I's and the default.
+LATENCY_PROFILES = ("paper-vlm", "rules-5g")
+DEFAULT_LATENCY_PROFILE = "paper-vlm"
 AUDIT_INSTANCE = "main"  # liveliness instance of cloud-audit
 ROUTER_IMAGE = "eclipse/zenoh:1.10.2"  # tag = the eclipse-zenoh Python package's version (a test checks it)
 APP_IMAGE = "mindcavs:local"  # the one image built from ./Dockerfile for every service
@@ -233,12 +236,13 @@ def _zenoh_env(kind: ServiceType, site: Site, region: str) -> dict[str, str]:
 
 def build_stack(
     experiments: Sequence[ExperimentLike], site: Site, *, region: str = REGION, resume: bool = False,
-    rerun: str = "off",
+    rerun: str = "off", latency_profile: str = DEFAULT_LATENCY_PROFILE,
 ) -> Stack:
     """The processes of one launch and the environment of each: shared services once, one conductor per experiment.
 
     `rerun` other than "off" (save | spawn | connect=HOST:PORT) adds the Rerun bridge right after the router,
     before everything it records: an observer on the wire that `mindcavs run` starts and compose does not.
+    `latency_profile` reaches the arbiter as ARBITER_LATENCY_PROFILE when it is not the default.
     """
     audit, arbiter, agent, conductor, bridge = (SERVICE_TYPES[n] for n in
                                                 ("cloud-audit", "mec-arbiter", "vehicle-agent", "sim-conductor",
@@ -263,7 +267,9 @@ def build_stack(
         ),
         StackService(
             "mec-arbiter", "mec-arbiter", arbiter.module, type=arbiter, restart=True,
-            env={**_zenoh_env(arbiter, site, region), "ARBITER_MEC_ID": MEC_ID, "ARBITER_STATE_DIR": site.state_dir},
+            env={**_zenoh_env(arbiter, site, region), "ARBITER_MEC_ID": MEC_ID, "ARBITER_STATE_DIR": site.state_dir,
+                 **({"ARBITER_LATENCY_PROFILE": latency_profile} if latency_profile != DEFAULT_LATENCY_PROFILE
+                    else {})},
             liveliness=("mec-arbiter", MEC_ID), needs=("router",),
         ),
     ]

@@ -35,9 +35,11 @@ def evaluate(
                                        "several densities and connected shares")] = "paper",
     densities: Annotated[str, typer.Option(help="traffic suite: comma-separated vehicle counts")] = "8,16,32",
     shares: Annotated[str, typer.Option(help="traffic suite: comma-separated connected shares")] = "1.0,0.5",
+    latency_profile: Annotated[str, typer.Option(help="modelled edge latency: paper-vlm (Table I) | rules-5g")] = (
+        "paper-vlm"),
 ) -> None:
     """Run every scenario x mode x seed on local stacks (resumable): the paper's Table I, or the traffic suite."""
-    from ..launcher import BUILT_MODES
+    from ..launcher import BUILT_MODES, LATENCY_PROFILES
 
     wanted_modes = [m.strip() for m in modes.split(",") if m.strip()] if modes else list(BUILT_MODES)
     unknown = [m for m in wanted_modes if m not in ALL_MODES]
@@ -48,16 +50,52 @@ def evaluate(
     if missing:
         console.print(f"[red]error:[/] mode(s) {', '.join(missing)} not built yet (built: {', '.join(BUILT_MODES)})")
         raise typer.Exit(2)
-    if suite == "traffic":
-        _traffic_suite(runs, out, seed, wanted_modes, rerun, densities, shares)
-    elif suite == "paper":
-        _paper_suite(runs, out, 0 if seed is None else seed, scenarios, wanted_modes, rerun)
-    else:
+    if latency_profile not in LATENCY_PROFILES:
+        console.print(f"[red]error:[/] --latency-profile {latency_profile!r}: choose one of "
+                      f"{', '.join(LATENCY_PROFILES)}")
+        raise typer.Exit(2)
+    if suite not in ("paper", "traffic"):
         console.print(f"[red]error:[/] --suite {suite!r}: choose paper or traffic")
         raise typer.Exit(2)
+    _claim_latency_profile(out, latency_profile)
+    if suite == "traffic":
+        _traffic_suite(runs, out, seed, wanted_modes, rerun, densities, shares, latency_profile)
+    else:
+        _paper_suite(runs, out, 0 if seed is None else seed, scenarios, wanted_modes, rerun, latency_profile)
 
 
-def _paper_suite(runs: int, out: Path, seed: int, scenarios: str, wanted_modes: list[str], rerun: str) -> None:
+PROFILE_FILE = "latency_profile.txt"
+
+
+def _claim_latency_profile(out: Path, latency_profile: str) -> None:
+    """Mark the folder with its latency profile; a folder made with another one is not resumed into (exit 2)."""
+    marker = out / PROFILE_FILE
+    if marker.is_file():
+        recorded = marker.read_text(encoding="utf-8").strip()
+        if recorded != latency_profile:
+            console.print(f"[red]error:[/] {out} holds runs made with latency profile {recorded!r}; resuming it "
+                          f"with {latency_profile!r} would mix them: choose another --out")
+            raise typer.Exit(2)
+    elif (out / "results.json").is_file():  # runs of an earlier version, which had only the paper's profile
+        if latency_profile != "paper-vlm":
+            console.print(f"[red]error:[/] {out} holds runs made with latency profile 'paper-vlm'; choose "
+                          "another --out")
+            raise typer.Exit(2)
+    out.mkdir(parents=True, exist_ok=True)
+    marker.write_text(latency_profile + "\n", encoding="utf-8")
+
+
+def _note_latency_profile(report: Path, latency_profile: str) -> None:
+    """Say in the report which latency profile its tables used."""
+    text = report.read_text(encoding="utf-8")
+    note = (f"\n_Latency profile: `{latency_profile}` (`--latency-profile`, ARBITER_LATENCY_PROFILE; "
+            "paper-vlm = the paper's VLM figures, 335 ms ACK / 690 ms PLAN; rules-5g = uplink 10 ms + the rules "
+            "reasoner's 20 ms budget + downlink 10 ms, rounded up to one 0.1 s step)._\n")
+    report.write_text(text.rstrip("\n") + "\n" + note, encoding="utf-8")
+
+
+def _paper_suite(runs: int, out: Path, seed: int, scenarios: str, wanted_modes: list[str], rerun: str,
+                 latency_profile: str) -> None:
     """The paper's Table I: S1-S3 (or --scenarios) x modes x seeds on one stack."""
     from ..evaluation.report import load_results, write_figures, write_report, write_tables
     from ..launcher import Experiment, install_sigterm_as_interrupt
@@ -69,7 +107,7 @@ def _paper_suite(runs: int, out: Path, seed: int, scenarios: str, wanted_modes: 
     install_sigterm_as_interrupt()
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    _run_resumably(experiments, out, rerun)
+    _run_resumably(experiments, out, rerun, latency_profile)
     results = load_results(out / "results.json")
     wanted = {rid for e in experiments for rid in e.run_ids}
     results["runs"] = [r for r in results["runs"] if r["run_id"] in wanted]
@@ -77,11 +115,14 @@ def _paper_suite(runs: int, out: Path, seed: int, scenarios: str, wanted_modes: 
     from sim_conductor.domain.metrics import summarize
 
     results["summary"] = summarize(results["runs"])
+    results["latency_profile"] = latency_profile
     (out / "evaluation.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     md, csv_path = write_tables(results["summary"], out)
     figures = write_figures(results["runs"], out)
     report = write_report(results, out, rationales=_example_rationales(out / "audit.sqlite"),
                           decision_delays_s=_decision_delays_s(out / "audit.sqlite"))
+    _note_latency_profile(report, latency_profile)
+    _note_latency_profile(md, latency_profile)
     console.print(f"{len(results['runs'])} runs in {time.perf_counter() - started:.0f} s. Wrote {md}, {csv_path}, "
                   f"{report} and {', '.join(str(f) for f in figures)}")
 
@@ -98,7 +139,7 @@ def _parse_list(option: str, text: str, kind: type) -> list:
 
 
 def _traffic_suite(runs: int, out: Path, seed: int | None, wanted_modes: list[str], rerun: str, densities: str,
-                   shares: str) -> None:
+                   shares: str, latency_profile: str) -> None:
     """Generated traffic: densities x connected shares x seeds, every mode; one stack per density (its agents)."""
     # the conductor's own rule for which runs a resume keeps (a pure file reader, no Zenoh)
     from sim_conductor.runfiles import finished_run_ids
@@ -136,7 +177,7 @@ def _traffic_suite(runs: int, out: Path, seed: int | None, wanted_modes: list[st
             continue
         console.print(f"[bold]Traffic suite[/] · {density} vehicles · {len(experiments)} runs to do")
         ran_something = True
-        _run_resumably(experiments, out, rerun)
+        _run_resumably(experiments, out, rerun, latency_profile)
     wall_s = time.perf_counter() - started
     suite_file = out / "traffic_suite.json"
     try:  # a resumed suite reports the time of every invocation that ran something, not only of this one
@@ -154,16 +195,19 @@ def _traffic_suite(runs: int, out: Path, seed: int | None, wanted_modes: list[st
     figures = ts.write_figures(summary, out)
     report = ts.write_report(suite_runs, summary, out, wall_s=total_wall_s,
                              seeds=sorted({c.seed for c in cells}), figures=figures)
+    _note_latency_profile(report, latency_profile)
+    _note_latency_profile(md, latency_profile)
     console.print(f"{len(suite_runs)} runs ({wall_s:.0f} s this time). Wrote {md}, {csv_path}, {report} and "
                   f"{', '.join(str(f) for f in figures)}")
 
 
-def _run_resumably(experiments: list, out: Path, rerun: str) -> None:
+def _run_resumably(experiments: list, out: Path, rerun: str, latency_profile: str) -> None:
     """Run the experiments on one local stack, keeping runs already in `out`; exit 1 or 130 on failure or Ctrl-C."""
     from ..launcher import LaunchError, plan_launch, run_stack
 
     try:
-        run_stack(plan_launch(experiments, out, resume=True, rerun=rerun), experiments, out, console)
+        plan = plan_launch(experiments, out, resume=True, rerun=rerun, latency_profile=latency_profile)
+        run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         console.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from None

@@ -128,3 +128,19 @@ def test_compose_override_command_rejects_an_unknown_scenario():
     proc = subprocess.run([sys.executable, "-m", "mindcavs.stackspec", "compose-override", "nope.toml"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "not found" in proc.stderr
+
+
+def test_a_latency_profile_reaches_the_arbiter_only_when_it_is_not_the_default(tmp_path):
+    from mec_arbiter.settings import ArbiterSettings
+
+    experiments = _experiments(EXPERIMENTS["S2 mind"], launcher.Experiment)
+
+    def arbiter_env(**kwargs):
+        plan = launcher.plan_launch(experiments, tmp_path, router_port=17003, api_port=18003, **kwargs)
+        return next(dict(s.env) for s in plan.services if s.name == "mec-arbiter")
+
+    assert "ARBITER_LATENCY_PROFILE" not in arbiter_env()
+    assert arbiter_env(latency_profile="rules-5g")["ARBITER_LATENCY_PROFILE"] == "rules-5g"
+    # the launcher never imports a service, so it names the profiles itself: they must be the arbiter's
+    assert set(stackspec.LATENCY_PROFILES) == set(ArbiterSettings.model_fields["latency_profile"].annotation.__args__)
+    assert stackspec.DEFAULT_LATENCY_PROFILE == ArbiterSettings().latency_profile

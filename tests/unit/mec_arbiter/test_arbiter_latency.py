@@ -57,3 +57,35 @@ def test_arbiters_with_the_same_seed_give_the_same_effective_steps(build):
     assert first == steps(3)
     assert len(first) == 2 * 29 and {kind for _, kind, _, _ in first} == {"ACK"}
     assert [lat for *_, lat in first] != [lat for *_, lat in steps(4)]
+
+
+def test_the_rules_5g_profile_applies_every_kind_one_step_after_the_decision():
+    from mec_arbiter.settings import ArbiterSettings
+
+    params = ArbiterSettings(latency_profile="rules-5g").latency()
+    assert (params.ack_s, params.plan_s, params.nack_s, params.jitter_s) == pytest.approx((0.1, 0.1, 0.1, 0.0))
+    model = LatencyModel.from_params(7, params)
+    for kind in ("ACK", "PLAN", "NACK"):
+        # decided on the tick after submission (k + 1): it applies at k + 2, the earliest the protocol allows
+        assert effective_step(decided_step=11, latency_s=model.sample(kind), dt_s=0.1, submitted_step=10) == 12
+
+
+def test_the_default_profile_is_the_papers_and_explicit_latencies_override_a_profile():
+    from mec_arbiter.settings import ArbiterSettings
+
+    default = ArbiterSettings()
+    assert default.latency_profile == "paper-vlm"
+    assert (default.latency().ack_s, default.latency().plan_s) == (0.335, 0.690)
+    mixed = ArbiterSettings(latency_profile="rules-5g", plan_latency_s=0.3).latency()
+    assert (mixed.ack_s, mixed.plan_s) == pytest.approx((0.1, 0.3))
+    # the records say which latencies were in force: a profile that changes them changes config_version
+    assert ArbiterSettings(latency_profile="rules-5g").config_version() != default.config_version()
+
+
+def test_an_unknown_latency_profile_is_refused_naming_the_setting(monkeypatch):
+    from mec_arbiter.settings import ArbiterSettings
+    from pydantic import ValidationError
+
+    monkeypatch.setenv("ARBITER_LATENCY_PROFILE", "lte")
+    with pytest.raises(ValidationError, match="latency_profile"):
+        ArbiterSettings()

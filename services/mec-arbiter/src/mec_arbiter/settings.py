@@ -13,7 +13,7 @@ from mindcavs_proto.settings import ZenohSettings
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import SettingsConfigDict
 
-from .domain import MAX_CANDIDATES, ArbiterLimits, LatencyParams
+from .domain import LATENCY_PROFILES, MAX_CANDIDATES, ArbiterLimits, LatencyParams
 
 # Settings that change decisions; they make up the config_version stamped on every audit record.
 DECISION_SETTINGS = (
@@ -61,6 +61,12 @@ class ArbiterSettings(ZenohSettings):
         default=10.0,
         gt=0,
         description="Wall time after which a held request that no tick listed is answered NACK (e.g. the run ended)",
+    )
+    latency_profile: Literal["paper-vlm", "rules-5g"] = Field(
+        default="paper-vlm",
+        description="Modelled latency profile: paper-vlm (the paper's VLM figures, Table I) or rules-5g (uplink "
+        "10 ms + the rules reasoner's 20 ms budget + downlink 10 ms, rounded up to whole 0.1 s steps, no jitter); "
+        "the four latency settings below, when set, override the profile's values",
     )
     ack_latency_s: float = Field(default=0.335, ge=0, description="Modelled end-to-end latency of an ACK (sim time)")
     plan_latency_s: float = Field(default=0.690, ge=0, description="Modelled end-to-end latency of a PLAN (sim time)")
@@ -140,11 +146,14 @@ class ArbiterSettings(ZenohSettings):
         )
 
     def latency(self) -> LatencyParams:
+        """The profile's latencies, each replaced by its setting where that was given explicitly."""
+        profile = LATENCY_PROFILES[self.latency_profile]
+        given = self.model_fields_set
         return LatencyParams(
-            ack_s=self.ack_latency_s,
-            plan_s=self.plan_latency_s,
-            nack_s=self.nack_latency_s,
-            jitter_s=self.latency_jitter_s,
+            ack_s=self.ack_latency_s if "ack_latency_s" in given else profile.ack_s,
+            plan_s=self.plan_latency_s if "plan_latency_s" in given else profile.plan_s,
+            nack_s=self.nack_latency_s if "nack_latency_s" in given else profile.nack_s,
+            jitter_s=self.latency_jitter_s if "latency_jitter_s" in given else profile.jitter_s,
         )
 
     def config_version(self) -> str:
@@ -154,6 +163,10 @@ class ArbiterSettings(ZenohSettings):
         except metadata.PackageNotFoundError:
             version = "0+unknown"
         relevant = {name: getattr(self, name) for name in DECISION_SETTINGS}
+        # The latencies in force, so a profile changes the version exactly when it changes a latency.
+        latency = self.latency()
+        relevant.update(ack_latency_s=latency.ack_s, plan_latency_s=latency.plan_s, nack_latency_s=latency.nack_s,
+                        latency_jitter_s=latency.jitter_s)
         if self.reasoner != "llm":  # the llm settings only matter to the llm reasoner
             relevant = {k: v for k, v in relevant.items() if not k.startswith("llm_")}
         digest = hashlib.sha256(json.dumps(relevant, sort_keys=True).encode("utf-8")).hexdigest()[:12]

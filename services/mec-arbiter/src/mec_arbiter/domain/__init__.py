@@ -5,7 +5,7 @@ from .arbiter import Arbiter, NoRunError, Outcome
 from .arbitration import ARBITER_REASONER, VALIDATOR_SUFFIX, Arbitration, arbitrate
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
 from .desk import StepDesk
-from .latency import LatencyDraw, LatencyModel, LatencyParams, effective_step
+from .latency import LATENCY_PROFILES, LatencyDraw, LatencyModel, LatencyParams, effective_step
 from .occupancy import (
     ACCEL_LIMIT_MPS2,
     SPEED_TAU_S,

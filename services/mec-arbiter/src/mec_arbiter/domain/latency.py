@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,31 @@ class LatencyParams:
 
     def nominal_s(self, kind: DecisionKind) -> float:
         return {"ACK": self.ack_s, "PLAN": self.plan_s, "NACK": self.nack_s}[kind]
+
+
+# The 5G figures of paper §V-D: one radio hop each way.
+UPLINK_5G_S = 0.010  # [s]
+DOWNLINK_5G_S = 0.010  # [s]
+# What the rules reasoner may spend on one decision: three times its measured compute p99 at 200 plans
+# (6.7 ms, `mindcavs bench arbiter`), so a loaded edge still meets it.
+RULES_DECISION_BUDGET_S = 0.020  # [s]
+PROFILE_STEP_S = 0.1  # [s] the lockstep's step: a decision cannot apply between two steps
+
+
+def rules_5g_params(step_s: float = PROFILE_STEP_S) -> LatencyParams:
+    """The rules reasoner over 5G: uplink + decision budget + downlink, rounded up to whole steps, no jitter.
+
+    The jitter of a 40 ms path is far below one step, so rounding up absorbs it: every decision kind applies
+    one step after it is decided.
+    """
+    total_s = UPLINK_5G_S + RULES_DECISION_BUDGET_S + DOWNLINK_5G_S
+    whole_s = math.ceil(total_s / step_s - 1e-9) * step_s
+    return LatencyParams(ack_s=whole_s, plan_s=whole_s, nack_s=whole_s, jitter_s=0.0)
+
+
+# Named latency profiles: `paper-vlm` is the paper's VLM figures (Table I), `rules-5g` what this project's
+# deterministic reasoner costs on a 5G edge.
+LATENCY_PROFILES: dict[str, LatencyParams] = {"paper-vlm": LatencyParams(), "rules-5g": rules_5g_params()}
 
 
 @dataclass(frozen=True)
