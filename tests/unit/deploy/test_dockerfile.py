@@ -43,19 +43,33 @@ def dockerignore_patterns() -> list[str]:
 
 
 def ignored(rel: str, patterns: list[str]) -> bool:
-    """Close enough to Docker's matcher for our patterns: a path is out if it or a parent matches one."""
+    """Close enough to Docker's matcher for our patterns: a path is out if it or a parent matches one; the last
+    matching pattern decides, and a `!pattern` brings a path back in."""
     parts = rel.strip("/").split("/")
-    for i in range(1, len(parts) + 1):
-        candidate = "/".join(parts[:i])
-        for p in patterns:
-            if fnmatch.fnmatch(candidate, p) or (p.startswith("**/") and fnmatch.fnmatch(parts[i - 1], p[3:])):
-                return True
-    return False
+    out = False
+    for p in patterns:
+        negated, pattern = p.startswith("!"), p.lstrip("!")
+        for i in range(1, len(parts) + 1):
+            candidate = "/".join(parts[:i])
+            if fnmatch.fnmatch(candidate, pattern) or (
+                    pattern.startswith("**/") and fnmatch.fnmatch(parts[i - 1], pattern[3:])):
+                out = not negated
+                break
+    return out
 
 
-def test_slim_python_3_11_base_and_a_non_root_user():
+def test_slim_python_3_11_is_the_default_base_and_every_stage_uses_the_base_argument():
     ins = instructions()
-    assert ins[0] == ("FROM", "python:3.11-slim")
+    assert ins[0] == ("ARG", "BASE_IMAGE=python:3.11-slim")
+    stages = [args for op, args in ins if op == "FROM"]
+    assert len(stages) == 2 and all(re.fullmatch(r"\$\{BASE_IMAGE\}( AS \w+)?", s) for s in stages), stages
+
+
+def test_the_runtime_stage_takes_the_virtualenv_from_the_build_stage_and_runs_as_a_non_root_user():
+    ins = instructions()
+    runtime = ins[max(i for i, (op, _) in enumerate(ins) if op == "FROM"):]
+    assert ("COPY", "--from=build /opt/venv /opt/venv") in runtime
+    assert not [args for op, args in runtime if op == "RUN" and "pip" in args]  # no wheelhouse, no pip here
     users = [args for op, args in ins if op == "USER"]
     assert users and users[-1] not in ("root", "0")
     assert re.search(rf"useradd [^\n]*\b{users[-1]}\b", TEXT)
@@ -68,6 +82,9 @@ def test_dependencies_come_from_the_lock_before_any_code_is_copied():
     assert "-c constraints.txt" in ins[dep_install][1]
     assert "download.pytorch.org/whl/cpu" in TEXT  # torch is pinned as 2.13.0+cpu, which PyPI does not have
     copies_before = [args for op, args in ins[:dep_install] if op == "COPY"]
+    assert "deploy/offline/wheelhouse/ /wheelhouse/" in copies_before  # empty unless deploy/offline filled it
+    copies_before.remove("deploy/offline/wheelhouse/ /wheelhouse/")
+    assert all("--find-links /wheelhouse" in ins[i][1] for i in runs)
     assert all(re.fullmatch(r"\S*(constraints\.txt|pyproject\.toml)(\s+\S*(pyproject\.toml))*\s+\S+", c)
                for c in copies_before), copies_before
     assert "--no-deps" in ins[code_install][1] and dep_install < code_install
@@ -105,8 +122,10 @@ def test_copied_paths_exist_and_are_not_excluded_by_dockerignore():
 def test_the_checker_of_dockerignore_does_exclude_what_it_should():
     patterns = dockerignore_patterns()
     for rel in (".venv/bin/python", "runs/x/results.json", "src/mindcavs.egg-info/PKG-INFO",
-                "services/mec-arbiter/src/mec_arbiter/__pycache__/x.pyc", "tests/unit/x.py", ".git/HEAD"):
+                "services/mec-arbiter/src/mec_arbiter/__pycache__/x.pyc", "tests/unit/x.py", ".git/HEAD",
+                "deploy/zenoh/router.json5"):
         assert ignored(rel, patterns), rel
+    assert not ignored("deploy/offline/wheelhouse/torch-2.13.0+cpu-cp311-cp311-manylinux_2_28_x86_64.whl", patterns)
 
 
 def test_every_command_compose_runs_comes_from_a_package_the_image_installs():
