@@ -11,7 +11,7 @@ RUNS ?= 1
 SEED ?= 0
 OUT ?= runs/demo
 
-.PHONY: install demo test bench lock clean
+.PHONY: install demo test compose-test bench lock clean
 
 install: $(STAMP)
 
@@ -24,8 +24,18 @@ $(STAMP): constraints.txt pyproject.toml proto/pyproject.toml services/*/pyproje
 demo: install
 	$(BIN)/mindcavs run --scenario $(SCENARIO) --mode $(MODE) --runs $(RUNS) --seed $(SEED) --out $(OUT)
 
+# COMPOSE_TEST=auto runs compose-test after the suite when an engine answers or can be started (root), =always
+# runs it regardless (CI), =never skips it.
+COMPOSE_TEST ?= auto
+
 test: install
 	$(BIN)/python -m pytest
+	@if [ "$(COMPOSE_TEST)" = always ] || { [ "$(COMPOSE_TEST)" = auto ] && deploy/offline/engine.sh can-start; }; \
+	then $(MAKE) compose-test; else echo "compose-test skipped: no container engine (COMPOSE_TEST=$(COMPOSE_TEST))"; fi
+
+# `docker compose up` on a real engine, offline images (deploy/offline); starts and stops dockerd if needed.
+compose-test: install
+	PYTHON=$(BIN)/python deploy/offline/compose-test.sh
 
 bench: install
 	$(BIN)/python benchmarks/bench_run.py
