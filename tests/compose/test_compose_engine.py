@@ -74,7 +74,6 @@ class Stack:
     api_port: int
     viewer_port: int
     token: str
-    build_s: float = 0.0
 
     def compose(self, *args: str, timeout_s: float = 300, check: bool = True) -> subprocess.CompletedProcess[str]:
         proc = subprocess.run([*self.argv, *args], env=self.env, cwd=ROOT, capture_output=True, text=True,
@@ -172,8 +171,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     try:
         started = time.monotonic()
         built.compose("up", "--build", "--exit-code-from", "sim-conductor", timeout_s=BUILD_TIMEOUT_S)
-        built.build_s = time.monotonic() - started
-        print(json.dumps({"compose_up_build_and_run_s": round(built.build_s, 1)}))
+        print(json.dumps({"compose_up_build_and_run_s": round(time.monotonic() - started, 1)}))
         yield built
     finally:
         built.compose("--profile", "viewer", "down", "-v", "--remove-orphans", "--timeout", "40", check=False)
