@@ -8,7 +8,9 @@ PYTHON=${PYTHON:-.venv/bin/python}
 started=$(date +%s)
 deploy/offline/engine.sh start
 trap 'deploy/offline/engine.sh stop' EXIT
-eval "$(PYTHON=$PYTHON deploy/offline/prepare.sh)"
+# Captured first: a failure inside eval "$(…)" would be lost, and the tests would then build with stale inputs.
+offline_vars=$(PYTHON=$PYTHON deploy/offline/prepare.sh)
+eval "$offline_vars"
 echo "compose-test: engine and image inputs ready after $(($(date +%s) - started)) s" >&2
 MINDCAVS_COMPOSE_FILES=compose.yaml:deploy/offline/compose.override.yaml \
   "$PYTHON" -m pytest -p no:cacheprovider -v tests/compose

@@ -8,7 +8,7 @@ cd "$(dirname "$0")/../.."
 PYTHON=${1:-.venv/bin/python}
 [[ $PYTHON == /* ]] || PYTHON=$PWD/$PYTHON  # it runs from a copy of the tree below
 OUT=deploy/offline/wheelhouse
-PROJECTS=(./proto ./services/sim-conductor ./services/vehicle-agent ./services/mec-arbiter ./services/cloud-audit .)
+PROJECTS=(./proto ./services/*/ .)  # every service folder: a new service cannot be forgotten here
 STAMP_TEXT=$( (cat constraints.txt "$0" proto/pyproject.toml services/*/pyproject.toml pyproject.toml) | sha256sum)
 
 if [[ -f $OUT/.stamp && $(cat "$OUT/.stamp") == "$STAMP_TEXT" ]]; then
