@@ -66,7 +66,8 @@ def test_cli_names_a_bad_setting() -> None:
     assert result.exit_code == 2 and "connected-share" in result.output
 
 
-@pytest.mark.parametrize("path", sorted(DATA.glob("*.toml")), ids=lambda p: p.stem)
+# Files named as the generator names them; hand-made fixtures (collapse12, traffic12, traffic24) sit beside them.
+@pytest.mark.parametrize("path", sorted(DATA.glob("traffic_n*_c*_g*_s*.toml")), ids=lambda p: p.stem)
 def test_committed_traffic_files_are_what_the_generator_writes(path: Path) -> None:
     spec = load_scenario(path)
     assert spec.name == path.stem

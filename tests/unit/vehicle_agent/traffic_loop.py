@@ -52,7 +52,7 @@ def run_closed_loop(scenario: ScenarioSpec, mode: str = "mind", seed: int = 0, s
     world = World(scenario, seed=seed)
     run_id = f"{scenario.name}-{mode}-s{seed}"
     info = RunInfo(run_id=run_id, scenario=scenario, mode=mode, seed=seed)  # type: ignore[arg-type]
-    arbiter = Arbiter("mec-loop", RulesReasoner(), ArbiterLimits(), "loop", wall_clock=lambda: 0.0)
+    arbiter = Arbiter("mec-loop", RulesReasoner(), ArbiterLimits())  # the pure core: no clock, no sealing
     road, dt_s = scenario.road, scenario.dt_s
     agents: dict[str, MindAgent] = {}
     filters: dict[str, SafetyFilter] = {}
