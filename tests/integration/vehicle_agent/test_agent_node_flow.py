@@ -36,10 +36,12 @@ def test_request_arrives_before_its_control_and_the_ack_applies_from_effective_s
     _, control = bench.step(4)
     assert (control.target_lane, control.status) == (2, "executing")
     assert control.target_speed_mps == pytest.approx(request.plan.primitives[0].speed_mps)
-    for step in range(5, 29):  # 2.5 s in Lane 2's primitive, then Lane 3
-        _, control = bench.step(step)
+    # 2.5 s in Lane 2's primitive, then Lane 3; the world reports V1 in Lane 2 by then (a vehicle still two lanes
+    # short of its plan would abandon it)
+    for step in range(5, 29):
+        _, control = bench.step(step, lanes={"V1": 2})
     assert control.target_lane == 2
-    _, control = bench.step(29)
+    _, control = bench.step(29, lanes={"V1": 2})
     assert (control.target_lane, control.status) == (3, "executing")
 
 
