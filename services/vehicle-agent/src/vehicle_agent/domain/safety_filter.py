@@ -17,10 +17,18 @@ half the two lengths) + margin, h a time headway), and at k = N also above D_j +
 linear, conservative stand-in for the braking distance (v_N - v_j)^2 / (2 b) that lets a 1 s horizon see a slow
 leader early (c_T = max closing speed / (2 b), valid for closing speeds up to that bound).
 
-Side rows: lanes are 4 m apart and d_safe is a 5 m *Euclidean* centre distance, so drawing level with a vehicle in
-the next lane is already a gap violation. A vehicle ahead whose lateral offset dy is below d_safe + margin, in a
-lane the ego neither occupies nor steers into, must therefore stay ahead by sqrt((d_safe + margin)^2 - dy^2): the
-ego does not pass it (no headway term, it is not a car to follow).
+Side vehicles: lanes are 4 m apart and d_safe is a 5 m *Euclidean* centre distance, so drawing level with a vehicle
+in the next lane counts as a gap violation although the two bodies are 2 m apart sideways. Whether the ego may pass
+a vehicle ahead of it one lane over (dy < d_safe + margin) is decided on lateral clearance and on what not passing
+would cost (`_side`); it is kept ahead by sqrt((d_safe + margin)^2 - dy^2):
+- body closer sideways than `min_lateral_clearance_m` (it drifts toward the ego's lane): a side row, never passed;
+- slower than the ego's desired speed by more than `pass_speed_margin_mps`: passed (no constraint);
+- otherwise, the ego outside that distance: a side row (it is not passed); inside it and clearly behind
+  (`level_tolerance_m`, a few sigma of perception noise): the desired speed is capped so the ego drops back at
+  most `pass_speed_margin_mps` below its desired speed; level within the tolerance: nothing.
+Why: a hard "never pass" braked a vehicle to whatever its neighbour did, so one slowed vehicle slowed every lane
+beside it, and two vehicles level with each other (each, with noise, seeing the other ahead) braked each other to a
+standstill, as hard as the slack allowed.
 
 Since only the right-hand sides depend on which vehicles are ahead, all leaders fold into one row per step and kind
 (the tightest bound), so the constraint matrix never changes: OSQP factorises once and each step only updates q, l
@@ -34,7 +42,8 @@ The accelerations are bounded by rows |u_k - v_k| <= tau * a_max. The objective 
 Fast path: when the desired command kept for the whole horizon already satisfies every row (in particular when
 nothing is ahead), the desired speed is returned unchanged without solving, so free driving is not affected at all.
 
-Lateral part (gate): a lane change is never *started* into a lane where a vehicle there would come within
+Lateral part: the commanded lane is at most one from the reported lane (a policy naming a lane two over gets the
+next one first). Gate: a lane change is never *started* into a lane where a vehicle there would come within
 d_safe + gate margin (centre distance, constant speeds over `gate_horizon_s`) or, ahead, could not be braked for:
 the command keeps the current lane for that step instead, and the policy's status is left as it is.
 """
@@ -43,12 +52,12 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from mindcavs_proto import MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, Observation, RoadSpec
+from mindcavs_proto import BSM, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M, Observation, RoadSpec
 
 from .lanes import bsm_lanes, ego_lanes
 
@@ -75,9 +84,14 @@ class FilterParams:
     w_smooth: float = 0.5  # per (m/s)^2 of u_k - u_{k-1}
     w_slack_lin: float = 1.0e3  # per m of gap violation (exact penalty)
     w_slack_quad: float = 1.0e2  # per m^2 of gap violation
+    min_lateral_clearance_m: float = 1.0  # [m] between the bodies of two vehicles one lane apart: passing is fine
+    pass_speed_margin_mps: float = 10 / 3.6  # [m/s] a side vehicle slower than desired by more than this is passed
+    level_tolerance_m: float = 1.0  # [m] a side vehicle less than this ahead is level: not followed (noise is 0.3 m)
+    side_close_s: float = 2.0  # [s] time constant of settling behind a side vehicle that is followed
     gate_margin_m: float = 0.5  # [m] on top of d_safe for the lateral gate
     gate_horizon_s: float = 1.0  # [s] "immediate": constant-speed look-ahead of the lateral gate
     ego_length_m: float = VEHICLE_LENGTH_M
+    ego_width_m: float = VEHICLE_WIDTH_M
 
     @property
     def terminal_coeff_s(self) -> float:
@@ -98,6 +112,7 @@ class FilterInfo:
     leaders: int = 0  # vehicles ahead that were constraints
     active: bool = False  # the QP was solved (the desired command would have broken a gap row)
     speed_reduced: bool = False  # the output speed is below the desired one
+    side_holder: str | None = None  # settled vehicle in the next lane the ego stays behind (desired speed capped)
     lane_held: bool = False  # the lateral gate kept the current lane instead of starting a change
     gate_blocker: str | None = None  # vehicle that made the gate hold the lane
     max_slack_m: float = 0.0  # largest gap violation the answer accepts (0 when the gaps can be kept)
@@ -209,24 +224,66 @@ class SafetyFilter:
         """The (lane, speed) to command instead of the policy's: unchanged unless safety needs otherwise."""
         road = self.road
         desired = max(0.0, float(target_speed_mps))
-        lane, blocker = self._gate(obs, road, int(target_lane), desired)
+        # One lane at a time: a policy that is behind its plan's schedule (its change was held back) may name a lane
+        # two over, and the world would steer straight through the one in between
+        step_lane = obs.lane + max(-1, min(1, int(target_lane) - obs.lane))
+        lane, blocker = self._gate(obs, road, step_lane, desired)
         self._last_lane = lane
         if blocker is not None:
             self.lane_holds += 1
         lanes = set(ego_lanes(obs, road)) | _lanes_between(obs.lane, lane)
-        leaders = self._leaders(obs, road, lanes)
+        leaders = self._leaders(obs, road, lanes, desired)
+        wanted, holder = self._side_cap(obs, road, lanes, desired)
         base = FilterInfo(
             desired_lane=int(target_lane), desired_speed_mps=desired, leaders=len(leaders),
-            lane_held=blocker is not None, gate_blocker=blocker,
+            lane_held=blocker is not None, gate_blocker=blocker, side_holder=holder,
+            speed_reduced=wanted < desired - 10 ** -_SPEED_DECIMALS,
         )
-        if not leaders or self._keeps_gaps(obs.speed_mps, desired, leaders):
-            return lane, desired, base
-        speed, info = self._solve(obs.speed_mps, desired, leaders, base)
+        if not leaders or self._keeps_gaps(obs.speed_mps, wanted, leaders):
+            speed, info = wanted, base
+        else:
+            speed, info = self._solve(obs.speed_mps, wanted, leaders, base)
+            info = replace(info, desired_speed_mps=desired, speed_reduced=speed < desired - 10 ** -_SPEED_DECIMALS)
         if info.speed_reduced:
             self.interventions += 1
         return lane, speed, info
 
-    def _leaders(self, obs: Observation, road: RoadSpec, lanes: set[int]) -> list[_Leader]:
+    def _side(self, b: BSM, obs: Observation, desired: float) -> tuple[str, float]:
+        """How a vehicle one lane over, ahead by dx and dy to the side (dy < d_safe + margin), is treated, and the
+        distance ahead it is kept at: "row" (never draw level: a QP side row), "drop" (the ego is inside that
+        distance and clearly behind: it drops back, desired speed capped), or "pass"."""
+        p = self.params
+        keep = p.d_safe_m + p.margin_m
+        dx, dy = b.x_m - obs.x_m, abs(b.y_m - obs.y_m)
+        behind_m = math.sqrt(keep**2 - dy**2)
+        if dy - (p.ego_width_m + b.width_m) / 2 < p.min_lateral_clearance_m:
+            return "row", behind_m  # too close sideways to pass at all
+        if b.speed_mps < desired - p.pass_speed_margin_mps:
+            return "pass", behind_m  # staying behind would cost more than the margin: pass it
+        if dx >= behind_m:
+            return "row", behind_m
+        return ("drop" if dx >= p.level_tolerance_m else "pass"), behind_m
+
+    def _side_cap(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> tuple[float, str | None]:
+        """The desired speed capped so the ego drops back behind side vehicles it is level with (module doc)."""
+        p = self.params
+        floor = desired - p.pass_speed_margin_mps
+        cap, holder = desired, None
+        for b in obs.neighbours:
+            dx = b.x_m - obs.x_m
+            if dx <= 0 or abs(b.y_m - obs.y_m) >= p.d_safe_m + p.margin_m or bsm_lanes(b, road) & lanes:
+                continue
+            kind, behind_m = self._side(b, obs, desired)
+            if kind != "drop":
+                continue
+            bound = max(floor, b.speed_mps - (behind_m - dx) / p.side_close_s)
+            if bound < cap:
+                cap, holder = bound, b.vehicle_id
+        if holder is None:
+            return desired, None
+        return max(0.0, round(cap, _SPEED_DECIMALS)), holder
+
+    def _leaders(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> list[_Leader]:
         p = self.params
         keep = p.d_safe_m + p.margin_m
         out = []
@@ -238,9 +295,11 @@ class SafetyFilter:
                 gap = max(p.d_safe_m, (p.ego_length_m + b.length_m) / 2) + p.margin_m
                 out.append(_Leader(b.vehicle_id, dx, max(0.0, b.speed_mps), gap))
                 continue
-            dy = abs(b.y_m - obs.y_m)
-            if dy < keep:
-                out.append(_Leader(b.vehicle_id, dx, max(0.0, b.speed_mps), math.sqrt(keep**2 - dy**2), side=True))
+            if abs(b.y_m - obs.y_m) >= keep:
+                continue
+            kind, behind_m = self._side(b, obs, desired)
+            if kind == "row":
+                out.append(_Leader(b.vehicle_id, dx, max(0.0, b.speed_mps), behind_m, side=True))
         return out
 
     def _bounds_rhs(self, leaders: list[_Leader]) -> tuple[np.ndarray, float, np.ndarray]:
