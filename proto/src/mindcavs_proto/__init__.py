@@ -6,6 +6,7 @@ from .audit import (
     AuditAck,
     AuditRecord,
     CanonicalFragments,
+    DirectiveCause,
     ReplayContext,
     SeqRange,
     canonical_bytes,
@@ -23,6 +24,7 @@ from .intent import (
     Constraints,
     Decision,
     DecisionKind,
+    Directive,
     ErrorReply,
     Intent,
     IntentRequest,
@@ -49,6 +51,7 @@ from .scenario import (
 )
 from .sim import (
     ArbiterStatus,
+    BatchDecided,
     Control,
     Mode,
     RunInfo,

@@ -46,6 +46,17 @@ class ReplayContext(WireModel):
     raw_output: str | None = Field(default=None, description="An LLM reasoner's verbatim answer, replayed as is")
     batch_index: int = 0
     batch_size: int = 1
+    # Joint revision (omitted when off, so earlier records keep their hashes): the policy's settings, and the
+    # relevant vehicles that could not be asked to yield at this decision (emergency, over budget, in the batch).
+    joint: dict[str, float | int] | None = Field(default=None, exclude_if=lambda value: value is None)
+    not_yielding: tuple[str, ...] = Field(default=(), exclude_if=lambda value: not value)
+
+
+class DirectiveCause(WireModel):
+    """Links a yielder's audit record (joint revision) to the request whose decision asked it to yield."""
+
+    request_id: str
+    vehicle_id: str
 
 
 class AuditRecord(WireModel):
@@ -74,6 +85,9 @@ class AuditRecord(WireModel):
     verdict: ValidatorVerdict
     context: tuple[ActivePlan, ...] = Field(default=(), description="Active plans the decision was taken against")
     replay: ReplayContext | None = Field(default=None, description="Inputs needed to re-decide exactly (replay)")
+    # Set on a yielder's record only (request_id is then the directive id; intent, plan and observation are
+    # the causing request's, which re-deciding needs); omitted otherwise, so other records keep their hashes.
+    caused_by: DirectiveCause | None = Field(default=None, exclude_if=lambda value: value is None)
     prev_hash: str
     hash: str = ""
 

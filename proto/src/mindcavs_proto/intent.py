@@ -84,6 +84,24 @@ class ValidatorVerdict(WireModel):
     conflicts_with: tuple[str, ...] = Field(default=(), description="Vehicle ids whose plans or states conflict")
 
 
+class Directive(WireModel):
+    """A yield the arbiter asked of a vehicle that did not ask (joint revision), so that a requester gets a gap.
+
+    The yielding vehicle executes `approved_plan` from `effective_step` like an approved PLAN (through its
+    safety filter); the conductor lists the directive in the tick of the step after its batch was decided.
+    """
+
+    directive_id: str
+    run_id: str
+    vehicle_id: str = Field(description="The yielding vehicle")
+    caused_by_request_id: str
+    caused_by_vehicle_id: str
+    approved_plan: Plan
+    decided_step: int = Field(ge=0)
+    effective_step: int = Field(ge=0)
+    rationale: str
+
+
 class _DecisionBase(WireModel):
     schema_version: int = SCHEMA_VERSION
     request_id: str
@@ -96,6 +114,11 @@ class _DecisionBase(WireModel):
     rationale: str
     reasoner: str
     verdict: ValidatorVerdict
+    # Omitted when empty, so decisions without a joint revision keep their bytes.
+    directive_ids: tuple[str, ...] = Field(
+        default=(), exclude_if=lambda value: not value,
+        description="Directives issued to other vehicles with this decision (joint revision)",
+    )
 
 
 class AckDecision(_DecisionBase):

@@ -49,6 +49,10 @@ class Keys:
         """Queryable where the arbiter re-decides a recorded request (AuditRecord -> Decision)."""
         return f"{self.prefix}/arbiter/replay"
 
+    def arbiter_batch_decided(self) -> str:
+        """Where the arbiter announces each decided batch and its directives (BatchDecided)."""
+        return f"{self.prefix}/arbiter/batch-decided"
+
     def arbiter_status(self) -> str:
         return f"{self.prefix}/arbiter/status"
 

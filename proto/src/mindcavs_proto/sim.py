@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import Field
 
 from .base import SCHEMA_VERSION, WireModel
-from .intent import DecisionKind
+from .intent import DecisionKind, Directive
 from .kinematics import BSM
 from .scenario import ScenarioSpec
 
@@ -44,6 +44,19 @@ class Tick(WireModel):
     requests_closed: tuple[str, ...] = ()
     run: RunInfo | None = Field(default=None, description="Present on step 0 of every run")
     final: bool = Field(default=False, description="True on the last tick of a run; no control is expected")
+    # The directives of the batch of step - 2 (decided on Tick(step - 1)); omitted when empty, so ticks of runs
+    # without a joint revision keep their bytes.
+    directives: tuple[Directive, ...] = Field(default=(), exclude_if=lambda value: not value)
+
+
+class BatchDecided(WireModel):
+    """The arbiter decided the batch of `step` (on Tick(step + 1)): the directives it issued (often none)."""
+
+    schema_version: int = SCHEMA_VERSION
+    run_id: str
+    mec_id: str
+    step: int = Field(ge=0, description="The step the batch's requests were submitted at")
+    directives: tuple[Directive, ...] = ()
 
 
 class Control(WireModel):
@@ -57,6 +70,12 @@ class Control(WireModel):
     target_speed_mps: float = Field(ge=0)
     status: VehicleStatus = "cruising"
     request_id: str | None = Field(default=None, description="Set when an intent request was sent this step")
+    # Set (from its effective step on) while the vehicle executes a directive; omitted otherwise.
+    directive_id: str | None = Field(default=None, exclude_if=lambda value: value is None)
+    directive_complied: bool | None = Field(
+        default=None, exclude_if=lambda value: value is None,
+        description="False when the safety filter changed the directive's lane or speed this step",
+    )
 
 
 class VehicleTelemetry(WireModel):

@@ -40,6 +40,7 @@ class DecisionEntry:
     active: ActivePlan | None = None  # the plan it put into D ...
     end_step: int | None = None  # ... until this step
     rejection: Rejection | None = None  # or what D remembers of its NACK
+    yields: tuple[PlanInD, ...] = ()  # yield plans of other vehicles it put into D (joint revision)
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,8 @@ def to_json(entry: JournalEntry) -> dict[str, Any]:
                 out.update(active=entry.active.model_dump(mode="json"), end_step=entry.end_step)
             if entry.rejection is not None:
                 out["rejection"] = asdict(entry.rejection)
+            if entry.yields:
+                out["yields"] = [{"active": p.active.model_dump(mode="json"), "end_step": p.end_step} for p in entry.yields]
             return out
         case SnapshotEntry():
             return {
@@ -116,6 +119,9 @@ def from_json(data: dict[str, Any]) -> JournalEntry:
                 active=ActivePlan.model_validate(active) if active else None,
                 end_step=int(data["end_step"]) if active else None,
                 rejection=Rejection(**rejection) if rejection else None,
+                yields=tuple(
+                    PlanInD(ActivePlan.model_validate(p["active"]), int(p["end_step"])) for p in data.get("yields", [])
+                ),
             )
         if op == "snapshot":
             run = data.get("run")

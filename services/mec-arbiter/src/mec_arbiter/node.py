@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import zenoh
-from mindcavs_proto import AuditRecord, Decision, IntentRequest, Keys, Tick, bus, last_chunk
+from mindcavs_proto import AuditRecord, BatchDecided, Decision, Directive, IntentRequest, Keys, Tick, bus, last_chunk
 from mindcavs_proto.codec import ENCODING, DecodeError, decode
 from mindcavs_proto.settings import load_settings
 
@@ -105,11 +105,13 @@ class ArbiterNode:
             config_version=settings.config_version(),
             latency=settings.latency(),
             d_safe_from_scenario=settings.d_safe_m is None,
+            joint=settings.joint(),
         )
         self._audit_key = self.keys.audit(settings.mec_id)
         self._lock = threading.Lock()  # the status queryable reads the arbiter from a zenoh thread
         self._inbox: queue.Queue[InboxMessage] = queue.Queue()
         self._backlog: deque[InboxMessage] = deque()  # what arrived while a batch was being collected
+        self._directives: dict[int, tuple[Directive, ...]] = {}  # by decided step, until announced
         self.desk: StepDesk[zenoh.Query] = StepDesk(
             batch_wait_s=settings.batch_wait_s,
             unknown_run_wait_s=settings.unknown_run_wait_s,
@@ -366,6 +368,24 @@ class ArbiterNode:
                 self._do(self._collect(action))
             else:
                 self._do([action])
+        if current and tick.requests_closed and tick.step > 0:
+            self._announce(tick)
+
+    def _announce(self, tick: Tick) -> None:
+        """Tell the conductor the batch of step k is decided (on Tick(k + 1)), with its directives (often none).
+
+        It lists them in Tick(k + 2), the step from which the yielders can know of them, deterministically.
+        """
+        directives = self._directives.pop(tick.step, ())
+        notice = BatchDecided(
+            run_id=tick.run_id, mec_id=self.settings.mec_id, step=tick.step - 1, directives=directives
+        )
+        try:
+            bus.publish(self.session, self.keys.arbiter_batch_decided(), notice, block=True)
+        except Exception:
+            log.exception("could not announce the batch of step %d", tick.step - 1)
+        if directives:
+            log.info("step %d: directives %s", tick.step - 1, ", ".join(d.directive_id for d in directives))
 
     def _collect(self, collect: Collect) -> list[Action[zenoh.Query]]:
         """Wait (bounded) for the listed requests still in flight, taking in requests as they come; then the batch."""
@@ -411,6 +431,8 @@ class ArbiterNode:
             # records are sealed and published after the whole batch, off the vehicles' critical path.
             for outcome in self.arbiter.decide_iter([h.request for h in batch], decided_step=decided_step):
                 outcomes.append(outcome)
+                if outcome.outcome.directives:
+                    self._directives[decided_step] = self._directives.get(decided_step, ()) + outcome.outcome.directives
                 self._journal_append(outcome.entry)
                 held = by_id.pop(outcome.request.request_id)
                 self._reply(held, outcome.decision)
@@ -449,7 +471,7 @@ class ArbiterNode:
         if not outcomes:
             return
         with self._lock:
-            sealed = [self.arbiter.seal_encoded(o) for o in outcomes]
+            sealed = [pair for o in outcomes for pair in self.arbiter.seal_all(o)]
         # before anything is published: a restart must not reuse a published seq
         self._journal_append(self.arbiter.chain_entry())
         assert self._shipper is not None

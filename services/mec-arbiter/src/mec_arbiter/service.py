@@ -14,6 +14,7 @@ from mindcavs_proto import (
     AuditRecord,
     CanonicalFragments,
     Decision,
+    DirectiveCause,
     DecisionKind,
     IntentRequest,
     RunInfo,
@@ -21,7 +22,16 @@ from mindcavs_proto import (
     seal_encoded,
 )
 
-from .domain import ActivePlans, Arbiter, ArbiterLimits, ArbitrationContext, LatencyParams, Outcome, Reasoner
+from .domain import (
+    ActivePlans,
+    Arbiter,
+    ArbiterLimits,
+    ArbitrationContext,
+    JointPolicy,
+    LatencyParams,
+    Outcome,
+    Reasoner,
+)
 from .journal import ChainEntry, DecisionEntry, DropEntry, JournalEntry, PlanInD, SnapshotEntry
 
 SNAPSHOT_REJECTIONS = 100  # the latest rejections a snapshot keeps (D's memory of them is informative only)
@@ -60,6 +70,7 @@ class TimedOutcome:
             active=o.committed,
             end_step=o.end_step,
             rejection=o.rejection,
+            yields=tuple(PlanInD(active, end) for active, end in o.yields),
         )
 
 
@@ -81,9 +92,11 @@ class ArbiterService:
         d_safe_from_scenario: bool = False,
         wall_clock: Callable[[], float] = time.time,
         keep_replay: bool = True,
+        joint: JointPolicy | None = None,
     ) -> None:
         self.core = Arbiter(
-            mec_id, reasoner, limits, latency, d_safe_from_scenario=d_safe_from_scenario, keep_replay=keep_replay
+            mec_id, reasoner, limits, latency, d_safe_from_scenario=d_safe_from_scenario, keep_replay=keep_replay,
+            joint=joint,
         )
         self.mec_id = mec_id
         self.config_version = config_version
@@ -92,6 +105,7 @@ class ArbiterService:
         self.last_hash = GENESIS_HASH
         # canonical JSON of the plans and BSMs that consecutive audit records share (same bytes, made once)
         self._fragments = CanonicalFragments()
+        self.yield_records: list[AuditRecord] = []  # the yielders' records `decide_batch` sealed (tests, benches)
 
     # --- the core, as the node and the tests reach it ----------------------------------------------
 
@@ -156,8 +170,13 @@ class ArbiterService:
             yield self._timed(outcome, started)
 
     def decide_batch(self, requests: Iterable[IntentRequest], decided_step: int) -> list[tuple[Decision, AuditRecord]]:
-        """Decide the requests of one step in order, each with its sealed audit record."""
-        return [(t.decision, self.seal(t)) for t in self.decide_iter(requests, decided_step)]
+        """Decide the requests of one step in order, each with its sealed audit record (and its yielders' records)."""
+        out: list[tuple[Decision, AuditRecord]] = []
+        for timed in self.decide_iter(requests, decided_step):
+            records = [record for record, _ in self.seal_all(timed)]
+            out.append((timed.decision, records[0]))
+            self.yield_records.extend(records[1:])
+        return out
 
     def reject_outcome(self, request: IntentRequest, reason: str, decided_step: int) -> TimedOutcome:
         """NACK a request outside the normal batch path (see `Arbiter.reject`), timed, not sealed."""
@@ -180,8 +199,37 @@ class ArbiterService:
 
     def seal_encoded(self, timed: TimedOutcome) -> tuple[AuditRecord, bytes]:
         """`seal`, with the record's stored form (sorted-key JSON, hash included) made from the same pieces."""
+        return self.seal_all(timed)[0]
+
+    def seal_all(self, timed: TimedOutcome) -> list[tuple[AuditRecord, bytes]]:
+        """The decision's record, then one record per directive issued with it (each yielder's own), sealed in order.
+
+        A yielder's record carries the causing request's intent, plan, observation, context and replay (what
+        re-deciding needs), its own vehicle id, the directive id as request id, the yield plan as approved
+        plan, the directive's rationale, and `caused_by` linking it to the request.
+        """
+        out = [self._seal_one(timed, timed.outcome.decision)]
+        o = timed.outcome
+        for directive in o.directives:
+            decision = o.decision.model_copy(
+                update={
+                    "request_id": directive.directive_id,
+                    "vehicle_id": directive.vehicle_id,
+                    "approved_plan": directive.approved_plan,
+                    "effective_step": directive.effective_step,
+                    "rationale": directive.rationale,
+                    "directive_ids": (),
+                }
+            )
+            cause = DirectiveCause(request_id=directive.caused_by_request_id, vehicle_id=directive.caused_by_vehicle_id)
+            out.append(self._seal_one(timed, decision, cause))
+        return out
+
+    def _seal_one(
+        self, timed: TimedOutcome, decision: Decision, cause: DirectiveCause | None = None
+    ) -> tuple[AuditRecord, bytes]:
         outcome = timed.outcome
-        request, decision = outcome.request, outcome.decision
+        request = outcome.request
         seq = self.next_seq
         record, body = seal_encoded(
             AuditRecord(
@@ -189,8 +237,8 @@ class ArbiterService:
                 mec_id=self.mec_id,
                 seq=seq,
                 run_id=request.run_id,
-                request_id=request.request_id,
-                vehicle_id=request.vehicle_id,
+                request_id=decision.request_id,
+                vehicle_id=decision.vehicle_id,
                 kind=decision.kind,
                 step=decision.decided_step,
                 sim_time_s=round(decision.decided_step * self.core.dt_s, 9),
@@ -207,6 +255,7 @@ class ArbiterService:
                 verdict=decision.verdict,
                 context=outcome.context_plans,
                 replay=outcome.replay,
+                caused_by=cause,
                 prev_hash=self.last_hash,
             ),
             self._fragments,
@@ -263,6 +312,8 @@ class ArbiterService:
                     core.restore(entry.active, entry.end_step)
                 if entry.rejection is not None:
                     core.restore_rejection(entry.rejection)
+                for plan in entry.yields:
+                    core.restore(plan.active, plan.end_step)
                 if entry.draws is not None:
                     core.skip_draws(entry.draws)
             case DropEntry(vehicle_id):

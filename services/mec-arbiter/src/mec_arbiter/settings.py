@@ -13,11 +13,14 @@ from mindcavs_proto.settings import ZenohSettings
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import SettingsConfigDict
 
-from .domain import MAX_CANDIDATES, ArbiterLimits, LatencyParams
+from .domain import MAX_CANDIDATES, ArbiterLimits, JointPolicy, LatencyParams
 
 # Settings that change decisions; they make up the config_version stamped on every audit record.
 DECISION_SETTINGS = (
     "reasoner",
+    "joint_revision",
+    "joint_budget",
+    "joint_max_decel_mps2",
     "ack_latency_s",
     "plan_latency_s",
     "nack_latency_s",
@@ -96,6 +99,15 @@ class ArbiterSettings(ZenohSettings):
     max_candidates: int = Field(
         default=MAX_CANDIDATES, ge=1, le=1024, description="Most candidate revisions validated per request"
     )
+    joint_revision: bool = Field(
+        default=True, description="Mind mode: ask a blocking vehicle to yield when no plan of the requester passes"
+    )
+    joint_budget: int = Field(
+        default=2, ge=0, le=60, description="Most directives one vehicle is given per 60 s of sim time"
+    )
+    joint_max_decel_mps2: float = Field(
+        default=2.0, gt=0, le=2.0, description="Comfort bound of a yield's modelled deceleration (at most 2 m/s^2)"
+    )
     llm_url: str = Field(
         default="http://127.0.0.1:8000/v1",
         description="OpenAI-compatible base URL (…/v1) or full …/chat/completions URL of the llm reasoner",
@@ -137,6 +149,11 @@ class ArbiterSettings(ZenohSettings):
             vehicle_length_m=self.vehicle_length_m,
             position_margin_m=self.position_margin_m,
             max_revision_extension_s=self.max_revision_extension_s,
+        )
+
+    def joint(self) -> JointPolicy:
+        return JointPolicy(
+            enabled=self.joint_revision, budget=self.joint_budget, max_decel_mps2=self.joint_max_decel_mps2
         )
 
     def latency(self) -> LatencyParams:

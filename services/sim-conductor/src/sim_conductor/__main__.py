@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
         conductor = Conductor(
             session, keys, control_timeout_s=settings.control_timeout_s, start_timeout_s=settings.start_timeout_s,
             status_timeout_s=settings.status_timeout_s, stop=stop,
+            batch_notice_timeout_s=settings.batch_notice_timeout_s,
         )
         token = bus.declare_liveliness(session, keys.alive("sim-conductor", "main"))
         try:

@@ -11,6 +11,8 @@ from typing import Any
 
 import zenoh
 from mindcavs_proto import (
+    BatchDecided,
+    Directive,
     ArbiterStatus,
     Control,
     Keys,
@@ -65,8 +67,11 @@ class Conductor:
         start_timeout_s: float,
         status_timeout_s: float,
         stop: threading.Event | None = None,
+        batch_notice_timeout_s: float = 5.0,
     ) -> None:
         self._session = session
+        self._batch_notice_timeout_s = batch_notice_timeout_s
+        self._notices: dict[tuple[str, int], BatchDecided] = {}  # by (run id, request step), until used
         self._keys = keys
         self._control_timeout_s = control_timeout_s
         self._start_timeout_s = start_timeout_s
@@ -77,6 +82,7 @@ class Conductor:
         self._alive_agents: set[str] = set()
         self._tick_pub = bus.declare_lockstep_publisher(session, keys.tick())
         self._subscriber = bus.subscribe(session, keys.control_all(), Control, self._on_control)
+        self._notice_sub = bus.subscribe(session, keys.arbiter_batch_decided(), BatchDecided, self._on_notice)
         self._liveliness_sub = session.liveliness().declare_subscriber(
             keys.alive_all("vehicle-agent"), self._on_agent_liveliness, history=True
         )
@@ -93,6 +99,31 @@ class Conductor:
             if control.run_id == c.run_id and control.step == c.step:
                 c.received[control.vehicle_id] = control
                 self._cond.notify_all()
+
+    def _on_notice(self, notice: BatchDecided, _key: str) -> None:
+        with self._cond:
+            self._notices[(notice.run_id, notice.step)] = notice
+            self._cond.notify_all()
+
+    def _await_notice(self, run_id: str, request_step: int) -> tuple[Directive, ...]:
+        """The directives of the batch of `request_step`, once the arbiter says it is decided (bounded wait).
+
+        Listing them in the tick two steps after the requests makes the step at which a yielder learns of a
+        directive depend only on the run, never on when the notice arrived.
+        """
+        deadline = time.monotonic() + self._batch_notice_timeout_s
+        with self._cond:
+            while (run_id, request_step) not in self._notices:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._stop.is_set():
+                    log.error("no batch notice for step %d of %s within %.1f s: no directives listed",
+                              request_step, run_id, self._batch_notice_timeout_s)
+                    return ()
+                self._cond.wait(remaining)
+            notice = self._notices.pop((run_id, request_step))
+            for key in [k for k in self._notices if k[0] != run_id or k[1] < request_step]:
+                del self._notices[key]
+        return tuple(d for d in notice.directives if d.run_id == run_id)
 
     def _on_agent_liveliness(self, sample: zenoh.Sample) -> None:
         vehicle_id = last_chunk(sample.key_expr)
@@ -165,6 +196,7 @@ class Conductor:
         frames: list[TelemetryFrame] = []
         failed: set[str] = set()
         requests_closed: tuple[str, ...] = ()
+        notice_for: int | None = None  # the request step whose batch notice the next tick waits for
         statuses: dict[str, str] = {}  # each vehicle's latest control status, written into its frames
         telemetry_key = self._keys.telemetry(run_id)
         max_steps = int(round(scenario.timeout_s / scenario.dt_s))
@@ -176,11 +208,17 @@ class Conductor:
             frame = world.frame()
             final = all_goals_satisfied(scenario, frame) or step >= max_steps
             bsms = world.bsms()
+            directives: tuple[Directive, ...] = ()
+            if notice_for is not None:
+                directives = self._await_notice(run_id, notice_for)
+                notice_for = None
+            if mode == "mind" and requests_closed:
+                notice_for = step - 1
             with self._cond:  # arm the control collector before the tick can be answered
                 self._controls = _StepControls(run_id=run_id, step=step)
             tick = Tick(
                 run_id=run_id, step=step, sim_time_s=sim_time_s, bsms=bsms, requests_closed=requests_closed,
-                run=info if step == 0 else None, final=final,
+                run=info if step == 0 else None, final=final, directives=directives,
             )
             for bsm in bsms:
                 bus.publish(self._session, self._keys.bsm(bsm.vehicle_id), bsm)
@@ -283,5 +321,6 @@ class Conductor:
         # Stopped by a signal: no waiting for a cloud-audit that is down (the launcher is tearing down).
         self._backfill.close(wait_for_audit_s=0.0 if self._stop.is_set() else WAIT_FOR_AUDIT_S)
         self._subscriber.undeclare()
+        self._notice_sub.undeclare()
         self._liveliness_sub.undeclare()
         self._tick_pub.undeclare()

@@ -33,6 +33,10 @@ class ConductorSettings(ZenohSettings):
         default=60.0, gt=0, description="Wall-clock wait for agents (and arbiter) to be alive"
     )
     status_timeout_s: float = Field(default=3.0, gt=0, description="Wall-clock wait for the arbiter's status answer")
+    batch_notice_timeout_s: float = Field(
+        default=5.0, gt=0,
+        description="Mind mode: wall-clock wait for the arbiter's notice that a step's batch is decided (its directives)",
+    )
 
     @field_validator("mode")
     @classmethod

@@ -242,9 +242,11 @@ class AgentNode:
         if info.lane_held:
             log.info("%s: step %d lane change to %d held back (%s too close)", self.vehicle_id, tick.step,
                      info.desired_lane, info.gate_blocker)
+        directive_id = self._mind.directive_in_force(tick.step) if self._mind is not None else None
         control = Control(
             run_id=run.run_id, vehicle_id=self.vehicle_id, step=tick.step, target_lane=lane,
-            target_speed_mps=max(0.0, speed), status=status, request_id=request_id,
+            target_speed_mps=max(0.0, speed), status=status, request_id=request_id, directive_id=directive_id,
+            directive_complied=None if directive_id is None else not (info.speed_reduced or info.lane_held),
         )
         self._control_pub.put(control.model_dump_json())
 
@@ -257,6 +259,11 @@ class AgentNode:
         if self._mind is not None:
             self._check_arbiter(obs, tick.step)
             self._apply_replies(tick.step)
+            for directive in tick.directives:
+                if directive.vehicle_id == self.vehicle_id:
+                    log.info("%s: step %d directive %s (from step %d): %s", self.vehicle_id, tick.step,
+                             directive.directive_id, directive.effective_step, directive.rationale)
+                    self._mind.on_directive(directive)
             out = self._mind.on_tick(obs, tick.step, tick.sim_time_s)
             target_lane, target_speed, status = out.target_lane, out.target_speed_mps, out.status
             if out.request is not None:

@@ -5,6 +5,7 @@ from .arbiter import Arbiter, NoRunError, Outcome
 from .arbitration import ARBITER_REASONER, VALIDATOR_SUFFIX, Arbitration, arbitrate
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
 from .desk import StepDesk
+from .joint import JointPolicy, JointRevision, arbitrate_jointly, joint_search, yield_plans
 from .latency import LatencyDraw, LatencyModel, LatencyParams, effective_step
 from .occupancy import (
     ACCEL_LIMIT_MPS2,

@@ -15,6 +15,7 @@ from mindcavs_proto import (
     ArbiterStatus,
     Decision,
     DecisionKind,
+    Directive,
     IntentRequest,
     Plan,
     ReplayContext,
@@ -25,7 +26,8 @@ from mindcavs_proto import (
 )
 
 from .active_plans import ActivePlans, Rejection
-from .arbitration import ARBITER_REASONER, arbitrate
+from .arbitration import ARBITER_REASONER
+from .joint import JointPolicy, JointRevision, arbitrate_jointly, directive_of, is_directive_id
 from .context import ArbiterLimits, ArbitrationContext, start_state
 from .latency import LatencyDraw, LatencyModel, LatencyParams, effective_step
 from .occupancy import Occupancy
@@ -56,6 +58,9 @@ class Outcome:
     end_step: int | None = None  # ... and its last step in D
     rejection: Rejection | None = None  # what D remembers of a NACK of the current run
     draws: int | None = None  # latency draws of the run so far (None: the decision drew none)
+    # Joint revision: the directives issued with this decision and the yield plans they put into D (same order)
+    directives: tuple[Directive, ...] = ()
+    yields: tuple[tuple[ActivePlan, int], ...] = ()
 
     @property
     def kind(self) -> DecisionKind:
@@ -90,8 +95,10 @@ class Arbiter:
         *,
         d_safe_from_scenario: bool = False,
         keep_replay: bool = True,
+        joint: JointPolicy | None = None,
     ) -> None:
         self.mec_id = mec_id
+        self.joint = joint if joint is not None else JointPolicy()
         self.reasoner = reasoner
         self.latency_params = latency or LatencyParams()
         self._base_limits = limits
@@ -109,6 +116,9 @@ class Arbiter:
         self.counts: dict[str, Counter[str]] = {}  # decisions by run id and kind
         self.last_step = 0
         self._table: tuple[dict[str, BSM], BsmTable] | None = None  # (the BSMs it was made of, the table)
+        self._emergency: set[str] = set()  # vehicles that sent an emergency-class request this run
+        self._yielded_at: dict[str, list[int]] = {}  # decided steps of the directives each vehicle was given
+        self._batch_vehicles: frozenset[str] = frozenset()
 
     @property
     def run_id(self) -> str | None:
@@ -138,6 +148,8 @@ class Arbiter:
         self._latency = LatencyModel.from_params(run_info.seed, self.latency_params)
         self.counts[run_info.run_id] = Counter()
         self.last_step = 0
+        self._emergency = set()
+        self._yielded_at = {}
         log.info(
             "run %s started (scenario %s, mode %s, seed %d)",
             run_info.run_id,
@@ -195,8 +207,44 @@ class Arbiter:
         if self.run is None:
             raise NoRunError("no run has started: a tick with `run` must come first")
         ordered = self.order(requests, decided_step)
-        for index, request in enumerate(ordered):
-            yield self._decide(request, decided_step, index, len(ordered))
+        # a vehicle with its own request in this batch is never asked to yield in it (its own decision may move it)
+        self._batch_vehicles = frozenset(r.vehicle_id for r in ordered)
+        try:
+            for index, request in enumerate(ordered):
+                pending = self._pending_directive(request.vehicle_id, decided_step)
+                if pending is not None:
+                    yield self.reject(request, f"a directive for it takes effect at step {pending}", decided_step)
+                    continue
+                yield self._decide(request, decided_step, index, len(ordered))
+        finally:
+            self._batch_vehicles = frozenset()
+
+    def _pending_directive(self, vehicle_id: str, decided_step: int) -> int | None:
+        """The effective step of a directive of this vehicle that has not taken effect yet (then it may not ask).
+
+        Its agent switches to the yield at that step whatever it asked for meanwhile; D must agree with it.
+        """
+        active = self.db.get(vehicle_id)
+        if active is not None and is_directive_id(active.request_id) and active.start_step > decided_step:
+            return active.start_step
+        return None
+
+    def _not_yielding(self, context: ArbitrationContext, decided_step: int) -> frozenset[str]:
+        """The relevant vehicles that may not be asked to yield now: emergency, in this batch, over budget,
+        or already yielding."""
+        window = int(round(self.joint.budget_window_s / self.dt_s))
+        out: set[str] = set()
+        for vehicle_id in set(context.bsms) | {p.vehicle_id for p in context.active_plans}:
+            recent = [s for s in self._yielded_at.get(vehicle_id, ()) if s > decided_step - window]
+            active = self.db.get(vehicle_id)
+            if (
+                vehicle_id in self._emergency
+                or vehicle_id in self._batch_vehicles
+                or len(recent) >= self.joint.budget
+                or (active is not None and is_directive_id(active.request_id))
+            ):
+                out.add(vehicle_id)
+        return frozenset(out)
 
     def reject(self, request: IntentRequest, reason: str, decided_step: int) -> Outcome:
         """NACK a request outside the normal batch path (never listed by a tick, run ended).
@@ -233,7 +281,11 @@ class Arbiter:
             self._effective(draw, "PLAN", decided_step, request),
         )
         before = context.active_plans
-        result = arbitrate(request, context, self.limits, self.reasoner)
+        if request.intent.priority_class == "emergency":
+            self._emergency.add(request.vehicle_id)
+        not_yielding = self._not_yielding(context, decided_step) if self.joint.enabled else frozenset()
+        policy = self.joint if self.run.mode == "mind" else None
+        result, joint = arbitrate_jointly(request, context, self.limits, self.reasoner, policy, not_yielding)
         kind = result.kind
         committed: ActivePlan | None = None
         end_step: int | None = None
@@ -243,6 +295,10 @@ class Arbiter:
             committed, end_step = self._commit(request, result.plan, final_context)
         else:
             rejection = self.db.record_rejection(request, result.rationale)
+        directives: tuple[Directive, ...] = ()
+        yields: tuple[tuple[ActivePlan, int], ...] = ()
+        if joint is not None:
+            directives, yields = self._commit_yield(request, joint, decided_step, draw)
         reasoner_name = result.reasoner or self.reasoner.name
         replay = self._replay_context(
             request,
@@ -264,8 +320,30 @@ class Arbiter:
             rationale=result.rationale,
             reasoner=reasoner_name,
             verdict=result.verdict,
+            directive_ids=tuple(d.directive_id for d in directives),
         )
-        return Outcome(request, decision, before, replay, committed, end_step, rejection, self._latency.draws)
+        if joint is not None and replay is not None:
+            relevant = set(context.bsms) | {p.vehicle_id for p in before}
+            replay = replay.model_copy(
+                update={"joint": self.joint.as_dict(), "not_yielding": tuple(sorted(not_yielding & relevant))}
+            )
+        return Outcome(
+            request, decision, before, replay, committed, end_step, rejection, self._latency.draws, directives, yields
+        )
+
+    def _commit_yield(
+        self,
+        request: IntentRequest,
+        joint: JointRevision,
+        decided_step: int,
+        draw: LatencyDraw,
+    ) -> tuple[tuple[Directive, ...], tuple[tuple[ActivePlan, int], ...]]:
+        """Put the yield plan into D (replacing the yielder's plan) and make its directive."""
+        active, occupancy = joint.yield_active, joint.yield_occupancy
+        self.db.add(active, end_step=occupancy.end_step, occupancy=occupancy)
+        self._yielded_at.setdefault(joint.yielder_id, []).append(decided_step)
+        directive = directive_of(request, joint, decided_step, self._effective(draw, "PLAN", decided_step, request))
+        return (directive,), ((active, occupancy.end_step),)
 
     def _decision(self, request: IntentRequest, **fields) -> Decision:
         decision = make_decision(

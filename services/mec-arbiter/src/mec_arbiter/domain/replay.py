@@ -15,7 +15,8 @@ from mindcavs_proto import (
     make_decision,
 )
 
-from .arbitration import ARBITER_REASONER, arbitrate
+from .arbitration import ARBITER_REASONER
+from .joint import JointPolicy, arbitrate_jointly, directive_of
 from .context import ArbiterLimits, ArbitrationContext
 from .latency import LatencyDraw, LatencyParams, effective_step
 from .reasoner import Reasoner, RulesReasoner
@@ -71,6 +72,9 @@ def redecide(record: AuditRecord, replay: ReplayContext | None = None, reasoner:
     """
     replay = replay if replay is not None else record.replay
     request = request_of(record, replay)
+    cause = record.caused_by
+    if cause is not None:  # a yielder's record: re-decide the request that caused it, then take its directive
+        request = request.model_copy(update={"request_id": cause.request_id, "vehicle_id": cause.vehicle_id})
     if replay is not None:
         limits = limits_from(replay.limits)
         params = LatencyParams(**replay.latency)
@@ -104,8 +108,30 @@ def redecide(record: AuditRecord, replay: ReplayContext | None = None, reasoner:
         revision_effective_step=plan_eff,
         allow_revision=allow_revision,
     )
-    arbitration = arbitrate(request, context, limits, reasoner or default_reasoner(replay))
+    policy = JointPolicy.from_dict(replay.joint) if replay is not None and replay.joint is not None else None
+    not_yielding = frozenset(replay.not_yielding) if replay is not None else frozenset()
+    arbitration, joint = arbitrate_jointly(
+        request, context, limits, reasoner or default_reasoner(replay), policy, not_yielding
+    )
     kind = arbitration.kind
+    plan_effective = effective_step(decided_step, draw.latency_s("PLAN"), dt_s, request.step)
+    if cause is not None:
+        if joint is None or joint.yielder_id != record.vehicle_id:
+            return make_decision(
+                kind="NACK", request_id=record.request_id, run_id=record.run_id, vehicle_id=record.vehicle_id,
+                mec_id=record.mec_id, decided_step=decided_step, effective_step=plan_effective,
+                modelled_latency_s=draw.latency_s("PLAN"), rationale="re-deciding the cause issued no such directive",
+                reasoner=arbitration.reasoner or record.reasoner, verdict=ValidatorVerdict(ok=False),
+            )
+        directive = directive_of(request, joint, decided_step, plan_effective)
+        return make_decision(
+            kind="PLAN", approved_plan=directive.approved_plan, request_id=record.request_id, run_id=record.run_id,
+            vehicle_id=record.vehicle_id, mec_id=record.mec_id, decided_step=decided_step,
+            effective_step=directive.effective_step, modelled_latency_s=draw.latency_s("PLAN"),
+            rationale=directive.rationale, reasoner=arbitration.reasoner or record.reasoner,
+            verdict=ValidatorVerdict(ok=True),
+        )
+    directive_ids = (directive_of(request, joint, decided_step, plan_effective).directive_id,) if joint else ()
     return make_decision(
         kind=kind,
         approved_plan=arbitration.plan,
@@ -119,6 +145,7 @@ def redecide(record: AuditRecord, replay: ReplayContext | None = None, reasoner:
         rationale=arbitration.rationale,
         reasoner=arbitration.reasoner or record.reasoner,
         verdict=arbitration.verdict,
+        directive_ids=directive_ids,
     )
 
 

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 from mindcavs_proto import (
     Constraints,
     Decision,
+    Directive,
     Goal,
     Intent,
     IntentRequest,
@@ -77,6 +78,7 @@ class AgentCounters:
     plans_completed: int = 0
     plans_aborted: int = 0  # approved plans cut short because the arbiter went away
     plans_abandoned: int = 0  # approved plans dropped because the vehicle fell two lanes behind their schedule
+    directives: int = 0  # yields the arbiter asked of this vehicle for another's request (joint revision)
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain mapping."""
@@ -196,6 +198,8 @@ class MindAgent:
         # +1 (pull ahead) or -1 (drop back): chosen at the first NACK of a goal, kept until a goal-directed plan
         # is approved, so the vehicle sweeps along the traffic instead of dithering between two blockers
         self._seek_direction: int | None = None
+        self._directive: Directive | None = None  # a yield asked of this vehicle, until its effective step
+        self._directive_running: str | None = None  # the id of the directive the executor runs
 
     # --- inputs ------------------------------------------------------------------------------------------------
 
@@ -217,6 +221,7 @@ class MindAgent:
         if self._cruise_mps is None:
             self._cruise_mps = min(self.road.speed_limit_mps, self.constraints.max_speed_mps, max(0.0, obs.speed_mps))
         self._resolve_pending(step)
+        self._adopt_directive(step)
         self._finish_plan(obs, step)
         request = self._maybe_request(obs, step, sim_time_s)
         lane, speed, status = self._command(obs, step)
@@ -246,6 +251,35 @@ class MindAgent:
             self.counters.stale_decisions += 1
             return
         p.decision = decision
+
+    def on_directive(self, directive: Directive) -> None:
+        """A yield the arbiter asked of this vehicle (listed by a tick); it is executed from its effective step.
+
+        It is an approved plan like any other: from `effective_step` it replaces whatever runs (the arbiter put
+        it into D in place of this vehicle's plan, and refuses this vehicle's requests until then).
+        """
+        if directive.vehicle_id != self.vehicle_id or directive.run_id != self._run_id:
+            self.counters.stale_decisions += 1
+            return
+        self._directive = directive
+
+    def directive_in_force(self, step: int) -> str | None:
+        """The id of the directive being executed at `step`, if the running plan is one."""
+        ex = self._executor
+        if self._directive_running is None or ex is None or not ex.started(step) or ex.done(step):
+            return None
+        return self._directive_running
+
+    def _adopt_directive(self, step: int) -> None:
+        d = self._directive
+        if d is None or step < d.effective_step:
+            return
+        self._directive = None
+        self._executor = PlanExecutor(d.approved_plan, d.effective_step, self.dt_s)
+        self._directive_running = d.directive_id
+        self._fallback = False
+        self.counters.directives += 1
+        self.counters.plans_started += 1
 
     def on_arbiter_lost(self, obs: Observation, step: int) -> bool:
         """The arbiter's liveliness token disappeared: fall back now if this vehicle depends on the arbiter.
@@ -368,6 +402,7 @@ class MindAgent:
             self.counters.revised_plans += 1
         assert decision.approved_plan is not None
         self._executor = PlanExecutor(decision.approved_plan, apply_step, self.dt_s)
+        self._directive_running = None
         self._fallback = False
         self.counters.plans_started += 1
 

@@ -1,0 +1,327 @@
+"""Joint revision: when a request's own revisions all conflict, ask one blocking vehicle to yield (pure)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields, replace
+from types import MappingProxyType
+
+import numpy as np
+from mindcavs_proto import (
+    ActivePlan,
+    Constraints,
+    Directive,
+    Intent,
+    IntentRequest,
+    KeepLaneGoal,
+    Observation,
+    Plan,
+    PlanPrimitive,
+    SceneGrid,
+    ValidatorVerdict,
+)
+
+from .arbitration import Arbitration, arbitrate
+from .context import ArbiterLimits, ArbitrationContext, start_state
+from .occupancy import Occupancy
+from .reasoner import Reasoner
+from .revision import UtilityWeights, finalize, goal_lane, revise
+from .validator import active_plan_occupancy, check, validate
+
+_EPS = 1e-9
+DIRECTIVE_MARK = ":yield:"  # a directive id is <causing request id>:yield:<yielder id>
+
+
+@dataclass(frozen=True)
+class JointPolicy:
+    """The cost and fairness bounds of asking a vehicle to yield (docs/arbitration.md, joint revision).
+
+    A yield keeps the vehicle's lane (cancelling a lane change it has not started), lowers its speed by
+    one of `speed_drops_mps` in steps of `ramp_step_mps` every `ramp_step_s` (about 1 m/s^2), holds the
+    lower speed for one of `slow_holds_s`, then returns to the speed it had for `recover_s`. A candidate
+    whose modelled deceleration ever exceeds `max_decel_mps2` is not asked. A vehicle is asked at most
+    `budget` times per `budget_window_s` of sim time.
+    """
+
+    enabled: bool = True
+    speed_drops_mps: tuple[float, ...] = (1.0, 2.0, 3.0)
+    slow_holds_s: tuple[float, ...] = (2.0, 4.0)
+    ramp_step_mps: float = 0.5
+    ramp_step_s: float = 0.5
+    recover_s: float = 2.0
+    max_decel_mps2: float = 2.0
+    budget: int = 2
+    budget_window_s: float = 60.0
+    score_window_s: float = 10.0  # the common window over which mean speeds are compared
+
+    def as_dict(self) -> dict[str, float | int]:
+        """What `ReplayContext.joint` holds (tuples as comma-free indexed keys: the record's dict is flat)."""
+        out: dict[str, float | int] = {}
+        for name, value in asdict(self).items():
+            if name == "enabled":
+                continue
+            if isinstance(value, tuple):
+                for i, v in enumerate(value):
+                    out[f"{name}.{i}"] = v
+            else:
+                out[name] = value
+        return out
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, float | int]) -> JointPolicy:
+        kwargs: dict[str, object] = {}
+        for f in fields(cls):
+            if f.name == "enabled":
+                continue
+            if isinstance(getattr(cls, f.name, None), tuple):
+                items = sorted((int(k.split(".")[1]), v) for k, v in values.items() if k.startswith(f.name + "."))
+                kwargs[f.name] = tuple(float(v) for _, v in items)
+            elif f.name in values:
+                kwargs[f.name] = type(getattr(JointPolicy(), f.name))(values[f.name])
+        return cls(**kwargs)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class JointRevision:
+    """A joint candidate that passed: the requester's plan, the yielder's directive and the score."""
+
+    plan: Plan
+    plan_label: str
+    yielder_id: str
+    yield_plan: Plan
+    yield_label: str
+    yield_active: ActivePlan
+    yield_occupancy: Occupancy
+    requester_mean_speed_mps: float
+    yielder_loss_mps: float
+    tried: int
+    alone_reason: str = ""  # why the requester alone was refused (the first reason of its own verdict)
+
+    @property
+    def score(self) -> float:
+        return self.requester_mean_speed_mps - self.yielder_loss_mps
+
+
+def directive_id(request_id: str, yielder_id: str) -> str:
+    return f"{request_id}{DIRECTIVE_MARK}{yielder_id}"
+
+
+def is_directive_id(request_id: str) -> bool:
+    return DIRECTIVE_MARK in request_id
+
+
+def yield_plans(lane: int, speed_mps: float, policy: JointPolicy) -> list[tuple[str, Plan]]:
+    """The yield candidates of a vehicle in `lane` at `speed_mps`, least costly first (fixed order)."""
+    out: list[tuple[str, Plan]] = []
+    for drop in policy.speed_drops_mps:
+        low = max(0.0, speed_mps - drop)
+        if speed_mps - low < _EPS:
+            continue
+        for hold in policy.slow_holds_s:
+            prims: list[PlanPrimitive] = []
+            n = int(np.ceil((speed_mps - low) / policy.ramp_step_mps - _EPS))
+            for i in range(1, n):
+                prims.append(
+                    PlanPrimitive(
+                        target_lane=lane, speed_mps=round(speed_mps - i * policy.ramp_step_mps, 6),
+                        hold_s=policy.ramp_step_s,
+                    )
+                )
+            prims.append(PlanPrimitive(target_lane=lane, speed_mps=round(low, 6), hold_s=hold + policy.ramp_step_s))
+            prims.append(PlanPrimitive(target_lane=lane, speed_mps=round(speed_mps, 6), hold_s=policy.recover_s))
+            label = f"slow by {speed_mps - low:.1f} m/s for {hold:.1f} s in lane {lane}, then back to {speed_mps:.1f} m/s"
+            out.append((label, Plan(primitives=tuple(prims))))
+    return out
+
+
+def _yield_request(request: IntentRequest, context: ArbitrationContext, yielder_id: str, plan: Plan) -> IntentRequest:
+    """The request the yielder would have sent for its yield plan (what the validator checks it as)."""
+    bsm = context.bsms[yielder_id]
+    limit = max(context.road.speed_limit_mps, bsm.speed_mps, 0.1)
+    return IntentRequest(
+        request_id=directive_id(request.request_id, yielder_id),
+        run_id=request.run_id,
+        vehicle_id=yielder_id,
+        step=request.step,
+        sim_time_s=request.sim_time_s,
+        intent=Intent(
+            goal=KeepLaneGoal(),
+            maneuver="yield",
+            horizon_s=plan.duration_s,
+            constraints=Constraints(max_speed_mps=limit),
+        ),
+        plan=plan,
+        observation=Observation(
+            vehicle_id=yielder_id, step=bsm.step, sim_time_s=bsm.sim_time_s, x_m=bsm.x_m, y_m=bsm.y_m,
+            heading_rad=bsm.heading_rad, speed_mps=bsm.speed_mps, lane=bsm.lane,
+            scene=SceneGrid(cell_length_m=1.0, behind_m=0.0, ahead_m=0.0, rows=()),
+        ),
+    )
+
+
+def _active_of(request: IntentRequest, plan: Plan, context: ArbitrationContext) -> ActivePlan:
+    start = start_state(request, context)
+    return ActivePlan(
+        vehicle_id=request.vehicle_id, request_id=request.request_id, plan=plan, start_step=start.step,
+        start_sim_time_s=start.sim_time_s, start_x_m=start.x_m, start_lane=start.lane,
+        start_speed_mps=start.speed_mps,
+    )
+
+
+def _with_plan(
+    context: ArbitrationContext, active: ActivePlan, occupancy: Occupancy, without: str | None = None
+) -> ArbitrationContext:
+    """`context` with `active` as its vehicle's plan (replacing any), without `without`'s plan.
+
+    The prediction cache stays shared: its entries are used only for the very same plan objects, so the
+    hypothetical plans here are predicted afresh and everyone else's predictions are reused.
+    """
+    drop = {active.vehicle_id, without}
+    plans = sorted([p for p in context.active_plans if p.vehicle_id not in drop] + [active], key=lambda p: p.vehicle_id)
+    occupancies = {v: o for v, o in context.plan_occupancies.items() if v not in drop}
+    occupancies[active.vehicle_id] = occupancy
+    return replace(context, active_plans=tuple(plans), plan_occupancies=MappingProxyType(occupancies))
+
+
+def _mean_speed(occupancy: Occupancy, first: int, last: int) -> float:
+    occ = occupancy.extended_to(last)
+    i = max(0, first - occ.start_step)
+    j = last - occ.start_step
+    span_s = max(occ.dt_s, (j - i) * occ.dt_s)
+    return float(occ.s_m[j] - occ.s_m[i]) / span_s
+
+
+def joint_search(
+    request: IntentRequest,
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    blockers: tuple[str, ...],
+    not_yielding: frozenset[str],
+    policy: JointPolicy,
+    weights: UtilityWeights,
+    max_candidates: int,
+) -> JointRevision | None:
+    """The best joint candidate (requester's plan + one blocker's yield), or None.
+
+    For each blocker in id order that may yield (connected, has a BSM, not in `not_yielding`) its yield
+    candidates are tried least costly first; the first that works is that blocker's finalist. It works when
+    the requester's plan (its own, else its best revision) passes against the context with the blocker's
+    plan replaced by the yield, and the yield passes against the context plus the requester's plan, with
+    the modelled deceleration within the policy. Finalists rank by goal progress, then by the sum of the
+    two vehicles' mean speeds over a common window relative to the yielder's own (its loss counted), then
+    by blocker id.
+    """
+    rc = context.for_revision()
+    first = rc.effective_step
+    last = first + int(round(policy.score_window_s / rc.dt_s))
+    target = goal_lane(request, rc.road.lanes_count, rc.road.exit_lane)
+    best: tuple[tuple, JointRevision] | None = None
+    tried = 0
+    own_x_m = (rc.bsms.get(request.vehicle_id) or request.observation).x_m  # the same tick as the others' BSMs
+    for rank, yielder in enumerate(sorted(set(blockers))):
+        bsm = rc.bsms.get(yielder)
+        if yielder == request.vehicle_id or yielder in not_yielding or bsm is None or not bsm.connected:
+            continue
+        if bsm.x_m > own_x_m + limits.vehicle_length_m:
+            continue  # slowing opens room ahead of the yielder only: one well ahead of the requester cannot help
+        current = rc.active_plan_of(yielder)
+        if current is not None:
+            occ = rc.plan_occupancies.get(yielder) or active_plan_occupancy(
+                current, rc.dt_s, limits, rc.road.lane_width_m
+            )
+            k = first - occ.start_step
+            if 0 <= k < len(occ) and int(occ.lane_lo[k]) != int(occ.lane_hi[k]):
+                continue  # a lane change under way is not interrupted
+        for label, yplan in yield_plans(bsm.lane, bsm.speed_mps, policy):
+            yreq = _yield_request(request, rc, yielder, yplan)
+            yactive = _active_of(yreq, yplan, rc)
+            yocc = active_plan_occupancy(yactive, rc.dt_s, limits, rc.road.lane_width_m)
+            decel = -np.diff(yocc.speed_mps) / rc.dt_s if len(yocc) > 1 else np.zeros(1)
+            if float(decel.max(initial=0.0)) > policy.max_decel_mps2 + _EPS:
+                continue
+            tried += 1
+            with_yield = _with_plan(rc, yactive, yocc)
+            own = check(request, with_yield, limits, plan=request.plan)
+            if own.verdict.ok:
+                plan, plan_label = request.plan, "the plan as proposed"
+            else:
+                result = revise(request, with_yield, limits, weights, max_candidates=max_candidates)
+                if result.best is None:
+                    continue
+                plan, plan_label = finalize(result.best), f"revised: {result.best.candidate.label}"
+            ractive = _active_of(request, plan, rc)
+            rocc = active_plan_occupancy(ractive, rc.dt_s, limits, rc.road.lane_width_m)
+            if not validate(yreq, _with_plan(rc, ractive, rocc, without=yielder), limits, plan=yplan, revised=True).ok:
+                continue
+            loss = bsm.speed_mps - _mean_speed(yocc, first, last)
+            found = JointRevision(
+                plan, plan_label, yielder, yplan, label, yactive, yocc, _mean_speed(rocc, first, last), loss, 0
+            )
+            progress = int(target is not None and plan.primitives[-1].target_lane == target)
+            key = (progress, round(weights.alpha * found.score, 9), -rank)
+            if best is None or key > best[0]:
+                best = (key, found)
+            break
+    if best is None:
+        return None
+    return replace(best[1], tried=tried)
+
+
+def arbitrate_jointly(
+    request: IntentRequest,
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    reasoner: Reasoner,
+    policy: JointPolicy | None,
+    not_yielding: frozenset[str],
+) -> tuple[Arbitration, JointRevision | None]:
+    """Algorithm 1, then (a NACK of the rules reasoner over conflicts, revision allowed, `policy` on) joint revision.
+
+    The requester's own plan or revision always wins when one passes: a vehicle that did not ask is only
+    asked when nothing else works. Pure; the arbiter and `redecide` both call this.
+    """
+    result = arbitrate(request, context, limits, reasoner)
+    if (
+        policy is None
+        or not policy.enabled
+        or result.kind != "NACK"
+        or not context.allow_revision
+        or not result.verdict.conflicts_with
+        or (result.reasoner or reasoner.name) != "rules"
+        or not hasattr(reasoner, "weights")
+    ):
+        return result, None
+    joint = joint_search(
+        request, context, limits, result.verdict.conflicts_with, not_yielding, policy,
+        reasoner.weights, int(getattr(reasoner, "max_candidates", 32)),  # type: ignore[attr-defined]
+    )
+    if joint is None:
+        return result, None
+    joint = replace(joint, alone_reason=result.verdict.reasons[0] if result.verdict.reasons else result.rationale)
+    rationale = (
+        f"joint revision: {joint.yielder_id} yields ({joint.yield_label}); {joint.plan_label} "
+        f"(mean speeds over {policy.score_window_s:.0f} s: {request.vehicle_id} {joint.requester_mean_speed_mps:.2f} m/s, "
+        f"{joint.yielder_id} loses {joint.yielder_loss_mps:.2f} m/s; {joint.tried} yield candidate(s) tried); "
+        f"alone: {result.rationale}"
+    )
+    return Arbitration("PLAN", joint.plan, rationale, ValidatorVerdict(ok=True)), joint
+
+
+def directive_of(request: IntentRequest, joint: JointRevision, decided_step: int, effective_step: int) -> Directive:
+    """The wire directive for the yielder, with the rationale `/explain` shows for it."""
+    return Directive(
+        directive_id=directive_id(request.request_id, joint.yielder_id),
+        run_id=request.run_id,
+        vehicle_id=joint.yielder_id,
+        caused_by_request_id=request.request_id,
+        caused_by_vehicle_id=request.vehicle_id,
+        approved_plan=joint.yield_plan,
+        decided_step=decided_step,
+        effective_step=effective_step,
+        rationale=(
+            f"asked to yield to {request.vehicle_id} (request {request.request_id}): {joint.yield_label}. "
+            f"Without it no plan of {request.vehicle_id} passed the validator ({joint.alone_reason}); "
+            f"with it {request.vehicle_id} gets {joint.plan_label}. Cost to {joint.yielder_id}: "
+            f"{joint.yielder_loss_mps:.2f} m/s of mean speed, deceleration within the comfort bound"
+        ),
+    )
