@@ -150,3 +150,22 @@ def test_sigterm_exits_zero_quickly(zenoh_session, arbiter_process, wire):
 
 def encode_json(data: dict) -> bytes:
     return json.dumps(data).encode("utf-8")
+
+
+def test_each_decided_batch_is_announced_with_its_directives(zenoh_session, arbiter_process, wire, spaced_run):
+    from mindcavs_proto import BatchDecided
+    from mindcavs_proto.bus import subscribe
+
+    arb = arbiter_process
+    notices: queue.Queue = queue.Queue()
+    sub = subscribe(zenoh_session, arb.keys.arbiter_batch_decided(), BatchDecided, lambda m, _k: notices.put(m))
+    try:
+        time.sleep(0.3)  # the subscriber is known to the router before the tick goes out
+        publish(zenoh_session, arb.keys.tick(), wire.tick(spaced_run, 0, first=True))
+        request = wire.request(spaced_run, "V1", (2, 3, 4))
+        _, decision, error = _decide_one(zenoh_session, arb, wire, spaced_run, request)
+        assert error is None and decision.kind == "ACK" and decision.directive_ids == ()
+        notice = notices.get(timeout=5.0)
+        assert (notice.run_id, notice.step, notice.mec_id, notice.directives) == (spaced_run.run_id, 0, arb.mec_id, ())
+    finally:
+        sub.undeclare()

@@ -115,3 +115,19 @@ def test_compare_ignores_the_order_of_conflicting_vehicles() -> None:
     other = as_decision(record, verdict=record.verdict.model_copy(update={"conflicts_with": ("A",)}))
     assert compare(record, same) == []
     assert [d.field for d in compare(record, other)] == ["verdict.conflicts_with"]
+
+
+def test_explain_for_a_yielder_says_whose_request_it_yields_to() -> None:
+    from mindcavs_proto import DirectiveCause
+
+    plan = decision_record(0, "PLAN", step=10, effective_step=17, vehicle="V4")
+    directive = seal(plan.model_copy(update={
+        "request_id": "run-1:V2:9:yield:V4",
+        "rationale": "asked to yield to V2 (request run-1:V2:9): slow by 1.0 m/s for 2.0 s in lane 1",
+        "caused_by": DirectiveCause(request_id="run-1:V2:9", vehicle_id="V2"),
+    }))
+    out = explain("run-1", "V4", 2.0, DT, [directive], None)
+    assert out.decision is not None and out.decision.caused_by is not None
+    assert out.decision.caused_by.vehicle_id == "V2"
+    assert "yield it was asked for" in out.summary and "so that V2 (request run-1:V2:9)" in out.summary
+    assert "asked to yield to V2" in out.summary

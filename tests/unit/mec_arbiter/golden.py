@@ -244,14 +244,23 @@ def digest(value: Any) -> str:
 def _row(case: str, arb: ArbiterService, outcome: TimedOutcome) -> dict[str, Any]:
     decision = outcome.decision.model_dump(mode="json")
     for field, value in CONSTANT_FIELDS.items():
+        if field == "reasoner" and decision[field] != value:
+            continue  # the arbiter's own NACK (a yielder asking before its directive applies) keeps its reasoner
         assert decision.pop(field) == value, field
     assert decision.pop("run_id") == case
     assert decision.pop("vehicle_id") == outcome.request.vehicle_id
     # the reasons are (nearly) the rationale's text again: kept as a digest, the rationale shows them
     verdict = decision["verdict"]
     verdict["reasons_sha256"] = digest(verdict.pop("reasons"))
-    record = arb.seal(outcome)  # in decision order, as the node does
-    return {"case": case, "decision": decision, "audit": audit_fields(record), "record": record}
+    record, *yielders = [r for r, _ in arb.seal_all(outcome)]  # in decision order, as the node does
+    row = {"case": case, "decision": decision, "audit": audit_fields(record), "record": record}
+    if yielders:  # joint revision: each yielder's record (directive id, yield plan, rationale) as a digest
+        row["yielders"] = [
+            {"vehicle_id": r.vehicle_id, "request_id": r.request_id, "sha256": digest(r.model_dump(
+                mode="json", include={"approved_plan", "effective_step", "rationale", "caused_by"}))}
+            for r in yielders
+        ]
+    return row
 
 
 BENCH_SPEED_MPS = 11.1111

@@ -526,3 +526,44 @@ def test_a_plan_the_vehicle_has_fallen_two_lanes_behind_is_abandoned(mk):
     assert statuses[27] == "executing"  # step 28: still the Lane 2 primitive (steps 4..28)
     assert statuses[28] == "fallback"  # step 29: Lane 3 is due, the vehicle is still in Lane 1
     assert agent.counters.plans_abandoned == 1
+
+
+def _directive(plan: Plan, effective_step: int, vehicle_id: str = "V1", run_id: str = "run"):
+    from mindcavs_proto import Directive
+
+    return Directive(
+        directive_id=f"run:V2:5:yield:{vehicle_id}", run_id=run_id, vehicle_id=vehicle_id,
+        caused_by_request_id="run:V2:5", caused_by_vehicle_id="V2", approved_plan=plan, decided_step=6,
+        effective_step=effective_step, rationale="asked to yield to V2",
+    )
+
+
+def test_a_directive_is_executed_from_its_effective_step_and_not_before(mk):
+    agent = _agent(mk, goal=KeepLaneGoal())
+    slow = Plan(primitives=(PlanPrimitive(target_lane=1, speed_mps=CRUISE - 2.0, hold_s=2.0),
+                            PlanPrimitive(target_lane=1, speed_mps=CRUISE, hold_s=2.0)))
+    for step in range(7):
+        _tick(agent, _alone(mk, step))
+    agent.on_directive(_directive(slow, effective_step=13))
+    for step in range(7, 13):
+        out = _tick(agent, _alone(mk, step))
+        assert out.target_speed_mps == pytest.approx(CRUISE) and out.status == "cruising"
+        assert agent.directive_in_force(step) is None
+    out = _tick(agent, _alone(mk, 13))
+    assert (out.target_lane, out.target_speed_mps, out.status) == (1, pytest.approx(CRUISE - 2.0), "executing")
+    assert agent.directive_in_force(13) == "run:V2:5:yield:V1"
+    assert agent.counters.directives == 1
+    for step in range(14, 54):
+        out = _tick(agent, _alone(mk, step))
+    assert agent.directive_in_force(53) is None  # the yield is over (4 s from step 13)
+    assert out.target_speed_mps == pytest.approx(CRUISE)
+
+
+def test_a_directive_for_another_vehicle_or_run_is_ignored(mk):
+    agent = _agent(mk, goal=KeepLaneGoal())
+    slow = Plan(primitives=(PlanPrimitive(target_lane=1, speed_mps=CRUISE - 2.0, hold_s=2.0),))
+    _tick(agent, _alone(mk, 0))
+    agent.on_directive(_directive(slow, 2, vehicle_id="V9"))
+    agent.on_directive(_directive(slow, 2, run_id="other"))
+    out = _tick(agent, _alone(mk, 2))
+    assert out.status == "cruising" and agent.counters.directives == 0

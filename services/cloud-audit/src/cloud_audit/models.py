@@ -8,6 +8,7 @@ from typing import Any
 from mindcavs_proto import (
     ActivePlan,
     AuditRecord,
+    DirectiveCause,
     DecisionKind,
     Intent,
     Plan,
@@ -194,8 +195,11 @@ class DecisionBrief(BaseModel):
     reasoner: str
     verdict: ValidatorVerdict
     intent: Intent
-    plan: Plan = Field(description="The plan the vehicle proposed")
+    plan: Plan = Field(description="The plan the vehicle proposed (of a directive: the causing request's)")
     approved_plan: Plan | None
+    caused_by: DirectiveCause | None = Field(
+        default=None, description="A directive (joint revision): the request whose decision asked this vehicle to yield"
+    )
 
 
 class PlanInForce(BaseModel):

@@ -29,6 +29,7 @@ def brief(record: AuditRecord, dt_s: float) -> DecisionBrief:
         intent=record.intent,
         plan=record.plan,
         approved_plan=record.approved_plan,
+        caused_by=record.caused_by,
     )
 
 
@@ -113,6 +114,13 @@ def _summary(
             f"{decision.rationale}{waiting}."
         )
     state = "running" if plan is not None and plan.running else "finished"
+    cause = decision.caused_by
+    if cause is not None:  # a directive: this vehicle did not ask; another's request needed it to make room
+        return (
+            f"At {t_s:g} s {vehicle_id} follows a yield it was asked for (directive {decision.request_id}, "
+            f"{when}, {state}) so that {cause.vehicle_id} (request {cause.request_id}) gets a gap: "
+            f"{decision.rationale}{waiting}."
+        )
     what = "its plan as proposed" if decision.kind == "ACK" else "a revised plan"
     return (
         f"At {t_s:g} s {vehicle_id} follows {what} ({decision.kind}, {when}, {state}){with_whom}: "

@@ -1,0 +1,41 @@
+"""The conductor lists a batch's directives in the tick after next, once the arbiter's notice is in (bounded wait)."""
+
+from __future__ import annotations
+
+import threading
+
+from mindcavs_proto import BatchDecided, Directive, Plan, PlanPrimitive
+from sim_conductor.node import Conductor
+
+
+def _bare_conductor(timeout_s: float) -> Conductor:
+    # only the notice bookkeeping: no session is needed for it
+    conductor = object.__new__(Conductor)
+    conductor._cond = threading.Condition()
+    conductor._notices = {}
+    conductor._stop = threading.Event()
+    conductor._batch_notice_timeout_s = timeout_s
+    return conductor
+
+
+def _directive(run_id: str) -> Directive:
+    return Directive(
+        directive_id="r:V2:4:yield:V3", run_id=run_id, vehicle_id="V3", caused_by_request_id="r:V2:4",
+        caused_by_vehicle_id="V2", approved_plan=Plan(primitives=(PlanPrimitive(target_lane=1, speed_mps=10.0,
+        hold_s=2.0),)), decided_step=5, effective_step=12, rationale="asked to yield to V2",
+    )
+
+
+def test_the_directives_of_the_awaited_batch_are_returned_once_its_notice_arrives() -> None:
+    conductor = _bare_conductor(5.0)
+    notice = BatchDecided(run_id="r", mec_id="mec-1", step=4, directives=(_directive("r"),))
+    threading.Timer(0.05, conductor._on_notice, args=(notice, "k")).start()
+    assert conductor._await_notice("r", 4) == notice.directives
+    assert conductor._notices == {}
+
+
+def test_an_older_or_other_run_notice_is_not_taken_for_the_awaited_one() -> None:
+    conductor = _bare_conductor(0.2)
+    conductor._on_notice(BatchDecided(run_id="old", mec_id="m", step=4, directives=(_directive("old"),)), "k")
+    conductor._on_notice(BatchDecided(run_id="r", mec_id="m", step=3, directives=(_directive("r"),)), "k")
+    assert conductor._await_notice("r", 4) == ()  # timed out (logged): no directives listed
