@@ -96,6 +96,12 @@ class VehicleTelemetry(WireModel):
     crashed: bool = Field(
         default=False, exclude_if=lambda value: value is False, description="highway-env's crash flag",
     )
+    # Omitted unless the vehicle executes a directive (joint revision) in this step
+    directive_id: str | None = Field(default=None, exclude_if=lambda value: value is None)
+    directive_complied: bool | None = Field(
+        default=None, exclude_if=lambda value: value is None,
+        description="From its control: False when its safety filter changed the directive's lane or speed",
+    )
 
 
 class TelemetryFrame(WireModel):

@@ -39,3 +39,17 @@ def test_an_older_or_other_run_notice_is_not_taken_for_the_awaited_one() -> None
     conductor._on_notice(BatchDecided(run_id="old", mec_id="m", step=4, directives=(_directive("old"),)), "k")
     conductor._on_notice(BatchDecided(run_id="r", mec_id="m", step=3, directives=(_directive("r"),)), "k")
     assert conductor._await_notice("r", 4) == ()  # timed out (logged): no directives listed
+
+
+def test_a_frame_names_the_directive_a_vehicle_executes_and_nothing_otherwise() -> None:
+    from mindcavs_proto import Control, VehicleTelemetry
+    from sim_conductor.node import _directive_fields
+
+    vehicle = VehicleTelemetry(vehicle_id="V3", x_m=1.0, y_m=0.0, speed_mps=10.0, lane=1, heading_rad=0.0)
+    assert "directive_id" not in vehicle.model_dump_json()
+    control = Control(run_id="r", vehicle_id="V3", step=12, target_lane=1, target_speed_mps=10.0,
+                      directive_id="r:V2:4:yield:V3", directive_complied=False)
+    stamped = vehicle.model_copy(update=_directive_fields(control))
+    assert '"directive_id":"r:V2:4:yield:V3"' in stamped.model_dump_json()
+    assert '"directive_complied":false' in stamped.model_dump_json()
+    assert _directive_fields(None) == {}

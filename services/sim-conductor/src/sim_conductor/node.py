@@ -42,6 +42,12 @@ TRAFFIC_FIELDS = (
 )
 
 
+def _directive_fields(control: Control | None) -> dict[str, object]:
+    if control is None:
+        return {}
+    return {"directive_id": control.directive_id, "directive_complied": control.directive_complied}
+
+
 class ConductorError(RuntimeError):
     """The experiment cannot go on (peers missing, stopped); the message says which and why."""
 
@@ -230,7 +236,8 @@ class Conductor:
             timeout_s = self._start_timeout_s if step == 0 else self._control_timeout_s
             controls = self._collect_controls(scenario, failed, timeout_s)
             statuses.update({vid: c.status for vid, c in controls.items() if vid in connected})
-            self._record_frame(frames, frame, statuses, telemetry_key)
+            yielding = {vid: c for vid, c in controls.items() if vid in connected and c.directive_id is not None}
+            self._record_frame(frames, frame, statuses, telemetry_key, yielding)
             requests = []
             for vehicle_id, control in sorted(controls.items()):
                 if vehicle_id not in connected:
@@ -268,12 +275,19 @@ class Conductor:
         return entry
 
     def _record_frame(
-        self, frames: list[TelemetryFrame], frame: TelemetryFrame, statuses: dict[str, str], key: str
+        self,
+        frames: list[TelemetryFrame],
+        frame: TelemetryFrame,
+        statuses: dict[str, str],
+        key: str,
+        yielding: dict[str, Control] | None = None,
     ) -> None:
-        """Stamp each vehicle's status for the step into the frame, keep it and publish it (10 Hz)."""
+        """Stamp each vehicle's status (and a directive it executes) for the step into the frame, keep and publish it."""
         if statuses:
+            yielding = yielding or {}
             frame = frame.model_copy(update={"vehicles": tuple(
-                v.model_copy(update={"status": statuses.get(v.vehicle_id)}) for v in frame.vehicles
+                v.model_copy(update={"status": statuses.get(v.vehicle_id), **_directive_fields(yielding.get(v.vehicle_id))})
+                for v in frame.vehicles
             )})
         frames.append(frame)
         self._backfill.put(last_chunk(key), key, frame.model_dump_json(exclude_none=True).encode())
