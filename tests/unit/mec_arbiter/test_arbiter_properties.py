@@ -15,7 +15,7 @@ import math
 
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
-from mec_arbiter.domain import ArbiterLimits, RulesReasoner
+from mec_arbiter.domain import ArbiterLimits, JointPolicy, RulesReasoner
 from mec_arbiter.service import ArbiterService
 from mindcavs_proto import LANE_CHANGE_S, ActivePlan, Plan, PlanPrimitive, RoadSpec, RunInfo, ScenarioSpec
 
@@ -157,11 +157,13 @@ def _approved_in(build, world):
         arb.db.add(_active(vid, aplan, ax, alane, av))
     req = build.request("R", plan, lane, x, v, step=0, horizon_s=plan.duration_s, max_accel_mps2=6.0)
     ((decision, _),) = arb.decide_batch([req], decided_step=1)
-    event(decision.kind)
+    event(decision.kind + (" with a yield" if decision.directive_ids else ""))
     if decision.kind == "NACK":
         return None
     t0 = decision.effective_step * DT
-    return decision, t0, x + v * (t0 - 0.1)  # the requester's BSM at step 1, at constant speed until it starts
+    # joint revision: the vehicles asked to yield drive their yield plans (in D) from the same step
+    yields = {a.vehicle_id: a for a in arb.db.snapshot() if a.request_id in decision.directive_ids}
+    return decision, t0, x + v * (t0 - 0.1), yields  # the requester at constant speed from its BSM until it starts
 
 
 def _active(vehicle_id: str, plan: Plan, x_m: float, lane: int, speed_mps: float) -> ActivePlan:
@@ -183,7 +185,7 @@ def test_no_approved_plan_conflicts_with_d_or_predicted_traffic(build, world):
     actives, states, (lane, _x, v, _plan) = world
     if (approval := _approved_in(build, world)) is None:
         return
-    decision, t0, x0 = approval
+    decision, t0, x0, yields = approval
     approved = decision.approved_plan
     t_end = t0 + _covered_s(approved, lane)
     own = simulate(approved, x0, lane, v, t0, t_end)
@@ -193,6 +195,9 @@ def test_no_approved_plan_conflicts_with_d_or_predicted_traffic(build, world):
         others[vid] = [s for s in full if s[0] >= t0 - 1e-9][: len(own)]
     for vid, slane, sx, sv in states:
         others[vid] = simulate(None, sx + sv * (t0 - 0.1), slane, sv, t0, t_end)
+    for vid, y in yields.items():
+        assert abs(y.start_sim_time_s - t0) < 1e-9
+        others[vid] = simulate(y.plan, y.start_x_m, y.start_lane, y.start_speed_mps, t0, t_end)
     # only worlds where nobody is already too close to the requester in its current lane at the start
     start_own = [(t0, x0, v, lane, lane)]
     assume(all(not violations(start_own, traj[:1]) for traj in others.values()))
@@ -209,7 +214,8 @@ def test_no_approval_leaves_a_committed_plan_running_into_the_requester_after_it
     actives, _states, (lane, _x, v, _plan) = world
     if (approval := _approved_in(build, world)) is None:
         return
-    decision, t0, x0 = approval
+    decision, t0, x0, yields = approval
+    assume(not yields)  # a yielder's committed plan is replaced by its yield (the test above covers those)
     approved = decision.approved_plan
     plan_end = t0 + _covered_s(approved, lane)
     committed = {vid: 0.1 + _covered_s(aplan, alane) for vid, alane, _ax, _av, aplan in actives}
@@ -234,7 +240,8 @@ def test_no_approval_leaves_a_committed_plan_running_into_the_requester_after_it
 def test_a_long_committed_plan_far_behind_is_seen_and_keeps_the_continuation_clear(build):
     """R slows to 5 m/s for 2 s; P's plan, 600 m behind at 13.8 m/s for 100 s, reaches R's continuation after
     ~68 s: far outside the window a 2 s plan is looked at over, so only the committed-plan rule finds it."""
-    arb = ArbiterService("mec-p", RulesReasoner(), ArbiterLimits(), "prop")
+    # without joint revision: otherwise P would be asked to yield, and the rule under test would not decide it
+    arb = ArbiterService("mec-p", RulesReasoner(), ArbiterLimits(), "prop", joint=JointPolicy(enabled=False))
     arb.start_run(RunInfo(run_id="r1", scenario=SPEC, mode="mind", seed=0))
     bsms = (build.bsm("R", 1, 0.0, 10.0, step=1), build.bsm("P", 1, -600.0, 13.8, step=1))
     arb.on_tick(build.tick(1, bsms, run_id="r1"))
