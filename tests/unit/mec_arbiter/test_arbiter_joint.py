@@ -107,7 +107,8 @@ def test_a_yield_of_the_vehicle_behind_gives_the_requester_its_gap() -> None:
     assert {p.target_lane for p in prims} == {1}  # holds its lane
     assert min(p.speed_mps for p in prims) < V_MPS and prims[-1].speed_mps == pytest.approx(V_MPS)
     in_d = arb.db.get("V2")
-    assert in_d is not None and in_d.request_id == directive.directive_id and in_d.start_step == directive.effective_step
+    assert in_d is not None and in_d.request_id == directive.directive_id
+    assert in_d.start_step == directive.effective_step
     occ = active_plan_occupancy(in_d, DT_S, ArbiterLimits())
     assert float((-np.diff(occ.speed_mps) / DT_S).max()) <= 2.0 + 1e-9  # comfortable deceleration only
     assert arb.db.get("V0") is not None

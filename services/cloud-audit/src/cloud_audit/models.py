@@ -8,8 +8,8 @@ from typing import Any
 from mindcavs_proto import (
     ActivePlan,
     AuditRecord,
-    DirectiveCause,
     DecisionKind,
+    DirectiveCause,
     Intent,
     Plan,
     RunManifest,

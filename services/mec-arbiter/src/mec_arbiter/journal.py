@@ -82,7 +82,9 @@ def to_json(entry: JournalEntry) -> dict[str, Any]:
             if entry.rejection is not None:
                 out["rejection"] = asdict(entry.rejection)
             if entry.yields:
-                out["yields"] = [{"active": p.active.model_dump(mode="json"), "end_step": p.end_step} for p in entry.yields]
+                out["yields"] = [
+                    {"active": p.active.model_dump(mode="json"), "end_step": p.end_step} for p in entry.yields
+                ]
             return out
         case SnapshotEntry():
             return {

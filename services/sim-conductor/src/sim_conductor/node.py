@@ -11,10 +11,10 @@ from typing import Any
 
 import zenoh
 from mindcavs_proto import (
-    BatchDecided,
-    Directive,
     ArbiterStatus,
+    BatchDecided,
     Control,
+    Directive,
     Keys,
     RunInfo,
     RunResult,
@@ -282,11 +282,13 @@ class Conductor:
         key: str,
         yielding: dict[str, Control] | None = None,
     ) -> None:
-        """Stamp each vehicle's status (and a directive it executes) for the step into the frame, keep and publish it."""
+        """Stamp each vehicle's status (and any directive it executes) into the step's frame, keep and publish it."""
         if statuses:
             yielding = yielding or {}
             frame = frame.model_copy(update={"vehicles": tuple(
-                v.model_copy(update={"status": statuses.get(v.vehicle_id), **_directive_fields(yielding.get(v.vehicle_id))})
+                v.model_copy(
+                    update={"status": statuses.get(v.vehicle_id), **_directive_fields(yielding.get(v.vehicle_id))}
+                )
                 for v in frame.vehicles
             )})
         frames.append(frame)

@@ -35,7 +35,7 @@ class ConductorSettings(ZenohSettings):
     status_timeout_s: float = Field(default=3.0, gt=0, description="Wall-clock wait for the arbiter's status answer")
     batch_notice_timeout_s: float = Field(
         default=5.0, gt=0,
-        description="Mind mode: wall-clock wait for the arbiter's notice that a step's batch is decided (its directives)",
+        description="Mind mode: wall-clock wait for the arbiter's notice that a batch is decided (its directives)",
     )
 
     @field_validator("mode")

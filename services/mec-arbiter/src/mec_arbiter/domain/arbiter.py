@@ -27,8 +27,8 @@ from mindcavs_proto import (
 
 from .active_plans import ActivePlans, Rejection
 from .arbitration import ARBITER_REASONER
+from .context import ArbiterLimits, ArbitrationContext, active_plan_from
 from .joint import JointPolicy, JointRevision, arbitrate_jointly, directive_of, is_directive_id
-from .context import ArbiterLimits, ArbitrationContext, start_state
 from .latency import LatencyDraw, LatencyModel, LatencyParams, effective_step
 from .occupancy import Occupancy
 from .priority import in_priority_order
@@ -440,17 +440,7 @@ class Arbiter:
         return effective_step(decided_step, draw.latency_s(kind), self.dt_s, request.step)
 
     def _commit(self, request: IntentRequest, plan: Plan, context: ArbitrationContext) -> tuple[ActivePlan, int]:
-        start = start_state(request, context)
-        active = ActivePlan(
-            vehicle_id=request.vehicle_id,
-            request_id=request.request_id,
-            plan=plan,
-            start_step=start.step,
-            start_sim_time_s=start.sim_time_s,
-            start_x_m=start.x_m,
-            start_lane=start.lane,
-            start_speed_mps=start.speed_mps,
-        )
+        active = active_plan_from(request, plan, context)
         # The occupancy's end covers a lane change that runs past the last primitive.
         occupancy = active_plan_occupancy(active, self.dt_s, self.limits, self._lane_width)
         self.db.add(active, end_step=occupancy.end_step, occupancy=occupancy)

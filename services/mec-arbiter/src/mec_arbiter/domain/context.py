@@ -13,6 +13,7 @@ from mindcavs_proto import (
     VEHICLE_LENGTH_M,
     ActivePlan,
     IntentRequest,
+    Plan,
     RoadSpec,
 )
 
@@ -123,4 +124,19 @@ def start_state(request: IntentRequest, context: ArbitrationContext) -> StartSta
         x_m=source.x_m + source.speed_mps * (t_s - source.sim_time_s),
         lane=source.lane,
         speed_mps=source.speed_mps,
+    )
+
+
+def active_plan_from(request: IntentRequest, plan: Plan, context: ArbitrationContext) -> ActivePlan:
+    """`plan` as D holds it for `request`'s vehicle: from its start state at the context's effective step."""
+    start = start_state(request, context)
+    return ActivePlan(
+        vehicle_id=request.vehicle_id,
+        request_id=request.request_id,
+        plan=plan,
+        start_step=start.step,
+        start_sim_time_s=start.sim_time_s,
+        start_x_m=start.x_m,
+        start_lane=start.lane,
+        start_speed_mps=start.speed_mps,
     )

@@ -22,7 +22,7 @@ from mindcavs_proto import (
 )
 
 from .arbitration import Arbitration, arbitrate
-from .context import ArbiterLimits, ArbitrationContext, start_state
+from .context import ArbiterLimits, ArbitrationContext, active_plan_from
 from .occupancy import Occupancy
 from .reasoner import Reasoner
 from .revision import UtilityWeights, finalize, goal_lane, revise
@@ -129,7 +129,9 @@ def yield_plans(lane: int, speed_mps: float, policy: JointPolicy) -> list[tuple[
                 )
             prims.append(PlanPrimitive(target_lane=lane, speed_mps=round(low, 6), hold_s=hold + policy.ramp_step_s))
             prims.append(PlanPrimitive(target_lane=lane, speed_mps=round(speed_mps, 6), hold_s=policy.recover_s))
-            label = f"slow by {speed_mps - low:.1f} m/s for {hold:.1f} s in lane {lane}, then back to {speed_mps:.1f} m/s"
+            label = (
+                f"slow by {speed_mps - low:.1f} m/s for {hold:.1f} s in lane {lane}, then back to {speed_mps:.1f} m/s"
+            )
             out.append((label, Plan(primitives=tuple(prims))))
     return out
 
@@ -156,15 +158,6 @@ def _yield_request(request: IntentRequest, context: ArbitrationContext, yielder_
             heading_rad=bsm.heading_rad, speed_mps=bsm.speed_mps, lane=bsm.lane,
             scene=SceneGrid(cell_length_m=1.0, behind_m=0.0, ahead_m=0.0, rows=()),
         ),
-    )
-
-
-def _active_of(request: IntentRequest, plan: Plan, context: ArbitrationContext) -> ActivePlan:
-    start = start_state(request, context)
-    return ActivePlan(
-        vehicle_id=request.vehicle_id, request_id=request.request_id, plan=plan, start_step=start.step,
-        start_sim_time_s=start.sim_time_s, start_x_m=start.x_m, start_lane=start.lane,
-        start_speed_mps=start.speed_mps,
     )
 
 
@@ -234,7 +227,7 @@ def joint_search(
                 continue  # a lane change under way is not interrupted
         for label, yplan in yield_plans(bsm.lane, bsm.speed_mps, policy):
             yreq = _yield_request(request, rc, yielder, yplan)
-            yactive = _active_of(yreq, yplan, rc)
+            yactive = active_plan_from(yreq, yplan, rc)
             yocc = active_plan_occupancy(yactive, rc.dt_s, limits, rc.road.lane_width_m)
             decel = -np.diff(yocc.speed_mps) / rc.dt_s if len(yocc) > 1 else np.zeros(1)
             if float(decel.max(initial=0.0)) > policy.max_decel_mps2 + _EPS:
@@ -249,7 +242,7 @@ def joint_search(
                 if result.best is None:
                     continue
                 plan, plan_label = finalize(result.best), f"revised: {result.best.candidate.label}"
-            ractive = _active_of(request, plan, rc)
+            ractive = active_plan_from(request, plan, rc)
             rocc = active_plan_occupancy(ractive, rc.dt_s, limits, rc.road.lane_width_m)
             if not validate(yreq, _with_plan(rc, ractive, rocc, without=yielder), limits, plan=yplan, revised=True).ok:
                 continue
@@ -300,7 +293,8 @@ def arbitrate_jointly(
     joint = replace(joint, alone_reason=result.verdict.reasons[0] if result.verdict.reasons else result.rationale)
     rationale = (
         f"joint revision: {joint.yielder_id} yields ({joint.yield_label}); {joint.plan_label} "
-        f"(mean speeds over {policy.score_window_s:.0f} s: {request.vehicle_id} {joint.requester_mean_speed_mps:.2f} m/s, "
+        f"(mean speeds over {policy.score_window_s:.0f} s: "
+        f"{request.vehicle_id} {joint.requester_mean_speed_mps:.2f} m/s, "
         f"{joint.yielder_id} loses {joint.yielder_loss_mps:.2f} m/s; {joint.tried} yield candidate(s) tried); "
         f"alone: {result.rationale}"
     )

@@ -16,8 +16,8 @@ from mindcavs_proto import (
 )
 
 from .arbitration import ARBITER_REASONER
-from .joint import JointPolicy, arbitrate_jointly, directive_of
 from .context import ArbiterLimits, ArbitrationContext
+from .joint import JointPolicy, arbitrate_jointly, directive_of
 from .latency import LatencyDraw, LatencyParams, effective_step
 from .reasoner import Reasoner, RulesReasoner
 from .revision import MAX_CANDIDATES
