@@ -15,6 +15,7 @@ def _bare_conductor(timeout_s: float) -> Conductor:
     conductor._notices = {}
     conductor._stop = threading.Event()
     conductor._batch_notice_timeout_s = timeout_s
+    conductor._notices_lost = False
     return conductor
 
 
@@ -53,3 +54,14 @@ def test_a_frame_names_the_directive_a_vehicle_executes_and_nothing_otherwise() 
     assert '"directive_id":"r:V2:4:yield:V3"' in stamped.model_dump_json()
     assert '"directive_complied":false' in stamped.model_dump_json()
     assert _directive_fields(None) == {}
+
+
+def test_after_a_lost_notice_the_conductor_waits_again_only_once_a_notice_arrives() -> None:
+    conductor = _bare_conductor(0.2)
+    assert conductor._await_notice("r", 4) == ()  # the arbiter is down: timed out once
+    assert conductor._notices_lost
+    conductor._batch_notice_timeout_s = 3600.0  # were it to wait again, this test would never end
+    assert conductor._await_notice("r", 5) == ()
+    notice = BatchDecided(run_id="r", mec_id="m", step=6, directives=(_directive("r"),))
+    conductor._on_notice(notice, "k")
+    assert conductor._await_notice("r", 6) == notice.directives

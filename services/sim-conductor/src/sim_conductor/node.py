@@ -78,6 +78,8 @@ class Conductor:
         self._session = session
         self._batch_notice_timeout_s = batch_notice_timeout_s
         self._notices: dict[tuple[str, int], BatchDecided] = {}  # by (run id, request step), until used
+        # set when a notice did not come (the arbiter is down): no more waiting until a notice arrives again
+        self._notices_lost = False
         self._keys = keys
         self._control_timeout_s = control_timeout_s
         self._start_timeout_s = start_timeout_s
@@ -109,19 +111,25 @@ class Conductor:
     def _on_notice(self, notice: BatchDecided, _key: str) -> None:
         with self._cond:
             self._notices[(notice.run_id, notice.step)] = notice
+            self._notices_lost = False
             self._cond.notify_all()
 
     def _await_notice(self, run_id: str, request_step: int) -> tuple[Directive, ...]:
         """The directives of the batch of `request_step`, once the arbiter says it is decided (bounded wait).
 
         Listing them in the tick two steps after the requests makes the step at which a yielder learns of a
-        directive depend only on the run, never on when the notice arrived.
+        directive depend only on the run, never on when the notice arrived. After a notice that never came (the
+        arbiter is down) the conductor does not wait again until some notice arrives: a run without its arbiter
+        is not deterministic anyway, and it must not crawl at one timeout per step.
         """
         deadline = time.monotonic() + self._batch_notice_timeout_s
         with self._cond:
             while (run_id, request_step) not in self._notices:
                 remaining = deadline - time.monotonic()
+                if self._notices_lost:
+                    return ()
                 if remaining <= 0 or self._stop.is_set():
+                    self._notices_lost = True
                     log.error("no batch notice for step %d of %s within %.1f s: no directives listed",
                               request_step, run_id, self._batch_notice_timeout_s)
                     return ()
