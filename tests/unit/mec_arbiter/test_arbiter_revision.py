@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 from mec_arbiter.domain import ArbiterLimits, RulesReasoner, check, revise, start_state
-from mec_arbiter.domain.revision import generate
+from mec_arbiter.domain.revision import GAP_MAX_CANDIDATES, generate
 from mindcavs_proto import Intent, IntentRequest, Observation, Plan, PlanPrimitive, RunInfo, SceneGrid, load_scenario
 
 V = 11.1111
@@ -132,7 +132,11 @@ def test_candidates_are_bounded_and_deterministic(build):
     families = {c.family for c in generate(req, start, ctx)}
     assert {"delay", "split", "partial"} <= families and any(f.startswith("speed") for f in families)
     result = revise(req, ctx, ArbiterLimits(), max_candidates=3)
-    assert result.tried <= 3
+    # the blind variants within their budget; gap-aligned ones (made when none of those fits) within theirs
+    blind = [f for f in result.finalists if f.candidate.family != "gap"]
+    assert result.tried <= 3 + GAP_MAX_CANDIDATES and len(blind) <= 3
+    again = revise(req, ctx, ArbiterLimits(), max_candidates=3)
+    assert again.best.plan == result.best.plan and again.tried == result.tried
 
 
 def test_rules_reasoner_in_fcfs_context_does_not_revise(build):

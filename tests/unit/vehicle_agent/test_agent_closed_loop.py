@@ -148,10 +148,19 @@ class _AckingArbiter:
         )
 
 
+def _with_room(name: str) -> ScenarioSpec:
+    """The scenario with V2 10 m further back (16 m behind V1, an 11 m bumper gap). An approve-everything arbiter
+    sends V1 into V2's lane at once; from the paper's start (6 m ahead, a 1 m bumper gap) the lateral gate holds
+    such a cut-in back, as it must (the real arbiter revises it: it speeds V1 up first)."""
+    spec = load_scenario(name)
+    vehicles = [v.model_copy(update={"x_m": v.x_m - 10.0}) if v.vehicle_id == "V2" else v for v in spec.vehicles]
+    return spec.model_copy(update={"vehicles": vehicles})
+
+
 def _run_mind(
-    name: str, arbiter: _AckingArbiter, steps: int = 600, filtered: bool = True
+    name: str | ScenarioSpec, arbiter: _AckingArbiter, steps: int = 600, filtered: bool = True
 ) -> tuple[KinematicWorld, dict[str, MindAgent]]:
-    world = KinematicWorld(load_scenario(name))
+    world = KinematicWorld(load_scenario(name) if isinstance(name, str) else name)
     filters = {v.vehicle_id: SafetyFilter(world.road) for v in world.scenario.vehicles}
     agents = {}
     for v in world.scenario.vehicles:
@@ -211,7 +220,7 @@ def test_ia_keeps_the_keep_lane_vehicle_in_its_lane():
 @pytest.mark.parametrize("name", ["S1", "S3"])
 def test_mind_with_an_approving_arbiter_reaches_the_goal(name):
     arbiter = _AckingArbiter()
-    world, agents = _run_mind(name, arbiter)
+    world, agents = _run_mind(_with_room(name), arbiter)
     reached = _goal_reached_s(world, "V1")
     assert reached is not None and reached < 40.0
     assert world.min_distance_m >= 5.0
@@ -232,7 +241,7 @@ def test_mind_with_an_approving_arbiter_reaches_the_goal(name):
 
 def test_mind_does_not_move_before_approval_takes_effect():
     arbiter = _AckingArbiter(latency_s=0.69)
-    world, _ = _run_mind("S1", arbiter, steps=120)
+    world, _ = _run_mind(_with_room("S1"), arbiter, steps=120)
     effective = arbiter.requests[0].step + 1 + round(0.69 / DT_S)
     assert arbiter.requests[0].plan.primitives[0].target_lane == 2  # direct: the change is the first primitive
     # y_history[k] is the lateral position after advance k: the control of step `effective` is the first to steer

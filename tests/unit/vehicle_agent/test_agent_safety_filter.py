@@ -147,7 +147,7 @@ def test_same_inputs_same_outputs_and_reset_forgets_the_previous_run(mk):
 def test_a_vehicle_in_the_target_lane_counts_during_a_lane_change(mk):
     flt = SafetyFilter(mk.road4)
     ego = _Car("E", 100.0, 1, 13.8889)
-    slow_in_lane_2 = _Car("L", 125.0, 2, 5.0)
+    slow_in_lane_2 = _Car("L", 130.0, 2, 5.0)  # far enough for the gate to let the change start (25 m bumper gap)
     _, keep_speed, keep_info = flt.filter(_obs(mk, ego, [slow_in_lane_2]), 1, 13.8889)
     assert keep_speed == 13.8889 and not keep_info.active  # the next lane is not the ego's business
     flt.reset()
@@ -238,6 +238,26 @@ def test_gate_holds_the_lane_for_a_fast_vehicle_closing_from_behind(mk):
     assert lane == 1 and info.gate_blocker == "R"
     lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 90.0, 2, CRUISE)]), 2, CRUISE)
     assert lane == 2 and not info.lane_held  # 10 m behind at equal speed: no immediate collision
+
+
+def test_gate_holds_a_cut_in_that_would_leave_less_than_d_safe_bumper_to_bumper(mk):
+    # 8 m centre to centre is clear of the Euclidean 5.5 m, but a 3 m bumper gap in one lane is a lane-aware conflict
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 1, CRUISE)
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 92.0, 2, CRUISE)]), 2, CRUISE)
+    assert lane == 1 and info.gate_blocker == "R"
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("A", 108.0, 2, CRUISE)]), 2, CRUISE)
+    assert lane == 1 and info.gate_blocker == "A"
+
+
+def test_gate_holds_a_change_behind_a_slower_vehicle_reached_in_under_the_gate_ttc(mk):
+    # 10 m bumper gap closing at 6 m/s: 1.7 s to collision, although braking for it would still be possible
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 1, CRUISE)
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("S", 115.0, 2, CRUISE - 6.0)]), 2, CRUISE)
+    assert lane == 1 and info.gate_blocker == "S"
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("S", 125.0, 2, CRUISE - 6.0)]), 2, CRUISE)
+    assert lane == 2 and not info.lane_held  # 20 m: 3.3 s to close, time to settle behind it
 
 
 def test_gate_holds_the_lane_for_a_stopped_vehicle_ahead_that_cannot_be_braked_for(mk):

@@ -11,6 +11,7 @@ import numpy as np
 from mindcavs_proto import IntentRequest, Plan, PlanPrimitive, ReachLaneGoal, TakeExitGoal
 
 from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
+from .gaps import AlignBounds, gap_alignments
 from .occupancy import Occupancy, OccupancyBatch, plan_occupancy_batch, steps
 from .traffic import SafetyRules, Traffic
 from .validator import build_traffic, committed_tail_conflicts, exit_reason, plan_form_ok, reach_m, rules_of
@@ -22,6 +23,8 @@ SPLIT_HOLDS_S = (1.0, 2.0, 3.0)  # hold in each intermediate lane of a multi-lan
 PARTIAL_DELAYS_S = (0.0, 1.0, 2.0)  # delays tried for plans that stop short of the goal
 PARTIAL_CRUISE_S = 2.0  # [s] hold in the lane a partial plan stops in
 MAX_CANDIDATES = 32
+# Gap-aligned candidates are made only when no blind variant fits, and have their own budget
+GAP_MAX_CANDIDATES = 16
 _EPS = 1e-9
 
 
@@ -217,53 +220,160 @@ def revise(
     reach = reach_m(limits, context, limit)
     s_range = (start.x_m - reach, start.x_m + limit * (window_end - first) * context.dt_s + reach)
     traffic = build_traffic(context, limits, request.vehicle_id, first, window_end, s_range=s_range)
-    families: dict[tuple[str, int], list[Candidate]] = {}
-    for cand in candidates:
-        families.setdefault((cand.family, cand.progress), []).append(cand)
+    families = _families_of(candidates)
     order = sorted(families, key=lambda f: (-f[1], _family_rank(f[0]), f[0]))
     rules = rules_of(limits)
     outcomes = _Outcomes(request, families, order, start, context, limits, traffic, rules, horizon_cap_s)
-    finalists: list[Scored] = []
-    blocking: dict[str, None] = {}
-    tried = 0
-    best: Scored | None = None
-    for fam in order:
-        members = families[fam]
-        if best is not None:
-            if fam[1] < best.candidate.progress:
-                break  # a revision with more progress passed; less progress always ranks below it
-            bound = weights.alpha * max(start.speed_mps, *(p.speed_mps for c in members for p in c.primitives))
-            if bound < best.utility - 1e-9:
-                continue
-        for cand in members:
-            if tried >= max_candidates:
+    search = _Search(start, context, limits, traffic, weights, window_end)
+    complete = _changes_of(request, start)
+    whole = [f for f in order if f[1] >= complete]
+    search.run(whole, families, outcomes, max_candidates)
+    if search.best is None and complete > 0:
+        # None of the blind variants fits: aim at the gaps the predicted traffic leaves in the next lane
+        gap_candidates = list(_gap_candidates(request, start, context, limits, traffic, rules, len(candidates)))
+        gap_families = _families_of(gap_candidates)
+        gap_order = sorted(gap_families, key=lambda f: -f[1])
+        gap_outcomes = _Outcomes(request, gap_families, gap_order, start, context, limits, traffic, rules,
+                                 horizon_cap_s)
+        search.run([f for f in gap_order if f[1] >= complete], gap_families, gap_outcomes, GAP_MAX_CANDIDATES)
+        if search.best is None:
+            search.run([f for f in order if f[1] < complete], families, outcomes, max_candidates)
+            search.run([f for f in gap_order if f[1] < complete], gap_families, gap_outcomes, GAP_MAX_CANDIDATES)
+    else:
+        search.run([f for f in order if f[1] < complete], families, outcomes, max_candidates)
+    return RevisionResult(search.best, search.tried_total, tuple(search.finalists), tuple(search.blocking))
+
+
+def _families_of(candidates: list[Candidate]) -> dict[tuple[str, int], list[Candidate]]:
+    families: dict[tuple[str, int], list[Candidate]] = {}
+    for cand in candidates:
+        families.setdefault((cand.family, cand.progress), []).append(cand)
+    return families
+
+
+def _changes_of(request: IntentRequest, start: StartState) -> int:
+    """Lane changes in the requested plan from the start lane (the progress of a complete revision)."""
+    lane, changes = start.lane, 0
+    for p in request.plan.primitives:
+        if p.target_lane != lane:
+            changes += 1
+            lane = p.target_lane
+    return changes
+
+
+class _Search:
+    """The revision search's state across the families it is run over: best, finalists, blockers, tries."""
+
+    def __init__(self, start: StartState, context: ArbitrationContext, limits: ArbiterLimits, traffic: Traffic,
+                 weights: UtilityWeights, window_end: int) -> None:
+        self.start, self.context, self.limits, self.traffic = start, context, limits, traffic
+        self.weights, self.window_end = weights, window_end
+        self.best: Scored | None = None
+        self.finalists: list[Scored] = []
+        self.blocking: dict[str, None] = {}
+        self.tried_total = 0
+        self._tried: dict[int, int] = {}  # per outcomes table: each has its own candidate budget
+
+    def run(self, order: list[tuple[str, int]], families: dict[tuple[str, int], list[Candidate]],
+            outcomes: _Outcomes, max_candidates: int) -> None:
+        """Search `order`'s families (the loop of `revise`), within `max_candidates` tries for `outcomes`."""
+        start, context, limits, weights = self.start, self.context, self.limits, self.weights
+        tried = self._tried.get(id(outcomes), 0)
+        for fam in order:
+            members = families[fam]
+            best = self.best
+            if best is not None:
+                if fam[1] < best.candidate.progress:
+                    break  # a revision with more progress passed; less progress always ranks below it
+                bound = weights.alpha * max(start.speed_mps, *(p.speed_mps for c in members for p in c.primitives))
+                if bound < best.utility - 1e-9:
+                    continue
+            for cand in members:
+                if tried >= max_candidates:
+                    break
+                if not outcomes.eligible(cand):
+                    continue
+                tried += 1
+                self.tried_total += 1
+                outcome = outcomes.get(cand, max_candidates - tried + 1)
+                if outcome is None:
+                    continue  # not well-formed or feasible, or it enters the exit lane outside the exit
+                ids, first_hit = outcome
+                if ids:
+                    for v in ids:
+                        self.blocking.setdefault(v, None)
+                    if first_hit is not None and first_hit < steps(cand.prefix_s, context.dt_s):
+                        break  # the later members drive the same way up to there: they conflict there too
+                    continue
+                own = outcomes.occupancy(cand)
+                tail = committed_tail_conflicts(own, context, limits, outcomes.request.vehicle_id)
+                if tail:  # conflict-free itself, but it would end in the way of a plan of D still running
+                    for c in tail:
+                        self.blocking.setdefault(c.vehicle_id, None)
+                    continue
+                plan = Plan.model_construct(primitives=cand.primitives)
+                scored = _scored(cand, plan, own, self.traffic, weights, limits.d_safe_m, self.window_end)
+                self.finalists.append(scored)
+                if self.best is None or scored.key() > self.best.key():
+                    self.best = scored
                 break
-            if not outcomes.eligible(cand):
-                continue
-            tried += 1
-            outcome = outcomes.get(cand, max_candidates - tried + 1)
-            if outcome is None:
-                continue  # not well-formed or feasible, or it enters the exit lane outside the exit
-            ids, first_hit = outcome
-            if ids:
-                for v in ids:
-                    blocking.setdefault(v, None)
-                if first_hit is not None and first_hit < steps(cand.prefix_s, context.dt_s):
-                    break  # the later members drive the same way up to there: they conflict there too
-                continue
-            own = outcomes.occupancy(cand)
-            tail = committed_tail_conflicts(own, context, limits, request.vehicle_id)
-            if tail:  # conflict-free itself, but it would end in the way of a plan of D still running
-                for c in tail:
-                    blocking.setdefault(c.vehicle_id, None)
-                continue
-            plan = Plan.model_construct(primitives=cand.primitives)
-            scored = _scored(cand, plan, own, traffic, weights, limits.d_safe_m, window_end)
-            finalists.append(scored)
-            if best is None or scored.key() > best.key():
-                best = scored
-            break
-    return RevisionResult(best, tried, tuple(finalists), tuple(blocking))
+        self._tried[id(outcomes)] = tried
+
+
+def _gap_candidates(
+    request: IntentRequest,
+    start: StartState,
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    traffic: Traffic,
+    rules: SafetyRules,
+    first_index: int,
+) -> Iterator[Candidate]:
+    """Candidates that align with a gap of the next lane first (`gaps.gap_alignments`), then follow the plan.
+
+    The aligning phase replaces any head of the plan before its first lane change; the lane changes run at the
+    gap's speed (within the acceleration bound of each primitive's hold), what follows the last change is kept.
+    A multi-lane plan also gets a one-lane variant (partial progress) that cruises on in the gap.
+    """
+    prims = request.plan.primitives
+    change_idx = [i for i, lane in enumerate(_lanes_after(prims, start.lane)) if lane[0] != lane[1]]
+    if not change_idx:
+        return
+    first, last = change_idx[0], change_idx[-1]
+    constraints = request.intent.constraints
+    accel = min(limits.accel_limit_mps2, constraints.max_accel_mps2)
+    decel = min(limits.accel_limit_mps2, constraints.max_decel_mps2)
+    cap = math.floor(min(context.road.speed_limit_mps, constraints.max_speed_mps) * 1e4) / 1e4
+    bounds = AlignBounds(start.x_m, start.speed_mps, cap, accel, decel, context.dt_s)
+    dynamics = limits.dynamics(context.road.lane_width_m)
+    index = first_index
+    for align in gap_alignments(traffic, prims[first].target_lane, bounds, rules, dynamics):
+        hold_change = prims[first].hold_s
+        bound = (accel if align.gap_speed_mps > align.speed_mps else decel) * hold_change
+        gap_v = math.floor(min(cap, max(0.0, align.speed_mps - bound, min(align.speed_mps + bound,
+                                                                             align.gap_speed_mps))) * 1e4) / 1e4
+        head = _prim(start.lane, align.speed_mps, align.hold_s)
+        body = [CandidatePrimitive(p.target_lane, gap_v, p.hold_s) if i <= last else p
+                for i, p in enumerate(prims) if i >= first]
+        between = ", ".join(v for v in (align.behind_id, align.ahead_id) if v) or "nobody"
+        label = (f"{align.speed_mps:.1f} m/s for {align.hold_s:.1f} s to meet the gap at {between} in lane "
+                 f"{prims[first].target_lane}, then change lanes at {gap_v:.1f} m/s")
+        index += 1
+        yield Candidate(index, "gap", label, (head, *body), len(change_idx))
+        if len(change_idx) >= 2:
+            index += 1
+            yield Candidate(index, "gap", label + " and stay there",
+                            (head, CandidatePrimitive(prims[first].target_lane, gap_v, prims[first].hold_s),
+                             _prim(prims[first].target_lane, gap_v, PARTIAL_CRUISE_S)), 1)
+
+
+def _lanes_after(prims: tuple[PlanPrimitive, ...], lane0: int) -> list[tuple[int, int]]:
+    """(lane before, lane after) of each primitive."""
+    out, lane = [], lane0
+    for p in prims:
+        out.append((lane, p.target_lane))
+        lane = p.target_lane
+    return out
 
 
 class _Outcomes:

@@ -28,6 +28,11 @@ class GovernorParams:
 
 
 DEFAULT_GOVERNOR = GovernorParams()
+# Under an approved plan: the arbiter's own headway (0.8 s) and, at least, the d_safe bumper gap that the lane-aware
+# conflict metric counts. The plan's speed is what the arbiter validated against its prediction of the others; a
+# leader that slows below that prediction (a vehicle without a plan is predicted at constant speed) is followed,
+# gently, instead of being closed on until only the safety filter's net is left.
+PLAN_GOVERNOR = GovernorParams(time_headway_s=0.8, min_gap_m=5.0)
 # Fallback's "widen headway" (paper §IV-A): same law, a longer time gap.
 FALLBACK_GOVERNOR = GovernorParams(time_headway_s=2.5)
 

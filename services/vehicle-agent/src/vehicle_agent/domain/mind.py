@@ -10,6 +10,7 @@ import random
 from dataclasses import asdict, dataclass
 
 from mindcavs_proto import (
+    LANE_CHANGE_S,
     Constraints,
     Decision,
     Directive,
@@ -26,7 +27,7 @@ from mindcavs_proto import (
 
 from .executor import PlanExecutor
 from .lanes import lane_available
-from .longitudinal import DEFAULT_GOVERNOR, FALLBACK_GOVERNOR, GovernorParams, governed_speed
+from .longitudinal import DEFAULT_GOVERNOR, FALLBACK_GOVERNOR, PLAN_GOVERNOR, GovernorParams, governed_speed
 from .planner import (
     DEFAULT_CONSTRAINTS,
     SPEED_ADJUST_MPS,
@@ -46,6 +47,11 @@ FALLBACK_SLOWDOWN_MPS = 3.0  # [m/s] fallback drives this much below cruise (pap
 NACK_DRIFT_MPS = SPEED_ADJUST_MPS / 2
 SEEK_HOLD_S = 3.0
 REPLAN_LEAD_S = 1.0  # [s] a plan that stops short of the goal is followed up this long before it ends
+# [s] a lane change that has not begun this long after the arbiter's occupancy model starts it (the lateral gate held
+# it: the new lane was not as predicted) is given up: started later, it would cut into space the arbiter has since
+# planned for someone else
+LATE_CHANGE_S = 1.0
+LANE_CENTRED_M = 0.5  # [m] lateral offset from the lane centre under which a change has not begun
 _EPS = 1e-9
 
 
@@ -117,7 +123,8 @@ class MindAgent:
     governor's speed ("cruising"), or keep lane `FALLBACK_SLOWDOWN_MPS` below cruise with a wider headway
     ("fallback"). The status is "awaiting_approval" while a request is pending, unless the vehicle is in
     fallback (it stays there until a valid answer arrives). Cruising and fallback speeds go through the shared
-    governor; an approved plan does not (the arbiter validated it; the node's safety filter is under everything).
+    governor; an approved plan keeps its speeds unless a leader drives slower than predicted (`PLAN_GOVERNOR`, the
+    arbiter's headway), and the node's safety filter is under everything.
 
     Time is the simulation step; every transition happens at a step that depends only on the step a request
     was submitted at and on the decision's contents, never on when a reply was delivered:
@@ -419,6 +426,11 @@ class MindAgent:
             self.counters.plans_abandoned += 1
             self._enter_fallback(step)
             return
+        if active is not None and self._change_is_late(ex, obs, step):
+            self._executor = None
+            self.counters.plans_abandoned += 1
+            self._enter_fallback(step)
+            return
         if not ex.done(step):
             return
         self._executor = None
@@ -429,6 +441,19 @@ class MindAgent:
             # Meant to reach the goal and did not within its horizon: paper §IV-A says fall back
             self.counters.horizon_overruns += 1
             self._enter_fallback(step)
+
+    def _change_is_late(self, ex: PlanExecutor, obs: Observation, step: int) -> bool:
+        """The active primitive's lane change should have begun `LATE_CHANGE_S` ago and the vehicle is still
+        centred in its lane (the occupancy model starts a change at its primitive, or when the one before ends)."""
+        index = ex.primitive_index(step)
+        if index is None or ex.plan.primitives[index].target_lane == obs.lane:
+            return False
+        starts = ex.primitive_start_steps
+        begin = starts[index]
+        if index > 0:
+            begin = max(begin, starts[index - 1] + int(round(LANE_CHANGE_S / self.dt_s + _EPS)))
+        centred = abs(obs.y_m - (obs.lane - 1) * self.road.lane_width_m) < LANE_CENTRED_M
+        return centred and step - begin >= int(round(LATE_CHANGE_S / self.dt_s + _EPS))
 
     def _may_replan_during(self, ex: PlanExecutor, obs: Observation, step: int) -> bool:
         """A running plan is followed up early only if it stops short of the goal and only holds the lane now."""
@@ -525,7 +550,9 @@ class MindAgent:
                 # is not beside us yet, so wait in the rightmost lane instead of steering into nothing.
                 lane = min(lane, self.road.lanes_count)
             status: VehicleStatus = "awaiting_approval" if pending else "executing"
-            # Exactly as approved: the arbiter validated this speed; the safety filter below still guards the gaps
+            # As approved (the arbiter validated this speed), but never closing on a leader, in this lane or the
+            # one being entered, that drives slower than the arbiter predicted; the safety filter is still below
+            speed = min(speed, governed_speed(obs, self.road, speed, lane, params=PLAN_GOVERNOR))
             return lane, speed, status
         if self._fallback:
             self.counters.fallback_steps += 1

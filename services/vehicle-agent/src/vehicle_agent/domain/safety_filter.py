@@ -44,8 +44,9 @@ nothing is ahead), the desired speed is returned unchanged without solving, so f
 
 Lateral part: the commanded lane is at most one from the reported lane (a policy naming a lane two over gets the
 next one first). Gate: a lane change is never *started* into a lane where a vehicle there would come within
-d_safe + gate margin (centre distance, constant speeds over `gate_horizon_s`) or, ahead, could not be braked for:
-the command keeps the current lane for that step instead, and the policy's status is left as it is.
+d_safe + gate margin (centre distance, constant speeds over `gate_horizon_s`), whose bumper gap to the ego is under
+d_safe or would be within `gate_ttc_s` at the current speeds, or, ahead, could not be
+braked for: the command keeps the current lane for that step instead, and the policy's status is left as it is.
 """
 
 from __future__ import annotations
@@ -92,6 +93,12 @@ class FilterParams:
     side_close_s: float = 2.0  # [s] time constant of settling behind a side vehicle that is followed
     gate_margin_m: float = 0.5  # [m] on top of d_safe for the lateral gate
     gate_horizon_s: float = 1.0  # [s] "immediate": constant-speed look-ahead of the lateral gate
+    # A change is not started where, in the new lane, the bumper gap to the vehicle ahead or behind is under d_safe,
+    # or would be within `gate_ttc_s` at the speeds of now (the time the follower needs to see the change and react,
+    # which runs while the change itself takes 2.5 s): what the lane-aware conflict
+    # metric counts. An approved plan leaves far more (the arbiter's headway rule); this catches a vehicle that did
+    # not get where its plan said (held back, or a neighbour that braked) before it cuts in.
+    gate_ttc_s: float = 2.0
     ego_length_m: float = VEHICLE_LENGTH_M
     ego_width_m: float = VEHICLE_WIDTH_M
 
@@ -406,6 +413,10 @@ class SafetyFilter:
                 return obs.lane, b.vehicle_id
             if dx > 0 and dv < 0 and dx - keep < dv * dv / (2 * p.max_decel_mps2):
                 return obs.lane, b.vehicle_id  # ahead, closing, and too close to brake for
+            bumper_m = abs(dx) - (p.ego_length_m + b.length_m) / 2
+            closing_mps = -dv if dx > 0 else dv  # the follower of the two gaining on the leader
+            if bumper_m < p.d_safe_m + max(0.0, closing_mps) * p.gate_ttc_s:
+                return obs.lane, b.vehicle_id  # the new lane's gap is, or within gate_ttc_s would be, under d_safe
         return target_lane, None
 
 
