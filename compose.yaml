@@ -62,6 +62,8 @@ services:
       AUDIT_DATABASE_URL: postgresql+psycopg://mindcavs:${POSTGRES_PASSWORD:-mindcavs}@postgres:5432/mindcavs
       AUDIT_API_HOST: 0.0.0.0
       AUDIT_API_PORT: "8088"
+      AUDIT_API_TOKENS: ${API_TOKENS:-} # no open reads: without a token every route answers 401
+      AUDIT_API_OPEN_READS: "false"
     ports:
       - "${API_PORT:-8088}:8088"
     depends_on:

@@ -47,6 +47,8 @@ def run(
     rerun: Annotated[str, typer.Option(help="Rerun recording: save | spawn | connect=HOST:PORT | off")] = "save",
     latency_profile: Annotated[str, typer.Option(help="modelled edge latency: paper-vlm (the paper's VLM "
                                                  "figures) | rules-5g (the rules reasoner over 5G)")] = "paper-vlm",
+    fault: Annotated[str, typer.Option(help="declared faults in sim time, e.g. arbiter-down@20s:3s (the arbiter "
+                                       "is unreachable from 20 s for 3 s); comma-separated for several")] = "",
 ) -> None:
     """Start the router and every service as processes, run the scenario, tear down, print a table."""
     logging.basicConfig(level=logging.WARNING)
@@ -67,6 +69,13 @@ def run(
             SinkSpec.parse(rerun)
         except ValueError as exc:
             _fail(f"--rerun: {exc}")
+    if fault:
+        from sim_conductor.public import FaultSpecError, parse_faults  # the conductor's public fault parser
+
+        try:
+            parse_faults(fault)
+        except FaultSpecError as exc:
+            _fail(f"--fault: {exc}")
     install_sigterm_as_interrupt()
     experiments = [Experiment(scenario, spec, mode, runs, seed)]
     # A fresh admin token per launch: the local API is not open to other users of the machine, and
@@ -75,7 +84,7 @@ def run(
                   f" · output {out}/")
     try:
         plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16),
-                           latency_profile=latency_profile)
+                           latency_profile=latency_profile, fault=fault)
         results = run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         _fail(str(exc), code=1)

@@ -57,7 +57,7 @@ class LaunchPlan:
 def plan_launch(
     experiments: list[Experiment], out_dir: Path, *, region: str = "local", router_port: int | None = None,
     api_port: int | None = None, database_url: str | None = None, resume: bool = False, rerun: str = "off",
-    api_token: str = "", read_token: str = "", latency_profile: str = DEFAULT_LATENCY_PROFILE,
+    api_token: str = "", read_token: str = "", latency_profile: str = DEFAULT_LATENCY_PROFILE, fault: str = "",
 ) -> LaunchPlan:
     """Decide the processes and their environment from the stack spec that compose.yaml follows too.
 
@@ -69,7 +69,7 @@ def plan_launch(
                       api_tokens=",".join(tokens))
     try:
         stack = build_stack(experiments, site, region=region, resume=resume, rerun=rerun,
-                            latency_profile=latency_profile)
+                            latency_profile=latency_profile, fault=fault)
     except ValueError as exc:  # experiments that cannot share one launch
         raise LaunchError(str(exc)) from None
     services, waits = stack.process_specs(), stack.waits_for

@@ -66,7 +66,7 @@ SERVICE_PREFIXES = {name: t.env_prefix for name, t in SERVICE_TYPES.items()}
 
 # Setting fields whose values depend on where the stack runs; all other settings are identical everywhere.
 SITE_SETTINGS = frozenset(
-    {"zenoh_connect", "database_url", "api_host", "api_port", "api_tokens", "out_dir", "state_dir"}
+    {"zenoh_connect", "database_url", "api_host", "api_port", "api_tokens", "api_open_reads", "out_dir", "state_dir"}
 )
 
 
@@ -81,6 +81,7 @@ class Site:
     api_port: str  # port of the audit API (inside the container under compose)
     state_dir: str  # the arbiter's audit-chain position
     api_tokens: str = ""  # AUDIT_API_TOKENS (`token:scope` pairs); empty = open reading, admin routes off
+    api_open_reads: bool = True  # AUDIT_API_OPEN_READS: False = without tokens nobody reads (always passed tokens)
 
     @property
     def api_url(self) -> str:
@@ -97,6 +98,7 @@ COMPOSE_SITE = Site(
     api_host="0.0.0.0",
     api_port="8088",
     state_dir="/var/lib/mindcavs/arbiter",
+    api_open_reads=False,  # the API is published: reading needs API_TOKENS
 )
 
 
@@ -236,13 +238,14 @@ def _zenoh_env(kind: ServiceType, site: Site, region: str) -> dict[str, str]:
 
 def build_stack(
     experiments: Sequence[ExperimentLike], site: Site, *, region: str = REGION, resume: bool = False,
-    rerun: str = "off", latency_profile: str = DEFAULT_LATENCY_PROFILE,
+    rerun: str = "off", latency_profile: str = DEFAULT_LATENCY_PROFILE, fault: str = "",
 ) -> Stack:
     """The processes of one launch and the environment of each: shared services once, one conductor per experiment.
 
     `rerun` other than "off" (save | spawn | connect=HOST:PORT) adds the Rerun bridge right after the router,
     before everything it records: an observer on the wire that `mindcavs run` starts and compose does not.
-    `latency_profile` reaches the arbiter as ARBITER_LATENCY_PROFILE when it is not the default.
+    `latency_profile` reaches the arbiter as ARBITER_LATENCY_PROFILE when it is not the default, `fault` (a
+    declared fault schedule in sim time, e.g. arbiter-down@20s:3s) the conductors as CONDUCTOR_FAULT when set.
     """
     audit, arbiter, agent, conductor, bridge = (SERVICE_TYPES[n] for n in
                                                 ("cloud-audit", "mec-arbiter", "vehicle-agent", "sim-conductor",
@@ -262,7 +265,8 @@ def build_stack(
             "cloud-audit", "cloud-audit", audit.module, type=audit, restart=True,
             env={**_zenoh_env(audit, site, region), "AUDIT_DATABASE_URL": site.database_url,
                  "AUDIT_API_HOST": site.api_host, "AUDIT_API_PORT": site.api_port,
-                 **({"AUDIT_API_TOKENS": site.api_tokens} if site.api_tokens else {})},
+                 "AUDIT_API_TOKENS": site.api_tokens,
+                 "AUDIT_API_OPEN_READS": "true" if site.api_open_reads else "false"},
             liveliness=("cloud-audit", AUDIT_INSTANCE), needs=("router",),
         ),
         StackService(
@@ -285,7 +289,8 @@ def build_stack(
             "sim-conductor", "sim-conductor", conductor.module, type=conductor,
             env={**_zenoh_env(conductor, site, region), "CONDUCTOR_SCENARIO": e.scenario_ref,
                  "CONDUCTOR_MODE": e.mode, "CONDUCTOR_RUNS": str(e.runs), "CONDUCTOR_SEED": str(e.seed),
-                 "CONDUCTOR_OUT_DIR": site.out_dir, "CONDUCTOR_RESUME": "true" if resume else "false"},
+                 "CONDUCTOR_OUT_DIR": site.out_dir, "CONDUCTOR_RESUME": "true" if resume else "false",
+                 **({"CONDUCTOR_FAULT": fault} if fault else {})},
             needs=ready,
         )
         for e in experiments
@@ -317,6 +322,8 @@ COMPOSE_VARIABLES = (
     ComposeVariable("HOST_UID", "1000", "User id the conductor writes RESULTS_DIR as (set to `id -u` on Linux)"),
     ComposeVariable("HOST_GID", "1000", "Group id the conductor writes RESULTS_DIR as (set to `id -g` on Linux)"),
     ComposeVariable("API_PORT", "8088", "Host port of the cloud-audit HTTP API (/health, /runs, /docs)"),
+    ComposeVariable("API_TOKENS", "", "token:scope pairs the audit API accepts (scopes read, admin), e.g. "
+                    "`$(openssl rand -hex 16):read`; empty: every route answers 401 -> AUDIT_API_TOKENS"),
     ComposeVariable("POSTGRES_PASSWORD", "mindcavs", "Password of the `mindcavs` PostgreSQL user (URL-safe "
                     "characters only: it is part of AUDIT_DATABASE_URL)"),
     ComposeVariable("VIEWER_PORT", "9090", "Host port of the Rerun web viewer (profile `viewer`)"),

@@ -27,10 +27,14 @@ def encode(message: Any) -> bytes:
 
 
 def decode(message_type: type[T] | Any, payload: bytes | bytearray | memoryview | str) -> T:
-    """Parse bytes into `message_type` (a model class or an Annotated union); DecodeError on failure."""
+    """Parse bytes into `message_type` (a model class or an Annotated union); DecodeError on failure.
+
+    Strict: what comes off the wire is never coerced (`"step": true`, `"step": "3"` or `"lane": 2.0` are errors);
+    JSON's own forms stay valid (arrays for tuples, integers for floats). Python-side construction is not strict.
+    """
     raw = payload if isinstance(payload, str) else bytes(payload)
     try:
-        return _adapter(message_type).validate_json(raw)
+        return _adapter(message_type).validate_json(raw, strict=True)
     except ValidationError as exc:
         problems = "; ".join(
             f"{'.'.join(str(p) for p in err['loc']) or '(root)'}: {err['msg']}" for err in exc.errors()[:8]

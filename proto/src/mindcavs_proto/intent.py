@@ -160,8 +160,8 @@ def make_decision(
 
 
 class ErrorReply(WireModel):
-    """Sent with `reply_err` when a request cannot even be read (malformed payload)."""
+    """Sent with `reply_err` when a request is not decided: unreadable, of an unknown run, or refused by admission."""
 
     schema_version: int = SCHEMA_VERSION
-    code: Literal["malformed_request", "internal_error", "unknown_run"]
+    code: Literal["malformed_request", "internal_error", "unknown_run", "refused"]
     message: str

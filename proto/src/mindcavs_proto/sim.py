@@ -47,6 +47,9 @@ class Tick(WireModel):
     # The directives of the batch of step - 2 (decided on Tick(step - 1)); omitted when empty, so ticks of runs
     # without a joint revision keep their bytes.
     directives: tuple[Directive, ...] = Field(default=(), exclude_if=lambda value: not value)
+    # A declared outage (the conductor's fault schedule, in sim time): the arbiter counts as unreachable at this
+    # step. Agents send no request and expect no answer; the arbiter drops the batch this tick closes.
+    arbiter_unreachable: bool = Field(default=False, exclude_if=lambda value: not value)
 
 
 class BatchDecided(WireModel):
@@ -161,3 +164,7 @@ class ArbiterStatus(WireModel):
     run_id: str | None
     decisions: dict[DecisionKind, int]
     active_plans: int
+    refusals: dict[str, int] = Field(
+        default_factory=dict, exclude_if=lambda value: not value,
+        description="Inputs refused since the arbiter started, by reason (docs/security.md)",
+    )

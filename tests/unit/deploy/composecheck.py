@@ -6,6 +6,7 @@ settings models, to know which environment variables are settings.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import os
@@ -157,7 +158,8 @@ def expected_stack(env: Mapping[str, str] | None = None) -> stackspec.Stack:
     values.update({k: v for k, v in (env or {}).items() if v})
     experiment = stackspec.Experiment(values["SCENARIO"], load_scenario(values["SCENARIO"]), values["MODE"],
                                       int(values["RUNS"]), int(values["SEED"]))
-    return stackspec.build_stack([experiment], stackspec.COMPOSE_SITE, resume=values["RESUME"] == "true")
+    site = dataclasses.replace(stackspec.COMPOSE_SITE, api_tokens=values["API_TOKENS"])
+    return stackspec.build_stack([experiment], site, resume=values["RESUME"] == "true")
 
 
 def setting_names(model_path: str) -> set[str]:

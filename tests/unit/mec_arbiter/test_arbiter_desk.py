@@ -96,7 +96,7 @@ def test_a_request_of_a_run_that_never_starts_is_refused_unknown_run():
     d = started()
     early = held("V1", run_id="r9", at_s=0.0)
     d.receive(early)
-    assert d.expire(1.5) == [Refuse(early, "unknown_run", "no run 'r9' is known to this arbiter")]
+    assert d.expire(1.5) == [Refuse(early, "unknown_run", "no run 'r9' is known to this arbiter", "unknown_run")]
     assert d.early == ()
 
 
@@ -104,7 +104,7 @@ def test_a_request_of_a_run_that_is_over_is_refused_unknown_run():
     d = started("r1")
     d.start_run("r2", 0)
     old = held("V1", run_id="r1")
-    assert d.receive(old) == [Refuse(old, "unknown_run", "run 'r1' is over")]
+    assert d.receive(old) == [Refuse(old, "unknown_run", "run 'r1' is over", "unknown_run")]
 
 
 def test_a_duplicate_request_id_is_refused_and_the_first_stays_held():
@@ -112,7 +112,7 @@ def test_a_duplicate_request_id_is_refused_and_the_first_stays_held():
     first = held("V1")
     d.receive(first)
     again = held("V1")
-    assert d.receive(again) == [Refuse(again, "malformed_request", "duplicate request id 'V1-0'")]
+    assert d.receive(again) == [Refuse(again, "malformed_request", "duplicate request id 'V1-0'", "duplicate")]
     assert d.held == (first,)
 
 

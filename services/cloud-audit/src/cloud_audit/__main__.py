@@ -112,7 +112,9 @@ def _loopback(host: str) -> bool:
 def _run_with_store(settings: AuditSettings, keys: Keys, store: AuditStore, shutdown: _Shutdown) -> int:
     url = api_url(settings.api_host, settings.api_port)
     tokens = settings.tokens
-    if not tokens:
+    if not tokens and not settings.api_open_reads:
+        log.warning("no AUDIT_API_TOKENS and AUDIT_API_OPEN_READS=false: %s answers 401 to every read", url)
+    elif not tokens:
         level = logging.INFO if _loopback(settings.api_host) else logging.WARNING
         log.log(level, "no AUDIT_API_TOKENS: reading is open to anyone who reaches %s, admin routes are disabled", url)
     monitor = ChainMonitor()
@@ -157,6 +159,7 @@ def _run_with_store(settings: AuditSettings, keys: Keys, store: AuditStore, shut
         app = create_app(
             store,
             tokens=tokens,
+            open_reads=settings.api_open_reads,
             replayer=ArbiterReplayer(session, keys, settings.replay_timeout_s),
             monitor=monitor,
             ingest_health=ingest_health,

@@ -47,11 +47,13 @@ class AccessPolicy:
 
     With tokens configured every route needs a valid token (401 without or with an unknown one) with the
     route's scope (403 otherwise). With none configured (local use: the launcher binds 127.0.0.1) reading is
-    open to anyone and admin routes are disabled (403), since nobody could prove to be an admin.
+    open to anyone and admin routes are disabled (403), since nobody could prove to be an admin; unless
+    `open_reads` is off (compose), then every route answers 401.
     """
 
-    def __init__(self, tokens: Mapping[str, Scope]) -> None:
+    def __init__(self, tokens: Mapping[str, Scope], *, open_reads: bool = True) -> None:
         self._tokens = dict(tokens)
+        self._open_reads = open_reads  # False: no tokens means nobody may read (AUDIT_API_OPEN_READS=false)
 
     @property
     def open(self) -> bool:
@@ -68,6 +70,8 @@ class AccessPolicy:
     def check(self, token: str | None, needed: Scope) -> Denied | None:
         """None when the request may go on."""
         if self.open:
+            if not self._open_reads:
+                return Denied(401, "reading needs a bearer token, and AUDIT_API_TOKENS configures none")
             if needed == "admin":
                 return Denied(403, "admin routes are disabled: AUDIT_API_TOKENS configures no admin token")
             return None

@@ -44,6 +44,11 @@ class AuditSettings(ZenohSettings):
         description="Comma-separated token:scope pairs (scopes read, admin; admin implies read). "
         "Empty: reading is open and admin routes (replay) are disabled",
     )
+    api_open_reads: bool = Field(
+        default=True,
+        description="Without AUDIT_API_TOKENS: true = reading is open (local use on loopback), false = every route "
+        "answers 401 (compose sets false: a published API never serves open reads)",
+    )
     auto_migrate: bool = Field(
         default=True,
         description="Migrate the database schema to the newest revision at start (else run `cloud-audit migrate`)",

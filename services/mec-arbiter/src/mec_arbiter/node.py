@@ -9,15 +9,28 @@ import signal
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import zenoh
-from mindcavs_proto import AuditRecord, BatchDecided, Decision, Directive, IntentRequest, Keys, Tick, bus, last_chunk
+from mindcavs_proto import (
+    AuditRecord,
+    BatchDecided,
+    Decision,
+    Directive,
+    IntentRequest,
+    Keys,
+    RunInfo,
+    Tick,
+    bus,
+    last_chunk,
+)
 from mindcavs_proto.codec import ENCODING, DecodeError, decode
 from mindcavs_proto.settings import load_settings
 
-from .domain.desk import Action, Collect, Decide, Held, Refuse, Reject, Report, StepDesk
+from .domain.admission import MALFORMED, EmergencyPermission, Refusals, RunAdmission, ScenarioEmergencyPermission
+from .domain.desk import Action, Collect, Decide, Drop, Held, Refuse, Reject, Report, StepDesk
 from .journal import DropEntry, JournalEntry
 from .reasoners import make_reasoner
 from .replay import redecide_record
@@ -90,8 +103,16 @@ class ArbiterNode:
     The desk (`domain.desk`) holds the batch protocol; this class only carries out the actions it returns.
     """
 
-    def __init__(self, settings: ArbiterSettings, session: zenoh.Session) -> None:
+    def __init__(
+        self,
+        settings: ArbiterSettings,
+        session: zenoh.Session,
+        emergency_permission: Callable[[RunInfo], EmergencyPermission] = ScenarioEmergencyPermission.of,
+    ) -> None:
         self.settings = settings
+        # Who may use the emergency class, per run: the scenario says so today; a certificate check plugs in here.
+        self._emergency_permission = emergency_permission
+        self.refusals = Refusals()  # counted under `_lock` (zenoh threads count malformed payloads)
         self.session = session
         self.keys = Keys(settings.region)
         self._journal = StateJournal(settings.state_dir, settings.mec_id) if settings.state_dir else None
@@ -136,7 +157,7 @@ class ArbiterNode:
             except Exception:
                 log.exception("could not apply journal entry %s", type(entry).__name__)
         if self.arbiter.run is not None:
-            self.desk.resume(self.arbiter.run.run_id, self.arbiter.last_step)
+            self.desk.resume(self.arbiter.run.run_id, self.arbiter.last_step, self._admission(self.arbiter.run))
             log.info(
                 "recovered run %s: %d active plan(s), audit chain at seq %d (%d journal entries)",
                 self.arbiter.run_id,
@@ -152,6 +173,18 @@ class ArbiterNode:
             log.warning("the audit spool is ahead of the journal: the chain resumes after seq %d", spooled[0])
             self.arbiter.next_seq, self.arbiter.last_hash = spooled[0] + 1, spooled[1]
         self._journal.rewrite(self.arbiter.snapshot_entry())
+
+    def _admission(self, run: RunInfo) -> RunAdmission:
+        return RunAdmission.of(run, self._emergency_permission(run))
+
+    def _count_refusal(self, reason: str, offender: str, message: str) -> None:
+        """Count a refused input; log it once per offender and reason (a flood must not flood the log)."""
+        with self._lock:
+            first = self.refusals.count(reason, offender)
+        if first:
+            log.warning("refused %s from %s: %s (further ones of it are only counted)", reason, offender, message)
+        else:
+            log.debug("refused %s from %s: %s", reason, offender, message)
 
     def _journal_append(self, entry: JournalEntry) -> None:
         if self._journal is not None:
@@ -230,14 +263,15 @@ class ArbiterNode:
         try:
             request = _decode_query(query, IntentRequest, MAX_PAYLOAD_BYTES)
         except DecodeError as exc:
-            log.warning("malformed request on %s: %s", query.key_expr, exc)
+            self._count_refusal(MALFORMED, str(query.key_expr), str(exc))
             self._reply_error_now(query, "malformed_request", str(exc))
             return
         except Exception as exc:  # never let a bad query kill the callback thread
             log.exception("could not read request on %s", query.key_expr)
             self._reply_error_now(query, "internal_error", f"could not read request: {exc}")
             return
-        self._inbox.put(RequestArrived(Held(query, request, time.monotonic())))
+        key_vehicle_id = last_chunk(query.key_expr)
+        self._inbox.put(RequestArrived(Held(query, request, time.monotonic(), key_vehicle_id)))
 
     def _on_tick(self, tick: Tick, _key: str) -> None:
         self._inbox.put(TickArrived(tick))
@@ -255,7 +289,7 @@ class ArbiterNode:
         try:
             run_id = query.parameters.get("run_id") or None
             with self._lock:
-                status = self.arbiter.status(run_id)
+                status = self.arbiter.status(run_id).model_copy(update={"refusals": self.refusals.as_dict()})
             bus.reply(query, status)
         except Exception:
             log.exception("status query failed")
@@ -356,7 +390,8 @@ class ArbiterNode:
 
     def _handle_tick(self, tick: Tick) -> None:
         if tick.run is not None and tick.run.run_id != self.desk.run_id:
-            self._do(self.desk.start_run(tick.run.run_id, tick.step))  # the old run's rejections come first
+            # the old run's rejections come first
+            self._do(self.desk.start_run(tick.run.run_id, tick.step, self._admission(tick.run)))
             with self._lock:
                 self.arbiter.start_run(tick.run)
             if self._journal is not None:
@@ -368,7 +403,7 @@ class ArbiterNode:
                 self._do(self._collect(action))
             else:
                 self._do([action])
-        if current and tick.requests_closed and tick.step > 0:
+        if current and tick.requests_closed and tick.step > 0 and not tick.arbiter_unreachable:
             self._announce(tick)
 
     def _announce(self, tick: Tick) -> None:
@@ -410,8 +445,14 @@ class ArbiterNode:
                     self._decide(decided_step, batch)
                 case Reject(held, reason, decided_step):
                     self._reject(held, reason, decided_step)
-                case Refuse(held, code, message):
-                    self._answer_error(held, code, message)
+                case Refuse(held, code, message, reason):
+                    if reason:
+                        self._count_refusal(reason, held.key_vehicle_id or held.request.vehicle_id, message)
+                        self._reply_error_now(held.handle, code, message)
+                    else:
+                        self._answer_error(held, code, message)
+                case Drop(held):
+                    held.handle.drop()  # no reply: the querier's own (sim-time) timeout stands
                 case Report(level, message):
                     log.log(level, "%s", message)
 

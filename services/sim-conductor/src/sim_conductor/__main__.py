@@ -11,6 +11,7 @@ import threading
 from mindcavs_proto import Keys, ScenarioError, bus, load_scenario
 from mindcavs_proto.settings import load_settings
 
+from .domain.faults import parse_faults
 from .node import Conductor, ConductorError
 from .settings import BUILT_MODES, ConductorSettings
 
@@ -45,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
             session, keys, control_timeout_s=settings.control_timeout_s, start_timeout_s=settings.start_timeout_s,
             status_timeout_s=settings.status_timeout_s, stop=stop,
             batch_notice_timeout_s=settings.batch_notice_timeout_s,
+            hold_on_arbiter_loss=settings.hold_on_arbiter_loss, arbiter_hold_timeout_s=settings.arbiter_hold_timeout_s,
+            faults=parse_faults(settings.fault),
         )
         token = bus.declare_liveliness(session, keys.alive("sim-conductor", "main"))
         try:

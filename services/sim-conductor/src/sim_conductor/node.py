@@ -28,6 +28,7 @@ from mindcavs_proto import (
 )
 
 from .backfill import WAIT_FOR_AUDIT_S, AuditBackfill
+from .domain.faults import FaultPlan
 from .domain.goals import all_goals_satisfied
 from .domain.metrics import compute_metrics
 from .domain.world import World
@@ -74,8 +75,15 @@ class Conductor:
         status_timeout_s: float,
         stop: threading.Event | None = None,
         batch_notice_timeout_s: float = 5.0,
+        hold_on_arbiter_loss: bool = True,
+        arbiter_hold_timeout_s: float = 120.0,
+        faults: FaultPlan | None = None,
     ) -> None:
+        self._faults = faults or FaultPlan()
         self._session = session
+        self._hold_on_arbiter_loss = hold_on_arbiter_loss
+        self._arbiter_hold_timeout_s = arbiter_hold_timeout_s
+        self._arbiter_tokens: set[str] = set()  # mec-arbiter liveliness tokens present now
         self._batch_notice_timeout_s = batch_notice_timeout_s
         self._notices: dict[tuple[str, int], BatchDecided] = {}  # by (run id, request step), until used
         # set when a notice did not come (the arbiter is down): no more waiting until a notice arrives again
@@ -93,6 +101,9 @@ class Conductor:
         self._notice_sub = bus.subscribe(session, keys.arbiter_batch_decided(), BatchDecided, self._on_notice)
         self._liveliness_sub = session.liveliness().declare_subscriber(
             keys.alive_all("vehicle-agent"), self._on_agent_liveliness, history=True
+        )
+        self._arbiter_sub = session.liveliness().declare_subscriber(
+            keys.alive_all("mec-arbiter"), self._on_arbiter_liveliness, history=True
         )
         self._backfill = AuditBackfill(session, keys)
 
@@ -148,6 +159,35 @@ class Conductor:
                 self._alive_agents.discard(vehicle_id)
                 log.error("vehicle-agent %s is gone", vehicle_id)
             self._cond.notify_all()
+
+    def _on_arbiter_liveliness(self, sample: zenoh.Sample) -> None:
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._arbiter_tokens.add(str(sample.key_expr))
+            else:
+                self._arbiter_tokens.discard(str(sample.key_expr))
+            self._cond.notify_all()
+
+    def _hold_for_arbiter(self, step: int) -> bool:
+        """Publish no tick while no arbiter is alive (a restart): sim time stands still, so the run cannot depend
+        on how long the restart takes. Bounded by the hold timeout; False if the run must go on without it."""
+        deadline = time.monotonic() + self._arbiter_hold_timeout_s
+        with self._cond:
+            if self._arbiter_tokens:
+                return True
+            log.warning("mec-arbiter liveliness lost before step %d: holding the clock until it is back", step)
+            held_from = time.monotonic()
+            while not self._arbiter_tokens:
+                remaining = deadline - time.monotonic()
+                if self._stop.is_set():
+                    raise ConductorError("stopped by signal")
+                if remaining <= 0:
+                    log.error("mec-arbiter not back within %.0f s: step %d and the rest of the run go on without it",
+                              self._arbiter_hold_timeout_s, step)
+                    return False
+                self._cond.wait(min(remaining, 0.5))
+        log.warning("mec-arbiter is back after %.1f s (wall): step %d resumes", time.monotonic() - held_from, step)
+        return True
 
     # --- experiment -------------------------------------------------------------------------
 
@@ -215,10 +255,13 @@ class Conductor:
         telemetry_key = self._keys.telemetry(run_id)
         max_steps = int(round(scenario.timeout_s / scenario.dt_s))
         wall_start = time.perf_counter()
+        hold = self._hold_on_arbiter_loss and mode in ("mind", "fcfs")
         while True:
             if self._stop.is_set():
                 raise ConductorError("stopped by signal")
             step, sim_time_s = world.step, world.sim_time_s
+            if hold:
+                hold = self._hold_for_arbiter(step)
             frame = world.frame()
             final = all_goals_satisfied(scenario, frame) or step >= max_steps
             bsms = world.bsms()
@@ -226,13 +269,16 @@ class Conductor:
             if notice_for is not None:
                 directives = self._await_notice(run_id, notice_for)
                 notice_for = None
-            if mode == "mind" and requests_closed:
+            # a declared outage: the arbiter drops the batch this tick closes, so it announces none
+            unreachable = mode in ("mind", "fcfs") and self._faults.arbiter_down(step, scenario.dt_s)
+            if mode == "mind" and requests_closed and not unreachable:
                 notice_for = step - 1
             with self._cond:  # arm the control collector before the tick can be answered
                 self._controls = _StepControls(run_id=run_id, step=step)
             tick = Tick(
                 run_id=run_id, step=step, sim_time_s=sim_time_s, bsms=bsms, requests_closed=requests_closed,
                 run=info if step == 0 else None, final=final, directives=directives,
+                arbiter_unreachable=unreachable,
             )
             for bsm in bsms:
                 bus.publish(self._session, self._keys.bsm(bsm.vehicle_id), bsm)
@@ -347,4 +393,5 @@ class Conductor:
         self._subscriber.undeclare()
         self._notice_sub.undeclare()
         self._liveliness_sub.undeclare()
+        self._arbiter_sub.undeclare()
         self._tick_pub.undeclare()

@@ -8,6 +8,8 @@ from mindcavs_proto.settings import ZenohSettings
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
+from .domain.faults import FaultSpecError, parse_faults
+
 BUILT_MODES = ("ia", "fcfs", "marl", "mind")
 ALL_MODES = ("ia", "fcfs", "marl", "mind")
 
@@ -37,6 +39,31 @@ class ConductorSettings(ZenohSettings):
         default=5.0, gt=0,
         description="Mind mode: wall-clock wait for the arbiter's notice that a batch is decided (its directives)",
     )
+
+    hold_on_arbiter_loss: bool = Field(
+        default=True,
+        description="Mind/fcfs: hold the clock (publish no tick) while no mec-arbiter liveliness token is present, "
+        "so a restart's duration cannot change the run",
+    )
+    arbiter_hold_timeout_s: float = Field(
+        default=120.0, gt=0,
+        description="Wall-clock bound of one hold; after it the run goes on without its arbiter (logged)",
+    )
+
+    fault: str = Field(
+        default="",
+        description="Declared faults in sim time, comma-separated, e.g. arbiter-down@20s:3s (the arbiter is "
+        "unreachable from 20 s for 3 s: no request reaches it, none is answered); empty: none",
+    )
+
+    @field_validator("fault")
+    @classmethod
+    def _readable_faults(cls, value: str) -> str:
+        try:
+            parse_faults(value)
+        except FaultSpecError as exc:
+            raise ValueError(str(exc)) from None
+        return value
 
     @field_validator("mode")
     @classmethod

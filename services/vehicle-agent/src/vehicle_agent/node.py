@@ -91,6 +91,8 @@ class AgentNode:
         self._arbiter_gone = False  # every token seen has disappeared (never True before one was seen)
         self._arbiter_losses = 0
         self._losses_seen = 0
+        self._declared_down = False  # the last tick declared the arbiter unreachable (the conductor's fault plan)
+        self._unsent: set[str] = set()  # requests made during a declared outage: never sent, never answered
         self._run: RunInfo | None = None
         self._mind: MindAgent | None = None
         self._ia: IsolatedAutonomyPolicy | None = None
@@ -156,6 +158,8 @@ class AgentNode:
         self._stats = _RunStats()
         with self._reply_cond:
             self._replies.clear()
+        self._declared_down = False
+        self._unsent.clear()
         with self._alive_lock:
             self._losses_seen = self._arbiter_losses  # losses before this run are not this run's business
         scenario = run.scenario
@@ -258,6 +262,7 @@ class AgentNode:
         status: VehicleStatus = "cruising"
         if self._mind is not None:
             self._check_arbiter(obs, tick.step)
+            self._check_declared_outage(obs, tick)
             self._apply_replies(tick.step)
             for directive in tick.directives:
                 if directive.vehicle_id == self.vehicle_id:
@@ -266,7 +271,10 @@ class AgentNode:
                     self._mind.on_directive(directive)
             out = self._mind.on_tick(obs, tick.step, tick.sim_time_s)
             target_lane, target_speed, status = out.target_lane, out.target_speed_mps, out.status
-            if out.request is not None:
+            if out.request is not None and tick.arbiter_unreachable:
+                # the arbiter is unreachable at this sim time: the request is lost, its answer due at k + 2 never comes
+                self._unsent.add(out.request.request_id)
+            elif out.request is not None:
                 request_id = out.request.request_id
                 bus.publish(self._session, self._keys.intent(self.vehicle_id), out.request)
                 bus.query_async(
@@ -304,12 +312,20 @@ class AgentNode:
         if self._mind.on_arbiter_lost(obs, step):
             log.warning("%s: step %d arbiter gone: fallback", self.vehicle_id, step)
 
+    def _check_declared_outage(self, obs: Observation, tick: Tick) -> None:
+        """A declared outage begins at this tick: the same as a lost arbiter, at exactly this step."""
+        assert self._mind is not None
+        starts = tick.arbiter_unreachable and not self._declared_down
+        self._declared_down = tick.arbiter_unreachable
+        if starts and self._mind.on_arbiter_lost(obs, tick.step):
+            log.warning("%s: step %d arbiter unreachable (declared outage): fallback", self.vehicle_id, tick.step)
+
     def _apply_replies(self, step: int) -> None:
         """Hand arrived replies to the state machine; block for one that is due so timing never matters."""
         assert self._mind is not None
         due = self._mind.pending_request_needing_reply(step)
         with self._alive_lock:
-            gone = self._arbiter_gone
+            gone = self._arbiter_gone or self._declared_down or due in self._unsent
         with self._reply_cond:
             if due is not None and due not in self._replies and not gone:
                 self._reply_cond.wait_for(lambda: due in self._replies, timeout=self._reply_wait_wall_s)

@@ -33,6 +33,7 @@ def create_app(
     store: AuditStore,
     *,
     tokens: Mapping[str, Scope] | None = None,
+    open_reads: bool = True,
     replayer: ArbiterReplayer | None = None,
     monitor: ChainMonitor | None = None,
     ingest_health: Callable[[], IngestHealth] | None = None,
@@ -50,7 +51,7 @@ def create_app(
         responses=BAD_PARAMETERS,
     )
     app.state.store = store
-    app.state.access = AccessPolicy(tokens or {})
+    app.state.access = AccessPolicy(tokens or {}, open_reads=open_reads)
     app.state.replayer = replayer
     app.state.monitor = monitor
     app.state.ingest_health = ingest_health

@@ -3,10 +3,23 @@
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
 from mindcavs_proto import IntentRequest, Tick
+
+from .admission import (
+    DUPLICATE,
+    TOO_MANY_HELD,
+    UNKNOWN_RUN,
+    UNLISTED_RATE,
+    Refusal,
+    RunAdmission,
+    UnlistedBudget,
+    key_mismatch,
+    step_outside_window,
+)
 
 H = TypeVar("H")  # the adapter's reply handle (a Zenoh query in the node, anything in tests): never looked into
 
@@ -18,6 +31,7 @@ class Held(Generic[H]):
     handle: H
     request: IntentRequest
     received_s: float  # monotonic time at arrival (the adapter's clock)
+    key_vehicle_id: str | None = None  # the vehicle id of the key it was sent on (None: not checked)
 
 
 @dataclass(frozen=True)
@@ -25,8 +39,13 @@ class Refuse(Generic[H]):
     """Answer `held` with an error reply (`code`): no decision is made and nothing is audited."""
 
     held: Held[H]
-    code: str  # malformed_request | unknown_run
+    code: str  # malformed_request | unknown_run | refused
     message: str
+    reason: str = ""  # the refusal counter (`admission` reasons); empty: not counted
+
+    @classmethod
+    def of(cls, held: Held[H], refusal: Refusal) -> Refuse[H]:
+        return cls(held, refusal.code, refusal.message, refusal.reason)
 
 
 @dataclass(frozen=True)
@@ -47,6 +66,13 @@ class Decide(Generic[H]):
 
 
 @dataclass(frozen=True)
+class Drop(Generic[H]):
+    """Answer nothing: the request was lost in a declared outage (the arbiter was unreachable when it was sent)."""
+
+    held: Held[H]
+
+
+@dataclass(frozen=True)
 class Report:
     """Something the adapter should log."""
 
@@ -63,10 +89,12 @@ class Collect:
     wait_s: float
 
 
-Action = Refuse[H] | Reject[H] | Decide[H] | Report
+Action = Refuse[H] | Reject[H] | Decide[H] | Drop[H] | Report
 
 RUN_CHANGED = "the run ended before the request was decided"
 RUN_FINAL = "the run ended (final tick) before the request was listed by a tick"
+MAX_HELD_PER_VEHICLE = 8  # an agent has at most two requests in flight; more is a flood
+MAX_EARLY = 256  # requests of runs not started yet, all vehicles together
 
 
 class StepDesk(Generic[H]):
@@ -86,15 +114,21 @@ class StepDesk(Generic[H]):
         unknown_run_wait_s: float,
         unlisted_timeout_s: float,
         expiry_scan_interval_s: float,
+        unlisted_budget: UnlistedBudget | None = None,
     ) -> None:
         self.batch_wait_s = batch_wait_s
         self.unknown_run_wait_s = unknown_run_wait_s
         self.unlisted_timeout_s = unlisted_timeout_s
         self.expiry_scan_interval_s = expiry_scan_interval_s
+        self.unlisted_budget = unlisted_budget or UnlistedBudget()
+        self.admission: RunAdmission | None = None  # what the current run admits (None: no check)
+        self._clock_known = False  # a tick (or a journal) said which step the run is at
         self.run_id: str | None = None
         self._held: dict[str, Held[H]] = {}  # requests of the current run, by request id
+        self._held_of: Counter[str] = Counter()  # how many of them each vehicle has
         self._early: dict[str, Held[H]] = {}  # requests of a run whose first tick has not been seen (yet)
         self._missed: dict[str, int] = {}  # listed by a tick but absent when the batch was decided -> step
+        self._lost: set[str] = set()  # listed by a tick of a declared outage and not held: dropped if they come
         self._seen_runs: set[str] = set()
         self._warned_runs: set[str] = set()  # unknown runs whose ticks were reported once
         self._next_expiry_scan_s = 0.0
@@ -111,11 +145,12 @@ class StepDesk(Generic[H]):
     def early(self) -> tuple[Held[H], ...]:
         return tuple(self._early.values())
 
-    def resume(self, run_id: str, last_step: int) -> None:
+    def resume(self, run_id: str, last_step: int, admission: RunAdmission | None = None) -> None:
         """Continue a run a previous process was serving (its journal said so); its first tick here is unknown."""
         self.run_id = run_id
         self._seen_runs.add(run_id)
         self.last_step = last_step
+        self.admission = admission
 
     # --- what arrives ----------------------------------------------------------------------------
 
@@ -123,27 +158,65 @@ class StepDesk(Generic[H]):
         """A decoded request arrived: hold it, or refuse or reject it at once."""
         request = held.request
         if request.request_id in self._held or request.request_id in self._early:
-            return [Refuse(held, "malformed_request", f"duplicate request id {request.request_id!r}")]
+            return [Refuse(held, "malformed_request", f"duplicate request id {request.request_id!r}", DUPLICATE)]
+        if (refusal := key_mismatch(request, held.key_vehicle_id)) is not None:
+            return [Refuse.of(held, refusal)]
         if request.run_id == self.run_id:
+            if request.request_id in self._lost:
+                self._lost.discard(request.request_id)
+                return [Drop(held)]
             if request.request_id in self._missed:
                 step = self._missed.pop(request.request_id)
                 return [Reject(held, f"arrived after its batch was decided at step {step}", self.last_step)]
-            self._held[request.request_id] = held
-            return []
+            return self._hold(held)
         if request.run_id in self._seen_runs:
-            return [Refuse(held, "unknown_run", f"run {request.run_id!r} is over")]
+            return [Refuse(held, "unknown_run", f"run {request.run_id!r} is over", UNKNOWN_RUN)]
+        if len(self._early) >= MAX_EARLY:
+            return [Refuse(held, "refused", f"{MAX_EARLY} requests of runs not started yet are waiting", TOO_MANY_HELD)]
         self._early[request.request_id] = held
         return []
 
-    def start_run(self, run_id: str, step: int) -> list[Action[H]]:
-        """A tick starts a new run (call before the arbiter starts it): the old run's held requests are rejected."""
+    def _hold(self, held: Held[H]) -> list[Action[H]]:
+        """Hold a request of the current run, unless the run does not admit it (vehicle, class, step, count)."""
+        request = held.request
+        refusal = self.admission.refusal(request) if self.admission is not None else None
+        if refusal is None and self._clock_known:
+            refusal = step_outside_window(request, self.last_step)
+        if refusal is not None:
+            return [Refuse.of(held, refusal)]
+        if self._held_of[request.vehicle_id] >= MAX_HELD_PER_VEHICLE:
+            return [Refuse(
+                held, "refused", f"{MAX_HELD_PER_VEHICLE} requests of {request.vehicle_id!r} are already waiting",
+                TOO_MANY_HELD,
+            )]
+        self._held[request.request_id] = held
+        self._held_of[request.vehicle_id] += 1
+        return []
+
+    def _release(self, request_id: str) -> Held[H]:
+        held = self._held.pop(request_id)
+        self._held_of[held.request.vehicle_id] -= 1
+        if not self._held_of[held.request.vehicle_id]:
+            del self._held_of[held.request.vehicle_id]
+        return held
+
+    def start_run(self, run_id: str, step: int, admission: RunAdmission | None = None) -> list[Action[H]]:
+        """A tick starts a new run (call before the arbiter starts it): the old run's held requests are rejected.
+
+        The requests of the new run that came early are admitted now, as if they arrived at this tick.
+        """
         actions: list[Action[H]] = self._reject_all_held(RUN_CHANGED)
         self.run_id = run_id
         self._seen_runs.add(run_id)
         self._missed.clear()
+        self._lost.clear()
         self.first_step = step
+        self.last_step = step
+        self._clock_known = True
+        self.admission = admission
+        self.unlisted_budget.reset()
         for request_id in [r for r, h in self._early.items() if h.request.run_id == run_id]:
-            self._held[request_id] = self._early.pop(request_id)
+            actions.extend(self._hold(self._early.pop(request_id)))
         return actions
 
     def tick(self, tick: Tick, current: bool) -> list[Action[H] | Collect]:
@@ -153,12 +226,28 @@ class StepDesk(Generic[H]):
         if self.first_step is None:
             self.first_step = tick.step
         self.last_step = tick.step
+        self._clock_known = True
+        if tick.requests_closed and tick.arbiter_unreachable:
+            return self._lose(tick) + self._end_if_final(tick)
         if tick.requests_closed:
             # Requests of step k are sent after Tick(k): if this process never saw Tick(k), those it lacks went
             # to a previous process or to nobody (a restart), and waiting for them would only stall the run.
             wait = self.first_step <= tick.step - 1
             return [Collect(tick, tick.requests_closed, self.batch_wait_s if wait else 0.0)]
         return self._end_if_final(tick)
+
+    def _lose(self, tick: Tick) -> list[Action[H]]:
+        """A tick of a declared outage closes a batch: the arbiter was unreachable, so none of it is decided.
+
+        What is held of it is dropped unanswered, what comes later too: the same whatever arrived when.
+        """
+        actions: list[Action[H]] = []
+        for request_id in dict.fromkeys(tick.requests_closed):
+            if request_id in self._held:
+                actions.append(Drop(self._release(request_id)))
+            else:
+                self._lost.add(request_id)
+        return actions
 
     def missing(self, collect: Collect) -> list[str]:
         """The requests `collect` lists that are not held (still in flight, or never coming)."""
@@ -181,7 +270,12 @@ class StepDesk(Generic[H]):
             )
         for request_id in missing:
             self._missed[request_id] = self.last_step
-        batch = tuple(self._held.pop(r) for r in dict.fromkeys(collect.request_ids) if r in self._held)
+        listed = [self._release(r) for r in dict.fromkeys(collect.request_ids) if r in self._held]
+        # Tick(k + 1) lists the requests of step k: a listed request far from k is no request of this batch
+        # (and its step would size what the decision allocates).
+        refused = {id(h): r for h in listed if (r := step_outside_window(h.request, collect.tick.step - 1))}
+        actions.extend(Refuse.of(h, refused[id(h)]) for h in listed if id(h) in refused)
+        batch = tuple(h for h in listed if id(h) not in refused)
         if batch:
             actions.append(Decide(collect.tick.step, batch))
         return actions + self._end_if_final(collect.tick)
@@ -199,19 +293,29 @@ class StepDesk(Generic[H]):
         for request_id, held in list(self._early.items()):
             if now_s - held.received_s > self.unknown_run_wait_s:
                 del self._early[request_id]
-                actions.append(Refuse(held, "unknown_run", f"no run {held.request.run_id!r} is known to this arbiter"))
+                actions.append(Refuse(
+                    held, "unknown_run", f"no run {held.request.run_id!r} is known to this arbiter", UNKNOWN_RUN
+                ))
         for request_id, held in list(self._held.items()):
             if now_s - held.received_s > self.unlisted_timeout_s:
-                del self._held[request_id]
+                self._release(request_id)
                 actions.append(
-                    Reject(held, f"no tick listed the request within {self.unlisted_timeout_s:.1f} s", self.last_step)
+                    self._unlisted(held, f"no tick listed the request within {self.unlisted_timeout_s:.1f} s")
                 )
         return actions
+
+    def _unlisted(self, held: Held[H], reason: str) -> Reject[H] | Refuse[H]:
+        """A NACK (sealed) for a request no tick listed, within its vehicle's budget; else an error reply only."""
+        if self.unlisted_budget.take(held.request.vehicle_id, self.last_step):
+            return Reject(held, reason, self.last_step)
+        return Refuse(held, "refused", f"{reason} (not audited: over the vehicle's budget of unlisted requests)",
+                      UNLISTED_RATE)
 
     def close(self) -> list[Held[H]]:
         """Everything still waiting (shutdown): the desk forgets it, the adapter answers it."""
         waiting = [*self._held.values(), *self._early.values()]
         self._held.clear()
+        self._held_of.clear()
         self._early.clear()
         return waiting
 
@@ -221,8 +325,9 @@ class StepDesk(Generic[H]):
         return self._reject_all_held(RUN_FINAL) if tick.final else []
 
     def _reject_all_held(self, reason: str) -> list[Action[H]]:
-        actions: list[Action[H]] = [Reject(held, reason, self.last_step) for held in self._held.values()]
+        actions: list[Action[H]] = [self._unlisted(held, reason) for held in self._held.values()]
         self._held.clear()
+        self._held_of.clear()
         return actions
 
     def _unknown_tick(self, tick: Tick) -> list[Action[H]]:
