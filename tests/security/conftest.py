@@ -6,12 +6,17 @@ import importlib.util
 import sys
 from pathlib import Path
 
-_spec = importlib.util.spec_from_file_location(
-    "arbiter_node_fixtures", Path(__file__).parents[1] / "integration" / "mec_arbiter" / "conftest.py"
-)
-arbiter_fixtures = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = arbiter_fixtures  # dataclasses look their module up there
-_spec.loader.exec_module(arbiter_fixtures)
+
+def _load(name: str, relative: str):
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / relative)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+arbiter_fixtures = _load("arbiter_node_fixtures", "integration/mec_arbiter/conftest.py")
+e2e_helpers = _load("e2e_helpers", "e2e/_helpers.py")  # the launcher as the end-to-end tests run it
 
 # the fixtures, under their own names (pytest finds them in this module's namespace)
 arbiter_process = arbiter_fixtures.arbiter_process
