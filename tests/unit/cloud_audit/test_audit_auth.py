@@ -43,3 +43,12 @@ def test_without_tokens_reading_is_open_and_admin_disabled() -> None:
     assert policy.check(None, "read") is None and policy.check("anything", "read") is None
     denied = policy.check("anything", "admin")
     assert denied is not None and denied.status == 403 and "AUDIT_API_TOKENS" in denied.reason
+
+
+def test_without_tokens_and_without_open_reads_every_route_answers_401() -> None:
+    policy = AccessPolicy({}, open_reads=False)
+    for token in (None, "", "anything"):
+        for needed in ("read", "admin"):
+            denied = policy.check(token, needed)
+            assert denied is not None and denied.status == 401 and "AUDIT_API_TOKENS" in denied.reason
+    assert AccessPolicy({"r": "read"}, open_reads=False).check("r", "read") is None  # tokens work as ever

@@ -237,3 +237,15 @@ def test_override_adds_one_agent_per_further_vehicle_and_docker_compose_merges_i
     assert f"{scenario}:/scenarios/S1X.toml:ro" in conductor["volumes"]
     agent_settings = composecheck.setting_names(stackspec.SERVICE_TYPES["vehicle-agent"].settings_model)
     assert set(v3["environment"]) <= agent_settings
+
+
+def test_the_published_audit_api_serves_no_open_reads_by_default():
+    audit = composecheck.load_compose({})["services"]["cloud-audit"]
+    env = audit["environment"]
+    assert env["AUDIT_API_OPEN_READS"] == "false" and env["AUDIT_API_TOKENS"] == ""
+    from cloud_audit.settings import AuditSettings
+
+    settings = AuditSettings(api_tokens=env["AUDIT_API_TOKENS"], api_open_reads=env["AUDIT_API_OPEN_READS"])
+    assert not settings.tokens and settings.api_open_reads is False
+    with_token = composecheck.load_compose({"API_TOKENS": "s3cret:read"})["services"]["cloud-audit"]["environment"]
+    assert with_token["AUDIT_API_TOKENS"] == "s3cret:read"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 
 from mindcavs_proto import BatchDecided, Directive, Plan, PlanPrimitive
-from sim_conductor.node import Conductor
+from sim_conductor.node import Conductor, _StepControls
 
 
 def _bare_conductor(timeout_s: float) -> Conductor:
@@ -16,6 +16,9 @@ def _bare_conductor(timeout_s: float) -> Conductor:
     conductor._stop = threading.Event()
     conductor._batch_notice_timeout_s = timeout_s
     conductor._notices_lost = False
+    conductor._controls = _StepControls(run_id="r", step=5)  # the notice of step 4 comes while step 5 is armed
+    conductor.refusals = {}
+    conductor._offenders = set()
     return conductor
 
 
@@ -63,5 +66,16 @@ def test_after_a_lost_notice_the_conductor_waits_again_only_once_a_notice_arrive
     conductor._batch_notice_timeout_s = 3600.0  # were it to wait again, this test would never end
     assert conductor._await_notice("r", 5) == ()
     notice = BatchDecided(run_id="r", mec_id="m", step=6, directives=(_directive("r"),))
+    conductor._controls = _StepControls(run_id="r", step=7)
     conductor._on_notice(notice, "k")
     assert conductor._await_notice("r", 6) == notice.directives
+
+
+def test_notices_of_other_runs_or_far_steps_are_dropped_and_counted_not_kept() -> None:
+    conductor = _bare_conductor(0.2)
+    for step in range(6, 1006):  # a flood of notices of steps no tick has reached
+        conductor._on_notice(BatchDecided(run_id="r", mec_id="rogue", step=step, directives=()), "k")
+    conductor._on_notice(BatchDecided(run_id="other", mec_id="rogue", step=4, directives=()), "k")
+    conductor._on_notice(BatchDecided(run_id="r", mec_id="rogue", step=1, directives=()), "k")  # 4 behind
+    assert conductor._notices == {}
+    assert conductor.refusals == {"notice_outside_window": 1002}

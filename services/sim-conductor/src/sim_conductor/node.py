@@ -49,6 +49,10 @@ def _directive_fields(control: Control | None) -> dict[str, object]:
     return {"directive_id": control.directive_id, "directive_complied": control.directive_complied}
 
 
+NOTICE_STEPS_BEHIND = 3  # how late a batch notice may come and still be kept
+MAX_OFFENDERS = 1024  # (reason, offender) pairs remembered for logging once
+
+
 class ConductorError(RuntimeError):
     """The experiment cannot go on (peers missing, stopped); the message says which and why."""
 
@@ -96,6 +100,8 @@ class Conductor:
         self._cond = threading.Condition()
         self._controls = _StepControls()
         self._alive_agents: set[str] = set()
+        self.refusals: dict[str, int] = {}  # inputs dropped, by reason (logged at each run's end)
+        self._offenders: set[tuple[str, str]] = set()
         self._tick_pub = bus.declare_lockstep_publisher(session, keys.tick())
         self._subscriber = bus.subscribe(session, keys.control_all(), Control, self._on_control)
         self._notice_sub = bus.subscribe(session, keys.arbiter_batch_decided(), BatchDecided, self._on_notice)
@@ -109,9 +115,18 @@ class Conductor:
 
     # --- Zenoh callbacks (zenoh threads): only record and notify -------------------------------
 
+    def _refuse(self, reason: str, offender: str, message: str) -> None:
+        """Count a dropped input (under the condition's lock); log it once per reason and offender."""
+        self.refusals[reason] = self.refusals.get(reason, 0) + 1
+        if (reason, offender) in self._offenders or len(self._offenders) >= MAX_OFFENDERS:
+            return
+        self._offenders.add((reason, offender))
+        log.warning("dropped %s from %s: %s (further ones are only counted)", reason, offender, message)
+
     def _on_control(self, control: Control, key: str) -> None:
         if last_chunk(key) != control.vehicle_id:
-            log.warning("control for %s arrived on %s; dropped", control.vehicle_id, key)
+            with self._cond:
+                self._refuse("control_vehicle_mismatch", key, f"control for {control.vehicle_id} arrived on {key}")
             return
         with self._cond:
             c = self._controls
@@ -121,6 +136,16 @@ class Conductor:
 
     def _on_notice(self, notice: BatchDecided, _key: str) -> None:
         with self._cond:
+            armed = self._controls
+            # The notice of the batch of step k comes while step k + 1 is armed (k + 2.. if it is late); any other
+            # is no notice this run will use, and keeping it would let a flood of them grow `_notices`.
+            if notice.run_id != armed.run_id or not armed.step - NOTICE_STEPS_BEHIND <= notice.step <= armed.step:
+                self._refuse(
+                    "notice_outside_window", notice.mec_id,
+                    f"batch notice of {notice.run_id} step {notice.step} while step {armed.step} of {armed.run_id} "
+                    "is armed",
+                )
+                return
             self._notices[(notice.run_id, notice.step)] = notice
             self._notices_lost = False
             self._cond.notify_all()
@@ -324,6 +349,8 @@ class Conductor:
             "dir": str(run_dir),
         }
         write_json(run_dir / "metrics.json", entry)
+        if self.refusals:
+            log.warning("inputs dropped so far, by reason: %s", self.refusals)
         result = RunResult.model_validate({k: v for k, v in entry.items() if k in RunResult.model_fields})
         self._backfill.put(run_id, self._keys.run_result(run_id), encode(result), bus.ENCODING)
         return entry
