@@ -38,6 +38,14 @@ def start_mindcavs(*args: str) -> subprocess.Popen[str]:
     return subprocess.Popen([MINDCAVS, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
 
 
+def wait_for_log(path: Path, text: str, timeout_s: float = 120) -> None:
+    """Until the log file `path` (a service's, under the launcher's logs/) contains `text`."""
+    deadline = time.monotonic() + timeout_s
+    while not path.exists() or text not in path.read_text(errors="replace"):
+        assert time.monotonic() < deadline, f"no {text!r} in {path}"
+        time.sleep(0.01)
+
+
 def read_until(proc: subprocess.Popen[str], marker: str, timeout_s: float = 90) -> str:
     """Everything `proc` printed up to and including the line with `marker`."""
     seen = ""

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from ._helpers import alive, parse_pids, read_until, run_mindcavs, start_mindcavs
+from ._helpers import alive, parse_pids, read_until, run_mindcavs, start_mindcavs, wait_for_log
 
 
 def read_results(out: Path) -> dict:
@@ -112,13 +112,6 @@ def _wait_for_frames(path: Path, frames: int, timeout_s: float = 60) -> None:
         time.sleep(0.01)
 
 
-def _wait_for_log(path: Path, text: str, timeout_s: float = 120) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not path.exists() or text not in path.read_text(errors="replace"):
-        assert time.monotonic() < deadline, f"no {text!r} in {path}"
-        time.sleep(0.01)
-
-
 def test_ctrl_c_tears_everything_down(tmp_path):
     proc = _start_launcher(tmp_path / "int", "--scenario", "S3", "--mode", "mind")
     seen = read_until(proc, "All services alive")
@@ -138,7 +131,7 @@ def test_killed_arbiter_is_restarted_and_the_run_finishes(tmp_path):
     pids = parse_pids(seen)
     # mid-run for sure, however loaded the machine: the second run has started and requests are pending (the
     # telemetry file of a run is written when it ends, so waiting for it could land the kill after the last run)
-    _wait_for_log(out / "logs" / "mec-arbiter.log", "run S3-mind-s1 started")
+    wait_for_log(out / "logs" / "mec-arbiter.log", "run S3-mind-s1 started")
     os.kill(pids["mec-arbiter"], signal.SIGKILL)
     rest, _ = proc.communicate(timeout=180)
     assert proc.returncode == 0, seen + rest

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import time
 from pathlib import Path
 
 import pytest
@@ -43,13 +42,6 @@ def test_a_bad_fault_is_refused_with_a_message(tmp_path):
     assert proc.returncode == 2 and "--fault" in proc.stdout, proc.stdout
 
 
-def _wait_for_line(path: Path, text: str, timeout_s: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not path.exists() or text not in path.read_text(errors="replace"):
-        assert time.monotonic() < deadline, f"no {text!r} in {path}"
-        time.sleep(0.01)
-
-
 def test_sigkill_of_the_arbiter_mid_s4_holds_the_clock_and_keeps_the_clean_outcome(tmp_path):
     """Old code: the conductor kept stepping during the restart, so the outcome depended on its duration."""
     clean = _run(tmp_path / "clean", "--scenario", "S4", "--mode", "mind", "--seed", "7")
@@ -58,7 +50,7 @@ def test_sigkill_of_the_arbiter_mid_s4_holds_the_clock_and_keeps_the_clean_outco
                                       "--rerun", "off")
     seen = e2e_helpers.read_until(proc, "sim-conductor pid=")
     pids = e2e_helpers.parse_pids(seen)
-    _wait_for_line(out / "logs" / "mec-arbiter.log", "step 52: decided")  # mid-run: S4 decides until ~step 150
+    e2e_helpers.wait_for_log(out / "logs" / "mec-arbiter.log", "step 52: decided")  # mid-run: S4 decides to ~150
     os.kill(pids["mec-arbiter"], signal.SIGKILL)
     rest, _ = proc.communicate(timeout=300)
     assert proc.returncode == 0, seen + rest
