@@ -12,7 +12,7 @@ from mindcavs_proto import IntentRequest, RunInfo
 MALFORMED = "malformed"  # not a valid IntentRequest (strict types), too large
 VEHICLE_MISMATCH = "vehicle_mismatch"  # body names another vehicle than the key it was sent on
 STEP_OUTSIDE_WINDOW = "step_outside_window"  # `step` is not the step the current tick window expects
-UNKNOWN_VEHICLE = "unknown_vehicle"  # the run's scenario has no such vehicle
+UNKNOWN_VEHICLE = "unknown_vehicle"  # the run's scenario has no such connected vehicle
 EMERGENCY_NOT_PERMITTED = "emergency_not_permitted"  # emergency class claimed by a vehicle not permitted it
 DUPLICATE = "duplicate"  # a request id already held
 UNKNOWN_RUN = "unknown_run"  # a run that is over or never started
@@ -60,14 +60,14 @@ class Refusal:
 
 @dataclass(frozen=True)
 class RunAdmission:
-    """What a run admits: its scenario's vehicles, and emergency class only where `permission` grants it."""
+    """What a run admits: its scenario's connected vehicles, emergency class only where `permission` grants it."""
 
     vehicle_ids: frozenset[str]
     permission: EmergencyPermission
 
     @classmethod
     def of(cls, run: RunInfo, permission: EmergencyPermission | None = None) -> RunAdmission:
-        ids = frozenset(v.vehicle_id for v in run.scenario.vehicles)
+        ids = frozenset(run.scenario.connected_vehicle_ids)  # background traffic has no agent to ask
         return cls(ids, permission if permission is not None else ScenarioEmergencyPermission.of(run))
 
     def refusal(self, request: IntentRequest) -> Refusal | None:
