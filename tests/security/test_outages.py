@@ -35,6 +35,7 @@ def test_the_same_seed_and_the_same_declared_outage_give_byte_identical_telemetr
     assert a == (Path(second["dir"]) / "telemetry.jsonl").read_bytes()
     assert "fallback" in _statuses(first)  # the outage happened, in sim time
     assert first["completed"] and first["gap_violations"] == 0, first
+    assert json.loads((Path(first["dir"]) / "manifest.json").read_text())["fault"] == fault  # the run says so
 
 
 def test_a_bad_fault_is_refused_with_a_message(tmp_path):

@@ -127,6 +127,10 @@ class RunManifest(WireModel):
     package_versions: dict[str, str]
     config_hash: str
     scenario_spec: ScenarioSpec
+    fault: str = Field(
+        default="", exclude_if=lambda value: not value,
+        description="The declared fault plan in sim time (CONDUCTOR_FAULT), e.g. arbiter-down@20s:3s; omitted: none",
+    )
 
 
 class RunResult(WireModel):

@@ -10,7 +10,7 @@ from sim_conductor.settings import ConductorSettings
 
 def test_an_outage_covers_its_sim_seconds_on_the_step_grid():
     plan = parse_faults("arbiter-down@20s:3s")
-    assert plan.outages == (Outage(20.0, 3.0),)
+    assert plan.outages == (Outage(20.0, 3.0),) and plan.text == "arbiter-down@20s:3s"
     assert [s for s in range(400) if plan.arbiter_down(s, 0.1)] == list(range(200, 230))
 
 

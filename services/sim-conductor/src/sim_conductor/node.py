@@ -261,7 +261,7 @@ class Conductor:
 
     def run_once(self, scenario: ScenarioSpec, mode: str, seed: int, out_dir: Path) -> dict[str, Any]:
         """One lockstep run; returns its results.json entry."""
-        manifest = build_manifest(scenario, mode, seed)
+        manifest = build_manifest(scenario, mode, seed, self._faults.text)
         run_id = manifest.run_id
         run_dir = out_dir / run_id
         run_dir.mkdir(parents=True, exist_ok=True)

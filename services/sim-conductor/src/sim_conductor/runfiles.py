@@ -42,7 +42,7 @@ def config_hash(scenario: ScenarioSpec, mode: str) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()
 
 
-def build_manifest(scenario: ScenarioSpec, mode: str, seed: int) -> RunManifest:
+def build_manifest(scenario: ScenarioSpec, mode: str, seed: int, fault: str = "") -> RunManifest:
     return RunManifest(
         run_id=run_id(scenario.name, mode, seed),
         scenario=scenario.name,
@@ -52,6 +52,7 @@ def build_manifest(scenario: ScenarioSpec, mode: str, seed: int) -> RunManifest:
         package_versions=package_versions(),
         config_hash=config_hash(scenario, mode),
         scenario_spec=scenario,
+        fault=fault,
     )
 
 

@@ -30,6 +30,7 @@ class FaultPlan:
     """Every declared outage of a run; the same plan and seed give the same run, byte for byte."""
 
     outages: tuple[Outage, ...] = ()
+    text: str = ""  # as it was given (what the run's manifest records)
 
     def arbiter_down(self, step: int, dt_s: float) -> bool:
         return any(step in o.steps(dt_s) for o in self.outages)
@@ -54,4 +55,4 @@ def parse_faults(text: str) -> FaultPlan:
         if length <= 0:
             raise FaultSpecError(f"entry {position} {entry!r} lasts no time")
         outages.append(Outage(float(match["start"]), length))
-    return FaultPlan(tuple(outages))
+    return FaultPlan(tuple(outages), text.strip() if outages else "")
