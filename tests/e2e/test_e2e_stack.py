@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from ._helpers import alive, parse_pids, read_until, run_mindcavs, start_mindcavs
+from ._helpers import alive, parse_pids, read_until, run_mindcavs, start_mindcavs, wait_for_log
 
 
 def read_results(out: Path) -> dict:
@@ -129,7 +129,9 @@ def test_killed_arbiter_is_restarted_and_the_run_finishes(tmp_path):
     proc = _start_launcher(out, "--scenario", "S3", "--mode", "mind", "--runs", "3", "--rerun", "off")
     seen = read_until(proc, "sim-conductor pid=")
     pids = parse_pids(seen)
-    _wait_for_frames(out / "S3-mind-s0" / "telemetry.jsonl", 20)  # the first run is under way
+    # mid-run for sure, however loaded the machine: the second run has started and requests are pending (the
+    # telemetry file of a run is written when it ends, so waiting for it could land the kill after the last run)
+    wait_for_log(out / "logs" / "mec-arbiter.log", "run S3-mind-s1 started")
     os.kill(pids["mec-arbiter"], signal.SIGKILL)
     rest, _ = proc.communicate(timeout=180)
     assert proc.returncode == 0, seen + rest

@@ -28,6 +28,7 @@ from mindcavs_proto import (
 )
 
 from .backfill import WAIT_FOR_AUDIT_S, AuditBackfill
+from .domain.faults import FaultPlan
 from .domain.goals import all_goals_satisfied
 from .domain.metrics import compute_metrics
 from .domain.world import World
@@ -46,6 +47,10 @@ def _directive_fields(control: Control | None) -> dict[str, object]:
     if control is None:
         return {}
     return {"directive_id": control.directive_id, "directive_complied": control.directive_complied}
+
+
+NOTICE_STEPS_BEHIND = 3  # how late a batch notice may come and still be kept
+MAX_OFFENDERS = 1024  # (reason, offender) pairs remembered for logging once
 
 
 class ConductorError(RuntimeError):
@@ -74,8 +79,15 @@ class Conductor:
         status_timeout_s: float,
         stop: threading.Event | None = None,
         batch_notice_timeout_s: float = 5.0,
+        hold_on_arbiter_loss: bool = True,
+        arbiter_hold_timeout_s: float = 120.0,
+        faults: FaultPlan | None = None,
     ) -> None:
+        self._faults = faults or FaultPlan()
         self._session = session
+        self._hold_on_arbiter_loss = hold_on_arbiter_loss
+        self._arbiter_hold_timeout_s = arbiter_hold_timeout_s
+        self._arbiter_tokens: set[str] = set()  # mec-arbiter liveliness tokens present now
         self._batch_notice_timeout_s = batch_notice_timeout_s
         self._notices: dict[tuple[str, int], BatchDecided] = {}  # by (run id, request step), until used
         # set when a notice did not come (the arbiter is down): no more waiting until a notice arrives again
@@ -88,19 +100,33 @@ class Conductor:
         self._cond = threading.Condition()
         self._controls = _StepControls()
         self._alive_agents: set[str] = set()
+        self.refusals: dict[str, int] = {}  # inputs dropped, by reason (logged at each run's end)
+        self._offenders: set[tuple[str, str]] = set()
         self._tick_pub = bus.declare_lockstep_publisher(session, keys.tick())
         self._subscriber = bus.subscribe(session, keys.control_all(), Control, self._on_control)
         self._notice_sub = bus.subscribe(session, keys.arbiter_batch_decided(), BatchDecided, self._on_notice)
         self._liveliness_sub = session.liveliness().declare_subscriber(
             keys.alive_all("vehicle-agent"), self._on_agent_liveliness, history=True
         )
+        self._arbiter_sub = session.liveliness().declare_subscriber(
+            keys.alive_all("mec-arbiter"), self._on_arbiter_liveliness, history=True
+        )
         self._backfill = AuditBackfill(session, keys)
 
     # --- Zenoh callbacks (zenoh threads): only record and notify -------------------------------
 
+    def _refuse(self, reason: str, offender: str, message: str) -> None:
+        """Count a dropped input (under the condition's lock); log it once per reason and offender."""
+        self.refusals[reason] = self.refusals.get(reason, 0) + 1
+        if (reason, offender) in self._offenders or len(self._offenders) >= MAX_OFFENDERS:
+            return
+        self._offenders.add((reason, offender))
+        log.warning("dropped %s from %s: %s (further ones are only counted)", reason, offender, message)
+
     def _on_control(self, control: Control, key: str) -> None:
         if last_chunk(key) != control.vehicle_id:
-            log.warning("control for %s arrived on %s; dropped", control.vehicle_id, key)
+            with self._cond:
+                self._refuse("control_vehicle_mismatch", key, f"control for {control.vehicle_id} arrived on {key}")
             return
         with self._cond:
             c = self._controls
@@ -110,6 +136,16 @@ class Conductor:
 
     def _on_notice(self, notice: BatchDecided, _key: str) -> None:
         with self._cond:
+            armed = self._controls
+            # The notice of the batch of step k comes while step k + 1 is armed (k + 2.. if it is late); any other
+            # is no notice this run will use, and keeping it would let a flood of them grow `_notices`.
+            if notice.run_id != armed.run_id or not armed.step - NOTICE_STEPS_BEHIND <= notice.step <= armed.step:
+                self._refuse(
+                    "notice_outside_window", notice.mec_id,
+                    f"batch notice of {notice.run_id} step {notice.step} while step {armed.step} of {armed.run_id} "
+                    "is armed",
+                )
+                return
             self._notices[(notice.run_id, notice.step)] = notice
             self._notices_lost = False
             self._cond.notify_all()
@@ -148,6 +184,35 @@ class Conductor:
                 self._alive_agents.discard(vehicle_id)
                 log.error("vehicle-agent %s is gone", vehicle_id)
             self._cond.notify_all()
+
+    def _on_arbiter_liveliness(self, sample: zenoh.Sample) -> None:
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._arbiter_tokens.add(str(sample.key_expr))
+            else:
+                self._arbiter_tokens.discard(str(sample.key_expr))
+            self._cond.notify_all()
+
+    def _hold_for_arbiter(self, step: int) -> bool:
+        """Publish no tick while no arbiter is alive (a restart): sim time stands still, so the run cannot depend
+        on how long the restart takes. Bounded by the hold timeout; False if the run must go on without it."""
+        deadline = time.monotonic() + self._arbiter_hold_timeout_s
+        with self._cond:
+            if self._arbiter_tokens:
+                return True
+            log.warning("mec-arbiter liveliness lost before step %d: holding the clock until it is back", step)
+            held_from = time.monotonic()
+            while not self._arbiter_tokens:
+                remaining = deadline - time.monotonic()
+                if self._stop.is_set():
+                    raise ConductorError("stopped by signal")
+                if remaining <= 0:
+                    log.error("mec-arbiter not back within %.0f s: step %d and the rest of the run go on without it",
+                              self._arbiter_hold_timeout_s, step)
+                    return False
+                self._cond.wait(min(remaining, 0.5))
+        log.warning("mec-arbiter is back after %.1f s (wall): step %d resumes", time.monotonic() - held_from, step)
+        return True
 
     # --- experiment -------------------------------------------------------------------------
 
@@ -196,7 +261,7 @@ class Conductor:
 
     def run_once(self, scenario: ScenarioSpec, mode: str, seed: int, out_dir: Path) -> dict[str, Any]:
         """One lockstep run; returns its results.json entry."""
-        manifest = build_manifest(scenario, mode, seed)
+        manifest = build_manifest(scenario, mode, seed, self._faults.text)
         run_id = manifest.run_id
         run_dir = out_dir / run_id
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -215,10 +280,13 @@ class Conductor:
         telemetry_key = self._keys.telemetry(run_id)
         max_steps = int(round(scenario.timeout_s / scenario.dt_s))
         wall_start = time.perf_counter()
+        hold = self._hold_on_arbiter_loss and mode in ("mind", "fcfs")
         while True:
             if self._stop.is_set():
                 raise ConductorError("stopped by signal")
             step, sim_time_s = world.step, world.sim_time_s
+            if hold:
+                hold = self._hold_for_arbiter(step)
             frame = world.frame()
             final = all_goals_satisfied(scenario, frame) or step >= max_steps
             bsms = world.bsms()
@@ -226,13 +294,16 @@ class Conductor:
             if notice_for is not None:
                 directives = self._await_notice(run_id, notice_for)
                 notice_for = None
-            if mode == "mind" and requests_closed:
+            # a declared outage: the arbiter drops the batch this tick closes, so it announces none
+            unreachable = mode in ("mind", "fcfs") and self._faults.arbiter_down(step, scenario.dt_s)
+            if mode == "mind" and requests_closed and not unreachable:
                 notice_for = step - 1
             with self._cond:  # arm the control collector before the tick can be answered
                 self._controls = _StepControls(run_id=run_id, step=step)
             tick = Tick(
                 run_id=run_id, step=step, sim_time_s=sim_time_s, bsms=bsms, requests_closed=requests_closed,
                 run=info if step == 0 else None, final=final, directives=directives,
+                arbiter_unreachable=unreachable,
             )
             for bsm in bsms:
                 bus.publish(self._session, self._keys.bsm(bsm.vehicle_id), bsm)
@@ -278,6 +349,8 @@ class Conductor:
             "dir": str(run_dir),
         }
         write_json(run_dir / "metrics.json", entry)
+        if self.refusals:
+            log.warning("inputs dropped so far, by reason: %s", self.refusals)
         result = RunResult.model_validate({k: v for k, v in entry.items() if k in RunResult.model_fields})
         self._backfill.put(run_id, self._keys.run_result(run_id), encode(result), bus.ENCODING)
         return entry
@@ -347,4 +420,5 @@ class Conductor:
         self._subscriber.undeclare()
         self._notice_sub.undeclare()
         self._liveliness_sub.undeclare()
+        self._arbiter_sub.undeclare()
         self._tick_pub.undeclare()
