@@ -4,15 +4,20 @@ from .audit import (
     GENESIS_HASH,
     ActivePlan,
     AuditAck,
+    AuditCheckpoint,
     AuditRecord,
     CanonicalFragments,
     DirectiveCause,
     ReplayContext,
     SeqRange,
+    SignedAuditAck,
+    SignedAuditRecord,
+    SignedCheckpoint,
     canonical_bytes,
     compute_hash,
     seal,
     seal_encoded,
+    signed_record_bytes,
 )
 from .base import SCHEMA_VERSION, WireModel
 from .codec import DecodeError, decode, encode

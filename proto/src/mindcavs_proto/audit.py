@@ -11,6 +11,7 @@ from .base import SCHEMA_VERSION, WireModel
 from .intent import DecisionKind, Intent, Plan, ValidatorVerdict
 from .kinematics import BSM, Observation
 from .scenario import RoadSpec
+from .security import Envelope
 
 GENESIS_HASH = "0" * 64
 
@@ -235,3 +236,43 @@ class AuditAck(WireModel):
     conflicts: tuple[int, ...] = ()
     records: int = Field(ge=0, description="Records of this MEC stored")
     wall_time_unix_s: float
+
+
+class AuditCheckpoint(WireModel):
+    """A MEC's statement of its chain's head (seq, hash, count), signed: a later truncation or rewrite of the
+    stored chain cannot reach it again without the MEC's key (signed tree heads, as in RFC 6962)."""
+
+    schema_version: int = SCHEMA_VERSION
+    mec_id: str
+    seq: int = Field(ge=0, description="Sequence number of the chain's head")
+    head_hash: str
+    count: int = Field(ge=1, description="Records this MEC has sealed through `seq` (seq + 1: the chain is gap-free)")
+    run_id: str | None = None
+    final: bool = Field(default=False, description="Published at the end of a run (or at shutdown)")
+    wall_time_unix_s: float
+
+
+class SignedAuditRecord(WireModel):
+    """What a MEC publishes on `audit/<mec_id>`: the record and its envelope (signed over the record's hash)."""
+
+    envelope: Envelope
+    record: AuditRecord
+
+
+class SignedAuditAck(WireModel):
+    """What cloud-audit publishes on `audit-ack/<mec_id>` (signed over the ack's canonical JSON)."""
+
+    envelope: Envelope
+    ack: AuditAck
+
+
+class SignedCheckpoint(WireModel):
+    """What a MEC publishes on `audit-checkpoint/<mec_id>` (signed over the checkpoint's canonical JSON)."""
+
+    envelope: Envelope
+    checkpoint: AuditCheckpoint
+
+
+def signed_record_bytes(envelope: Envelope, body: bytes) -> bytes:
+    """A SignedAuditRecord's JSON from a record already encoded (the arbiter's stored form), without re-encoding."""
+    return b'{"envelope":' + envelope.model_dump_json().encode("utf-8") + b',"record":' + body + b"}"

@@ -91,6 +91,13 @@ class Keys:
         """Where the cloud publishes (and answers queries for) what it stored of one MEC's chain."""
         return f"{self.prefix}/audit-ack/{_chunk(mec_id, 'MEC id')}"
 
+    def audit_checkpoint(self, mec_id: str) -> str:
+        """Where a MEC publishes the signed head of its chain (SignedCheckpoint)."""
+        return f"{self.prefix}/audit-checkpoint/{_chunk(mec_id, 'MEC id')}"
+
+    def audit_checkpoint_all(self) -> str:
+        return f"{self.prefix}/audit-checkpoint/*"
+
     def audit_ack_all(self) -> str:
         return f"{self.prefix}/audit-ack/*"
 

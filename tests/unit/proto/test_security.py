@@ -1,0 +1,246 @@
+"""The security core: certificates chained to a root, envelopes, and the Verifier's checks in 1609.2 order."""
+
+from __future__ import annotations
+
+import pytest
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from mindcavs_proto.security import (
+    PERMISSION_EMERGENCY,
+    REPLAY_WINDOW,
+    Reason,
+    Role,
+    SecurityError,
+    Signer,
+    TrustRoot,
+    Verifier,
+    load_private_key,
+    message_digest,
+    save_private_key,
+)
+from mindcavs_proto import AuditAck
+
+NOW = 1_800_000_000.0
+DIGEST = b"\x01" * 32
+
+
+class Clock:
+    def __init__(self, t: float = NOW) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture
+def clock() -> Clock:
+    return Clock()
+
+
+@pytest.fixture
+def root() -> TrustRoot:
+    return TrustRoot.generate(lifetime_s=86_400, now_unix_s=NOW - 10)
+
+
+def member(root: TrustRoot, subject: str, role: Role, clock: Clock, **kw) -> Signer:
+    key = Ed25519PrivateKey.generate()
+    cert = root.issue(subject, role, key.public_key(), lifetime_s=3600, now_unix_s=NOW - 10, **kw)
+    return Signer(key, cert, clock=clock)
+
+
+def verifier(root: TrustRoot, clock: Clock, *signers: Signer) -> Verifier:
+    return Verifier(root.certificate, [s.certificate for s in signers], clock=clock)
+
+
+def test_a_mec_signed_record_verifies_and_counts_as_accepted(root, clock):
+    mec = member(root, "mec-1", Role.MEC, clock)
+    v = verifier(root, clock, mec)
+    verdict = v.verify("audit-record", DIGEST, mec.sign("audit-record", DIGEST), subject="mec-1")
+    assert verdict.ok and verdict.certificate.subject == "mec-1"
+    assert v.snapshot() == {"accepted": 1}
+
+
+def test_unknown_signer_and_a_certificate_of_another_root_are_refused(root, clock):
+    mec = member(root, "mec-1", Role.MEC, clock)
+    other_root = TrustRoot.generate(lifetime_s=86_400, now_unix_s=NOW - 10)
+    rogue = member(other_root, "mec-1", Role.MEC, clock)
+    v = verifier(root, clock, mec)
+    assert v.verify("audit-record", DIGEST, rogue.sign("audit-record", DIGEST), "mec-1").reason is Reason.UNKNOWN_SIGNER
+    v.add(rogue.certificate)  # learning it does not make it trusted: the root did not sign it
+    assert v.verify("audit-record", DIGEST, rogue.sign("audit-record", DIGEST), "mec-1").reason is Reason.BAD_CERTIFICATE
+
+
+def test_a_certificate_edited_after_issue_no_longer_chains(root, clock):
+    vehicle = member(root, "V1", Role.VEHICLE, clock)
+    promoted = vehicle.certificate.model_copy(update={"role": Role.MEC})
+    forger = Signer(vehicle.private_key, promoted, clock=clock)
+    v = verifier(root, clock)
+    v.add(promoted)
+    assert v.verify("decision", DIGEST, forger.sign("decision", DIGEST)).reason is Reason.BAD_CERTIFICATE
+
+
+@pytest.mark.parametrize(
+    ("role", "subject", "kind", "claimed", "reason"),
+    [
+        (Role.VEHICLE, "V1", "decision", None, Reason.NOT_PERMITTED),
+        (Role.VEHICLE, "V1", "audit-record", "mec-1", Reason.NOT_PERMITTED),
+        (Role.VEHICLE, "V1", "tick", None, Reason.NOT_PERMITTED),
+        (Role.VEHICLE, "V1", "audit-ack", None, Reason.NOT_PERMITTED),
+        (Role.VEHICLE, "V1", "control", "V2", Reason.WRONG_SUBJECT),
+        (Role.MEC, "mec-1", "audit-record", "mec-2", Reason.WRONG_SUBJECT),
+        (Role.MEC, "mec-1", "tick", None, Reason.NOT_PERMITTED),
+        (Role.CONDUCTOR, "sim-conductor", "decision", None, Reason.NOT_PERMITTED),
+        (Role.RERUN_BRIDGE, "rerun-bridge", "audit-ack", None, Reason.NOT_PERMITTED),
+        (Role.MEC, "mec-1", "no-such-kind", None, Reason.NOT_PERMITTED),
+    ],
+)
+def test_a_role_may_say_only_its_own_kinds_for_its_own_id(root, clock, role, subject, kind, claimed, reason):
+    signer = member(root, subject, role, clock)
+    v = verifier(root, clock, signer)
+    assert v.verify(kind, DIGEST, signer.sign(kind, DIGEST), claimed).reason is reason
+    assert v.snapshot()[reason.value] == 1
+
+
+@pytest.mark.parametrize(
+    ("role", "subject", "kind", "claimed"),
+    [
+        (Role.VEHICLE, "V1", "control", "V1"),
+        (Role.VEHICLE, "V1", "intent", "V1"),
+        (Role.CONDUCTOR, "sim-conductor", "tick", None),
+        (Role.CLOUD_AUDIT, "cloud-audit", "audit-ack", None),
+        (Role.MEC, "mec-1", "decision", None),
+        (Role.MEC, "mec-1", "audit-checkpoint", "mec-1"),
+    ],
+)
+def test_each_role_may_say_what_it_owns(root, clock, role, subject, kind, claimed):
+    signer = member(root, subject, role, clock)
+    assert verifier(root, clock, signer).verify(kind, DIGEST, signer.sign(kind, DIGEST), claimed).ok
+
+
+def test_stale_and_future_messages_are_refused_but_audit_records_are_not_timed(root, clock):
+    cloud = member(root, "cloud-audit", Role.CLOUD_AUDIT, clock)
+    mec = member(root, "mec-1", Role.MEC, clock)
+    v = verifier(root, clock, cloud, mec)
+    old_ack, old_record = cloud.sign("audit-ack", DIGEST), mec.sign("audit-record", DIGEST)
+    clock.t += 120  # two minutes later, the spool resends the record; the old ack is stale
+    assert v.verify("audit-ack", DIGEST, old_ack).reason is Reason.STALE
+    assert v.verify("audit-record", DIGEST, old_record, "mec-1").ok
+    assert v.verify("audit-ack", DIGEST, cloud.sign("audit-ack", DIGEST)).ok  # a new one is fresh
+    conductor = member(root, "sim-conductor", Role.CONDUCTOR, clock)
+    v.add(conductor.certificate)
+    ahead = Clock(clock.t + 1.0)
+    early = Signer(conductor.private_key, conductor.certificate, clock=ahead).sign("tick", DIGEST)
+    assert v.verify("tick", DIGEST, early).reason is Reason.FUTURE
+
+
+def test_a_replayed_message_is_refused_and_out_of_order_inside_the_window_is_not(root, clock):
+    conductor = member(root, "sim-conductor", Role.CONDUCTOR, clock)
+    v = verifier(root, clock, conductor)
+    first, second = conductor.sign("tick", DIGEST), conductor.sign("tick", DIGEST)
+    assert v.verify("tick", DIGEST, second).ok
+    assert v.verify("tick", DIGEST, first).ok  # delivered late but inside the window
+    assert v.verify("tick", DIGEST, first).reason is Reason.REPLAY
+    assert v.verify("tick", DIGEST, second).reason is Reason.REPLAY
+
+
+def test_a_sequence_that_fell_out_of_the_window_is_a_replay(root, clock):
+    conductor = member(root, "sim-conductor", Role.CONDUCTOR, clock)
+    v = verifier(root, clock, conductor)
+    old = conductor.sign("tick", DIGEST)
+    conductor._seq += REPLAY_WINDOW + 1
+    assert v.verify("tick", DIGEST, conductor.sign("tick", DIGEST)).ok
+    assert v.verify("tick", DIGEST, old).reason is Reason.REPLAY
+
+
+def test_a_bad_signature_does_not_advance_the_replay_window(root, clock):
+    conductor = member(root, "sim-conductor", Role.CONDUCTOR, clock)
+    v = verifier(root, clock, conductor)
+    envelope = conductor.sign("tick", DIGEST)
+    assert v.verify("tick", b"\x02" * 32, envelope).reason is Reason.BAD_SIGNATURE  # another message's digest
+    assert v.verify("tick", DIGEST, envelope).ok
+
+
+def test_a_signature_for_one_kind_does_not_verify_as_another(root, clock):
+    mec = member(root, "mec-1", Role.MEC, clock)
+    v = verifier(root, clock, mec)
+    envelope = mec.sign("decision", DIGEST)
+    assert v.verify("audit-record", DIGEST, envelope, "mec-1").reason is Reason.BAD_SIGNATURE
+
+
+def test_an_expired_certificate_is_refused(root, clock):
+    mec = member(root, "mec-1", Role.MEC, clock)
+    v = verifier(root, clock, mec)
+    clock.t += 7200  # the certificate lived an hour
+    assert v.verify("decision", DIGEST, mec.sign("decision", DIGEST)).reason is Reason.EXPIRED_CERTIFICATE
+
+
+def test_unsigned_is_a_reason_too(root, clock):
+    v = verifier(root, clock)
+    assert v.verify("tick", DIGEST, None).reason is Reason.UNSIGNED
+
+
+def test_failures_are_logged_once_per_signer_and_reason_but_all_counted(root, clock, caplog):
+    vehicle = member(root, "V1", Role.VEHICLE, clock)
+    v = verifier(root, clock, vehicle)
+    for _ in range(5):
+        v.verify("tick", DIGEST, vehicle.sign("tick", DIGEST))
+    assert v.snapshot()["not_permitted"] == 5
+    assert sum("refused tick signed by 'V1'" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_permissions_travel_in_the_certificate(root, clock):
+    ambulance = member(root, "V9", Role.VEHICLE, clock, permissions=[PERMISSION_EMERGENCY])
+    car = member(root, "V1", Role.VEHICLE, clock)
+    assert PERMISSION_EMERGENCY in ambulance.certificate.permissions
+    assert PERMISSION_EMERGENCY not in car.certificate.permissions
+
+
+def test_a_signer_refuses_a_key_that_is_not_its_certificates(root, clock):
+    mec = member(root, "mec-1", Role.MEC, clock)
+    with pytest.raises(SecurityError):
+        Signer(Ed25519PrivateKey.generate(), mec.certificate)
+
+
+def test_the_message_digest_is_that_of_its_canonical_json():
+    ack = AuditAck(mec_id="mec-1", stored_through_seq=4, highest_seq=4, records=5, wall_time_unix_s=NOW + 0.1)
+    same = AuditAck.model_validate_json(ack.model_dump_json())
+    assert message_digest(ack) == message_digest(same)
+    assert message_digest(ack) != message_digest(ack.model_copy(update={"stored_through_seq": 3}))
+
+
+def test_a_private_key_file_is_owner_only_and_reads_back(tmp_path):
+    key = Ed25519PrivateKey.generate()
+    path = tmp_path / "k" / "mec-1.key.pem"
+    save_private_key(path, key)
+    assert path.stat().st_mode & 0o777 == 0o600
+    assert load_private_key(path).public_key().public_bytes_raw() == key.public_key().public_bytes_raw()
+    (tmp_path / "bad.pem").write_text("nope")
+    with pytest.raises(SecurityError, match="bad.pem"):
+        load_private_key(tmp_path / "bad.pem")
+
+
+def test_evidence_signed_while_the_certificate_was_valid_stays_valid_after_it_expired(root, clock):
+    mec = member(root, "mec-1", Role.MEC, clock)
+    v = verifier(root, clock, mec)
+    record = mec.sign("audit-record", DIGEST)
+    clock.t += 7200
+    assert v.verify("audit-record", DIGEST, record, "mec-1").ok
+    assert v.verify("audit-record", DIGEST, mec.sign("audit-record", DIGEST), "mec-1").reason is (
+        Reason.EXPIRED_CERTIFICATE
+    )
+
+
+def test_a_deployment_gives_every_participant_a_working_identity(tmp_path):
+    from mindcavs_proto.security import Participant, identity_files, issue_deployment, load_identity
+
+    bundle = issue_deployment(tmp_path, [Participant("V1", Role.VEHICLE), Participant("mec-1", Role.MEC)])
+    assert {c.subject for c in bundle.certificates} == {"V1", "mec-1"}
+    files = identity_files(tmp_path, "mec-1")
+    me = load_identity(str(files.key_file), str(files.cert_file), str(files.trust_bundle))
+    envelope = me.signer.sign("decision", DIGEST)
+    assert me.verifier.verify("decision", DIGEST, envelope).ok
+    with pytest.raises(SecurityError, match="go together"):
+        load_identity(str(files.key_file), "", "")
+    other = tmp_path / "other"
+    issue_deployment(other, [Participant("mec-1", Role.MEC)])
+    with pytest.raises(SecurityError, match="not issued by the root"):
+        load_identity(str(files.key_file), str(files.cert_file), str(other / "trust.json"))
