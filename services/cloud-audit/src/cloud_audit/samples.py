@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass, field
+
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from mindcavs_proto import (
     GENESIS_HASH,
     ActivePlan,
+    AuditCheckpoint,
     AuditRecord,
     DecisionKind,
     Intent,
@@ -18,9 +23,12 @@ from mindcavs_proto import (
     TelemetryFrame,
     ValidatorVerdict,
     VehicleTelemetry,
+    SignedAuditRecord,
+    SignedCheckpoint,
     load_scenario,
     seal,
 )
+from mindcavs_proto.security import Role, Signer, TrustRoot, Verifier, message_digest, record_digest
 
 DT_S = 0.1  # [s] the conductor's step
 KINDS: tuple[DecisionKind, ...] = ("ACK", "PLAN", "NACK")
@@ -165,3 +173,47 @@ def sample_result(run_id: str, scenario: str = "S1", mode: str = "mind", seed: i
         decisions={"ACK": 2, "PLAN": 1, "NACK": 0},
         steps=124,
     )
+
+
+@dataclass(frozen=True)
+class SampleTrust:
+    """A root with a MEC's and cloud-audit's identities, in memory (tests, benchmarks)."""
+
+    root: TrustRoot
+    mec: Signer
+    cloud: Signer
+    others: list[Signer] = field(default_factory=list)
+
+    def verifier(self) -> Verifier:
+        """A verifier knowing every certificate issued so far (as a deployment's trust bundle would)."""
+        certs = [self.mec.certificate, self.cloud.certificate, *(s.certificate for s in self.others)]
+        return Verifier(self.root.certificate, certs)
+
+    def signer_for(self, subject: str, role: Role = Role.MEC) -> Signer:
+        """Another participant of the same deployment (a valid key of another role or id)."""
+        key = Ed25519PrivateKey.generate()
+        signer = Signer(key, self.root.issue(subject, role, key.public_key(), lifetime_s=86_400))
+        self.others.append(signer)
+        return signer
+
+
+def sample_trust(mec_id: str = "mec-1") -> SampleTrust:
+    root = TrustRoot.generate(lifetime_s=86_400)
+    mec_key, cloud_key = Ed25519PrivateKey.generate(), Ed25519PrivateKey.generate()
+    return SampleTrust(
+        root,
+        Signer(mec_key, root.issue(mec_id, Role.MEC, mec_key.public_key(), lifetime_s=86_400)),
+        Signer(cloud_key, root.issue("cloud-audit", Role.CLOUD_AUDIT, cloud_key.public_key(), lifetime_s=86_400)),
+    )
+
+
+def sign_records(records: list[AuditRecord], signer: Signer) -> list[SignedAuditRecord]:
+    """Each record in its envelope, signed over its hash (what the arbiter publishes)."""
+    return [SignedAuditRecord(envelope=signer.sign("audit-record", record_digest(r.hash)), record=r) for r in records]
+
+
+def sign_checkpoint(record: AuditRecord, signer: Signer, final: bool = False) -> SignedCheckpoint:
+    """The MEC's signed checkpoint of its chain at `record` (gap-free from seq 0)."""
+    cp = AuditCheckpoint(mec_id=record.mec_id, seq=record.seq, head_hash=record.hash, count=record.seq + 1,
+                         run_id=record.run_id, final=final, wall_time_unix_s=time.time())
+    return SignedCheckpoint(envelope=signer.sign("audit-checkpoint", message_digest(cp)), checkpoint=cp)

@@ -90,7 +90,60 @@ chain_issues = Table(
     Column("detected_unix_s", Float, nullable=False),
 )
 
-APPEND_ONLY_TABLES = ("audit_records", "runs", "run_results", "telemetry_frames", "chain_issues")
+# Revision 0002: the envelope of each signed record, the MECs' signed checkpoints, the certificates that signed
+# what is stored, and what was refused (kept for forensics, never in a chain).
+record_signatures = Table(
+    "record_signatures",
+    metadata,
+    Column("id", BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True),
+    Column("mec_id", Text, nullable=False),
+    Column("seq", BigInteger, nullable=False),
+    Column("envelope", Text, nullable=False),
+    Column("cert", Text, nullable=False),
+    Column("stored_unix_s", Float, nullable=False),
+)
+
+audit_checkpoints = Table(
+    "audit_checkpoints",
+    metadata,
+    Column("id", BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True),
+    Column("mec_id", Text, nullable=False),
+    Column("seq", BigInteger, nullable=False),
+    Column("head_hash", Text, nullable=False),
+    Column("count", BigInteger, nullable=False),
+    Column("body", Text, nullable=False),
+    Column("stored_unix_s", Float, nullable=False),
+)
+
+certificates = Table(
+    "certificates",
+    metadata,
+    Column("digest", Text, primary_key=True),
+    Column("subject", Text, nullable=False),
+    Column("role", Text, nullable=False),
+    Column("issuer", Text, nullable=False),
+    Column("body", Text, nullable=False),
+    Column("stored_unix_s", Float, nullable=False),
+)
+
+quarantine = Table(
+    "quarantine",
+    metadata,
+    Column("id", BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True),
+    Column("kind", Text, nullable=False),
+    Column("mec_id", Text, nullable=True),
+    Column("seq", BigInteger, nullable=True),
+    Column("signer", Text, nullable=True),
+    Column("reason", Text, nullable=False),
+    Column("detail", Text, nullable=False),
+    Column("body", Text, nullable=False),
+    Column("received_unix_s", Float, nullable=False),
+)
+
+APPEND_ONLY_TABLES = (
+    "audit_records", "runs", "run_results", "telemetry_frames", "chain_issues",
+    "record_signatures", "audit_checkpoints", "certificates", "quarantine",
+)
 _PG_PHYSICAL = {"audit_records": "audit_record_rows"}
 
 

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
-from mindcavs_proto import GENESIS_HASH, AuditRecord, RunManifest, RunResult, TelemetryFrame
+from mindcavs_proto import GENESIS_HASH, AuditRecord, RunManifest, RunResult, SignedCheckpoint, TelemetryFrame
+from mindcavs_proto.security import Certificate, Envelope
 from sqlalchemy import (
     Engine,
     and_,
@@ -41,9 +42,21 @@ from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from sqlalchemy.pool import StaticPool
 
 from . import migrate
+from .domain.checkpoints import CheckpointJudge, check_run
+from .domain.trust import Refused
 from .domain.verify import ChainReport, ChainRow, body_hash_ok, verify_chains
 from .models import RunDetail, RunSummary, empty_counts
-from .schema import audit_records, chain_issues, run_results, runs, telemetry_frames
+from .schema import (
+    audit_checkpoints,
+    audit_records,
+    certificates,
+    chain_issues,
+    quarantine,
+    record_signatures,
+    run_results,
+    runs,
+    telemetry_frames,
+)
 
 log = logging.getLogger(__name__)
 
@@ -125,9 +138,17 @@ class Batch:
     frames: list[TelemetryItem] = field(default_factory=list)
     # Canonical bodies already computed (by the writer's callers, off the writer thread), by record id.
     bodies: dict[str, str] = field(default_factory=dict)
+    # The verified envelope of each authentic record (stored beside it when the record is stored with that body).
+    signatures: dict[RecordKey, Envelope] = field(default_factory=dict)
+    quarantine: list[Refused] = field(default_factory=list)
+    checkpoints: list[SignedCheckpoint] = field(default_factory=list)
+    certificates: list[Certificate] = field(default_factory=list)
 
     def __len__(self) -> int:
-        return len(self.records) + len(self.manifests) + len(self.results) + len(self.frames)
+        return (
+            len(self.records) + len(self.manifests) + len(self.results) + len(self.frames)
+            + len(self.quarantine) + len(self.checkpoints)
+        )
 
     def items(self) -> list[object]:
         return [*self.manifests, *self.results, *self.frames, *self.records]
@@ -292,6 +313,7 @@ class AuditStore:
                 new_results = sum(self._insert_result(conn, r) for r in batch.results)
                 new_frames = self._insert_frames(conn, batch.frames)
                 records = self._append(conn, batch.records, batch.bodies) if batch.records else AppendResult()
+                self._insert_trust(conn, batch, records)
         except SQLAlchemyError as exc:
             raise self._fail(f"store a batch of {len(batch)} items", exc) from None
         return BatchResult(records=records, runs=new_runs, results=new_results, frames=new_frames)
@@ -311,6 +333,45 @@ class AuditStore:
     def add_frames(self, run_id: str, frames: Iterable[TelemetryFrame]) -> int:
         """Store telemetry frames of a run; returns how many were new (a frame per step is kept, the first)."""
         return self.write(Batch(frames=[TelemetryItem(run_id, f) for f in frames])).frames
+
+    def _insert_trust(self, conn: Connection, batch: Batch, records: AppendResult) -> None:
+        """Envelopes of the records stored with the body they sign, checkpoints, certificates, quarantine."""
+        now = time.time()
+        same = set(records.stored) - set(records.conflicts)
+        rows = [
+            {"mec_id": m, "seq": s, "envelope": env.model_dump_json(), "cert": env.cert, "stored_unix_s": now}
+            for (m, s), env in sorted(batch.signatures.items())
+            if (m, s) in same
+        ]
+        if rows:
+            conn.execute(self._insert(record_signatures).on_conflict_do_nothing(), rows)
+        if batch.certificates:
+            conn.execute(
+                self._insert(certificates).on_conflict_do_nothing(),
+                [
+                    {"digest": c.digest, "subject": c.subject, "role": c.role.value, "issuer": c.issuer,
+                     "body": c.model_dump_json(), "stored_unix_s": now}
+                    for c in {c.digest: c for c in batch.certificates}.values()
+                ],
+            )
+        if batch.checkpoints:
+            conn.execute(
+                self._insert(audit_checkpoints).on_conflict_do_nothing(),
+                [
+                    {"mec_id": s.checkpoint.mec_id, "seq": s.checkpoint.seq, "head_hash": s.checkpoint.head_hash,
+                     "count": s.checkpoint.count, "body": s.model_dump_json(), "stored_unix_s": now}
+                    for s in batch.checkpoints
+                ],
+            )
+        if batch.quarantine:
+            conn.execute(
+                quarantine.insert(),
+                [
+                    {"kind": q.kind, "mec_id": q.mec_id, "seq": q.seq, "signer": q.signer, "reason": q.reason,
+                     "detail": q.detail, "body": q.body, "received_unix_s": now}
+                    for q in batch.quarantine
+                ],
+            )
 
     def _insert_run(self, conn: Connection, manifest: RunManifest) -> int:
         stmt = (
@@ -661,8 +722,9 @@ class AuditStore:
             v.vehicle_id == vehicle_id for v in TelemetryFrame.model_validate_json(first).vehicles
         )
 
-    def verify_run(self, run_id: str, deep: bool = False) -> ChainReport:
-        """Re-hash every record of a run and check every link and gap of its chains (see domain.verify)."""
+    def verify_run(self, run_id: str, deep: bool = False, roots: Iterable[Certificate] = ()) -> ChainReport:
+        """Re-hash every record of a run and check every link and gap of its chains (see domain.verify), then
+        check the chains against their MECs' signed checkpoints under the trusted `roots` (domain.checkpoints)."""
         c = audit_records.c
         stmt = (
             select(c.mec_id, c.seq, c.hash, c.prev_hash, c.body, c.run_id)
@@ -672,7 +734,77 @@ class AuditStore:
         # Two connections: one streams the run's rows while the other looks up neighbours.
         with self.engine.connect() as rows_conn, self.engine.connect() as lookup_conn:
             result = rows_conn.execution_options(yield_per=VERIFY_CHUNK).execute(stmt)
-            return verify_chains((ChainRow(*row) for row in result), _DbLookup(lookup_conn), deep=deep)
+            report = verify_chains((ChainRow(*row) for row in result), _DbLookup(lookup_conn), deep=deep)
+        with self.engine.connect() as conn:
+            judge = CheckpointJudge(list(roots), self._certificates(conn))
+            checkpoints = {ch.mec_id: self._run_checkpoints(conn, ch.mec_id, run_id) for ch in report.chains}
+            finished = conn.execute(
+                select(run_results.c.id).where(run_results.c.run_id == run_id).limit(1)
+            ).first() is not None
+
+            def stored_hash(mec_id: str, seq: int) -> str | None:
+                return conn.execute(select(c.hash).where(c.mec_id == mec_id, c.seq == seq)).scalar_one_or_none()
+
+            def stored_count(mec_id: str, seq: int) -> int:
+                stmt = select(func.count()).select_from(audit_records).where(c.mec_id == mec_id, c.seq <= seq)
+                return int(conn.execute(stmt).scalar_one())
+
+            def last_signature_ok(mec_id: str, seq: int) -> bool:
+                env = self._envelope(conn, mec_id, seq)
+                h = stored_hash(mec_id, seq)
+                return h is not None and judge.record_ok(env, h, mec_id)
+
+            found = check_run(report.chains, checkpoints, judge, stored_hash, stored_count, last_signature_ok,
+                              finished)
+        report.problems = sorted({*report.problems, *found.problems})
+        report.checkpoints = found.findings
+        bad = {p.mec_id for p in report.problems}
+        report.authenticated = {m: ok and m not in bad for m, ok in found.authenticated.items()}
+        return report
+
+    @staticmethod
+    def _certificates(conn: Connection) -> list[Certificate]:
+        return [Certificate.model_validate_json(b) for b in conn.execute(select(certificates.c.body)).scalars()]
+
+    @staticmethod
+    def _run_checkpoints(conn: Connection, mec_id: str, run_id: str) -> list[SignedCheckpoint]:
+        k = audit_checkpoints.c
+        bodies = conn.execute(select(k.body).where(k.mec_id == mec_id).order_by(k.seq)).scalars()
+        signed = [SignedCheckpoint.model_validate_json(b) for b in bodies]
+        return [s for s in signed if s.checkpoint.run_id == run_id]
+
+    @staticmethod
+    def _envelope(conn: Connection, mec_id: str, seq: int) -> Envelope | None:
+        r = record_signatures.c
+        body = conn.execute(
+            select(r.envelope).where(r.mec_id == mec_id, r.seq == seq)
+        ).scalar_one_or_none()
+        return Envelope.model_validate_json(body) if body is not None else None
+
+    def signed_seqs(self, mec_id: str) -> list[int]:
+        """Sequence numbers of a MEC's records stored with a verified envelope."""
+        r = record_signatures.c
+        with self.engine.connect() as conn:
+            return [int(s) for s in conn.execute(select(r.seq).where(r.mec_id == mec_id).order_by(r.seq)).scalars()]
+
+    def quarantined(self, mec_id: str | None = None) -> list[Refused]:
+        """What was refused (forged, unsigned, or not its MEC's), oldest first: kept apart, never in a chain."""
+        q = quarantine.c
+        stmt = select(q.kind, q.mec_id, q.seq, q.signer, q.reason, q.detail, q.body).order_by(q.id)
+        if mec_id is not None:
+            stmt = stmt.where(q.mec_id == mec_id)
+        with self.engine.connect() as conn:
+            return [Refused(*row) for row in conn.execute(stmt)]
+
+    def quarantine_counts(self) -> dict[str, int]:
+        """Refused messages by reason."""
+        q = quarantine.c
+        with self.engine.connect() as conn:
+            return {r: int(n) for r, n in conn.execute(select(q.reason, func.count()).group_by(q.reason))}
+
+    def checkpoint_count(self) -> int:
+        with self.engine.connect() as conn:
+            return int(conn.execute(select(func.count()).select_from(audit_checkpoints)).scalar_one())
 
     def export_lines(self, run_id: str) -> Iterator[str]:
         """The run as JSON lines: a header, the manifest, the result, every record (verbatim), every frame."""

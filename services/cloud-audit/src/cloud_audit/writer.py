@@ -9,9 +9,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-from mindcavs_proto import AuditRecord, RunManifest, RunResult
+from mindcavs_proto import AuditRecord, RunManifest, RunResult, SignedAuditRecord, SignedCheckpoint
+from mindcavs_proto.security import Certificate, Envelope, Reason, Verifier, message_digest
 
 from .domain.chain import ChainMonitor
+from .domain.trust import Offered, Refused, authenticate
 from .store import AuditStore, Batch, BatchResult, StoreError, TelemetryItem, canonical_json
 
 log = logging.getLogger(__name__)
@@ -21,7 +23,7 @@ RETRY_INITIAL_S = 0.2  # [s] first back-off after a transient database error
 RETRY_MAX_S = 5.0  # [s] longest back-off
 STOP_RETRIES = 3  # transient failures tolerated per batch once stopping, before the batch is given up
 
-Item = AuditRecord | RunManifest | RunResult | TelemetryItem
+Item = AuditRecord | SignedAuditRecord | SignedCheckpoint | RunManifest | RunResult | TelemetryItem
 _STOP = object()
 
 
@@ -32,6 +34,7 @@ class _Encoded:
 
     record: AuditRecord
     body: str
+    envelope: Envelope | None = None
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,8 @@ class WriterStats:
     batches: int = 0  # transactions that stored records
     dropped: int = 0  # items refused because the queue was full or the writer stopped
     failed: int = 0  # items the database refused for good, or given up at shutdown
+    quarantined: int = 0  # records and checkpoints refused as not authentic (kept apart, never in a chain)
+    checkpoints: int = 0  # signed checkpoints accepted
 
 
 class AuditWriter:
@@ -66,8 +71,13 @@ class AuditWriter:
         flush_interval_s: float = 0.2,
         monitor: ChainMonitor | None = None,
         on_stored: Callable[[set[str]], None] | None = None,
+        verifier: Verifier | None = None,
     ) -> None:
         self.store = store
+        # With a verifier only authentic records reach the chain (domain.trust); without one (no trust bundle
+        # configured) records are stored as they come, as before signatures existed.
+        self.verifier = verifier
+        self._certs_stored: set[str] = set()
         self.batch_size = batch_size
         self.flush_interval_s = flush_interval_s
         self.monitor = monitor or ChainMonitor()
@@ -104,8 +114,14 @@ class AuditWriter:
             self._count(dropped=1)
             log.warning("writer stopped: dropping %s", _describe(item))
             return False
+        if isinstance(item, AuditRecord):
+            queued: object = _Encoded(item, canonical_json(item))
+        elif isinstance(item, SignedAuditRecord):
+            queued = _Encoded(item.record, canonical_json(item.record), item.envelope)
+        else:
+            queued = item
         try:
-            self._queue.put_nowait(_Encoded(item, canonical_json(item)) if isinstance(item, AuditRecord) else item)
+            self._queue.put_nowait(queued)
         except queue.Full:
             self._count(dropped=1)
             log.error("audit queue full (%d items): dropping %s", MAX_PENDING, _describe(item))
@@ -138,6 +154,7 @@ class AuditWriter:
 
     def _run(self) -> None:
         batch = Batch()
+        offered: list[Offered] = []
         deadline: float | None = None
         while True:
             timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
@@ -147,13 +164,13 @@ class AuditWriter:
                 item = None  # the oldest item has waited flush_interval_s
             if item is _STOP:
                 self._stopping = True
-                self._flush(batch)
+                self._flush(self._admit(batch, offered))
                 return
             if isinstance(item, _Encoded):
+                offered.append(Offered(item.record, item.body, item.envelope))
                 batch.records.append(item.record)
-                # The first copy of a record id wins, as the store keeps the first record: a later copy's body
-                # (a forgery or a conflicting resend) must never be stored under the first one's checked link.
-                batch.bodies.setdefault(item.record.record_id, item.body)
+            elif isinstance(item, SignedCheckpoint):
+                batch.checkpoints.append(item)
             elif isinstance(item, RunManifest):
                 batch.manifests.append(item)
             elif isinstance(item, RunResult):
@@ -165,8 +182,48 @@ class AuditWriter:
                     deadline = time.monotonic() + self.flush_interval_s
                 if len(batch) < self.batch_size and time.monotonic() < deadline:
                     continue
-            self._flush(batch)
-            batch, deadline = Batch(), None
+            self._flush(self._admit(batch, offered))
+            batch, offered, deadline = Batch(), [], None
+
+    def _admit(self, batch: Batch, offered: list[Offered]) -> Batch:
+        """Keep the authentic records and checkpoints of a batch; put the others in its quarantine."""
+        accepted = offered
+        if self.verifier is not None:
+            accepted, refused = authenticate(offered, self.verifier)
+            batch.quarantine.extend(refused)
+            batch.signatures = {(o.record.mec_id, o.record.seq): o.envelope for o in accepted if o.envelope}
+            checkpoints = []
+            for signed in batch.checkpoints:
+                cp = signed.checkpoint
+                verdict = self.verifier.verify("audit-checkpoint", message_digest(cp), signed.envelope, cp.mec_id)
+                if verdict:
+                    checkpoints.append(signed)
+                else:
+                    batch.quarantine.append(Refused("audit-checkpoint", cp.mec_id, cp.seq, signed.envelope.signer,
+                                                    (verdict.reason or Reason.BAD_SIGNATURE).value, verdict.detail,
+                                                    signed.model_dump_json()))
+            batch.checkpoints = checkpoints
+            batch.certificates = self._new_certificates([*(o.envelope for o in accepted if o.envelope),
+                                                         *(c.envelope for c in checkpoints)])
+        batch.records = [o.record for o in accepted]
+        # The first copy of a record id wins, as the store keeps the first record: a later copy's body
+        # (a conflicting resend) must never be stored under the first one's checked link.
+        batch.bodies = {}
+        for o in accepted:
+            batch.bodies.setdefault(o.record.record_id, o.body)
+        return batch  # each refusal was counted and (once per signer and reason) logged by the verifier
+
+    def _new_certificates(self, envelopes: list[Envelope]) -> list[Certificate]:
+        """The certificates (and root) that signed what this batch stores, the first time each is seen."""
+        assert self.verifier is not None
+        found: list[Certificate] = []
+        for digest in {e.cert for e in envelopes} - self._certs_stored:
+            cert = self.verifier.certificate(digest)
+            if cert is not None:
+                found.append(cert)
+        if found and self.verifier.root_digest not in self._certs_stored:
+            found.append(self.verifier.root)
+        return found
 
     def _flush(self, batch: Batch) -> None:
         if not len(batch):
@@ -175,11 +232,18 @@ class AuditWriter:
             self._write_with_retry(batch)
         except Exception as exc:  # not transient: find the items the database refuses, keep the rest
             log.warning("batch of %d items refused (%s); writing them one by one", len(batch), exc)
+            extras = Batch(quarantine=batch.quarantine, checkpoints=batch.checkpoints, certificates=batch.certificates)
+            try:
+                self._write_with_retry(extras)
+            except Exception as extras_exc:
+                self._count(failed=len(extras))
+                log.error("could not store %d checkpoints and quarantined items: %s", len(extras), extras_exc)
             for item in batch.items():
                 single = Batch()
                 if isinstance(item, AuditRecord):
                     single.records.append(item)
                     single.bodies = batch.bodies
+                    single.signatures = batch.signatures
                 elif isinstance(item, RunManifest):
                     single.manifests.append(item)
                 elif isinstance(item, RunResult):
@@ -214,7 +278,10 @@ class AuditWriter:
     def _write(self, batch: Batch) -> None:
         result: BatchResult = self.store.write(batch)
         records = result.records
+        self._certs_stored.update(c.digest for c in batch.certificates)
         self._count(
+            quarantined=len(batch.quarantine),
+            checkpoints=len(batch.checkpoints),
             runs=result.runs,
             results=result.results,
             frames=result.frames,

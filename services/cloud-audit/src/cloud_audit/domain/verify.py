@@ -12,12 +12,16 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 from mindcavs_proto import GENESIS_HASH, AuditRecord, compute_hash
 from pydantic import ValidationError
 
-ProblemKind = Literal["bad_hash", "not_canonical", "unreadable", "link_broken", "bad_genesis", "missing"]
+ProblemKind = Literal[
+    "bad_hash", "not_canonical", "unreadable", "link_broken", "bad_genesis", "missing",
+    # against the MECs' signed checkpoints (domain.checkpoints)
+    "bad_checkpoint", "truncated", "checkpoint_mismatch", "no_final_checkpoint",
+]
 MAX_PROBLEMS = 1000  # problems listed in one report (all are counted)
 
 
@@ -60,6 +64,10 @@ class ChainReport:
     problems: list[Problem] = field(default_factory=list)
     missing: list[tuple[str, int, int]] = field(default_factory=list)  # (mec_id, first, last)
     chains: list[ChainSummary] = field(default_factory=list)
+    # Filled by the store from domain.checkpoints: the run's checkpoints and, per MEC, whether its records
+    # are covered by a valid checkpoint or record signature under a trusted root (False for unsigned chains).
+    checkpoints: list[Any] = field(default_factory=list)
+    authenticated: dict[str, bool] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
