@@ -47,6 +47,9 @@ def run(
     rerun: Annotated[str, typer.Option(help="Rerun recording: save | spawn | connect=HOST:PORT | off")] = "save",
     latency_profile: Annotated[str, typer.Option(help="modelled edge latency: paper-vlm (the paper's VLM "
                                                  "figures) | rules-5g (the rules reasoner over 5G)")] = "paper-vlm",
+    keys: Annotated[Path | None, typer.Option(help="a `mindcavs keys init` folder (default: a fresh key set per "
+                                              "launch under OUT/keys/)")] = None,
+    security: Annotated[bool, typer.Option(help="sign and verify audit records, checkpoints and acks")] = True,
 ) -> None:
     """Start the router and every service as processes, run the scenario, tear down, print a table."""
     logging.basicConfig(level=logging.WARNING)
@@ -75,7 +78,7 @@ def run(
                   f" · output {out}/")
     try:
         plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16),
-                           latency_profile=latency_profile)
+                           latency_profile=latency_profile, keys=keys, security=security)
         results = run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         _fail(str(exc), code=1)

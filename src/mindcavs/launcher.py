@@ -21,6 +21,7 @@ from mindcavs_proto.settings import ZenohSettings
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from .keyset import earlier_roots, fresh_key_set, missing_identities
 from .stackspec import (  # noqa: F401 (re-exported)
     DEFAULT_LATENCY_PROFILE,
     LATENCY_PROFILES,
@@ -28,6 +29,7 @@ from .stackspec import (  # noqa: F401 (re-exported)
     Experiment,
     build_stack,
     free_port,
+    identity_subjects,
     local_site,
 )
 from .supervisor import ServiceSpec, Supervisor
@@ -58,15 +60,34 @@ def plan_launch(
     experiments: list[Experiment], out_dir: Path, *, region: str = "local", router_port: int | None = None,
     api_port: int | None = None, database_url: str | None = None, resume: bool = False, rerun: str = "off",
     api_token: str = "", read_token: str = "", latency_profile: str = DEFAULT_LATENCY_PROFILE,
+    keys: Path | None = None, security: bool = True,
 ) -> LaunchPlan:
     """Decide the processes and their environment from the stack spec that compose.yaml follows too.
 
     `rerun` other than "off" adds the Rerun bridge (a local observer on the wire, not part of the stack
     compose runs): save | spawn | connect=HOST:PORT. `latency_profile` is the arbiter's modelled latency profile.
+    With `security` (the default) every participant gets its key and certificate: from `keys` (a `mindcavs
+    keys init` folder) or from a fresh key set made for this launch under `<out>/keys/`.
     """
     tokens = [f"{api_token}:admin"] * bool(api_token) + [f"{read_token}:read"] * bool(read_token)
+    keys_dir: Path | None = None
+    roots: list[Path] = []
+    if security:
+        try:
+            subjects = identity_subjects(experiments, rerun)
+        except ValueError as exc:
+            raise LaunchError(str(exc)) from None
+        if keys is not None:
+            missing = missing_identities(keys, subjects)
+            if missing:
+                raise LaunchError(f"--keys {keys}: no key or certificate for {', '.join(missing)} "
+                                  "(make them with `mindcavs keys init`)")
+            keys_dir = keys
+        else:
+            keys_dir = fresh_key_set(out_dir, [e.scenario for e in experiments])
+        roots = earlier_roots(out_dir, keys_dir)
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
-                      api_tokens=",".join(tokens))
+                      api_tokens=",".join(tokens), keys_dir=keys_dir, trusted_roots=roots)
     try:
         stack = build_stack(experiments, site, region=region, resume=resume, rerun=rerun,
                             latency_profile=latency_profile)

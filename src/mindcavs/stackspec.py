@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from mindcavs_proto import ScenarioSpec, load_scenario, run_id
+from mindcavs_proto.security import identity_files
 
 from .supervisor import ServiceSpec, python_module
 
@@ -66,7 +67,8 @@ SERVICE_PREFIXES = {name: t.env_prefix for name, t in SERVICE_TYPES.items()}
 
 # Setting fields whose values depend on where the stack runs; all other settings are identical everywhere.
 SITE_SETTINGS = frozenset(
-    {"zenoh_connect", "database_url", "api_host", "api_port", "api_tokens", "out_dir", "state_dir"}
+    {"zenoh_connect", "database_url", "api_host", "api_port", "api_tokens", "out_dir", "state_dir",
+     "key_file", "cert_file", "trust_bundle", "trusted_roots"}
 )
 
 
@@ -81,6 +83,8 @@ class Site:
     api_port: str  # port of the audit API (inside the container under compose)
     state_dir: str  # the arbiter's audit-chain position
     api_tokens: str = ""  # AUDIT_API_TOKENS (`token:scope` pairs); empty = open reading, admin routes off
+    keys_dir: str = ""  # the launch's key set (`mindcavs keys init`); empty = nothing signed or checked
+    trusted_roots: str = ""  # root.cert.json files of earlier key sets (comma-separated), for stored evidence
 
     @property
     def api_url(self) -> str:
@@ -109,7 +113,7 @@ def free_port() -> int:
 
 def local_site(
     out_dir: Path, *, router_port: int | None = None, api_port: int | None = None, database_url: str | None = None,
-    api_tokens: str = "",
+    api_tokens: str = "", keys_dir: Path | None = None, trusted_roots: Sequence[Path] = (),
 ) -> Site:
     """The site of `mindcavs run`: a router on a free loopback port, SQLite in the output folder by default."""
     out = out_dir.resolve()
@@ -121,6 +125,8 @@ def local_site(
         api_port=str(api_port or free_port()),
         state_dir=str(out / "arbiter-state"),
         api_tokens=api_tokens,
+        keys_dir=str(keys_dir.resolve()) if keys_dir is not None else "",
+        trusted_roots=",".join(str(p.resolve()) for p in trusted_roots),
     )
 
 
@@ -234,6 +240,23 @@ def _zenoh_env(kind: ServiceType, site: Site, region: str) -> dict[str, str]:
     return {f"{p}ZENOH_CONNECT": site.endpoint, f"{p}ZENOH_MODE": "client", f"{p}REGION": region}
 
 
+def _identity_env(kind: ServiceType, site: Site, subject: str) -> dict[str, str]:
+    """The participant's key, certificate and the trust bundle, when the launch has a key set."""
+    if not site.keys_dir:
+        return {}
+    files = identity_files(Path(site.keys_dir), subject)
+    p = kind.env_prefix
+    return {f"{p}KEY_FILE": str(files.key_file), f"{p}CERT_FILE": str(files.cert_file),
+            f"{p}TRUST_BUNDLE": str(files.trust_bundle),
+            **({f"{p}TRUSTED_ROOTS": site.trusted_roots} if site.trusted_roots else {})}
+
+
+def identity_subjects(experiments: Sequence[ExperimentLike], rerun: str = "off") -> list[str]:
+    """Every participant a launch of `experiments` needs a key for."""
+    return [*sorted(agent_vehicle_ids(experiments)), MEC_ID, "sim-conductor", "cloud-audit",
+            *(["rerun-bridge"] if rerun != "off" else [])]
+
+
 def build_stack(
     experiments: Sequence[ExperimentLike], site: Site, *, region: str = REGION, resume: bool = False,
     rerun: str = "off", latency_profile: str = DEFAULT_LATENCY_PROFILE,
@@ -251,7 +274,8 @@ def build_stack(
     observers = [] if rerun == "off" else [
         StackService(
             "rerun-bridge", "rerun-bridge", bridge.module, type=bridge, restart=True,
-            env={**_zenoh_env(bridge, site, region), "BRIDGE_OUT_DIR": site.out_dir, "BRIDGE_RERUN": rerun},
+            env={**_zenoh_env(bridge, site, region), "BRIDGE_OUT_DIR": site.out_dir, "BRIDGE_RERUN": rerun,
+                 **_identity_env(bridge, site, "rerun-bridge")},
             liveliness=("rerun-bridge", BRIDGE_INSTANCE), needs=("router",),
         )
     ]
@@ -262,21 +286,24 @@ def build_stack(
             "cloud-audit", "cloud-audit", audit.module, type=audit, restart=True,
             env={**_zenoh_env(audit, site, region), "AUDIT_DATABASE_URL": site.database_url,
                  "AUDIT_API_HOST": site.api_host, "AUDIT_API_PORT": site.api_port,
-                 **({"AUDIT_API_TOKENS": site.api_tokens} if site.api_tokens else {})},
+                 **({"AUDIT_API_TOKENS": site.api_tokens} if site.api_tokens else {}),
+                 **_identity_env(audit, site, "cloud-audit")},
             liveliness=("cloud-audit", AUDIT_INSTANCE), needs=("router",),
         ),
         StackService(
             "mec-arbiter", "mec-arbiter", arbiter.module, type=arbiter, restart=True,
             env={**_zenoh_env(arbiter, site, region), "ARBITER_MEC_ID": MEC_ID, "ARBITER_STATE_DIR": site.state_dir,
                  **({"ARBITER_LATENCY_PROFILE": latency_profile} if latency_profile != DEFAULT_LATENCY_PROFILE
-                    else {})},
+                    else {}),
+                 **_identity_env(arbiter, site, MEC_ID)},
             liveliness=("mec-arbiter", MEC_ID), needs=("router",),
         ),
     ]
     for vehicle_id in sorted(agent_vehicle_ids(experiments)):
         services.append(StackService(
             f"vehicle-agent-{vehicle_id}", agent_compose_name(vehicle_id), agent.module, type=agent,
-            env={**_zenoh_env(agent, site, region), "AGENT_VEHICLE_ID": vehicle_id},
+            env={**_zenoh_env(agent, site, region), "AGENT_VEHICLE_ID": vehicle_id,
+                 **_identity_env(agent, site, vehicle_id)},
             liveliness=("vehicle-agent", vehicle_id), needs=("router",),
         ))
     ready = tuple(s.name for s in services if s.liveliness)
@@ -285,7 +312,8 @@ def build_stack(
             "sim-conductor", "sim-conductor", conductor.module, type=conductor,
             env={**_zenoh_env(conductor, site, region), "CONDUCTOR_SCENARIO": e.scenario_ref,
                  "CONDUCTOR_MODE": e.mode, "CONDUCTOR_RUNS": str(e.runs), "CONDUCTOR_SEED": str(e.seed),
-                 "CONDUCTOR_OUT_DIR": site.out_dir, "CONDUCTOR_RESUME": "true" if resume else "false"},
+                 "CONDUCTOR_OUT_DIR": site.out_dir, "CONDUCTOR_RESUME": "true" if resume else "false",
+                 **_identity_env(conductor, site, "sim-conductor")},
             needs=ready,
         )
         for e in experiments

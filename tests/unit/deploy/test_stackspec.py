@@ -41,7 +41,7 @@ def _key(spec):
 @pytest.mark.parametrize("resume", [False, True])
 def test_stackspec_plans_exactly_what_the_launcher_plans(tmp_path, rows, resume):
     plan = launcher.plan_launch(_experiments(rows, launcher.Experiment), tmp_path, router_port=17001, api_port=18001,
-                                resume=resume)
+                                resume=resume, security=False)
     site = stackspec.local_site(tmp_path, router_port=17001, api_port=18001)
     stack = stackspec.build_stack(_experiments(rows, stackspec.Experiment), site, resume=resume)
     assert [_key(s) for s in plan.services] == [_key(s) for s in stack.process_specs()]
@@ -53,10 +53,23 @@ def test_stackspec_plans_exactly_what_the_launcher_plans(tmp_path, rows, resume)
 def test_the_launcher_with_a_database_url_matches_too(tmp_path):
     url = "postgresql+psycopg://postgres@127.0.0.1:5432/x"
     plan = launcher.plan_launch(_experiments(EXPERIMENTS["S2 mind"], launcher.Experiment), tmp_path,
-                                router_port=17002, api_port=18002, database_url=url)
+                                router_port=17002, api_port=18002, database_url=url, security=False)
     stack = stackspec.build_stack(_experiments(EXPERIMENTS["S2 mind"], stackspec.Experiment),
                                   stackspec.local_site(tmp_path, router_port=17002, api_port=18002, database_url=url))
     assert [_key(s) for s in plan.services] == [_key(s) for s in stack.process_specs()]
+
+
+def test_the_launcher_with_a_key_set_matches_too(tmp_path):
+    keys = tmp_path / "keys-given"
+    experiments = _experiments(EXPERIMENTS["S2 mind"], launcher.Experiment)
+    launcher.plan_launch(experiments, tmp_path / "first", router_port=17004, api_port=18004)  # makes a key set
+    (made,) = (tmp_path / "first" / "keys").iterdir()
+    made.rename(keys)
+    plan = launcher.plan_launch(experiments, tmp_path, router_port=17004, api_port=18004, keys=keys)
+    stack = stackspec.build_stack(_experiments(EXPERIMENTS["S2 mind"], stackspec.Experiment),
+                                  stackspec.local_site(tmp_path, router_port=17004, api_port=18004, keys_dir=keys))
+    assert [_key(s) for s in plan.services] == [_key(s) for s in stack.process_specs()]
+    assert [_key(s) for s in plan.conductors] == [_key(s) for s in stack.conductor_specs()]
 
 
 def _site_key(env_key: str, prefix: str) -> bool:
@@ -69,7 +82,9 @@ def test_compose_and_the_launcher_start_the_same_services_with_the_same_settings
     """Same services, same setting names; equal values except those that name where the stack runs."""
     values = {v.name: v.default for v in stackspec.COMPOSE_VARIABLES} | env
     rows = [(values["SCENARIO"], values["MODE"], int(values["RUNS"]), int(values["SEED"]))]
-    plan = launcher.plan_launch(_experiments(rows, launcher.Experiment), tmp_path, resume=values["RESUME"] == "true")
+    # compose has no key-init service yet: compared without the launch's identities
+    plan = launcher.plan_launch(_experiments(rows, launcher.Experiment), tmp_path, resume=values["RESUME"] == "true",
+                                security=False)
     compose = composecheck.load_compose(env)["services"]
     launched = {s.name: s for s in (*plan.services, *plan.conductors)}
     names = {s.name: s.compose_name for s in stackspec.build_stack(

@@ -1,0 +1,64 @@
+"""`mindcavs keys init DIR`: a trust root and a key + certificate for every participant of a deployment."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from mindcavs_proto import ScenarioError, load_scenario
+from mindcavs_proto.security import DEFAULT_LIFETIME_S, SecurityError, issue_deployment
+from rich.console import Console
+
+from ..keyset import DEFAULT_MEC_IDS, participants, scenario_vehicles
+
+console = Console()
+keys_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Keys and certificates of a deployment.")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(keys_app, name="keys")
+
+
+@keys_app.command("init")
+def init(
+    folder: Annotated[Path, typer.Argument(help="folder to write (root, trust.json, participants/)")],
+    scenario: Annotated[list[str] | None, typer.Option(help="scenario whose connected vehicles get keys "
+                                                        "(repeatable; S1..S4 or a TOML path)")] = None,
+    vehicles: Annotated[str, typer.Option(help="comma-separated vehicle ids instead of (or besides) scenarios; "
+                                          "`V9:emergency` grants the emergency class")] = "",
+    mec: Annotated[list[str] | None, typer.Option(help="MEC id (repeatable)")] = None,
+    lifetime_days: Annotated[float, typer.Option(min=0.001, help="certificate lifetime")] = DEFAULT_LIFETIME_S / 86_400,
+    force: Annotated[bool, typer.Option(help="replace the keys already in FOLDER")] = False,
+) -> None:
+    """Issue a new trust root and a key and certificate to every participant (rotation: run it again, --force)."""
+    if (folder / "trust.json").exists() and not force:
+        console.print(f"[red]{folder} already holds keys; --force replaces them (every service needs the new set)[/]")
+        raise typer.Exit(2)
+    listed: list[tuple[str, bool]] = []
+    for item in filter(None, (v.strip() for v in vehicles.split(","))):
+        vid, _, perm = item.partition(":")
+        if perm not in ("", "emergency"):
+            console.print(f"[red]--vehicles {item!r}: the only permission is `emergency`[/]")
+            raise typer.Exit(2)
+        listed.append((vid, perm == "emergency"))
+    try:
+        specs = [load_scenario(s) for s in (scenario or ([] if listed else ["S1", "S2", "S3", "S4"]))]
+    except ScenarioError as exc:
+        console.print(f"[red]{exc}[/]")
+        raise typer.Exit(2) from None
+    try:
+        bundle = issue_deployment(folder, participants([*scenario_vehicles(specs), *listed],
+                                                       tuple(mec or DEFAULT_MEC_IDS)),
+                                  lifetime_s=lifetime_days * 86_400)
+    except (SecurityError, ValueError) as exc:
+        console.print(f"[red]{exc}[/]")
+        raise typer.Exit(2) from None
+    summary = {
+        "folder": str(folder),
+        "root": bundle.root.digest,
+        "participants": {c.subject: {"role": c.role.value, "permissions": list(c.permissions), "cert": c.digest}
+                         for c in bundle.certificates},
+    }
+    console.print_json(json.dumps(summary))

@@ -1,0 +1,68 @@
+"""`mindcavs keys init` and the launcher's key sets: every participant gets a working identity."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from mindcavs_proto import load_scenario
+from mindcavs_proto.security import Role, load_bundle, load_identity
+from typer.testing import CliRunner
+
+from mindcavs import launcher
+from mindcavs.cli import app
+
+
+def test_keys_init_issues_every_participant_of_the_scenarios(tmp_path: Path) -> None:
+    folder = tmp_path / "keys"
+    result = CliRunner().invoke(app, ["keys", "init", str(folder), "--scenario", "S2", "--mec", "mec-1",
+                                      "--mec", "mec-2", "--vehicles", "V9:emergency"])
+    assert result.exit_code == 0, result.output
+    bundle = load_bundle(folder / "trust.json")
+    roles = {c.subject: c.role for c in bundle.certificates}
+    vehicles = {v.vehicle_id for v in load_scenario("S2").vehicles if v.connected}
+    assert roles == {**dict.fromkeys(vehicles | {"V9"}, Role.VEHICLE), "mec-1": Role.MEC, "mec-2": Role.MEC,
+                     "sim-conductor": Role.CONDUCTOR, "cloud-audit": Role.CLOUD_AUDIT,
+                     "rerun-bridge": Role.RERUN_BRIDGE}
+    emergency = {c.subject for c in bundle.certificates if "emergency" in c.permissions}
+    assert emergency == {"V9"}
+    assert (folder / "participants" / "mec-2.key.pem").stat().st_mode & 0o777 == 0o600
+    again = CliRunner().invoke(app, ["keys", "init", str(folder)])
+    assert again.exit_code == 2 and "--force" in again.output
+    assert CliRunner().invoke(app, ["keys", "init", str(folder), "--force", "--vehicles", "V1"]).exit_code == 0
+    assert load_bundle(folder / "trust.json").root.digest != bundle.root.digest  # rotated
+
+
+def _experiment(name: str = "S2") -> launcher.Experiment:
+    return launcher.Experiment(name, load_scenario(name), "mind", 1, 0)
+
+
+def test_a_launch_gets_a_fresh_key_set_and_every_service_its_identity(tmp_path: Path) -> None:
+    first = launcher.plan_launch([_experiment()], tmp_path, router_port=17011, api_port=18011)
+    second = launcher.plan_launch([_experiment()], tmp_path, router_port=17012, api_port=18012)
+    bundles = set()
+    for plan in (first, second):
+        for spec in (*plan.services[1:], *plan.conductors):
+            prefix = next(k[: -len("KEY_FILE")] for k in spec.env if k.endswith("KEY_FILE"))
+            identity = load_identity(spec.env[f"{prefix}KEY_FILE"], spec.env[f"{prefix}CERT_FILE"],
+                                     spec.env[f"{prefix}TRUST_BUNDLE"])
+            assert identity.signer is not None and identity.verifier is not None
+            bundles.add(spec.env[f"{prefix}TRUST_BUNDLE"])
+    assert len(bundles) == 2  # one key set per launch
+    audit = next(s for s in second.services if s.name == "cloud-audit")
+    roots = audit.env["AUDIT_TRUSTED_ROOTS"].split(",")
+    assert len(roots) == 1 and json.loads(Path(roots[0]).read_text())["role"] == "root"  # the first launch's
+
+
+def test_given_keys_must_cover_every_participant(tmp_path: Path) -> None:
+    folder = tmp_path / "keys"
+    CliRunner().invoke(app, ["keys", "init", str(folder), "--vehicles", "V1"])
+    with pytest.raises(launcher.LaunchError, match="no key or certificate for V2"):
+        launcher.plan_launch([_experiment()], tmp_path, keys=folder)
+
+
+def test_security_off_sets_no_identity(tmp_path: Path) -> None:
+    plan = launcher.plan_launch([_experiment()], tmp_path, security=False)
+    assert not any(k.endswith("KEY_FILE") for s in plan.services for k in s.env)
+    assert not (tmp_path / "keys").exists()
