@@ -543,9 +543,9 @@ class Identity:
     extra_roots: tuple[Certificate, ...] = ()
 
     @property
-    def trusted_root_digests(self) -> frozenset[str]:
-        roots = [*self.extra_roots, *([self.verifier.root] if self.verifier is not None else [])]
-        return frozenset(r.digest for r in roots)
+    def trusted_roots(self) -> tuple[Certificate, ...]:
+        """The roots whose signatures count: this key set's and earlier ones' (for stored evidence)."""
+        return (*([self.verifier.root] if self.verifier is not None else []), *self.extra_roots)
 
 
 def load_identity(key_file: str, cert_file: str, trust_bundle: str, trusted_roots: str = "") -> Identity:

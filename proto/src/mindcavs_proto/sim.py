@@ -161,3 +161,5 @@ class ArbiterStatus(WireModel):
     run_id: str | None
     decisions: dict[DecisionKind, int]
     active_plans: int
+    # Signature checks of this MEC (acks): accepted and refusals by reason; omitted when it checks none.
+    security: dict[str, int] = Field(default_factory=dict, exclude_if=lambda value: not value)

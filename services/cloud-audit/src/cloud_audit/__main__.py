@@ -16,6 +16,7 @@ from types import FrameType
 import uvicorn
 from mindcavs_proto import Keys
 from mindcavs_proto.bus import declare_liveliness, open_session
+from mindcavs_proto.security import Identity, SecurityError, load_identity
 from mindcavs_proto.settings import load_settings
 
 from .api import create_app
@@ -91,13 +92,22 @@ def run(settings: AuditSettings) -> int:
         log.error("bad setting AUDIT_REGION: %s", exc)
         return 2
     try:
+        identity = load_identity(settings.key_file, settings.cert_file, settings.trust_bundle, settings.trusted_roots)
+    except SecurityError as exc:
+        log.error("AUDIT_KEY_FILE / AUDIT_CERT_FILE / AUDIT_TRUST_BUNDLE / AUDIT_TRUSTED_ROOTS: %s", exc)
+        return 2
+    if identity.verifier is None:
+        log.warning("no AUDIT_TRUST_BUNDLE: audit records are stored unauthenticated, as before signatures")
+    if identity.signer is None:
+        log.warning("no AUDIT_KEY_FILE: acks are unsigned (an arbiter with a trust bundle ignores them)")
+    try:
         store = AuditStore(settings.database_url, migrate_schema=settings.auto_migrate)
     except StoreError as exc:
         log.error("AUDIT_DATABASE_URL: %s", exc)
         return 1
     try:
         log.info("store %s (%s, schema revision %s)", store.url, store.dialect, store.revision)
-        return _run_with_store(settings, keys, store, shutdown)
+        return _run_with_store(settings, keys, store, shutdown, identity)
     finally:
         store.close()
 
@@ -109,7 +119,9 @@ def _loopback(host: str) -> bool:
         return host == "localhost"
 
 
-def _run_with_store(settings: AuditSettings, keys: Keys, store: AuditStore, shutdown: _Shutdown) -> int:
+def _run_with_store(
+    settings: AuditSettings, keys: Keys, store: AuditStore, shutdown: _Shutdown, identity: Identity
+) -> int:
     url = api_url(settings.api_host, settings.api_port)
     tokens = settings.tokens
     if not tokens:
@@ -129,7 +141,8 @@ def _run_with_store(settings: AuditSettings, keys: Keys, store: AuditStore, shut
                 state.missing_count,
                 state.missing[0],
             )
-    writer = AuditWriter(store, settings.batch_size, settings.flush_interval_s, monitor=monitor)
+    writer = AuditWriter(store, settings.batch_size, settings.flush_interval_s, monitor=monitor,
+                         verifier=identity.verifier)
 
     def ingest_health() -> IngestHealth:
         stats = writer.stats
@@ -141,6 +154,9 @@ def _run_with_store(settings: AuditSettings, keys: Keys, store: AuditStore, shut
             dropped=stats.dropped,
             failed=stats.failed,
             pending=writer.pending,
+            quarantined=stats.quarantined,
+            checkpoints=stats.checkpoints,
+            verification=identity.verifier.snapshot() if identity.verifier is not None else {},
         )
 
     try:
@@ -160,12 +176,13 @@ def _run_with_store(settings: AuditSettings, keys: Keys, store: AuditStore, shut
             replayer=ArbiterReplayer(session, keys, settings.replay_timeout_s),
             monitor=monitor,
             ingest_health=ingest_health,
+            trusted_roots=identity.trusted_roots,
         )
         server = uvicorn.Server(
             uvicorn.Config(app, host=settings.api_host, port=settings.api_port, log_level="warning")
         )
         shutdown.server = server
-        ingest = Ingest(session, keys, writer, ack_interval_s=settings.ack_interval_s)
+        ingest = Ingest(session, keys, writer, ack_interval_s=settings.ack_interval_s, signer=identity.signer)
         ingest.start()
         # Declared after the subscribers: a peer that sees the token can rely on records being ingested.
         token = declare_liveliness(session, keys.alive(SERVICE, INSTANCE))

@@ -7,8 +7,22 @@ import threading
 import time
 
 import zenoh
-from mindcavs_proto import AuditAck, AuditRecord, Keys, RunManifest, RunResult, SeqRange, TelemetryFrame, last_chunk
+from mindcavs_proto import (
+    AuditAck,
+    AuditRecord,
+    Keys,
+    RunManifest,
+    RunResult,
+    SeqRange,
+    SignedAuditAck,
+    SignedAuditRecord,
+    SignedCheckpoint,
+    TelemetryFrame,
+    last_chunk,
+)
 from mindcavs_proto.bus import publish, subscribe
+from mindcavs_proto.codec import DecodeError, decode, encode
+from mindcavs_proto.security import Signer, message_digest
 
 from .domain.chain import ChainMonitor
 from .store import AuditStore, TelemetryItem
@@ -67,8 +81,10 @@ class Ingest:
         keys: Keys,
         writer: AuditWriter,
         ack_interval_s: float = 1.0,
+        signer: Signer | None = None,
     ) -> None:
         self.session = session
+        self.signer = signer  # signs every ack (an arbiter with a trust bundle drops spooled records on none other)
         self.keys = keys
         self.writer = writer
         self.monitor = writer.monitor
@@ -87,7 +103,8 @@ class Ingest:
         self.writer.start()
         self._stopping = False
         self._declared = [
-            subscribe(self.session, self.keys.audit_all(), AuditRecord, self._on_record),
+            self.session.declare_subscriber(self.keys.audit_all(), self._on_record_sample),
+            subscribe(self.session, self.keys.audit_checkpoint_all(), SignedCheckpoint, self._on_checkpoint),
             subscribe(self.session, self.keys.manifest_all(), RunManifest, self._on_manifest),
             subscribe(self.session, self.keys.run_result_all(), RunResult, self._on_result),
             subscribe(self.session, self.keys.telemetry(), TelemetryFrame, self._on_frame),
@@ -121,11 +138,42 @@ class Ingest:
 
     # --- Zenoh callbacks: decode and queue only ----------------------------------------------------------
 
-    def _on_record(self, record: AuditRecord, key: str) -> None:
+    def _on_record_sample(self, sample: zenoh.Sample) -> None:
+        """A signed record (what arbiters publish) or, from before signatures, a bare one; bad payloads logged."""
+        raw = sample.payload.to_bytes()
+        key = str(sample.key_expr)
+        first, second = (SignedAuditRecord, AuditRecord) if b'"envelope"' in raw[:32] else (AuditRecord, SignedAuditRecord)
+        try:
+            item: SignedAuditRecord | AuditRecord = decode(first, raw)
+        except DecodeError as exc:
+            try:
+                item = decode(second, raw)
+            except DecodeError:
+                log.warning("dropping bad message on %s: %s", key, exc)
+                return
+        try:
+            self._on_record(item, key)
+        except Exception:  # a handler bug must not kill the zenoh callback thread silently
+            log.exception("handler failed for message on %s", key)
+
+    def _on_record(self, item: SignedAuditRecord | AuditRecord, key: str) -> None:
+        record = item.record if isinstance(item, SignedAuditRecord) else item
         if last_chunk(key) != record.mec_id:
-            # Stored anyway (it is evidence), but a record on another MEC's key deserves a trace.
+            # Judged on its own (a record on another MEC's key deserves a trace): the signature decides.
             log.warning("record %s claims mec_id %r but came on %s", record.record_id, record.mec_id, key)
-        self.writer.submit(record)
+        self.writer.submit(item)
+
+    def _on_checkpoint(self, signed: SignedCheckpoint, key: str) -> None:
+        if last_chunk(key) != signed.checkpoint.mec_id:
+            log.warning("checkpoint of %r came on %s", signed.checkpoint.mec_id, key)
+        self.writer.submit(signed)
+
+    def signed_ack(self, mec_id: str) -> AuditAck | SignedAuditAck:
+        """The current ack of a MEC's chain, in its envelope when this service has a key."""
+        ack = self.acks.ack(mec_id)
+        if self.signer is None:
+            return ack
+        return SignedAuditAck(envelope=self.signer.sign("audit-ack", message_digest(ack)), ack=ack)
 
     def _on_manifest(self, manifest: RunManifest, key: str) -> None:
         if last_chunk(key) != manifest.run_id:
@@ -146,8 +194,7 @@ class Ingest:
             wanted = last_chunk(query.key_expr)
             mec_ids = self.monitor.mec_ids() if "*" in wanted else [wanted]
             for mec_id in mec_ids:
-                ack = self.acks.ack(mec_id)
-                query.reply(self.keys.audit_ack(mec_id), ack.model_dump_json().encode("utf-8"))
+                query.reply(self.keys.audit_ack(mec_id), encode(self.signed_ack(mec_id)))
         except Exception:  # a failed answer is a timeout for the asker, never a dead zenoh thread
             log.exception("could not answer the ack query on %s", query.key_expr)
         finally:
@@ -178,7 +225,7 @@ class Ingest:
 
     def _publish_ack(self, mec_id: str) -> None:
         try:
-            publish(self.session, self.keys.audit_ack(mec_id), self.acks.ack(mec_id))
+            publish(self.session, self.keys.audit_ack(mec_id), self.signed_ack(mec_id))
             self.acks_published += 1
         except Exception:  # the next period repeats it
             log.exception("could not publish the ack of %s", mec_id)

@@ -73,6 +73,11 @@ class IngestHealth(BaseModel):
     dropped: int
     failed: int
     pending: int = Field(description="Items received but not written yet")
+    quarantined: int = Field(default=0, description="Records and checkpoints refused as not authentic")
+    checkpoints: int = Field(default=0, description="Signed checkpoints accepted")
+    verification: dict[str, int] = Field(
+        default_factory=dict, description="Signature checks: accepted, and refusals by reason (empty: not checked)"
+    )
 
 
 class Health(BaseModel):
@@ -117,7 +122,10 @@ class ChainProblem(BaseModel):
 
     mec_id: str
     seq: int
-    problem: str = Field(description="bad_hash, not_canonical, unreadable, link_broken, bad_genesis or missing")
+    problem: str = Field(
+        description="bad_hash, not_canonical, unreadable, link_broken, bad_genesis, missing; against the MECs' "
+        "signed checkpoints: bad_checkpoint, truncated, checkpoint_mismatch, no_final_checkpoint"
+    )
     detail: str
 
 
@@ -133,6 +141,23 @@ class VerifiedChain(BaseModel):
     first_seq: int
     last_seq: int
     head_hash: str = Field(description="Hash of the run's last record of this MEC: compare with the arbiter's")
+    authenticated: bool = Field(
+        default=False,
+        description="Covered by a checkpoint or record signature of this MEC under a trusted root, with no problem "
+        "in the chain; False for chains stored before signatures (or without a trust bundle configured)",
+    )
+
+
+class CheckpointOut(BaseModel):
+    """A MEC's signed checkpoint of the run, and whether the stored chain reaches it."""
+
+    mec_id: str
+    seq: int
+    head_hash: str
+    count: int
+    final: bool
+    signature: str = Field(description="valid, unchecked (no trusted root configured) or the refusal reason")
+    reached: bool
 
 
 class VerifyReport(BaseModel):
@@ -148,6 +173,10 @@ class VerifyReport(BaseModel):
     problems_total: int
     missing: list[MissingRange]
     chains: list[VerifiedChain]
+    authenticated: bool = Field(
+        default=False, description="Every chain of the run is authenticated (see VerifiedChain.authenticated)"
+    )
+    checkpoints: list[CheckpointOut] = []
 
 
 class FieldDifference(BaseModel):

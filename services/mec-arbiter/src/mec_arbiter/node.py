@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 import zenoh
 from mindcavs_proto import AuditRecord, BatchDecided, Decision, Directive, IntentRequest, Keys, Tick, bus, last_chunk
 from mindcavs_proto.codec import ENCODING, DecodeError, decode
+from mindcavs_proto.security import SecurityError, load_identity
 from mindcavs_proto.settings import load_settings
 
 from .domain.desk import Action, Collect, Decide, Held, Refuse, Reject, Report, StepDesk
@@ -94,6 +95,11 @@ class ArbiterNode:
         self.settings = settings
         self.session = session
         self.keys = Keys(settings.region)
+        # Raises SecurityError naming the file when a key, certificate or bundle cannot be used.
+        self.identity = load_identity(settings.key_file, settings.cert_file, settings.trust_bundle)
+        if self.identity.signer is not None and self.identity.signer.subject != settings.mec_id:
+            raise SecurityError(f"the certificate {settings.cert_file} is {self.identity.signer.subject!r}'s, "
+                                f"not this MEC's ({settings.mec_id!r})")
         self._journal = StateJournal(settings.state_dir, settings.mec_id) if settings.state_dir else None
         # Without a state folder the spool is in memory: acks and resends work, a restart loses what is unacked.
         self._spool = AuditSpool(settings.state_dir / f"{settings.mec_id}-spool.sqlite" if settings.state_dir else None)
@@ -174,7 +180,13 @@ class ArbiterNode:
             self._audit_pub,
             resend_interval_s=self.settings.resend_interval_s,
             resend_rate_per_s=self.settings.resend_rate_per_s,
+            signer=self.identity.signer,
+            verifier=self.identity.verifier,
+            checkpoint_every=self.settings.checkpoint_every_records,
+            checkpoint_interval_s=self.settings.checkpoint_interval_s,
         )
+        if self.identity.signer is None:
+            log.warning("no ARBITER_KEY_FILE: audit records go out unsigned (a cloud with a trust bundle refuses them)")
         self._shipper.start()
         if not self._spool.durable:
             log.warning("no ARBITER_STATE_DIR: unacknowledged audit records are kept in memory only")
@@ -256,6 +268,8 @@ class ArbiterNode:
             run_id = query.parameters.get("run_id") or None
             with self._lock:
                 status = self.arbiter.status(run_id)
+            if self.identity.verifier is not None:
+                status = status.model_copy(update={"security": self.identity.verifier.snapshot()})
             bus.reply(query, status)
         except Exception:
             log.exception("status query failed")
@@ -510,7 +524,11 @@ def run(argv: list[str] | None = None) -> int:
         log.error("cannot open a Zenoh session to %s: %s", settings.zenoh_connect, exc)
         return 1
     try:
-        node = ArbiterNode(settings, session)
+        try:
+            node = ArbiterNode(settings, session)
+        except SecurityError as exc:
+            log.error("ARBITER_KEY_FILE / ARBITER_CERT_FILE / ARBITER_TRUST_BUNDLE: %s", exc)
+            return 2
         node.start()
         try:
             while not stop.wait(0.5):

@@ -130,6 +130,12 @@ class ArbiterSettings(ZenohSettings):
     resend_rate_per_s: float = Field(
         default=2000.0, gt=0, description="Most audit records resent per second (a resend never floods the link)"
     )
+    checkpoint_every_records: int = Field(
+        default=100, ge=1, description="Publish a signed checkpoint of the audit chain after this many records"
+    )
+    checkpoint_interval_s: float = Field(
+        default=5.0, gt=0, description="... or after this many seconds with new records (and at each run's end)"
+    )
     state_dir: Path | None = Field(
         default=None,
         description="Folder of the durable state (journal of D and audit chain position, audit spool); unset = none",

@@ -17,8 +17,20 @@ from dataclasses import dataclass
 from typing import Any
 
 import zenoh
-from mindcavs_proto import AuditAck, AuditRecord, Keys, bus, last_chunk
+from mindcavs_proto import (
+    AuditAck,
+    AuditCheckpoint,
+    AuditRecord,
+    Keys,
+    RunResult,
+    SignedAuditAck,
+    SignedCheckpoint,
+    bus,
+    last_chunk,
+    signed_record_bytes,
+)
 from mindcavs_proto.codec import encode
+from mindcavs_proto.security import Reason, Signer, Verifier, message_digest, record_digest
 
 from .spool import AuditSpool
 
@@ -27,7 +39,9 @@ log = logging.getLogger(__name__)
 CLOUD_SERVICE = "cloud-audit"
 ACK_QUERY_TIMEOUT_S = 1.0  # asking the cloud what it has on reconnect; no answer = resend everything
 CHUNK = 64  # records read from the spool per resend step (acks are applied between chunks)
+CHECKPOINTS_KEPT = 8  # latest checkpoints republished when cloud-audit reappears (one per recent run)
 _STOP = object()
+AckMessage = SignedAuditAck | AuditAck  # signed by cloud-audit, or bare from one without a key
 
 
 @dataclass(frozen=True)
@@ -46,6 +60,8 @@ class ShipperStats:
     acks: int = 0
     dropped: int = 0
     spool_failures: int = 0
+    acks_refused: int = 0  # acks not signed by cloud-audit (with a trust bundle): applied to nothing
+    checkpoints: int = 0
 
 
 class AuditShipper:
@@ -60,6 +76,10 @@ class AuditShipper:
         publisher: zenoh.Publisher,
         resend_interval_s: float = 2.0,
         resend_rate_per_s: float = 2000.0,
+        signer: Signer | None = None,
+        verifier: Verifier | None = None,
+        checkpoint_every: int = 100,
+        checkpoint_interval_s: float = 5.0,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -75,6 +95,17 @@ class AuditShipper:
         self._declared: list[Any] = []
         self._clouds: set[str] = set()  # liveliness keys of the cloud-audit instances alive now
         self._again = False  # a reconnect came during a resend pass: do another full pass after it
+        # With a signer every record goes out in its envelope and checkpoints are published; with a verifier
+        # only acks signed by cloud-audit drop anything from the spool (a forged ack drops nothing).
+        self.signer = signer
+        self.verifier = verifier
+        self.checkpoint_every = checkpoint_every
+        self.checkpoint_interval_s = checkpoint_interval_s
+        self._head: AuditRecord | None = None  # the last record shipped
+        self._checkpointed_seq = -1
+        self._last_checkpoint = time.monotonic()
+        self._checkpoint_lock = threading.Lock()
+        self._checkpoints: dict[str | None, bytes] = {}  # run id -> its latest checkpoint (republished)
 
     # --- lifecycle -----------------------------------------------------------------------------
 
@@ -82,7 +113,8 @@ class AuditShipper:
         """Start the spool thread, then subscribe to acks and to cloud-audit's liveliness (with history)."""
         self._thread.start()
         self._declared = [
-            bus.subscribe(self.session, self.keys.audit_ack(self.mec_id), AuditAck, self._on_ack),
+            bus.subscribe(self.session, self.keys.audit_ack(self.mec_id), AckMessage, self._on_ack),
+            bus.subscribe(self.session, self.keys.run_result_all(), RunResult, self._on_result),
             self.session.liveliness().declare_subscriber(
                 self.keys.alive_all(CLOUD_SERVICE), self._on_cloud_liveliness, history=True
             ),
@@ -92,7 +124,8 @@ class AuditShipper:
             log.info("audit spool holds %d unacknowledged record(s) from before", pending)
 
     def close(self) -> None:
-        """Stop listening, stop the spool thread (a resend in progress ends at its next record)."""
+        """Publish the final checkpoint, stop listening, stop the spool thread (a resend ends at its next record)."""
+        self.checkpoint(final=True)
         for declared in reversed(self._declared):
             declared.undeclare()
         self._declared = []
@@ -112,6 +145,12 @@ class AuditShipper:
             return
         if bodies is None:
             bodies = [encode(r) for r in records]
+        if self.signer is not None:
+            signer = self.signer
+            bodies = [
+                signed_record_bytes(signer.sign("audit-record", record_digest(r.hash)), b)
+                for r, b in zip(records, bodies, strict=True)
+            ]
         try:
             self.spool.put(records, bodies)
         except Exception:  # still published: the cloud may store them; only the resend guarantee is lost
@@ -126,11 +165,80 @@ class AuditShipper:
                 log.exception("could not publish audit record %s", record.record_id)
         self.spool.mark_sent(sent)
         self.stats.published += len(sent)
+        with self._checkpoint_lock:
+            self._head = records[-1]
+            due = self._head.seq - self._checkpointed_seq >= self.checkpoint_every
+        if due:
+            self.checkpoint()
+
+    # --- checkpoints -----------------------------------------------------------------------------
+
+    def checkpoint(self, final: bool = False, run_id: str | None = None) -> bool:
+        """Publish the signed head of the chain (if something was shipped since, or `final`); True if published.
+
+        With `run_id`, only when the head belongs to that run (the run's final checkpoint at its result).
+        """
+        if self.signer is None:
+            return False
+        with self._checkpoint_lock:
+            head = self._head
+            if head is None or (run_id is not None and head.run_id != run_id):
+                return False
+            if head.seq == self._checkpointed_seq and not final:
+                return False
+            cp = AuditCheckpoint(mec_id=self.mec_id, seq=head.seq, head_hash=head.hash, count=head.seq + 1,
+                                 run_id=head.run_id, final=final, wall_time_unix_s=time.time())
+            signed = SignedCheckpoint(envelope=self.signer.sign("audit-checkpoint", message_digest(cp)), checkpoint=cp)
+            body = encode(signed)
+            self._checkpointed_seq = head.seq
+            self._last_checkpoint = time.monotonic()
+            self._checkpoints[head.run_id] = body
+            while len(self._checkpoints) > CHECKPOINTS_KEPT:
+                self._checkpoints.pop(next(iter(self._checkpoints)))
+        try:
+            self.session.put(self.keys.audit_checkpoint(self.mec_id), body,
+                             congestion_control=zenoh.CongestionControl.BLOCK)
+        except Exception:  # republished when cloud-audit reappears
+            log.exception("could not publish the checkpoint at seq %d", cp.seq)
+            return False
+        self.stats.checkpoints += 1
+        return True
+
+    def _republish_checkpoints(self) -> None:
+        with self._checkpoint_lock:
+            bodies = list(self._checkpoints.values())
+        for body in bodies:
+            try:
+                self.session.put(self.keys.audit_checkpoint(self.mec_id), body,
+                                 congestion_control=zenoh.CongestionControl.BLOCK)
+            except Exception:
+                log.exception("could not republish a checkpoint")
+                return
+
+    def _on_result(self, result: RunResult, _key: str) -> None:
+        self._events.put(result)
 
     # --- zenoh callbacks: enqueue only ---------------------------------------------------------
 
-    def _on_ack(self, ack: AuditAck, _key: str) -> None:
-        self._events.put(ack)
+    def _on_ack(self, message: SignedAuditAck | AuditAck, _key: str) -> None:
+        ack = self._trusted(message)
+        if ack is not None:
+            self._events.put(ack)
+
+    def _trusted(self, message: SignedAuditAck | AuditAck | None) -> AuditAck | None:
+        """The ack, if it may drop records: with a verifier, only one signed by cloud-audit (a forgery drops nothing)."""
+        if message is None:
+            return None
+        if self.verifier is None:
+            return message.ack if isinstance(message, SignedAuditAck) else message
+        if not isinstance(message, SignedAuditAck):
+            self.verifier.fail(Reason.UNSIGNED, "?", "audit-ack")
+            self.stats.acks_refused += 1
+            return None
+        if not self.verifier.verify("audit-ack", message_digest(message.ack), message.envelope):
+            self.stats.acks_refused += 1
+            return None
+        return message.ack
 
     def _on_cloud_liveliness(self, sample: zenoh.Sample) -> None:
         self._events.put(_Cloud(sample.kind == zenoh.SampleKind.PUT, str(sample.key_expr)))
@@ -149,6 +257,8 @@ class AuditShipper:
                     return
                 if event is None:
                     next_periodic = time.monotonic() + self.resend_interval_s
+                    if time.monotonic() - self._last_checkpoint >= self.checkpoint_interval_s:
+                        self.checkpoint()
                     if self._clouds:
                         self._again = False
                         self._resend(sent_before=time.monotonic() - self.resend_interval_s, why="periodic")
@@ -163,6 +273,8 @@ class AuditShipper:
         """Apply an ack or a liveliness change; True when a cloud-audit instance (re)appeared."""
         if isinstance(event, AuditAck):
             self._apply(event)
+        elif isinstance(event, RunResult):
+            self.checkpoint(final=True, run_id=event.run_id)
         elif isinstance(event, _Cloud):
             if event.alive:
                 log.info("cloud-audit %s is alive: resending what it has not acknowledged", last_chunk(event.key))
@@ -175,12 +287,15 @@ class AuditShipper:
     def _reconnected(self) -> None:
         # Ask first (the cloud answers `get` on audit-ack/<mec_id>): what it already stored is not resent.
         try:
-            ack = bus.query(self.session, self.keys.audit_ack(self.mec_id), None, AuditAck, ACK_QUERY_TIMEOUT_S)
+            ack = self._trusted(
+                bus.query(self.session, self.keys.audit_ack(self.mec_id), None, AckMessage, ACK_QUERY_TIMEOUT_S)
+            )
         except bus.QueryError as exc:
             log.warning("the cloud refused the ack query: %s", exc)
             ack = None
         if ack is not None:
             self._apply(ack)
+        self._republish_checkpoints()
         while True:
             self._again = False
             if not self._resend(sent_before=None, why="reconnect") or not self._again:

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from importlib.metadata import PackageNotFoundError, version
 
 from fastapi import Depends, FastAPI
+from mindcavs_proto.security import Certificate
 
 from ..auth import AccessPolicy, Scope
 from ..domain.chain import ChainMonitor
@@ -36,6 +37,7 @@ def create_app(
     replayer: ArbiterReplayer | None = None,
     monitor: ChainMonitor | None = None,
     ingest_health: Callable[[], IngestHealth] | None = None,
+    trusted_roots: Sequence[Certificate] = (),
 ) -> FastAPI:
     """Build the API around an open store (the caller owns and closes the store).
 
@@ -54,6 +56,7 @@ def create_app(
     app.state.replayer = replayer
     app.state.monitor = monitor
     app.state.ingest_health = ingest_health
+    app.state.trusted_roots = tuple(trusted_roots)  # /verify checks checkpoints and signatures against these
     for module in (health, runs, records, forensics):
         app.include_router(module.router)
     return app

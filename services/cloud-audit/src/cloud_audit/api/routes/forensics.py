@@ -13,6 +13,7 @@ from ...domain.explain import explain
 from ...domain.replay import COMPARED_FIELDS, compare
 from ...models import (
     ChainProblem,
+    CheckpointOut,
     Explanation,
     MissingRange,
     ReplayMismatch,
@@ -46,14 +47,17 @@ DEFAULT_DT_S = 0.1  # [s] the conductor's step, when a run's manifest was never 
 def verify(
     run_id: RunId,
     store: StoreDep,
+    request: Request,
     deep: Annotated[
         bool, Query(description="Parse every record and re-hash it with mindcavs_proto.compute_hash (slower)")
     ] = False,
 ) -> VerifyReport:
-    """Re-hash every record of the run and check each prev_hash link and gap of its MECs' chains."""
+    """Re-hash every record of the run and check each prev_hash link and gap of its MECs' chains, and that the
+    stored chains reach the checkpoints their MECs signed (truncation, rewrite). `authenticated` says whether
+    every chain is covered by a signature under a trusted root: False for records stored before signatures."""
     if not store.run_known(run_id):
         raise not_found("run", run_id)
-    report = store.verify_run(run_id, deep=deep)
+    report = store.verify_run(run_id, deep=deep, roots=request.app.state.trusted_roots)
     first = report.first_bad
     if not report.ok:
         log.warning(
@@ -78,10 +82,13 @@ def verify(
         missing=[MissingRange(mec_id=m, first=a, last=b) for m, a, b in report.missing],
         chains=[
             VerifiedChain(
-                mec_id=c.mec_id, records=c.records, first_seq=c.first_seq, last_seq=c.last_seq, head_hash=c.head_hash
+                mec_id=c.mec_id, records=c.records, first_seq=c.first_seq, last_seq=c.last_seq, head_hash=c.head_hash,
+                authenticated=report.authenticated.get(c.mec_id, False),
             )
             for c in report.chains
         ],
+        authenticated=bool(report.chains) and all(report.authenticated.get(c.mec_id, False) for c in report.chains),
+        checkpoints=[CheckpointOut(**vars(f)) for f in report.checkpoints],
     )
 
 
