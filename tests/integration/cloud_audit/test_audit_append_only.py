@@ -13,9 +13,18 @@ import anyio
 import httpx
 import pytest
 from cloud_audit.api import create_app
-from cloud_audit.samples import sample_frames, sample_manifest, sample_records, sample_result
+from cloud_audit.samples import (
+    sample_frames,
+    sample_manifest,
+    sample_records,
+    sample_result,
+    sample_trust,
+    sign_checkpoint,
+    sign_records,
+)
 from cloud_audit.schema import APPEND_ONLY_TABLES, physical_table
 from cloud_audit.store import AuditStore, canonical_json
+from cloud_audit.writer import AuditWriter
 from mindcavs_proto import seal
 from sqlalchemy import text
 from sqlalchemy.exc import DBAPIError
@@ -28,6 +37,16 @@ def filled(store: AuditStore) -> list:
     store.add_frames("run-1", sample_frames("run-1", 3))
     store.append_records(records)
     store.append_records([records[2].model_copy(update={"rationale": "conflicting copy"})])  # one chain issue
+    # A signed chain of another MEC with its checkpoint, and an unsigned record (quarantined): rows in every
+    # table of the signatures revision.
+    trust = sample_trust("mec-2")
+    signed = sample_records("run-signed", 3, mec_id="mec-2")
+    writer = AuditWriter(store, batch_size=100, flush_interval_s=60.0, verifier=trust.verifier())
+    writer.start()
+    for item in [*sign_records(signed, trust.mec), sign_checkpoint(signed[-1], trust.mec, final=True),
+                 *sample_records("run-signed", 1, mec_id="mec-3")]:
+        writer.submit(item)
+    writer.stop(timeout_s=30)
     return records
 
 
@@ -83,6 +102,8 @@ def verify(store: AuditStore, run_id: str = "run-1") -> dict:
 def test_update_and_delete_are_refused_by_the_database(any_store: AuditStore, table: str, statement: str) -> None:
     if table == "runs":
         statement = statement.replace("id = id", "seed = seed + 1")
+    if table == "certificates":
+        statement = statement.replace("id = id", "subject = subject")
     filled(any_store)
     with any_store.engine.connect() as conn:
         before = conn.execute(text(f"SELECT count(*) FROM {table}")).scalar_one()
@@ -142,7 +163,7 @@ def test_a_record_edited_behind_the_triggers_back_is_reported_by_verify_with_its
     assert verify(any_store)["ok"] is True
     edited = canonical_json(records[5]).replace(" for V", " by V")
     with triggers_off(any_store):
-        execute(any_store, "UPDATE audit_records SET body = :body WHERE seq = 5", body=edited)
+        execute(any_store, "UPDATE audit_records SET body = :body WHERE mec_id = 'mec-1' AND seq = 5", body=edited)
     assert "append-only" in refusal(any_store, "DELETE FROM audit_records WHERE seq = 5")  # triggers are back
 
     body = verify(any_store)
@@ -155,8 +176,8 @@ def test_a_resealed_record_and_a_deleted_one_are_reported_too(any_store: AuditSt
     records = filled(any_store)
     resealed = canonical_json(seal(records[2].model_copy(update={"rationale": "rewritten, resealed"})))
     with triggers_off(any_store):
-        execute(any_store, "UPDATE audit_records SET body = :body WHERE seq = 2", body=resealed)
-        execute(any_store, "DELETE FROM audit_records WHERE seq = 6")
+        execute(any_store, "UPDATE audit_records SET body = :body WHERE mec_id = 'mec-1' AND seq = 2", body=resealed)
+        execute(any_store, "DELETE FROM audit_records WHERE mec_id = 'mec-1' AND seq = 6")
 
     body = verify(any_store)
 
