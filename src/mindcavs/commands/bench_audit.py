@@ -3,6 +3,11 @@
 This benchmark imports the `cloud_audit` service in process (store, writer, verification); it starts no
 process. PostgreSQL is used through throw-away schemas of the given database, dropped afterwards.
 
+With signatures (the default, as the service runs with a trust bundle) every record is submitted in its MEC's
+envelope and the writer authenticates it before storing (domain.trust: one Ed25519 check per linked run of a
+batch, plus each envelope's signer and role), and the run ends with the MEC's signed final checkpoint, which
+verification checks (signature, and that the stored chain reaches it). Signing happens before the clock starts.
+
 Each figure is the best of `--repeat` runs (the machine is shared: the best run is the one least disturbed),
 with the median beside it; `cpu_rec_per_s` divides by this process's CPU time instead of wall time, which
 other processes on the machine hardly change (for SQLite that is all the work; PostgreSQL's server process
@@ -44,13 +49,19 @@ def _records(n: int) -> list[Any]:
     return sample_records(RUN_ID, n, mec_id="mec-bench")
 
 
-def bench_writer(url: str, records: list[Any], batch_size: int, flush_interval_s: float) -> dict[str, Any]:
-    """Records per second through the service's writer: first submit() to stop() having committed the last."""
+def bench_writer(
+    url: str, records: list[Any], batch_size: int, flush_interval_s: float, trust: Any = None
+) -> dict[str, Any]:
+    """Records per second through the service's writer: first submit() to stop() having committed the last.
+
+    With `trust` (a SampleTrust) the items are signed records and a final checkpoint, authenticated on ingest.
+    """
     from cloud_audit.store import AuditStore
     from cloud_audit.writer import AuditWriter
 
     with AuditStore(url) as store:
-        writer = AuditWriter(store, batch_size=batch_size, flush_interval_s=flush_interval_s)
+        writer = AuditWriter(store, batch_size=batch_size, flush_interval_s=flush_interval_s,
+                             verifier=trust.verifier() if trust is not None else None)
         writer.start()
         started, cpu_started = time.perf_counter(), time.process_time()
         for record in records:
@@ -58,31 +69,39 @@ def bench_writer(url: str, records: list[Any], batch_size: int, flush_interval_s
         writer.stop(timeout_s=600)
         elapsed, cpu = time.perf_counter() - started, time.process_time() - cpu_started
         stats = writer.stats
-    if stats.inserted != len(records):
-        raise RuntimeError(f"only {stats.inserted} of {len(records)} records stored: the database was not empty")
+    expected = sum(1 for r in records if type(r).__name__ != "SignedCheckpoint")
+    if stats.inserted != expected or stats.quarantined:
+        raise RuntimeError(f"only {stats.inserted} of {expected} records stored ({stats.quarantined} quarantined)")
     return {
         "batch_size": batch_size,
         "flush_interval_s": flush_interval_s,
-        "records": len(records),
+        "records": expected,
+        "signed": trust is not None,
         "transactions": stats.batches,
         "seconds": round(elapsed, 3),
-        "rec_per_s": _rate(len(records), elapsed),
-        "cpu_rec_per_s": _rate(len(records), cpu),
+        "rec_per_s": _rate(expected, elapsed),
+        "cpu_rec_per_s": _rate(expected, cpu),
     }
 
 
-def bench_verify(url: str, records: int, deep: bool) -> dict[str, Any]:
-    """Records per second of a whole run's chain verification (read, re-hash, links, gaps)."""
+def bench_verify(url: str, records: int, deep: bool, trust: Any = None) -> dict[str, Any]:
+    """Records per second of a whole run's chain verification (read, re-hash, links, gaps; with `trust` also the
+    checkpoints' signatures and that the chain reaches them)."""
     from cloud_audit.store import AuditStore
 
+    roots = [trust.root.certificate] if trust is not None else []
     with AuditStore(url) as store:
         started, cpu_started = time.perf_counter(), time.process_time()
-        report = store.verify_run(RUN_ID, deep=deep)
+        report = store.verify_run(RUN_ID, deep=deep, roots=roots)
         elapsed, cpu = time.perf_counter() - started, time.process_time() - cpu_started
     if not report.ok or report.records != records:
         raise RuntimeError(f"verification failed on a sound chain: {report.problems[:3]}")
+    if trust is not None and not all(report.authenticated.values()):
+        raise RuntimeError("a signed chain did not verify as authenticated")
     return {
         "deep": deep,
+        "signed": trust is not None,
+        "checkpoints": len(report.checkpoints),
         "records": report.records,
         "seconds": round(elapsed, 3),
         "rec_per_s": _rate(records, elapsed),
@@ -90,34 +109,45 @@ def bench_verify(url: str, records: int, deep: bool) -> dict[str, Any]:
     }
 
 
-def bench_engine(new_url: Any, records: list[Any], batches: tuple[int, ...], flush: float, repeat: int) -> dict:
+def bench_engine(
+    new_url: Any, records: list[Any], batches: tuple[int, ...], flush: float, repeat: int, trust: Any = None
+) -> dict:
     """Ingest `repeat` times per batch size, each into a fresh store from `new_url()`; verify the last store."""
     out: dict[str, Any] = {"ingest": {}, "verify": {}}
     url = ""
+    items = records
+    if trust is not None:
+        from cloud_audit.samples import sign_checkpoint, sign_records
+
+        items = [*sign_records(records, trust.mec), sign_checkpoint(records[-1], trust.mec, final=True)]
     for batch in batches:
         runs = []
         for _ in range(repeat):
             url = new_url()
-            runs.append(bench_writer(url, records, batch, flush))
+            runs.append(bench_writer(url, items, batch, flush, trust))
         out["ingest"][f"writer_batch_{batch}"] = _best(runs)
-    out["verify"]["fast"] = _best([bench_verify(url, len(records), deep=False) for _ in range(repeat)])
-    out["verify"]["deep"] = _best([bench_verify(url, len(records), deep=True)])
+    out["verify"]["fast"] = _best([bench_verify(url, len(records), False, trust) for _ in range(repeat)])
+    out["verify"]["deep"] = _best([bench_verify(url, len(records), True, trust)])
     return out
 
 
-def bench_sqlite(records: list[Any], batches: tuple[int, ...], flush: float, repeat: int) -> dict[str, Any]:
+def bench_sqlite(
+    records: list[Any], batches: tuple[int, ...], flush: float, repeat: int, trust: Any = None
+) -> dict[str, Any]:
     from cloud_audit.store import SQLITE_SYNCHRONOUS
 
     with tempfile.TemporaryDirectory(prefix="bench-audit-") as tmp:
         made = iter(range(1_000_000))
         out = bench_engine(
-            lambda: f"sqlite:///{Path(tmp) / f'audit-{next(made)}.sqlite'}", records, batches, flush, repeat
+            lambda: f"sqlite:///{Path(tmp) / f'audit-{next(made)}.sqlite'}", records, batches, flush, repeat, trust
         )
     out["settings"] = {"journal_mode": "WAL", "synchronous": SQLITE_SYNCHRONOUS}
     return out
 
 
-def bench_postgres(base_url: str, records: list[Any], batches: tuple[int, ...], flush: float, repeat: int) -> dict:
+def bench_postgres(
+    base_url: str, records: list[Any], batches: tuple[int, ...], flush: float, repeat: int, trust: Any = None
+) -> dict:
     """The same on PostgreSQL, each store in a schema of its own (all dropped afterwards)."""
     try:
         import psycopg
@@ -145,7 +175,7 @@ def bench_postgres(base_url: str, records: list[Any], batches: tuple[int, ...], 
         return store_url.render_as_string(hide_password=False)
 
     try:
-        out = bench_engine(new_url, records, batches, flush, repeat)
+        out = bench_engine(new_url, records, batches, flush, repeat, trust)
         out["server"] = admin.execute("SHOW server_version").fetchone()[0]
         out["settings"] = {"synchronous_commit": admin.execute("SHOW synchronous_commit").fetchone()[0]}
     finally:
@@ -163,18 +193,23 @@ def audit(
     ] = "postgresql://postgres@127.0.0.1:5432/test",
     batch: Annotated[list[int] | None, typer.Option(help="writer batch sizes to measure (repeatable)")] = None,
     repeat: Annotated[int, typer.Option(min=1, help="runs of each measurement; the best is reported")] = 3,
+    signed: Annotated[bool, typer.Option(help="sign the records and check the signatures on ingest and verify")] = True,
 ) -> None:
     """Ingest records/s on SQLite and PostgreSQL (durable batched commits) and chain verification records/s."""
     batches = tuple(batch or (100, 500))
     flush_interval_s = 0.2  # the service default: a batch is committed when full or 0.2 s old
     sample = _records(records)
+    from cloud_audit.samples import sample_trust
     from cloud_audit.store import canonical_json
+
+    trust = sample_trust("mec-bench") if signed else None
 
     result: dict[str, Any] = {
         "records": records,
         "record_bytes": round(sum(len(canonical_json(r)) for r in sample[:200]) / min(200, records)),
-        "sqlite": bench_sqlite(sample, batches, flush_interval_s, repeat),
-        "postgresql": bench_postgres(postgres_url, sample, batches, flush_interval_s, repeat)
+        "signed": signed,
+        "sqlite": bench_sqlite(sample, batches, flush_interval_s, repeat, trust),
+        "postgresql": bench_postgres(postgres_url, sample, batches, flush_interval_s, repeat, trust)
         if postgres_url
         else {"skipped": "no --postgres-url"},
     }

@@ -127,3 +127,21 @@ def test_the_verify_route_reports_checkpoints_and_authentication(any_store, trus
     assert body["ok"] is False and body["authenticated"] is False
     assert "truncated" in {p["problem"] for p in body["problems"]}
     assert [c["reached"] for c in body["checkpoints"]] == [True, False]
+
+
+def test_a_final_checkpoint_of_a_head_checkpointed_before_is_kept(any_store, trust):
+    """The periodic checkpoint and the run's final one may name the same head: both are stored."""
+    records = sample_records(RUN, 3)
+    writer = AuditWriter(any_store, batch_size=100, flush_interval_s=60.0, verifier=trust.verifier())
+    writer.start()
+    for item in [*sign_records(records, trust.mec), sign_checkpoint(records[-1], trust.mec)]:
+        writer.submit(item)
+    writer.stop(timeout_s=30)
+    writer = AuditWriter(any_store, batch_size=100, flush_interval_s=60.0, verifier=trust.verifier())
+    writer.start()
+    writer.submit(sign_checkpoint(records[-1], trust.mec, final=True))
+    writer.stop(timeout_s=30)
+    any_store.add_result(sample_result(RUN))
+    report = any_store.verify_run(RUN, roots=[trust.root.certificate])
+    assert report.ok, report.problems
+    assert [c.final for c in report.checkpoints] == [False, True]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from sqlalchemy import (
     BigInteger,
+    Boolean,
     Column,
     Computed,
     Float,
@@ -111,6 +112,7 @@ audit_checkpoints = Table(
     Column("seq", BigInteger, nullable=False),
     Column("head_hash", Text, nullable=False),
     Column("count", BigInteger, nullable=False),
+    Column("final", Boolean, nullable=False),
     Column("body", Text, nullable=False),
     Column("stored_unix_s", Float, nullable=False),
 )

@@ -359,7 +359,8 @@ class AuditStore:
                 self._insert(audit_checkpoints).on_conflict_do_nothing(),
                 [
                     {"mec_id": s.checkpoint.mec_id, "seq": s.checkpoint.seq, "head_hash": s.checkpoint.head_hash,
-                     "count": s.checkpoint.count, "body": s.model_dump_json(), "stored_unix_s": now}
+                     "count": s.checkpoint.count, "final": s.checkpoint.final, "body": s.model_dump_json(),
+                     "stored_unix_s": now}
                     for s in batch.checkpoints
                 ],
             )

@@ -21,7 +21,8 @@ depends_on = None
 TABLES = ("record_signatures", "audit_checkpoints", "certificates", "quarantine")
 SQLITE_KEEP_FIRST = {
     "record_signatures": "id = NEW.id OR (mec_id = NEW.mec_id AND seq = NEW.seq)",
-    "audit_checkpoints": "id = NEW.id OR (mec_id = NEW.mec_id AND seq = NEW.seq AND head_hash = NEW.head_hash)",
+    "audit_checkpoints": "id = NEW.id OR (mec_id = NEW.mec_id AND seq = NEW.seq AND head_hash = NEW.head_hash "
+    "AND final = NEW.final)",
     "certificates": "digest = NEW.digest",
     "quarantine": "id = NEW.id",
 }
@@ -50,11 +51,12 @@ def upgrade() -> None:
         sa.Column("seq", sa.BigInteger(), nullable=False),
         sa.Column("head_hash", sa.Text(), nullable=False),
         sa.Column("count", sa.BigInteger(), nullable=False),
+        sa.Column("final", sa.Boolean(), nullable=False),  # a run's end: the same head may be checkpointed before
         sa.Column("body", sa.Text(), nullable=False),  # the SignedCheckpoint's JSON, as received
         sa.Column("stored_unix_s", sa.Float(), nullable=False),
     )
     op.create_index(
-        "uq_audit_checkpoints_key", "audit_checkpoints", ["mec_id", "seq", "head_hash"], unique=True
+        "uq_audit_checkpoints_key", "audit_checkpoints", ["mec_id", "seq", "head_hash", "final"], unique=True
     )
     op.create_table(
         "certificates",
