@@ -476,8 +476,56 @@ def bench_zenoh(
     return out
 
 
+def bench_signing(samples: int) -> dict[str, Any]:
+    """What signing costs the arbiter per decision (one audit record each), and cloud-audit's check of it.
+
+    In process, on sealed records: `sign` is the envelope and its bytes around the stored form (what
+    `AuditShipper.ship` adds per record); `verify_each` a full Verifier check of one record, and
+    `verify_batched` cloud-audit's check per record when a write batch of linked records is authenticated by
+    the last one's signature (domain.trust).
+    """
+    from cloud_audit.domain.trust import Offered, authenticate
+    from cloud_audit.samples import sample_records, sample_trust
+    from cloud_audit.store import canonical_json
+    from mindcavs_proto import signed_record_bytes
+    from mindcavs_proto.security import record_digest
+
+    trust = sample_trust("mec-bench")
+    records = sample_records("bench-sign", samples, mec_id="mec-bench")
+    bodies = [canonical_json(r).encode("utf-8") for r in records]
+    sign_ms: list[float] = []
+    envelopes = []
+    for record, body in zip(records, bodies, strict=True):
+        t0 = time.perf_counter()
+        envelope = trust.mec.sign("audit-record", record_digest(record.hash))
+        signed_record_bytes(envelope, body)
+        sign_ms.append((time.perf_counter() - t0) * 1e3)
+        envelopes.append(envelope)
+    verifier = trust.verifier()
+    verify_ms: list[float] = []
+    for record, envelope in zip(records, envelopes, strict=True):
+        t0 = time.perf_counter()
+        ok = verifier.verify("audit-record", record_digest(record.hash), envelope, record.mec_id)
+        verify_ms.append((time.perf_counter() - t0) * 1e3)
+        assert ok
+    offered = [Offered(r, b.decode("utf-8"), e) for r, b, e in zip(records, bodies, envelopes, strict=True)]
+    t0 = time.perf_counter()
+    for i in range(0, len(offered), 100):  # the writer's default batch
+        accepted, _ = authenticate(offered[i : i + 100], verifier)
+        assert len(accepted) == len(offered[i : i + 100])
+    batched_ms = (time.perf_counter() - t0) * 1e3 / len(offered)
+    return {
+        "records": samples,
+        "algorithm": "Ed25519",
+        "sign": {**_percentiles(sign_ms), "mean_ms": round(sum(sign_ms) / len(sign_ms), 4)},
+        "verify_each": {**_percentiles(verify_ms), "mean_ms": round(sum(verify_ms) / len(verify_ms), 4)},
+        "verify_batched_mean_ms": round(batched_ms, 4),
+    }
+
+
 def arbiter(
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    signing_only: Annotated[bool, typer.Option(help="measure only the signing cost per decision (in process)")] = False,
     samples: Annotated[int, typer.Option(min=10, help="arbitrations timed per D size")] = 400,
     seconds: Annotated[float, typer.Option(min=0.5, help="duration of each 10 Hz round-trip run")] = 5.0,
     batches: Annotated[int, typer.Option(min=1, help="back-to-back batches of 200 for the throughput")] = 10,
@@ -494,7 +542,12 @@ def arbiter(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    result: dict[str, Any] = {"compute": {}}
+    result: dict[str, Any] = {"signing": bench_signing(min(samples * 5, 2000))}
+    if signing_only:
+        result["machine"] = machine()
+        typer.echo(json.dumps(result) if json_out else json.dumps(result, indent=2))
+        return
+    result["compute"] = {}
     compute_raw: dict[str, list[float]] = {}
     roundtrip_raw: dict[str, list[float]] = {}
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
