@@ -25,7 +25,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mindcavs_proto import AuditRecord, Control, IntentRequest, Keys, RunInfo, RunManifest, RunResult, Tick, bus
+from mindcavs_proto import (
+    AuditRecord,
+    Control,
+    IntentRequest,
+    Keys,
+    RunInfo,
+    RunManifest,
+    RunResult,
+    SignedAuditRecord,
+    Tick,
+    bus,
+)
 from mindcavs_proto.keys import SERVICES
 from mindcavs_proto.settings import load_settings
 
@@ -344,7 +355,9 @@ def run_bridge(settings: BridgeSettings) -> int:
             bus.subscribe(session, keys.tick(), Tick, on_message),
             bus.subscribe(session, keys.control_all(), Control, on_message),
             bus.subscribe(session, keys.intent_all(), IntentRequest, on_message),
-            bus.subscribe(session, keys.audit_all(), AuditRecord, on_message),
+            # Arbiters with a key publish each record in its envelope; the recording shows the record.
+            bus.subscribe(session, keys.audit_all(), SignedAuditRecord | AuditRecord,
+                          lambda m, _key: events.put(m.record if isinstance(m, SignedAuditRecord) else m)),
             bus.subscribe(session, keys.run_result_all(), RunResult, on_message),
         ]
         token = bus.declare_liveliness(session, keys.alive(SERVICE_NAME, "main")) if SERVICE_NAME in SERVICES else None
