@@ -119,7 +119,9 @@ def bench_engine(
     if trust is not None:
         from cloud_audit.samples import sign_checkpoint, sign_records
 
-        items = [*sign_records(records, trust.mec), sign_checkpoint(records[-1], trust.mec, final=True)]
+        # as the arbiter does by default: a checkpoint every 100 records, and the final one
+        items = [*sign_records(records, trust.mec), *(sign_checkpoint(r, trust.mec) for r in records[99::100]),
+                 sign_checkpoint(records[-1], trust.mec, final=True)]
     for batch in batches:
         runs = []
         for _ in range(repeat):

@@ -746,6 +746,13 @@ class AuditStore:
             def stored_hash(mec_id: str, seq: int) -> str | None:
                 return conn.execute(select(c.hash).where(c.mec_id == mec_id, c.seq == seq)).scalar_one_or_none()
 
+            def stored_hashes(mec_id: str, seqs: list[int]) -> dict[int, str]:
+                found: dict[int, str] = {}
+                for i in range(0, len(seqs), VERIFY_CHUNK):
+                    stmt = select(c.seq, c.hash).where(c.mec_id == mec_id, c.seq.in_(seqs[i : i + VERIFY_CHUNK]))
+                    found.update({int(q): h for q, h in conn.execute(stmt)})
+                return found
+
             def stored_count(mec_id: str, seq: int) -> int:
                 stmt = select(func.count()).select_from(audit_records).where(c.mec_id == mec_id, c.seq <= seq)
                 return int(conn.execute(stmt).scalar_one())
@@ -755,7 +762,7 @@ class AuditStore:
                 h = stored_hash(mec_id, seq)
                 return h is not None and judge.record_ok(env, h, mec_id)
 
-            found = check_run(report.chains, checkpoints, judge, stored_hash, stored_count, last_signature_ok,
+            found = check_run(report.chains, checkpoints, judge, stored_hashes, stored_count, last_signature_ok,
                               finished)
         report.problems = sorted({*report.problems, *found.problems})
         report.checkpoints = found.findings

@@ -80,45 +80,48 @@ def check_run(
     chains: list[ChainSummary],
     checkpoints: dict[str, list[SignedCheckpoint]],
     judge: CheckpointJudge,
-    stored_hash: Callable[[str, int], str | None],
+    stored_hashes: Callable[[str, list[int]], dict[int, str]],
     stored_count: Callable[[str, int], int],
     last_signature_ok: Callable[[str, int], bool],
     run_finished: bool,
 ) -> CheckpointReport:
     """Judge a run's chains (one per MEC) against the checkpoints its MECs signed during the run.
 
-    `stored_hash(mec, seq)` is the stored hash at a chain position (None: no record there), `stored_count(mec,
-    seq)` how many records of the MEC are stored through seq, `last_signature_ok(mec, seq)` whether the stored
-    envelope of that record verifies (covering, through the links, the records before it).
+    `stored_hashes(mec, seqs)` gives the stored hash at those chain positions (absent: no record there),
+    `stored_count(mec, seq)` how many records of the MEC are stored through seq, `last_signature_ok(mec, seq)`
+    whether the stored envelope of that record verifies (covering, through the links, the records before it).
+    The count is checked at the highest checkpoint only: seqs are unique, so when all of 0..n are stored, all
+    of 0..m are for every m below n. A handful of queries per chain, whatever the number of checkpoints.
     """
     findings: list[CheckpointFinding] = []
     problems: list[Problem] = []
     authenticated: dict[str, bool] = {}
     for chain in chains:
-        valid: list[SignedCheckpoint] = []
-        for signed in sorted(checkpoints.get(chain.mec_id, []), key=lambda s: s.checkpoint.seq):
+        signed_all = sorted(checkpoints.get(chain.mec_id, []), key=lambda s: s.checkpoint.seq)
+        hashes = stored_hashes(chain.mec_id, sorted({s.checkpoint.seq for s in signed_all}))
+        signatures = [judge.check(s) for s in signed_all]
+        valid = [s for s, sig in zip(signed_all, signatures, strict=True) if sig in ("valid", "unchecked")]
+        top = valid[-1].checkpoint if valid else None
+        top_count = stored_count(chain.mec_id, top.seq) if top is not None else 0
+        for signed, signature in zip(signed_all, signatures, strict=True):
             cp = signed.checkpoint
-            signature = judge.check(signed)
-            reached = stored_hash(cp.mec_id, cp.seq) == cp.head_hash and stored_count(cp.mec_id, cp.seq) == cp.count
+            found = hashes.get(cp.seq)
+            count_ok = cp is not top or top_count == cp.count
+            reached = found == cp.head_hash and count_ok
             findings.append(CheckpointFinding(cp.mec_id, cp.seq, cp.head_hash, cp.count, cp.final, signature, reached))
             if signature not in ("valid", "unchecked"):
                 problems.append(Problem(cp.mec_id, cp.seq, "bad_checkpoint", f"checkpoint signature: {signature}"))
-                continue
-            valid.append(signed)
-            if reached:
-                continue
-            found = stored_hash(cp.mec_id, cp.seq)
-            if found is None or cp.seq > chain.last_seq:
+            elif found is None or cp.seq > chain.last_seq:
                 detail = (f"the MEC signed a head at seq {cp.seq} ({cp.count} records); the stored chain stops "
                           f"at seq {chain.last_seq}: records were removed")
                 problems.append(Problem(cp.mec_id, min(cp.seq, chain.last_seq + 1), "truncated", detail))
             elif found != cp.head_hash:
                 detail = f"the MEC signed head hash {cp.head_hash} at seq {cp.seq}; the stored record hashes to {found}"
                 problems.append(Problem(cp.mec_id, cp.seq, "checkpoint_mismatch", detail))
-            else:
-                detail = f"the MEC signed {cp.count} records through seq {cp.seq}; {stored_count(cp.mec_id, cp.seq)} stored"
+            elif not count_ok:
+                detail = f"the MEC signed {cp.count} records through seq {cp.seq}; {top_count} stored"
                 problems.append(Problem(cp.mec_id, cp.seq, "checkpoint_mismatch", detail))
-        trusted = [s for s in valid if judge.configured]
+        trusted = valid if judge.configured else []
         if run_finished and judge.configured and not any(s.checkpoint.final for s in trusted):
             problems.append(Problem(chain.mec_id, chain.last_seq, "no_final_checkpoint",
                                     "the run is finished but this MEC's signed final checkpoint is not stored"))
