@@ -199,11 +199,18 @@ def test_killed_audit_service_loses_no_record(tmp_path):
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # no gap in the chain
     from cloud_audit.store import AuditStore
 
+    from mindcavs_proto.security import load_bundle
+
+    (key_set,) = (out / "keys").iterdir()  # security is on by default: the launch's fresh key set
+    root = load_bundle(key_set / "trust.json").root
     store = AuditStore(f"sqlite:///{out / 'audit.sqlite'}", migrate_schema=False)
     try:
         for run_id in {r for r, _, _ in rows}:
-            report = store.verify_run(run_id)
+            # signed by the MEC and reaching its final checkpoint, although cloud-audit died mid-run
+            report = store.verify_run(run_id, roots=[root])
             assert report.ok and not report.missing, (run_id, report)
+            assert report.authenticated == {"mec-1": True}, (run_id, report)
+        assert store.quarantined() == []
         # the conductor resent what the store missed: every run inspectable from the store alone
         for run in read_results(out)["runs"]:
             detail = store.get_run(run["run_id"])
