@@ -554,7 +554,16 @@ def load_identity(key_file: str, cert_file: str, trust_bundle: str, trusted_root
         raise SecurityError("key_file and cert_file go together: set both or neither")
     signer = load_signer(Path(key_file), Path(cert_file)) if key_file else None
     verifier = load_verifier(Path(trust_bundle)) if trust_bundle else None
-    roots = tuple(load_certificate(Path(p.strip())) for p in trusted_roots.split(",") if p.strip())
+    roots = []
+    for path in (p.strip() for p in trusted_roots.split(",") if p.strip()):
+        root = load_certificate(Path(path))
+        if root.role is not Role.ROOT:
+            raise SecurityError(f"{path} is not a root certificate")
+        try:
+            Verifier(root)  # self-signed by its key, or refused here rather than on the first /verify
+        except SecurityError:
+            raise SecurityError(f"{path}: the root certificate is not self-signed by its key") from None
+        roots.append(root)
     if signer is not None and verifier is not None and signer.certificate.issuer != verifier.root_digest:
         raise SecurityError(f"{cert_file} was not issued by the root of {trust_bundle}")
-    return Identity(signer, verifier, roots)
+    return Identity(signer, verifier, tuple(roots))

@@ -244,3 +244,14 @@ def test_a_deployment_gives_every_participant_a_working_identity(tmp_path):
     issue_deployment(other, [Participant("mec-1", Role.MEC)])
     with pytest.raises(SecurityError, match="not issued by the root"):
         load_identity(str(files.key_file), str(files.cert_file), str(other / "trust.json"))
+
+
+def test_trusted_roots_must_be_root_certificates(tmp_path):
+    from mindcavs_proto.security import Participant, identity_files, issue_deployment, load_identity
+
+    issue_deployment(tmp_path, [Participant("mec-1", Role.MEC)])
+    files = identity_files(tmp_path, "mec-1")
+    ok = load_identity("", "", str(files.trust_bundle), str(tmp_path / "root.cert.json"))
+    assert [r.subject for r in ok.trusted_roots] == ["root", "root"]
+    with pytest.raises(SecurityError, match="not a root certificate"):
+        load_identity("", "", "", str(files.cert_file))
