@@ -275,8 +275,10 @@ def test_verify_a_sound_run(client: Client, run: list[AuditRecord]) -> None:
     body = client.get("/runs/run-1/verify").json()
     assert (body["ok"], body["records"], body["first_bad_seq"], body["problems"]) == (True, 12, None, [])
     assert body["chains"] == [
-        {"mec_id": "mec-1", "records": 12, "first_seq": 0, "last_seq": 11, "head_hash": run[-1].hash}
+        {"mec_id": "mec-1", "records": 12, "first_seq": 0, "last_seq": 11, "head_hash": run[-1].hash,
+         "authenticated": False}  # unsigned records, no trusted root configured
     ]
+    assert (body["authenticated"], body["checkpoints"]) == (False, [])
     assert client.get("/runs/run-1/verify", deep="true").json()["ok"] is True
 
 
