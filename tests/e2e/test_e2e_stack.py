@@ -198,7 +198,6 @@ def test_killed_audit_service_loses_no_record(tmp_path):
     seqs = sorted(seq for _, _, seq in rows)
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # no gap in the chain
     from cloud_audit.store import AuditStore
-
     from mindcavs_proto.security import load_bundle
 
     (key_set,) = (out / "keys").iterdir()  # security is on by default: the launch's fresh key set

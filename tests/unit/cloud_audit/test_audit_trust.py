@@ -8,7 +8,7 @@ from cloud_audit.samples import sample_records, sample_trust, sign_checkpoint, s
 from cloud_audit.store import AuditStore, canonical_json
 from cloud_audit.writer import AuditWriter
 from mindcavs_proto import SignedAuditRecord, seal
-from mindcavs_proto.security import Role, TrustRoot, record_digest
+from mindcavs_proto.security import Role, record_digest
 
 
 @pytest.fixture

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from mindcavs_proto import AuditAck
 from mindcavs_proto.security import (
     PERMISSION_EMERGENCY,
     REPLAY_WINDOW,
@@ -17,7 +18,6 @@ from mindcavs_proto.security import (
     message_digest,
     save_private_key,
 )
-from mindcavs_proto import AuditAck
 
 NOW = 1_800_000_000.0
 DIGEST = b"\x01" * 32
@@ -64,9 +64,11 @@ def test_unknown_signer_and_a_certificate_of_another_root_are_refused(root, cloc
     other_root = TrustRoot.generate(lifetime_s=86_400, now_unix_s=NOW - 10)
     rogue = member(other_root, "mec-1", Role.MEC, clock)
     v = verifier(root, clock, mec)
-    assert v.verify("audit-record", DIGEST, rogue.sign("audit-record", DIGEST), "mec-1").reason is Reason.UNKNOWN_SIGNER
+    forged = rogue.sign("audit-record", DIGEST)
+    assert v.verify("audit-record", DIGEST, forged, "mec-1").reason is Reason.UNKNOWN_SIGNER
     v.add(rogue.certificate)  # learning it does not make it trusted: the root did not sign it
-    assert v.verify("audit-record", DIGEST, rogue.sign("audit-record", DIGEST), "mec-1").reason is Reason.BAD_CERTIFICATE
+    again = rogue.sign("audit-record", DIGEST)
+    assert v.verify("audit-record", DIGEST, again, "mec-1").reason is Reason.BAD_CERTIFICATE
 
 
 def test_a_certificate_edited_after_issue_no_longer_chains(root, clock):

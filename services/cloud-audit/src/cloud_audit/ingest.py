@@ -142,7 +142,8 @@ class Ingest:
         """A signed record (what arbiters publish) or, from before signatures, a bare one; bad payloads logged."""
         raw = sample.payload.to_bytes()
         key = str(sample.key_expr)
-        first, second = (SignedAuditRecord, AuditRecord) if b'"envelope"' in raw[:32] else (AuditRecord, SignedAuditRecord)
+        signed_first = b'"envelope"' in raw[:32]
+        first, second = (SignedAuditRecord, AuditRecord) if signed_first else (AuditRecord, SignedAuditRecord)
         try:
             item: SignedAuditRecord | AuditRecord = decode(first, raw)
         except DecodeError as exc:

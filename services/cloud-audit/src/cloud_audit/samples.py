@@ -20,11 +20,11 @@ from mindcavs_proto import (
     RunManifest,
     RunResult,
     SceneGrid,
+    SignedAuditRecord,
+    SignedCheckpoint,
     TelemetryFrame,
     ValidatorVerdict,
     VehicleTelemetry,
-    SignedAuditRecord,
-    SignedCheckpoint,
     load_scenario,
     seal,
 )

@@ -226,7 +226,7 @@ class AuditShipper:
             self._events.put(ack)
 
     def _trusted(self, message: SignedAuditAck | AuditAck | None) -> AuditAck | None:
-        """The ack, if it may drop records: with a verifier, only one signed by cloud-audit (a forgery drops nothing)."""
+        """The ack, if it may drop records: with a verifier only one signed by cloud-audit (a forgery drops nothing)."""
         if message is None:
             return None
         if self.verifier is None:
