@@ -49,6 +49,9 @@ def run(
                                                  "figures) | rules-5g (the rules reasoner over 5G)")] = "paper-vlm",
     fault: Annotated[str, typer.Option(help="declared faults in sim time, e.g. arbiter-down@20s:3s (the arbiter "
                                        "is unreachable from 20 s for 3 s); comma-separated for several")] = "",
+    keys: Annotated[Path | None, typer.Option(help="a `mindcavs keys init` folder (default: a fresh key set per "
+                                              "launch under OUT/keys/)")] = None,
+    security: Annotated[bool, typer.Option(help="sign and verify audit records, checkpoints and acks")] = True,
 ) -> None:
     """Start the router and every service as processes, run the scenario, tear down, print a table."""
     logging.basicConfig(level=logging.WARNING)
@@ -84,7 +87,7 @@ def run(
                   f" · output {out}/")
     try:
         plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16),
-                           latency_profile=latency_profile, fault=fault)
+                           latency_profile=latency_profile, fault=fault, keys=keys, security=security)
         results = run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         _fail(str(exc), code=1)

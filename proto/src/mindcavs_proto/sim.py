@@ -172,3 +172,5 @@ class ArbiterStatus(WireModel):
         default_factory=dict, exclude_if=lambda value: not value,
         description="Inputs refused since the arbiter started, by reason (docs/security.md)",
     )
+    # Signature checks of this MEC (acks): accepted and refusals by reason; omitted when it checks none.
+    security: dict[str, int] = Field(default_factory=dict, exclude_if=lambda value: not value)
