@@ -274,11 +274,13 @@ def test_a_revised_plan_with_hold_and_speed_changes_is_executed_exactly(mk):
         )
     )
     agent.on_decision(mk.decision("PLAN", "run:V1:0", decided_step=1, effective_step=8, latency_s=0.69, plan=revised))
-    # a slower car 15 m ahead in Lane 1 would make the governor slow down; the approved plan is executed as is
-    # (the node's safety filter is what guards the gap)
-    def obs(step):
+    # a slower car 60 m ahead in Lane 1 would make the cruise governor (1.5 s) ease off; the approved plan is
+    # executed as is: the plan governor (the arbiter's 0.8 s headway) only acts on a leader that close
+    def obs(step, ahead_m=60.0):
         x = 56.0 + CRUISE * step * 0.1
-        return mk.obs("V1", [mk.bsm("V1", x, 1, step=step), mk.bsm("L", x + 15.0, 1, 9.0, step=step)], step=step)
+        lane = 1 if step <= 30 else 2  # the change the plan starts at step 30 is under way from the next step
+        return mk.obs("V1", [mk.bsm("V1", x, lane, step=step), mk.bsm("L", x + ahead_m, 1, 9.0, step=step)],
+                      step=step)
 
     outs = {step: _tick(agent, obs(step)) for step in range(1, 75)}
     expected = {8: (1, 13.5), 22: (1, 13.5), 23: (1, 8.0), 29: (1, 8.0), 30: (2, 8.0), 54: (2, 8.0), 55: (2, 10.0),
@@ -286,6 +288,21 @@ def test_a_revised_plan_with_hold_and_speed_changes_is_executed_exactly(mk):
     for step, (lane, speed) in expected.items():
         assert (outs[step].target_lane, outs[step].target_speed_mps, outs[step].status) == (lane, speed, "executing")
     assert outs[7].status == "awaiting_approval" and outs[7].target_lane == 1
+
+
+def test_an_approved_plan_follows_a_leader_that_drives_slower_than_the_arbiter_predicted(mk):
+    agent = _agent(mk)
+    _tick(agent, _alone(mk, 0))
+    plan = Plan(primitives=(PlanPrimitive(target_lane=1, speed_mps=13.5, hold_s=3.0),))
+    agent.on_decision(mk.decision("PLAN", "run:V1:0", decided_step=1, effective_step=8, latency_s=0.69, plan=plan))
+
+    def obs(step):
+        x = 56.0 + CRUISE * step * 0.1  # 15 m behind a car at 9 m/s: closing at the plan's 13.5 would reach it
+        return mk.obs("V1", [mk.bsm("V1", x, 1, step=step), mk.bsm("L", x + 15.0, 1, 9.0, step=step)], step=step)
+
+    outs = {step: _tick(agent, obs(step)) for step in range(1, 20)}
+    assert outs[10].status == "executing" and outs[10].target_lane == 1
+    assert outs[10].target_speed_mps < 9.0  # the plan's lane, the leader's pace (and less, to open the headway)
 
 
 def test_arbiter_lost_during_a_plan_falls_back_at_once_and_retries(mk):
@@ -515,7 +532,7 @@ def test_a_plan_that_is_drivable_already_is_proposed_unchanged(mk):
     assert all(p.speed_mps == pytest.approx(CRUISE) for p in request.plan.primitives)
 
 
-def test_a_plan_the_vehicle_has_fallen_two_lanes_behind_is_abandoned(mk):
+def test_a_plan_whose_lane_change_is_held_back_is_abandoned(mk):
     # Approved 1 -> 2 -> 3 -> 4, but the filter kept the vehicle in Lane 1 (someone close behind in Lane 2): by the
     # time the plan names Lane 3 its validated occupancy is fiction; the vehicle falls back and asks again.
     agent = _agent(mk)
@@ -523,8 +540,10 @@ def test_a_plan_the_vehicle_has_fallen_two_lanes_behind_is_abandoned(mk):
     plan = Plan(primitives=tuple(PlanPrimitive(target_lane=lane, speed_mps=CRUISE, hold_s=2.5) for lane in (2, 3, 4)))
     agent.on_decision(mk.decision("ACK", first.request_id, decided_step=1, effective_step=4, plan=plan))
     statuses = [_tick(agent, _alone(mk, step)).status for step in range(1, 40)]
-    assert statuses[27] == "executing"  # step 28: still the Lane 2 primitive (steps 4..28)
-    assert statuses[28] == "fallback"  # step 29: Lane 3 is due, the vehicle is still in Lane 1
+    # the change to Lane 2 was due from step 4; still centred in Lane 1 a second later, the vehicle gives the plan
+    # up at step 14 (before this rule it drove on until Lane 3 was due at step 29, two lanes short)
+    assert statuses[12] == "executing"  # step 13
+    assert statuses[13] == "fallback"  # step 14
     assert agent.counters.plans_abandoned == 1
 
 
