@@ -10,6 +10,8 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from mindcavs_proto import BSM, MAX_ACCEL_MPS2, ScenarioSpec, TelemetryFrame, VehicleTelemetry
 
+from .indexed_road import IndexedRoad
+
 MAX_ACCELERATION_MPS2 = MAX_ACCEL_MPS2  # shared bound (mindcavs_proto.dynamics); highway-env itself does not clip
 MAX_TARGET_SPEED_MPS = 40.0  # [m/s] highway-env's Vehicle.MAX_SPEED; the speed limit is the arbiter's business
 SUBSTEPS_PER_STEP = 2  # physics and low-level controllers run at 20 Hz under the 10 Hz lockstep
@@ -67,8 +69,9 @@ class World:
         self._exit_lanes: set[LaneIndex] = set()
         self._network = self._build_network()
         # highway-env's dynamics are deterministic; this generator (the run seed) feeds its only random choices:
-        # route choices at a fork, for connected and background vehicles alike
-        self._road = Road(network=self._network, np_random=np.random.RandomState(seed), record_history=False)
+        # route choices at a fork, for connected and background vehicles alike. IndexedRoad: highway-env's road
+        # with the same neighbours and collisions, found without scanning every vehicle (it scales with the fleet)
+        self._road = IndexedRoad(network=self._network, np_random=np.random.RandomState(seed), record_history=False)
         self._vehicles: dict[str, ControlledVehicle] = {}
         self._background: set[str] = set()
         width_m = scenario.road.lane_width_m
