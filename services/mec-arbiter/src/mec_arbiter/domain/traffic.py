@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .kernels import pair_first_hits
 from .occupancy import Occupancy, OccupancyBatch
 
 _ARANGE = np.arange(1 << 12)  # 0, 1, 2, ... (column indices, sliced)
@@ -196,6 +197,40 @@ class Traffic:
         return tuple(ids[rows_of[i]] for i in rows), oc.start + first
 
     def conflicting_batch(self, batch: OccupancyBatch, rules: SafetyRules) -> list[tuple[tuple[str, ...], int | None]]:
+        """`conflicting` for every row of `batch`: the compiled kernel, the same answers as the numpy reference.
+
+        `conflicting_batch_reference` is the definition (tests compare the two on random inputs); the kernel
+        walks each (plan, vehicle) pair's columns once and stops at its first conflict.
+        """
+        count = len(batch)
+        if len(self) == 0:
+            return [((), None)] * count
+        reach = rules.vehicle_length_m + rules.min_headway_s * max(self.v_max, float(batch.speed_mps.max()))
+        reach += rules.margin_m
+        b_lo, b_hi, b_ylo, b_yhi = batch.base
+        c = np.ascontiguousarray
+        first_hits = pair_first_hits(
+            c(batch.s_m, dtype=np.float64), c(batch.speed_mps, dtype=np.float64),
+            c(batch.lane_lo, dtype=np.int64), c(batch.lane_hi, dtype=np.int64),
+            c(batch.y_lo_m, dtype=np.float64), c(batch.y_hi_m, dtype=np.float64),
+            c(batch.lengths, dtype=np.int64), int(b_lo), int(b_hi), float(b_ylo), float(b_yhi),
+            c(self.s, dtype=np.float64), c(self.v, dtype=np.float64),
+            c(self.llo, dtype=np.int64), c(self.lhi, dtype=np.int64),
+            c(self.ylo, dtype=np.float64), c(self.yhi, dtype=np.float64),
+            c(self.valid_from, dtype=np.int64), min(batch.s_m.shape[1], self.s.shape[1]),
+            float(rules.d_safe_m), float(rules.min_headway_s), float(rules.vehicle_length_m), float(rules.margin_m),
+            float(max(reach, rules.d_safe_m + rules.margin_m)), _GRACE_EPS_M,
+        )  # fmt: skip
+        ids = self.ids
+        out: list[tuple[tuple[str, ...], int | None]] = []
+        for row in first_hits.tolist():
+            hit = [(r, j) for r, j in enumerate(row) if j >= 0]
+            out.append((tuple(ids[r] for r, _ in hit), min(j for _, j in hit)) if hit else ((), None))
+        return out
+
+    def conflicting_batch_reference(
+        self, batch: OccupancyBatch, rules: SafetyRules
+    ) -> list[tuple[tuple[str, ...], int | None]]:
         """`conflicting` for every row of `batch`, in one pass over (close pairs x steps) arrays.
 
         The same elementwise rules as `_hits`, so the same answers. `_hits` drops the rows that never come
