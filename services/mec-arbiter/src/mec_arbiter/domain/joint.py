@@ -25,7 +25,7 @@ from .arbitration import Arbitration, arbitrate
 from .context import ArbiterLimits, ArbitrationContext, active_plan_from
 from .occupancy import Occupancy
 from .reasoner import Reasoner
-from .revision import UtilityWeights, finalize, goal_lane, revise
+from .revision import RevisionMemo, UtilityWeights, finalize, goal_lane, revise
 from .validator import active_plan_occupancy, check, validate
 
 _EPS = 1e-9
@@ -210,6 +210,7 @@ def joint_search(
     target = goal_lane(request, rc.road.lanes_count, rc.road.exit_lane)
     best: tuple[tuple, JointRevision] | None = None
     tried = 0
+    memo = RevisionMemo()  # every revision below is of the same request from the same start
     own_x_m = (rc.bsms.get(request.vehicle_id) or request.observation).x_m  # the same tick as the others' BSMs
     for rank, yielder in enumerate(sorted(set(blockers))):
         bsm = rc.bsms.get(yielder)
@@ -238,7 +239,7 @@ def joint_search(
             if own.verdict.ok:
                 plan, plan_label = request.plan, "the plan as proposed"
             else:
-                result = revise(request, with_yield, limits, weights, max_candidates=max_candidates)
+                result = revise(request, with_yield, limits, weights, max_candidates=max_candidates, memo=memo)
                 if result.best is None:
                     continue
                 plan, plan_label = finalize(result.best), f"revised: {result.best.candidate.label}"

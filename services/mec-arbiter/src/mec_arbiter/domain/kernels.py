@@ -56,9 +56,28 @@ def pair_first_hits(
     n_plans, n_rows = s_a.shape[0], s_b.shape[0]
     out = np.full((n_plans, n_rows), _NO_HIT, dtype=np.int64)
     eucl_req = d_safe + margin
+    # s ranges of every row and plan: a pair whose ranges stay `bound` apart has no sample within reach
+    # (rounding is monotone: s_b - s_a >= min s_b - max s_a holds for the computed differences too)
+    b_min, b_max = np.empty(n_rows), np.empty(n_rows)
+    for r in range(n_rows):
+        lo = hi = s_b[r, 0]
+        for t in range(1, width):
+            x = s_b[r, t]
+            lo = x if x < lo else lo
+            hi = x if x > hi else hi
+        b_min[r], b_max[r] = lo, hi
     for c in range(n_plans):
         n_t = min(lengths[c], s_b.shape[1], width)
+        if n_t <= 0:
+            continue
+        a_min = a_max = s_a[c, 0]
+        for t in range(1, n_t):
+            x = s_a[c, t]
+            a_min = x if x < a_min else a_min
+            a_max = x if x > a_max else a_max
         for r in range(n_rows):
+            if b_min[r] - a_max >= bound or a_min - b_max[r] >= bound:
+                continue
             first = min(valid_from[r], width - 1)
             start = valid_from[r]  # no conflict before the prediction exists
             # the pair's state at its first column: violating there, and how badly (the grace)

@@ -189,6 +189,41 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
             )
 
 
+class RevisionMemo:
+    """What revising one request computes that does not depend on the other vehicles' plans, kept for reuse.
+
+    Joint revision revises the same request against a dozen contexts that differ only in one vehicle's
+    plan: the candidates, their well-formedness, their occupancies and the exit check are the same in all
+    of them (they depend on the request, its start state, the road and the limits). A memo serves one
+    request and start only: a call with others recomputes (and takes the memo over).
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self.candidates: list[Candidate] = []
+        self.form_ok: dict[int, bool] = {}
+        self.batches: dict[tuple[int, ...], tuple[OccupancyBatch, list[int]]] = {}
+
+    def candidates_for(
+        self, request: IntentRequest, start: StartState, context: ArbitrationContext, limits: ArbiterLimits
+    ) -> list[Candidate]:
+        key = (request, start, context.road, context.dt_s, limits)
+        same = self._key is not None and all(a is b for a, b in zip(self._key[:1] + self._key[2:], key[:1] + key[2:]))
+        if not (same and _same_start(self._key[1], start)):
+            self._key = key
+            self.candidates = list(generate(request, start, context))
+            self.form_ok, self.batches = {}, {}
+        return self.candidates
+
+
+def _same_start(a: StartState, b: StartState) -> bool:
+    # equal numbers of the same sign (0.0 == -0.0, but they are not the same input)
+    return a.step == b.step and a.lane == b.lane and all(
+        x == y and math.copysign(1.0, x) == math.copysign(1.0, y)
+        for x, y in ((a.sim_time_s, b.sim_time_s), (a.x_m, b.x_m), (a.speed_mps, b.speed_mps))
+    )
+
+
 def revise(
     request: IntentRequest,
     context: ArbitrationContext,
@@ -196,6 +231,7 @@ def revise(
     weights: UtilityWeights = UtilityWeights(),
     *,
     max_candidates: int = MAX_CANDIDATES,
+    memo: RevisionMemo | None = None,
 ) -> RevisionResult:
     """Search candidate revisions against `context` (already at the PLAN effective step); pick the best.
 
@@ -204,10 +240,12 @@ def revise(
     searched in a fixed order (faster first); a family whose best possible utility (alpha times the
     highest speed it can reach) cannot beat the best finalist of the same progress is skipped, and
     partial-progress families only run if no complete one passed. Finalists are ranked by `Scored.key`.
-    At most `max_candidates` candidates are validated.
+    At most `max_candidates` candidates are validated. `memo` keeps what does not depend on the other
+    vehicles' plans for the next call with the same request and start (see `RevisionMemo`).
     """
     start = start_state(request, context)
-    candidates = list(generate(request, start, context))
+    memo = memo if memo is not None else RevisionMemo()
+    candidates = memo.candidates_for(request, start, context, limits)
     max_extension_s = limits.max_revision_extension_s
     horizon_cap_s = request.intent.horizon_s + max_extension_s
     max_len_s = max((sum(p.hold_s for p in c.primitives) for c in candidates), default=0.0)
@@ -222,7 +260,7 @@ def revise(
         families.setdefault((cand.family, cand.progress), []).append(cand)
     order = sorted(families, key=lambda f: (-f[1], _family_rank(f[0]), f[0]))
     rules = rules_of(limits)
-    outcomes = _Outcomes(request, families, order, start, context, limits, traffic, rules, horizon_cap_s)
+    outcomes = _Outcomes(request, families, order, start, context, limits, traffic, rules, horizon_cap_s, memo)
     finalists: list[Scored] = []
     blocking: dict[str, None] = {}
     tried = 0
@@ -290,8 +328,10 @@ class _Outcomes:
         traffic: Traffic,
         rules: SafetyRules,
         horizon_cap_s: float,
+        memo: RevisionMemo,
     ) -> None:
         self.request, self.start = request, start
+        self.memo = memo
         self.context, self.limits, self.traffic, self.rules = context, limits, traffic, rules
         self.horizon_cap_s = horizon_cap_s
         self._order = order
@@ -351,26 +391,37 @@ class _Outcomes:
         request, start, context, limits = self.request, self.start, self.context, self.limits
         formed: list[Candidate] = []
         extension_s = limits.max_revision_extension_s
+        form_ok = self.memo.form_ok
         for cand in todo:
-            if plan_form_ok(request, cand.primitives, start, context, limits, horizon_extension_s=extension_s):
+            ok = form_ok.get(cand.index)
+            if ok is None:
+                ok = form_ok[cand.index] = plan_form_ok(
+                    request, cand.primitives, start, context, limits, horizon_extension_s=extension_s
+                )
+            if ok:
                 formed.append(cand)
             else:
                 self._done[cand.index] = None
         if not formed:
             return
-        batch = plan_occupancy_batch(
-            [c.primitives for c in formed],
-            start.x_m,
-            start.lane,
-            start.speed_mps,
-            start.sim_time_s,
-            context.dt_s,
-            limits.dynamics(context.road.lane_width_m),
-        )
+        # the occupancies and the exit check of the very same candidates from the very same start: memoised
+        made = self.memo.batches.get(key := tuple(c.index for c in formed))
+        if made is None:
+            batch = plan_occupancy_batch(
+                [c.primitives for c in formed],
+                start.x_m,
+                start.lane,
+                start.speed_mps,
+                start.sim_time_s,
+                context.dt_s,
+                limits.dynamics(context.road.lane_width_m),
+            )
+            keep = list(range(len(formed)))
+            if context.road.exit is not None and context.road.exit_lane is not None:
+                keep = [i for i in keep if not exit_reason(batch.row(i), context)]
+            made = self.memo.batches[key] = (batch, keep)
+        batch, keep = made
         full = batch
-        keep = list(range(len(formed)))
-        if context.road.exit is not None and context.road.exit_lane is not None:
-            keep = [i for i in keep if not exit_reason(batch.row(i), context)]
         for cand in formed:
             self._done[cand.index] = None
         if not keep:

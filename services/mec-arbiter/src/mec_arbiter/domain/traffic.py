@@ -222,10 +222,11 @@ class Traffic:
             float(max(reach, rules.d_safe_m + rules.margin_m)), _GRACE_EPS_M,
         )  # fmt: skip
         ids = self.ids
-        out: list[tuple[tuple[str, ...], int | None]] = []
-        for row in first_hits.tolist():
-            hit = [(r, j) for r, j in enumerate(row) if j >= 0]
-            out.append((tuple(ids[r] for r, _ in hit), min(j for _, j in hit)) if hit else ((), None))
+        out: list[tuple[tuple[str, ...], int | None]] = [((), None)] * count
+        pc, pr = np.nonzero(first_hits >= 0)  # plan-major, vehicles in row order
+        for c, r, j in zip(pc.tolist(), pr.tolist(), first_hits[pc, pr].tolist(), strict=True):
+            found, earliest = out[c]
+            out[c] = ((*found, ids[r]), j if earliest is None else min(earliest, j))
         return out
 
     def conflicting_batch_reference(
