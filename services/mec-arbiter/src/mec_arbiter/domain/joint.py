@@ -25,8 +25,8 @@ from .arbitration import Arbitration, arbitrate
 from .context import ArbiterLimits, ArbitrationContext, active_plan_from
 from .occupancy import Occupancy
 from .reasoner import Reasoner
-from .revision import RevisionMemo, UtilityWeights, finalize, goal_lane, revise
-from .validator import active_plan_occupancy, check, validate
+from .revision import RevisionMemo, UtilityWeights, candidate_conflicts, finalize, goal_lane, revise
+from .validator import active_plan_occupancy, build_traffic, check, exit_reason, reach_m, rules_of, validate
 
 _EPS = 1e-9
 DIRECTIVE_MARK = ":yield:"  # a directive id is <causing request id>:yield:<yielder id>
@@ -184,6 +184,45 @@ def _mean_speed(occupancy: Occupancy, first: int, last: int) -> float:
     return float(occ.s_m[j] - occ.s_m[i]) / span_s
 
 
+def _own_conflicts(request: IntentRequest, rc: ArbitrationContext, limits: ArbiterLimits) -> frozenset[str] | None:
+    """Whom the requester's own plan conflicts with in `rc` (the validator's traffic check; None: it fails anyway).
+
+    None when the plan fails whatever the others do (not well-formed, or it enters the exit outside it).
+    Empty when it passes the traffic check (it may still fail on a committed plan's tail).
+    """
+    own = check(request, rc, limits, plan=request.plan)
+    if own.verdict.ok:
+        return frozenset()
+    if own.occupancy is None or exit_reason(own.occupancy, rc):
+        return None
+    occ = own.occupancy
+    reach = reach_m(limits, rc, float(occ.speed_mps.max()))
+    s_range = (float(occ.s_m[0]) - reach, float(occ.s_m[-1]) + reach)
+    traffic = build_traffic(rc, limits, request.vehicle_id, occ.start_step, occ.end_step, None, s_range)
+    return frozenset(traffic.conflicting(occ, rules_of(limits))[0])
+
+
+def _helpless(
+    request: IntentRequest, rc: ArbitrationContext, limits: ArbiterLimits, memo: RevisionMemo, blockers: set[str]
+) -> frozenset[str]:
+    """Blockers whose yield cannot let any plan of the requester pass (their yields would all be refused).
+
+    With one vehicle B's plan replaced by a yield, the requester's own plan and each candidate revision
+    still conflict with every vehicle other than B they conflict with in `rc` (those vehicles' predictions
+    do not change). So B can only help if the own plan or some candidate conflicts with nobody but B.
+    """
+    own = _own_conflicts(request, rc, limits)
+    if own is not None and not own:
+        return frozenset()
+    sets = candidate_conflicts(request, rc, limits, memo)
+    if any(not ids for ids in sets):
+        return frozenset()
+    saved = {next(iter(ids)) for ids in sets if len(ids) == 1}
+    if own is not None and len(own) == 1:
+        saved |= own
+    return frozenset(b for b in blockers if b not in saved)
+
+
 def joint_search(
     request: IntentRequest,
     context: ArbitrationContext,
@@ -211,6 +250,7 @@ def joint_search(
     best: tuple[tuple, JointRevision] | None = None
     tried = 0
     memo = RevisionMemo()  # every revision below is of the same request from the same start
+    helpless = _helpless(request, rc, limits, memo, set(blockers))
     own_x_m = (rc.bsms.get(request.vehicle_id) or request.observation).x_m  # the same tick as the others' BSMs
     for rank, yielder in enumerate(sorted(set(blockers))):
         bsm = rc.bsms.get(yielder)
@@ -234,6 +274,8 @@ def joint_search(
             if float(decel.max(initial=0.0)) > policy.max_decel_mps2 + _EPS:
                 continue
             tried += 1
+            if yielder in helpless:
+                continue  # checked, it would fail: the requester conflicts with others than this yielder anyway
             with_yield = _with_plan(rc, yactive, yocc)
             own = check(request, with_yield, limits, plan=request.plan)
             if own.verdict.ok:

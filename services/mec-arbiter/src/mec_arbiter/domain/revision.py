@@ -248,13 +248,7 @@ def revise(
     candidates = memo.candidates_for(request, start, context, limits)
     max_extension_s = limits.max_revision_extension_s
     horizon_cap_s = request.intent.horizon_s + max_extension_s
-    max_len_s = max((sum(p.hold_s for p in c.primitives) for c in candidates), default=0.0)
-    first = start.step
-    window_end = first + int(round((max_len_s + limits.lane_change_s) / context.dt_s)) + 1
-    limit = max(context.road.speed_limit_mps, start.speed_mps)
-    reach = reach_m(limits, context, limit)
-    s_range = (start.x_m - reach, start.x_m + limit * (window_end - first) * context.dt_s + reach)
-    traffic = build_traffic(context, limits, request.vehicle_id, first, window_end, s_range=s_range)
+    first, window_end, traffic = _revision_traffic(request, context, limits, start, candidates)
     families: dict[tuple[str, int], list[Candidate]] = {}
     for cand in candidates:
         families.setdefault((cand.family, cand.progress), []).append(cand)
@@ -302,6 +296,43 @@ def revise(
                 best = scored
             break
     return RevisionResult(best, tried, tuple(finalists), tuple(blocking))
+
+
+def _revision_traffic(
+    request: IntentRequest,
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    start: StartState,
+    candidates: list[Candidate],
+) -> tuple[int, int, Traffic]:
+    """The window every candidate is checked over, and the other vehicles packed over it."""
+    max_len_s = max((sum(p.hold_s for p in c.primitives) for c in candidates), default=0.0)
+    first = start.step
+    window_end = first + int(round((max_len_s + limits.lane_change_s) / context.dt_s)) + 1
+    limit = max(context.road.speed_limit_mps, start.speed_mps)
+    reach = reach_m(limits, context, limit)
+    s_range = (start.x_m - reach, start.x_m + limit * (window_end - first) * context.dt_s + reach)
+    return first, window_end, build_traffic(context, limits, request.vehicle_id, first, window_end, s_range=s_range)
+
+
+def candidate_conflicts(
+    request: IntentRequest, context: ArbitrationContext, limits: ArbiterLimits, memo: RevisionMemo
+) -> list[frozenset[str]]:
+    """Who each candidate revision that could pass (eligible, well-formed, exit-wise fine) conflicts with.
+
+    The conflict check of `revise`, over every such candidate at once.
+    Against a context that differs only in vehicle B's plan a candidate still conflicts with every vehicle
+    but B it conflicts with here (their predictions are the same): joint revision uses this to skip the
+    blockers whose yield cannot let any candidate pass.
+    """
+    start = start_state(request, context)
+    candidates = memo.candidates_for(request, start, context, limits)
+    _first, _end, traffic = _revision_traffic(request, context, limits, start, candidates)
+    horizon_cap_s = request.intent.horizon_s + limits.max_revision_extension_s
+    outcomes = _Outcomes(request, {}, [], start, context, limits, traffic, rules_of(limits), horizon_cap_s, memo)
+    possible = [c for c in candidates if outcomes._is_eligible(c)]
+    outcomes._evaluate(possible)  # (a candidate that is not well-formed or enters the exit outside it: None)
+    return [frozenset(outcomes._done[c.index][0]) for c in possible if outcomes._done.get(c.index) is not None]
 
 
 class _Outcomes:
