@@ -47,11 +47,16 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     MPLCONFIGDIR=/tmp/matplotlib \
     PYGAME_HIDE_SUPPORT_PROMPT=1 \
+    NUMBA_CACHE_DIR=/var/cache/mindcavs/numba \
     PATH=/opt/venv/bin:$PATH
 
 RUN useradd --create-home --uid 1000 --user-group mindcavs \
     && install -d -o mindcavs -g mindcavs /runs /var/lib/mindcavs/arbiter
 COPY --from=build /opt/venv /opt/venv
+# The arbiter's compiled kernel, compiled once here into a cache outside site-packages (which may be read-only);
+# a machine with another CPU recompiles into the same writable directory at the arbiter's start.
+RUN python3 -c "import mec_arbiter.domain.kernels as k; k.warm_up()" \
+    && chown -R mindcavs:mindcavs /var/cache/mindcavs
 
 USER mindcavs
 WORKDIR /home/mindcavs

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import logging
 import queue
 import signal
@@ -17,6 +18,7 @@ from mindcavs_proto import AuditRecord, BatchDecided, Decision, Directive, Inten
 from mindcavs_proto.codec import ENCODING, DecodeError, decode
 from mindcavs_proto.settings import load_settings
 
+from .domain import kernels
 from .domain.desk import Action, Collect, Decide, Held, Refuse, Reject, Report, StepDesk
 from .journal import DropEntry, JournalEntry
 from .reasoners import make_reasoner
@@ -500,6 +502,13 @@ def run(argv: list[str] | None = None) -> int:
     parser.parse_args(argv)
     settings = load_settings(ArbiterSettings, SERVICE)
     logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    # the compiled conflict kernel is loaded from numba's disk cache (or compiled) now, never in a decision
+    warm_started = time.perf_counter()
+    kernels.warm_up()
+    log.info(
+        "conflict kernel ready in %.2f s (numba cache: %s)", time.perf_counter() - warm_started,
+        os.environ.get("NUMBA_CACHE_DIR", "numba's default"),
+    )
 
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
