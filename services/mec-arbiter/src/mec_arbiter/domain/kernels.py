@@ -135,9 +135,157 @@ def pair_first_hits(
     return out
 
 
+
+
+_OCC_SIGNATURE = (
+    "int64(int64[::1], int64[::1], float64[::1], float64[::1], float64, int64, float64, float64, float64, float64, "
+    "float64, int64, float64, float64, float64[::1], float64[::1], int64[::1], float64[:, ::1], float64[:, ::1], "
+    "int64[:, ::1], int64[:, ::1], int64)"
+)
+
+
+@njit(_OCC_SIGNATURE, cache=True, nogil=True)
+def occupancy_rows(
+    offsets, p_lane, p_speed, p_hold, dt, start_lane, start_speed, start_x, band, acc_h, h,
+    change_steps, scale, eps, powers, loss_shape, lengths, s_out, v_out, lo_out, hi_out, fill,
+):  # fmt: skip
+    """`plan_occupancy_batch`'s rows, element for element the same arithmetic (see there), two passes.
+
+    Pass `fill=0`: only the lengths (samples per plan) into `lengths`; returns the width (longest plan + 1).
+    Pass `fill=1`: the rows, padded as there; returns the width, or -1 when `powers`/`loss_shape` are too short.
+    Primitives are flat (`offsets[c]:offsets[c + 1]` are plan c's), holds and speeds as given.
+    """
+    count = offsets.shape[0] - 1
+    width = 0
+    max_changes = 0
+    for c in range(count):
+        total_s, heading, free_at, first, bound, n_changes = 0.0, start_lane, 0, 0, 0, 0
+        for k in range(offsets[c], offsets[c + 1]):
+            total_s += p_hold[k]
+            bound = int(np.rint(total_s / dt + eps))
+            if p_lane[k] != heading:
+                begin = first if first >= free_at else free_at
+                heading = p_lane[k]
+                free_at = begin + change_steps
+                n_changes += 1
+            first = bound
+        n_steps = bound if bound >= free_at else free_at
+        lengths[c] = n_steps + 1
+        width = max(width, n_steps + 1)
+        max_changes = max(max_changes, n_changes)
+    if fill == 0:
+        return width
+    if 2 * (width - 1) + 1 > powers.shape[0] or width > loss_shape.shape[0]:
+        return -1
+    sub_width = 2 * (width - 1) + 1
+    v_sub = np.zeros(sub_width)
+    begins = np.empty(max_changes + 1, dtype=np.int64)
+    ends = np.empty(max_changes + 1, dtype=np.int64)
+    lanes_after = np.empty(max_changes + 1, dtype=np.int64)
+    amounts = np.empty(max_changes + 1)
+    seg_target = np.empty(offsets[-1] + 1)
+    seg_n = np.empty(offsets[-1] + 1, dtype=np.int64)
+    for c in range(count):
+        # bounds, lane changes and raw speed segments (merged on the fly, as speed_profile merges them)
+        total_s, heading, free_at, first, prev, bound, n_changes, n_seg = 0.0, start_lane, 0, 0, 0, 0, 0, 0
+        lanes_after[0] = start_lane
+        for k in range(offsets[c], offsets[c + 1]):
+            total_s += p_hold[k]
+            bound = int(np.rint(total_s / dt + eps))
+            if p_lane[k] != heading:
+                begin = first if first >= free_at else free_at
+                begins[n_changes], ends[n_changes] = begin, begin + change_steps
+                lanes_after[n_changes + 1] = p_lane[k]
+                amounts[n_changes] = abs(p_lane[k] - heading)  # lanes crossed; the loss is made below
+                heading = p_lane[k]
+                free_at = begin + change_steps
+                n_changes += 1
+            first = bound
+            n = bound - prev
+            if n > 0:
+                if n_seg > 0 and abs(seg_target[n_seg - 1] - p_speed[k]) < eps:
+                    seg_n[n_seg - 1] += n
+                else:
+                    seg_target[n_seg], seg_n[n_seg] = p_speed[k], n
+                    n_seg += 1
+            prev = bound
+        n_steps = bound if bound >= free_at else free_at
+        if n_steps > bound:  # the last target also holds while a late lane change finishes
+            last_speed = p_speed[offsets[c + 1] - 1]
+            n = n_steps - bound
+            if n_seg > 0 and abs(seg_target[n_seg - 1] - last_speed) < eps:
+                seg_n[n_seg - 1] += n
+            else:
+                seg_target[n_seg], seg_n[n_seg] = last_speed, n
+                n_seg += 1
+        begins[n_changes] = width  # sentinel: no such change
+        for j in range(n_changes + 1, max_changes + 1):
+            lanes_after[j] = lanes_after[n_changes]
+        # substep speeds: the closed form per segment
+        v_sub[:] = 0.0
+        v_sub[0] = start_speed
+        j0 = 0
+        v = start_speed
+        for g in range(n_seg):
+            target, m = seg_target[g], 2 * seg_n[g]
+            gap = target - v
+            if abs(gap) < 1e-12:
+                for k in range(1, m + 1):
+                    v_sub[j0 + k] = v
+            elif abs(gap) > band + eps:
+                clipped = min(m, math.ceil((abs(gap) - band) / acc_h - eps))
+                step = math.copysign(acc_h, gap)
+                v_c = v + step * clipped
+                rest = target - v_c
+                for k in range(1, m + 1):
+                    if k <= clipped:
+                        v_sub[j0 + k] = v + step * k
+                    else:
+                        v_sub[j0 + k] = target - rest * powers[k - clipped]
+                v = v_c if clipped == m else target - rest * powers[m - clipped]
+            else:
+                for k in range(1, m + 1):
+                    v_sub[j0 + k] = target - gap * powers[k]
+                v = target - gap * powers[m]
+            j0 += m
+        for i in range(width):
+            v_out[c, i] = v_sub[2 * i]
+        acc = 0.0
+        s_out[c, 0] = start_x + 0.0
+        for j in range(sub_width - 1):
+            acc += v_sub[j]
+            if j % 2 == 1:
+                s_out[c, (j + 1) // 2] = start_x + acc * h
+        for j in range(n_changes):
+            crossed = amounts[j]
+            speed = v_out[c, begins[j]]
+            loss = scale * crossed / (1.0 if 1.0 > speed else speed)
+            amount = 2.0 if 2.0 < loss else loss
+            for t in range(begins[j], width):
+                s_out[c, t] -= amount * loss_shape[t - begins[j]]
+        done = 0
+        for t in range(width):
+            while done < n_changes and ends[done] <= t:
+                done += 1
+            now = lanes_after[done]
+            if max_changes > 0 and begins[done] <= t:
+                nxt = lanes_after[min(done + 1, max_changes)]
+                lo_out[c, t] = min(now, nxt)
+                hi_out[c, t] = max(now, nxt)
+            else:
+                lo_out[c, t] = now
+                hi_out[c, t] = now
+    return width
+
+
 def warm_up() -> None:
-    """Run the kernel once on a tiny input (loads it from numba's disk cache, or compiles and stores it)."""
+    """Run the kernels once on tiny inputs (loads them from numba's disk cache, or compiles and stores them)."""
     f2, i2 = np.zeros((1, 2)), np.ones((1, 2), dtype=np.int64)
     lengths, valid = np.full(1, 2, dtype=np.int64), np.zeros(1, dtype=np.int64)
     pair_first_hits(f2, f2, i2, i2, f2, f2, lengths, 1, 1, 0.0, 0.0, f2, f2, i2, i2, f2, f2, valid, 2,
                     5.0, 0.8, 5.0, 0.5, 20.0, 0.05)  # fmt: skip
+    offsets, lanes = np.array([0, 1], dtype=np.int64), np.array([2], dtype=np.int64)
+    table = np.ones(8)
+    for fill in (0, 1):
+        occupancy_rows(offsets, lanes, np.ones(1), np.full(1, 0.1), 0.1, 1, 1.0, 0.0, 3.6, 0.3, 0.05, 1, 7.7,
+                       1e-9, table, table, np.empty(1, dtype=np.int64), f2, f2, i2, i2, fill)  # fmt: skip

@@ -8,11 +8,14 @@ from dataclasses import dataclass
 import numpy as np
 from mindcavs_proto import BSM, LANE_CHANGE_S, MAX_ACCEL_MPS2, Plan
 
+from .kernels import occupancy_rows
+
 ACCEL_LIMIT_MPS2 = MAX_ACCEL_MPS2  # [m/s^2] the world's bound on |acceleration| (mindcavs_proto.dynamics)
 # [s] time constant of the world's speed controller: highway-env's ControlledVehicle.TAU_ACC (acceleration =
 # (target - speed) / TAU, clipped at ACCEL_LIMIT_MPS2). Not in proto yet; see docs/arbitration.md.
 SPEED_TAU_S = 0.6
-SUBSTEPS = 2  # the world integrates at 20 Hz under the 10 Hz lockstep (forward Euler, targets fixed per step)
+SUBSTEPS = 2  # the world integrates at 20 Hz under the 10 Hz lockstep (forward Euler, targets fixed per step; the
+# compiled occupancy kernel assumes 2)
 LANE_WIDTH_M = 4.0  # [m] default; plans use the road's lane width
 # A lane change makes the path longer than the x progress: measured in the world (4 m lanes, 11.1 and
 # 13.9 m/s) the vehicle ends up 7.7 / v metres behind a straight-driving model, most of it within ~1 s
@@ -424,7 +427,64 @@ class OccupancyBatch:
         )
 
 
+_NO_TABLE = np.empty(0)  # the first pass reads no table
+
+
 def plan_occupancy_batch(
+    plans: list[tuple],
+    start_x_m: float,
+    start_lane: int,
+    start_speed_mps: float,
+    start_time_s: float,
+    dt_s: float,
+    dynamics: Dynamics = DEFAULT_DYNAMICS,
+) -> OccupancyBatch:
+    """`plan_occupancy` of every plan (a sequence of primitives each) from one start, in one set of arrays.
+
+    The compiled kernel (`kernels.occupancy_rows`): the arithmetic of `plan_occupancy_batch_reference`
+    element for element and in the same order, so every value (padding included) is bit-identical.
+    """
+    h = dt_s / SUBSTEPS
+    tau, a_max = dynamics.speed_tau_s, dynamics.accel_limit_mps2
+    r = 1.0 - h / tau
+    change_steps = max(1, steps(dynamics.lane_change_s, dt_s))
+    count = len(plans)
+    sizes = [len(p) for p in plans]
+    offsets = np.zeros(count + 1, dtype=np.int64)
+    np.cumsum(sizes, out=offsets[1:])
+    flat = [p for primitives in plans for p in primitives]
+    lanes = np.fromiter((p.target_lane for p in flat), np.int64, len(flat))
+    speeds_in = np.fromiter((p.speed_mps for p in flat), float, len(flat))
+    holds = np.fromiter((p.hold_s for p in flat), float, len(flat))
+    w = dynamics.lane_width_m
+    scale = LANE_CHANGE_X_LOSS_M2PS * (w / LANE_WIDTH_M) ** 2
+    lengths = np.empty(count, dtype=np.int64)
+    none_f, none_i = np.empty((0, 0)), np.empty((0, 0), dtype=np.int64)
+    args = (offsets, lanes, speeds_in, holds, dt_s, int(start_lane), float(start_speed_mps), float(start_x_m),
+            a_max * tau, a_max * h, h, change_steps, scale, _EPS)  # fmt: skip
+    width = occupancy_rows(*args, _NO_TABLE, _NO_TABLE, lengths, none_f, none_f, none_i, none_i, 0)
+    powers = _powers(r, SUBSTEPS * (width - 1) + 1)
+    shape = np.ascontiguousarray(_loss_shape(dt_s, width))
+    s_m, speeds = np.empty((count, width)), np.empty((count, width))
+    lane_lo, lane_hi = np.empty((count, width), dtype=np.int64), np.empty((count, width), dtype=np.int64)
+    if occupancy_rows(*args, powers, shape, lengths, s_m, speeds, lane_lo, lane_hi, 1) != width:
+        raise AssertionError("occupancy kernel tables too short")  # _powers/_loss_shape grow to what is asked
+    y0 = (start_lane - 1) * w
+    return OccupancyBatch(
+        start_step=steps(start_time_s, dt_s),
+        dt_s=dt_s,
+        lengths=lengths,
+        s_m=s_m,
+        speed_mps=speeds,
+        lane_lo=lane_lo,
+        lane_hi=lane_hi,
+        y_lo_m=(lane_lo - 1) * w,
+        y_hi_m=(lane_hi - 1) * w,
+        base=(start_lane, start_lane, y0, y0),
+    )
+
+
+def plan_occupancy_batch_reference(
     plans: list[tuple],
     start_x_m: float,
     start_lane: int,
