@@ -13,8 +13,9 @@ import json
 import os
 import time
 
-from mindcavs.traffic import TrafficParams, generate
 from sim_conductor.domain.world import World
+
+from mindcavs.traffic import TrafficParams, generate
 
 
 def run(vehicles: int, steps: int, connected_share: float) -> dict:

@@ -7,8 +7,9 @@ import pytest
 from mec_arbiter.domain import ArbiterLimits, RulesReasoner
 from mec_arbiter.domain import joint as joint_module
 from mec_arbiter.service import ArbiterService
-from mindcavs.commands.bench_arbiter import SPEED_MPS, _request, _scenario
 from mindcavs_proto import BSM, ActivePlan, Plan, PlanPrimitive, RunInfo, Tick
+
+from mindcavs.commands.bench_arbiter import SPEED_MPS, _request, _scenario
 
 
 def _decisions(n_plans: int, requests: int, seed: int) -> list[str]:

@@ -6,24 +6,34 @@ import numpy as np
 import pytest
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
-from mindcavs.traffic import TrafficParams, generate
 from mindcavs_proto import ScenarioSpec
 from sim_conductor.domain import world as world_module
 from sim_conductor.domain.indexed_road import IndexedRoad
 from sim_conductor.domain.world import World
 
+from mindcavs.traffic import TrafficParams, generate
+
 
 def _exit_road(vehicles: int) -> ScenarioSpec:
     """Three segments (one with an exit lane) and `vehicles` placeholders, moved around by the tests."""
-    return ScenarioSpec.model_validate({
-        "name": "indexed", "timeout_s": 60.0,
-        "road": {"lanes_count": 3, "length_m": 600.0, "exit": {"start_x_m": 200.0, "length_m": 150.0}},
-        "vehicles": [
-            {"vehicle_id": f"V{k}", "lane": 1 + k % 3, "x_m": 10.0 + 9.0 * k, "speed_mps": 10.0, "goal": "keep lane",
-             "connected": k % 2 == 0}
-            for k in range(vehicles)
-        ],
-    })
+    return ScenarioSpec.model_validate(
+        {
+            "name": "indexed",
+            "timeout_s": 60.0,
+            "road": {"lanes_count": 3, "length_m": 600.0, "exit": {"start_x_m": 200.0, "length_m": 150.0}},
+            "vehicles": [
+                {
+                    "vehicle_id": f"V{k}",
+                    "lane": 1 + k % 3,
+                    "x_m": 10.0 + 9.0 * k,
+                    "speed_mps": 10.0,
+                    "goal": "keep lane",
+                    "connected": k % 2 == 0,
+                }
+                for k in range(vehicles)
+            ],
+        }
+    )
 
 
 def _scatter(road: IndexedRoad, rng: np.random.Generator) -> None:
@@ -48,7 +58,10 @@ def test_neighbours_on_random_worlds_are_highway_envs(seed: int) -> None:
     for v in road.vehicles:
         for lane_index in [None, *lanes]:
             assert road.neighbour_vehicles(v, lane_index) == Road.neighbour_vehicles(road, v, lane_index), (
-                seed, road.vehicles.index(v), lane_index)
+                seed,
+                road.vehicles.index(v),
+                lane_index,
+            )
 
 
 def test_neighbours_with_equal_positions_break_ties_as_highway_env() -> None:
@@ -103,14 +116,24 @@ def test_mixed_traffic_runs_exactly_as_on_highway_envs_road(connected_share: flo
 
 def test_crashes_happen_exactly_as_on_highway_envs_road() -> None:
     # background vehicles packed far too close at different speeds: IDM cannot avoid every collision
-    spec = ScenarioSpec.model_validate({
-        "name": "crashes", "timeout_s": 60.0, "road": {"lanes_count": 2},
-        "vehicles": [
-            {"vehicle_id": f"H{k}", "lane": 1 + k % 2, "x_m": 20.0 + 3.0 * k, "speed_mps": 5.0 + 3.0 * (k % 5),
-             "goal": "keep lane", "connected": False}
-            for k in range(20)
-        ],
-    })
+    spec = ScenarioSpec.model_validate(
+        {
+            "name": "crashes",
+            "timeout_s": 60.0,
+            "road": {"lanes_count": 2},
+            "vehicles": [
+                {
+                    "vehicle_id": f"H{k}",
+                    "lane": 1 + k % 2,
+                    "x_m": 20.0 + 3.0 * k,
+                    "speed_mps": 5.0 + 3.0 * (k % 5),
+                    "goal": "keep lane",
+                    "connected": False,
+                }
+                for k in range(20)
+            ],
+        }
+    )
     fast, slow = _frames(spec, 80, IndexedRoad), _frames(spec, 80, Road)
     assert '"crashed":true' in fast[-1]
     assert fast == slow

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import os
 import logging
+import os
 import queue
 import signal
 import threading
@@ -506,7 +506,8 @@ def run(argv: list[str] | None = None) -> int:
     warm_started = time.perf_counter()
     kernels.warm_up()
     log.info(
-        "conflict kernel ready in %.2f s (numba cache: %s)", time.perf_counter() - warm_started,
+        "conflict kernel ready in %.2f s (numba cache: %s)",
+        time.perf_counter() - warm_started,
         os.environ.get("NUMBA_CACHE_DIR", "numba's default"),
     )
 

@@ -123,7 +123,8 @@ def yield_plans(lane: int, speed_mps: float, policy: JointPolicy) -> list[tuple[
             for i in range(1, n):
                 prims.append(
                     PlanPrimitive(
-                        target_lane=lane, speed_mps=round(speed_mps - i * policy.ramp_step_mps, 6),
+                        target_lane=lane,
+                        speed_mps=round(speed_mps - i * policy.ramp_step_mps, 6),
                         hold_s=policy.ramp_step_s,
                     )
                 )
@@ -154,8 +155,14 @@ def _yield_request(request: IntentRequest, context: ArbitrationContext, yielder_
         ),
         plan=plan,
         observation=Observation(
-            vehicle_id=yielder_id, step=bsm.step, sim_time_s=bsm.sim_time_s, x_m=bsm.x_m, y_m=bsm.y_m,
-            heading_rad=bsm.heading_rad, speed_mps=bsm.speed_mps, lane=bsm.lane,
+            vehicle_id=yielder_id,
+            step=bsm.step,
+            sim_time_s=bsm.sim_time_s,
+            x_m=bsm.x_m,
+            y_m=bsm.y_m,
+            heading_rad=bsm.heading_rad,
+            speed_mps=bsm.speed_mps,
+            lane=bsm.lane,
             scene=SceneGrid(cell_length_m=1.0, behind_m=0.0, ahead_m=0.0, rows=()),
         ),
     )
@@ -328,8 +335,14 @@ def arbitrate_jointly(
     ):
         return result, None
     joint = joint_search(
-        request, context, limits, result.verdict.conflicts_with, not_yielding, policy,
-        reasoner.weights, int(getattr(reasoner, "max_candidates", 32)),  # type: ignore[attr-defined]
+        request,
+        context,
+        limits,
+        result.verdict.conflicts_with,
+        not_yielding,
+        policy,
+        reasoner.weights,
+        int(getattr(reasoner, "max_candidates", 32)),  # type: ignore[attr-defined]
     )
     if joint is None:
         return result, None

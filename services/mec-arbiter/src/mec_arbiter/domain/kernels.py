@@ -135,8 +135,6 @@ def pair_first_hits(
     return out
 
 
-
-
 _OCC_SIGNATURE = (
     "int64(int64[::1], int64[::1], float64[::1], float64[::1], float64, int64, float64, float64, float64, float64, "
     "float64, int64, float64, float64, float64[::1], float64[::1], int64[::1], float64[:, ::1], float64[:, ::1], "

@@ -208,8 +208,9 @@ class RevisionMemo:
         self, request: IntentRequest, start: StartState, context: ArbitrationContext, limits: ArbiterLimits
     ) -> list[Candidate]:
         key = (request, start, context.road, context.dt_s, limits)
-        same = self._key is not None and all(a is b for a, b in zip(self._key[:1] + self._key[2:], key[:1] + key[2:]))
-        if not (same and _same_start(self._key[1], start)):
+        old = self._key
+        same = old is not None and all(old[i] is key[i] for i in (0, 2, 3, 4))  # by identity, the start by value
+        if not (same and _same_start(old[1], start)):
             self._key = key
             self.candidates = list(generate(request, start, context))
             self.form_ok, self.batches = {}, {}
@@ -218,9 +219,13 @@ class RevisionMemo:
 
 def _same_start(a: StartState, b: StartState) -> bool:
     # equal numbers of the same sign (0.0 == -0.0, but they are not the same input)
-    return a.step == b.step and a.lane == b.lane and all(
-        x == y and math.copysign(1.0, x) == math.copysign(1.0, y)
-        for x, y in ((a.sim_time_s, b.sim_time_s), (a.x_m, b.x_m), (a.speed_mps, b.speed_mps))
+    return (
+        a.step == b.step
+        and a.lane == b.lane
+        and all(
+            x == y and math.copysign(1.0, x) == math.copysign(1.0, y)
+            for x, y in ((a.sim_time_s, b.sim_time_s), (a.x_m, b.x_m), (a.speed_mps, b.speed_mps))
+        )
     )
 
 

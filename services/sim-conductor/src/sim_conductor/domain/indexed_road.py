@@ -48,7 +48,12 @@ class IndexedRoad(Road):
         lane_index = lane_index or vehicle.lane_index
         if not lane_index:
             return None, None
-        if self._stepping or self.objects or self.neighbour_vehicles_connected_lanes or not isinstance(lane_index, tuple):
+        if (
+            self._stepping
+            or self.objects
+            or self.neighbour_vehicles_connected_lanes
+            or not isinstance(lane_index, tuple)
+        ):
             return super().neighbour_vehicles(vehicle, lane_index)
         if self._indexed_count != len(self.vehicles):
             self.invalidate()
