@@ -22,11 +22,11 @@ from mindcavs_proto import (
 )
 
 from .arbitration import Arbitration, arbitrate
-from .context import ArbiterLimits, ArbitrationContext, active_plan_from
+from .context import ArbiterLimits, ArbitrationContext, active_plan_from, start_state
 from .occupancy import Occupancy
 from .reasoner import Reasoner
-from .revision import UtilityWeights, finalize, goal_lane, revise
-from .validator import active_plan_occupancy, check, validate
+from .revision import RevisionMemo, UtilityWeights, candidate_conflicts, changes_lanes, finalize, goal_lane, revise
+from .validator import active_plan_occupancy, build_traffic, check, exit_reason, reach_m, rules_of, validate
 
 _EPS = 1e-9
 DIRECTIVE_MARK = ":yield:"  # a directive id is <causing request id>:yield:<yielder id>
@@ -123,7 +123,8 @@ def yield_plans(lane: int, speed_mps: float, policy: JointPolicy) -> list[tuple[
             for i in range(1, n):
                 prims.append(
                     PlanPrimitive(
-                        target_lane=lane, speed_mps=round(speed_mps - i * policy.ramp_step_mps, 6),
+                        target_lane=lane,
+                        speed_mps=round(speed_mps - i * policy.ramp_step_mps, 6),
                         hold_s=policy.ramp_step_s,
                     )
                 )
@@ -154,8 +155,14 @@ def _yield_request(request: IntentRequest, context: ArbitrationContext, yielder_
         ),
         plan=plan,
         observation=Observation(
-            vehicle_id=yielder_id, step=bsm.step, sim_time_s=bsm.sim_time_s, x_m=bsm.x_m, y_m=bsm.y_m,
-            heading_rad=bsm.heading_rad, speed_mps=bsm.speed_mps, lane=bsm.lane,
+            vehicle_id=yielder_id,
+            step=bsm.step,
+            sim_time_s=bsm.sim_time_s,
+            x_m=bsm.x_m,
+            y_m=bsm.y_m,
+            heading_rad=bsm.heading_rad,
+            speed_mps=bsm.speed_mps,
+            lane=bsm.lane,
             scene=SceneGrid(cell_length_m=1.0, behind_m=0.0, ahead_m=0.0, rows=()),
         ),
     )
@@ -184,6 +191,49 @@ def _mean_speed(occupancy: Occupancy, first: int, last: int) -> float:
     return float(occ.s_m[j] - occ.s_m[i]) / span_s
 
 
+def _own_conflicts(request: IntentRequest, rc: ArbitrationContext, limits: ArbiterLimits) -> frozenset[str] | None:
+    """Whom the requester's own plan conflicts with in `rc` (the validator's traffic check; None: it fails anyway).
+
+    None when the plan fails whatever the others do (not well-formed, or it enters the exit outside it).
+    Empty when it passes the traffic check (it may still fail on a committed plan's tail).
+    """
+    own = check(request, rc, limits, plan=request.plan)
+    if own.verdict.ok:
+        return frozenset()
+    if own.occupancy is None or exit_reason(own.occupancy, rc):
+        return None
+    occ = own.occupancy
+    reach = reach_m(limits, rc, float(occ.speed_mps.max()))
+    s_range = (float(occ.s_m[0]) - reach, float(occ.s_m[-1]) + reach)
+    traffic = build_traffic(rc, limits, request.vehicle_id, occ.start_step, occ.end_step, None, s_range)
+    return frozenset(traffic.conflicting(occ, rules_of(limits))[0])
+
+
+def _helpless(
+    request: IntentRequest, rc: ArbitrationContext, limits: ArbiterLimits, memo: RevisionMemo, blockers: set[str]
+) -> frozenset[str]:
+    """Blockers whose yield cannot let any plan of the requester pass (their yields would all be refused).
+
+    With one vehicle B's plan replaced by a yield, the requester's own plan and each candidate revision
+    still conflict with every vehicle other than B they conflict with in `rc` (those vehicles' predictions
+    do not change). So B can only help if the own plan or some candidate conflicts with nobody but B.
+    That holds for the blind candidates only: gap-aligned ones are read off the traffic, which B's yield
+    changes, so for a request that changes lanes no blocker is ever proven helpless.
+    """
+    if changes_lanes(request, start_state(request, rc)):
+        return frozenset()
+    own = _own_conflicts(request, rc, limits)
+    if own is not None and not own:
+        return frozenset()
+    sets = candidate_conflicts(request, rc, limits, memo)
+    if any(not ids for ids in sets):
+        return frozenset()
+    saved = {next(iter(ids)) for ids in sets if len(ids) == 1}
+    if own is not None and len(own) == 1:
+        saved |= own
+    return frozenset(b for b in blockers if b not in saved)
+
+
 def joint_search(
     request: IntentRequest,
     context: ArbitrationContext,
@@ -210,6 +260,8 @@ def joint_search(
     target = goal_lane(request, rc.road.lanes_count, rc.road.exit_lane)
     best: tuple[tuple, JointRevision] | None = None
     tried = 0
+    memo = RevisionMemo()  # every revision below is of the same request from the same start
+    helpless = _helpless(request, rc, limits, memo, set(blockers))
     own_x_m = (rc.bsms.get(request.vehicle_id) or request.observation).x_m  # the same tick as the others' BSMs
     for rank, yielder in enumerate(sorted(set(blockers))):
         bsm = rc.bsms.get(yielder)
@@ -233,12 +285,14 @@ def joint_search(
             if float(decel.max(initial=0.0)) > policy.max_decel_mps2 + _EPS:
                 continue
             tried += 1
+            if yielder in helpless:
+                continue  # checked, it would fail: the requester conflicts with others than this yielder anyway
             with_yield = _with_plan(rc, yactive, yocc)
             own = check(request, with_yield, limits, plan=request.plan)
             if own.verdict.ok:
                 plan, plan_label = request.plan, "the plan as proposed"
             else:
-                result = revise(request, with_yield, limits, weights, max_candidates=max_candidates)
+                result = revise(request, with_yield, limits, weights, max_candidates=max_candidates, memo=memo)
                 if result.best is None:
                     continue
                 plan, plan_label = finalize(result.best), f"revised: {result.best.candidate.label}"
@@ -285,8 +339,14 @@ def arbitrate_jointly(
     ):
         return result, None
     joint = joint_search(
-        request, context, limits, result.verdict.conflicts_with, not_yielding, policy,
-        reasoner.weights, int(getattr(reasoner, "max_candidates", 32)),  # type: ignore[attr-defined]
+        request,
+        context,
+        limits,
+        result.verdict.conflicts_with,
+        not_yielding,
+        policy,
+        reasoner.weights,
+        int(getattr(reasoner, "max_candidates", 32)),  # type: ignore[attr-defined]
     )
     if joint is None:
         return result, None

@@ -192,6 +192,46 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
             )
 
 
+class RevisionMemo:
+    """What revising one request computes that does not depend on the other vehicles' plans, kept for reuse.
+
+    Joint revision revises the same request against a dozen contexts that differ only in one vehicle's
+    plan: the candidates, their well-formedness, their occupancies and the exit check are the same in all
+    of them (they depend on the request, its start state, the road and the limits). A memo serves one
+    request and start only: a call with others recomputes (and takes the memo over).
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self.candidates: list[Candidate] = []
+        self.form_ok: dict[int, bool] = {}
+        self.batches: dict[tuple[int, ...], tuple[OccupancyBatch, list[int]]] = {}
+
+    def candidates_for(
+        self, request: IntentRequest, start: StartState, context: ArbitrationContext, limits: ArbiterLimits
+    ) -> list[Candidate]:
+        key = (request, start, context.road, context.dt_s, limits)
+        old = self._key
+        same = old is not None and all(old[i] is key[i] for i in (0, 2, 3, 4))  # by identity, the start by value
+        if not (same and _same_start(old[1], start)):
+            self._key = key
+            self.candidates = list(generate(request, start, context))
+            self.form_ok, self.batches = {}, {}
+        return self.candidates
+
+
+def _same_start(a: StartState, b: StartState) -> bool:
+    # equal numbers of the same sign (0.0 == -0.0, but they are not the same input)
+    return (
+        a.step == b.step
+        and a.lane == b.lane
+        and all(
+            x == y and math.copysign(1.0, x) == math.copysign(1.0, y)
+            for x, y in ((a.sim_time_s, b.sim_time_s), (a.x_m, b.x_m), (a.speed_mps, b.speed_mps))
+        )
+    )
+
+
 def revise(
     request: IntentRequest,
     context: ArbitrationContext,
@@ -199,6 +239,7 @@ def revise(
     weights: UtilityWeights = UtilityWeights(),
     *,
     max_candidates: int = MAX_CANDIDATES,
+    memo: RevisionMemo | None = None,
 ) -> RevisionResult:
     """Search candidate revisions against `context` (already at the PLAN effective step); pick the best.
 
@@ -207,23 +248,19 @@ def revise(
     searched in a fixed order (faster first); a family whose best possible utility (alpha times the
     highest speed it can reach) cannot beat the best finalist of the same progress is skipped, and
     partial-progress families only run if no complete one passed. Finalists are ranked by `Scored.key`.
-    At most `max_candidates` candidates are validated.
+    At most `max_candidates` candidates are validated. `memo` keeps what does not depend on the other
+    vehicles' plans for the next call with the same request and start (see `RevisionMemo`).
     """
     start = start_state(request, context)
-    candidates = list(generate(request, start, context))
+    memo = memo if memo is not None else RevisionMemo()
+    candidates = memo.candidates_for(request, start, context, limits)
     max_extension_s = limits.max_revision_extension_s
     horizon_cap_s = request.intent.horizon_s + max_extension_s
-    max_len_s = max((sum(p.hold_s for p in c.primitives) for c in candidates), default=0.0)
-    first = start.step
-    window_end = first + int(round((max_len_s + limits.lane_change_s) / context.dt_s)) + 1
-    limit = max(context.road.speed_limit_mps, start.speed_mps)
-    reach = reach_m(limits, context, limit)
-    s_range = (start.x_m - reach, start.x_m + limit * (window_end - first) * context.dt_s + reach)
-    traffic = build_traffic(context, limits, request.vehicle_id, first, window_end, s_range=s_range)
+    first, window_end, traffic = _revision_traffic(request, context, limits, start, candidates)
     families = _families_of(candidates)
     order = sorted(families, key=lambda f: (-f[1], _family_rank(f[0]), f[0]))
     rules = rules_of(limits)
-    outcomes = _Outcomes(request, families, order, start, context, limits, traffic, rules, horizon_cap_s)
+    outcomes = _Outcomes(request, families, order, start, context, limits, traffic, rules, horizon_cap_s, memo)
     search = _Search(start, context, limits, traffic, weights, window_end)
     complete = _changes_of(request, start)
     whole = [f for f in order if f[1] >= complete]
@@ -233,8 +270,9 @@ def revise(
         gap_candidates = list(_gap_candidates(request, start, context, limits, traffic, rules, len(candidates)))
         gap_families = _families_of(gap_candidates)
         gap_order = sorted(gap_families, key=lambda f: -f[1])
+        # gap candidates depend on the other vehicles' predictions: never memoised across contexts
         gap_outcomes = _Outcomes(request, gap_families, gap_order, start, context, limits, traffic, rules,
-                                 horizon_cap_s)
+                                 horizon_cap_s, RevisionMemo())
         search.run([f for f in gap_order if f[1] >= complete], gap_families, gap_outcomes, GAP_MAX_CANDIDATES)
         if search.best is None:
             search.run([f for f in order if f[1] < complete], families, outcomes, max_candidates)
@@ -249,6 +287,11 @@ def _families_of(candidates: list[Candidate]) -> dict[tuple[str, int], list[Cand
     for cand in candidates:
         families.setdefault((cand.family, cand.progress), []).append(cand)
     return families
+
+
+def changes_lanes(request: IntentRequest, start: StartState) -> bool:
+    """Whether the requested plan changes lanes from the start lane (then gap-aligned candidates may be made)."""
+    return _changes_of(request, start) > 0
 
 
 def _changes_of(request: IntentRequest, start: StartState) -> int:
@@ -376,6 +419,43 @@ def _lanes_after(prims: tuple[PlanPrimitive, ...], lane0: int) -> list[tuple[int
     return out
 
 
+def _revision_traffic(
+    request: IntentRequest,
+    context: ArbitrationContext,
+    limits: ArbiterLimits,
+    start: StartState,
+    candidates: list[Candidate],
+) -> tuple[int, int, Traffic]:
+    """The window every candidate is checked over, and the other vehicles packed over it."""
+    max_len_s = max((sum(p.hold_s for p in c.primitives) for c in candidates), default=0.0)
+    first = start.step
+    window_end = first + int(round((max_len_s + limits.lane_change_s) / context.dt_s)) + 1
+    limit = max(context.road.speed_limit_mps, start.speed_mps)
+    reach = reach_m(limits, context, limit)
+    s_range = (start.x_m - reach, start.x_m + limit * (window_end - first) * context.dt_s + reach)
+    return first, window_end, build_traffic(context, limits, request.vehicle_id, first, window_end, s_range=s_range)
+
+
+def candidate_conflicts(
+    request: IntentRequest, context: ArbitrationContext, limits: ArbiterLimits, memo: RevisionMemo
+) -> list[frozenset[str]]:
+    """Who each candidate revision that could pass (eligible, well-formed, exit-wise fine) conflicts with.
+
+    The conflict check of `revise`, over every such candidate at once.
+    Against a context that differs only in vehicle B's plan a candidate still conflicts with every vehicle
+    but B it conflicts with here (their predictions are the same): joint revision uses this to skip the
+    blockers whose yield cannot let any candidate pass.
+    """
+    start = start_state(request, context)
+    candidates = memo.candidates_for(request, start, context, limits)
+    _first, _end, traffic = _revision_traffic(request, context, limits, start, candidates)
+    horizon_cap_s = request.intent.horizon_s + limits.max_revision_extension_s
+    outcomes = _Outcomes(request, {}, [], start, context, limits, traffic, rules_of(limits), horizon_cap_s, memo)
+    possible = [c for c in candidates if outcomes._is_eligible(c)]
+    outcomes._evaluate(possible)  # (a candidate that is not well-formed or enters the exit outside it: None)
+    return [frozenset(outcomes._done[c.index][0]) for c in possible if outcomes._done.get(c.index) is not None]
+
+
 class _Outcomes:
     """What checking each candidate gives (conflicting ids, first conflicting sample), made on demand.
 
@@ -400,8 +480,10 @@ class _Outcomes:
         traffic: Traffic,
         rules: SafetyRules,
         horizon_cap_s: float,
+        memo: RevisionMemo,
     ) -> None:
         self.request, self.start = request, start
+        self.memo = memo
         self.context, self.limits, self.traffic, self.rules = context, limits, traffic, rules
         self.horizon_cap_s = horizon_cap_s
         self._order = order
@@ -461,26 +543,37 @@ class _Outcomes:
         request, start, context, limits = self.request, self.start, self.context, self.limits
         formed: list[Candidate] = []
         extension_s = limits.max_revision_extension_s
+        form_ok = self.memo.form_ok
         for cand in todo:
-            if plan_form_ok(request, cand.primitives, start, context, limits, horizon_extension_s=extension_s):
+            ok = form_ok.get(cand.index)
+            if ok is None:
+                ok = form_ok[cand.index] = plan_form_ok(
+                    request, cand.primitives, start, context, limits, horizon_extension_s=extension_s
+                )
+            if ok:
                 formed.append(cand)
             else:
                 self._done[cand.index] = None
         if not formed:
             return
-        batch = plan_occupancy_batch(
-            [c.primitives for c in formed],
-            start.x_m,
-            start.lane,
-            start.speed_mps,
-            start.sim_time_s,
-            context.dt_s,
-            limits.dynamics(context.road.lane_width_m),
-        )
+        # the occupancies and the exit check of the very same candidates from the very same start: memoised
+        made = self.memo.batches.get(key := tuple(c.index for c in formed))
+        if made is None:
+            batch = plan_occupancy_batch(
+                [c.primitives for c in formed],
+                start.x_m,
+                start.lane,
+                start.speed_mps,
+                start.sim_time_s,
+                context.dt_s,
+                limits.dynamics(context.road.lane_width_m),
+            )
+            keep = list(range(len(formed)))
+            if context.road.exit is not None and context.road.exit_lane is not None:
+                keep = [i for i in keep if not exit_reason(batch.row(i), context)]
+            made = self.memo.batches[key] = (batch, keep)
+        batch, keep = made
         full = batch
-        keep = list(range(len(formed)))
-        if context.road.exit is not None and context.road.exit_lane is not None:
-            keep = [i for i in keep if not exit_reason(batch.row(i), context)]
         for cand in formed:
             self._done[cand.index] = None
         if not keep:
