@@ -93,6 +93,9 @@ def router_endpoint() -> Iterator[str]:
         session.close()
 
 
+READ_TOKEN = "compose-local-read"  # the token the test gives the audit API in place of compose's API_TOKENS
+
+
 class LocalCompose:
     """Runs compose.yaml's services of our image as local processes with the same argv and environment."""
 
@@ -113,7 +116,8 @@ class LocalCompose:
         prefix = compose_stack()[name].type.env_prefix
         local = {"zenoh_connect": self.site.endpoint, "database_url": self.site.database_url,
                  "api_host": self.site.api_host, "api_port": self.site.api_port, "out_dir": self.site.out_dir,
-                 "state_dir": self.site.state_dir}
+                 "state_dir": self.site.state_dir, "api_tokens": f"{READ_TOKEN}:read",
+                 "api_open_reads": "false"}  # compose serves no open reads: the test reads with a token
         env = dict(self.services[name]["environment"])
         for key, value in list(env.items()):
             field = key[len(prefix):].lower()
@@ -223,7 +227,8 @@ def test_compose_command_lines_run_s2_mind_into_results_and_postgres(tmp_path, r
                     break
                 time.sleep(0.3)
             assert count == decisions, f"{count} audit records in PostgreSQL for {decisions} decisions"
-        with urllib.request.urlopen(f"{site.api_url}/runs", timeout=10) as response:
+        asked = urllib.request.Request(f"{site.api_url}/runs", headers={"Authorization": f"Bearer {READ_TOKEN}"})
+        with urllib.request.urlopen(asked, timeout=10) as response:
             assert "S2-mind-s0" in response.read().decode()
         assert (tmp_path / "arbiter").is_dir()  # ARBITER_STATE_DIR, a volume under compose
     finally:

@@ -11,6 +11,14 @@ from .conftest import make_run, stop
 CRUISE = 11.1111  # S1's 40 km/h
 
 
+def _with_room(run):
+    """The run with S1's V2 10 m further back (16 m behind V1). The fake arbiter approves V1's change into V2's lane
+    at once; from the paper's start (a 1 m bumper gap) the agent's lateral gate rightly holds that cut-in back."""
+    vehicles = [v.model_copy(update={"x_m": v.x_m - 10.0}) if v.vehicle_id == "V2" else v
+                for v in run.scenario.vehicles]
+    return run.model_copy(update={"scenario": run.scenario.model_copy(update={"vehicles": vehicles})})
+
+
 def _ready(agent, bench_factory, run, arbiter_alive=True):
     bench = bench_factory(run, arbiter_alive)
     if arbiter_alive:
@@ -19,12 +27,12 @@ def _ready(agent, bench_factory, run, arbiter_alive=True):
 
 
 def test_request_arrives_before_its_control_and_the_ack_applies_from_effective_step(agent, bench_factory):
-    bench = _ready(agent, bench_factory, make_run("mind"))
+    bench = _ready(agent, bench_factory, _with_room(make_run("mind")))
     # step_with_request: the intent is sent before the control that names it, and the arbiter receives the query
     request, query, control = bench.step_with_request(0)
     assert request.step == 0 and request.vehicle_id == "V1"
     assert (control.target_lane, control.status) == (1, "awaiting_approval")
-    # direct proposal: the goal-directed plan, the conflict with V2 (6 m behind in Lane 2) is the arbiter's job
+    # direct proposal: the goal-directed plan, any conflict with V2 (behind in Lane 2) is the arbiter's job
     assert [p.target_lane for p in request.plan.primitives] == [2, 3, 4, 4]
 
     _, control = bench.step(1, requests_closed=(request.request_id,))
@@ -46,7 +54,7 @@ def test_request_arrives_before_its_control_and_the_ack_applies_from_effective_s
 
 
 def test_a_revised_plan_with_a_hold_is_executed_exactly(agent, bench_factory):
-    bench = _ready(agent, bench_factory, make_run("mind"))
+    bench = _ready(agent, bench_factory, _with_room(make_run("mind")))
     request, query, _ = bench.step_with_request(0)
     bench.step(1, requests_closed=(request.request_id,))
     revised = Plan(primitives=(
@@ -82,7 +90,7 @@ def test_no_reply_means_fallback_at_k_plus_2_and_a_retry(agent, bench_factory):
 
 
 def test_arbiter_gone_means_fallback_of_a_running_plan(agent, bench_factory):
-    bench = _ready(agent, bench_factory, make_run("mind"))
+    bench = _ready(agent, bench_factory, _with_room(make_run("mind")))
     request, query, _ = bench.step_with_request(0)
     bench.step(1, requests_closed=(request.request_id,))
     bench.answer(query, request, "ACK", decided_step=1, effective_step=3)
