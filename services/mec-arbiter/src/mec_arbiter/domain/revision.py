@@ -113,12 +113,7 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
     prims = request.plan.primitives
     lane0 = start.lane
     # lane-change primitives and the lane each leaves from
-    change_idx: list[int] = []
-    lane = lane0
-    for i, p in enumerate(prims):
-        if p.target_lane != lane:
-            change_idx.append(i)
-            lane = p.target_lane
+    change_idx = _change_indices(prims, lane0)
     n_changes = len(change_idx)
     index = 0
     limit = min(context.road.speed_limit_mps, request.intent.constraints.max_speed_mps)
@@ -296,12 +291,17 @@ def changes_lanes(request: IntentRequest, start: StartState) -> bool:
 
 def _changes_of(request: IntentRequest, start: StartState) -> int:
     """Lane changes in the requested plan from the start lane (the progress of a complete revision)."""
-    lane, changes = start.lane, 0
-    for p in request.plan.primitives:
+    return len(_change_indices(request.plan.primitives, start.lane))
+
+
+def _change_indices(prims: tuple[PlanPrimitive, ...], lane0: int) -> list[int]:
+    """Indices of the primitives that change lanes, starting from `lane0`."""
+    out, lane = [], lane0
+    for i, p in enumerate(prims):
         if p.target_lane != lane:
-            changes += 1
+            out.append(i)
             lane = p.target_lane
-    return changes
+    return out
 
 
 class _Search:
@@ -379,7 +379,7 @@ def _gap_candidates(
     A multi-lane plan also gets a one-lane variant (partial progress) that cruises on in the gap.
     """
     prims = request.plan.primitives
-    change_idx = [i for i, lane in enumerate(_lanes_after(prims, start.lane)) if lane[0] != lane[1]]
+    change_idx = _change_indices(prims, start.lane)
     if not change_idx:
         return
     first, last = change_idx[0], change_idx[-1]
@@ -408,15 +408,6 @@ def _gap_candidates(
             yield Candidate(index, "gap", label + " and stay there",
                             (head, CandidatePrimitive(prims[first].target_lane, gap_v, prims[first].hold_s),
                              _prim(prims[first].target_lane, gap_v, PARTIAL_CRUISE_S)), 1)
-
-
-def _lanes_after(prims: tuple[PlanPrimitive, ...], lane0: int) -> list[tuple[int, int]]:
-    """(lane before, lane after) of each primitive."""
-    out, lane = [], lane0
-    for p in prims:
-        out.append((lane, p.target_lane))
-        lane = p.target_lane
-    return out
 
 
 def _revision_traffic(
