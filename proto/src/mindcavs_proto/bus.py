@@ -6,12 +6,15 @@ import json
 import logging
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import zenoh
 
 from .codec import ENCODING, DecodeError, decode, encode
 from .intent import ErrorReply
+from .keys import last_chunk
+from .security import OPEN, Identity, message_digest
 from .settings import ZenohSettings
 
 T = TypeVar("T")
@@ -35,12 +38,18 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
     return zenoh.open(zenoh_config(settings))
 
 
-def publish(session: zenoh.Session, key: str, message: Any, *, block: bool = False) -> None:
-    """Put one wire model on `key`; `block` waits instead of dropping when a link's queue is full."""
+def publish(
+    session: zenoh.Session, key: str, message: Any, *, block: bool = False, identity: Identity = OPEN,
+    kind: str | None = None,
+) -> None:
+    """Put one wire model on `key`, signed as `kind` when given; `block` waits instead of dropping when congested."""
+    payload = encode(message)
+    attachment = identity.seal(kind, payload) if kind else None
     if block:
-        session.put(key, encode(message), encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK)
+        session.put(key, payload, encoding=ENCODING, attachment=attachment,
+                    congestion_control=zenoh.CongestionControl.BLOCK)
     else:
-        session.put(key, encode(message), encoding=ENCODING)
+        session.put(key, payload, encoding=ENCODING, attachment=attachment)
 
 
 def declare_lockstep_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
@@ -48,17 +57,42 @@ def declare_lockstep_publisher(session: zenoh.Session, key: str) -> zenoh.Publis
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
+def put_signed(publisher: zenoh.Publisher, message: Any, *, identity: Identity = OPEN, kind: str) -> None:
+    """Put one wire model through a declared publisher, with this participant's envelope as the attachment."""
+    payload = encode(message)
+    publisher.put(payload, attachment=identity.seal(kind, payload))
+
+
+def _attachment(carrier: Any) -> bytes | None:
+    attachment = carrier.attachment
+    return attachment.to_bytes() if attachment is not None else None
+
+
 def subscribe(
     session: zenoh.Session,
     key: str,
     message_type: Any,
     on_message: Callable[[Any, str], None],
+    *,
+    identity: Identity = OPEN,
+    kind: str | None = None,
+    subject_is_key: bool = False,
 ) -> zenoh.Subscriber:
-    """Subscribe to `key`; each decoded message is passed with its concrete key. Bad payloads are logged."""
+    """Subscribe to `key`; each decoded message is passed with its concrete key. Bad payloads are logged.
+
+    With `kind`, a message is passed on only if its envelope verifies against `identity` (signed by a role
+    that may say `kind`; with `subject_is_key`, by the participant the key's last chunk names). Refusals are
+    counted and logged by the verifier.
+    """
 
     def _callback(sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        if kind is not None:
+            subject = last_chunk(sample.key_expr) if subject_is_key else None
+            if not identity.admit(kind, payload, _attachment(sample), subject):
+                return
         try:
-            message = decode(message_type, sample.payload.to_bytes())
+            message = decode(message_type, payload)
         except DecodeError as exc:
             log.warning("dropping bad message on %s: %s", sample.key_expr, exc)
             return
@@ -78,18 +112,53 @@ class QueryError(RuntimeError):
         self.error = error
 
 
+@dataclass(frozen=True)
+class Signed:
+    """How a query is signed and how its replies are checked (the default: neither)."""
+
+    identity: Identity = OPEN
+    request_kind: str | None = None  # the envelope the request carries
+    reply_kind: str | None = None  # the envelope a reply must carry (error replies: "error-reply")
+    reply_matches: Callable[[Any], bool] | None = None  # a verified reply that answers another request is skipped
+
+    @property
+    def checks_replies(self) -> bool:
+        return self.reply_kind is not None and self.identity.verifier is not None
+
+
+UNSIGNED = Signed()
+
+
+class _Skip(Exception):
+    """A reply that is not the queryable's answer (not signed by the right role, or for another request)."""
+
+
+def _get(session: zenoh.Session, key: str, request: Any, signed: Signed, timeout_s: float, handler: Any) -> Any:
+    payload = encode(request) if request is not None else None
+    attachment = signed.identity.seal(signed.request_kind, payload) if signed.request_kind and payload else None
+    if not signed.checks_replies:
+        return session.get(key, handler, payload=payload, encoding=ENCODING, timeout=timeout_s, attachment=attachment)
+    # With replies checked, the query goes to every queryable on the key (another one declared "complete" would
+    # otherwise be picked alone), every reply is delivered as it comes, and the first genuine one wins: another
+    # queryable can neither outvote it (a later timestamp) nor hold the answer back until the timeout.
+    return session.get(key, handler, payload=payload, encoding=ENCODING, timeout=timeout_s, attachment=attachment,
+                       target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)
+
+
 def query(
     session: zenoh.Session,
     key: str,
     request: Any,
     reply_type: Any,
     timeout_s: float,
+    signed: Signed = UNSIGNED,
 ) -> Any | None:
     """Send one request (None: no payload) and wait for the first reply; None when nobody answered in time."""
-    payload = encode(request) if request is not None else None
-    replies = session.get(key, payload=payload, encoding=ENCODING, timeout=timeout_s)
-    for reply in replies:
-        return _read_reply(reply, reply_type)
+    for reply in _get(session, key, request, signed, timeout_s, None):
+        try:
+            return _read_reply(reply, reply_type, signed)
+        except _Skip:
+            continue
     return None
 
 
@@ -100,10 +169,11 @@ def query_async(
     reply_type: Any,
     timeout_s: float,
     on_reply: Callable[[Any | None, QueryError | None], None],
+    signed: Signed = UNSIGNED,
 ) -> None:
     """Send one request without blocking; `on_reply(message, error)` runs once on a Zenoh thread.
 
-    It is called with (None, None) when no reply came within `timeout_s`.
+    It is called with (None, None) when no (genuine) reply came within `timeout_s`.
     """
     state = {"done": False}
     lock = threading.Lock()
@@ -120,40 +190,58 @@ def query_async(
 
     def _on_reply(reply: zenoh.Reply) -> None:
         try:
-            _finish(_read_reply(reply, reply_type), None)
+            _finish(_read_reply(reply, reply_type, signed), None)
+        except _Skip:
+            pass
         except QueryError as exc:
             _finish(None, exc)
 
-    session.get(
-        key,
-        zenoh.handlers.Callback(_on_reply, lambda: _finish(None, None)),
-        payload=encode(request),
-        encoding=ENCODING,
-        timeout=timeout_s,
-    )
+    _get(session, key, request, signed, timeout_s, zenoh.handlers.Callback(_on_reply, lambda: _finish(None, None)))
 
 
-def _read_reply(reply: zenoh.Reply, reply_type: Any) -> Any:
+def _read_reply(reply: zenoh.Reply, reply_type: Any, signed: Signed) -> Any:
+    """The reply as `reply_type`; QueryError for an error reply; _Skip for a reply that is not genuine."""
     if reply.ok is not None:
+        payload = reply.ok.payload.to_bytes()
+        if signed.checks_replies:
+            assert signed.reply_kind is not None
+            if not signed.identity.admit(signed.reply_kind, payload, _attachment(reply.ok)):
+                raise _Skip
         try:
-            return decode(reply_type, reply.ok.payload.to_bytes())
+            message = decode(reply_type, payload)
         except DecodeError as exc:
             raise QueryError(ErrorReply(code="internal_error", message=str(exc))) from None
+        if signed.reply_matches is not None and not signed.reply_matches(message):
+            raise _Skip
+        return message
     raw = reply.err.payload.to_bytes() if reply.err is not None else b""
     try:
-        raise QueryError(decode(ErrorReply, raw))
+        error = decode(ErrorReply, raw)
     except DecodeError:
+        if signed.checks_replies:
+            raise _Skip from None
         raise QueryError(ErrorReply(code="internal_error", message=raw.decode("utf-8", "replace"))) from None
+    if signed.checks_replies:
+        verifier = signed.identity.verifier
+        assert verifier is not None
+        if not verifier.verify("error-reply", message_digest(error.unsigned()), error.envelope):
+            raise _Skip
+    raise QueryError(error)
 
 
-def reply(query_: zenoh.Query, message: Any) -> None:
-    """Answer a query with a wire model on the query's own key."""
-    query_.reply(query_.key_expr, encode(message), encoding=ENCODING)
+def reply(query_: zenoh.Query, message: Any, *, identity: Identity = OPEN, kind: str | None = None) -> None:
+    """Answer a query with a wire model on the query's own key, signed as `kind` when given."""
+    payload = encode(message)
+    attachment = identity.seal(kind, payload) if kind else None
+    query_.reply(query_.key_expr, payload, encoding=ENCODING, attachment=attachment)
 
 
-def reply_error(query_: zenoh.Query, code: str, message: str) -> None:
-    """Answer a query with an ErrorReply (the requester sees a QueryError)."""
-    query_.reply_err(encode(ErrorReply(code=code, message=message)), encoding=ENCODING)  # type: ignore[arg-type]
+def reply_error(query_: zenoh.Query, code: str, message: str, *, identity: Identity = OPEN) -> None:
+    """Answer a query with an ErrorReply (the requester sees a QueryError), signed when `identity` signs."""
+    error = ErrorReply(code=code, message=message)  # type: ignore[arg-type]
+    if identity.signer is not None:
+        error = error.model_copy(update={"envelope": identity.signer.sign("error-reply", message_digest(error))})
+    query_.reply_err(encode(error), encoding=ENCODING)
 
 
 def declare_liveliness(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:

@@ -9,6 +9,7 @@ from pydantic import BeforeValidator, Field
 from .base import SCHEMA_VERSION, WireModel
 from .goals import Goal, coerce_goal
 from .kinematics import Observation
+from .security import Envelope
 
 PriorityClass = Literal["normal", "emergency"]
 Maneuver = Literal[
@@ -165,3 +166,11 @@ class ErrorReply(WireModel):
     schema_version: int = SCHEMA_VERSION
     code: Literal["malformed_request", "internal_error", "unknown_run", "refused"]
     message: str
+    envelope: Envelope | None = Field(
+        default=None, description="The MEC's signature over this reply without its envelope (`reply_err` carries no "
+        "attachment); absent when the MEC signs nothing"
+    )
+
+    def unsigned(self) -> ErrorReply:
+        """The reply as its MEC signed it: without the envelope."""
+        return self.model_copy(update={"envelope": None})

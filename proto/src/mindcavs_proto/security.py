@@ -77,6 +77,14 @@ class Rule:
     replay: bool = True
 
 
+# Lockstep messages (ticks, controls, requests, decisions, directives) are verified when they arrive, and
+# replays inside a run are stopped by the sequence window. Their freshness window is wider than a CAM's: on a
+# loaded machine a subscriber thread can be starved for seconds, and dropping one genuine tick would stall the
+# lockstep, so the run's outcome would depend on the machine's load. 30 s still refuses a message recorded in
+# an earlier run and replayed to a verifier that restarted (and so forgot its window).
+LOCKSTEP_PAST_S = 30.0
+LOCKSTEP_FUTURE_S = 1.0  # clocks of one host or of NTP-synced hosts; 1609.2 assumes synchronised time
+
 # Every kind of signed message and its rule. Audit records and checkpoints are evidence: the spool resends
 # them long after they were made, and a second copy is a duplicate the store skips, so neither time nor
 # sequence is checked on them.
@@ -84,13 +92,20 @@ RULES: Mapping[str, Rule] = {
     "audit-record": Rule(frozenset({Role.MEC}), own_subject=True, past_s=None, future_s=None, replay=False),
     "audit-checkpoint": Rule(frozenset({Role.MEC}), own_subject=True, past_s=None, future_s=None, replay=False),
     "audit-ack": Rule(frozenset({Role.CLOUD_AUDIT}), past_s=60.0, future_s=1.0),
-    "decision": Rule(frozenset({Role.MEC})),
-    "directive": Rule(frozenset({Role.MEC})),
-    "tick": Rule(frozenset({Role.CONDUCTOR})),
+    "decision": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
+    "error-reply": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
+    "status": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
+    "directive": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
+    "tick": Rule(frozenset({Role.CONDUCTOR}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
+    # what the conductor sends the store: resent after an audit outage, and the store keeps the first copy
     "run-result": Rule(frozenset({Role.CONDUCTOR}), past_s=None, future_s=None, replay=False),
-    "intent": Rule(frozenset({Role.VEHICLE}), own_subject=True),
-    "request": Rule(frozenset({Role.VEHICLE}), own_subject=True),
-    "control": Rule(frozenset({Role.VEHICLE}), own_subject=True),
+    "manifest": Rule(frozenset({Role.CONDUCTOR}), past_s=None, future_s=None, replay=False),
+    "telemetry": Rule(frozenset({Role.CONDUCTOR}), past_s=None, future_s=None, replay=False),
+    "intent": Rule(frozenset({Role.VEHICLE}), own_subject=True, past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
+    "request": Rule(frozenset({Role.VEHICLE}), own_subject=True, past_s=LOCKSTEP_PAST_S,
+                    future_s=LOCKSTEP_FUTURE_S),
+    "control": Rule(frozenset({Role.VEHICLE}), own_subject=True, past_s=LOCKSTEP_PAST_S,
+                    future_s=LOCKSTEP_FUTURE_S),
 }
 
 
@@ -113,6 +128,11 @@ def canonical_json(data: object) -> bytes:
 def message_digest(message: WireModel) -> bytes:
     """SHA-256 of a message's canonical JSON (what an envelope signs for every kind but audit records)."""
     return hashlib.sha256(canonical_json(message.model_dump(mode="json"))).digest()
+
+
+def payload_digest(payload: bytes) -> bytes:
+    """SHA-256 of the exact bytes sent (what the envelope attached to a bus message signs)."""
+    return hashlib.sha256(payload).digest()
 
 
 def record_digest(record_hash: str) -> bytes:
@@ -337,6 +357,14 @@ class Verifier:
             known = self._known.get(digest)
         return known.certificate if known is not None else None
 
+    def permits(self, subject: str, permission: str) -> bool:
+        """Whether a certificate of `subject` that chains to the root and is valid now grants `permission`."""
+        now = self._clock()
+        with self._lock:
+            known = list(self._known.values())
+        return any(k.chain_ok and k.certificate.subject == subject and permission in k.certificate.permissions
+                   and k.certificate.valid_at(now) for k in known)
+
     def snapshot(self) -> dict[str, int]:
         """Failures per reason so far, and `accepted` (for health and status answers)."""
         with self._lock:
@@ -426,6 +454,20 @@ class Verifier:
         if replayed:
             return self.fail(Reason.REPLAY, envelope.signer, kind, f"seq {envelope.seq}")
         return verdict
+
+
+def verify_attached(
+    verifier: Verifier, kind: str, payload: bytes, attachment: bytes | None, subject: str | None = None
+) -> Verdict:
+    """Verify an envelope sent beside `payload` (a Zenoh attachment): missing or unreadable counts as unsigned."""
+    if not attachment:
+        return verifier.fail(Reason.UNSIGNED, "?", kind)
+    try:
+        envelope = Envelope.model_validate_json(attachment, strict=True)
+    except ValidationError:
+        return verifier.fail(Reason.UNSIGNED, "?", kind, "unreadable envelope")
+    return verifier.verify(kind, payload_digest(payload), envelope, subject)
+
 
 
 # --- files ---------------------------------------------------------------------------------------------------
@@ -542,10 +584,25 @@ class Identity:
     verifier: Verifier | None
     extra_roots: tuple[Certificate, ...] = ()
 
+    def seal(self, kind: str, payload: bytes) -> bytes | None:
+        """The envelope (JSON bytes) to attach to `payload`; None when this participant signs nothing."""
+        if self.signer is None:
+            return None
+        return self.signer.sign(kind, payload_digest(payload)).model_dump_json().encode("utf-8")
+
+    def admit(self, kind: str, payload: bytes, attachment: bytes | None, subject: str | None = None) -> Verdict:
+        """Check the envelope attached to `payload`; everything is admitted when this participant checks nothing."""
+        if self.verifier is None:
+            return Verdict(True)
+        return verify_attached(self.verifier, kind, payload, attachment, subject)
+
     @property
     def trusted_roots(self) -> tuple[Certificate, ...]:
         """The roots whose signatures count: this key set's and earlier ones' (for stored evidence)."""
         return (*([self.verifier.root] if self.verifier is not None else []), *self.extra_roots)
+
+
+OPEN = Identity(None, None)  # security off: signs nothing, admits everything
 
 
 def load_identity(key_file: str, cert_file: str, trust_bundle: str, trusted_roots: str = "") -> Identity:

@@ -29,7 +29,7 @@ from mindcavs_proto import (
     Tick,
     load_scenario,
 )
-from mindcavs_proto.bus import alive_instances, query_async, subscribe
+from mindcavs_proto.bus import UNSIGNED, alive_instances, query_async, subscribe
 from mindcavs_proto.settings import ZenohSettings
 
 MEC_ID = "mec-test"
@@ -202,7 +202,7 @@ class Replies:
     def __init__(self) -> None:
         self._queue: queue.Queue = queue.Queue()
 
-    def send(self, session, keys: Keys, request: IntentRequest, timeout_s: float = 15.0) -> None:
+    def send(self, session, keys: Keys, request: IntentRequest, timeout_s: float = 15.0, signed=UNSIGNED) -> None:
         query_async(
             session,
             keys.arbiter_request(request.vehicle_id),
@@ -210,6 +210,7 @@ class Replies:
             Decision,
             timeout_s,
             lambda message, error: self._queue.put((request.request_id, message, error)),
+            signed=signed,
         )
 
     def get(self, timeout_s: float = 15.0):

@@ -13,6 +13,7 @@ from mindcavs_proto.security import (
     Role,
     identity_files,
     issue_deployment,
+    load_identity,
     load_signer,
     load_verifier,
     message_digest,
@@ -28,7 +29,12 @@ def test_signed_records_checkpoints_and_only_genuine_acks_drop_records(
 ):
     keys_dir = tmp_path / "keys"
     issue_deployment(keys_dir, [Participant(MEC_ID, Role.MEC), Participant("cloud-audit", Role.CLOUD_AUDIT),
-                                Participant("V1", Role.VEHICLE)])
+                                Participant("V1", Role.VEHICLE), Participant("V2", Role.VEHICLE),
+                                Participant("sim-conductor", Role.CONDUCTOR)])
+    players = {}
+    for who in ("V1", "V2", "sim-conductor"):  # sign ticks and requests: the arbiter admits nothing unsigned
+        files = identity_files(keys_dir, who)
+        players[who] = load_identity(str(files.key_file), str(files.cert_file), str(files.trust_bundle))
     mine = identity_files(keys_dir, MEC_ID)
     verifier = load_verifier(mine.trust_bundle)
     cloud_files, vehicle_files = identity_files(keys_dir, "cloud-audit"), identity_files(keys_dir, "V1")
@@ -49,7 +55,7 @@ def test_signed_records_checkpoints_and_only_genuine_acks_drop_records(
     )
     try:
         wait_alive(zenoh_session, keys, MEC_ID, proc)
-        decided = _play(zenoh_session, keys, wire, s1_run, range(0, 4), first=True)
+        decided = _play(zenoh_session, keys, wire, s1_run, range(0, 4), first=True, identities=players)
         assert decided == 8
         signed = [records.get(timeout=20) for _ in range(decided)]
         for s in signed:

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import zenoh
 from mindcavs_proto import AuditAck, AuditRecord, Keys, SeqRange, decode
-from mindcavs_proto.bus import declare_liveliness, publish, reply, subscribe
+from mindcavs_proto.bus import Signed, declare_liveliness, publish, reply, subscribe
+from mindcavs_proto.security import OPEN
 
 from .conftest import MEC_ID, start_arbiter, stop, wait_alive, wait_gone
 
@@ -68,11 +69,17 @@ class Recorder:
         self._sub.undeclare()
 
 
-def _play(session, keys: Keys, wire, run, steps: range, first: bool) -> int:
-    """Two requests per step (V1 and V2 keep asking to change lanes), each step closed by the next tick."""
+def _play(session, keys: Keys, wire, run, steps: range, first: bool, identities=None) -> int:
+    """Two requests per step (V1 and V2 keep asking to change lanes), each step closed by the next tick.
+
+    `identities` (participant id -> Identity) signs ticks as the conductor and requests as their vehicles,
+    for an arbiter that checks signatures.
+    """
     replies = wire.Replies()
+    ids = identities or {}
+    conductor = ids.get("sim-conductor", OPEN)
     if first:
-        publish(session, keys.tick(), wire.tick(run, steps.start, first=True))
+        publish(session, keys.tick(), wire.tick(run, steps.start, first=True), identity=conductor, kind="tick")
     decided = 0
     for step in steps:
         batch = [
@@ -80,8 +87,10 @@ def _play(session, keys: Keys, wire, run, steps: range, first: bool) -> int:
             wire.request(run, "V2", (1,), step=step, request_id=f"V2-{step}"),
         ]
         for request in batch:
-            replies.send(session, keys, request)
-        publish(session, keys.tick(), wire.tick(run, step + 1, requests_closed=tuple(r.request_id for r in batch)))
+            signed = Signed(ids.get(request.vehicle_id, OPEN), request_kind="request", reply_kind="decision")
+            replies.send(session, keys, request, signed=signed)
+        publish(session, keys.tick(), wire.tick(run, step + 1, requests_closed=tuple(r.request_id for r in batch)),
+                identity=conductor, kind="tick")
         for _ in batch:
             _, decision, error = replies.get()
             assert error is None and decision is not None

@@ -6,6 +6,8 @@ import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from mindcavs_proto import AuditAck
 from mindcavs_proto.security import (
+    LOCKSTEP_FUTURE_S,
+    LOCKSTEP_PAST_S,
     PERMISSION_EMERGENCY,
     REPLAY_WINDOW,
     Reason,
@@ -129,9 +131,15 @@ def test_stale_and_future_messages_are_refused_but_audit_records_are_not_timed(r
     assert v.verify("audit-ack", DIGEST, cloud.sign("audit-ack", DIGEST)).ok  # a new one is fresh
     conductor = member(root, "sim-conductor", Role.CONDUCTOR, clock)
     v.add(conductor.certificate)
-    ahead = Clock(clock.t + 1.0)
+    ahead = Clock(clock.t + LOCKSTEP_FUTURE_S + 0.5)
     early = Signer(conductor.private_key, conductor.certificate, clock=ahead).sign("tick", DIGEST)
     assert v.verify("tick", DIGEST, early).reason is Reason.FUTURE
+    # lockstep messages are verified on arrival: a starved thread's few seconds are fine, a past run's tick is not
+    slow, replayed = conductor.sign("tick", DIGEST), conductor.sign("tick", DIGEST)
+    clock.t += 5.0
+    assert v.verify("tick", DIGEST, slow).ok
+    clock.t += LOCKSTEP_PAST_S
+    assert v.verify("tick", DIGEST, replayed).reason is Reason.STALE
 
 
 def test_a_replayed_message_is_refused_and_out_of_order_inside_the_window_is_not(root, clock):

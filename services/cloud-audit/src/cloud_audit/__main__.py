@@ -185,7 +185,7 @@ def _run_with_store(
             uvicorn.Config(app, host=settings.api_host, port=settings.api_port, log_level="warning")
         )
         shutdown.server = server
-        ingest = Ingest(session, keys, writer, ack_interval_s=settings.ack_interval_s, signer=identity.signer)
+        ingest = Ingest(session, keys, writer, ack_interval_s=settings.ack_interval_s, identity=identity)
         ingest.start()
         # Declared after the subscribers: a peer that sees the token can rely on records being ingested.
         token = declare_liveliness(session, keys.alive(SERVICE, INSTANCE))

@@ -22,7 +22,7 @@ from mindcavs_proto import (
 )
 from mindcavs_proto.bus import publish, subscribe
 from mindcavs_proto.codec import DecodeError, decode, encode
-from mindcavs_proto.security import Signer, message_digest
+from mindcavs_proto.security import Identity, Signer, message_digest
 
 from .domain.chain import ChainMonitor
 from .store import AuditStore, TelemetryItem
@@ -82,9 +82,13 @@ class Ingest:
         writer: AuditWriter,
         ack_interval_s: float = 1.0,
         signer: Signer | None = None,
+        identity: Identity | None = None,
     ) -> None:
         self.session = session
-        self.signer = signer  # signs every ack (an arbiter with a trust bundle drops spooled records on none other)
+        # Signs every ack (an arbiter with a trust bundle drops spooled records on none other) and admits
+        # manifests, results and telemetry only when the conductor signed them.
+        self.identity = identity if identity is not None else Identity(signer, None)
+        self.signer = self.identity.signer
         self.keys = keys
         self.writer = writer
         self.monitor = writer.monitor
@@ -105,9 +109,12 @@ class Ingest:
         self._declared = [
             self.session.declare_subscriber(self.keys.audit_all(), self._on_record_sample),
             subscribe(self.session, self.keys.audit_checkpoint_all(), SignedCheckpoint, self._on_checkpoint),
-            subscribe(self.session, self.keys.manifest_all(), RunManifest, self._on_manifest),
-            subscribe(self.session, self.keys.run_result_all(), RunResult, self._on_result),
-            subscribe(self.session, self.keys.telemetry(), TelemetryFrame, self._on_frame),
+            subscribe(self.session, self.keys.manifest_all(), RunManifest, self._on_manifest,
+                      identity=self.identity, kind="manifest"),
+            subscribe(self.session, self.keys.run_result_all(), RunResult, self._on_result,
+                      identity=self.identity, kind="run-result"),
+            subscribe(self.session, self.keys.telemetry(), TelemetryFrame, self._on_frame,
+                      identity=self.identity, kind="telemetry"),
             self.session.declare_queryable(self.keys.audit_ack_all(), self._on_ack_query),
         ]
         # Not a daemon: stop() ends it; a daemon could be killed halfway through a put at interpreter exit.

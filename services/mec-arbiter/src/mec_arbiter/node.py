@@ -32,7 +32,14 @@ from mindcavs_proto.security import SecurityError, load_identity
 from mindcavs_proto.settings import load_settings
 
 from .domain import kernels
-from .domain.admission import MALFORMED, EmergencyPermission, Refusals, RunAdmission, ScenarioEmergencyPermission
+from .domain.admission import (
+    MALFORMED,
+    CertificateEmergencyPermission,
+    EmergencyPermission,
+    Refusals,
+    RunAdmission,
+    ScenarioEmergencyPermission,
+)
 from .domain.desk import Action, Collect, Decide, Drop, Held, Refuse, Reject, Report, StepDesk
 from .journal import DropEntry, JournalEntry
 from .reasoners import make_reasoner
@@ -110,11 +117,9 @@ class ArbiterNode:
         self,
         settings: ArbiterSettings,
         session: zenoh.Session,
-        emergency_permission: Callable[[RunInfo], EmergencyPermission] = ScenarioEmergencyPermission.of,
+        emergency_permission: Callable[[RunInfo], EmergencyPermission] | None = None,
     ) -> None:
         self.settings = settings
-        # Who may use the emergency class, per run: the scenario says so today; a certificate check plugs in here.
-        self._emergency_permission = emergency_permission
         self.refusals = Refusals()  # counted under `_lock` (zenoh threads count malformed payloads)
         self.session = session
         self.keys = Keys(settings.region)
@@ -123,6 +128,13 @@ class ArbiterNode:
         if self.identity.signer is not None and self.identity.signer.subject != settings.mec_id:
             raise SecurityError(f"the certificate {settings.cert_file} is {self.identity.signer.subject!r}'s, "
                                 f"not this MEC's ({settings.mec_id!r})")
+        # Who may use the emergency class, per run: the vehicle's certificate when requests are verified
+        # (a signed request comes from the vehicle it names), else the scenario the conductor announced.
+        if emergency_permission is None:
+            verifier = self.identity.verifier
+            emergency_permission = (ScenarioEmergencyPermission.of if verifier is None
+                                    else lambda _run: CertificateEmergencyPermission(verifier))
+        self._emergency_permission = emergency_permission
         self._journal = StateJournal(settings.state_dir, settings.mec_id) if settings.state_dir else None
         # Without a state folder the spool is in memory: acks and resends work, a restart loses what is unacked.
         self._spool = AuditSpool(settings.state_dir / f"{settings.mec_id}-spool.sqlite" if settings.state_dir else None)
@@ -226,7 +238,7 @@ class ArbiterNode:
         if not self._spool.durable:
             log.warning("no ARBITER_STATE_DIR: unacknowledged audit records are kept in memory only")
         self._declared = [
-            bus.subscribe(self.session, self.keys.tick(), Tick, self._on_tick),
+            bus.subscribe(self.session, self.keys.tick(), Tick, self._on_tick, identity=self.identity, kind="tick"),
             self.session.declare_queryable(self.keys.arbiter_request_all(), self._on_request),
             self.session.declare_queryable(self.keys.arbiter_status(), self._on_status),
             self.session.declare_queryable(self.keys.arbiter_replay(), self._on_replay),
@@ -285,6 +297,12 @@ class ArbiterNode:
             self._reply_error_now(query, "internal_error", f"could not read request: {exc}")
             return
         key_vehicle_id = last_chunk(query.key_expr)
+        attachment = query.attachment
+        verdict = self.identity.admit("request", query.payload.to_bytes() if query.payload is not None else b"",
+                                      attachment.to_bytes() if attachment is not None else None, key_vehicle_id)
+        if not verdict:  # counted and logged by the verifier; the requester learns why
+            self._reply_error_now(query, "refused", f"request not signed by {key_vehicle_id}: {verdict.reason}")
+            return
         self._inbox.put(RequestArrived(Held(query, request, time.monotonic(), key_vehicle_id)))
 
     def _on_tick(self, tick: Tick, _key: str) -> None:
@@ -306,7 +324,7 @@ class ArbiterNode:
                 status = self.arbiter.status(run_id).model_copy(update={"refusals": self.refusals.as_dict()})
             if self.identity.verifier is not None:
                 status = status.model_copy(update={"security": self.identity.verifier.snapshot()})
-            bus.reply(query, status)
+            bus.reply(query, status, identity=self.identity, kind="status")
         except Exception:
             log.exception("status query failed")
         finally:
@@ -347,7 +365,7 @@ class ArbiterNode:
             self._reply_error_now(query, "internal_error", f"re-deciding {record.record_id} failed: {exc}")
             return
         try:
-            bus.reply(query, decision)
+            bus.reply(query, decision, identity=self.identity, kind="decision")
         except Exception:
             log.exception("could not send the replay of %s", record.record_id)
         finally:
@@ -366,10 +384,9 @@ class ArbiterNode:
         self._replays.put(_STOP)
         self._replayer.join(timeout=10.0)
 
-    @staticmethod
-    def _reply_error_now(query: zenoh.Query, code: str, message: str) -> None:
+    def _reply_error_now(self, query: zenoh.Query, code: str, message: str) -> None:
         try:
-            bus.reply_error(query, code, message)
+            bus.reply_error(query, code, message, identity=self.identity)
         except Exception:
             log.exception("could not send error reply")
         finally:
@@ -432,7 +449,8 @@ class ArbiterNode:
             run_id=tick.run_id, mec_id=self.settings.mec_id, step=tick.step - 1, directives=directives
         )
         try:
-            bus.publish(self.session, self.keys.arbiter_batch_decided(), notice, block=True)
+            bus.publish(self.session, self.keys.arbiter_batch_decided(), notice, block=True, identity=self.identity,
+                        kind="directive")
         except Exception:
             log.exception("could not announce the batch of step %d", tick.step - 1)
         if directives:
@@ -517,7 +535,7 @@ class ArbiterNode:
 
     def _reply(self, held: Held[zenoh.Query], decision: Decision) -> None:
         try:
-            bus.reply(held.handle, decision)
+            bus.reply(held.handle, decision, identity=self.identity, kind="decision")
         except Exception:
             log.exception("could not reply to %s", held.request.request_id)
         finally:

@@ -38,6 +38,7 @@ from mindcavs_proto import (
     bus,
 )
 from mindcavs_proto.keys import SERVICES
+from mindcavs_proto.security import SecurityError, load_identity
 from mindcavs_proto.settings import load_settings
 
 from .settings import DEFAULT_LINGER_S, BridgeSettings
@@ -327,6 +328,11 @@ def warm_up() -> None:
 def run_bridge(settings: BridgeSettings) -> int:
     """Subscribe, announce readiness, record until SIGTERM / SIGINT, close every recording; returns the exit code."""
     out_dir, sink, niceness = settings.out_dir, settings.sink(), settings.niceness
+    try:  # the bridge signs nothing; with a trust bundle it records only what the right participant signed
+        identity = load_identity("", "", settings.trust_bundle)
+    except SecurityError as exc:
+        sys.stderr.write(f"rerun-bridge: bad setting BRIDGE_TRUST_BUNDLE: {exc}\n")
+        return 2
     warm_up()
     events: queue.SimpleQueue[Any] = queue.SimpleQueue()
 
@@ -351,14 +357,17 @@ def run_bridge(settings: BridgeSettings) -> int:
     with session:
         on_message = lambda message, _key: events.put(message)  # noqa: E731 - zenoh thread: enqueue only
         subscribers = [
-            bus.subscribe(session, keys.manifest_all(), RunManifest, on_message),
-            bus.subscribe(session, keys.tick(), Tick, on_message),
-            bus.subscribe(session, keys.control_all(), Control, on_message),
-            bus.subscribe(session, keys.intent_all(), IntentRequest, on_message),
+            bus.subscribe(session, keys.manifest_all(), RunManifest, on_message, identity=identity, kind="manifest"),
+            bus.subscribe(session, keys.tick(), Tick, on_message, identity=identity, kind="tick"),
+            bus.subscribe(session, keys.control_all(), Control, on_message, identity=identity, kind="control",
+                          subject_is_key=True),
+            bus.subscribe(session, keys.intent_all(), IntentRequest, on_message, identity=identity, kind="intent",
+                          subject_is_key=True),
             # Arbiters with a key publish each record in its envelope; the recording shows the record.
             bus.subscribe(session, keys.audit_all(), SignedAuditRecord | AuditRecord,
                           lambda m, _key: events.put(m.record if isinstance(m, SignedAuditRecord) else m)),
-            bus.subscribe(session, keys.run_result_all(), RunResult, on_message),
+            bus.subscribe(session, keys.run_result_all(), RunResult, on_message, identity=identity,
+                          kind="run-result"),
         ]
         token = bus.declare_liveliness(session, keys.alive(SERVICE_NAME, "main")) if SERVICE_NAME in SERVICES else None
         log.info("%s (router %s, region %s, out %s, rerun %s)", READY_LINE, settings.zenoh_connect, settings.region,

@@ -9,6 +9,7 @@ import sys
 import threading
 
 from mindcavs_proto import Keys, ScenarioError, bus, load_scenario
+from mindcavs_proto.security import Role, SecurityError, load_identity
 from mindcavs_proto.settings import load_settings
 
 from .domain.faults import parse_faults
@@ -37,6 +38,16 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"sim-conductor: bad setting CONDUCTOR_SCENARIO: {exc}\n")
         return 2
 
+    try:
+        identity = load_identity(settings.key_file, settings.cert_file, settings.trust_bundle)
+    except SecurityError as exc:
+        sys.stderr.write(f"sim-conductor: bad setting CONDUCTOR_KEY_FILE / CERT_FILE / TRUST_BUNDLE: {exc}\n")
+        return 2
+    if identity.signer is not None and identity.signer.certificate.role is not Role.CONDUCTOR:
+        sys.stderr.write(f"sim-conductor: bad setting CONDUCTOR_CERT_FILE: {settings.cert_file} is not a conductor's "
+                         "certificate\n")
+        return 2
+
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -47,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
             status_timeout_s=settings.status_timeout_s, stop=stop,
             batch_notice_timeout_s=settings.batch_notice_timeout_s,
             hold_on_arbiter_loss=settings.hold_on_arbiter_loss, arbiter_hold_timeout_s=settings.arbiter_hold_timeout_s,
-            faults=parse_faults(settings.fault),
+            faults=parse_faults(settings.fault), identity=identity,
         )
         token = bus.declare_liveliness(session, keys.alive("sim-conductor", "main"))
         try:

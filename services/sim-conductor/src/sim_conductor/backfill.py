@@ -24,6 +24,7 @@ class _Sent:
     key: str
     payload: bytes
     encoding: str | None
+    attachment: bytes | None = None  # the conductor's envelope, resent as it was signed
 
 
 class AuditBackfill:
@@ -50,9 +51,11 @@ class AuditBackfill:
             keys.alive_all("cloud-audit"), self._on_audit_liveliness, history=True
         )
 
-    def put(self, run_id: str, key: str, payload: bytes, encoding: str | None = None) -> None:
+    def put(
+        self, run_id: str, key: str, payload: bytes, encoding: str | None = None, attachment: bytes | None = None
+    ) -> None:
         """Publish one store-bound message (BLOCK: the router must not drop it) and remember it."""
-        sent = _Sent(key, payload, encoding)
+        sent = _Sent(key, payload, encoding, attachment)
         with self._lock:
             if not self._runs or self._runs[-1][0] != run_id:
                 self._runs.append((run_id, []))
@@ -63,7 +66,8 @@ class AuditBackfill:
 
     def _put(self, sent: _Sent) -> None:
         kwargs = {"encoding": sent.encoding} if sent.encoding else {}
-        self._session.put(sent.key, sent.payload, congestion_control=zenoh.CongestionControl.BLOCK, **kwargs)
+        self._session.put(sent.key, sent.payload, congestion_control=zenoh.CongestionControl.BLOCK,
+                          attachment=sent.attachment, **kwargs)
 
     def _on_audit_liveliness(self, sample: zenoh.Sample) -> None:  # zenoh thread: record and signal only
         with self._lock:

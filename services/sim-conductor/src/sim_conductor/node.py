@@ -26,6 +26,7 @@ from mindcavs_proto import (
     last_chunk,
     run_id,
 )
+from mindcavs_proto.security import OPEN, Identity
 
 from .backfill import WAIT_FOR_AUDIT_S, AuditBackfill
 from .domain.faults import FaultPlan
@@ -82,8 +83,12 @@ class Conductor:
         hold_on_arbiter_loss: bool = True,
         arbiter_hold_timeout_s: float = 120.0,
         faults: FaultPlan | None = None,
+        identity: Identity = OPEN,
     ) -> None:
         self._faults = faults or FaultPlan()
+        # Signs ticks and what it sends the store; admits only controls signed by their vehicle and batch
+        # notices signed by a MEC (security off: OPEN signs and checks nothing).
+        self._identity = identity
         self._session = session
         self._hold_on_arbiter_loss = hold_on_arbiter_loss
         self._arbiter_hold_timeout_s = arbiter_hold_timeout_s
@@ -103,8 +108,10 @@ class Conductor:
         self.refusals: dict[str, int] = {}  # inputs dropped, by reason (logged at each run's end)
         self._offenders: set[tuple[str, str]] = set()
         self._tick_pub = bus.declare_lockstep_publisher(session, keys.tick())
-        self._subscriber = bus.subscribe(session, keys.control_all(), Control, self._on_control)
-        self._notice_sub = bus.subscribe(session, keys.arbiter_batch_decided(), BatchDecided, self._on_notice)
+        self._subscriber = bus.subscribe(session, keys.control_all(), Control, self._on_control, identity=identity,
+                                         kind="control", subject_is_key=True)
+        self._notice_sub = bus.subscribe(session, keys.arbiter_batch_decided(), BatchDecided, self._on_notice,
+                                         identity=identity, kind="directive")
         self._liveliness_sub = session.liveliness().declare_subscriber(
             keys.alive_all("vehicle-agent"), self._on_agent_liveliness, history=True
         )
@@ -112,6 +119,10 @@ class Conductor:
             keys.alive_all("mec-arbiter"), self._on_arbiter_liveliness, history=True
         )
         self._backfill = AuditBackfill(session, keys)
+
+    def _store_bound(self, run_id: str, key: str, kind: str, payload: bytes) -> None:
+        """Publish (and keep for resending) one message for the store, with its envelope."""
+        self._backfill.put(run_id, key, payload, bus.ENCODING, attachment=self._identity.seal(kind, payload))
 
     # --- Zenoh callbacks (zenoh threads): only record and notify -------------------------------
 
@@ -266,7 +277,7 @@ class Conductor:
         run_dir = out_dir / run_id
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json(run_dir / "manifest.json", manifest.model_dump(mode="json"))
-        self._backfill.put(run_id, self._keys.manifest(run_id), encode(manifest), bus.ENCODING)
+        self._store_bound(run_id, self._keys.manifest(run_id), "manifest", encode(manifest))
 
         world = World(scenario, seed=seed)
         # Everyone sees the scenario as realised for this seed (jitter applied), as the world was built from it
@@ -307,7 +318,7 @@ class Conductor:
             )
             for bsm in bsms:
                 bus.publish(self._session, self._keys.bsm(bsm.vehicle_id), bsm)
-            self._tick_pub.put(tick.model_dump_json())
+            bus.put_signed(self._tick_pub, tick, identity=self._identity, kind="tick")
             if final:
                 self._record_frame(frames, frame, statuses, telemetry_key)
                 break
@@ -352,7 +363,7 @@ class Conductor:
         if self.refusals:
             log.warning("inputs dropped so far, by reason: %s", self.refusals)
         result = RunResult.model_validate({k: v for k, v in entry.items() if k in RunResult.model_fields})
-        self._backfill.put(run_id, self._keys.run_result(run_id), encode(result), bus.ENCODING)
+        self._store_bound(run_id, self._keys.run_result(run_id), "run-result", encode(result))
         return entry
 
     def _record_frame(
@@ -373,7 +384,7 @@ class Conductor:
                 for v in frame.vehicles
             )})
         frames.append(frame)
-        self._backfill.put(last_chunk(key), key, frame.model_dump_json(exclude_none=True).encode())
+        self._store_bound(last_chunk(key), key, "telemetry", frame.model_dump_json(exclude_none=True).encode())
 
     def _collect_controls(self, scenario: ScenarioSpec, failed: set[str], timeout_s: float) -> dict[str, Control]:
         """Wait for the control of every live, non-failed vehicle for the armed step."""
@@ -404,7 +415,7 @@ class Conductor:
         try:
             status = bus.query(
                 self._session, f"{self._keys.arbiter_status()}?run_id={run_id}", None, ArbiterStatus,
-                timeout_s=self._status_timeout_s,
+                timeout_s=self._status_timeout_s, signed=bus.Signed(self._identity, reply_kind="status"),
             )
         except bus.QueryError as exc:
             log.error("arbiter status query failed: %s", exc)

@@ -9,6 +9,7 @@ import sys
 import threading
 
 from mindcavs_proto import GoalPhraseError, Keys, bus
+from mindcavs_proto.security import SecurityError, load_identity
 from mindcavs_proto.settings import load_settings
 
 from .node import AgentNode
@@ -24,6 +25,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     settings = load_settings(AgentSettings, "vehicle-agent", **vars(args))
+    try:
+        identity = load_identity(settings.key_file, settings.cert_file, settings.trust_bundle)
+    except SecurityError as exc:
+        sys.stderr.write(f"vehicle-agent: bad setting AGENT_KEY_FILE / CERT_FILE / TRUST_BUNDLE: {exc}\n")
+        return 2
+    if identity.signer is not None and identity.signer.subject != settings.vehicle_id:
+        sys.stderr.write(f"vehicle-agent: bad setting AGENT_CERT_FILE: {settings.cert_file} is "
+                         f"{identity.signer.subject!r}'s, not {settings.vehicle_id!r}'s\n")
+        return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -35,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
                 reply_wait_wall_s=settings.reply_wait_wall_s, sensor_range_m=settings.sensor_range_m,
                 retry_backoff_s=settings.retry_backoff_s, fcfs_retry_jitter_s=settings.fcfs_retry_jitter_s,
                 preload_marl=settings.preload_marl, perception_noise_x_m=settings.perception_noise_x_m,
-                perception_noise_speed_mps=settings.perception_noise_speed_mps,
+                perception_noise_speed_mps=settings.perception_noise_speed_mps, identity=identity,
             )
         except GoalPhraseError as exc:
             sys.stderr.write(f"vehicle-agent: bad setting AGENT_GOAL: {exc}\n")

@@ -23,6 +23,7 @@ from mindcavs_proto import (
     bus,
     parse_goal_phrase,
 )
+from mindcavs_proto.security import OPEN, Identity
 
 from .domain.ia import IsolatedAutonomyPolicy
 from .domain.mind import MindAgent
@@ -69,8 +70,12 @@ class AgentNode:
         preload_marl: bool = False,
         perception_noise_x_m: float = 0.0,
         perception_noise_speed_mps: float = 0.0,
+        identity: Identity = OPEN,
     ) -> None:
         self._session = session
+        # Signs this vehicle's controls and requests; admits only ticks signed by the conductor and replies
+        # signed by a MEC (security off: OPEN signs and checks nothing).
+        self._identity = identity
         self._keys = keys
         self.vehicle_id = vehicle_id
         self._goal_override: Goal | None = parse_goal_phrase(goal_override) if goal_override else None
@@ -111,7 +116,8 @@ class AgentNode:
         self._alive_sub = session.liveliness().declare_subscriber(
             keys.alive_all("mec-arbiter"), self._on_arbiter_liveliness, history=True
         )
-        self._subscriber = bus.subscribe(session, keys.tick(), Tick, lambda tick, _key: self._ticks.put(tick))
+        self._subscriber = bus.subscribe(session, keys.tick(), Tick, lambda tick, _key: self._ticks.put(tick),
+                                         identity=identity, kind="tick")
 
     def close(self) -> None:
         self._subscriber.undeclare()
@@ -135,6 +141,10 @@ class AgentNode:
                     self._arbiter_gone = True
                     self._arbiter_losses += 1
                 log.warning("%s: arbiter liveliness lost (%s)", self.vehicle_id, key)
+
+    def _answers(self, decision: Decision, request_id: str) -> bool:
+        """A genuine MEC decision replayed from another request is not this request's answer."""
+        return decision.request_id == request_id and decision.vehicle_id == self.vehicle_id
 
     def _on_reply(self, request_id: str, decision: Any, error: Exception | None) -> None:
         with self._reply_cond:
@@ -252,7 +262,7 @@ class AgentNode:
             target_speed_mps=max(0.0, speed), status=status, request_id=request_id, directive_id=directive_id,
             directive_complied=None if directive_id is None else not (info.speed_reduced or info.lane_held),
         )
-        self._control_pub.put(control.model_dump_json())
+        bus.put_signed(self._control_pub, control, identity=self._identity, kind="control")
 
     def _policy(
         self, run: RunInfo, tick: Tick, obs: Observation, bsms: tuple[BSM, ...]
@@ -276,11 +286,14 @@ class AgentNode:
                 self._unsent.add(out.request.request_id)
             elif out.request is not None:
                 request_id = out.request.request_id
-                bus.publish(self._session, self._keys.intent(self.vehicle_id), out.request)
+                bus.publish(self._session, self._keys.intent(self.vehicle_id), out.request, identity=self._identity,
+                            kind="intent")
                 bus.query_async(
                     self._session, self._keys.arbiter_request(self.vehicle_id), out.request, Decision,
                     timeout_s=self._reply_wait_wall_s + 5.0,
                     on_reply=lambda msg, err, rid=request_id: self._on_reply(rid, msg, err),
+                    signed=bus.Signed(self._identity, request_kind="request", reply_kind="decision",
+                                      reply_matches=lambda d, rid=request_id: self._answers(d, rid)),
                 )
         elif self._ia is not None:
             target_lane, target_speed = self._ia.act(obs)

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from mindcavs_proto import IntentRequest, RunInfo
+from mindcavs_proto.security import PERMISSION_EMERGENCY
 
 # Refusal reasons (the counters of the arbiter's status); docs/security.md says what each guards against.
 MALFORMED = "malformed"  # not a valid IntentRequest (strict types), too large
@@ -47,6 +48,20 @@ class ScenarioEmergencyPermission:
 
     def may_use_emergency(self, vehicle_id: str) -> bool:
         return vehicle_id in self.vehicle_ids
+
+
+class _PermissionRegistry(Protocol):
+    def permits(self, subject: str, permission: str) -> bool: ...
+
+
+@dataclass(frozen=True)
+class CertificateEmergencyPermission:
+    """The vehicles whose certificate (chained to the trust root, valid now) grants the emergency permission."""
+
+    certificates: _PermissionRegistry
+
+    def may_use_emergency(self, vehicle_id: str) -> bool:
+        return self.certificates.permits(vehicle_id, PERMISSION_EMERGENCY)
 
 
 @dataclass(frozen=True)
