@@ -200,11 +200,44 @@ def _die_with_parent() -> None:
 class _Stack:
     """A router and an arbiter as subprocesses, plus a client session (the conductor and the vehicles)."""
 
-    def __init__(self, workdir: Path) -> None:
+    def __init__(self, workdir: Path, *, secure: bool = False, vehicles: int = THROUGHPUT_VEHICLES) -> None:
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
         self.workdir = workdir
         self.procs: list[subprocess.Popen] = []
         self.session = None
+        self.secure = secure
+        self.vehicles = vehicles
+        self.identities: dict[str, Any] = {}  # participant id -> Identity, when secure
+
+    def identity(self, subject: str) -> Any:
+        """Who this client signs as (a vehicle, or the conductor for ticks); OPEN when not secure."""
+        from mindcavs_proto.security import OPEN
+
+        return self.identities.get(subject, OPEN)
+
+    def _issue_keys(self, env: dict[str, str]) -> None:
+        """A key set for the arbiter, the conductor and every vehicle; the arbiter gets its files in `env`."""
+        from mindcavs_proto.security import (
+            Identity,
+            Participant,
+            Role,
+            identity_files,
+            issue_deployment,
+            load_signer,
+            load_verifier,
+        )
+
+        folder = self.workdir / "keys"
+        ids = [f"V{i}" for i in range(self.vehicles)]
+        issue_deployment(folder, [Participant("bench", Role.MEC), Participant("sim-conductor", Role.CONDUCTOR),
+                                  *(Participant(v, Role.VEHICLE) for v in ids)])
+        mine = identity_files(folder, "bench")
+        env.update(ARBITER_KEY_FILE=str(mine.key_file), ARBITER_CERT_FILE=str(mine.cert_file),
+                   ARBITER_TRUST_BUNDLE=str(mine.trust_bundle))
+        verifier = load_verifier(mine.trust_bundle)  # one for the whole client: it checks only the MEC's replies
+        for subject in ("sim-conductor", *ids):
+            files = identity_files(folder, subject)
+            self.identities[subject] = Identity(load_signer(files.key_file, files.cert_file), verifier)
 
     def __enter__(self) -> _Stack:
         try:
@@ -236,6 +269,8 @@ class _Stack:
             ARBITER_STATE_DIR=str(self.workdir / "state"),
             ARBITER_LOG_LEVEL="WARNING",
         )
+        if self.secure:
+            self._issue_keys(env)
         arbiter = self._spawn([sys.executable, "-m", "mec_arbiter"], env, "arbiter.log")
         key = self.keys.alive("mec-arbiter", "bench")
         deadline = time.monotonic() + 30.0
@@ -349,11 +384,12 @@ def _drive(
     (10 Hz), without it they run back to back. Returns the latencies and the wall time of the whole run.
     """
     from mindcavs_proto import Decision, RunInfo
-    from mindcavs_proto.bus import publish, query_async
+    from mindcavs_proto.bus import Signed, publish, query_async
 
     spec = _scenario(n_vehicles, spacing_m=60.0)
     run = RunInfo(run_id=f"bench-{run_suffix}", scenario=spec, mode="mind", seed=0)
-    publish(stack.session, stack.keys.tick(), _tick(spec, run, 0))
+    conductor = stack.identity("sim-conductor")
+    publish(stack.session, stack.keys.tick(), _tick(spec, run, 0), identity=conductor, kind="tick")
     time.sleep(0.3)  # let the arbiter take the run
     latencies: list[float] = []
     lock = threading.Lock()
@@ -372,14 +408,18 @@ def _drive(
                         latencies.append((time.perf_counter() - sent) * 1000.0)
                 done.release()
 
-            query_async(stack.session, stack.keys.arbiter_request(v.vehicle_id), req, Decision, 10.0, on_reply)
-        publish(stack.session, stack.keys.tick(), _tick(spec, run, k + 1, tuple(ids)))
+            signed = Signed(stack.identity(v.vehicle_id), request_kind="request", reply_kind="decision")
+            query_async(stack.session, stack.keys.arbiter_request(v.vehicle_id), req, Decision, 10.0, on_reply,
+                        signed=signed)
+        publish(stack.session, stack.keys.tick(), _tick(spec, run, k + 1, tuple(ids)), identity=conductor,
+                kind="tick")
         if period_s is not None:
             time.sleep(max(0.0, period_s - (time.perf_counter() - step_start)))
     for _ in range(steps * n_vehicles):
         done.acquire(timeout=15.0)
     elapsed = time.perf_counter() - started
-    publish(stack.session, stack.keys.tick(), _tick(spec, run, steps + 1).model_copy(update={"final": True}))
+    publish(stack.session, stack.keys.tick(), _tick(spec, run, steps + 1).model_copy(update={"final": True}),
+            identity=conductor, kind="tick")
     return latencies, elapsed
 
 
@@ -523,6 +563,72 @@ def bench_signing(samples: int) -> dict[str, Any]:
     }
 
 
+def bench_security_throughput(batches: int) -> dict[str, Any]:
+    """Back-to-back throughput over Zenoh with security off, then on (signed ticks, requests and decisions).
+
+    With security on, the arbiter verifies each request's envelope and signs each decision, error and audit
+    record; this client plays the conductor and all vehicles, so it also signs every request and verifies
+    every reply on the same two cores (on a road each vehicle does its own on its own computer).
+    """
+    out: dict[str, Any] = {}
+    for name, secure in (("off", False), ("on", True)):
+        with tempfile.TemporaryDirectory(prefix="bench-arbiter-") as tmp, _Stack(Path(tmp), secure=secure) as stack:
+            _drive(stack, 5, 10, 0.1, "warmup")
+            latencies, elapsed = _drive(stack, THROUGHPUT_VEHICLES, batches, None, f"security-{name}")
+            out[f"security_{name}_decisions_per_s"] = round(len(latencies) / elapsed, 1)
+            out[f"security_{name}_decisions"] = len(latencies)
+    off, on = out["security_off_decisions_per_s"], out["security_on_decisions_per_s"]
+    out["throughput_cost_pct"] = round(100.0 * (off - on) / off, 1) if off else None
+    return out
+
+
+def bench_bus_signing(samples: int) -> dict[str, Any]:
+    """What the signed bus costs the arbiter per decision, in process: verify the request, sign the decision.
+
+    `per_decision_ms` adds the audit record's signature (`signing.sign`) to these two: the arbiter's whole
+    signature work for one decided request.
+    """
+    from mindcavs_proto import encode, make_decision
+    from mindcavs_proto.intent import ValidatorVerdict
+    from mindcavs_proto.security import (
+        Identity,
+        Participant,
+        Role,
+        identity_files,
+        issue_deployment,
+        load_signer,
+        load_verifier,
+    )
+
+    with tempfile.TemporaryDirectory(prefix="bench-bus-") as tmp:
+        folder = Path(tmp)
+        issue_deployment(folder, [Participant("bench", Role.MEC), Participant("V0", Role.VEHICLE)])
+        mec_files, v_files = identity_files(folder, "bench"), identity_files(folder, "V0")
+        mec = Identity(load_signer(mec_files.key_file, mec_files.cert_file), load_verifier(mec_files.trust_bundle))
+        vehicle = Identity(load_signer(v_files.key_file, v_files.cert_file), None)
+    requests = [encode(_request("V0", 1, 20.0 + i, [2], i, "bench-bus", f"V0:{i}")) for i in range(samples)]
+    sealed = [(payload, vehicle.seal("request", payload)) for payload in requests]
+    verify_ms, sign_ms = [], []
+    for i, (payload, attachment) in enumerate(sealed):
+        t0 = time.perf_counter()
+        ok = mec.admit("request", payload, attachment, "V0")
+        verify_ms.append((time.perf_counter() - t0) * 1e3)
+        assert ok, ok
+        decision = encode(make_decision(
+            kind="NACK", request_id=f"V0:{i}", run_id="bench-bus", vehicle_id="V0", mec_id="bench", decided_step=i,
+            effective_step=i + 2, modelled_latency_s=0.2, rationale="bench", reasoner="rules",
+            verdict=ValidatorVerdict(ok=False, reasons=("bench",)),
+        ))
+        t0 = time.perf_counter()
+        mec.seal("decision", decision)
+        sign_ms.append((time.perf_counter() - t0) * 1e3)
+    return {
+        "requests": samples,
+        "verify_request": {**_percentiles(verify_ms), "mean_ms": round(sum(verify_ms) / len(verify_ms), 4)},
+        "sign_decision": {**_percentiles(sign_ms), "mean_ms": round(sum(sign_ms) / len(sign_ms), 4)},
+    }
+
+
 def arbiter(
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     signing_only: Annotated[bool, typer.Option(help="measure only the signing cost per decision (in process)")] = False,
@@ -543,6 +649,11 @@ def arbiter(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     result: dict[str, Any] = {"signing": bench_signing(min(samples * 5, 2000))}
+    bus_signing = bench_bus_signing(min(samples * 5, 2000))
+    bus_signing["per_decision_ms"] = round(
+        bus_signing["verify_request"]["mean_ms"] + bus_signing["sign_decision"]["mean_ms"]
+        + result["signing"]["sign"]["mean_ms"], 4)
+    result["signing"]["bus"] = bus_signing
     if signing_only:
         result["machine"] = machine()
         typer.echo(json.dumps(result) if json_out else json.dumps(result, indent=2))
@@ -569,6 +680,8 @@ def arbiter(
         bar.update(task, completed=len(stages))
         bar.add_task("throughput in-process: the same batches, no transport", total=None)
         result["throughput_detail"]["in_process"] = bench_worker(THROUGHPUT_VEHICLES, batches)
+        bar.add_task("throughput with security off, then on", total=None)
+        result["security"] = bench_security_throughput(batches)
     result["machine"] = machine()
     if plot is not None:
         _plot(plot, compute_raw, roundtrip_raw, result["machine"])
