@@ -24,8 +24,8 @@ class ZenohSettings(BaseSettings):
     )
     zenoh_listen: str = Field(default="", description="Comma-separated endpoints to listen on (routers, peers)")
     region: str = Field(default="local", description="Key-expression region (one MEC coverage area)")
-    key_file: str = Field(default="", description="This participant's Ed25519 private key (PEM; `mindcavs keys "
-                          "init`); empty: it signs nothing")
+    key_file: str = Field(default="", description="This participant's private key (PEM, P-256 or Ed25519; "
+                          "`mindcavs keys init`); empty: it signs nothing")
     cert_file: str = Field(default="", description="This participant's certificate (JSON), issued with key_file")
     trust_bundle: str = Field(default="", description="The deployment's trust.json (root and certificates); empty: "
                               "signatures are not checked")

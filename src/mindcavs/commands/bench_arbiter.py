@@ -556,7 +556,7 @@ def bench_signing(samples: int) -> dict[str, Any]:
     batched_ms = (time.perf_counter() - t0) * 1e3 / len(offered)
     return {
         "records": samples,
-        "algorithm": "Ed25519",
+        "algorithm": "ECDSA P-256 (new key sets)",
         "sign": {**_percentiles(sign_ms), "mean_ms": round(sum(sign_ms) / len(sign_ms), 4)},
         "verify_each": {**_percentiles(verify_ms), "mean_ms": round(sum(verify_ms) / len(verify_ms), 4)},
         "verify_batched_mean_ms": round(batched_ms, 4),

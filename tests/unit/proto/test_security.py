@@ -2,20 +2,26 @@
 
 from __future__ import annotations
 
+import base64
+
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from mindcavs_proto import AuditAck
 from mindcavs_proto.security import (
+    DEFAULT_ALGORITHM,
     LOCKSTEP_FUTURE_S,
     LOCKSTEP_PAST_S,
     PERMISSION_EMERGENCY,
     REPLAY_WINDOW,
+    Algorithm,
+    Certificate,
     Reason,
     Role,
     SecurityError,
     Signer,
     TrustRoot,
     Verifier,
+    generate_key,
     load_private_key,
     message_digest,
     save_private_key,
@@ -38,13 +44,14 @@ def clock() -> Clock:
     return Clock()
 
 
-@pytest.fixture
-def root() -> TrustRoot:
-    return TrustRoot.generate(lifetime_s=86_400, now_unix_s=NOW - 10)
+@pytest.fixture(params=list(Algorithm))
+def root(request) -> TrustRoot:
+    """A root of each algorithm: new key sets are P-256, earlier ones Ed25519, and both must verify."""
+    return TrustRoot.generate(lifetime_s=86_400, now_unix_s=NOW - 10, algorithm=request.param)
 
 
 def member(root: TrustRoot, subject: str, role: Role, clock: Clock, **kw) -> Signer:
-    key = Ed25519PrivateKey.generate()
+    key = generate_key(root.certificate.algorithm)
     cert = root.issue(subject, role, key.public_key(), lifetime_s=3600, now_unix_s=NOW - 10, **kw)
     return Signer(key, cert, clock=clock)
 
@@ -265,3 +272,42 @@ def test_trusted_roots_must_be_root_certificates(tmp_path):
     assert [r.subject for r in ok.trusted_roots] == ["root", "root"]
     with pytest.raises(SecurityError, match="not a root certificate"):
         load_identity("", "", "", str(files.cert_file))
+
+
+def test_new_keys_are_p256_with_64_byte_deterministic_signatures(clock):
+    root = TrustRoot.generate(lifetime_s=86_400, now_unix_s=NOW - 10)
+    assert root.certificate.algorithm is DEFAULT_ALGORITHM is Algorithm.P256
+    mec = member(root, "mec-1", Role.MEC, clock)
+    a, b = mec.private_key, mec.certificate
+    first = Signer(a, b, clock=clock).sign("decision", DIGEST)
+    assert len(base64.b64decode(first.signature)) == 64
+    again = Signer(a, b, clock=clock).sign("decision", DIGEST)  # same clock, same seq: RFC 6979 gives the same bytes
+    assert again.signature == first.signature
+    assert '"algorithm":"ecdsa-p256"' in b.model_dump_json()
+
+
+def test_an_ed25519_certificate_of_an_earlier_key_set_keeps_its_bytes_and_verifies(clock):
+    root = TrustRoot.generate(lifetime_s=86_400, now_unix_s=NOW - 10, algorithm=Algorithm.ED25519)
+    mec = member(root, "mec-1", Role.MEC, clock)
+    stored = mec.certificate.model_dump_json()
+    assert "algorithm" not in stored  # as certificates were written before P-256
+    legacy = Certificate.model_validate_json(stored)
+    assert legacy.digest == mec.certificate.digest and legacy.algorithm is Algorithm.ED25519
+    v = Verifier(Certificate.model_validate_json(root.certificate.model_dump_json()), [legacy], clock=clock)
+    assert v.verify("audit-record", DIGEST, mec.sign("audit-record", DIGEST), "mec-1").ok
+
+
+@pytest.mark.parametrize("signature", [b"", b"\x00" * 63, b"\x00" * 64, b"\xff" * 64, b"\x01" * 65])
+def test_malformed_p256_signatures_are_refused_not_raised(clock, signature):
+    root = TrustRoot.generate(lifetime_s=86_400, now_unix_s=NOW - 10)
+    mec = member(root, "mec-1", Role.MEC, clock)
+    envelope = mec.sign("decision", DIGEST).model_copy(update={"signature": base64.b64encode(signature).decode()})
+    assert verifier(root, clock, mec).verify("decision", DIGEST, envelope).reason is Reason.BAD_SIGNATURE
+
+
+def test_a_p256_key_does_not_sign_for_an_ed25519_certificate(clock):
+    root = TrustRoot.generate(lifetime_s=86_400, now_unix_s=NOW - 10)
+    ed = generate_key(Algorithm.ED25519)
+    cert = root.issue("mec-1", Role.MEC, ed.public_key(), lifetime_s=3600, now_unix_s=NOW - 10)
+    with pytest.raises(SecurityError):
+        Signer(generate_key(Algorithm.P256), cert)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from mindcavs_proto import (
     GENESIS_HASH,
     ActivePlan,
@@ -28,7 +27,7 @@ from mindcavs_proto import (
     load_scenario,
     seal,
 )
-from mindcavs_proto.security import Role, Signer, TrustRoot, Verifier, message_digest, record_digest
+from mindcavs_proto.security import Role, Signer, TrustRoot, Verifier, generate_key, message_digest, record_digest
 
 DT_S = 0.1  # [s] the conductor's step
 KINDS: tuple[DecisionKind, ...] = ("ACK", "PLAN", "NACK")
@@ -191,7 +190,7 @@ class SampleTrust:
 
     def signer_for(self, subject: str, role: Role = Role.MEC) -> Signer:
         """Another participant of the same deployment (a valid key of another role or id)."""
-        key = Ed25519PrivateKey.generate()
+        key = generate_key()
         signer = Signer(key, self.root.issue(subject, role, key.public_key(), lifetime_s=86_400))
         self.others.append(signer)
         return signer
@@ -199,7 +198,7 @@ class SampleTrust:
 
 def sample_trust(mec_id: str = "mec-1") -> SampleTrust:
     root = TrustRoot.generate(lifetime_s=86_400)
-    mec_key, cloud_key = Ed25519PrivateKey.generate(), Ed25519PrivateKey.generate()
+    mec_key, cloud_key = generate_key(), generate_key()  # the algorithm new key sets use
     return SampleTrust(
         root,
         Signer(mec_key, root.issue(mec_id, Role.MEC, mec_key.public_key(), lifetime_s=86_400)),
