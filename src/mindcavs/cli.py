@@ -12,6 +12,7 @@ import typer
 from mindcavs_proto import Keys, ScenarioError, bus, load_scenario
 from mindcavs_proto.keys import SERVICES
 from mindcavs_proto.settings import ZenohSettings
+from mindcavs_proto.zenoh_access import ZenohAccessError, read_password
 from rich.console import Console
 from rich.table import Table
 
@@ -155,14 +156,26 @@ def health(
     ),
     region: Annotated[str, typer.Option(envvar="MINDCAVS_REGION")] = "local",
     timeout_s: Annotated[float, typer.Option(help="liveliness query timeout")] = 2.0,
+    zenoh_user: Annotated[str, typer.Option(envvar="MINDCAVS_ZENOH_USERNAME",
+                                            help="Zenoh user when the router requires a login (e.g. operator)")] = "",
+    zenoh_password_file: Annotated[str, typer.Option(envvar="MINDCAVS_ZENOH_PASSWORD_FILE",
+                                                     help="file with that user's password")] = "",
 ) -> None:
     """Exit 0 when SERVICE has a liveliness token on the router (used by compose healthchecks)."""
     if service not in SERVICES:
         _fail(f"unknown service {service!r}; known: {', '.join(SERVICES)}")
     keys = Keys(region)
     key = keys.alive(service, instance) if instance else keys.alive_all(service)
+    if bool(zenoh_user) != bool(zenoh_password_file):
+        _fail("--zenoh-user and --zenoh-password-file go together: give both or neither")
+    if zenoh_password_file:
+        try:
+            read_password(zenoh_password_file)
+        except ZenohAccessError as exc:
+            _fail(f"--zenoh-password-file: {exc}")
+    login = ZenohSettings(zenoh_connect=connect, zenoh_username=zenoh_user, zenoh_password_file=zenoh_password_file)
     try:
-        with bus.open_session(ZenohSettings(zenoh_connect=connect)) as session:
+        with bus.open_session(login) as session:
             alive = bus.alive_instances(session, key, timeout_s=timeout_s)
     except Exception as exc:  # zenoh raises ZError when the router is unreachable
         _fail(f"cannot reach the Zenoh router at {connect}: {exc}", code=1)

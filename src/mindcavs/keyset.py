@@ -13,9 +13,12 @@ from mindcavs_proto.security import (
     ROOT_CERT,
     Participant,
     Role,
+    DEFAULT_LIFETIME_S,
+    TrustBundle,
     identity_files,
     issue_deployment,
 )
+from mindcavs_proto.zenoh_access import DEFAULT_ROUTER_LISTEN, ZENOH_ROUTER_CONFIG, issue_zenoh_access, password_file
 
 CONDUCTOR_ID = "sim-conductor"
 CLOUD_AUDIT_ID = "cloud-audit"
@@ -49,7 +52,19 @@ def scenario_vehicles(specs: Iterable[ScenarioSpec]) -> list[tuple[str, bool]]:
     return sorted(found.items())
 
 
-def fresh_key_set(out_dir: Path, specs: Iterable[ScenarioSpec], mec_ids: Sequence[str] = DEFAULT_MEC_IDS) -> Path:
+def issue_key_set(
+    folder: Path, wanted: Sequence[Participant], *, region: str = "local", lifetime_s: float = DEFAULT_LIFETIME_S,
+    router_listen: Sequence[str] = DEFAULT_ROUTER_LISTEN,
+) -> TrustBundle:
+    """Keys and certificates (signing) plus Zenoh passwords, users file and router config (transport access)."""
+    bundle = issue_deployment(folder, wanted, lifetime_s=lifetime_s)
+    issue_zenoh_access(folder, [(p.subject, p.role) for p in wanted], region=region, listen=router_listen)
+    return bundle
+
+
+def fresh_key_set(
+    out_dir: Path, specs: Iterable[ScenarioSpec], mec_ids: Sequence[str] = DEFAULT_MEC_IDS, *, region: str = "local",
+) -> Path:
     """A new root and identities for this launch, in `<out>/keys/<UTC time>/`; returns that folder."""
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     folder = out_dir / KEYS_FOLDER / stamp
@@ -57,7 +72,7 @@ def fresh_key_set(out_dir: Path, specs: Iterable[ScenarioSpec], mec_ids: Sequenc
     while folder.exists():  # two launches in one second
         folder = out_dir / KEYS_FOLDER / f"{stamp}-{n}"
         n += 1
-    issue_deployment(folder, participants(scenario_vehicles(specs), mec_ids))
+    issue_key_set(folder, participants(scenario_vehicles(specs), mec_ids), region=region)
     return folder
 
 
@@ -78,3 +93,9 @@ def missing_identities(folder: Path, subjects: Iterable[str]) -> list[str]:
         if not (files.key_file.is_file() and files.cert_file.is_file()):
             missing.append(subject)
     return missing
+
+
+def missing_zenoh_access(folder: Path, subjects: Iterable[str]) -> list[str]:
+    """What of the Zenoh access files the key set lacks: the router config, a participant's password file."""
+    missing = [] if (folder / ZENOH_ROUTER_CONFIG).is_file() else [ZENOH_ROUTER_CONFIG]
+    return missing + [password_file(folder, s).name for s in subjects if not password_file(folder, s).is_file()]

@@ -18,10 +18,11 @@ from typing import Any
 
 from mindcavs_proto import Keys, bus
 from mindcavs_proto.settings import ZenohSettings
+from mindcavs_proto.zenoh_access import OPERATOR_ID, password_file
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from .keyset import earlier_roots, fresh_key_set, missing_identities
+from .keyset import earlier_roots, fresh_key_set, missing_identities, missing_zenoh_access
 from .stackspec import (  # noqa: F401 (re-exported)
     DEFAULT_LATENCY_PROFILE,
     LATENCY_PROFILES,
@@ -44,6 +45,14 @@ class LaunchError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class ZenohLogin:
+    """A usrpwd user and the file with its password."""
+
+    username: str
+    password_file: str
+
+
+@dataclass(frozen=True)
 class LaunchPlan:
     """Everything the launcher starts, with the settings each process gets (env), before anything runs."""
 
@@ -54,6 +63,14 @@ class LaunchPlan:
     services: tuple[ServiceSpec, ...]
     conductors: tuple[ServiceSpec, ...]  # run one after another, one per experiment
     waits_for: tuple[tuple[str, str], ...]  # (service, instance) liveliness tokens to wait for
+    operator: ZenohLogin | None = None  # the launcher's own login to a router with access control
+
+    def operator_settings(self) -> ZenohSettings:
+        """The launcher's own Zenoh session: it only reads liveliness (the operator user's one right)."""
+        login = {"zenoh_username": self.operator.username, "zenoh_password_file": self.operator.password_file} \
+            if self.operator else {}
+        return ZenohSettings(zenoh_connect=self.endpoint, **login)
+
 
 
 def plan_launch(
@@ -82,9 +99,13 @@ def plan_launch(
             if missing:
                 raise LaunchError(f"--keys {keys}: no key or certificate for {', '.join(missing)} "
                                   "(make them with `mindcavs keys init`)")
+            missing = missing_zenoh_access(keys, [*subjects, OPERATOR_ID])
+            if missing:
+                raise LaunchError(f"--keys {keys}: no {', '.join(missing)} (a key set of `mindcavs keys init` "
+                                  "from before Zenoh access control; make a new one)")
             keys_dir = keys
         else:
-            keys_dir = fresh_key_set(out_dir, [e.scenario for e in experiments])
+            keys_dir = fresh_key_set(out_dir, [e.scenario for e in experiments], region=region)
         roots = earlier_roots(out_dir, keys_dir)
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
                       api_tokens=",".join(tokens), keys_dir=keys_dir, trusted_roots=roots)
@@ -94,7 +115,9 @@ def plan_launch(
     except ValueError as exc:  # experiments that cannot share one launch
         raise LaunchError(str(exc)) from None
     services, waits = stack.process_specs(), stack.waits_for
-    return LaunchPlan(site.endpoint, site.api_url, api_token, stack.region, services, stack.conductor_specs(), waits)
+    operator = ZenohLogin(OPERATOR_ID, str(password_file(keys_dir.resolve(), OPERATOR_ID))) if keys_dir else None
+    return LaunchPlan(site.endpoint, site.api_url, api_token, stack.region, services, stack.conductor_specs(), waits,
+                      operator)
 
 
 def _wait_for_port(endpoint: str, timeout_s: float) -> bool:
@@ -127,7 +150,7 @@ def started_stack(
             _raise_if_dead(sup, console)
             raise LaunchError(f"router did not listen on {plan.endpoint} within 10 s")
         keys = Keys(plan.region)
-        with bus.open_session(ZenohSettings(zenoh_connect=plan.endpoint)) as session:
+        with bus.open_session(plan.operator_settings()) as session:
             for spec in others:
                 sup.start(spec)
             console.print(f"[dim]Zenoh router {plan.endpoint}; processes: "

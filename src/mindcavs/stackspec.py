@@ -23,6 +23,7 @@ from typing import Any, Protocol
 
 from mindcavs_proto import ScenarioSpec, load_scenario, run_id
 from mindcavs_proto.security import identity_files
+from mindcavs_proto.zenoh_access import ZENOH_ROUTER_CONFIG, password_file
 
 from .supervisor import ServiceSpec, python_module
 
@@ -68,7 +69,7 @@ SERVICE_PREFIXES = {name: t.env_prefix for name, t in SERVICE_TYPES.items()}
 # Setting fields whose values depend on where the stack runs; all other settings are identical everywhere.
 SITE_SETTINGS = frozenset(
     {"zenoh_connect", "database_url", "api_host", "api_port", "api_tokens", "api_open_reads", "out_dir", "state_dir",
-     "key_file", "cert_file", "trust_bundle", "trusted_roots"}
+     "key_file", "cert_file", "trust_bundle", "trusted_roots", "zenoh_username", "zenoh_password_file"}
 )
 
 
@@ -243,13 +244,14 @@ def _zenoh_env(kind: ServiceType, site: Site, region: str) -> dict[str, str]:
 
 
 def _identity_env(kind: ServiceType, site: Site, subject: str) -> dict[str, str]:
-    """The participant's key, certificate and the trust bundle, when the launch has a key set."""
+    """The participant's key, certificate, trust bundle and Zenoh login, when the launch has a key set."""
     if not site.keys_dir:
         return {}
     files = identity_files(Path(site.keys_dir), subject)
     p = kind.env_prefix
     return {f"{p}KEY_FILE": str(files.key_file), f"{p}CERT_FILE": str(files.cert_file),
-            f"{p}TRUST_BUNDLE": str(files.trust_bundle),
+            f"{p}TRUST_BUNDLE": str(files.trust_bundle), f"{p}ZENOH_USERNAME": subject,
+            f"{p}ZENOH_PASSWORD_FILE": str(password_file(Path(site.keys_dir), subject)),
             **({f"{p}TRUSTED_ROOTS": site.trusted_roots} if site.trusted_roots else {})}
 
 
@@ -273,7 +275,9 @@ def build_stack(
     audit, arbiter, agent, conductor, bridge = (SERVICE_TYPES[n] for n in
                                                 ("cloud-audit", "mec-arbiter", "vehicle-agent", "sim-conductor",
                                                  "rerun-bridge"))
-    router = StackService("router", "zenoh", "mindcavs.router", ("--listen", site.endpoint))
+    # With a key set the router lets in only its users and applies its default-deny access rules.
+    router_config = ("--config", str(Path(site.keys_dir) / ZENOH_ROUTER_CONFIG)) if site.keys_dir else ()
+    router = StackService("router", "zenoh", "mindcavs.router", ("--listen", site.endpoint, *router_config))
     observers = [] if rerun == "off" else [
         StackService(
             "rerun-bridge", "rerun-bridge", bridge.module, type=bridge, restart=True,

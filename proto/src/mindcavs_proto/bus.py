@@ -19,7 +19,7 @@ log = logging.getLogger(__name__)
 
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
-    """Build a zenoh.Config from settings: mode, endpoints, and multicast scouting off."""
+    """Build a zenoh.Config from settings: mode, endpoints, multicast scouting off, the usrpwd login if set."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
     if settings.zenoh_mode != "router":
@@ -27,6 +27,9 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     if settings.listen_endpoints:
         conf.insert_json5("listen/endpoints", json.dumps(settings.listen_endpoints))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if settings.zenoh_username:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(settings.zenoh_username))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(settings.zenoh_password))
     return conf
 
 

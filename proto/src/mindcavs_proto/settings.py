@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from typing import TypeVar
 
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings
 
 S = TypeVar("S", bound=BaseSettings)
@@ -31,6 +31,10 @@ class ZenohSettings(BaseSettings):
                               "signatures are not checked")
     trusted_roots: str = Field(default="", description="Comma-separated root.cert.json files of earlier key sets "
                                "whose signatures stay valid for verifying stored evidence (rotation)")
+    zenoh_username: str = Field(default="", description="Zenoh usrpwd user this service logs in to the router as "
+                                "(its participant id); empty: no login (an open router)")
+    zenoh_password_file: str = Field(default="", validate_default=True, description="File holding that user's password "
+                                     "(participants/<id>.zenoh-password of `mindcavs keys init`)")
 
     @field_validator("zenoh_mode")
     @classmethod
@@ -46,6 +50,29 @@ class ZenohSettings(BaseSettings):
             if "/" not in endpoint:
                 raise ValueError(f"endpoint {endpoint!r} must look like tcp/HOST:PORT")
         return value
+
+    @field_validator("zenoh_password_file")
+    @classmethod
+    def _readable_password(cls, value: str, info: ValidationInfo) -> str:
+        """A login is a user and a readable password file, or neither; checked at start, not at first connect."""
+        from .zenoh_access import ZenohAccessError, read_password  # security imports stay off the light paths
+
+        username = info.data.get("zenoh_username", "")
+        if bool(username) != bool(value):
+            raise ValueError("zenoh_username and zenoh_password_file go together: set both or neither")
+        if value:
+            try:
+                read_password(value)
+            except ZenohAccessError as exc:
+                raise ValueError(str(exc)) from None
+        return value
+
+    @property
+    def zenoh_password(self) -> str:
+        """The login password (read from zenoh_password_file each time: a rotated file is picked up on restart)."""
+        from .zenoh_access import read_password
+
+        return read_password(self.zenoh_password_file) if self.zenoh_password_file else ""
 
     @property
     def connect_endpoints(self) -> list[str]:

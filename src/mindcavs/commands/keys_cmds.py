@@ -8,10 +8,11 @@ from typing import Annotated
 
 import typer
 from mindcavs_proto import ScenarioError, load_scenario
-from mindcavs_proto.security import DEFAULT_LIFETIME_S, SecurityError, issue_deployment
+from mindcavs_proto.security import DEFAULT_LIFETIME_S, SecurityError
+from mindcavs_proto.zenoh_access import DEFAULT_ROUTER_LISTEN, ZENOH_ROUTER_CONFIG, ZenohAccessError
 from rich.console import Console
 
-from ..keyset import DEFAULT_MEC_IDS, participants, scenario_vehicles
+from ..keyset import DEFAULT_MEC_IDS, issue_key_set, participants, scenario_vehicles
 
 console = Console()
 keys_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Keys and certificates of a deployment.")
@@ -31,6 +32,10 @@ def init(
     mec: Annotated[list[str] | None, typer.Option(help="MEC id (repeatable)")] = None,
     lifetime_days: Annotated[float, typer.Option(min=0.001, help="certificate lifetime")] = DEFAULT_LIFETIME_S / 86_400,
     force: Annotated[bool, typer.Option(help="replace the keys already in FOLDER")] = False,
+    region: Annotated[str, typer.Option(help="key-expression region the router's access rules cover")] = "local",
+    router_listen: Annotated[str, typer.Option(help="comma-separated endpoints in the generated router config")] = (
+        ",".join(DEFAULT_ROUTER_LISTEN)
+    ),
 ) -> None:
     """Issue a new trust root and a key and certificate to every participant (rotation: run it again, --force)."""
     if (folder / "trust.json").exists() and not force:
@@ -49,15 +54,16 @@ def init(
         console.print(f"[red]{exc}[/]")
         raise typer.Exit(2) from None
     try:
-        bundle = issue_deployment(folder, participants([*scenario_vehicles(specs), *listed],
-                                                       tuple(mec or DEFAULT_MEC_IDS)),
-                                  lifetime_s=lifetime_days * 86_400)
-    except (SecurityError, ValueError) as exc:
+        bundle = issue_key_set(folder, participants([*scenario_vehicles(specs), *listed], tuple(mec or DEFAULT_MEC_IDS)),
+                               region=region, lifetime_s=lifetime_days * 86_400,
+                               router_listen=[e.strip() for e in router_listen.split(",") if e.strip()])
+    except (SecurityError, ZenohAccessError, ValueError) as exc:
         console.print(f"[red]{exc}[/]")
         raise typer.Exit(2) from None
     summary = {
         "folder": str(folder),
         "root": bundle.root.digest,
+        "zenoh_router_config": str(folder / ZENOH_ROUTER_CONFIG),
         "participants": {c.subject: {"role": c.role.value, "permissions": list(c.permissions), "cert": c.digest}
                          for c in bundle.certificates},
     }

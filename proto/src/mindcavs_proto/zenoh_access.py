@@ -1,0 +1,206 @@
+"""Who may connect to the Zenoh router and what each participant may send and receive there (default deny)."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .keys import Keys
+from .security import PARTICIPANTS, Role
+
+ZENOH_USERS = "zenoh-users.txt"  # the router's usrpwd dictionary: `user:password`, one a line
+ZENOH_ROUTER_CONFIG = "zenoh-router.json5"  # a complete router config: listen, auth, access control
+PASSWORD_SUFFIX = ".zenoh-password"
+# A Zenoh-only user (no signing key): the launcher and `mindcavs health` read liveliness with it, nothing else.
+OPERATOR_ID = "operator"
+OPERATOR_ROLE = "operator"
+DEFAULT_ROUTER_LISTEN = ("tcp/0.0.0.0:7447",)  # compose's; the local launcher's router overrides it (--listen)
+
+# Zenoh ACL message types. A router checks a message twice: when it comes in from the sender's session
+# (ingress, matched against the sender's username) and when it goes out to a receiver's session (egress,
+# matched against the receiver's username). So every participant has what it may send and what it may receive.
+PUT = "put"
+QUERY = "query"
+REPLY = "reply"
+SUBSCRIBE = "declare_subscriber"
+QUERYABLE = "declare_queryable"
+TOKEN = "liveliness_token"
+WATCH = "declare_liveliness_subscriber"
+ASK_ALIVE = "liveliness_query"
+
+
+class ZenohAccessError(ValueError):
+    """A credential or the access configuration cannot be used; the message names the file."""
+
+
+@dataclass(frozen=True)
+class Grants:
+    """What one participant may do on the router: message type -> key expressions, per direction."""
+
+    send: Mapping[str, tuple[str, ...]]  # what the router accepts from it (ingress)
+    receive: Mapping[str, tuple[str, ...]]  # what the router forwards to it (egress)
+
+
+def _grants(send: dict[str, list[str]], receive: dict[str, list[str]]) -> Grants:
+    return Grants({m: tuple(k) for m, k in send.items() if k}, {m: tuple(k) for m, k in receive.items() if k})
+
+
+def grants(subject: str, role: Role | str, keys: Keys) -> Grants:
+    """The rights of one participant, derived from the key table of docs/protocol.md.
+
+    A subscription or queryable on a wildcard needs a rule whose key expression includes that wildcard (Zenoh
+    matches a declaration only against a rule that is a superset of it), hence `control_all()` and friends.
+    A publisher must also *receive* the subscriptions on what it publishes (declare_subscriber, egress): a client
+    sends a put only once it knows of a matching subscriber, so without them nothing leaves the publisher. Likewise
+    a querier receives the queryables it asks. Knowing that a subscriber or queryable exists is all that grants.
+    """
+    k = keys
+    role = Role(role) if role != OPERATOR_ROLE else OPERATOR_ROLE
+    watch_only: list[str] = []
+    if role is Role.VEHICLE:
+        own_alive = k.alive("vehicle-agent", subject)
+        watch_only = [k.alive_all("mec-arbiter")]
+        return _grants(
+            {PUT: [k.control(subject), k.intent(subject)], QUERY: [k.arbiter_request(subject)],
+             SUBSCRIBE: [k.tick()], TOKEN: [own_alive], WATCH: watch_only, ASK_ALIVE: [*watch_only, own_alive]},
+            {PUT: [k.tick()], REPLY: [k.arbiter_request(subject)], TOKEN: [*watch_only, own_alive],
+             SUBSCRIBE: [k.control_all(), k.intent_all()], QUERYABLE: [k.arbiter_request_all()]},
+        )
+    if role is Role.MEC:
+        own_alive = k.alive("mec-arbiter", subject)
+        served = [k.arbiter_request_all(), k.arbiter_status(), k.arbiter_replay()]
+        watch_only = [k.alive_all("vehicle-agent"), k.alive_all("cloud-audit")]
+        return _grants(
+            {QUERYABLE: served, REPLY: served,
+             PUT: [k.audit(subject), k.audit_checkpoint(subject), k.arbiter_batch_decided()],
+             SUBSCRIBE: [k.tick(), k.audit_ack(subject), k.run_result_all()], QUERY: [k.audit_ack(subject)],
+             TOKEN: [own_alive], WATCH: watch_only, ASK_ALIVE: [*watch_only, own_alive]},
+            {QUERY: served, PUT: [k.tick(), k.audit_ack(subject), k.run_result_all()], REPLY: [k.audit_ack(subject)],
+             TOKEN: [*watch_only, own_alive],
+             SUBSCRIBE: [k.audit_all(), k.audit_checkpoint_all(), k.arbiter_batch_decided()],
+             QUERYABLE: [k.audit_ack_all()]},
+        )
+    if role is Role.CONDUCTOR:
+        own_alive = k.alive("sim-conductor", "main")
+        watch_only = [k.alive_all("vehicle-agent"), k.alive_all("mec-arbiter"), k.alive_all("cloud-audit")]
+        return _grants(
+            {PUT: [k.tick(), k.bsm_all(), k.telemetry(), k.manifest_all(), k.run_result_all()],
+             SUBSCRIBE: [k.control_all(), k.arbiter_batch_decided()], QUERY: [k.arbiter_status()],
+             TOKEN: [own_alive], WATCH: watch_only, ASK_ALIVE: [*watch_only, own_alive]},
+            {PUT: [k.control_all(), k.arbiter_batch_decided()], REPLY: [k.arbiter_status()],
+             TOKEN: [*watch_only, own_alive],
+             SUBSCRIBE: [k.tick(), k.bsm_all(), k.telemetry(), k.manifest_all(), k.run_result_all()],
+             QUERYABLE: [k.arbiter_status()]},
+        )
+    if role is Role.CLOUD_AUDIT:
+        own_alive = k.alive("cloud-audit", "main")
+        ingested = [k.audit_all(), k.audit_checkpoint_all(), k.manifest_all(), k.run_result_all(), k.telemetry()]
+        return _grants(
+            {SUBSCRIBE: ingested, QUERYABLE: [k.audit_ack_all()], REPLY: [k.audit_ack_all()],
+             PUT: [k.audit_ack_all()], QUERY: [k.arbiter_replay()], TOKEN: [own_alive], ASK_ALIVE: [own_alive]},
+            {PUT: ingested, QUERY: [k.audit_ack_all()], REPLY: [k.arbiter_replay()], TOKEN: [own_alive],
+             SUBSCRIBE: [k.audit_ack_all()], QUERYABLE: [k.arbiter_replay()]},
+        )
+    if role is Role.RERUN_BRIDGE:
+        own_alive = k.alive("rerun-bridge", "main")
+        recorded = [k.manifest_all(), k.tick(), k.control_all(), k.intent_all(), k.audit_all(), k.run_result_all()]
+        return _grants(
+            {SUBSCRIBE: recorded, TOKEN: [own_alive], ASK_ALIVE: [own_alive]},
+            {PUT: recorded, TOKEN: [own_alive]},
+        )
+    if role == OPERATOR_ROLE:
+        return _grants({WATCH: [k.alive_all()], ASK_ALIVE: [k.alive_all()]}, {TOKEN: [k.alive_all()]})
+    raise ZenohAccessError(f"role {role} has no Zenoh rights")
+
+
+def access_control(participants: Iterable[tuple[str, Role | str]], keys: Keys) -> dict[str, Any]:
+    """The router's `access_control` section: default deny, one subject (by username) and its rules each."""
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for subject, role in participants:
+        g = grants(subject, role, keys)
+        ids = []
+        for flow, table in (("ingress", g.send), ("egress", g.receive)):
+            for message, key_exprs in sorted(table.items()):
+                rule_id = f"{subject} {flow} {message}"
+                rules.append({"id": rule_id, "messages": [message], "flows": [flow], "permission": "allow",
+                              "key_exprs": list(key_exprs)})
+                ids.append(rule_id)
+        subjects.append({"id": subject, "usernames": [subject]})
+        policies.append({"id": subject, "rules": ids, "subjects": [subject]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def router_config(
+    users_file: Path, participants: Iterable[tuple[str, Role | str]], keys: Keys,
+    listen: Sequence[str] = DEFAULT_ROUTER_LISTEN,
+) -> dict[str, Any]:
+    """A complete Zenoh router config: listen, no multicast scouting, usrpwd users, default-deny access control."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(users_file)}}},
+        "access_control": access_control(participants, keys),
+    }
+
+
+def password_file(folder: Path, subject: str) -> Path:
+    return folder / PARTICIPANTS / f"{subject}{PASSWORD_SUFFIX}"
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Create (or replace) a file readable by its owner only, never world-readable even for a moment."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.unlink(missing_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+
+
+def issue_zenoh_access(
+    folder: Path, participants: Iterable[tuple[str, Role | str]], *, region: str = "local",
+    listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, users_file_path: str | None = None,
+) -> Path:
+    """A fresh password for every participant (and the operator), the router's users file and config.
+
+    Writes participants/<id>.zenoh-password (0600), zenoh-users.txt (0600) and zenoh-router.json5; returns the
+    config's path. `users_file_path` is where the router will find zenoh-users.txt when that is not this
+    folder (a container mounting it elsewhere); by default the folder's absolute path.
+    """
+    wanted = [(s, r) for s, r in participants if r is not Role.ROOT]
+    if OPERATOR_ID not in {s for s, _ in wanted}:
+        wanted.append((OPERATOR_ID, OPERATOR_ROLE))
+    lines = []
+    for subject, _ in wanted:
+        if ":" in subject or not subject.strip():
+            raise ZenohAccessError(f"participant id {subject!r} cannot be a Zenoh username (no ':' allowed)")
+        password = secrets.token_urlsafe(24)
+        _write_private(password_file(folder, subject), password + "\n")
+        lines.append(f"{subject}:{password}\n")
+    _write_private(folder / ZENOH_USERS, "".join(lines))
+    users = users_file_path or str((folder / ZENOH_USERS).resolve())
+    config = router_config(Path(users), wanted, Keys(region), listen)
+    path = folder / ZENOH_ROUTER_CONFIG
+    path.write_text("// Generated by `mindcavs keys init`: the router's users and default-deny access control.\n"
+                    + json.dumps(config, indent=2) + "\n", encoding="utf-8")
+    return path
+
+
+def read_password(path: str | Path) -> str:
+    """The password in a password file (first line); ZenohAccessError naming the file when unusable."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ZenohAccessError(f"cannot read {path}: {getattr(exc, 'strerror', None) or exc}") from None
+    password = text.splitlines()[0].strip() if text.strip() else ""
+    if not password:
+        raise ZenohAccessError(f"{path} holds no password")
+    return password
