@@ -9,11 +9,11 @@ from pathlib import Path
 from mindcavs_proto import ScenarioSpec
 from mindcavs_proto.security import (
     BUNDLE,
+    DEFAULT_LIFETIME_S,
     PERMISSION_EMERGENCY,
     ROOT_CERT,
     Participant,
     Role,
-    DEFAULT_LIFETIME_S,
     TrustBundle,
     identity_files,
     issue_deployment,

@@ -19,11 +19,12 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from mindcavs.keyset import issue_key_set, participants
 from mindcavs_proto import Keys
 from mindcavs_proto.bus import open_session
 from mindcavs_proto.settings import ZenohSettings, load_settings
 from mindcavs_proto.zenoh_access import OPERATOR_ID, ZENOH_ROUTER_CONFIG, password_file
+
+from mindcavs.keyset import issue_key_set, participants
 
 REGION = "local"
 KEYS = Keys(REGION)

@@ -54,8 +54,8 @@ def init(
         console.print(f"[red]{exc}[/]")
         raise typer.Exit(2) from None
     try:
-        bundle = issue_key_set(folder, participants([*scenario_vehicles(specs), *listed], tuple(mec or DEFAULT_MEC_IDS)),
-                               region=region, lifetime_s=lifetime_days * 86_400,
+        wanted = participants([*scenario_vehicles(specs), *listed], tuple(mec or DEFAULT_MEC_IDS))
+        bundle = issue_key_set(folder, wanted, region=region, lifetime_s=lifetime_days * 86_400,
                                router_listen=[e.strip() for e in router_listen.split(",") if e.strip()])
     except (SecurityError, ZenohAccessError, ValueError) as exc:
         console.print(f"[red]{exc}[/]")
