@@ -308,3 +308,52 @@ def test_health_logs_in_with_the_operator_user(secured, keys_dir):
     assert operator.returncode == 0, operator.stdout + operator.stderr
 
 
+
+
+def test_keys_init_writes_a_router_config_zenohd_reads(tmp_path):
+    """The generated config is a router config Zenoh parses; with --router-rest it also serves compose's check."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from mindcavs.cli import app
+
+    folder = tmp_path / "keys"
+    result = CliRunner().invoke(app, ["keys", "init", str(folder), "--scenario", "S2", "--region", "east",
+                                      "--router-rest", "127.0.0.1:8000"])
+    assert result.exit_code == 0, result.output
+    conf = zenoh.Config.from_file(str(folder / ZENOH_ROUTER_CONFIG))
+    get = lambda path: json.loads(conf.get_json(path))  # noqa: E731
+    assert get("mode") == "router" and get("scouting/multicast/enabled") is False
+    assert get("listen/endpoints") == ["tcp/0.0.0.0:7447"]
+    assert get("transport/auth/usrpwd/dictionary_file") == str((folder / "zenoh-users.txt").resolve())
+    assert get("access_control/enabled") is True and get("access_control/default_permission") == "deny"
+    assert get("plugins/rest/http_port") == "127.0.0.1:8000"
+    users = dict(line.split(":", 1) for line in (folder / "zenoh-users.txt").read_text().splitlines())
+    assert set(users) == {"V1", "V2", "mec-1", "sim-conductor", "cloud-audit", "rerun-bridge", OPERATOR_ID}
+    assert users["V1"] == password_file(folder, "V1").read_text().strip()
+    rules = get("access_control/rules")
+    assert all(k.startswith("mindcavs/@v1/east/") for r in rules for k in r["key_exprs"])
+    bad = CliRunner().invoke(app, ["keys", "init", str(tmp_path / "k2"), "--region", "a/b"])
+    assert bad.exit_code == 2 and "region" in bad.output
+
+
+def test_the_launcher_passes_every_service_its_login_and_the_router_its_config(tmp_path):
+    from mindcavs_proto import load_scenario
+
+    from mindcavs import launcher
+
+    experiments = [launcher.Experiment("S2", load_scenario("S2"), "mind", 1, 0)]
+    plan = launcher.plan_launch(experiments, tmp_path, rerun="save")
+    router, *services = plan.services
+    config = Path(router.argv[router.argv.index("--config") + 1])
+    assert config.is_file() and config.name == ZENOH_ROUTER_CONFIG
+    for spec in (*services, *plan.conductors):
+        (user_key,) = [k for k in spec.env if k.endswith("_ZENOH_USERNAME")]
+        prefix = user_key[: -len("ZENOH_USERNAME")]
+        assert Path(spec.env[f"{prefix}ZENOH_PASSWORD_FILE"]) == password_file(config.parent, spec.env[user_key])
+        assert Path(spec.env[f"{prefix}ZENOH_PASSWORD_FILE"]).is_file(), spec.name
+    assert plan.operator is not None and Path(plan.operator.password_file).is_file()
+    open_plan = launcher.plan_launch(experiments, tmp_path / "open", security=False)
+    assert "--config" not in open_plan.services[0].argv and open_plan.operator is None
+    assert not any("ZENOH_USERNAME" in k for s in open_plan.services for k in s.env)

@@ -36,6 +36,8 @@ def init(
     router_listen: Annotated[str, typer.Option(help="comma-separated endpoints in the generated router config")] = (
         ",".join(DEFAULT_ROUTER_LISTEN)
     ),
+    router_rest: Annotated[str, typer.Option(help="HOST:PORT of zenohd's REST plugin in the router config "
+                                             "(compose's healthcheck: 127.0.0.1:8000); empty: none")] = "",
 ) -> None:
     """Issue a new trust root and a key and certificate to every participant (rotation: run it again, --force)."""
     if (folder / "trust.json").exists() and not force:
@@ -56,7 +58,8 @@ def init(
     try:
         wanted = participants([*scenario_vehicles(specs), *listed], tuple(mec or DEFAULT_MEC_IDS))
         bundle = issue_key_set(folder, wanted, region=region, lifetime_s=lifetime_days * 86_400,
-                               router_listen=[e.strip() for e in router_listen.split(",") if e.strip()])
+                               router_listen=[e.strip() for e in router_listen.split(",") if e.strip()],
+                               router_rest=router_rest)
     except (SecurityError, ZenohAccessError, ValueError) as exc:
         console.print(f"[red]{exc}[/]")
         raise typer.Exit(2) from None
