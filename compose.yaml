@@ -26,13 +26,31 @@ x-agent-env: &agent-env
   AGENT_ZENOH_CONNECT: tcp/zenoh:7447
   AGENT_ZENOH_MODE: client
   AGENT_REGION: local
+  AGENT_TRUST_BUNDLE: /keys/trust.json
+
+# The key set of keys-init: every service reads its own key, certificate, Zenoh password and trust.json there.
+x-keys: &keys keys:/keys:ro
 
 services:
+  # One-shot: a key set in the `keys` volume on the first `up` (kept on later ones): keys and certificates, Zenoh
+  # logins, and the router's config (its users and default-deny access rules). Runs as root only to give each
+  # service's files to the user that service runs as (the conductor runs as HOST_UID). docs/security.md.
+  keys-init:
+    <<: *app
+    user: "0:0"
+    command: ["mindcavs", "keys", "init", "/keys", "--reuse", "--router-rest", "127.0.0.1:8000",
+              "--owner", "*=1000:1000", "--owner", "sim-conductor=${HOST_UID:-1000}:${HOST_GID:-1000}"]
+    volumes:
+      - keys:/keys
+
   zenoh:
     image: eclipse/zenoh:1.10.2
-    command: ["-c", "/etc/zenoh/router.json5"]
+    command: ["-c", "/keys/zenoh-router.json5"]
     volumes:
-      - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
+      - *keys
+    depends_on:
+      keys-init:
+        condition: service_completed_successfully
     healthcheck:
       # The router's REST plugin answers on the container's loopback only; busybox wget is in the image.
       test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/*/router"]
@@ -64,6 +82,13 @@ services:
       AUDIT_API_PORT: "8088"
       AUDIT_API_TOKENS: ${API_TOKENS:-} # no open reads: without a token every route answers 401
       AUDIT_API_OPEN_READS: "false"
+      AUDIT_KEY_FILE: /keys/participants/cloud-audit.key.pem
+      AUDIT_CERT_FILE: /keys/participants/cloud-audit.cert.json
+      AUDIT_TRUST_BUNDLE: /keys/trust.json
+      AUDIT_ZENOH_USERNAME: cloud-audit
+      AUDIT_ZENOH_PASSWORD_FILE: /keys/participants/cloud-audit.zenoh-password
+    volumes:
+      - *keys
     ports:
       - "${API_PORT:-8088}:8088"
     depends_on:
@@ -72,7 +97,8 @@ services:
         condition: service_healthy
     healthcheck:
       test: ["CMD", "mindcavs", "health", "cloud-audit", "--instance", "main", "--region", "local",
-             "--connect", "tcp/zenoh:7447"]
+             "--connect", "tcp/zenoh:7447", "--zenoh-user", "cloud-audit",
+             "--zenoh-password-file", "/keys/participants/cloud-audit.zenoh-password"]
       <<: *healthcheck
 
   mec-arbiter:
@@ -85,13 +111,20 @@ services:
       ARBITER_REGION: local
       ARBITER_MEC_ID: mec-1
       ARBITER_STATE_DIR: /var/lib/mindcavs/arbiter
+      ARBITER_KEY_FILE: /keys/participants/mec-1.key.pem
+      ARBITER_CERT_FILE: /keys/participants/mec-1.cert.json
+      ARBITER_TRUST_BUNDLE: /keys/trust.json
+      ARBITER_ZENOH_USERNAME: mec-1
+      ARBITER_ZENOH_PASSWORD_FILE: /keys/participants/mec-1.zenoh-password
     volumes:
       # The audit chain position lives as long as the audit store does (both are volumes).
       - arbiter-state:/var/lib/mindcavs/arbiter
+      - *keys
     depends_on: *after-router
     healthcheck:
       test: ["CMD", "mindcavs", "health", "mec-arbiter", "--instance", "mec-1", "--region", "local",
-             "--connect", "tcp/zenoh:7447"]
+             "--connect", "tcp/zenoh:7447", "--zenoh-user", "mec-1",
+             "--zenoh-password-file", "/keys/participants/mec-1.zenoh-password"]
       <<: *healthcheck
 
   # One agent per vehicle, each with its id: S1-S3 have V1 and V2. Other vehicles: docs/compose.md.
@@ -101,10 +134,17 @@ services:
     environment:
       <<: *agent-env
       AGENT_VEHICLE_ID: V1
+      AGENT_KEY_FILE: /keys/participants/V1.key.pem
+      AGENT_CERT_FILE: /keys/participants/V1.cert.json
+      AGENT_ZENOH_USERNAME: V1
+      AGENT_ZENOH_PASSWORD_FILE: /keys/participants/V1.zenoh-password
+    volumes:
+      - *keys
     depends_on: *after-router
     healthcheck:
       test: ["CMD", "mindcavs", "health", "vehicle-agent", "--instance", "V1", "--region", "local",
-             "--connect", "tcp/zenoh:7447"]
+             "--connect", "tcp/zenoh:7447", "--zenoh-user", "V1",
+             "--zenoh-password-file", "/keys/participants/V1.zenoh-password"]
       <<: *healthcheck
 
   vehicle-agent-v2:
@@ -113,10 +153,17 @@ services:
     environment:
       <<: *agent-env
       AGENT_VEHICLE_ID: V2
+      AGENT_KEY_FILE: /keys/participants/V2.key.pem
+      AGENT_CERT_FILE: /keys/participants/V2.cert.json
+      AGENT_ZENOH_USERNAME: V2
+      AGENT_ZENOH_PASSWORD_FILE: /keys/participants/V2.zenoh-password
+    volumes:
+      - *keys
     depends_on: *after-router
     healthcheck:
       test: ["CMD", "mindcavs", "health", "vehicle-agent", "--instance", "V2", "--region", "local",
-             "--connect", "tcp/zenoh:7447"]
+             "--connect", "tcp/zenoh:7447", "--zenoh-user", "V2",
+             "--zenoh-password-file", "/keys/participants/V2.zenoh-password"]
       <<: *healthcheck
 
   # Runs the experiment, writes RESULTS_DIR (./runs) and exits; the other services stay up for the audit API.
@@ -134,8 +181,14 @@ services:
       CONDUCTOR_SEED: ${SEED:-0}
       CONDUCTOR_OUT_DIR: /runs
       CONDUCTOR_RESUME: ${RESUME:-false}
+      CONDUCTOR_KEY_FILE: /keys/participants/sim-conductor.key.pem
+      CONDUCTOR_CERT_FILE: /keys/participants/sim-conductor.cert.json
+      CONDUCTOR_TRUST_BUNDLE: /keys/trust.json
+      CONDUCTOR_ZENOH_USERNAME: sim-conductor
+      CONDUCTOR_ZENOH_PASSWORD_FILE: /keys/participants/sim-conductor.zenoh-password
     volumes:
       - ${RESULTS_DIR:-./runs}:/runs
+      - *keys
     depends_on:
       cloud-audit:
         condition: service_healthy
@@ -158,3 +211,4 @@ services:
 volumes:
   pgdata:
   arbiter-state:
+  keys: # keys-init's key set; `docker volume rm <project>_keys` (or keys-init --force) rotates it

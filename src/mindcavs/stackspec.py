@@ -35,7 +35,10 @@ DEFAULT_LATENCY_PROFILE = "paper-vlm"
 AUDIT_INSTANCE = "main"  # liveliness instance of cloud-audit
 ROUTER_IMAGE = "eclipse/zenoh:1.10.2"  # tag = the eclipse-zenoh Python package's version (a test checks it)
 APP_IMAGE = "mindcavs:local"  # the one image built from ./Dockerfile for every service
-ROUTER_CONFIG = "/etc/zenoh/router.json5"  # where compose mounts deploy/zenoh/router.json5 in the router container
+COMPOSE_KEYS_DIR = "/keys"  # compose's key set: the `keys` volume, written by the one-shot keys-init service
+COMPOSE_KEYS_VOLUME = "keys"
+ROUTER_CONFIG = f"{COMPOSE_KEYS_DIR}/{ZENOH_ROUTER_CONFIG}"  # the router's users and access rules under compose
+ROUTER_REST = "127.0.0.1:8000"  # zenohd's REST plugin in the router container, for its healthcheck only
 COMPOSE_ENDPOINT = "tcp/zenoh:7447"  # the router as compose's clients reach it
 MAX_RESTARTS = 3  # restarts of a survivable service (launcher and compose alike)
 
@@ -69,7 +72,7 @@ SERVICE_PREFIXES = {name: t.env_prefix for name, t in SERVICE_TYPES.items()}
 # Setting fields whose values depend on where the stack runs; all other settings are identical everywhere.
 SITE_SETTINGS = frozenset(
     {"zenoh_connect", "database_url", "api_host", "api_port", "api_tokens", "api_open_reads", "out_dir", "state_dir",
-     "key_file", "cert_file", "trust_bundle", "trusted_roots", "zenoh_username", "zenoh_password_file"}
+     "key_file", "cert_file", "trust_bundle", "trusted_roots", "zenoh_password_file"}
 )
 
 
@@ -104,6 +107,7 @@ COMPOSE_SITE = Site(
     api_port="8088",
     state_dir="/var/lib/mindcavs/arbiter",
     api_open_reads=False,  # the API is published: reading needs API_TOKENS
+    keys_dir=COMPOSE_KEYS_DIR,
 )
 
 
@@ -168,6 +172,7 @@ class StackService:
     env: Mapping[str, str] = field(default_factory=dict)  # settings as environment variables
     restart: bool = False  # restarted (up to MAX_RESTARTS times) when it dies
     liveliness: tuple[str, str] | None = None  # (service, instance) token it declares once ready
+    login: tuple[str, str] | None = None  # (Zenoh user, password file) of a router with access control
     needs: tuple[str, ...] = ()  # names of the services that must be ready before it starts
 
     @property
@@ -189,7 +194,9 @@ class StackService:
         if self.liveliness is None:
             return []
         service, instance = self.liveliness
-        return ["mindcavs", "health", service, "--instance", instance, "--region", region, "--connect", endpoint]
+        login = ["--zenoh-user", self.login[0], "--zenoh-password-file", self.login[1]] if self.login else []
+        return ["mindcavs", "health", service, "--instance", instance, "--region", region, "--connect", endpoint,
+                *login]
 
 
 @dataclass(frozen=True)
@@ -255,6 +262,11 @@ def _identity_env(kind: ServiceType, site: Site, subject: str) -> dict[str, str]
             **({f"{p}TRUSTED_ROOTS": site.trusted_roots} if site.trusted_roots else {})}
 
 
+def _login(site: Site, subject: str) -> tuple[str, str] | None:
+    """The participant's Zenoh user and password file (its healthcheck logs in with them), with a key set."""
+    return (subject, str(password_file(Path(site.keys_dir), subject))) if site.keys_dir else None
+
+
 def identity_subjects(experiments: Sequence[ExperimentLike], rerun: str = "off") -> list[str]:
     """Every participant a launch of `experiments` needs a key for."""
     return [*sorted(agent_vehicle_ids(experiments)), MEC_ID, "sim-conductor", "cloud-audit",
@@ -283,7 +295,7 @@ def build_stack(
             "rerun-bridge", "rerun-bridge", bridge.module, type=bridge, restart=True,
             env={**_zenoh_env(bridge, site, region), "BRIDGE_OUT_DIR": site.out_dir, "BRIDGE_RERUN": rerun,
                  **_identity_env(bridge, site, "rerun-bridge")},
-            liveliness=("rerun-bridge", BRIDGE_INSTANCE), needs=("router",),
+            liveliness=("rerun-bridge", BRIDGE_INSTANCE), needs=("router",), login=_login(site, "rerun-bridge"),
         )
     ]
     services = [
@@ -296,7 +308,7 @@ def build_stack(
                  "AUDIT_API_TOKENS": site.api_tokens,
                  "AUDIT_API_OPEN_READS": "true" if site.api_open_reads else "false",
                  **_identity_env(audit, site, "cloud-audit")},
-            liveliness=("cloud-audit", AUDIT_INSTANCE), needs=("router",),
+            liveliness=("cloud-audit", AUDIT_INSTANCE), needs=("router",), login=_login(site, "cloud-audit"),
         ),
         StackService(
             "mec-arbiter", "mec-arbiter", arbiter.module, type=arbiter, restart=True,
@@ -304,7 +316,7 @@ def build_stack(
                  **({"ARBITER_LATENCY_PROFILE": latency_profile} if latency_profile != DEFAULT_LATENCY_PROFILE
                     else {}),
                  **_identity_env(arbiter, site, MEC_ID)},
-            liveliness=("mec-arbiter", MEC_ID), needs=("router",),
+            liveliness=("mec-arbiter", MEC_ID), needs=("router",), login=_login(site, MEC_ID),
         ),
     ]
     for vehicle_id in sorted(agent_vehicle_ids(experiments)):
@@ -312,7 +324,7 @@ def build_stack(
             f"vehicle-agent-{vehicle_id}", agent_compose_name(vehicle_id), agent.module, type=agent,
             env={**_zenoh_env(agent, site, region), "AGENT_VEHICLE_ID": vehicle_id,
                  **_identity_env(agent, site, vehicle_id)},
-            liveliness=("vehicle-agent", vehicle_id), needs=("router",),
+            liveliness=("vehicle-agent", vehicle_id), needs=("router",), login=_login(site, vehicle_id),
         ))
     ready = tuple(s.name for s in services if s.liveliness)
     conductors = tuple(
@@ -368,7 +380,9 @@ COMPOSE_IMAGE_ENV = {
     "zenoh": frozenset({"RUST_LOG"}),
 }
 # Compose services that are infrastructure of the compose stack only (the launcher has SQLite and no viewer).
-COMPOSE_INFRA = {"postgres": "the audit store (AUDIT_DATABASE_URL)", "viewer": "Rerun web viewer, profile `viewer`"}
+COMPOSE_INFRA = {"postgres": "the audit store (AUDIT_DATABASE_URL)", "viewer": "Rerun web viewer, profile `viewer`",
+                 "keys-init": "one-shot: `mindcavs keys init /keys --reuse` into the `keys` volume (keys, Zenoh "
+                              "logins, the router's config)"}
 COMPOSE_EXTRA_NEEDS = {"cloud-audit": ("postgres",)}  # compose-only start-order edges
 COMPOSE_OUTPUT_DIRS = frozenset({"./runs"})  # bind-mounted host folders that a run creates
 
@@ -386,6 +400,7 @@ def compose_agent(service: StackService) -> dict[str, Any]:
         "init": True,
         "command": [service.script],
         "environment": dict(service.env),
+        "volumes": [f"{COMPOSE_KEYS_VOLUME}:{COMPOSE_KEYS_DIR}:ro"],
         "depends_on": {"zenoh": {"condition": "service_healthy"}},
         "healthcheck": {"test": ["CMD", *service.health_argv(COMPOSE_ENDPOINT)], **HEALTHCHECK_TIMING},
     }

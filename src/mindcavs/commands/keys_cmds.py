@@ -3,16 +3,24 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from mindcavs_proto import ScenarioError, load_scenario
-from mindcavs_proto.security import DEFAULT_LIFETIME_S, SecurityError
-from mindcavs_proto.zenoh_access import DEFAULT_ROUTER_LISTEN, ZENOH_ROUTER_CONFIG, ZenohAccessError
+from mindcavs_proto.security import DEFAULT_LIFETIME_S, PARTICIPANTS, SecurityError
+from mindcavs_proto.zenoh_access import DEFAULT_ROUTER_LISTEN, OPERATOR_ID, ZENOH_ROUTER_CONFIG, ZenohAccessError
 from rich.console import Console
 
-from ..keyset import DEFAULT_MEC_IDS, issue_key_set, participants, scenario_vehicles
+from ..keyset import (
+    DEFAULT_MEC_IDS,
+    issue_key_set,
+    missing_identities,
+    missing_zenoh_access,
+    participants,
+    scenario_vehicles,
+)
 
 console = Console()
 keys_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Keys and certificates of a deployment.")
@@ -38,11 +46,22 @@ def init(
     ),
     router_rest: Annotated[str, typer.Option(help="HOST:PORT of zenohd's REST plugin in the router config "
                                              "(compose's healthcheck: 127.0.0.1:8000); empty: none")] = "",
+    reuse: Annotated[bool, typer.Option(help="a complete key set already in FOLDER is kept (exit 0): compose's "
+                                        "keys-init on every `up`")] = False,
+    owner: Annotated[list[str] | None, typer.Option(help="ID=UID:GID: chown that participant's files (`*`: every "
+                                                    "file); needs root; repeatable")] = None,
 ) -> None:
     """Issue a new trust root and a key and certificate to every participant (rotation: run it again, --force)."""
+    try:
+        owners = _owners(owner or [])
+    except ValueError as exc:
+        console.print(f"[red]--owner: {exc}[/]")
+        raise typer.Exit(2) from None
     if (folder / "trust.json").exists() and not force:
-        console.print(f"[red]{folder} already holds keys; --force replaces them (every service needs the new set)[/]")
-        raise typer.Exit(2)
+        if not reuse:
+            console.print(f"[red]{folder} already holds keys; --force replaces them (every service needs the new "
+                          "set)[/]")
+            raise typer.Exit(2)
     listed: list[tuple[str, bool]] = []
     for item in filter(None, (v.strip() for v in vehicles.split(","))):
         vid, _, perm = item.partition(":")
@@ -55,14 +74,24 @@ def init(
     except ScenarioError as exc:
         console.print(f"[red]{exc}[/]")
         raise typer.Exit(2) from None
+    wanted = participants([*scenario_vehicles(specs), *listed], tuple(mec or DEFAULT_MEC_IDS))
+    if reuse and (folder / "trust.json").exists() and not force:
+        subjects = [p.subject for p in wanted]
+        missing = missing_identities(folder, subjects) + missing_zenoh_access(folder, [*subjects, OPERATOR_ID])
+        if missing:
+            console.print(f"[red]{folder} holds a key set without {', '.join(missing)}: --force replaces it[/]")
+            raise typer.Exit(2)
+        console.print(f"{folder} already holds a complete key set: kept")
+        _chown(folder, owners)
+        return
     try:
-        wanted = participants([*scenario_vehicles(specs), *listed], tuple(mec or DEFAULT_MEC_IDS))
         bundle = issue_key_set(folder, wanted, region=region, lifetime_s=lifetime_days * 86_400,
                                router_listen=[e.strip() for e in router_listen.split(",") if e.strip()],
                                router_rest=router_rest)
     except (SecurityError, ZenohAccessError, ValueError) as exc:
         console.print(f"[red]{exc}[/]")
         raise typer.Exit(2) from None
+    _chown(folder, owners)
     summary = {
         "folder": str(folder),
         "root": bundle.root.digest,
@@ -71,3 +100,31 @@ def init(
                          for c in bundle.certificates},
     }
     console.print_json(json.dumps(summary))
+
+
+def _owners(items: list[str]) -> dict[str, tuple[int, int]]:
+    """`ID=UID:GID` items as {participant id or `*`: (uid, gid)}."""
+    owners = {}
+    for item in items:
+        subject, _, ids = item.partition("=")
+        uid, _, gid = ids.partition(":")
+        if not subject or not uid.isdigit() or not gid.isdigit():
+            raise ValueError(f"{item!r} is not ID=UID:GID")
+        owners[subject] = (int(uid), int(gid))
+    return owners
+
+
+def _chown(folder: Path, owners: dict[str, tuple[int, int]]) -> None:
+    """Give files to the users that read them (containers run services as different users); the mode stays."""
+    if not owners:
+        return
+    try:
+        if "*" in owners:
+            for path in [folder, *folder.rglob("*")]:
+                os.chown(path, *owners["*"])
+        for subject, ids in owners.items():
+            for path in (folder / PARTICIPANTS).glob(f"{subject}.*") if subject != "*" else ():
+                os.chown(path, *ids)
+    except OSError as exc:
+        console.print(f"[red]--owner: cannot chown in {folder}: {exc.strerror} (needs root)[/]")
+        raise typer.Exit(2) from None

@@ -29,7 +29,8 @@ from mindcavs.commands.settings_doc import load_model  # noqa: F401 - also used 
 ROOT = Path(__file__).resolve().parents[3]
 COMPOSE = ROOT / "compose.yaml"
 BIN = Path(sys.executable).parent
-APP_SERVICES_EXTRA = ("viewer",)  # built from our image but not part of the stack the launcher starts
+APP_SERVICES_EXTRA = ("viewer", "keys-init")  # built from our image but not part of the stack the launcher starts
+KEYS_INIT = "keys-init"
 
 _VAR = re.compile(r"\$(?:(?P<escaped>\$)|\{(?P<braced>[^}]*)\}|(?P<named>[A-Za-z_][A-Za-z0-9_]*))")
 _BRACED = re.compile(r"^(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?:(?P<op>:-|-|:\?|\?|:\+|\+)(?P<arg>.*))?$", re.S)
@@ -178,13 +179,41 @@ def console_scripts() -> dict[str, str]:
     return scripts
 
 
-def _model_problems(name: str, model_path: str, env: Mapping[str, str]) -> list[str]:
-    """Values that the settings model would reject (validated the way the service reads them)."""
+def generated_key_set(command: list[str], folder: Path) -> Path:
+    """What keys-init's command writes, written into `folder` instead of its volume (without --owner: no root)."""
+    from typer.testing import CliRunner
+
+    from mindcavs.cli import app
+
+    args = list(command[1:])
+    if command[:1] != ["mindcavs"] or args[:3] != ["keys", "init", stackspec.COMPOSE_KEYS_DIR]:
+        raise ValueError(f"keys-init command {command!r} is not `mindcavs keys init {stackspec.COMPOSE_KEYS_DIR} ...`")
+    args[2] = str(folder)
+    while "--owner" in args:
+        i = args.index("--owner")
+        del args[i:i + 2]
+    result = CliRunner().invoke(app, args)
+    if result.exit_code != 0:
+        raise ValueError(f"keys-init command {command!r} failed: {result.output.strip()}")
+    return folder
+
+
+def _in_key_set(value: str, key_set: Path | None) -> str:
+    """A path inside compose's key volume, as the same file of a locally generated key set."""
+    prefix = stackspec.COMPOSE_KEYS_DIR + "/"
+    return str(key_set / value[len(prefix):]) if key_set is not None and value.startswith(prefix) else value
+
+
+def _model_problems(name: str, model_path: str, env: Mapping[str, str], key_set: Path | None = None) -> list[str]:
+    """Values that the settings model would reject (validated the way the service reads them).
+
+    Files in the key volume are read from `key_set`, what keys-init writes there, generated locally.
+    """
     from pydantic import ValidationError
 
     model = load_model(model_path)
     prefix = model.model_config.get("env_prefix", "")
-    kwargs = {k[len(prefix):].lower(): v for k, v in env.items() if k.startswith(prefix)}
+    kwargs = {k[len(prefix):].lower(): _in_key_set(v, key_set) for k, v in env.items() if k.startswith(prefix)}
     try:
         model(**kwargs)
     except ValidationError as exc:
@@ -204,6 +233,13 @@ def check_compose(model: dict[str, Any], *, env: Mapping[str, str] | None = None
         problems.append(f"services {sorted(services)} != stack + infra {sorted(wanted)}")
     scripts = console_scripts()
     declared_volumes = set((model.get("volumes") or {}).keys())
+    key_set_dir = tempfile.TemporaryDirectory()
+    key_set: Path | None = None
+    try:
+        key_set = generated_key_set((services.get(KEYS_INIT) or {}).get("command") or [],
+                                    Path(key_set_dir.name) / "keys")
+    except ValueError as exc:
+        problems.append(f"service {KEYS_INIT}: {exc}")
 
     for name, svc in services.items():
         where = f"service {name}"
@@ -252,7 +288,11 @@ def check_compose(model: dict[str, Any], *, env: Mapping[str, str] | None = None
             if key not in known:
                 problems.append(f"{where}: environment variable {key} is not a setting of "
                                 f"{spec.type.settings_model} (env prefix {spec.type.env_prefix})")
-        problems += _model_problems(name, spec.type.settings_model, svc["environment"])
+        problems += _model_problems(name, spec.type.settings_model, svc["environment"], key_set)
+        if spec.login and f"{stackspec.COMPOSE_KEYS_VOLUME}:{stackspec.COMPOSE_KEYS_DIR}:ro" not in (
+                svc.get("volumes") or []):
+            problems.append(f"{where}: does not mount the key volume "
+                            f"{stackspec.COMPOSE_KEYS_VOLUME}:{stackspec.COMPOSE_KEYS_DIR}:ro")
         if svc["environment"] != dict(spec.env):
             diff = {k: (svc["environment"].get(k), spec.env.get(k))
                     for k in set(svc["environment"]) | set(spec.env) if svc["environment"].get(k) != spec.env.get(k)}
@@ -282,14 +322,15 @@ def check_compose(model: dict[str, Any], *, env: Mapping[str, str] | None = None
             if (cond or {}).get("condition") != "service_healthy":
                 problems.append(f"{where}: depends_on {dep} must wait for service_healthy")
 
-    problems += _check_router(services.get("zenoh"), root)
+    problems += _check_router(services.get("zenoh"), root, key_set, services.get(KEYS_INIT))
     problems += _check_api_port(services.get("cloud-audit"))
+    key_set_dir.cleanup()
     return problems
 
 
-def _check_router(svc: dict[str, Any] | None, root: Path) -> list[str]:
-    import zenoh
-
+def _check_router(svc: dict[str, Any] | None, root: Path, key_set: Path | None,
+                  keys_init: dict[str, Any] | None) -> list[str]:
+    """The router runs the installed zenoh's image on the config keys-init writes into the key volume."""
     if svc is None:
         return ["no zenoh service"]
     problems = []
@@ -300,15 +341,33 @@ def _check_router(svc: dict[str, Any] | None, root: Path) -> list[str]:
     if command[:1] != ["-c"] or len(command) < 2:
         problems.append(f"service zenoh: command {command!r} does not pass a config file with -c")
         return problems
-    mounts = {v.split(":")[1]: v.split(":")[0] for v in svc.get("volumes") or [] if isinstance(v, str)}
-    source = mounts.get(command[1])
-    if source is None:
-        problems.append(f"service zenoh: config {command[1]} is not mounted")
+    if command[1] != stackspec.ROUTER_CONFIG:
+        problems.append(f"service zenoh: config {command[1]} is not the one keys-init writes "
+                        f"({stackspec.ROUTER_CONFIG})")
         return problems
+    if f"{stackspec.COMPOSE_KEYS_VOLUME}:{stackspec.COMPOSE_KEYS_DIR}:ro" not in (svc.get("volumes") or []):
+        problems.append(f"service zenoh: does not mount the key volume at {stackspec.COMPOSE_KEYS_DIR}")
+    if keys_init is None or f"{stackspec.COMPOSE_KEYS_VOLUME}:{stackspec.COMPOSE_KEYS_DIR}" not in (
+            keys_init.get("volumes") or []):
+        problems.append(f"service {KEYS_INIT}: missing, or does not write the key volume")
+    if (svc["depends_on"].get(KEYS_INIT) or {}).get("condition") != "service_completed_successfully":
+        problems.append(f"service zenoh: must wait for {KEYS_INIT} with service_completed_successfully")
+    if key_set is None:
+        return problems
+    return problems + check_router_config(key_set / stackspec.ROUTER_CONFIG.rsplit("/", 1)[1])
+
+
+def check_router_config(path: Path) -> list[str]:
+    """A router config as compose's router needs it: valid for zenoh 1.10, router mode, no multicast, its port,
+    users and default-deny access control, and the REST plugin its healthcheck asks."""
+    import zenoh
+
+    source = path.name
+    problems = []
     try:
-        conf = zenoh.Config.from_file(str(root / source))
+        conf = zenoh.Config.from_file(str(path))
     except Exception as exc:  # ZError: the same parser and schema as zenohd 1.10
-        return [*problems, f"service zenoh: {source} is not a valid Zenoh config: {exc}"]
+        return [f"service zenoh: {source} is not a valid Zenoh config: {exc}"]
     if json.loads(conf.get_json("mode")) != "router":
         problems.append(f"service zenoh: {source} mode is not router")
     if json.loads(conf.get_json("scouting/multicast/enabled")) is not False:
@@ -316,6 +375,17 @@ def _check_router(svc: dict[str, Any] | None, root: Path) -> list[str]:
     port = stackspec.COMPOSE_ENDPOINT.rsplit(":", 1)[1]
     if not any(e.endswith(f":{port}") for e in json.loads(conf.get_json("listen/endpoints"))):
         problems.append(f"service zenoh: {source} does not listen on port {port}")
+    if json.loads(conf.get_json("access_control/default_permission")) != "deny" or not json.loads(
+            conf.get_json("access_control/enabled")):
+        problems.append(f"service zenoh: {source} must enable access control with default deny")
+    if not json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")):
+        problems.append(f"service zenoh: {source} has no usrpwd users file")
+    try:
+        rest = json.loads(conf.get_json("plugins/rest/http_port"))
+    except Exception:  # ZError: no such key
+        rest = None
+    if rest != stackspec.ROUTER_REST:
+        problems.append(f"service zenoh: {source} has no REST plugin on {stackspec.ROUTER_REST} (its healthcheck)")
     return problems
 
 

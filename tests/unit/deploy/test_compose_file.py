@@ -85,8 +85,19 @@ FAULTS = [
      "environment differs from the stack spec"),
     ("command that is no console script", 'command: ["cloud-audit"]', 'command: ["cloud-audt"]',
      "is not an installed console script"),
-    ("mounted file that does not exist", "./deploy/zenoh/router.json5:", "./deploy/zenoh/routr.json5:",
-     "mounted path ./deploy/zenoh/routr.json5 does not exist"),
+    ("router config keys-init does not write", '["-c", "/keys/zenoh-router.json5"]', '["-c", "/keys/router.json5"]',
+     "is not the one keys-init writes"),
+    ("router that does not wait for keys-init", "condition: service_completed_successfully",
+     "condition: service_started", "must wait for keys-init"),
+    ("agent without the key volume", "      AGENT_VEHICLE_ID: V2\n      AGENT_KEY_FILE: /keys/participants/V2.key.pem\n"
+     "      AGENT_CERT_FILE: /keys/participants/V2.cert.json\n      AGENT_ZENOH_USERNAME: V2\n"
+     "      AGENT_ZENOH_PASSWORD_FILE: /keys/participants/V2.zenoh-password\n    volumes:\n      - *keys\n",
+     "      AGENT_VEHICLE_ID: V2\n      AGENT_KEY_FILE: /keys/participants/V2.key.pem\n"
+     "      AGENT_CERT_FILE: /keys/participants/V2.cert.json\n      AGENT_ZENOH_USERNAME: V2\n"
+     "      AGENT_ZENOH_PASSWORD_FILE: /keys/participants/V2.zenoh-password\n", "does not mount the key volume"),
+    ("login whose password keys-init does not write", "AGENT_ZENOH_PASSWORD_FILE: /keys/participants/V1.zenoh-password",
+     "AGENT_ZENOH_PASSWORD_FILE: /keys/participants/V1.password", "cannot read"),
+    ("keys-init that writes no router config", '"keys", "init", "/keys",', '"keys", "init",', "keys-init"),
     ("router image of another zenoh", "eclipse/zenoh:1.10.2", "eclipse/zenoh:1.9.0", "the installed eclipse-zenoh"),
     ("missing agent", "  vehicle-agent-v2:\n", "  vehicle-agent-v3:\n", "!= stack + infra"),
     ("healthcheck of the wrong instance", '"vehicle-agent", "--instance", "V2"', '"vehicle-agent", "--instance", "V3"',
@@ -107,22 +118,38 @@ def test_an_injected_fault_is_caught(what, old, new, expected):
     assert any(expected in p for p in problems), problems
 
 
+def _generated_router_config(tmp_path):
+    command = composecheck.load_compose()["services"]["keys-init"]["command"]
+    folder = composecheck.generated_key_set(command, tmp_path / "keys")
+    path = folder / "zenoh-router.json5"
+    assert composecheck.check_router_config(path) == []
+    return path
+
+
 def test_router_config_with_multicast_scouting_is_caught(tmp_path):
-    config = (ROOT / "deploy/zenoh/router.json5").read_text(encoding="utf-8")
-    bad = config.replace("multicast: { enabled: false }", "multicast: { enabled: true }")
+    path = _generated_router_config(tmp_path)
+    config = path.read_text(encoding="utf-8")
+    bad = config.replace('"enabled": false', '"enabled": true')
     assert bad != config
-    (tmp_path / "deploy/zenoh").mkdir(parents=True)
-    (tmp_path / "deploy/zenoh/router.json5").write_text(bad, encoding="utf-8")
-    problems = composecheck._check_router(composecheck.load_compose()["services"]["zenoh"], tmp_path)
+    path.write_text(bad, encoding="utf-8")
+    problems = composecheck.check_router_config(path)
     assert any("multicast" in p for p in problems), problems
 
 
 def test_router_config_with_an_unknown_key_is_caught(tmp_path):
-    config = (ROOT / "deploy/zenoh/router.json5").read_text(encoding="utf-8")
-    (tmp_path / "deploy/zenoh").mkdir(parents=True)
-    (tmp_path / "deploy/zenoh/router.json5").write_text(config.replace("scouting:", "scoutng:"), encoding="utf-8")
-    problems = composecheck._check_router(composecheck.load_compose()["services"]["zenoh"], tmp_path)
+    path = _generated_router_config(tmp_path)
+    path.write_text(path.read_text(encoding="utf-8").replace('"scouting":', '"scoutng":'), encoding="utf-8")
+    problems = composecheck.check_router_config(path)
     assert any("not a valid Zenoh config" in p for p in problems), problems
+
+
+def test_router_config_without_access_control_or_rest_plugin_is_caught(tmp_path):
+    path = _generated_router_config(tmp_path)
+    config = path.read_text(encoding="utf-8")
+    path.write_text(config.replace('"default_permission": "deny"', '"default_permission": "allow"')
+                    .replace('"http_port": "127.0.0.1:8000"', '"http_port": "0.0.0.0:8000"'), encoding="utf-8")
+    problems = composecheck.check_router_config(path)
+    assert any("default deny" in p for p in problems) and any("REST plugin" in p for p in problems), problems
 
 
 def test_interpolation_follows_compose_rules():

@@ -82,9 +82,8 @@ def test_compose_and_the_launcher_start_the_same_services_with_the_same_settings
     """Same services, same setting names; equal values except those that name where the stack runs."""
     values = {v.name: v.default for v in stackspec.COMPOSE_VARIABLES} | env
     rows = [(values["SCENARIO"], values["MODE"], int(values["RUNS"]), int(values["SEED"]))]
-    # compose has no key-init service yet: compared without the launch's identities
-    plan = launcher.plan_launch(_experiments(rows, launcher.Experiment), tmp_path, resume=values["RESUME"] == "true",
-                                security=False)
+    # with the launch's identities and logins, as compose's keys-init gives them
+    plan = launcher.plan_launch(_experiments(rows, launcher.Experiment), tmp_path, resume=values["RESUME"] == "true")
     compose = composecheck.load_compose(env)["services"]
     launched = {s.name: s for s in (*plan.services, *plan.conductors)}
     names = {s.name: s.compose_name for s in stackspec.build_stack(
