@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from mindcavs_proto import ScenarioSpec, load_scenario, run_id
+from mindcavs_proto.scenario import builtin_scenario_names
 from mindcavs_proto.security import identity_files
 from mindcavs_proto.zenoh_access import ZENOH_ROUTER_CONFIG, password_file
 
@@ -39,6 +40,7 @@ COMPOSE_KEYS_DIR = "/keys"  # compose's key set: the `keys` volume, written by t
 COMPOSE_KEYS_VOLUME = "keys"
 ROUTER_CONFIG = f"{COMPOSE_KEYS_DIR}/{ZENOH_ROUTER_CONFIG}"  # the router's users and access rules under compose
 ROUTER_REST = "127.0.0.1:8000"  # zenohd's REST plugin in the router container, for its healthcheck only
+APP_UID = 1000  # the `mindcavs` user of ./Dockerfile: our services run as it (the conductor as HOST_UID)
 COMPOSE_ENDPOINT = "tcp/zenoh:7447"  # the router as compose's clients reach it
 MAX_RESTARTS = 3  # restarts of a survivable service (launcher and compose alike)
 
@@ -406,6 +408,16 @@ def compose_agent(service: StackService) -> dict[str, Any]:
     }
 
 
+def keys_init_command(scenario_paths: Sequence[str] = ()) -> list[str]:
+    """compose's keys-init: the key set of the built-in scenarios' vehicles (and those of `scenario_paths`, files
+    inside the container), kept when the volume already holds it, each service's files given to its user."""
+    scenarios = [a for path in scenario_paths for a in ("--scenario", path)]
+    if scenarios:  # given scenarios replace keys init's default (the built-in ones): name those too
+        scenarios = [a for name in builtin_scenario_names() for a in ("--scenario", name)] + scenarios
+    return ["mindcavs", "keys", "init", COMPOSE_KEYS_DIR, "--reuse", "--router-rest", ROUTER_REST, *scenarios,
+            "--owner", f"*={APP_UID}:{APP_UID}", "--owner", "sim-conductor=${HOST_UID:-1000}:${HOST_GID:-1000}"]
+
+
 def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_path: str | None = None) -> dict[str, Any]:
     """compose services for a scenario whose vehicles compose.yaml does not have (it has V1 and V2).
 
@@ -429,6 +441,8 @@ def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_pat
             source = f"./{source}"  # a bare name would be a named volume
         conductor["environment"] = {"CONDUCTOR_SCENARIO": target}
         conductor["volumes"] = [f"{source}:{target}:ro"]
+        # Its vehicles need keys and logins too: keys-init reads the same file.
+        services["keys-init"] = {"command": keys_init_command([target]), "volumes": [f"{source}:{target}:ro"]}
     services["sim-conductor"] = conductor
     return {"services": services}
 

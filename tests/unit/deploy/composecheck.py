@@ -235,9 +235,13 @@ def check_compose(model: dict[str, Any], *, env: Mapping[str, str] | None = None
     declared_volumes = set((model.get("volumes") or {}).keys())
     key_set_dir = tempfile.TemporaryDirectory()
     key_set: Path | None = None
+    keys_command = (services.get(KEYS_INIT) or {}).get("command") or []
+    want_keys_command = [interpolate(a, env or {}) for a in stackspec.keys_init_command()]
+    if keys_command != want_keys_command:
+        problems.append(f"service {KEYS_INIT}: command {keys_command!r} != stackspec.keys_init_command() "
+                        f"{want_keys_command!r}")
     try:
-        key_set = generated_key_set((services.get(KEYS_INIT) or {}).get("command") or [],
-                                    Path(key_set_dir.name) / "keys")
+        key_set = generated_key_set(keys_command, Path(key_set_dir.name) / "keys")
     except ValueError as exc:
         problems.append(f"service {KEYS_INIT}: {exc}")
 

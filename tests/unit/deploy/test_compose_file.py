@@ -254,8 +254,14 @@ def test_override_adds_one_agent_per_further_vehicle_and_docker_compose_merges_i
     services = yaml.safe_load(merged.stdout)["services"]
     v1, v3 = (composecheck._normalize(services[n]) for n in ("vehicle-agent-v1", "vehicle-agent-v3"))
     assert v3["command"] == v1["command"] == ["vehicle-agent"]
-    assert v3["environment"] == {**v1["environment"], "AGENT_VEHICLE_ID": "V3"}
-    assert v3["healthcheck"]["test"][-5:] == ["V3", "--region", "local", "--connect", "tcp/zenoh:7447"]
+    assert v3["environment"] == {k: v.replace("V1", "V3") for k, v in v1["environment"].items()}
+    assert v3["healthcheck"]["test"][-9:] == ["V3", "--region", "local", "--connect", "tcp/zenoh:7447",
+                                              "--zenoh-user", "V3", "--zenoh-password-file",
+                                              "/keys/participants/V3.zenoh-password"]
+    assert v3["volumes"] == v1["volumes"]
+    keys_init = composecheck._normalize(services["keys-init"])
+    assert keys_init["command"][-6:-4] == ["--scenario", "/scenarios/S1X.toml"]
+    assert f"{scenario}:/scenarios/S1X.toml:ro" in keys_init["volumes"]
     assert v3["depends_on"] == v1["depends_on"]
     conductor = composecheck._normalize(services["sim-conductor"])
     assert set(conductor["depends_on"]) == {"cloud-audit", "mec-arbiter", "vehicle-agent-v1", "vehicle-agent-v2",
