@@ -20,8 +20,9 @@ services:
     <<: *offline-build
     image: mindcavs:local
     init: true
-    # The router of `mindcavs run`, listening for the containers; multicast scouting is off as in router.json5.
-    command: ["python", "-m", "mindcavs.router", "--listen", "tcp/0.0.0.0:7447"]
+    # The router of `mindcavs run`, listening for the containers, on keys-init's config (users, access rules;
+    # zenoh-python ignores its REST plugin section). It runs as the image's user, who owns the key volume's files.
+    command: ["python", "-m", "mindcavs.router", "--listen", "tcp/0.0.0.0:7447", "--config", "/keys/zenoh-router.json5"]
     healthcheck:
       # No REST plugin in zenoh-python (and no wget in the image): healthy once the port accepts connections.
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]
@@ -34,6 +35,7 @@ services:
         BASE_IMAGE: ${OFFLINE_POSTGRES_BASE:?set by deploy/offline/prepare.sh}
     init: true
 
+  keys-init: *offline-build
   cloud-audit: *offline-build
   mec-arbiter: *offline-build
   vehicle-agent-v1: *offline-build

@@ -357,3 +357,38 @@ def test_the_launcher_passes_every_service_its_login_and_the_router_its_config(t
     open_plan = launcher.plan_launch(experiments, tmp_path / "open", security=False)
     assert "--config" not in open_plan.services[0].argv and open_plan.operator is None
     assert not any("ZENOH_USERNAME" in k for s in open_plan.services for k in s.env)
+
+
+def test_keys_init_reuse_keeps_a_complete_set_and_refuses_one_that_lacks_a_vehicle(tmp_path):
+    """compose's keys-init runs on every `up`: the first writes, later ones keep (logins stay valid)."""
+    from typer.testing import CliRunner
+
+    from mindcavs.cli import app
+
+    folder = tmp_path / "keys"
+    first = CliRunner().invoke(app, ["keys", "init", str(folder), "--reuse", "--scenario", "S2"])
+    assert first.exit_code == 0, first.output
+    before = password_file(folder, "V1").read_text()
+    again = CliRunner().invoke(app, ["keys", "init", str(folder), "--reuse", "--scenario", "S2"])
+    assert again.exit_code == 0 and "kept" in again.output
+    assert password_file(folder, "V1").read_text() == before
+    more = CliRunner().invoke(app, ["keys", "init", str(folder), "--reuse", "--vehicles", "V7"])
+    assert more.exit_code == 2 and "V7" in more.output and "--force" in more.output
+    bad_owner = CliRunner().invoke(app, ["keys", "init", str(folder), "--reuse", "--owner", "V1=me"])
+    assert bad_owner.exit_code == 2 and "ID=UID:GID" in bad_owner.output
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="chown needs root (compose's keys-init runs as root)")
+def test_keys_init_gives_each_participants_files_to_its_user(tmp_path):
+    from typer.testing import CliRunner
+
+    from mindcavs.cli import app
+
+    folder = tmp_path / "keys"
+    result = CliRunner().invoke(app, ["keys", "init", str(folder), "--scenario", "S2", "--owner", "*=1000:1000",
+                                      "--owner", "sim-conductor=1234:1234"])
+    assert result.exit_code == 0, result.output
+    assert password_file(folder, "V1").stat().st_uid == 1000
+    assert (folder / "zenoh-users.txt").stat().st_uid == 1000
+    conductor = password_file(folder, "sim-conductor").stat()
+    assert (conductor.st_uid, conductor.st_gid, conductor.st_mode & 0o777) == (1234, 1234, 0o600)

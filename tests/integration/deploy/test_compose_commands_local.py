@@ -1,10 +1,12 @@
 """The containers' command lines run locally: compose.yaml's argv and environment, in its start order.
 
-What compose provides is replaced by local equivalents and nothing else: the `zenoh` container by a router opened
-from deploy/zenoh/router.json5 on a loopback port, `postgres` by a fresh database on the PostgreSQL at
-127.0.0.1:5432, and the settings that name where the stack runs (stackspec.SITE_SETTINGS: endpoint, database URL,
-API bind address and port, output and state folders) by local values. Readiness is decided by running each
-service's compose healthcheck command. No container engine is involved.
+What compose provides is replaced by local equivalents and nothing else: the `keys` volume by a folder that
+keys-init's command line writes (without --owner: every process here is one user), the `zenoh` container by a
+router opened from the config it wrote there (users and default-deny access rules) on a loopback port, `postgres`
+by a fresh database on the PostgreSQL at 127.0.0.1:5432, and the settings that name where the stack runs
+(stackspec.SITE_SETTINGS: endpoint, database URL, API bind address and port, output and state folders, the key
+set's files) by local values. Readiness is decided by running each service's compose healthcheck command (which
+logs in with the service's own Zenoh user). No container engine is involved.
 """
 
 from __future__ import annotations
@@ -81,10 +83,17 @@ def fresh_database() -> Iterator[str]:
 
 
 @pytest.fixture
-def router_endpoint() -> Iterator[str]:
-    """A Zenoh router opened from compose's router config, listening on a loopback port instead of 0.0.0.0:7447."""
+def compose_keys(tmp_path) -> Path:
+    """What keys-init writes into the `keys` volume, written by its own command line into a local folder."""
+    command = composecheck.load_compose({})["services"]["keys-init"]["command"]
+    return composecheck.generated_key_set(command, tmp_path / "keys")
+
+
+@pytest.fixture
+def router_endpoint(compose_keys: Path) -> Iterator[str]:
+    """A Zenoh router opened from keys-init's router config, listening on a loopback port instead of 0.0.0.0:7447."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    conf = zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh" / "router.json5"))
+    conf = zenoh.Config.from_file(str(compose_keys / "zenoh-router.json5"))
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
     session = zenoh.open(conf)
     try:
@@ -99,9 +108,10 @@ READ_TOKEN = "compose-local-read"  # the token the test gives the audit API in p
 class LocalCompose:
     """Runs compose.yaml's services of our image as local processes with the same argv and environment."""
 
-    def __init__(self, model: dict, tmp: Path, site: stackspec.Site) -> None:
+    def __init__(self, model: dict, tmp: Path, site: stackspec.Site, keys: Path) -> None:
         self.services = model["services"]
         self.site = site
+        self.keys = keys
         self.logs = tmp / "logs"
         self.logs.mkdir()
         self.base_env = {"PATH": os.environ["PATH"], "HOME": str(tmp), "LANG": "C.UTF-8",
@@ -121,10 +131,18 @@ class LocalCompose:
         env = dict(self.services[name]["environment"])
         for key, value in list(env.items()):
             field = key[len(prefix):].lower()
-            if field in stackspec.SITE_SETTINGS:
+            if value.startswith(f"{stackspec.COMPOSE_KEYS_DIR}/"):
+                self.replaced.setdefault(name, {})[key] = (value, self.local_path(value))
+                env[key] = self.local_path(value)
+            elif field in stackspec.SITE_SETTINGS:
                 self.replaced.setdefault(name, {})[key] = (value, local[field])
                 env[key] = local[field]
         return env
+
+    def local_path(self, value: str) -> str:
+        """A file of the key volume, in the local key set."""
+        prefix = f"{stackspec.COMPOSE_KEYS_DIR}/"
+        return str(self.keys / value[len(prefix):]) if value.startswith(prefix) else value
 
     def argv(self, command: list[str]) -> list[str]:
         return [str(BIN / command[0]), *command[1:]]
@@ -134,7 +152,8 @@ class LocalCompose:
         if not test:
             return None
         assert test[0] == "CMD", test
-        return self.argv([self.site.endpoint if a == stackspec.COMPOSE_ENDPOINT else a for a in test[1:]])
+        return self.argv([self.site.endpoint if a == stackspec.COMPOSE_ENDPOINT else self.local_path(a)
+                          for a in test[1:]])
 
     def start(self, name: str) -> None:
         env = {**self.base_env, **self.localize_env(name)}
@@ -191,12 +210,13 @@ def start_order(services: dict, provided: set[str]) -> list[list[str]]:
     return waves
 
 
-def test_compose_command_lines_run_s2_mind_into_results_and_postgres(tmp_path, router_endpoint, fresh_database):
+def test_compose_command_lines_run_s2_mind_into_results_and_postgres(tmp_path, compose_keys, router_endpoint,
+                                                                    fresh_database):
     model = composecheck.load_compose({})
     site = stackspec.Site(endpoint=router_endpoint, out_dir=str(tmp_path / "runs"), database_url=fresh_database,
                           api_host="127.0.0.1", api_port=str(_free_port()), state_dir=str(tmp_path / "arbiter"))
-    stack = LocalCompose(model, tmp_path, site)
-    waves = start_order(model["services"], provided={"zenoh", "postgres"})
+    stack = LocalCompose(model, tmp_path, site, compose_keys)
+    waves = start_order(model["services"], provided={"zenoh", "postgres", "keys-init"})
     assert waves[-1] == ["sim-conductor"]
     try:
         for wave in waves:
