@@ -54,12 +54,12 @@ def scenario_vehicles(specs: Iterable[ScenarioSpec]) -> list[tuple[str, bool]]:
 
 def issue_key_set(
     folder: Path, wanted: Sequence[Participant], *, region: str = "local", lifetime_s: float = DEFAULT_LIFETIME_S,
-    router_listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, router_rest: str = "",
+    router_listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, router_rest: str = "", tls_hostnames: Sequence[str] = (),
 ) -> TrustBundle:
     """Keys and certificates (signing) plus Zenoh passwords, users file and router config (transport access)."""
     bundle = issue_deployment(folder, wanted, lifetime_s=lifetime_s)
     issue_zenoh_access(folder, [(p.subject, p.role) for p in wanted], region=region, listen=router_listen,
-                       rest_http_port=router_rest)
+                       rest_http_port=router_rest, tls_hostnames=tls_hostnames)
     return bundle
 
 

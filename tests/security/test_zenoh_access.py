@@ -392,3 +392,50 @@ def test_keys_init_gives_each_participants_files_to_its_user(tmp_path):
     assert (folder / "zenoh-users.txt").stat().st_uid == 1000
     conductor = password_file(folder, "sim-conductor").stat()
     assert (conductor.st_uid, conductor.st_gid, conductor.st_mode & 0o777) == (1234, 1234, 0o600)
+
+
+def test_tls_router_with_logins_and_access_control(tmp_path):
+    """`keys init --tls-host`: the router listens on tls/, a client that trusts the key set's CA and logs in is
+    served (and still only within its rights); one without the CA cannot connect."""
+    from mindcavs_proto.zenoh_access import tls_files
+
+    folder = tmp_path / "keys"
+    issue_key_set(folder, participants([("V1", False), ("V2", False)]), tls_hostnames=["localhost"])
+    port = _free_port()
+    endpoint = f"tls/localhost:{port}"
+    argv = [sys.executable, "-m", "mindcavs.router", "--listen", endpoint,
+            "--config", str(folder / ZENOH_ROUTER_CONFIG)]
+    proc = subprocess.Popen(argv, env=os.environ.copy(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    ca = str(tls_files(folder).ca_file)
+
+    def login(subject: str, ca_file: str = ca) -> ZenohSettings:
+        return ZenohSettings(zenoh_connect=endpoint, zenoh_username=subject, zenoh_tls_root_ca_file=ca_file,
+                             zenoh_password_file=str(password_file(folder, subject)))
+
+    try:
+        _wait_for_port(port)
+        inbox = Inbox()
+        with open_session(login("sim-conductor")) as conductor, open_session(login("V1")) as v1:
+            conductor.declare_subscriber(KEYS.control_all(), inbox)
+            _put_after_subscribed(v1, KEYS.control("V2"), b"forged")
+            v1.put(KEYS.control("V1"), b"genuine")
+            assert inbox.wait_for(b"genuine")
+            time.sleep(AFTER_ALLOWED_S)
+        assert b"forged" not in inbox.payloads
+        other_ca = tmp_path / "other"
+        from mindcavs_proto.zenoh_access import issue_router_tls
+
+        with pytest.raises(zenoh.ZError):  # a router certificate from another CA is not trusted
+            open_session(login("V1", str(issue_router_tls(other_ca, ["localhost"]).ca_file)))
+        with pytest.raises(zenoh.ZError):  # nor plain TCP on a TLS port
+            open_session(ZenohSettings(zenoh_connect=f"tcp/127.0.0.1:{port}", zenoh_username="V1",
+                                       zenoh_password_file=str(password_file(folder, "V1"))))
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    assert tls_files(folder).key_file.stat().st_mode & 0o777 == 0o600
+
+
+def test_an_unreadable_tls_ca_file_is_a_bad_setting(tmp_path):
+    with pytest.raises(ValueError, match="cannot read"):
+        ZenohSettings(zenoh_tls_root_ca_file=str(tmp_path / "missing.pem"))

@@ -27,6 +27,8 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     if settings.listen_endpoints:
         conf.insert_json5("listen/endpoints", json.dumps(settings.listen_endpoints))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if settings.zenoh_tls_root_ca_file:
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(settings.zenoh_tls_root_ca_file))
     if settings.zenoh_username:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(settings.zenoh_username))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(settings.zenoh_password))

@@ -33,6 +33,9 @@ class ZenohSettings(BaseSettings):
                                "whose signatures stay valid for verifying stored evidence (rotation)")
     zenoh_username: str = Field(default="", description="Zenoh usrpwd user this service logs in to the router as "
                                 "(its participant id); empty: no login (an open router)")
+    zenoh_tls_root_ca_file: str = Field(default="", description="CA certificate (PEM) this service verifies a "
+                                        "tls/ router endpoint with (tls/ca.pem of `mindcavs keys init --tls-host`); "
+                                        "empty: the system's roots")
     zenoh_password_file: str = Field(default="", validate_default=True, description="File holding that user's password "
                                      "(participants/<id>.zenoh-password of `mindcavs keys init`)")
 
@@ -65,6 +68,17 @@ class ZenohSettings(BaseSettings):
                 read_password(value)
             except ZenohAccessError as exc:
                 raise ValueError(str(exc)) from None
+        return value
+
+    @field_validator("zenoh_tls_root_ca_file")
+    @classmethod
+    def _readable_ca(cls, value: str) -> str:
+        if value:
+            try:
+                with open(value, "rb") as f:
+                    f.read(1)
+            except OSError as exc:
+                raise ValueError(f"cannot read {value}: {exc.strerror}") from None
         return value
 
     @property

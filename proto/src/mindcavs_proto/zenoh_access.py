@@ -16,6 +16,11 @@ from .security import PARTICIPANTS, Role
 ZENOH_USERS = "zenoh-users.txt"  # the router's usrpwd dictionary: `user:password`, one a line
 ZENOH_ROUTER_CONFIG = "zenoh-router.json5"  # a complete router config: listen, auth, access control
 PASSWORD_SUFFIX = ".zenoh-password"
+TLS_FOLDER = "tls"  # the router's TLS certificate and key and the CA clients verify it with (opt-in)
+TLS_CA = "ca.pem"
+TLS_ROUTER_CERT = "router.pem"
+TLS_ROUTER_KEY = "router.key"
+TLS_LIFETIME_DAYS = 365
 # A Zenoh-only user (no signing key): the launcher and `mindcavs health` read liveliness with it, nothing else.
 OPERATOR_ID = "operator"
 OPERATOR_ROLE = "operator"
@@ -140,7 +145,7 @@ def access_control(participants: Iterable[tuple[str, Role | str]], keys: Keys) -
 
 def router_config(
     users_file: Path, participants: Iterable[tuple[str, Role | str]], keys: Keys,
-    listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, rest_http_port: str = "",
+    listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, rest_http_port: str = "", tls: RouterTls | None = None,
 ) -> dict[str, Any]:
     """A complete Zenoh router config: listen, no multicast scouting, usrpwd users, default-deny access control.
 
@@ -156,7 +161,63 @@ def router_config(
     }
     if rest_http_port:
         config["plugins"] = {"rest": {"__required__": True, "http_port": rest_http_port}}
+    if tls is not None:
+        config["transport"]["link"] = {"tls": {"listen_certificate": str(tls.cert_file),
+                                               "listen_private_key": str(tls.key_file)}}
     return config
+
+
+@dataclass(frozen=True)
+class RouterTls:
+    """Where the router's TLS certificate and key are, and the CA file clients verify the router with."""
+
+    ca_file: Path
+    cert_file: Path
+    key_file: Path
+
+
+def tls_files(folder: Path) -> RouterTls:
+    base = folder / TLS_FOLDER
+    return RouterTls(base / TLS_CA, base / TLS_ROUTER_CERT, base / TLS_ROUTER_KEY)
+
+
+def issue_router_tls(folder: Path, hostnames: Sequence[str], *, lifetime_days: float = TLS_LIFETIME_DAYS) -> RouterTls:
+    """A CA and a router certificate for `hostnames` (the names clients connect to, e.g. zenoh, localhost).
+
+    ECDSA P-256: what every TLS stack verifies. The CA's key is not kept: to add a name, issue a new set.
+    """
+    import datetime
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    if not hostnames:
+        raise ZenohAccessError("a router TLS certificate needs at least one host name")
+    now = datetime.datetime.now(datetime.UTC)
+    until = now + datetime.timedelta(days=lifetime_days)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "mindcavs zenoh CA")])
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number()).not_valid_before(now).not_valid_after(until)
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, hostnames[0])]))
+            .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now).not_valid_after(until)
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName(h) for h in hostnames]), critical=False)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .sign(ca_key, hashes.SHA256()))
+    files = tls_files(folder)
+    files.ca_file.parent.mkdir(parents=True, exist_ok=True)
+    files.ca_file.write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    files.cert_file.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    _write_private(files.key_file, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                                     serialization.NoEncryption()).decode("ascii"))
+    return files
 
 
 def password_file(folder: Path, subject: str) -> Path:
@@ -175,6 +236,7 @@ def _write_private(path: Path, text: str) -> None:
 def issue_zenoh_access(
     folder: Path, participants: Iterable[tuple[str, Role | str]], *, region: str = "local",
     listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, users_file_path: str | None = None, rest_http_port: str = "",
+    tls_hostnames: Sequence[str] = (),
 ) -> Path:
     """A fresh password for every participant (and the operator), the router's users file and config.
 
@@ -194,7 +256,10 @@ def issue_zenoh_access(
         lines.append(f"{subject}:{password}\n")
     _write_private(folder / ZENOH_USERS, "".join(lines))
     users = users_file_path or str((folder / ZENOH_USERS).resolve())
-    config = router_config(Path(users), wanted, Keys(region), listen, rest_http_port)
+    tls = issue_router_tls(folder, tls_hostnames) if tls_hostnames else None
+    if tls is not None:
+        tls = RouterTls(tls.ca_file.resolve(), tls.cert_file.resolve(), tls.key_file.resolve())
+    config = router_config(Path(users), wanted, Keys(region), listen, rest_http_port, tls)
     path = folder / ZENOH_ROUTER_CONFIG
     path.write_text("// Generated by `mindcavs keys init`: the router's users and default-deny access control.\n"
                     + json.dumps(config, indent=2) + "\n", encoding="utf-8")

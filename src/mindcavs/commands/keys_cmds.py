@@ -46,6 +46,9 @@ def init(
     ),
     router_rest: Annotated[str, typer.Option(help="HOST:PORT of zenohd's REST plugin in the router config "
                                              "(compose's healthcheck: 127.0.0.1:8000); empty: none")] = "",
+    tls_host: Annotated[list[str] | None, typer.Option(help="host name clients reach the router by: issue a TLS CA "
+                                                       "and router certificate for it (repeatable; listen on tls/ "
+                                                       "endpoints with --router-listen)")] = None,
     reuse: Annotated[bool, typer.Option(help="a complete key set already in FOLDER is kept (exit 0): compose's "
                                         "keys-init on every `up`")] = False,
     owner: Annotated[list[str] | None, typer.Option(help="ID=UID:GID: chown that participant's files (`*`: every "
@@ -87,7 +90,7 @@ def init(
     try:
         bundle = issue_key_set(folder, wanted, region=region, lifetime_s=lifetime_days * 86_400,
                                router_listen=[e.strip() for e in router_listen.split(",") if e.strip()],
-                               router_rest=router_rest)
+                               router_rest=router_rest, tls_hostnames=tls_host or ())
     except (SecurityError, ZenohAccessError, ValueError) as exc:
         console.print(f"[red]{exc}[/]")
         raise typer.Exit(2) from None
