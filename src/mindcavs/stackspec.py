@@ -22,7 +22,9 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from mindcavs_proto import ScenarioSpec, load_scenario, run_id
+from mindcavs_proto.scenario import builtin_scenario_names
 from mindcavs_proto.security import identity_files
+from mindcavs_proto.zenoh_access import ZENOH_ROUTER_CONFIG, password_file
 
 from .supervisor import ServiceSpec, python_module
 
@@ -34,7 +36,11 @@ DEFAULT_LATENCY_PROFILE = "paper-vlm"
 AUDIT_INSTANCE = "main"  # liveliness instance of cloud-audit
 ROUTER_IMAGE = "eclipse/zenoh:1.10.2"  # tag = the eclipse-zenoh Python package's version (a test checks it)
 APP_IMAGE = "mindcavs:local"  # the one image built from ./Dockerfile for every service
-ROUTER_CONFIG = "/etc/zenoh/router.json5"  # where compose mounts deploy/zenoh/router.json5 in the router container
+COMPOSE_KEYS_DIR = "/keys"  # compose's key set: the `keys` volume, written by the one-shot keys-init service
+COMPOSE_KEYS_VOLUME = "keys"
+ROUTER_CONFIG = f"{COMPOSE_KEYS_DIR}/{ZENOH_ROUTER_CONFIG}"  # the router's users and access rules under compose
+ROUTER_REST = "127.0.0.1:8000"  # zenohd's REST plugin in the router container, for its healthcheck only
+APP_UID = 1000  # the `mindcavs` user of ./Dockerfile: our services run as it (the conductor as HOST_UID)
 COMPOSE_ENDPOINT = "tcp/zenoh:7447"  # the router as compose's clients reach it
 MAX_RESTARTS = 3  # restarts of a survivable service (launcher and compose alike)
 
@@ -68,7 +74,7 @@ SERVICE_PREFIXES = {name: t.env_prefix for name, t in SERVICE_TYPES.items()}
 # Setting fields whose values depend on where the stack runs; all other settings are identical everywhere.
 SITE_SETTINGS = frozenset(
     {"zenoh_connect", "database_url", "api_host", "api_port", "api_tokens", "api_open_reads", "out_dir", "state_dir",
-     "key_file", "cert_file", "trust_bundle", "trusted_roots"}
+     "key_file", "cert_file", "trust_bundle", "trusted_roots", "zenoh_password_file"}
 )
 
 
@@ -103,6 +109,7 @@ COMPOSE_SITE = Site(
     api_port="8088",
     state_dir="/var/lib/mindcavs/arbiter",
     api_open_reads=False,  # the API is published: reading needs API_TOKENS
+    keys_dir=COMPOSE_KEYS_DIR,
 )
 
 
@@ -167,6 +174,7 @@ class StackService:
     env: Mapping[str, str] = field(default_factory=dict)  # settings as environment variables
     restart: bool = False  # restarted (up to MAX_RESTARTS times) when it dies
     liveliness: tuple[str, str] | None = None  # (service, instance) token it declares once ready
+    login: tuple[str, str] | None = None  # (Zenoh user, password file) of a router with access control
     needs: tuple[str, ...] = ()  # names of the services that must be ready before it starts
 
     @property
@@ -188,7 +196,9 @@ class StackService:
         if self.liveliness is None:
             return []
         service, instance = self.liveliness
-        return ["mindcavs", "health", service, "--instance", instance, "--region", region, "--connect", endpoint]
+        login = ["--zenoh-user", self.login[0], "--zenoh-password-file", self.login[1]] if self.login else []
+        return ["mindcavs", "health", service, "--instance", instance, "--region", region, "--connect", endpoint,
+                *login]
 
 
 @dataclass(frozen=True)
@@ -243,14 +253,20 @@ def _zenoh_env(kind: ServiceType, site: Site, region: str) -> dict[str, str]:
 
 
 def _identity_env(kind: ServiceType, site: Site, subject: str) -> dict[str, str]:
-    """The participant's key, certificate and the trust bundle, when the launch has a key set."""
+    """The participant's key, certificate, trust bundle and Zenoh login, when the launch has a key set."""
     if not site.keys_dir:
         return {}
     files = identity_files(Path(site.keys_dir), subject)
     p = kind.env_prefix
     return {f"{p}KEY_FILE": str(files.key_file), f"{p}CERT_FILE": str(files.cert_file),
-            f"{p}TRUST_BUNDLE": str(files.trust_bundle),
+            f"{p}TRUST_BUNDLE": str(files.trust_bundle), f"{p}ZENOH_USERNAME": subject,
+            f"{p}ZENOH_PASSWORD_FILE": str(password_file(Path(site.keys_dir), subject)),
             **({f"{p}TRUSTED_ROOTS": site.trusted_roots} if site.trusted_roots else {})}
+
+
+def _login(site: Site, subject: str) -> tuple[str, str] | None:
+    """The participant's Zenoh user and password file (its healthcheck logs in with them), with a key set."""
+    return (subject, str(password_file(Path(site.keys_dir), subject))) if site.keys_dir else None
 
 
 def identity_subjects(experiments: Sequence[ExperimentLike], rerun: str = "off") -> list[str]:
@@ -273,13 +289,15 @@ def build_stack(
     audit, arbiter, agent, conductor, bridge = (SERVICE_TYPES[n] for n in
                                                 ("cloud-audit", "mec-arbiter", "vehicle-agent", "sim-conductor",
                                                  "rerun-bridge"))
-    router = StackService("router", "zenoh", "mindcavs.router", ("--listen", site.endpoint))
+    # With a key set the router lets in only its users and applies its default-deny access rules.
+    router_config = ("--config", str(Path(site.keys_dir) / ZENOH_ROUTER_CONFIG)) if site.keys_dir else ()
+    router = StackService("router", "zenoh", "mindcavs.router", ("--listen", site.endpoint, *router_config))
     observers = [] if rerun == "off" else [
         StackService(
             "rerun-bridge", "rerun-bridge", bridge.module, type=bridge, restart=True,
             env={**_zenoh_env(bridge, site, region), "BRIDGE_OUT_DIR": site.out_dir, "BRIDGE_RERUN": rerun,
                  **_identity_env(bridge, site, "rerun-bridge")},
-            liveliness=("rerun-bridge", BRIDGE_INSTANCE), needs=("router",),
+            liveliness=("rerun-bridge", BRIDGE_INSTANCE), needs=("router",), login=_login(site, "rerun-bridge"),
         )
     ]
     services = [
@@ -292,7 +310,7 @@ def build_stack(
                  "AUDIT_API_TOKENS": site.api_tokens,
                  "AUDIT_API_OPEN_READS": "true" if site.api_open_reads else "false",
                  **_identity_env(audit, site, "cloud-audit")},
-            liveliness=("cloud-audit", AUDIT_INSTANCE), needs=("router",),
+            liveliness=("cloud-audit", AUDIT_INSTANCE), needs=("router",), login=_login(site, "cloud-audit"),
         ),
         StackService(
             "mec-arbiter", "mec-arbiter", arbiter.module, type=arbiter, restart=True,
@@ -300,7 +318,7 @@ def build_stack(
                  **({"ARBITER_LATENCY_PROFILE": latency_profile} if latency_profile != DEFAULT_LATENCY_PROFILE
                     else {}),
                  **_identity_env(arbiter, site, MEC_ID)},
-            liveliness=("mec-arbiter", MEC_ID), needs=("router",),
+            liveliness=("mec-arbiter", MEC_ID), needs=("router",), login=_login(site, MEC_ID),
         ),
     ]
     for vehicle_id in sorted(agent_vehicle_ids(experiments)):
@@ -308,7 +326,7 @@ def build_stack(
             f"vehicle-agent-{vehicle_id}", agent_compose_name(vehicle_id), agent.module, type=agent,
             env={**_zenoh_env(agent, site, region), "AGENT_VEHICLE_ID": vehicle_id,
                  **_identity_env(agent, site, vehicle_id)},
-            liveliness=("vehicle-agent", vehicle_id), needs=("router",),
+            liveliness=("vehicle-agent", vehicle_id), needs=("router",), login=_login(site, vehicle_id),
         ))
     ready = tuple(s.name for s in services if s.liveliness)
     conductors = tuple(
@@ -364,7 +382,9 @@ COMPOSE_IMAGE_ENV = {
     "zenoh": frozenset({"RUST_LOG"}),
 }
 # Compose services that are infrastructure of the compose stack only (the launcher has SQLite and no viewer).
-COMPOSE_INFRA = {"postgres": "the audit store (AUDIT_DATABASE_URL)", "viewer": "Rerun web viewer, profile `viewer`"}
+COMPOSE_INFRA = {"postgres": "the audit store (AUDIT_DATABASE_URL)", "viewer": "Rerun web viewer, profile `viewer`",
+                 "keys-init": "one-shot: `mindcavs keys init /keys --reuse` into the `keys` volume (keys, Zenoh "
+                              "logins, the router's config)"}
 COMPOSE_EXTRA_NEEDS = {"cloud-audit": ("postgres",)}  # compose-only start-order edges
 COMPOSE_OUTPUT_DIRS = frozenset({"./runs"})  # bind-mounted host folders that a run creates
 
@@ -382,9 +402,20 @@ def compose_agent(service: StackService) -> dict[str, Any]:
         "init": True,
         "command": [service.script],
         "environment": dict(service.env),
+        "volumes": [f"{COMPOSE_KEYS_VOLUME}:{COMPOSE_KEYS_DIR}:ro"],
         "depends_on": {"zenoh": {"condition": "service_healthy"}},
         "healthcheck": {"test": ["CMD", *service.health_argv(COMPOSE_ENDPOINT)], **HEALTHCHECK_TIMING},
     }
+
+
+def keys_init_command(scenario_paths: Sequence[str] = ()) -> list[str]:
+    """compose's keys-init: the key set of the built-in scenarios' vehicles (and those of `scenario_paths`, files
+    inside the container), kept when the volume already holds it, each service's files given to its user."""
+    scenarios = [a for path in scenario_paths for a in ("--scenario", path)]
+    if scenarios:  # given scenarios replace keys init's default (the built-in ones): name those too
+        scenarios = [a for name in builtin_scenario_names() for a in ("--scenario", name)] + scenarios
+    return ["mindcavs", "keys", "init", COMPOSE_KEYS_DIR, "--reuse", "--router-rest", ROUTER_REST, *scenarios,
+            "--owner", f"*={APP_UID}:{APP_UID}", "--owner", "sim-conductor=${HOST_UID:-1000}:${HOST_GID:-1000}"]
 
 
 def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_path: str | None = None) -> dict[str, Any]:
@@ -410,6 +441,8 @@ def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_pat
             source = f"./{source}"  # a bare name would be a named volume
         conductor["environment"] = {"CONDUCTOR_SCENARIO": target}
         conductor["volumes"] = [f"{source}:{target}:ro"]
+        # Its vehicles need keys and logins too: keys-init reads the same file.
+        services["keys-init"] = {"command": keys_init_command([target]), "volumes": [f"{source}:{target}:ro"]}
     services["sim-conductor"] = conductor
     return {"services": services}
 
