@@ -52,7 +52,11 @@ def run(
                                        "is unreachable from 20 s for 3 s); comma-separated for several")] = "",
     keys: Annotated[Path | None, typer.Option(help="a `mindcavs keys init` folder (default: a fresh key set per "
                                               "launch under OUT/keys/)")] = None,
-    security: Annotated[bool, typer.Option(help="sign and verify audit records, checkpoints and acks")] = True,
+    security: Annotated[bool, typer.Option(help="keys for every participant: every message that steers or records "
+                                           "is signed and checked; the router admits only the key set's users")] = True,
+    zenoh_access: Annotated[bool, typer.Option(
+        help="the router's logins and per-role access rules (--no-zenoh-access: an open router, as one you do not "
+             "configure; messages stay signed)")] = True,
 ) -> None:
     """Start the router and every service as processes, run the scenario, tear down, print a table."""
     logging.basicConfig(level=logging.WARNING)
@@ -88,7 +92,8 @@ def run(
                   f" · output {out}/")
     try:
         plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16),
-                           latency_profile=latency_profile, fault=fault, keys=keys, security=security)
+                           latency_profile=latency_profile, fault=fault, keys=keys, security=security,
+                           zenoh_access=zenoh_access)
         results = run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         _fail(str(exc), code=1)

@@ -77,7 +77,7 @@ def plan_launch(
     experiments: list[Experiment], out_dir: Path, *, region: str = "local", router_port: int | None = None,
     api_port: int | None = None, database_url: str | None = None, resume: bool = False, rerun: str = "off",
     api_token: str = "", read_token: str = "", latency_profile: str = DEFAULT_LATENCY_PROFILE, fault: str = "",
-    keys: Path | None = None, security: bool = True,
+    keys: Path | None = None, security: bool = True, zenoh_access: bool = True,
 ) -> LaunchPlan:
     """Decide the processes and their environment from the stack spec that compose.yaml follows too.
 
@@ -108,14 +108,14 @@ def plan_launch(
             keys_dir = fresh_key_set(out_dir, [e.scenario for e in experiments], region=region)
         roots = earlier_roots(out_dir, keys_dir)
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
-                      api_tokens=",".join(tokens), keys_dir=keys_dir, trusted_roots=roots)
+                      api_tokens=",".join(tokens), keys_dir=keys_dir, trusted_roots=roots, zenoh_access=zenoh_access)
     try:
         stack = build_stack(experiments, site, region=region, resume=resume, rerun=rerun,
                             latency_profile=latency_profile, fault=fault)
     except ValueError as exc:  # experiments that cannot share one launch
         raise LaunchError(str(exc)) from None
     services, waits = stack.process_specs(), stack.waits_for
-    operator = ZenohLogin(OPERATOR_ID, str(password_file(keys_dir.resolve(), OPERATOR_ID))) if keys_dir else None
+    operator = ZenohLogin(OPERATOR_ID, str(password_file(keys_dir.resolve(), OPERATOR_ID))) if site.logins else None
     return LaunchPlan(site.endpoint, site.api_url, api_token, stack.region, services, stack.conductor_specs(), waits,
                       operator)
 

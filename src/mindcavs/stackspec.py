@@ -92,6 +92,12 @@ class Site:
     api_open_reads: bool = True  # AUDIT_API_OPEN_READS: False = without tokens nobody reads (always passed tokens)
     keys_dir: str = ""  # the launch's key set (`mindcavs keys init`); empty = nothing signed or checked
     trusted_roots: str = ""  # root.cert.json files of earlier key sets (comma-separated), for stored evidence
+    zenoh_access: bool = True  # with a key set: the router's logins and access rules (False: an open router)
+
+    @property
+    def logins(self) -> bool:
+        """Whether services log in to the router (a key set, and the router's access control on)."""
+        return bool(self.keys_dir) and self.zenoh_access
 
     @property
     def api_url(self) -> str:
@@ -122,7 +128,7 @@ def free_port() -> int:
 
 def local_site(
     out_dir: Path, *, router_port: int | None = None, api_port: int | None = None, database_url: str | None = None,
-    api_tokens: str = "", keys_dir: Path | None = None, trusted_roots: Sequence[Path] = (),
+    api_tokens: str = "", keys_dir: Path | None = None, trusted_roots: Sequence[Path] = (), zenoh_access: bool = True,
 ) -> Site:
     """The site of `mindcavs run`: a router on a free loopback port, SQLite in the output folder by default."""
     out = out_dir.resolve()
@@ -136,6 +142,7 @@ def local_site(
         api_tokens=api_tokens,
         keys_dir=str(keys_dir.resolve()) if keys_dir is not None else "",
         trusted_roots=",".join(str(p.resolve()) for p in trusted_roots),
+        zenoh_access=zenoh_access,
     )
 
 
@@ -258,15 +265,16 @@ def _identity_env(kind: ServiceType, site: Site, subject: str) -> dict[str, str]
         return {}
     files = identity_files(Path(site.keys_dir), subject)
     p = kind.env_prefix
+    login = {f"{p}ZENOH_USERNAME": subject,
+             f"{p}ZENOH_PASSWORD_FILE": str(password_file(Path(site.keys_dir), subject))} if site.logins else {}
     return {f"{p}KEY_FILE": str(files.key_file), f"{p}CERT_FILE": str(files.cert_file),
-            f"{p}TRUST_BUNDLE": str(files.trust_bundle), f"{p}ZENOH_USERNAME": subject,
-            f"{p}ZENOH_PASSWORD_FILE": str(password_file(Path(site.keys_dir), subject)),
+            f"{p}TRUST_BUNDLE": str(files.trust_bundle), **login,
             **({f"{p}TRUSTED_ROOTS": site.trusted_roots} if site.trusted_roots else {})}
 
 
 def _login(site: Site, subject: str) -> tuple[str, str] | None:
     """The participant's Zenoh user and password file (its healthcheck logs in with them), with a key set."""
-    return (subject, str(password_file(Path(site.keys_dir), subject))) if site.keys_dir else None
+    return (subject, str(password_file(Path(site.keys_dir), subject))) if site.logins else None
 
 
 def identity_subjects(experiments: Sequence[ExperimentLike], rerun: str = "off") -> list[str]:
@@ -290,7 +298,7 @@ def build_stack(
                                                 ("cloud-audit", "mec-arbiter", "vehicle-agent", "sim-conductor",
                                                  "rerun-bridge"))
     # With a key set the router lets in only its users and applies its default-deny access rules.
-    router_config = ("--config", str(Path(site.keys_dir) / ZENOH_ROUTER_CONFIG)) if site.keys_dir else ()
+    router_config = ("--config", str(Path(site.keys_dir) / ZENOH_ROUTER_CONFIG)) if site.logins else ()
     router = StackService("router", "zenoh", "mindcavs.router", ("--listen", site.endpoint, *router_config))
     observers = [] if rerun == "off" else [
         StackService(

@@ -20,6 +20,7 @@ from mindcavs_proto.audit import AuditRecord, SignedAuditRecord
 from mindcavs_proto.codec import ENCODING, DecodeError, decode, encode
 from mindcavs_proto.intent import Plan, PlanPrimitive, ValidatorVerdict
 from mindcavs_proto.security import OPEN, Identity, identity_files, load_identity
+from mindcavs_proto.zenoh_access import password_file
 
 from .conftest import e2e_helpers
 
@@ -145,15 +146,29 @@ def _run_dir(out: Path) -> Path:
     return Path(run["dir"])
 
 
-@pytest.mark.parametrize("insider", [False, True], ids=["no-key", "with-V1s-key"])
-def test_a_rogue_client_attacking_a_live_s2_run_changes_nothing(tmp_path, insider):
-    """Without a key, and with V1's key (acting for V2, as the arbiter, as the conductor): nothing changes."""
-    args = ("--scenario", "S2", "--mode", "mind", "--seed", "0", "--rerun", "off")
-    clean = e2e_helpers.run_mindcavs("run", "--out", str(tmp_path / "clean"), *args)
-    assert clean.returncode == 0, clean.stdout + clean.stderr
+ARGS = ("--scenario", "S2", "--mode", "mind", "--seed", "0", "--rerun", "off")
 
+
+@pytest.fixture(scope="module")
+def clean_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("clean")
+    clean = e2e_helpers.run_mindcavs("run", "--out", str(out), *ARGS)
+    assert clean.returncode == 0, clean.stdout + clean.stderr
+    return out
+
+
+@pytest.mark.parametrize(
+    ("router", "insider"),
+    [("secured", False), ("secured", True), ("open", False), ("open", True)],
+    ids=["no-login", "V1s-login-and-key", "open-router-no-key", "open-router-V1s-key"],
+)
+def test_a_rogue_client_attacking_a_live_s2_run_changes_nothing(tmp_path, clean_run, router, insider):
+    """Without credentials, and with V1's (its Zenoh login and its key: acting for V2, as the arbiter, as the
+    conductor), on the launcher's router with access control and on an open one (`--no-zenoh-access`, as a
+    router one does not configure, where only the signatures defend): nothing changes."""
     out = tmp_path / "attacked"
-    proc = e2e_helpers.start_mindcavs("run", "--out", str(out), *args)
+    proc = e2e_helpers.start_mindcavs("run", "--out", str(out), *ARGS,
+                                      *(["--no-zenoh-access"] if router == "open" else []))
     seen = e2e_helpers.read_until(proc, "processes:")  # the router listens; the services are starting
     endpoint = re.search(r"Zenoh router (tcp/[\d.]+:\d+)", seen).group(1)
     conf = zenoh.Config()
@@ -162,14 +177,18 @@ def test_a_rogue_client_attacking_a_live_s2_run_changes_nothing(tmp_path, inside
     conf.insert_json5("scouting/multicast/enabled", "false")
     rogue = Rogue()
     identity = OPEN
+    (key_set,) = (out / "keys").iterdir()  # made before the router started
     if insider:
-        (key_set,) = (out / "keys").iterdir()  # made before the router started
         files = identity_files(key_set, "V1")
         identity = load_identity(str(files.key_file), str(files.cert_file), "")
+    if insider and router == "secured":  # an open router knows no users (a client offering a login is refused)
+        conf.insert_json5("transport/auth/usrpwd/user", '"V1"')
+        secret = password_file(key_set, "V1").read_text().strip()
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(secret))
     try:
         session = zenoh.open(conf)
     except zenoh.ZError:
-        session = None  # the router refused a client without credentials: the strongest defence
+        session = None  # the router refused the client at the door
     try:
         declared = _attack(session, rogue, identity) if session is not None else []
         rest, _ = proc.communicate(timeout=240)
@@ -181,18 +200,19 @@ def test_a_rogue_client_attacking_a_live_s2_run_changes_nothing(tmp_path, inside
             for query in rogue.held:
                 query.drop()
             session.close()
-    clean_dir, attacked_dir = _run_dir(tmp_path / "clean"), _run_dir(out)
+    # without a login the secured router refuses the session; with V1's, or on the open router, it gets on the wire
+    assert (session is None) == (router == "secured" and not insider)
+    clean_dir, attacked_dir = _run_dir(clean_run), _run_dir(out)
     assert (attacked_dir / "telemetry.jsonl").read_bytes() == (clean_dir / "telemetry.jsonl").read_bytes()
     result = json.loads((out / "results.json").read_text())["runs"][0]
-    assert result["decisions"] == json.loads((tmp_path / "clean" / "results.json").read_text())["runs"][0]["decisions"]
-    if session is not None:  # it got on the wire: it attacked, so an unchanged run proves the defence
+    assert result["decisions"] == json.loads((clean_run / "results.json").read_text())["runs"][0]["decisions"]
+    if router == "open":  # everything reached the services: it attacked, so an unchanged run proves the signatures
         assert rogue.forged_acks >= 1 and rogue.held, rogue
         assert rogue.forged_controls >= 1 and rogue.forged_ticks == 1 and rogue.forged_records >= 1, rogue
 
     from cloud_audit.store import AuditStore
     from mindcavs_proto.security import load_bundle
 
-    (key_set,) = (out / "keys").iterdir()
     store = AuditStore(f"sqlite:///{out / 'audit.sqlite'}", migrate_schema=False)
     try:
         report = store.verify_run(result["run_id"], roots=[load_bundle(key_set / "trust.json").root])
@@ -200,7 +220,7 @@ def test_a_rogue_client_attacking_a_live_s2_run_changes_nothing(tmp_path, inside
         records = store.records(result["run_id"])
         assert len(records) == sum(result["decisions"].values())
         assert not [r for r in records if "forged" in r.rationale]
-        if session is not None:
+        if router == "open":
             assert len(store.quarantined()) >= 1  # the forgeries are kept apart for forensics
     finally:
         store.close()
