@@ -32,16 +32,24 @@ x-agent-env: &agent-env
 x-keys: &keys keys:/keys:ro
 
 services:
-  # One-shot: a key set in the `keys` volume on the first `up` (kept on later ones): keys and certificates, Zenoh
-  # logins, and the router's config (its users and default-deny access rules). Runs as root only to give each
-  # service's files to the user that service runs as (the conductor runs as HOST_UID). docs/security.md.
+  # A key set in the `keys` volume on the first `up` (kept on later ones): keys and certificates, Zenoh logins,
+  # and the router's config (its users and default-deny access rules). Runs as root only to give each service's
+  # files to the user that service runs as (the conductor runs as HOST_UID). docs/security.md.
+  # It then stays up, idle, healthy once the key set is complete: `up --exit-code-from sim-conductor` stops the
+  # whole stack when any container exits under compose v1 (Debian's docker-compose), a finished one-shot included.
   keys-init:
     <<: *app
     user: "0:0"
+    entrypoint: ["sh", "-c", "\"$$@\" && touch /keys/.ready && exec sleep infinity", "keys-init"]
     command: ["mindcavs", "keys", "init", "/keys", "--reuse", "--router-rest", "127.0.0.1:8000",
               "--owner", "*=1000:1000", "--owner", "sim-conductor=${HOST_UID:-1000}:${HOST_GID:-1000}"]
     volumes:
       - keys:/keys
+    healthcheck:
+      test: ["CMD", "test", "-f", "/keys/.ready"]
+      interval: 1s
+      timeout: 5s
+      retries: 120
 
   zenoh:
     image: eclipse/zenoh:1.10.2
@@ -50,7 +58,7 @@ services:
       - *keys
     depends_on:
       keys-init:
-        condition: service_completed_successfully
+        condition: service_healthy
     healthcheck:
       # The router's REST plugin answers on the container's loopback only; busybox wget is in the image.
       test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/*/router"]

@@ -38,6 +38,7 @@ ROUTER_IMAGE = "eclipse/zenoh:1.10.2"  # tag = the eclipse-zenoh Python package'
 APP_IMAGE = "mindcavs:local"  # the one image built from ./Dockerfile for every service
 COMPOSE_KEYS_DIR = "/keys"  # compose's key set: the `keys` volume, written by the one-shot keys-init service
 COMPOSE_KEYS_VOLUME = "keys"
+KEYS_READY_FILE = f"{COMPOSE_KEYS_DIR}/.ready"  # keys-init's mark that the key set in the volume is complete
 ROUTER_CONFIG = f"{COMPOSE_KEYS_DIR}/{ZENOH_ROUTER_CONFIG}"  # the router's users and access rules under compose
 ROUTER_REST = "127.0.0.1:8000"  # zenohd's REST plugin in the router container, for its healthcheck only
 APP_UID = 1000  # the `mindcavs` user of ./Dockerfile: our services run as it (the conductor as HOST_UID)
@@ -391,8 +392,8 @@ COMPOSE_IMAGE_ENV = {
 }
 # Compose services that are infrastructure of the compose stack only (the launcher has SQLite and no viewer).
 COMPOSE_INFRA = {"postgres": "the audit store (AUDIT_DATABASE_URL)", "viewer": "Rerun web viewer, profile `viewer`",
-                 "keys-init": "one-shot: `mindcavs keys init /keys --reuse` into the `keys` volume (keys, Zenoh "
-                              "logins, the router's config)"}
+                 "keys-init": "`mindcavs keys init /keys --reuse` into the `keys` volume (keys, Zenoh logins, the "
+                              "router's config), then idle: healthy once the key set is complete"}
 COMPOSE_EXTRA_NEEDS = {"cloud-audit": ("postgres",)}  # compose-only start-order edges
 COMPOSE_OUTPUT_DIRS = frozenset({"./runs"})  # bind-mounted host folders that a run creates
 

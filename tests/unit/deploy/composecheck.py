@@ -354,11 +354,30 @@ def _check_router(svc: dict[str, Any] | None, root: Path, key_set: Path | None,
     if keys_init is None or f"{stackspec.COMPOSE_KEYS_VOLUME}:{stackspec.COMPOSE_KEYS_DIR}" not in (
             keys_init.get("volumes") or []):
         problems.append(f"service {KEYS_INIT}: missing, or does not write the key volume")
-    if (svc["depends_on"].get(KEYS_INIT) or {}).get("condition") != "service_completed_successfully":
-        problems.append(f"service zenoh: must wait for {KEYS_INIT} with service_completed_successfully")
+    if (svc["depends_on"].get(KEYS_INIT) or {}).get("condition") != "service_healthy":
+        problems.append(f"service zenoh: must wait for {KEYS_INIT} with service_healthy (its key set complete)")
+    if keys_init is not None:
+        problems += _check_keys_init_stays_up(keys_init)
     if key_set is None:
         return problems
     return problems + check_router_config(key_set / stackspec.ROUTER_CONFIG.rsplit("/", 1)[1])
+
+
+def _check_keys_init_stays_up(keys_init: dict[str, Any]) -> list[str]:
+    """keys-init runs its command, marks the key set ready and stays up; healthy on the mark.
+
+    A container that exits stops the whole stack under compose v1's `up --exit-code-from`, so it must not exit.
+    """
+    problems = []
+    entrypoint = keys_init.get("entrypoint") or []
+    if (entrypoint[:2] != ["sh", "-c"] or len(entrypoint) < 3 or not entrypoint[2].startswith('"$@" && ')
+            or f"touch {stackspec.KEYS_READY_FILE}" not in entrypoint[2] or "exec sleep infinity" not in entrypoint[2]):
+        problems.append(f"service {KEYS_INIT}: entrypoint {entrypoint!r} must run its command, touch "
+                        f"{stackspec.KEYS_READY_FILE} and stay up (sleep infinity)")
+    test = (keys_init.get("healthcheck") or {}).get("test")
+    if test != ["CMD", "test", "-f", stackspec.KEYS_READY_FILE]:
+        problems.append(f"service {KEYS_INIT}: healthcheck {test!r} must test -f {stackspec.KEYS_READY_FILE}")
+    return problems
 
 
 def check_router_config(path: Path) -> list[str]:

@@ -87,8 +87,16 @@ FAULTS = [
      "is not an installed console script"),
     ("router config keys-init does not write", '["-c", "/keys/zenoh-router.json5"]', '["-c", "/keys/router.json5"]',
      "is not the one keys-init writes"),
-    ("router that does not wait for keys-init", "condition: service_completed_successfully",
-     "condition: service_started", "must wait for keys-init"),
+    ("router that does not wait for keys-init", "keys-init:\n        condition: service_healthy",
+     "keys-init:\n        condition: service_started", "must wait for keys-init"),
+    ("router that waits for keys-init to exit (compose v1 would stop the stack)",
+     "keys-init:\n        condition: service_healthy", "keys-init:\n        condition: service_completed_successfully",
+     "must wait for keys-init"),
+    ("keys-init that exits once its key set is written",
+     '    entrypoint: ["sh", "-c", "\\"$$@\\" && touch /keys/.ready && exec sleep infinity", "keys-init"]\n', "",
+     "must run its command"),
+    ("keys-init healthy before its key set is complete", 'test: ["CMD", "test", "-f", "/keys/.ready"]',
+     'test: ["CMD", "true"]', "healthcheck"),
     ("agent without the key volume", "      AGENT_VEHICLE_ID: V2\n      AGENT_KEY_FILE: /keys/participants/V2.key.pem\n"
      "      AGENT_CERT_FILE: /keys/participants/V2.cert.json\n      AGENT_ZENOH_USERNAME: V2\n"
      "      AGENT_ZENOH_PASSWORD_FILE: /keys/participants/V2.zenoh-password\n    volumes:\n      - *keys\n",

@@ -143,7 +143,8 @@ def test_every_command_compose_runs_comes_from_a_package_the_image_installs():
         if test[:1] == ["CMD"]:
             commands.add(test[1])
     assert commands >= {"cloud-audit", "mec-arbiter", "vehicle-agent", "sim-conductor", "mindcavs"}
-    for command in commands:
+    # keys-init's readiness mark and idle wait use the base system's coreutils and sh (Debian's essential set)
+    for command in commands - {"test"}:
         dist = scripts[command]
         assert dist in ours or dist.lower().replace("_", "-") in pinned, (command, dist)
         if dist not in ours:  # third-party (rerun-sdk): a dependency of one of our packages

@@ -120,6 +120,11 @@ class Conductor:
         )
         self._backfill = AuditBackfill(session, keys)
 
+    def signature_refusals(self) -> dict[str, int]:
+        """Inputs whose envelope failed verification since start, by reason (empty with security off)."""
+        verifier = self._identity.verifier
+        return {k: v for k, v in verifier.snapshot().items() if k != "accepted"} if verifier is not None else {}
+
     def _store_bound(self, run_id: str, key: str, kind: str, payload: bytes) -> None:
         """Publish (and keep for resending) one message for the store, with its envelope."""
         self._backfill.put(run_id, key, payload, bus.ENCODING, attachment=self._identity.seal(kind, payload))
@@ -362,6 +367,9 @@ class Conductor:
         write_json(run_dir / "metrics.json", entry)
         if self.refusals:
             log.warning("inputs dropped so far, by reason: %s", self.refusals)
+        refused = self.signature_refusals()
+        if refused:
+            log.warning("inputs refused by their signature so far, by reason: %s", refused)
         result = RunResult.model_validate({k: v for k, v in entry.items() if k in RunResult.model_fields})
         self._store_bound(run_id, self._keys.run_result(run_id), "run-result", encode(result))
         return entry

@@ -218,6 +218,8 @@ class AgentNode:
         }
         if self._mind is not None:
             parts.update(self._mind.counters.as_dict())
+        if self._identity.verifier is not None:  # ticks and replies refused by their signature, by reason
+            parts.update({f"refused_{k}": v for k, v in self._identity.verifier.snapshot().items() if k != "accepted"})
         log.info("%s: run %s ended (%s): %s", self.vehicle_id, self._run.run_id, why,
                  " ".join(f"{k}={v}" for k, v in parts.items()))
 
