@@ -265,7 +265,8 @@ def test_a_crashed_arbiter_container_is_restarted_and_the_experiment_finishes(st
     after.wait_api()
     for run in [*runs, last]:
         status, report = after.api(f"/runs/{run['run_id']}/verify", token=after.token)
-        assert status == 200 and report["ok"] and report["records"] == sum(run["decisions"].values()), report
+        assert status == 200 and report["ok"] and report["records"] == sum(run["decisions"].values()), (
+            json.dumps(report)[:4000], crash.compose("logs", "--tail", "80", "mec-arbiter").stdout[-6000:])
 
 
 def _inspect(container: str, template: str) -> str:
