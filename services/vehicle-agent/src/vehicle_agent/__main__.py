@@ -1,4 +1,4 @@
-"""Entry point: `vehicle-agent` / `python -m vehicle_agent` drives one vehicle until SIGTERM."""
+"""Entry point: `vehicle-agent` / `python -m vehicle_agent` drives one vehicle, or several, until SIGTERM."""
 
 from __future__ import annotations
 
@@ -8,11 +8,10 @@ import signal
 import sys
 import threading
 
-from mindcavs_proto import GoalPhraseError, Keys, bus
-from mindcavs_proto.security import SecurityError, load_identity
+from mindcavs_proto import GoalPhraseError, Keys, bus, parse_goal_phrase
 from mindcavs_proto.settings import load_settings
 
-from .node import AgentNode
+from .host import AgentHost, HostConfigError, hosted_identities, make_nodes
 from .settings import AgentSettings
 
 log = logging.getLogger("vehicle_agent")
@@ -21,40 +20,40 @@ log = logging.getLogger("vehicle_agent")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="vehicle-agent", description=__doc__)
     parser.add_argument("--vehicle-id", help="vehicle to drive (AGENT_VEHICLE_ID)")
-    parser.add_argument("--goal", help="goal phrase overriding the scenario's (AGENT_GOAL)")
+    parser.add_argument("--vehicles", help="comma-separated vehicles this one process drives, each its own "
+                        "participant (AGENT_VEHICLES; their keys from AGENT_KEYS_DIR)")
+    parser.add_argument("--goal", help="goal phrase overriding the scenario's, for every vehicle driven (AGENT_GOAL)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     settings = load_settings(AgentSettings, "vehicle-agent", **vars(args))
-    try:
-        identity = load_identity(settings.key_file, settings.cert_file, settings.trust_bundle)
-    except SecurityError as exc:
-        sys.stderr.write(f"vehicle-agent: bad setting AGENT_KEY_FILE / CERT_FILE / TRUST_BUNDLE: {exc}\n")
+    if settings.vehicles and "vehicle_id" in settings.model_fields_set:
+        sys.stderr.write("vehicle-agent: bad setting AGENT_VEHICLES: set it or AGENT_VEHICLE_ID, not both\n")
         return 2
-    if identity.signer is not None and identity.signer.subject != settings.vehicle_id:
-        sys.stderr.write(f"vehicle-agent: bad setting AGENT_CERT_FILE: {settings.cert_file} is "
-                         f"{identity.signer.subject!r}'s, not {settings.vehicle_id!r}'s\n")
+    if settings.goal:
+        try:
+            parse_goal_phrase(settings.goal)
+        except GoalPhraseError as exc:
+            sys.stderr.write(f"vehicle-agent: bad setting AGENT_GOAL: {exc}\n")
+            return 2
+    try:
+        identities = hosted_identities(settings)
+    except HostConfigError as exc:
+        sys.stderr.write(f"vehicle-agent: {exc}\n")
         return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     keys = Keys(settings.region)
+    vehicle_ids = settings.hosted_vehicle_ids
     with bus.open_session(settings) as session:
-        try:
-            node = AgentNode(
-                session, keys, settings.vehicle_id, goal_override=settings.goal, delta_max_s=settings.delta_max_s,
-                reply_wait_wall_s=settings.reply_wait_wall_s, sensor_range_m=settings.sensor_range_m,
-                retry_backoff_s=settings.retry_backoff_s, fcfs_retry_jitter_s=settings.fcfs_retry_jitter_s,
-                preload_marl=settings.preload_marl, perception_noise_x_m=settings.perception_noise_x_m,
-                perception_noise_speed_mps=settings.perception_noise_speed_mps, identity=identity,
-            )
-        except GoalPhraseError as exc:
-            sys.stderr.write(f"vehicle-agent: bad setting AGENT_GOAL: {exc}\n")
-            return 2
-        token = bus.declare_liveliness(session, keys.alive("vehicle-agent", settings.vehicle_id))
-        log.info("vehicle-agent %s ready", settings.vehicle_id)
+        nodes = make_nodes(session, keys, settings, identities)
+        host = AgentHost(session, keys, nodes, tick_identity=identities[vehicle_ids[0]])
+        if len(vehicle_ids) > 1:
+            log.info("vehicle-agent drives %d vehicles in this process: %s", len(vehicle_ids), ", ".join(vehicle_ids))
+        for vehicle_id in vehicle_ids:
+            log.info("vehicle-agent %s ready", vehicle_id)
         stop.wait()
-        token.undeclare()
-        node.close()
+        host.close()
     return 0
 
 

@@ -49,6 +49,9 @@ class _RunStats:
 class AgentNode:
     """One vehicle: a worker thread handles ticks in order; Zenoh callbacks only enqueue or set flags.
 
+    Ticks come in through `deliver` from the process's one tick subscription (host.AgentHost), so a process that
+    drives many vehicles decodes and verifies each tick once, not once per vehicle.
+
     Per step: observation -> the run mode's policy (ia, mind, fcfs, marl) -> safety filter -> Control. In the
     arbitrated modes (mind, fcfs) the IntentRequest is sent before the Control that names it, and from step
     k + 2 on the worker waits (bounded) for the reply to a request of step k before computing the control
@@ -113,16 +116,23 @@ class AgentNode:
         self._control_pub = bus.declare_lockstep_publisher(session, keys.control(vehicle_id))
         self._worker = threading.Thread(target=self._work, name=f"agent-{vehicle_id}", daemon=True)
         self._worker.start()
-        self._alive_sub = session.liveliness().declare_subscriber(
+        self._alive_sub: zenoh.Subscriber | None = session.liveliness().declare_subscriber(
             keys.alive_all("mec-arbiter"), self._on_arbiter_liveliness, history=True
         )
-        self._subscriber = bus.subscribe(session, keys.tick(), Tick, lambda tick, _key: self._ticks.put(tick),
-                                         identity=identity, kind="tick")
+
+    def deliver(self, tick: Tick) -> None:
+        """Queue a tick (already decoded and verified by the process's one tick subscription, see host.py)."""
+        self._ticks.put(tick)
+
+    def stop(self) -> None:
+        """Ask the worker to finish after the ticks already queued; returns at once (close() waits)."""
+        if self._alive_sub is not None:
+            self._alive_sub.undeclare()
+            self._alive_sub = None
+            self._ticks.put(None)
 
     def close(self) -> None:
-        self._subscriber.undeclare()
-        self._alive_sub.undeclare()
-        self._ticks.put(None)
+        self.stop()
         self._worker.join(timeout=5)
         self._control_pub.undeclare()
 

@@ -2,17 +2,29 @@
 
 from __future__ import annotations
 
+import re
+
 from mindcavs_proto.settings import ZenohSettings
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
+
+VEHICLE_ID_PATTERN = r"^[A-Za-z0-9_-]{1,32}$"
 
 
 class AgentSettings(ZenohSettings):
-    """Which vehicle this process drives and how long it waits for the edge."""
+    """Which vehicle(s) this process drives and how long it waits for the edge."""
 
     model_config = SettingsConfigDict(env_prefix="AGENT_")
 
-    vehicle_id: str = Field(default="V1", pattern=r"^[A-Za-z0-9_-]{1,32}$", description="Vehicle this agent drives")
+    vehicle_id: str = Field(default="V1", pattern=VEHICLE_ID_PATTERN, description="Vehicle this agent drives")
+    vehicles: str = Field(
+        default="", description="Comma-separated vehicles this one process drives instead of vehicle_id (each its "
+        "own participant: own liveliness token, own key from keys_dir); empty: just vehicle_id"
+    )
+    keys_dir: str = Field(
+        default="", description="A `mindcavs keys init` folder: each hosted vehicle's key and certificate come from "
+        "participants/<id>.*, the trust bundle from trust.json (instead of key_file, cert_file, trust_bundle)"
+    )
     goal: str | None = Field(
         default=None, description="Goal phrase overriding the scenario's (e.g. 'move to the rightmost lane')"
     )
@@ -38,3 +50,19 @@ class AgentSettings(ZenohSettings):
     preload_marl: bool = Field(
         default=False, description="Import the MARL policy (and torch, several seconds) at start instead of at step 0"
     )
+
+    @field_validator("vehicles")
+    @classmethod
+    def _vehicle_list(cls, value: str) -> str:
+        ids = [v.strip() for v in value.split(",") if v.strip()]
+        bad = [v for v in ids if not re.fullmatch(VEHICLE_ID_PATTERN, v)]
+        if bad:
+            raise ValueError(f"vehicle ids must match {VEHICLE_ID_PATTERN}: {', '.join(bad)}")
+        if len(set(ids)) != len(ids):
+            raise ValueError("a vehicle is listed twice")
+        return ",".join(ids)
+
+    @property
+    def hosted_vehicle_ids(self) -> list[str]:
+        """The vehicles this process drives: `vehicles` when set, else the one `vehicle_id`."""
+        return self.vehicles.split(",") if self.vehicles else [self.vehicle_id]

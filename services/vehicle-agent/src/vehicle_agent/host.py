@@ -1,0 +1,133 @@
+"""Agent host: the vehicles one process drives, each vehicle's signing identity, and the one tick subscription."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import zenoh
+from mindcavs_proto import Keys, Tick, bus
+from mindcavs_proto.security import OPEN, Identity, SecurityError, identity_files, load_identity
+
+from .node import AgentNode
+from .settings import AgentSettings
+
+log = logging.getLogger("vehicle_agent")
+
+
+class HostConfigError(ValueError):
+    """Settings that cannot drive these vehicles; `setting` is the variable to name in the exit message."""
+
+    def __init__(self, setting: str, message: str) -> None:
+        super().__init__(f"bad setting {setting}: {message}")
+        self.setting = setting
+
+
+def hosted_identities(settings: AgentSettings) -> dict[str, Identity]:
+    """Each hosted vehicle's identity: its own signer, one verifier (the deployment's trust bundle) shared by all.
+
+    Sharing the verifier is what one process should do anyway: it loads the bundle once, and the replay window of
+    each signer (the conductor's ticks, the MEC's replies) is kept once per process.
+    """
+    vehicle_ids = settings.hosted_vehicle_ids
+    if settings.keys_dir:
+        if settings.key_file or settings.cert_file or settings.trust_bundle:
+            raise HostConfigError("AGENT_KEYS_DIR", "set it or AGENT_KEY_FILE / AGENT_CERT_FILE / AGENT_TRUST_BUNDLE, "
+                                  "not both")
+        return _identities_from_folder(Path(settings.keys_dir), vehicle_ids)
+    if len(vehicle_ids) > 1 and (settings.key_file or settings.cert_file):
+        raise HostConfigError("AGENT_KEY_FILE", "it names one vehicle's key; a process driving several vehicles "
+                              "takes each one's key from AGENT_KEYS_DIR (a `mindcavs keys init` folder)")
+    try:
+        identity = load_identity(settings.key_file, settings.cert_file, settings.trust_bundle)
+    except SecurityError as exc:
+        raise HostConfigError("AGENT_KEY_FILE / CERT_FILE / TRUST_BUNDLE", str(exc)) from None
+    if identity.signer is not None and identity.signer.subject != vehicle_ids[0]:
+        raise HostConfigError("AGENT_CERT_FILE", f"{settings.cert_file} is {identity.signer.subject!r}'s, not "
+                              f"{vehicle_ids[0]!r}'s")
+    return dict.fromkeys(vehicle_ids, identity)
+
+
+def _identities_from_folder(folder: Path, vehicle_ids: Sequence[str]) -> dict[str, Identity]:
+    shared = identity_files(folder, vehicle_ids[0])
+    try:
+        checker = load_identity("", "", str(shared.trust_bundle))
+    except (SecurityError, OSError) as exc:
+        raise HostConfigError("AGENT_KEYS_DIR", f"{folder}: {exc}") from None
+    assert checker.verifier is not None
+    identities = {}
+    for vehicle_id in vehicle_ids:
+        files = identity_files(folder, vehicle_id)
+        if not (files.key_file.is_file() and files.cert_file.is_file()):
+            raise HostConfigError("AGENT_KEYS_DIR", f"no key or certificate for {vehicle_id} in {folder} (make them "
+                                  "with `mindcavs keys init`)")
+        try:
+            own = load_identity(str(files.key_file), str(files.cert_file), "")
+        except (SecurityError, OSError) as exc:
+            raise HostConfigError("AGENT_KEYS_DIR", f"{vehicle_id}: {exc}") from None
+        assert own.signer is not None
+        if own.signer.subject != vehicle_id:
+            raise HostConfigError("AGENT_KEYS_DIR", f"{files.cert_file} is {own.signer.subject!r}'s, not "
+                                  f"{vehicle_id!r}'s")
+        if own.signer.certificate.issuer != checker.verifier.root_digest:
+            raise HostConfigError("AGENT_KEYS_DIR", f"{files.cert_file} was not issued by the root of "
+                                  f"{shared.trust_bundle}")
+        identities[vehicle_id] = Identity(own.signer, checker.verifier)
+    return identities
+
+
+def make_nodes(session: zenoh.Session, keys: Keys, settings: AgentSettings,
+               identities: dict[str, Identity]) -> list[AgentNode]:
+    """One AgentNode per hosted vehicle, with the process's settings and the vehicle's own identity."""
+    nodes: list[AgentNode] = []
+    try:
+        for vehicle_id in settings.hosted_vehicle_ids:
+            nodes.append(AgentNode(
+                session, keys, vehicle_id, goal_override=settings.goal, delta_max_s=settings.delta_max_s,
+                reply_wait_wall_s=settings.reply_wait_wall_s, sensor_range_m=settings.sensor_range_m,
+                retry_backoff_s=settings.retry_backoff_s, fcfs_retry_jitter_s=settings.fcfs_retry_jitter_s,
+                # one import is enough: the module is shared by every node of the process
+                preload_marl=settings.preload_marl and not nodes,
+                perception_noise_x_m=settings.perception_noise_x_m,
+                perception_noise_speed_mps=settings.perception_noise_speed_mps, identity=identities[vehicle_id],
+            ))
+    except Exception:
+        for node in nodes:
+            node.close()
+        raise
+    return nodes
+
+
+class AgentHost:
+    """The vehicles of one process on the wire.
+
+    Every hosted vehicle stays its own participant: its own AgentNode (state, worker thread, control publisher,
+    requests signed with its own key) and its own liveliness token, so the conductor waits for and marks failed
+    each vehicle as before. What they share is the tick: one subscription, one decode and one signature check per
+    tick for the whole process, handed to every node's queue (with one process per vehicle, a fleet of n decoded
+    every tick n times per step in total; hosting k vehicles per process divides that by k). A node's worker
+    thread catches its own failures per tick, so one vehicle's exception never stops its siblings.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, nodes: Sequence[AgentNode],
+                 tick_identity: Identity = OPEN) -> None:
+        self.nodes = tuple(nodes)
+        self._subscriber = bus.subscribe(session, keys.tick(), Tick, self._dispatch, identity=tick_identity,
+                                         kind="tick")
+        self._tokens = [bus.declare_liveliness(session, keys.alive("vehicle-agent", n.vehicle_id))
+                        for n in self.nodes]
+
+    def _dispatch(self, tick: Tick, _key: str) -> None:
+        for node in self.nodes:
+            node.deliver(tick)
+
+    def close(self) -> None:
+        """Stop listening, withdraw every token, then stop all workers together (not one 5 s join after another)."""
+        self._subscriber.undeclare()
+        for token in self._tokens:
+            token.undeclare()
+        for node in self.nodes:
+            node.stop()
+        for node in self.nodes:
+            node.close()
