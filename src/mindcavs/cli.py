@@ -52,6 +52,9 @@ def run(
     keys: Annotated[Path | None, typer.Option(help="a `mindcavs keys init` folder (default: a fresh key set per "
                                               "launch under OUT/keys/)")] = None,
     security: Annotated[bool, typer.Option(help="sign and verify audit records, checkpoints and acks")] = True,
+    vehicles_per_process: Annotated[int | None, typer.Option(
+        min=1, help="vehicles one vehicle-agent process drives (default: 1 up to 8 connected vehicles, else "
+        "ceil(n / (2 x CPUs)))")] = None,
 ) -> None:
     """Start the router and every service as processes, run the scenario, tear down, print a table."""
     logging.basicConfig(level=logging.WARNING)
@@ -87,7 +90,8 @@ def run(
                   f" · output {out}/")
     try:
         plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16),
-                           latency_profile=latency_profile, fault=fault, keys=keys, security=security)
+                           latency_profile=latency_profile, fault=fault, keys=keys, security=security,
+                           vehicles_per_process=vehicles_per_process)
         results = run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         _fail(str(exc), code=1)

@@ -1,4 +1,7 @@
-"""Local launcher: router + cloud-audit + mec-arbiter + one agent per vehicle + conductor, as OS processes.
+"""Local launcher: router + cloud-audit + mec-arbiter + vehicle agents + conductor, as OS processes.
+
+Vehicle agents: one process per connected vehicle for small fleets, several vehicles per process for large ones
+(`stackspec.default_vehicles_per_process`, or `mindcavs run --vehicles-per-process N`).
 
 It composes the services through processes and the Zenoh wire only; it never imports a service.
 """
@@ -27,7 +30,9 @@ from .stackspec import (  # noqa: F401 (re-exported)
     LATENCY_PROFILES,
     SERVICE_PREFIXES,
     Experiment,
+    agent_vehicle_ids,
     build_stack,
+    default_vehicles_per_process,
     free_port,
     identity_subjects,
     local_site,
@@ -54,20 +59,23 @@ class LaunchPlan:
     services: tuple[ServiceSpec, ...]
     conductors: tuple[ServiceSpec, ...]  # run one after another, one per experiment
     waits_for: tuple[tuple[str, str], ...]  # (service, instance) liveliness tokens to wait for
+    agent_processes: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (process name, the vehicles it drives)
+    vehicles_per_process: int = 1
 
 
 def plan_launch(
     experiments: list[Experiment], out_dir: Path, *, region: str = "local", router_port: int | None = None,
     api_port: int | None = None, database_url: str | None = None, resume: bool = False, rerun: str = "off",
     api_token: str = "", read_token: str = "", latency_profile: str = DEFAULT_LATENCY_PROFILE, fault: str = "",
-    keys: Path | None = None, security: bool = True,
+    keys: Path | None = None, security: bool = True, vehicles_per_process: int | None = None,
 ) -> LaunchPlan:
     """Decide the processes and their environment from the stack spec that compose.yaml follows too.
 
     `rerun` other than "off" adds the Rerun bridge (a local observer on the wire, not part of the stack
     compose runs): save | spawn | connect=HOST:PORT. `latency_profile` is the arbiter's modelled latency profile.
     With `security` (the default) every participant gets its key and certificate: from `keys` (a `mindcavs
-    keys init` folder) or from a fresh key set made for this launch under `<out>/keys/`.
+    keys init` folder) or from a fresh key set made for this launch under `<out>/keys/`. `vehicles_per_process`
+    None chooses from the fleet size and the CPUs (`default_vehicles_per_process`).
     """
     tokens = [f"{api_token}:admin"] * bool(api_token) + [f"{read_token}:read"] * bool(read_token)
     keys_dir: Path | None = None
@@ -89,12 +97,16 @@ def plan_launch(
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
                       api_tokens=",".join(tokens), keys_dir=keys_dir, trusted_roots=roots)
     try:
+        if vehicles_per_process is None:
+            vehicles_per_process = default_vehicles_per_process(len(agent_vehicle_ids(experiments)))
         stack = build_stack(experiments, site, region=region, resume=resume, rerun=rerun,
-                            latency_profile=latency_profile, fault=fault)
-    except ValueError as exc:  # experiments that cannot share one launch
+                            latency_profile=latency_profile, fault=fault, vehicles_per_process=vehicles_per_process)
+    except ValueError as exc:  # experiments that cannot share one launch, a bad vehicles-per-process
         raise LaunchError(str(exc)) from None
     services, waits = stack.process_specs(), stack.waits_for
-    return LaunchPlan(site.endpoint, site.api_url, api_token, stack.region, services, stack.conductor_specs(), waits)
+    agents = tuple((s.name, s.hosts) for s in stack.services if s.hosts)
+    return LaunchPlan(site.endpoint, site.api_url, api_token, stack.region, services, stack.conductor_specs(), waits,
+                      agents, vehicles_per_process)
 
 
 def _wait_for_port(endpoint: str, timeout_s: float) -> bool:
@@ -130,6 +142,11 @@ def started_stack(
         with bus.open_session(ZenohSettings(zenoh_connect=plan.endpoint)) as session:
             for spec in others:
                 sup.start(spec)
+            if plan.vehicles_per_process > 1:
+                vehicles = sum(len(hosts) for _, hosts in plan.agent_processes)
+                console.print(f"[dim]{vehicles} vehicles in {len(plan.agent_processes)} agent processes: "
+                              + "; ".join(f"{name} drives {', '.join(hosts)}" for name, hosts in plan.agent_processes)
+                              + "[/]")
             console.print(f"[dim]Zenoh router {plan.endpoint}; processes: "
                           + ", ".join(f"{n}={p}" for n, p in sup.pids().items()) + "[/]")
             wanted = {keys.alive(s, i) for s, i in plan.waits_for}

@@ -14,6 +14,9 @@ vehicles are not V1 and V2 (see docs/compose.md).
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import re
 import socket
 import sys
 from collections.abc import Mapping, Sequence
@@ -37,6 +40,9 @@ APP_IMAGE = "mindcavs:local"  # the one image built from ./Dockerfile for every 
 ROUTER_CONFIG = "/etc/zenoh/router.json5"  # where compose mounts deploy/zenoh/router.json5 in the router container
 COMPOSE_ENDPOINT = "tcp/zenoh:7447"  # the router as compose's clients reach it
 MAX_RESTARTS = 3  # restarts of a survivable service (launcher and compose alike)
+# Fleets up to this size get one agent process per vehicle (S1-S4 have at most 6: their logs stay one per vehicle).
+ONE_AGENT_PROCESS_PER_VEHICLE_UP_TO = 8
+AGENT_PROCESSES_PER_CPU = 2  # larger fleets: about this many agent processes per CPU, the vehicles spread evenly
 
 
 @dataclass(frozen=True)
@@ -68,7 +74,7 @@ SERVICE_PREFIXES = {name: t.env_prefix for name, t in SERVICE_TYPES.items()}
 # Setting fields whose values depend on where the stack runs; all other settings are identical everywhere.
 SITE_SETTINGS = frozenset(
     {"zenoh_connect", "database_url", "api_host", "api_port", "api_tokens", "api_open_reads", "out_dir", "state_dir",
-     "key_file", "cert_file", "trust_bundle", "trusted_roots"}
+     "key_file", "cert_file", "trust_bundle", "trusted_roots", "keys_dir"}
 )
 
 
@@ -168,6 +174,14 @@ class StackService:
     restart: bool = False  # restarted (up to MAX_RESTARTS times) when it dies
     liveliness: tuple[str, str] | None = None  # (service, instance) token it declares once ready
     needs: tuple[str, ...] = ()  # names of the services that must be ready before it starts
+    # further tokens of a process that hosts several participants (the other vehicles of a vehicle-agents-K)
+    more_liveliness: tuple[tuple[str, str], ...] = ()
+    hosts: tuple[str, ...] = ()  # the vehicles a vehicle-agent process drives
+
+    @property
+    def tokens(self) -> tuple[tuple[str, str], ...]:
+        """Every liveliness token the process declares once ready."""
+        return (*([self.liveliness] if self.liveliness else []), *self.more_liveliness)
 
     @property
     def script(self) -> str | None:
@@ -203,7 +217,7 @@ class Stack:
     @property
     def waits_for(self) -> tuple[tuple[str, str], ...]:
         """Liveliness tokens that must exist before the first conductor starts."""
-        return tuple(s.liveliness for s in self.services if s.liveliness)
+        return tuple(token for s in self.services for token in s.tokens)
 
     def process_specs(self) -> tuple[ServiceSpec, ...]:
         return tuple(s.process_spec() for s in self.services)
@@ -237,6 +251,29 @@ def agent_vehicle_ids(experiments: Sequence[ExperimentLike]) -> set[str]:
     return set(connected)
 
 
+def default_vehicles_per_process(vehicles: int, cpus: int | None = None) -> int:
+    """How many vehicles one agent process drives unless told (`mindcavs run --vehicles-per-process`).
+
+    Up to ONE_AGENT_PROCESS_PER_VEHICLE_UP_TO (8) vehicles: one each, as always (the built-in scenarios keep their
+    processes and logs). Beyond that, ceil(n / (2 x CPUs)): about two agent processes per CPU, which is all the
+    parallelism the machine has, instead of ~125 MB of interpreter, Zenoh and libraries per vehicle.
+    """
+    if vehicles <= ONE_AGENT_PROCESS_PER_VEHICLE_UP_TO:
+        return 1
+    return math.ceil(vehicles / (AGENT_PROCESSES_PER_CPU * max(1, cpus or os.cpu_count() or 1)))
+
+
+def _natural(vehicle_id: str) -> list[Any]:
+    """V2 before V10: groups of consecutive vehicles read as V1-V4, V5-V8, ..."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", vehicle_id)]
+
+
+def agent_groups(vehicle_ids: Sequence[str], per_process: int) -> list[tuple[str, ...]]:
+    """The vehicles of each agent process: consecutive ids, `per_process` each (the last may have fewer)."""
+    ordered = sorted(vehicle_ids, key=_natural)
+    return [tuple(ordered[i:i + per_process]) for i in range(0, len(ordered), per_process)]
+
+
 def _zenoh_env(kind: ServiceType, site: Site, region: str) -> dict[str, str]:
     p = kind.env_prefix
     return {f"{p}ZENOH_CONNECT": site.endpoint, f"{p}ZENOH_MODE": "client", f"{p}REGION": region}
@@ -261,9 +298,13 @@ def identity_subjects(experiments: Sequence[ExperimentLike], rerun: str = "off")
 
 def build_stack(
     experiments: Sequence[ExperimentLike], site: Site, *, region: str = REGION, resume: bool = False,
-    rerun: str = "off", latency_profile: str = DEFAULT_LATENCY_PROFILE, fault: str = "",
+    rerun: str = "off", latency_profile: str = DEFAULT_LATENCY_PROFILE, fault: str = "", vehicles_per_process: int = 1,
 ) -> Stack:
     """The processes of one launch and the environment of each: shared services once, one conductor per experiment.
+
+    `vehicles_per_process` 1 gives every connected vehicle its own `vehicle-agent-<id>` process (compose's layout);
+    more puts that many consecutive vehicles into each `vehicle-agents-<k>` process (AGENT_VEHICLES, and their keys
+    from AGENT_KEYS_DIR), each vehicle still its own participant with its own liveliness token.
 
     `rerun` other than "off" (save | spawn | connect=HOST:PORT) adds the Rerun bridge right after the router,
     before everything it records: an observer on the wire that `mindcavs run` starts and compose does not.
@@ -303,13 +344,25 @@ def build_stack(
             liveliness=("mec-arbiter", MEC_ID), needs=("router",),
         ),
     ]
-    for vehicle_id in sorted(agent_vehicle_ids(experiments)):
-        services.append(StackService(
-            f"vehicle-agent-{vehicle_id}", agent_compose_name(vehicle_id), agent.module, type=agent,
-            env={**_zenoh_env(agent, site, region), "AGENT_VEHICLE_ID": vehicle_id,
-                 **_identity_env(agent, site, vehicle_id)},
-            liveliness=("vehicle-agent", vehicle_id), needs=("router",),
-        ))
+    if vehicles_per_process < 1:
+        raise ValueError(f"vehicles per process must be at least 1, not {vehicles_per_process}")
+    if vehicles_per_process == 1:
+        for vehicle_id in sorted(agent_vehicle_ids(experiments)):
+            services.append(StackService(
+                f"vehicle-agent-{vehicle_id}", agent_compose_name(vehicle_id), agent.module, type=agent,
+                env={**_zenoh_env(agent, site, region), "AGENT_VEHICLE_ID": vehicle_id,
+                     **_identity_env(agent, site, vehicle_id)},
+                liveliness=("vehicle-agent", vehicle_id), needs=("router",), hosts=(vehicle_id,),
+            ))
+    else:
+        for k, group in enumerate(agent_groups(sorted(agent_vehicle_ids(experiments)), vehicles_per_process), 1):
+            services.append(StackService(
+                f"vehicle-agents-{k}", f"vehicle-agents-{k}", agent.module, type=agent,
+                env={**_zenoh_env(agent, site, region), "AGENT_VEHICLES": ",".join(group),
+                     **({"AGENT_KEYS_DIR": site.keys_dir} if site.keys_dir else {})},
+                liveliness=("vehicle-agent", group[0]), more_liveliness=tuple(("vehicle-agent", v) for v in group[1:]),
+                needs=("router",), hosts=group,
+            ))
     ready = tuple(s.name for s in services if s.liveliness)
     conductors = tuple(
         StackService(

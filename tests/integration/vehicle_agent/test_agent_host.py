@@ -141,8 +141,8 @@ def test_one_process_answers_every_tick_for_three_vehicles_each_signed_by_its_ow
 def test_a_failing_vehicle_does_not_stop_its_siblings(zenoh_settings, zenoh_session, keys_dir, caplog):
     """In-process host: V2's policy always raises (it falls back each step), V3 fails a whole step once."""
     keys = Keys(zenoh_settings.region)
-    settings = AgentSettings(vehicles=",".join(HOSTED), keys_dir=str(keys_dir), zenoh_connect=zenoh_settings.zenoh_connect,
-                             region=zenoh_settings.region)
+    settings = AgentSettings(vehicles=",".join(HOSTED), keys_dir=str(keys_dir),
+                             zenoh_connect=zenoh_settings.zenoh_connect, region=zenoh_settings.region)
     identities = hosted_identities(settings)
     caplog.set_level(logging.INFO, logger="vehicle_agent")
     with bus.open_session(settings) as session:
