@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 from pathlib import Path
 
 import pytest
 
-from ._helpers import parse_pids, run_mindcavs
+from ._helpers import alive, parse_pids, read_until, run_mindcavs, start_mindcavs, wait_for_log
 
 pytestmark = pytest.mark.e2e
 
@@ -21,11 +23,16 @@ def _run(out: Path, scenario: str, *extra: str) -> tuple[bytes, dict, set[str]]:
     return (Path(run["dir"]) / "telemetry.jsonl").read_bytes(), run, agents
 
 
-def test_twelve_vehicles_four_per_process_drive_exactly_as_one_per_process(tmp_path):
+def _twelve(tmp_path: Path) -> Path:
     scenario = tmp_path / "x12.toml"
     made = run_mindcavs("scenario", "generate", "--vehicles", "12", "--lanes", "4", "--seed", "3",
                         "--out", str(scenario))
     assert made.returncode == 0, made.stdout + made.stderr
+    return scenario
+
+
+def test_twelve_vehicles_four_per_process_drive_exactly_as_one_per_process(tmp_path):
+    scenario = _twelve(tmp_path)
     alone, run_alone, agents_alone = _run(tmp_path / "one", str(scenario), "--vehicles-per-process", "1")
     hosted, run_hosted, agents_hosted = _run(tmp_path / "four", str(scenario), "--vehicles-per-process", "4")
     assert agents_alone == {f"vehicle-agent-V{i}" for i in range(1, 13)}
@@ -45,3 +52,20 @@ def test_s2_is_the_same_with_its_two_vehicles_in_one_process(tmp_path):
     assert agents_hosted == {"vehicle-agents-1"}
     assert run_default["completed"]
     assert hosted == default
+
+
+def test_a_killed_agent_process_fails_exactly_its_vehicles_and_the_run_finishes(tmp_path):
+    out = tmp_path / "kill"
+    proc = start_mindcavs("run", "--scenario", str(_twelve(tmp_path)), "--mode", "ia", "--runs", "1", "--seed", "0",
+                          "--rerun", "off", "--out", str(out), "--vehicles-per-process", "4")
+    seen = read_until(proc, "All services alive")
+    assert "vehicle-agents-2 drives V5, V6, V7, V8" in " ".join(seen.split())  # the console may wrap it
+    pids = parse_pids(seen)
+    wait_for_log(out / "logs" / "vehicle-agents-2.log", "V8: run ")  # the run has started for its vehicles
+    os.kill(pids["vehicle-agents-2"], signal.SIGKILL)
+    rest, _ = proc.communicate(timeout=180)
+    assert proc.returncode == 0, seen + rest
+    assert "vehicle-agents-2 died" in rest
+    (run,) = json.loads((out / "results.json").read_text())["runs"]
+    assert run["failed_agents"] == ["V5", "V6", "V7", "V8"], run
+    assert not [n for n, pid in pids.items() if alive(pid)]
