@@ -82,7 +82,8 @@ def measure(scenario: str, mode: str, per_process: int, out: Path) -> dict:
         "scenario": Path(scenario).stem, "mode": mode, "vehicles_per_process": per_process,
         "agent_processes": len(agents), "agent_rss_mb": round(peak_rss_kib / 1024, 1),
         "agent_pss_mb": round(peak_pss_kib / 1024, 1), "agent_cpu_s": round(sum(cpu.values()), 1),
-        "conductor_wall_time_s": run["wall_time_s"], "steps": run.get("steps"), "launcher_elapsed_s": round(elapsed_s, 1),
+        "conductor_wall_time_s": run["wall_time_s"], "steps": run.get("steps"),
+        "launcher_elapsed_s": round(elapsed_s, 1),
         "completed": run["completed"], "failed_agents": run["failed_agents"],
         "load_average": os.getloadavg()[0],
     }

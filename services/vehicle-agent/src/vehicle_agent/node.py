@@ -116,7 +116,8 @@ class AgentNode:
         self._control_pub = bus.declare_lockstep_publisher(session, keys.control(vehicle_id))
         self._worker = threading.Thread(target=self._work, name=f"agent-{vehicle_id}", daemon=True)
         self._worker.start()
-        self._alive_sub: zenoh.Subscriber | None = session.liveliness().declare_subscriber(
+        self._stopped = False
+        self._alive_sub = session.liveliness().declare_subscriber(
             keys.alive_all("mec-arbiter"), self._on_arbiter_liveliness, history=True
         )
 
@@ -126,9 +127,9 @@ class AgentNode:
 
     def stop(self) -> None:
         """Ask the worker to finish after the ticks already queued; returns at once (close() waits)."""
-        if self._alive_sub is not None:
+        if not self._stopped:
+            self._stopped = True
             self._alive_sub.undeclare()
-            self._alive_sub = None
             self._ticks.put(None)
 
     def close(self) -> None:
