@@ -12,6 +12,7 @@ import typer
 from mindcavs_proto import Keys, ScenarioError, bus, load_scenario
 from mindcavs_proto.keys import SERVICES
 from mindcavs_proto.settings import ZenohSettings
+from mindcavs_proto.zenoh_access import ZenohAccessError, read_password
 from rich.console import Console
 from rich.table import Table
 
@@ -51,7 +52,11 @@ def run(
                                        "is unreachable from 20 s for 3 s); comma-separated for several")] = "",
     keys: Annotated[Path | None, typer.Option(help="a `mindcavs keys init` folder (default: a fresh key set per "
                                               "launch under OUT/keys/)")] = None,
-    security: Annotated[bool, typer.Option(help="sign and verify audit records, checkpoints and acks")] = True,
+    security: Annotated[bool, typer.Option(help="keys for every participant: every message that steers or records "
+                                           "is signed and checked; the router admits only the key set's users")] = True,
+    zenoh_access: Annotated[bool, typer.Option(
+        help="the router's logins and per-role access rules (--no-zenoh-access: an open router, as one you do not "
+             "configure; messages stay signed)")] = True,
     vehicles_per_process: Annotated[int | None, typer.Option(
         min=1, help="vehicles one vehicle-agent process drives (default: 1 up to 8 connected vehicles, else "
         "ceil(n / (2 x CPUs)))")] = None,
@@ -91,7 +96,7 @@ def run(
     try:
         plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16),
                            latency_profile=latency_profile, fault=fault, keys=keys, security=security,
-                           vehicles_per_process=vehicles_per_process)
+                           zenoh_access=zenoh_access, vehicles_per_process=vehicles_per_process)
         results = run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         _fail(str(exc), code=1)
@@ -159,14 +164,26 @@ def health(
     ),
     region: Annotated[str, typer.Option(envvar="MINDCAVS_REGION")] = "local",
     timeout_s: Annotated[float, typer.Option(help="liveliness query timeout")] = 2.0,
+    zenoh_user: Annotated[str, typer.Option(envvar="MINDCAVS_ZENOH_USERNAME",
+                                            help="Zenoh user when the router requires a login (e.g. operator)")] = "",
+    zenoh_password_file: Annotated[str, typer.Option(envvar="MINDCAVS_ZENOH_PASSWORD_FILE",
+                                                     help="file with that user's password")] = "",
 ) -> None:
     """Exit 0 when SERVICE has a liveliness token on the router (used by compose healthchecks)."""
     if service not in SERVICES:
         _fail(f"unknown service {service!r}; known: {', '.join(SERVICES)}")
     keys = Keys(region)
     key = keys.alive(service, instance) if instance else keys.alive_all(service)
+    if bool(zenoh_user) != bool(zenoh_password_file):
+        _fail("--zenoh-user and --zenoh-password-file go together: give both or neither")
+    if zenoh_password_file:
+        try:
+            read_password(zenoh_password_file)
+        except ZenohAccessError as exc:
+            _fail(f"--zenoh-password-file: {exc}")
+    login = ZenohSettings(zenoh_connect=connect, zenoh_username=zenoh_user, zenoh_password_file=zenoh_password_file)
     try:
-        with bus.open_session(ZenohSettings(zenoh_connect=connect)) as session:
+        with bus.open_session(login) as session:
             alive = bus.alive_instances(session, key, timeout_s=timeout_s)
     except Exception as exc:  # zenoh raises ZError when the router is unreachable
         _fail(f"cannot reach the Zenoh router at {connect}: {exc}", code=1)

@@ -21,10 +21,11 @@ from typing import Any
 
 from mindcavs_proto import Keys, bus
 from mindcavs_proto.settings import ZenohSettings
+from mindcavs_proto.zenoh_access import OPERATOR_ID, password_file
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from .keyset import earlier_roots, fresh_key_set, missing_identities
+from .keyset import earlier_roots, fresh_key_set, missing_identities, missing_zenoh_access
 from .stackspec import (  # noqa: F401 (re-exported)
     DEFAULT_LATENCY_PROFILE,
     LATENCY_PROFILES,
@@ -49,6 +50,14 @@ class LaunchError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class ZenohLogin:
+    """A usrpwd user and the file with its password."""
+
+    username: str
+    password_file: str
+
+
+@dataclass(frozen=True)
 class LaunchPlan:
     """Everything the launcher starts, with the settings each process gets (env), before anything runs."""
 
@@ -59,15 +68,24 @@ class LaunchPlan:
     services: tuple[ServiceSpec, ...]
     conductors: tuple[ServiceSpec, ...]  # run one after another, one per experiment
     waits_for: tuple[tuple[str, str], ...]  # (service, instance) liveliness tokens to wait for
+    operator: ZenohLogin | None = None  # the launcher's own login to a router with access control
     agent_processes: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (process name, the vehicles it drives)
     vehicles_per_process: int = 1
+
+    def operator_settings(self) -> ZenohSettings:
+        """The launcher's own Zenoh session: it only reads liveliness (the operator user's one right)."""
+        login = {"zenoh_username": self.operator.username, "zenoh_password_file": self.operator.password_file} \
+            if self.operator else {}
+        return ZenohSettings(zenoh_connect=self.endpoint, **login)
+
 
 
 def plan_launch(
     experiments: list[Experiment], out_dir: Path, *, region: str = "local", router_port: int | None = None,
     api_port: int | None = None, database_url: str | None = None, resume: bool = False, rerun: str = "off",
     api_token: str = "", read_token: str = "", latency_profile: str = DEFAULT_LATENCY_PROFILE, fault: str = "",
-    keys: Path | None = None, security: bool = True, vehicles_per_process: int | None = None,
+    keys: Path | None = None, security: bool = True, zenoh_access: bool = True,
+    vehicles_per_process: int | None = None,
 ) -> LaunchPlan:
     """Decide the processes and their environment from the stack spec that compose.yaml follows too.
 
@@ -90,12 +108,16 @@ def plan_launch(
             if missing:
                 raise LaunchError(f"--keys {keys}: no key or certificate for {', '.join(missing)} "
                                   "(make them with `mindcavs keys init`)")
+            missing = missing_zenoh_access(keys, [*subjects, OPERATOR_ID])
+            if missing:
+                raise LaunchError(f"--keys {keys}: no {', '.join(missing)} (a key set of `mindcavs keys init` "
+                                  "from before Zenoh access control; make a new one)")
             keys_dir = keys
         else:
-            keys_dir = fresh_key_set(out_dir, [e.scenario for e in experiments])
+            keys_dir = fresh_key_set(out_dir, [e.scenario for e in experiments], region=region)
         roots = earlier_roots(out_dir, keys_dir)
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
-                      api_tokens=",".join(tokens), keys_dir=keys_dir, trusted_roots=roots)
+                      api_tokens=",".join(tokens), keys_dir=keys_dir, trusted_roots=roots, zenoh_access=zenoh_access)
     try:
         if vehicles_per_process is None:
             vehicles_per_process = default_vehicles_per_process(len(agent_vehicle_ids(experiments)))
@@ -104,9 +126,10 @@ def plan_launch(
     except ValueError as exc:  # experiments that cannot share one launch, a bad vehicles-per-process
         raise LaunchError(str(exc)) from None
     services, waits = stack.process_specs(), stack.waits_for
+    operator = ZenohLogin(OPERATOR_ID, str(password_file(keys_dir.resolve(), OPERATOR_ID))) if site.logins else None
     agents = tuple((s.name, s.hosts) for s in stack.services if s.hosts)
     return LaunchPlan(site.endpoint, site.api_url, api_token, stack.region, services, stack.conductor_specs(), waits,
-                      agents, vehicles_per_process)
+                      operator, agents, vehicles_per_process)
 
 
 def _wait_for_port(endpoint: str, timeout_s: float) -> bool:
@@ -139,7 +162,7 @@ def started_stack(
             _raise_if_dead(sup, console)
             raise LaunchError(f"router did not listen on {plan.endpoint} within 10 s")
         keys = Keys(plan.region)
-        with bus.open_session(ZenohSettings(zenoh_connect=plan.endpoint)) as session:
+        with bus.open_session(plan.operator_settings()) as session:
             for spec in others:
                 sup.start(spec)
             if plan.vehicles_per_process > 1:

@@ -25,7 +25,9 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from mindcavs_proto import ScenarioSpec, load_scenario, run_id
+from mindcavs_proto.scenario import builtin_scenario_names
 from mindcavs_proto.security import identity_files
+from mindcavs_proto.zenoh_access import ZENOH_ROUTER_CONFIG, password_file
 
 from .supervisor import ServiceSpec, python_module
 
@@ -37,7 +39,11 @@ DEFAULT_LATENCY_PROFILE = "paper-vlm"
 AUDIT_INSTANCE = "main"  # liveliness instance of cloud-audit
 ROUTER_IMAGE = "eclipse/zenoh:1.10.2"  # tag = the eclipse-zenoh Python package's version (a test checks it)
 APP_IMAGE = "mindcavs:local"  # the one image built from ./Dockerfile for every service
-ROUTER_CONFIG = "/etc/zenoh/router.json5"  # where compose mounts deploy/zenoh/router.json5 in the router container
+COMPOSE_KEYS_DIR = "/keys"  # compose's key set: the `keys` volume, written by the one-shot keys-init service
+COMPOSE_KEYS_VOLUME = "keys"
+ROUTER_CONFIG = f"{COMPOSE_KEYS_DIR}/{ZENOH_ROUTER_CONFIG}"  # the router's users and access rules under compose
+ROUTER_REST = "127.0.0.1:8000"  # zenohd's REST plugin in the router container, for its healthcheck only
+APP_UID = 1000  # the `mindcavs` user of ./Dockerfile: our services run as it (the conductor as HOST_UID)
 COMPOSE_ENDPOINT = "tcp/zenoh:7447"  # the router as compose's clients reach it
 MAX_RESTARTS = 3  # restarts of a survivable service (launcher and compose alike)
 # Fleets up to this size get one agent process per vehicle (S1-S4 have at most 6: their logs stay one per vehicle).
@@ -74,7 +80,7 @@ SERVICE_PREFIXES = {name: t.env_prefix for name, t in SERVICE_TYPES.items()}
 # Setting fields whose values depend on where the stack runs; all other settings are identical everywhere.
 SITE_SETTINGS = frozenset(
     {"zenoh_connect", "database_url", "api_host", "api_port", "api_tokens", "api_open_reads", "out_dir", "state_dir",
-     "key_file", "cert_file", "trust_bundle", "trusted_roots", "keys_dir"}
+     "key_file", "cert_file", "trust_bundle", "trusted_roots", "zenoh_password_file", "keys_dir"}
 )
 
 
@@ -92,6 +98,12 @@ class Site:
     api_open_reads: bool = True  # AUDIT_API_OPEN_READS: False = without tokens nobody reads (always passed tokens)
     keys_dir: str = ""  # the launch's key set (`mindcavs keys init`); empty = nothing signed or checked
     trusted_roots: str = ""  # root.cert.json files of earlier key sets (comma-separated), for stored evidence
+    zenoh_access: bool = True  # with a key set: the router's logins and access rules (False: an open router)
+
+    @property
+    def logins(self) -> bool:
+        """Whether services log in to the router (a key set, and the router's access control on)."""
+        return bool(self.keys_dir) and self.zenoh_access
 
     @property
     def api_url(self) -> str:
@@ -109,6 +121,7 @@ COMPOSE_SITE = Site(
     api_port="8088",
     state_dir="/var/lib/mindcavs/arbiter",
     api_open_reads=False,  # the API is published: reading needs API_TOKENS
+    keys_dir=COMPOSE_KEYS_DIR,
 )
 
 
@@ -121,7 +134,7 @@ def free_port() -> int:
 
 def local_site(
     out_dir: Path, *, router_port: int | None = None, api_port: int | None = None, database_url: str | None = None,
-    api_tokens: str = "", keys_dir: Path | None = None, trusted_roots: Sequence[Path] = (),
+    api_tokens: str = "", keys_dir: Path | None = None, trusted_roots: Sequence[Path] = (), zenoh_access: bool = True,
 ) -> Site:
     """The site of `mindcavs run`: a router on a free loopback port, SQLite in the output folder by default."""
     out = out_dir.resolve()
@@ -135,6 +148,7 @@ def local_site(
         api_tokens=api_tokens,
         keys_dir=str(keys_dir.resolve()) if keys_dir is not None else "",
         trusted_roots=",".join(str(p.resolve()) for p in trusted_roots),
+        zenoh_access=zenoh_access,
     )
 
 
@@ -173,6 +187,7 @@ class StackService:
     env: Mapping[str, str] = field(default_factory=dict)  # settings as environment variables
     restart: bool = False  # restarted (up to MAX_RESTARTS times) when it dies
     liveliness: tuple[str, str] | None = None  # (service, instance) token it declares once ready
+    login: tuple[str, str] | None = None  # (Zenoh user, password file) of a router with access control
     needs: tuple[str, ...] = ()  # names of the services that must be ready before it starts
     # further tokens of a process that hosts several participants (the other vehicles of a vehicle-agents-K)
     more_liveliness: tuple[tuple[str, str], ...] = ()
@@ -202,7 +217,9 @@ class StackService:
         if self.liveliness is None:
             return []
         service, instance = self.liveliness
-        return ["mindcavs", "health", service, "--instance", instance, "--region", region, "--connect", endpoint]
+        login = ["--zenoh-user", self.login[0], "--zenoh-password-file", self.login[1]] if self.login else []
+        return ["mindcavs", "health", service, "--instance", instance, "--region", region, "--connect", endpoint,
+                *login]
 
 
 @dataclass(frozen=True)
@@ -280,14 +297,21 @@ def _zenoh_env(kind: ServiceType, site: Site, region: str) -> dict[str, str]:
 
 
 def _identity_env(kind: ServiceType, site: Site, subject: str) -> dict[str, str]:
-    """The participant's key, certificate and the trust bundle, when the launch has a key set."""
+    """The participant's key, certificate, trust bundle and Zenoh login, when the launch has a key set."""
     if not site.keys_dir:
         return {}
     files = identity_files(Path(site.keys_dir), subject)
     p = kind.env_prefix
+    login = {f"{p}ZENOH_USERNAME": subject,
+             f"{p}ZENOH_PASSWORD_FILE": str(password_file(Path(site.keys_dir), subject))} if site.logins else {}
     return {f"{p}KEY_FILE": str(files.key_file), f"{p}CERT_FILE": str(files.cert_file),
-            f"{p}TRUST_BUNDLE": str(files.trust_bundle),
+            f"{p}TRUST_BUNDLE": str(files.trust_bundle), **login,
             **({f"{p}TRUSTED_ROOTS": site.trusted_roots} if site.trusted_roots else {})}
+
+
+def _login(site: Site, subject: str) -> tuple[str, str] | None:
+    """The participant's Zenoh user and password file (its healthcheck logs in with them), with a key set."""
+    return (subject, str(password_file(Path(site.keys_dir), subject))) if site.logins else None
 
 
 def identity_subjects(experiments: Sequence[ExperimentLike], rerun: str = "off") -> list[str]:
@@ -314,13 +338,15 @@ def build_stack(
     audit, arbiter, agent, conductor, bridge = (SERVICE_TYPES[n] for n in
                                                 ("cloud-audit", "mec-arbiter", "vehicle-agent", "sim-conductor",
                                                  "rerun-bridge"))
-    router = StackService("router", "zenoh", "mindcavs.router", ("--listen", site.endpoint))
+    # With a key set the router lets in only its users and applies its default-deny access rules.
+    router_config = ("--config", str(Path(site.keys_dir) / ZENOH_ROUTER_CONFIG)) if site.logins else ()
+    router = StackService("router", "zenoh", "mindcavs.router", ("--listen", site.endpoint, *router_config))
     observers = [] if rerun == "off" else [
         StackService(
             "rerun-bridge", "rerun-bridge", bridge.module, type=bridge, restart=True,
             env={**_zenoh_env(bridge, site, region), "BRIDGE_OUT_DIR": site.out_dir, "BRIDGE_RERUN": rerun,
                  **_identity_env(bridge, site, "rerun-bridge")},
-            liveliness=("rerun-bridge", BRIDGE_INSTANCE), needs=("router",),
+            liveliness=("rerun-bridge", BRIDGE_INSTANCE), needs=("router",), login=_login(site, "rerun-bridge"),
         )
     ]
     services = [
@@ -333,7 +359,7 @@ def build_stack(
                  "AUDIT_API_TOKENS": site.api_tokens,
                  "AUDIT_API_OPEN_READS": "true" if site.api_open_reads else "false",
                  **_identity_env(audit, site, "cloud-audit")},
-            liveliness=("cloud-audit", AUDIT_INSTANCE), needs=("router",),
+            liveliness=("cloud-audit", AUDIT_INSTANCE), needs=("router",), login=_login(site, "cloud-audit"),
         ),
         StackService(
             "mec-arbiter", "mec-arbiter", arbiter.module, type=arbiter, restart=True,
@@ -341,7 +367,7 @@ def build_stack(
                  **({"ARBITER_LATENCY_PROFILE": latency_profile} if latency_profile != DEFAULT_LATENCY_PROFILE
                     else {}),
                  **_identity_env(arbiter, site, MEC_ID)},
-            liveliness=("mec-arbiter", MEC_ID), needs=("router",),
+            liveliness=("mec-arbiter", MEC_ID), needs=("router",), login=_login(site, MEC_ID),
         ),
     ]
     if vehicles_per_process < 1:
@@ -352,16 +378,20 @@ def build_stack(
                 f"vehicle-agent-{vehicle_id}", agent_compose_name(vehicle_id), agent.module, type=agent,
                 env={**_zenoh_env(agent, site, region), "AGENT_VEHICLE_ID": vehicle_id,
                      **_identity_env(agent, site, vehicle_id)},
-                liveliness=("vehicle-agent", vehicle_id), needs=("router",), hosts=(vehicle_id,),
+                liveliness=("vehicle-agent", vehicle_id), needs=("router",), login=_login(site, vehicle_id),
+                hosts=(vehicle_id,),
             ))
     else:
         for k, group in enumerate(agent_groups(sorted(agent_vehicle_ids(experiments)), vehicles_per_process), 1):
+            # A router with access control admits each vehicle only as itself: every hosted vehicle logs in
+            # with its own password from the key set, in a Zenoh session of its own (docs/vehicle.md).
             services.append(StackService(
                 f"vehicle-agents-{k}", f"vehicle-agents-{k}", agent.module, type=agent,
                 env={**_zenoh_env(agent, site, region), "AGENT_VEHICLES": ",".join(group),
-                     **({"AGENT_KEYS_DIR": site.keys_dir} if site.keys_dir else {})},
+                     **({"AGENT_KEYS_DIR": site.keys_dir} if site.keys_dir else {}),
+                     **({"AGENT_ZENOH_LOGIN_PER_VEHICLE": "true"} if site.logins else {})},
                 liveliness=("vehicle-agent", group[0]), more_liveliness=tuple(("vehicle-agent", v) for v in group[1:]),
-                needs=("router",), hosts=group,
+                needs=("router",), login=_login(site, group[0]), hosts=group,
             ))
     ready = tuple(s.name for s in services if s.liveliness)
     conductors = tuple(
@@ -417,7 +447,9 @@ COMPOSE_IMAGE_ENV = {
     "zenoh": frozenset({"RUST_LOG"}),
 }
 # Compose services that are infrastructure of the compose stack only (the launcher has SQLite and no viewer).
-COMPOSE_INFRA = {"postgres": "the audit store (AUDIT_DATABASE_URL)", "viewer": "Rerun web viewer, profile `viewer`"}
+COMPOSE_INFRA = {"postgres": "the audit store (AUDIT_DATABASE_URL)", "viewer": "Rerun web viewer, profile `viewer`",
+                 "keys-init": "one-shot: `mindcavs keys init /keys --reuse` into the `keys` volume (keys, Zenoh "
+                              "logins, the router's config)"}
 COMPOSE_EXTRA_NEEDS = {"cloud-audit": ("postgres",)}  # compose-only start-order edges
 COMPOSE_OUTPUT_DIRS = frozenset({"./runs"})  # bind-mounted host folders that a run creates
 
@@ -435,9 +467,20 @@ def compose_agent(service: StackService) -> dict[str, Any]:
         "init": True,
         "command": [service.script],
         "environment": dict(service.env),
+        "volumes": [f"{COMPOSE_KEYS_VOLUME}:{COMPOSE_KEYS_DIR}:ro"],
         "depends_on": {"zenoh": {"condition": "service_healthy"}},
         "healthcheck": {"test": ["CMD", *service.health_argv(COMPOSE_ENDPOINT)], **HEALTHCHECK_TIMING},
     }
+
+
+def keys_init_command(scenario_paths: Sequence[str] = ()) -> list[str]:
+    """compose's keys-init: the key set of the built-in scenarios' vehicles (and those of `scenario_paths`, files
+    inside the container), kept when the volume already holds it, each service's files given to its user."""
+    scenarios = [a for path in scenario_paths for a in ("--scenario", path)]
+    if scenarios:  # given scenarios replace keys init's default (the built-in ones): name those too
+        scenarios = [a for name in builtin_scenario_names() for a in ("--scenario", name)] + scenarios
+    return ["mindcavs", "keys", "init", COMPOSE_KEYS_DIR, "--reuse", "--router-rest", ROUTER_REST, *scenarios,
+            "--owner", f"*={APP_UID}:{APP_UID}", "--owner", "sim-conductor=${HOST_UID:-1000}:${HOST_GID:-1000}"]
 
 
 def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_path: str | None = None) -> dict[str, Any]:
@@ -463,6 +506,8 @@ def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_pat
             source = f"./{source}"  # a bare name would be a named volume
         conductor["environment"] = {"CONDUCTOR_SCENARIO": target}
         conductor["volumes"] = [f"{source}:{target}:ro"]
+        # Its vehicles need keys and logins too: keys-init reads the same file.
+        services["keys-init"] = {"command": keys_init_command([target]), "volumes": [f"{source}:{target}:ro"]}
     services["sim-conductor"] = conductor
     return {"services": services}
 

@@ -146,7 +146,7 @@ def test_a_failing_vehicle_does_not_stop_its_siblings(zenoh_settings, zenoh_sess
     identities = hosted_identities(settings)
     caplog.set_level(logging.INFO, logger="vehicle_agent")
     with bus.open_session(settings) as session:
-        nodes = make_nodes(session, keys, settings, identities)
+        nodes = make_nodes(dict.fromkeys(HOSTED, session), keys, settings, identities)
         by_id = {n.vehicle_id: n for n in nodes}
 
         def broken_policy(*_args):

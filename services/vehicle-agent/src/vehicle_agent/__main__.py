@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import signal
 import sys
@@ -11,7 +12,7 @@ import threading
 from mindcavs_proto import GoalPhraseError, Keys, bus, parse_goal_phrase
 from mindcavs_proto.settings import load_settings
 
-from .host import AgentHost, HostConfigError, hosted_identities, make_nodes
+from .host import AgentHost, HostConfigError, hosted_identities, make_nodes, session_settings
 from .settings import AgentSettings
 
 log = logging.getLogger("vehicle_agent")
@@ -37,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     try:
         identities = hosted_identities(settings)
+        logins = session_settings(settings)
     except HostConfigError as exc:
         sys.stderr.write(f"vehicle-agent: {exc}\n")
         return 2
@@ -45,9 +47,15 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     keys = Keys(settings.region)
     vehicle_ids = settings.hosted_vehicle_ids
-    with bus.open_session(settings) as session:
-        nodes = make_nodes(session, keys, settings, identities)
-        host = AgentHost(session, keys, nodes, tick_identity=identities[vehicle_ids[0]])
+    with contextlib.ExitStack() as sessions_open:
+        # every session is closed on the way out (an unclosed Zenoh session hangs the exit)
+        if logins is None:
+            session = sessions_open.enter_context(bus.open_session(settings))
+            sessions = dict.fromkeys(vehicle_ids, session)
+        else:
+            sessions = {v: sessions_open.enter_context(bus.open_session(logins[v])) for v in vehicle_ids}
+        nodes = make_nodes(sessions, keys, settings, identities)
+        host = AgentHost(sessions[vehicle_ids[0]], keys, nodes, tick_identity=identities[vehicle_ids[0]])
         if len(vehicle_ids) > 1:
             log.info("vehicle-agent drives %d vehicles in this process: %s", len(vehicle_ids), ", ".join(vehicle_ids))
         for vehicle_id in vehicle_ids:

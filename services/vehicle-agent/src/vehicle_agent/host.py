@@ -9,6 +9,7 @@ from pathlib import Path
 import zenoh
 from mindcavs_proto import Keys, Tick, bus
 from mindcavs_proto.security import OPEN, Identity, SecurityError, identity_files, load_identity
+from mindcavs_proto.zenoh_access import ZenohAccessError, password_file, read_password
 
 from .node import AgentNode
 from .settings import AgentSettings
@@ -77,14 +78,43 @@ def _identities_from_folder(folder: Path, vehicle_ids: Sequence[str]) -> dict[st
     return identities
 
 
-def make_nodes(session: zenoh.Session, keys: Keys, settings: AgentSettings,
+def session_settings(settings: AgentSettings) -> dict[str, AgentSettings] | None:
+    """Each hosted vehicle's own Zenoh login (AGENT_ZENOH_LOGIN_PER_VEHICLE); None: one session for the process.
+
+    A router with access control admits control/V3, V3's requests and V3's liveliness token only from the user V3,
+    and one Zenoh session has one user: so each vehicle gets a session of its own, logged in as itself.
+    """
+    vehicle_ids = settings.hosted_vehicle_ids
+    if not settings.zenoh_login_per_vehicle:
+        if len(vehicle_ids) > 1 and settings.zenoh_username:
+            raise HostConfigError("AGENT_ZENOH_USERNAME", "a login is one vehicle's; a process driving several "
+                                  "vehicles logs each in as itself with AGENT_ZENOH_LOGIN_PER_VEHICLE=true")
+        return None
+    if not settings.keys_dir:
+        raise HostConfigError("AGENT_ZENOH_LOGIN_PER_VEHICLE", "the passwords come from AGENT_KEYS_DIR, which is "
+                              "not set")
+    if settings.zenoh_username:
+        raise HostConfigError("AGENT_ZENOH_LOGIN_PER_VEHICLE", "set it or AGENT_ZENOH_USERNAME, not both")
+    logins = {}
+    for vehicle_id in vehicle_ids:
+        path = password_file(Path(settings.keys_dir), vehicle_id)
+        try:
+            read_password(path)
+        except ZenohAccessError as exc:
+            raise HostConfigError("AGENT_KEYS_DIR", f"no Zenoh login for {vehicle_id}: {exc}") from None
+        logins[vehicle_id] = settings.model_copy(
+            update={"zenoh_username": vehicle_id, "zenoh_password_file": str(path)})
+    return logins
+
+
+def make_nodes(sessions: dict[str, zenoh.Session], keys: Keys, settings: AgentSettings,
                identities: dict[str, Identity]) -> list[AgentNode]:
-    """One AgentNode per hosted vehicle, with the process's settings and the vehicle's own identity."""
+    """One AgentNode per hosted vehicle, on its session, with the process's settings and its own identity."""
     nodes: list[AgentNode] = []
     try:
         for vehicle_id in settings.hosted_vehicle_ids:
             nodes.append(AgentNode(
-                session, keys, vehicle_id, goal_override=settings.goal, delta_max_s=settings.delta_max_s,
+                sessions[vehicle_id], keys, vehicle_id, goal_override=settings.goal, delta_max_s=settings.delta_max_s,
                 reply_wait_wall_s=settings.reply_wait_wall_s, sensor_range_m=settings.sensor_range_m,
                 retry_backoff_s=settings.retry_backoff_s, fcfs_retry_jitter_s=settings.fcfs_retry_jitter_s,
                 # one import is enough: the module is shared by every node of the process
@@ -104,18 +134,20 @@ class AgentHost:
 
     Every hosted vehicle stays its own participant: its own AgentNode (state, worker thread, control publisher,
     requests signed with its own key) and its own liveliness token, so the conductor waits for and marks failed
-    each vehicle as before. What they share is the tick: one subscription, one decode and one signature check per
-    tick for the whole process, handed to every node's queue (with one process per vehicle, a fleet of n decoded
+    each vehicle as before. By default they also share the process's one Zenoh session; with per-vehicle logins
+    (session_settings) each has its own. What they share is the tick: one subscription, one decode and one
+    signature check per tick for the whole process, handed to every node's queue (with one process per vehicle, a fleet of n decoded
     every tick n times per step in total; hosting k vehicles per process divides that by k). A node's worker
     thread catches its own failures per tick, so one vehicle's exception never stops its siblings.
     """
 
-    def __init__(self, session: zenoh.Session, keys: Keys, nodes: Sequence[AgentNode],
+    def __init__(self, tick_session: zenoh.Session, keys: Keys, nodes: Sequence[AgentNode],
                  tick_identity: Identity = OPEN) -> None:
         self.nodes = tuple(nodes)
-        self._subscriber = bus.subscribe(session, keys.tick(), Tick, self._dispatch, identity=tick_identity,
+        self._subscriber = bus.subscribe(tick_session, keys.tick(), Tick, self._dispatch, identity=tick_identity,
                                          kind="tick")
-        self._tokens = [bus.declare_liveliness(session, keys.alive("vehicle-agent", n.vehicle_id))
+        # each token on the vehicle's own session: with per-vehicle logins, the router admits it only from there
+        self._tokens = [bus.declare_liveliness(n.session, keys.alive("vehicle-agent", n.vehicle_id))
                         for n in self.nodes]
 
     def _dispatch(self, tick: Tick, _key: str) -> None:

@@ -121,6 +121,11 @@ class AgentNode:
             keys.alive_all("mec-arbiter"), self._on_arbiter_liveliness, history=True
         )
 
+    @property
+    def session(self) -> zenoh.Session:
+        """The Zenoh session this vehicle speaks on (its own, when each hosted vehicle logs in as itself)."""
+        return self._session
+
     def deliver(self, tick: Tick) -> None:
         """Queue a tick (already decoded and verified by the process's one tick subscription, see host.py)."""
         self._ticks.put(tick)

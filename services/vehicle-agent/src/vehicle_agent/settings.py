@@ -21,6 +21,11 @@ class AgentSettings(ZenohSettings):
         default="", description="Comma-separated vehicles this one process drives instead of vehicle_id (each its "
         "own participant: own liveliness token, own key from keys_dir); empty: just vehicle_id"
     )
+    zenoh_login_per_vehicle: bool = Field(
+        default=False, description="Log every hosted vehicle in to the router as itself (user = its id, password "
+        "from keys_dir's participants/<id>.zenoh-password), each in a Zenoh session of its own: for a router with "
+        "access control, which admits a vehicle's messages only from its own login"
+    )
     keys_dir: str = Field(
         default="", description="A `mindcavs keys init` folder: each hosted vehicle's key and certificate come from "
         "participants/<id>.*, the trust bundle from trust.json (instead of key_file, cert_file, trust_bundle)"
