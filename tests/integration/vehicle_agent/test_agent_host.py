@@ -196,3 +196,54 @@ def test_bad_hosting_settings_exit_2_naming_the_setting(zenoh_settings, keys_dir
     assert f"bad setting {setting}" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     if "V9" in env.get("AGENT_VEHICLES", ""):
         assert "no key or certificate for V9" in proc.stderr
+
+
+def test_behind_a_router_with_access_control_each_hosted_vehicle_logs_in_as_itself(tmp_path, free_port):
+    """The key set's router admits control/V2 only from the user V2: one process, one session per vehicle."""
+    from mindcavs_proto.settings import ZenohSettings
+    from mindcavs_proto.zenoh_access import ZENOH_ROUTER_CONFIG, password_file
+
+    from mindcavs.keyset import issue_key_set, participants
+
+    region = "test"
+    folder = tmp_path / "keys"
+    issue_key_set(folder, participants([(v, False) for v in HOSTED]), region=region)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "mindcavs.router", "--listen", endpoint, "--config",
+                               str(folder / ZENOH_ROUTER_CONFIG)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    log_path = tmp_path / "vehicle-agents.log"
+    try:
+        conductor_login = ZenohSettings(zenoh_connect=endpoint, region=region, zenoh_username="sim-conductor",
+                                        zenoh_password_file=str(password_file(folder, "sim-conductor")))
+        with log_path.open("wb") as log:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "vehicle_agent", "--vehicles", ",".join(HOSTED)],
+                env=_agent_env(conductor_login, AGENT_KEYS_DIR=str(folder), AGENT_ZENOH_LOGIN_PER_VEHICLE="true"),
+                stdout=log, stderr=subprocess.STDOUT,
+            )
+        try:
+            deadline = time.monotonic() + 15
+            while True:  # the router takes a moment to listen
+                try:
+                    session = bus.open_session(conductor_login)
+                    break
+                except Exception:
+                    assert time.monotonic() < deadline, "the secured router never let the conductor in"
+                    time.sleep(0.2)
+            keys = Keys(region)
+            with session:
+                conductor = Conductor(session, keys, make_run("ia", scenario="S4"), _conductor(folder))
+                try:
+                    _wait_alive(session, keys, HOSTED, proc)
+                    verifier = load_verifier(folder / "trust.json")
+                    for step in range(3):
+                        for vehicle_id, (_, payload, attachment) in conductor.step_controls(step, set(HOSTED)).items():
+                            assert verify_attached(verifier, "control", payload, attachment, vehicle_id).ok
+                finally:
+                    conductor.close()
+        finally:
+            code = stop(proc)
+        assert code == 0, log_path.read_text()
+    finally:
+        router.terminate()
+        router.wait(timeout=10)

@@ -59,7 +59,9 @@ def test_a_grouped_fleet_has_every_vehicle_once_with_its_own_token_and_keys_from
     keys_dir = agents[0].env["AGENT_KEYS_DIR"]
     assert all(s.env["AGENT_KEYS_DIR"] == keys_dir for s in agents)
     assert all(not any(k in s.env for k in ("AGENT_VEHICLE_ID", "AGENT_KEY_FILE", "AGENT_CERT_FILE",
-                                            "AGENT_TRUST_BUNDLE")) for s in agents)
+                                            "AGENT_TRUST_BUNDLE", "AGENT_ZENOH_USERNAME")) for s in agents)
+    # the router has access control: every hosted vehicle logs in as itself
+    assert all(s.env["AGENT_ZENOH_LOGIN_PER_VEHICLE"] == "true" for s in agents)
     for group in hosted:  # each hosted vehicle's key is in the folder its process reads
         for vehicle_id in group:
             assert (Path(keys_dir) / "participants" / f"{vehicle_id}.key.pem").is_file()
@@ -86,3 +88,11 @@ def test_a_bad_vehicles_per_process_is_a_launch_error(tmp_path):
     with pytest.raises(launcher.LaunchError, match="at least 1"):
         launcher.plan_launch([launcher.Experiment("S2", spec, "mind", 1, 0)], tmp_path, security=False,
                              vehicles_per_process=0)
+
+
+def test_an_open_router_keeps_one_session_per_agent_process(tmp_path):
+    spec = generate(TrafficParams(vehicles=12, lanes=4, seed=3))
+    plan = launcher.plan_launch([launcher.Experiment("fleet.toml", spec, "ia", 1, 0)], tmp_path,
+                                vehicles_per_process=4, zenoh_access=False)
+    agents = [s for s in plan.services if "vehicle_agent" in s.argv]
+    assert agents and all("AGENT_ZENOH_LOGIN_PER_VEHICLE" not in s.env and "AGENT_KEYS_DIR" in s.env for s in agents)

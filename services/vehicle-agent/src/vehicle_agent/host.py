@@ -135,10 +135,10 @@ class AgentHost:
     Every hosted vehicle stays its own participant: its own AgentNode (state, worker thread, control publisher,
     requests signed with its own key) and its own liveliness token, so the conductor waits for and marks failed
     each vehicle as before. By default they also share the process's one Zenoh session; with per-vehicle logins
-    (session_settings) each has its own. What they share is the tick: one subscription, one decode and one
-    signature check per tick for the whole process, handed to every node's queue (with one process per vehicle, a fleet of n decoded
-    every tick n times per step in total; hosting k vehicles per process divides that by k). A node's worker
-    thread catches its own failures per tick, so one vehicle's exception never stops its siblings.
+    (session_settings) each has its own. What they always share is the tick: one subscription, one decode and one
+    signature check per tick for the whole process, handed to every node's queue (with one process per vehicle,
+    a fleet of n decoded every tick n times per step in total; hosting k vehicles per process divides that by k).
+    A node's worker thread catches its own failures per tick, so one vehicle's exception never stops its siblings.
     """
 
     def __init__(self, tick_session: zenoh.Session, keys: Keys, nodes: Sequence[AgentNode],
