@@ -57,6 +57,9 @@ def run(
     zenoh_access: Annotated[bool, typer.Option(
         help="the router's logins and per-role access rules (--no-zenoh-access: an open router, as one you do not "
              "configure; messages stay signed)")] = True,
+    vehicles_per_process: Annotated[int | None, typer.Option(
+        min=1, help="vehicles one vehicle-agent process drives (default: 1 up to 8 connected vehicles, else "
+        "ceil(n / (2 x CPUs)))")] = None,
 ) -> None:
     """Start the router and every service as processes, run the scenario, tear down, print a table."""
     logging.basicConfig(level=logging.WARNING)
@@ -93,7 +96,7 @@ def run(
     try:
         plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16),
                            latency_profile=latency_profile, fault=fault, keys=keys, security=security,
-                           zenoh_access=zenoh_access)
+                           zenoh_access=zenoh_access, vehicles_per_process=vehicles_per_process)
         results = run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         _fail(str(exc), code=1)
