@@ -4,9 +4,10 @@ cloud-audit drop spooled records (a forged ack drops nothing). A real arbiter pr
 from __future__ import annotations
 
 import queue
+import signal
 import time
 
-from mindcavs_proto import Keys, SignedAuditAck, SignedAuditRecord, SignedCheckpoint
+from mindcavs_proto import Keys, RunResult, SignedAuditAck, SignedAuditRecord, SignedCheckpoint
 from mindcavs_proto.bus import publish, subscribe
 from mindcavs_proto.security import (
     Participant,
@@ -94,3 +95,55 @@ def test_signed_records_checkpoints_and_only_genuine_acks_drop_records(
     assert "refused audit-ack signed by '?': unsigned" in log
     for sub in subs:
         sub.undeclare()
+
+
+def test_an_arbiter_restarted_after_a_runs_last_decision_still_publishes_its_final_checkpoint(
+    zenoh_settings, zenoh_session, tmp_path, wire, s1_run
+):
+    """SIGKILL after the run's last decision, restart, then the run's result: the final checkpoint covers the
+    head the restart recovered. Before, the restarted arbiter knew no head until it shipped a new record, so a
+    run that decided nothing more had no final checkpoint and `/verify` said `no_final_checkpoint`."""
+    keys_dir = tmp_path / "keys"
+    issue_deployment(keys_dir, [Participant(MEC_ID, Role.MEC), Participant("V1", Role.VEHICLE),
+                                Participant("V2", Role.VEHICLE), Participant("sim-conductor", Role.CONDUCTOR)])
+    players = {}
+    for who in ("V1", "V2", "sim-conductor"):
+        files = identity_files(keys_dir, who)
+        players[who] = load_identity(str(files.key_file), str(files.cert_file), str(files.trust_bundle))
+    mine = identity_files(keys_dir, MEC_ID)
+    verifier = load_verifier(mine.trust_bundle)
+    keys = Keys(zenoh_settings.region)
+    checkpoints: queue.Queue = queue.Queue()
+    records: queue.Queue = queue.Queue()
+    subs = [subscribe(zenoh_session, keys.audit_checkpoint(MEC_ID), SignedCheckpoint, lambda m, _k: checkpoints.put(m)),
+            subscribe(zenoh_session, keys.audit(MEC_ID), SignedAuditRecord, lambda m, _k: records.put(m))]
+    env = dict(ARBITER_STATE_DIR=str(tmp_path / "state"), ARBITER_KEY_FILE=str(mine.key_file),
+               ARBITER_CERT_FILE=str(mine.cert_file), ARBITER_TRUST_BUNDLE=str(mine.trust_bundle),
+               ARBITER_CHECKPOINT_EVERY_RECORDS="1000", ARBITER_CHECKPOINT_INTERVAL_S="3600")
+    proc = start_arbiter(zenoh_settings, tmp_path / "arbiter.log", **env)
+    try:
+        wait_alive(zenoh_session, keys, MEC_ID, proc)
+        assert _play(zenoh_session, keys, wire, s1_run, range(0, 2), first=True, identities=players) == 4
+        assert [records.get(timeout=20).record.seq for _ in range(4)] == [0, 1, 2, 3]  # sealed and shipped
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        stop(proc)
+    while not checkpoints.empty():
+        checkpoints.get_nowait()  # only what the restarted process publishes counts below
+    again = start_arbiter(zenoh_settings, tmp_path / "arbiter-2.log", **env)
+    try:
+        wait_alive(zenoh_session, keys, MEC_ID, again)
+        result = RunResult(run_id=s1_run.run_id, scenario="S1", mode="mind", seed=11, completed=True,
+                           completion_time_s=1.0, gap_violations=0, unnecessary_braking=0,
+                           unnecessary_braking_windowed=0, decisions={"ACK": 0, "PLAN": 4, "NACK": 0}, steps=3)
+        publish(zenoh_session, keys.run_result(s1_run.run_id), result,
+                identity=players["sim-conductor"], kind="run-result")
+        final = checkpoints.get(timeout=20)
+    finally:
+        stop(again)
+        for sub in subs:
+            sub.undeclare()
+    assert final.checkpoint.final and final.checkpoint.run_id == s1_run.run_id
+    assert final.checkpoint.seq == 3 and final.checkpoint.count == 4  # the four records decided before the kill
+    assert verifier.verify("audit-checkpoint", message_digest(final.checkpoint), final.envelope, MEC_ID)

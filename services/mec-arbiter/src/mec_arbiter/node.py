@@ -46,7 +46,7 @@ from .reasoners import make_reasoner
 from .replay import redecide_record
 from .service import ArbiterService, TimedOutcome
 from .settings import ArbiterSettings
-from .shipper import AuditShipper
+from .shipper import AuditShipper, ChainHead
 from .spool import AuditSpool
 from .state import StateJournal
 
@@ -234,6 +234,9 @@ class ArbiterNode:
         )
         if self.identity.signer is None:
             log.warning("no ARBITER_KEY_FILE: audit records go out unsigned (a cloud with a trust bundle refuses them)")
+        if self.arbiter.next_seq > 0:  # a restart: the recovered head is what the next checkpoint covers
+            self._shipper.resume(ChainHead(self.arbiter.next_seq - 1, self.arbiter.last_hash,
+                                           self.arbiter.head_run_id()))
         self._shipper.start()
         if not self._spool.durable:
             log.warning("no ARBITER_STATE_DIR: unacknowledged audit records are kept in memory only")

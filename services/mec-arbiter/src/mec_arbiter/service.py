@@ -121,6 +121,14 @@ class ArbiterService:
     def run_id(self) -> str | None:
         return self.core.run_id
 
+    def head_run_id(self) -> str | None:
+        """The run of the chain's last record: the current run once it has decided anything (records are sealed
+        in order, and a run's come after every earlier run's), else not known from what a restart recovers."""
+        run = self.core.run
+        if run is not None and sum(self.core.counts.get(run.run_id, {}).values()) > 0:
+            return run.run_id
+        return None
+
     @property
     def db(self) -> ActivePlans:
         return self.core.db

@@ -64,6 +64,15 @@ class ShipperStats:
     checkpoints: int = 0
 
 
+@dataclass(frozen=True)
+class ChainHead:
+    """The last record of the chain, as a checkpoint names it."""
+
+    seq: int
+    hash: str
+    run_id: str | None  # the run the record belongs to (None: not known after a restart)
+
+
 class AuditShipper:
     """Spool, publish, acknowledge and resend the audit records of one MEC (thread-safe `ship`)."""
 
@@ -101,7 +110,7 @@ class AuditShipper:
         self.verifier = verifier
         self.checkpoint_every = checkpoint_every
         self.checkpoint_interval_s = checkpoint_interval_s
-        self._head: AuditRecord | None = None  # the last record shipped
+        self._head: ChainHead | None = None  # the last record shipped (or, after a restart, recovered)
         self._checkpointed_seq = -1
         self._last_checkpoint = time.monotonic()
         self._checkpoint_lock = threading.Lock()
@@ -166,12 +175,20 @@ class AuditShipper:
         self.spool.mark_sent(sent)
         self.stats.published += len(sent)
         with self._checkpoint_lock:
-            self._head = records[-1]
+            last = records[-1]
+            self._head = ChainHead(last.seq, last.hash, last.run_id)
             due = self._head.seq - self._checkpointed_seq >= self.checkpoint_every
         if due:
             self.checkpoint()
 
     # --- checkpoints -----------------------------------------------------------------------------
+
+    def resume(self, head: ChainHead) -> None:
+        """The chain's head as a restarted arbiter recovered it: checkpoints (a run's final one) cover it
+        even when the run decides nothing more after the restart."""
+        with self._checkpoint_lock:
+            if self._head is None:
+                self._head = head
 
     def checkpoint(self, final: bool = False, run_id: str | None = None) -> bool:
         """Publish the signed head of the chain (if something was shipped since, or `final`); True if published.
