@@ -1,0 +1,57 @@
+"""`mindcavs bench scale`'s pure parts: the figures from a run's results and its /proc samples, and its options."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+from typer.testing import CliRunner
+
+from mindcavs.cli import app
+from mindcavs.commands.bench_scale import Sample, descendants, run_cpu_s, summarize, tick_bytes
+from mindcavs.traffic import TrafficParams, generate
+
+RUN = {"mode": "mind", "steps": 300, "wall_time_s": 15.0, "completed": True, "decisions": {"ACK": 3, "PLAN": 6,
+       "NACK": 1}, "goal_reach_rate": 1.0, "crashed_vehicles": 0}
+
+
+def test_the_run_costs_what_every_process_spent_after_the_conductor_started():
+    samples = [
+        Sample(500.0, 300.0, {1: 4.0, 2: 3.0}),  # services starting up: not the run's cost
+        Sample(700.0, 420.0, {1: 5.0, 2: 3.5, 3: 1.0}, running=True),
+        Sample(650.0, 400.0, {1: 9.0, 2: 6.0}, running=True),  # pid 3 (the conductor) exited after its last sample
+    ]
+    assert run_cpu_s(samples) == pytest.approx((9.0 - 4.0) + (6.0 - 3.0) + 1.0)
+    figures = summarize(10, RUN, 0.1, samples, tick_bytes=2048)
+    assert figures["realtime_factor"] == pytest.approx(30.0 / 15.0)
+    assert figures["rss_mb_total"] == 700.0 and figures["rss_mb_per_vehicle"] == 70.0
+    assert figures["pss_mb_total"] == 420.0
+    assert figures["cpu_ms_per_vehicle_step"] == pytest.approx(1000.0 * 9.0 / (10 * 300), abs=1e-3)
+    assert figures["arbiter_decisions"] == 10 and figures["arbiter_decisions_per_s"] == pytest.approx(10 / 15.0, 0.1)
+
+
+def test_no_conductor_seen_means_no_run_cost_rather_than_the_launchs():
+    assert run_cpu_s([Sample(100.0, 80.0, {1: 3.0})]) == 0.0
+
+
+def test_the_tick_grows_with_the_fleet_one_bsm_per_vehicle():
+    small, large = (tick_bytes(generate(TrafficParams(vehicles=n, seed=1))) for n in (10, 40))
+    per_vehicle = (large - small) / 30
+    assert 100 < per_vehicle < 400  # one BSM's JSON
+
+
+def test_descendants_finds_this_process_children():
+    import subprocess
+
+    child = subprocess.Popen(["sleep", "5"])
+    try:
+        assert child.pid in descendants(os.getpid())
+    finally:
+        child.kill()
+        child.wait()
+
+
+@pytest.mark.parametrize(("option", "value"), [("--vehicles", "10,x"), ("--vehicles", "0"), ("--modes", "warp")])
+def test_bad_options_are_refused_with_a_message(option, value):
+    result = CliRunner().invoke(app, ["bench", "scale", option, value])
+    assert result.exit_code == 2 and option in result.output, result.output
