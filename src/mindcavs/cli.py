@@ -121,6 +121,9 @@ def serve(
     api_port: Annotated[int | None, typer.Option(min=1, max=65535, help="API port (default: a free one)")] = None,
     token: Annotated[str | None, typer.Option(help="admin token (default: a fresh one, printed)")] = None,
     read_token: Annotated[str, typer.Option(help="also accept this read-only token")] = "",
+    zenoh_access: Annotated[bool, typer.Option(
+        help="the router's logins and per-role access rules (--no-zenoh-access: an open router; messages stay "
+             "signed)")] = True,
 ) -> None:
     """Serve the audit API on a finished run's store (with an arbiter for /replay) until Ctrl-C."""
     logging.basicConfig(level=logging.WARNING)
@@ -129,7 +132,7 @@ def serve(
         _fail(f"no audit store at {store}; run `mindcavs run --out {out}` first or pass --db URL")
     install_sigterm_as_interrupt()
     plan = plan_launch([], out, api_port=api_port, database_url=db, api_token=token or secrets.token_urlsafe(16),
-                       read_token=read_token)
+                       read_token=read_token, zenoh_access=zenoh_access)
     try:
         serve_stack(plan, out, console)
     except LaunchError as exc:

@@ -1,10 +1,10 @@
 """Hypothesis fuzz of 10,000 inputs against live services: the arbiter, cloud-audit and a conductor's inputs.
 
-`mindcavs serve` runs the router, cloud-audit and the arbiter as real processes (security on, its own key
-set) on a store a short run left; a conductor object in this process subscribes to its inputs on the same
-router. Each example puts or queries one payload (random bytes, random JSON, or a valid message with one
-field replaced) on one of the keys those services read. None of them may die, grow without bound, store a
-forged value or stop answering.
+`mindcavs serve --no-zenoh-access` runs an open router, cloud-audit and the arbiter as real processes
+(signatures on, its own key set) on a store a short run left; a conductor object in this process subscribes to
+its inputs on the same router. Each example puts or queries one payload (random bytes, random JSON, or a valid
+message with one field replaced) on one of the keys those services read. None of them may die, grow without
+bound, store a forged value or stop answering.
 """
 
 from __future__ import annotations
@@ -89,7 +89,9 @@ def test_ten_thousand_fuzzed_inputs_crash_nothing_store_nothing_and_grow_nothing
                                      "--out", str(out))
     assert first.returncode == 0, first.stdout + first.stderr
     (run,) = json.loads((out / "results.json").read_text())["runs"]
-    proc = e2e_helpers.start_mindcavs("serve", "--out", str(out), "--token", "fuzz-admin-token")
+    # An open router: the inputs reach the services (behind the access rules only a participant's own keys would),
+    # as from a participant whose login was stolen; the services themselves must withstand them.
+    proc = e2e_helpers.start_mindcavs("serve", "--out", str(out), "--token", "fuzz-admin-token", "--no-zenoh-access")
     conductor = session = None
     try:
         seen = e2e_helpers.read_until(proc, "Serving")
