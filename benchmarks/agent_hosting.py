@@ -23,29 +23,10 @@ import threading
 import time
 from pathlib import Path
 
+from mindcavs.commands.bench_scale import proc_cpu_s, proc_kib
+
 MINDCAVS = str(Path(sys.executable).with_name("mindcavs"))
 SAMPLE_S = 0.25
-CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
-
-
-def _kib(path: str, field: str) -> int:
-    try:
-        with open(path) as fh:
-            for line in fh:
-                if line.startswith(field):
-                    return int(line.split()[1])
-    except OSError:
-        pass
-    return 0
-
-
-def _cpu_s(pid: int) -> float | None:
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS  # utime, stime
 
 
 def measure(scenario: str, mode: str, per_process: int, out: Path) -> dict:
@@ -66,11 +47,11 @@ def measure(scenario: str, mode: str, per_process: int, out: Path) -> dict:
             listing = text.split("processes:", 1)[1].split("All services alive", 1)[0]
             agents = {n: int(p) for n, p in re.findall(r"([\w-]+)=(\d+)", listing) if n.startswith("vehicle-agent")}
         if agents:
-            rss = sum(_kib(f"/proc/{pid}/status", "VmRSS:") for pid in agents.values())
-            pss = sum(_kib(f"/proc/{pid}/smaps_rollup", "Pss:") for pid in agents.values())
+            rss = sum(proc_kib(f"/proc/{pid}/status", "VmRSS:") for pid in agents.values())
+            pss = sum(proc_kib(f"/proc/{pid}/smaps_rollup", "Pss:") for pid in agents.values())
             peak_rss_kib, peak_pss_kib = max(peak_rss_kib, rss), max(peak_pss_kib, pss)
             for pid in agents.values():
-                if (seconds := _cpu_s(pid)) is not None:
+                if (seconds := proc_cpu_s(pid)) is not None:
                     cpu[pid] = seconds
         time.sleep(SAMPLE_S)
     reader.join(timeout=5)

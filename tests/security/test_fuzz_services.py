@@ -148,7 +148,7 @@ def test_ten_thousand_fuzzed_inputs_crash_nothing_store_nothing_and_grow_nothing
         assert after_verify["ok"] and after_verify["records"] == before_verify["records"], after_verify
         runs = httpx.get(f"{api}/runs", headers=headers, timeout=30).json()
         assert "fuzz-run" not in json.dumps(runs)  # no forged manifest, result or frame was stored
-        assert sum(conductor._identity.verifier.snapshot().values()) > 0  # the conductor saw and refused inputs
+        assert sum(conductor.signature_refusals().values()) > 0  # the conductor saw and refused inputs
     finally:
         if conductor is not None:
             conductor.close()

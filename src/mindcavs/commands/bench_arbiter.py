@@ -197,6 +197,31 @@ def _die_with_parent() -> None:
         pass
 
 
+def _bench_key_set(folder: Path, subjects: list[str]) -> tuple[Any, dict[str, Any]]:
+    """A key set for the benchmark's MEC ("bench") and `subjects` (vehicles, "sim-conductor"): the MEC's files, and
+    an Identity per participant, the MEC included, signing as itself and checking against one shared bundle."""
+    from mindcavs_proto.security import (
+        Identity,
+        Participant,
+        Role,
+        identity_files,
+        issue_deployment,
+        load_signer,
+        load_verifier,
+    )
+
+    role = {"sim-conductor": Role.CONDUCTOR}
+    issue_deployment(folder, [Participant("bench", Role.MEC),
+                              *(Participant(s, role.get(s, Role.VEHICLE)) for s in subjects)])
+    mine = identity_files(folder, "bench")
+    verifier = load_verifier(mine.trust_bundle)
+    identities = {}
+    for subject in ("bench", *subjects):
+        files = identity_files(folder, subject)
+        identities[subject] = Identity(load_signer(files.key_file, files.cert_file), verifier)
+    return mine, identities
+
+
 class _Stack:
     """A router and an arbiter as subprocesses, plus a client session (the conductor and the vehicles)."""
 
@@ -217,27 +242,10 @@ class _Stack:
 
     def _issue_keys(self, env: dict[str, str]) -> None:
         """A key set for the arbiter, the conductor and every vehicle; the arbiter gets its files in `env`."""
-        from mindcavs_proto.security import (
-            Identity,
-            Participant,
-            Role,
-            identity_files,
-            issue_deployment,
-            load_signer,
-            load_verifier,
-        )
-
-        folder = self.workdir / "keys"
-        ids = [f"V{i}" for i in range(self.vehicles)]
-        issue_deployment(folder, [Participant("bench", Role.MEC), Participant("sim-conductor", Role.CONDUCTOR),
-                                  *(Participant(v, Role.VEHICLE) for v in ids)])
-        mine = identity_files(folder, "bench")
+        mine, self.identities = _bench_key_set(self.workdir / "keys",
+                                               ["sim-conductor", *(f"V{i}" for i in range(self.vehicles))])
         env.update(ARBITER_KEY_FILE=str(mine.key_file), ARBITER_CERT_FILE=str(mine.cert_file),
                    ARBITER_TRUST_BUNDLE=str(mine.trust_bundle))
-        verifier = load_verifier(mine.trust_bundle)  # one for the whole client: it checks only the MEC's replies
-        for subject in ("sim-conductor", *ids):
-            files = identity_files(folder, subject)
-            self.identities[subject] = Identity(load_signer(files.key_file, files.cert_file), verifier)
 
     def __enter__(self) -> _Stack:
         try:
@@ -590,22 +598,10 @@ def bench_bus_signing(samples: int) -> dict[str, Any]:
     """
     from mindcavs_proto import encode, make_decision
     from mindcavs_proto.intent import ValidatorVerdict
-    from mindcavs_proto.security import (
-        Identity,
-        Participant,
-        Role,
-        identity_files,
-        issue_deployment,
-        load_signer,
-        load_verifier,
-    )
 
     with tempfile.TemporaryDirectory(prefix="bench-bus-") as tmp:
-        folder = Path(tmp)
-        issue_deployment(folder, [Participant("bench", Role.MEC), Participant("V0", Role.VEHICLE)])
-        mec_files, v_files = identity_files(folder, "bench"), identity_files(folder, "V0")
-        mec = Identity(load_signer(mec_files.key_file, mec_files.cert_file), load_verifier(mec_files.trust_bundle))
-        vehicle = Identity(load_signer(v_files.key_file, v_files.cert_file), None)
+        _, identities = _bench_key_set(Path(tmp), ["V0"])
+    mec, vehicle = identities["bench"], identities["V0"]
     requests = [encode(_request("V0", 1, 20.0 + i, [2], i, "bench-bus", f"V0:{i}")) for i in range(samples)]
     sealed = [(payload, vehicle.seal("request", payload)) for payload in requests]
     verify_ms, sign_ms = [], []

@@ -44,7 +44,8 @@ class Sample:
     running: bool = False
 
 
-def _kib(path: str, field: str) -> int:
+def proc_kib(path: str, field: str) -> int:
+    """A `Field:  N kB` line of a /proc file, in KiB (0 when the process is gone)."""
     try:
         with open(path) as fh:
             for line in fh:
@@ -55,7 +56,8 @@ def _kib(path: str, field: str) -> int:
     return 0
 
 
-def _cpu_s(pid: int) -> float | None:
+def proc_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of `pid` so far (None when it is gone)."""
     try:
         with open(f"/proc/{pid}/stat") as fh:
             fields = fh.read().rsplit(")", 1)[1].split()
@@ -93,9 +95,9 @@ def _is_conductor(pid: int) -> bool:
 
 
 def sample(pids: list[int]) -> Sample:
-    cpu = {pid: c for pid in pids if (c := _cpu_s(pid)) is not None}
-    rss = sum(_kib(f"/proc/{p}/status", "VmRSS:") for p in pids) / 1024.0
-    pss = sum(_kib(f"/proc/{p}/smaps_rollup", "Pss:") for p in pids) / 1024.0
+    cpu = {pid: c for pid in pids if (c := proc_cpu_s(pid)) is not None}
+    rss = sum(proc_kib(f"/proc/{p}/status", "VmRSS:") for p in pids) / 1024.0
+    pss = sum(proc_kib(f"/proc/{p}/smaps_rollup", "Pss:") for p in pids) / 1024.0
     return Sample(rss, pss, cpu, running=any(_is_conductor(p) for p in pids))
 
 
