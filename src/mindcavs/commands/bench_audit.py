@@ -3,15 +3,18 @@
 This benchmark imports the `cloud_audit` service in process (store, writer, verification); it starts no
 process. PostgreSQL is used through throw-away schemas of the given database, dropped afterwards.
 
-With signatures (the default, as the service runs with a trust bundle) every record is submitted in its MEC's
-envelope and the writer authenticates it before storing (domain.trust: one Ed25519 check per linked run of a
-batch, plus each envelope's signer and role), and the run ends with the MEC's signed final checkpoint, which
-verification checks (signature, and that the stored chain reaches it). Signing happens before the clock starts.
+Ingest starts from the bytes an arbiter publishes and goes through the ingest's own decoding
+(`cloud_audit.domain.wire`), the writer and the store. With signatures (the default, as the service runs
+with a trust bundle) every record comes in its MEC's envelope and the writer authenticates it before storing
+(domain.trust: one signature check per linked run of a batch, plus each envelope's signer and role), and the
+run ends with the MEC's signed final checkpoint, which verification checks (signature, and that the stored
+chain reaches it). Signing and encoding happen before the clock starts: they are the arbiter's work.
 
 Each figure is the best of `--repeat` runs (the machine is shared: the best run is the one least disturbed),
-with the median beside it; `cpu_rec_per_s` divides by this process's CPU time instead of wall time, which
-other processes on the machine hardly change (for SQLite that is all the work; PostgreSQL's server process
-is not counted in it).
+with the median beside it; ingest's `cpu_rec_per_s` divides by this process's CPU time instead of wall time,
+which other processes on the machine hardly change (for SQLite that is all the work; PostgreSQL's server
+process is not counted in it). Verification of a long run is shared out to worker processes (their CPU time
+is not this process's), so it is reported by wall time only, beside the same verification in one process.
 """
 
 from __future__ import annotations
@@ -50,26 +53,38 @@ def _records(n: int) -> list[Any]:
 
 
 def bench_writer(
-    url: str, records: list[Any], batch_size: int, flush_interval_s: float, trust: Any = None
+    url: str,
+    messages: list[bytes],
+    batch_size: int,
+    flush_interval_s: float,
+    trust: Any = None,
+    checkpoints: list[bytes] = (),
 ) -> dict[str, Any]:
-    """Records per second through the service's writer: first submit() to stop() having committed the last.
+    """Records per second through the service's ingest path: from the first message's bytes (as they come off
+    Zenoh: decoded as the ingest decodes them) to stop() having committed the last.
 
-    With `trust` (a SampleTrust) the items are signed records and a final checkpoint, authenticated on ingest.
+    With `trust` (a SampleTrust) the messages are signed records, authenticated on ingest, followed by the
+    MEC's signed `checkpoints`.
     """
+    from cloud_audit.domain.wire import decode_record_message
     from cloud_audit.store import AuditStore
     from cloud_audit.writer import AuditWriter
+    from mindcavs_proto import SignedCheckpoint
+    from mindcavs_proto.codec import decode
 
     with AuditStore(url) as store:
         writer = AuditWriter(store, batch_size=batch_size, flush_interval_s=flush_interval_s,
                              verifier=trust.verifier() if trust is not None else None)
         writer.start()
         started, cpu_started = time.perf_counter(), time.process_time()
-        for record in records:
-            writer.submit(record)
+        for raw in messages:
+            writer.submit(decode_record_message(raw, unparsed_ok=trust is not None))
+        for raw in checkpoints:
+            writer.submit(decode(SignedCheckpoint, raw))
         writer.stop(timeout_s=600)
         elapsed, cpu = time.perf_counter() - started, time.process_time() - cpu_started
         stats = writer.stats
-    expected = sum(1 for r in records if type(r).__name__ != "SignedCheckpoint")
+    expected = len(messages)
     if stats.inserted != expected or stats.quarantined:
         raise RuntimeError(f"only {stats.inserted} of {expected} records stored ({stats.quarantined} quarantined)")
     return {
@@ -84,16 +99,20 @@ def bench_writer(
     }
 
 
-def bench_verify(url: str, records: int, deep: bool, trust: Any = None) -> dict[str, Any]:
+def bench_verify(url: str, records: int, deep: bool, trust: Any = None, workers: int | None = None) -> dict[str, Any]:
     """Records per second of a whole run's chain verification (read, re-hash, links, gaps; with `trust` also the
-    checkpoints' signatures and that the chain reaches them)."""
+    checkpoints' signatures and that the chain reaches them), as the service verifies: long runs in slices by
+    its worker processes (`workers`: the service's default), started before the clock as the service does."""
     from cloud_audit.store import AuditStore
 
     roots = [trust.root.certificate] if trust is not None else []
-    with AuditStore(url) as store:
-        started, cpu_started = time.perf_counter(), time.process_time()
+    with AuditStore(url, verify_workers=workers) as store:
+        if store.verify_workers > 1:
+            store.start_verify_workers()
+        started = time.perf_counter()
         report = store.verify_run(RUN_ID, deep=deep, roots=roots)
-        elapsed, cpu = time.perf_counter() - started, time.process_time() - cpu_started
+        elapsed = time.perf_counter() - started
+        used = store.verify_workers if store.verify_workers_running else 1
     if not report.ok or report.records != records:
         raise RuntimeError(f"verification failed on a sound chain: {report.problems[:3]}")
     if trust is not None and not all(report.authenticated.values()):
@@ -101,11 +120,11 @@ def bench_verify(url: str, records: int, deep: bool, trust: Any = None) -> dict[
     return {
         "deep": deep,
         "signed": trust is not None,
+        "processes": used,
         "checkpoints": len(report.checkpoints),
         "records": report.records,
         "seconds": round(elapsed, 3),
         "rec_per_s": _rate(records, elapsed),
-        "cpu_rec_per_s": _rate(records, cpu),
     }
 
 
@@ -115,20 +134,30 @@ def bench_engine(
     """Ingest `repeat` times per batch size, each into a fresh store from `new_url()`; verify the last store."""
     out: dict[str, Any] = {"ingest": {}, "verify": {}}
     url = ""
-    items = records
+    from cloud_audit.store import canonical_json
+    from mindcavs_proto.audit import signed_record_bytes
+    from mindcavs_proto.codec import encode
+
+    # The messages as an arbiter publishes them: each record's stored form (in its envelope when signed).
+    bodies = [canonical_json(r).encode("utf-8") for r in records]
+    items, checkpoint_items = bodies, []
     if trust is not None:
         from cloud_audit.samples import sign_checkpoint, sign_records
 
         # as the arbiter does by default: a checkpoint every 100 records, and the final one
-        items = [*sign_records(records, trust.mec), *(sign_checkpoint(r, trust.mec) for r in records[99::100]),
-                 sign_checkpoint(records[-1], trust.mec, final=True)]
+        signed = [signed_record_bytes(s.envelope, b) for s, b in zip(sign_records(records, trust.mec), bodies,
+                                                                      strict=True)]
+        checkpoints = [*(sign_checkpoint(r, trust.mec) for r in records[99::100]),
+                       sign_checkpoint(records[-1], trust.mec, final=True)]
+        items, checkpoint_items = signed, [encode(c) for c in checkpoints]
     for batch in batches:
         runs = []
         for _ in range(repeat):
             url = new_url()
-            runs.append(bench_writer(url, items, batch, flush, trust))
+            runs.append(bench_writer(url, items, batch, flush, trust, checkpoint_items))
         out["ingest"][f"writer_batch_{batch}"] = _best(runs)
     out["verify"]["fast"] = _best([bench_verify(url, len(records), False, trust) for _ in range(repeat)])
+    out["verify"]["fast_in_process"] = _best([bench_verify(url, len(records), False, trust, 0) for _ in range(repeat)])
     out["verify"]["deep"] = _best([bench_verify(url, len(records), True, trust)])
     return out
 

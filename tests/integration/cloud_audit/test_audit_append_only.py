@@ -227,3 +227,41 @@ def test_threads_of_one_process_opening_stores_at_once_migrate_once(database_url
     for t in threads:
         t.join()
     assert errors == []
+
+
+def test_a_long_run_verified_by_worker_processes_finds_what_one_process_finds(database_url: str, monkeypatch) -> None:
+    """Verification shared out to processes (slices of seqs) reports the same problems at the same seqs."""
+    from cloud_audit import store as store_module
+
+    monkeypatch.setattr(store_module, "VERIFY_PARALLEL_MIN_RECORDS", 10)  # this run is short; the code is the same
+    with AuditStore(database_url, verify_workers=2) as parallel, AuditStore(database_url, verify_workers=0) as single:
+        records = sample_records("run-0", 5) + sample_records("run-1", 40, start_seq=5)
+        records = _rechained(records)
+        parallel.append_records(records)
+        assert parallel.verify_run("run-1").ok and parallel.verify_workers_running  # the workers did verify
+        edited = canonical_json(records[17]).replace(" for V", " by V")
+        resealed = canonical_json(seal(records[31].model_copy(update={"rationale": "rewritten, resealed"})))
+        unreadable = canonical_json(records[4]).replace(f'"kind":"{records[4].kind}"', '"kind":"BOGUS"')
+        with triggers_off(parallel):
+            execute(parallel, "UPDATE audit_records SET body = :b WHERE mec_id = 'mec-1' AND seq = 17", b=edited)
+            execute(parallel, "UPDATE audit_records SET body = :b WHERE mec_id = 'mec-1' AND seq = 31", b=resealed)
+            execute(parallel, "UPDATE audit_records SET body = :b WHERE mec_id = 'mec-1' AND seq = 4", b=unreadable)
+
+        shared, alone = parallel.verify_run("run-1"), single.verify_run("run-1")
+
+    def found(report) -> list[tuple[int, str, str]]:
+        return [(p.seq, p.kind, p.detail) for p in report.problems]
+
+    assert [(seq, kind) for seq, kind, _ in found(shared)] == [(4, "unreadable"), (17, "bad_hash"), (31, "link_broken")]
+    assert found(shared) == found(alone)
+    assert (shared.records, shared.missing, shared.chains) == (alone.records, alone.missing, alone.chains)
+
+
+def _rechained(records: list) -> list:
+    """Records of several sample runs sealed into one chain (each run's sample starts its own)."""
+    chained, prev = [], records[0].prev_hash
+    for r in records:
+        sealed = seal(r.model_copy(update={"prev_hash": prev}))
+        chained.append(sealed)
+        prev = sealed.hash
+    return chained

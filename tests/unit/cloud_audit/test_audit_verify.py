@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import bisect
 
-from cloud_audit.domain.verify import ChainRow, body_hash_ok, diagnose, verify_chains
+from cloud_audit.domain.verify import ChainRow, body_hash_ok, diagnose, merge_slices, verify_chains
 from cloud_audit.samples import sample_records
 from cloud_audit.store import canonical_json
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from mindcavs_proto import AuditRecord, compute_hash, seal
+from mindcavs_proto import GENESIS_HASH, AuditRecord, compute_hash, seal
 
 
 def row(record: AuditRecord, body: str | None = None) -> ChainRow:
@@ -165,3 +165,61 @@ def test_deep_mode_finds_the_same_problems() -> None:
     rows[2] = row(records[2], canonical_json(records[2]).replace(" for V", " by V"))
     assert [(p.seq, p.kind) for p in verify_chains(rows, NOTHING, deep=True).problems] == [(2, "bad_hash")]
     assert verify_chains([row(r) for r in records], NOTHING, deep=True).ok
+
+
+def _three_runs() -> list[AuditRecord]:
+    """One MEC's chain over three runs: seqs 0-5 of run-0, 6-29 of run-1, 30-35 of run-2."""
+    chain, prev = [], GENESIS_HASH
+    for r in sample_records("run", 36):
+        run_id = "run-0" if r.seq < 6 else "run-1" if r.seq < 30 else "run-2"
+        sealed = seal(r.model_copy(update={"prev_hash": prev, "run_id": run_id}))
+        chain.append(sealed)
+        prev = sealed.hash
+    return chain
+
+
+def _tampered(chain: list[AuditRecord], seq: int, how: str) -> list[ChainRow]:
+    rows = [row(r) for r in chain]
+    if how == "edit":
+        rows[seq] = row(chain[seq], canonical_json(chain[seq]).replace(" for V", " by V"))
+    elif how == "reseal":
+        rows[seq] = row(seal(chain[seq].model_copy(update={"rationale": "rewritten and resealed"})))
+    elif how == "garbage":
+        rows[seq] = row(chain[seq], '{"not":"a record"}')
+    return rows
+
+
+@settings(max_examples=120, deadline=None)
+@given(
+    cuts=st.sets(st.integers(7, 29), min_size=1, max_size=4),
+    near_cut=st.booleans(),
+    offset=st.integers(-1, 1),
+    anywhere=st.integers(0, 35),
+    how=st.sampled_from(["none", "edit", "reseal", "garbage"]),
+)
+def test_a_run_verified_in_slices_reports_exactly_what_it_reports_in_one_piece(
+    cuts: set[int], near_cut: bool, offset: int, anywhere: int, how: str
+) -> None:
+    # Half the cases tamper with a row at a slice boundary, where both slices see it.
+    seq = min(cuts) + offset if near_cut else anywhere
+    rows = _tampered(_three_runs(), seq, how)
+    everything = MemoryLookup(rows)
+    mine = [r for r in rows if r.run_id == "run-1"]
+    whole = verify_chains(mine, everything)
+
+    bounds = [6, *sorted(cuts), 30]
+    slices = [(low, high - 1) for low, high in zip(bounds, bounds[1:], strict=False)]
+    parts = [
+        ("mec-1", low, high, verify_chains([r for r in mine if low <= r.seq <= high], everything))
+        for low, high in slices
+    ]
+    merged = merge_slices(parts)
+
+    def findings(report):
+        return [(p.mec_id, p.seq, p.kind, p.detail) for p in report.problems]
+
+    assert findings(merged) == findings(whole)
+    assert (merged.records, merged.missing, merged.chains) == (whole.records, whole.missing, whole.chains)
+    # Found: a changed row of the run or next to it; a resealed one only where its successor's link is checked.
+    last_found = 29 if how == "reseal" else 30
+    assert merged.ok == (how == "none" or not 5 <= seq <= last_found)

@@ -101,7 +101,8 @@ def run(settings: AuditSettings) -> int:
     if identity.signer is None:
         log.warning("no AUDIT_KEY_FILE: acks are unsigned (an arbiter with a trust bundle ignores them)")
     try:
-        store = AuditStore(settings.database_url, migrate_schema=settings.auto_migrate)
+        store = AuditStore(settings.database_url, migrate_schema=settings.auto_migrate,
+                           verify_workers=settings.verify_workers)
     except StoreError as exc:
         log.error("AUDIT_DATABASE_URL: %s", exc)
         return 1

@@ -21,10 +21,11 @@ from mindcavs_proto import (
     last_chunk,
 )
 from mindcavs_proto.bus import publish, subscribe
-from mindcavs_proto.codec import DecodeError, decode, encode
+from mindcavs_proto.codec import DecodeError, encode
 from mindcavs_proto.security import Identity, Signer, message_digest
 
 from .domain.chain import ChainMonitor
+from .domain.wire import ReceivedRecord, decode_record_message
 from .store import AuditStore, TelemetryItem
 from .writer import AuditWriter, WriterStats
 
@@ -149,23 +150,18 @@ class Ingest:
         """A signed record (what arbiters publish) or, from before signatures, a bare one; bad payloads logged."""
         raw = sample.payload.to_bytes()
         key = str(sample.key_expr)
-        signed_first = b'"envelope"' in raw[:32]
-        first, second = (SignedAuditRecord, AuditRecord) if signed_first else (AuditRecord, SignedAuditRecord)
         try:
-            item: SignedAuditRecord | AuditRecord = decode(first, raw)
+            item = decode_record_message(raw, unparsed_ok=self.writer.verifier is not None)
         except DecodeError as exc:
-            try:
-                item = decode(second, raw)
-            except DecodeError:
-                log.warning("dropping bad message on %s: %s", key, exc)
-                return
+            log.warning("dropping bad message on %s: %s", key, exc)
+            return
         try:
             self._on_record(item, key)
         except Exception:  # a handler bug must not kill the zenoh callback thread silently
             log.exception("handler failed for message on %s", key)
 
-    def _on_record(self, item: SignedAuditRecord | AuditRecord, key: str) -> None:
-        record = item.record if isinstance(item, SignedAuditRecord) else item
+    def _on_record(self, item: SignedAuditRecord | ReceivedRecord | AuditRecord, key: str) -> None:
+        record = item if isinstance(item, AuditRecord) else item.record
         if last_chunk(key) != record.mec_id:
             # Judged on its own (a record on another MEC's key deserves a trace): the signature decides.
             log.warning("record %s claims mec_id %r but came on %s", record.record_id, record.mec_id, key)

@@ -59,6 +59,11 @@ class AuditSettings(ZenohSettings):
     replay_timeout_s: float = Field(
         default=2.0, gt=0, le=60, description="Wait for the arbiter's answer to one replay query [s]"
     )
+    verify_workers: int | None = Field(
+        default=None, ge=0, le=64,
+        description="Processes that verify a long run in parallel, started at its first verification "
+        "(unset: one per CPU, up to 4; 0 or 1: verify in the service's process)",
+    )
 
     @field_validator("database_url")
     @classmethod

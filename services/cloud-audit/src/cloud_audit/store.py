@@ -9,8 +9,13 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import multiprocessing
+import os
+import threading
 import time
 from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
@@ -19,7 +24,9 @@ from mindcavs_proto import GENESIS_HASH, AuditRecord, RunManifest, RunResult, Si
 from mindcavs_proto.security import Certificate, Envelope
 from sqlalchemy import (
     Engine,
+    LargeBinary,
     and_,
+    cast,
     create_engine,
     event,
     exists,
@@ -44,7 +51,8 @@ from sqlalchemy.pool import StaticPool
 from . import migrate
 from .domain.checkpoints import CheckpointJudge, check_run
 from .domain.trust import Refused
-from .domain.verify import ChainReport, ChainRow, body_hash_ok, verify_chains
+from .domain.verify import ChainReport, ChainRow, body_hash_ok, merge_slices, verify_chains
+from .domain.wire import RecordHead
 from .models import RunDetail, RunSummary, empty_counts
 from .schema import (
     audit_checkpoints,
@@ -66,6 +74,9 @@ SQLITE_SYNCHRONOUS = "FULL"
 SQLITE_BUSY_TIMEOUT_MS = 5000  # the API reads while the writer commits; wait instead of failing "database is locked"
 POSTGRES_CONNECT_TIMEOUT_S = 10  # an unreachable host must fail start-up, not hang it
 EXPORT_CHUNK = 500  # rows fetched at a time while streaming an export
+VERIFY_PARALLEL_MIN_RECORDS = 10_000  # shorter runs are verified in process: sharing them out costs more
+VERIFY_SLICES_PER_WORKER = 2  # slices per worker process, so that one slow slice does not hold the others
+MAX_DEFAULT_VERIFY_WORKERS = 4
 VERIFY_CHUNK = 500  # rows fetched at a time while verifying (measured on PostgreSQL: 200..500 best, 5000 worse)
 
 RecordKey = tuple[str, int]
@@ -132,7 +143,8 @@ class TelemetryItem:
 class Batch:
     """What the writer stores in one transaction."""
 
-    records: list[AuditRecord] = field(default_factory=list)
+    # Parsed records, or only their heads (domain.wire) when their bodies are given in `bodies`.
+    records: list[AuditRecord | RecordHead] = field(default_factory=list)
     manifests: list[RunManifest] = field(default_factory=list)
     results: list[RunResult] = field(default_factory=list)
     frames: list[TelemetryItem] = field(default_factory=list)
@@ -143,6 +155,8 @@ class Batch:
     quarantine: list[Refused] = field(default_factory=list)
     checkpoints: list[SignedCheckpoint] = field(default_factory=list)
     certificates: list[Certificate] = field(default_factory=list)
+    # True when every record's body is known to hash to its hash (the trust checks did it): not hashed again.
+    hashes_checked: bool = False
 
     def __len__(self) -> int:
         return (
@@ -166,6 +180,38 @@ def canonical_json(model: Any) -> str:
     """A model (a record: hash included) as sorted-key compact JSON: the `body` column."""
     data = model.model_dump(mode="json")
     return json.dumps(data, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+
+
+def default_verify_workers() -> int:
+    """One verification worker per CPU this process may use, up to MAX_DEFAULT_VERIFY_WORKERS."""
+    return min(MAX_DEFAULT_VERIFY_WORKERS, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+               else os.cpu_count() or 1)
+
+
+_WORKER_STORES: dict[str, AuditStore] = {}  # in a verification worker: the store it opened, by URL
+
+
+def _worker_store(database_url: str) -> AuditStore:
+    store = _WORKER_STORES.get(database_url)
+    if store is None:
+        store = _WORKER_STORES[database_url] = AuditStore(database_url, migrate_schema=False, verify_workers=0)
+    return store
+
+
+def _open_worker_store(database_url: str) -> None:
+    """In a verification worker, at pool start: import everything and open the database once."""
+    _worker_store(database_url)
+
+
+def _verify_slice(database_url: str, run_id: str, mec_id: str, low: int, high: int, deep: bool) -> ChainReport:
+    """In a verification worker: one slice of a run (AuditStore._verify_in_slices)."""
+    return _worker_store(database_url)._verify_rows(run_id, deep, mec_id, low, high)
+
+
+def _encode(record: AuditRecord | RecordHead) -> str:
+    if isinstance(record, RecordHead):  # a head only: its body must have come with it
+        raise ValueError(f"record {record.mec_id}/{record.seq} was given without its body")
+    return canonical_json(record)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -262,8 +308,11 @@ class AuditStore:
     Thread-safe: the ingest writer appends while API requests read, each on its own pooled connection.
     """
 
-    def __init__(self, database_url: str, *, migrate_schema: bool = True) -> None:
+    def __init__(self, database_url: str, *, migrate_schema: bool = True, verify_workers: int | None = None) -> None:
         """Open the store and (by default) migrate its schema to the newest revision.
+
+        `verify_workers`: processes that verify long runs in parallel (default: one per CPU, up to 4; 0 or 1:
+        verify in process).
 
         With `migrate_schema=False` a database that is not at the newest revision is refused. Raises StoreError
         with a one-line reason on failure.
@@ -273,6 +322,10 @@ class AuditStore:
         except ArgumentError as exc:
             raise StoreError(f"cannot parse database URL: {_one_line(exc)}") from None
         self.url = url.render_as_string(hide_password=True)
+        self._database_url = url.render_as_string(hide_password=False)  # for the verification workers
+        self.verify_workers = default_verify_workers() if verify_workers is None else verify_workers
+        self._verify_pool: ProcessPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
         try:
             self.engine = _make_engine(url)
             self.revision = migrate.upgrade(self.engine) if migrate_schema else migrate.current_revision(self.engine)
@@ -288,10 +341,16 @@ class AuditStore:
                 "run `cloud-audit migrate` (or set AUDIT_AUTO_MIGRATE=true)"
             )
         self.dialect: str = self.engine.dialect.name
+        # Other processes can open the same database (not an in-memory SQLite one).
+        self._shareable = self.dialect == "postgresql" or url.database not in (None, "", ":memory:")
         self._insert = postgresql.insert if self.dialect == "postgresql" else sqlite.insert
 
     def close(self) -> None:
-        """Release every pooled connection."""
+        """Release every pooled connection (and stop the verification workers)."""
+        with self._pool_lock:
+            if self._verify_pool is not None:
+                self._verify_pool.shutdown(cancel_futures=True)
+                self._verify_pool = None
         self.engine.dispose()
 
     def __enter__(self) -> AuditStore:
@@ -312,7 +371,11 @@ class AuditStore:
                 new_runs = sum(self._insert_run(conn, m) for m in batch.manifests)
                 new_results = sum(self._insert_result(conn, r) for r in batch.results)
                 new_frames = self._insert_frames(conn, batch.frames)
-                records = self._append(conn, batch.records, batch.bodies) if batch.records else AppendResult()
+                records = (
+                    self._append(conn, batch.records, batch.bodies, hashes_checked=batch.hashes_checked)
+                    if batch.records
+                    else AppendResult()
+                )
                 self._insert_trust(conn, batch, records)
         except SQLAlchemyError as exc:
             raise self._fail(f"store a batch of {len(batch)} items", exc) from None
@@ -424,9 +487,13 @@ class AuditStore:
         return len(conn.execute(stmt, rows).all())
 
     def _append(
-        self, conn: Connection, records: Iterable[AuditRecord], known: dict[str, str] | None = None
+        self,
+        conn: Connection,
+        records: Iterable[AuditRecord | RecordHead],
+        known: dict[str, str] | None = None,
+        hashes_checked: bool = False,
     ) -> AppendResult:
-        batch: dict[RecordKey, AuditRecord] = {}
+        batch: dict[RecordKey, AuditRecord | RecordHead] = {}
         ids: set[str] = set()
         in_batch_duplicates = 0
         in_batch_conflicts: set[RecordKey] = set()
@@ -446,7 +513,7 @@ class AuditStore:
         # Key order: concurrent writers of overlapping batches then lock rows in one order and cannot deadlock.
         ordered = sorted(batch.items())
         known = known or {}
-        bodies = {key: known.get(r.record_id) or canonical_json(r) for key, r in ordered}
+        bodies = {key: known.get(r.record_id) or _encode(r) for key, r in ordered}
         rows = [{"body": bodies[key], "stored_unix_s": now} for key, _ in ordered]
         # ON CONFLICT DO NOTHING (no target: the record id and (mec_id, seq) are both unique) never overwrites and
         # never raises, even when another writer inserts the same record concurrently; RETURNING tells what was new.
@@ -456,7 +523,7 @@ class AuditStore:
         skipped = [r for key, r in ordered if key not in inserted]
         conflicts, duplicates_stored = self._conflicts(conn, skipped, bodies) if skipped else ((), ())
         all_conflicts = tuple(sorted({*conflicts, *in_batch_conflicts}))
-        issues = self._detect(conn, [batch[k] for k in sorted(inserted)], bodies)
+        issues = self._detect(conn, [batch[k] for k in sorted(inserted)], bodies, hashes_checked)
         issues += [
             Issue(m, s, "conflict", batch[(m, s)].hash, "a copy with different content was offered and refused")
             for m, s in conflicts
@@ -500,13 +567,15 @@ class AuditStore:
         return conflicting, same
 
     @staticmethod
-    def _detect(conn: Connection, new: Sequence[AuditRecord], bodies: dict[RecordKey, str]) -> list[Issue]:
+    def _detect(
+        conn: Connection, new: Sequence[AuditRecord | RecordHead], bodies: dict[RecordKey, str], hashes_checked: bool
+    ) -> list[Issue]:
         """Hash and prev_hash links of newly inserted records, against their stored neighbours."""
         issues: list[Issue] = []
         if not new:
             return issues
         for r in new:
-            if not body_hash_ok(bodies[(r.mec_id, r.seq)], r.hash):
+            if not hashes_checked and not body_hash_ok(bodies[(r.mec_id, r.seq)], r.hash):
                 issues.append(Issue(r.mec_id, r.seq, "bad_hash", r.hash, "the hash does not match the content"))
             if r.seq == 0 and r.prev_hash != GENESIS_HASH:
                 issues.append(Issue(r.mec_id, 0, "bad_genesis", r.prev_hash, "seq 0 does not follow the genesis hash"))
@@ -727,15 +796,7 @@ class AuditStore:
         """Re-hash every record of a run and check every link and gap of its chains (see domain.verify), then
         check the chains against their MECs' signed checkpoints under the trusted `roots` (domain.checkpoints)."""
         c = audit_records.c
-        stmt = (
-            select(c.mec_id, c.seq, c.hash, c.prev_hash, c.body, c.run_id)
-            .where(c.run_id == run_id)
-            .order_by(c.mec_id, c.seq)
-        )
-        # Two connections: one streams the run's rows while the other looks up neighbours.
-        with self.engine.connect() as rows_conn, self.engine.connect() as lookup_conn:
-            result = rows_conn.execution_options(yield_per=VERIFY_CHUNK).execute(stmt)
-            report = verify_chains((ChainRow(*row) for row in result), _DbLookup(lookup_conn), deep=deep)
+        report = self._verify_in_slices(run_id, deep) or self._verify_rows(run_id, deep)
         with self.engine.connect() as conn:
             judge = CheckpointJudge(list(roots), self._certificates(conn))
             checkpoints = {ch.mec_id: self._run_checkpoints(conn, ch.mec_id, run_id) for ch in report.chains}
@@ -769,6 +830,90 @@ class AuditStore:
         bad = {p.mec_id for p in report.problems}
         report.authenticated = {m: ok and m not in bad for m, ok in found.authenticated.items()}
         return report
+
+    def _verify_rows(
+        self, run_id: str, deep: bool, mec_id: str | None = None, low: int = 0, high: int | None = None
+    ) -> ChainReport:
+        """domain.verify over a run's rows (or one chain's rows with low <= seq <= high), in this process."""
+        c = audit_records.c
+        where = [c.run_id == run_id]
+        if mec_id is not None:
+            where += [c.mec_id == mec_id, c.seq >= low] + ([c.seq <= high] if high is not None else [])
+        stmt = (
+            select(c.mec_id, c.seq, c.hash, c.prev_hash, self._body_bytes(), c.run_id)
+            .where(*where)
+            .order_by(c.mec_id, c.seq)
+        )
+        # Two connections: one streams the run's rows while the other looks up neighbours.
+        with self.engine.connect() as rows_conn, self.engine.connect() as lookup_conn:
+            result = rows_conn.execution_options(yield_per=VERIFY_CHUNK).execute(stmt)
+            rows = (ChainRow._make(row) for chunk in result.partitions() for row in chunk)
+            return verify_chains(rows, _DbLookup(lookup_conn), deep=deep)
+
+    def _verify_in_slices(self, run_id: str, deep: bool) -> ChainReport | None:
+        """A long run verified by the worker processes, a slice of seqs each; None to verify it in process.
+
+        Hashing is the cost of verification (~10 µs per record here) and holds the interpreter: only
+        processes verify on several cores at once. Slices are cut only through chains with no gap inside
+        the run, where each slice's neighbours are its sibling slices' rows (domain.verify.merge_slices).
+        """
+        if self.verify_workers < 2 or not self._shareable:
+            return None
+        c = audit_records.c
+        with self.engine.connect() as conn:
+            stmt = (
+                select(c.mec_id, func.min(c.seq), func.max(c.seq), func.count())
+                .where(c.run_id == run_id)
+                .group_by(c.mec_id)
+                .order_by(c.mec_id)
+            )
+            chains = [(m, int(lo), int(hi), int(n)) for m, lo, hi, n in conn.execute(stmt)]
+        total = sum(n for *_, n in chains)
+        if total < VERIFY_PARALLEL_MIN_RECORDS or any(hi - lo + 1 != n for _, lo, hi, n in chains):
+            return None
+        per_slice = -(-total // (self.verify_workers * VERIFY_SLICES_PER_WORKER))
+        slices = [(m, a, min(a + per_slice - 1, hi)) for m, lo, hi, _ in chains for a in range(lo, hi + 1, per_slice)]
+        try:
+            pool = self.start_verify_workers()
+            futures = [pool.submit(_verify_slice, self._database_url, run_id, m, a, b, deep) for m, a, b in slices]
+            parts = [(m, a, b, f.result()) for (m, a, b), f in zip(slices, futures, strict=True)]
+        except (BrokenProcessPool, OSError, RuntimeError) as exc:  # verified in process instead: slower, same answer
+            log.warning("verification workers unavailable (%s): verifying run %s in process", _one_line(exc), run_id)
+            with self._pool_lock:
+                if self._verify_pool is not None:
+                    self._verify_pool.shutdown(wait=False, cancel_futures=True)
+                self._verify_pool = None
+            return None
+        return merge_slices(parts)
+
+    @property
+    def verify_workers_running(self) -> bool:
+        """Whether the verification worker processes are up (they start with the first long verification)."""
+        return self._verify_pool is not None
+
+    def start_verify_workers(self) -> ProcessPoolExecutor:
+        """The processes long verifications are shared out to, started (and their imports done) on first use."""
+        with self._pool_lock:
+            if self._verify_pool is None:
+                # spawn, not fork: the service's other threads (Zenoh, the writer, the API) must not be copied
+                # into a child mid-operation.
+                pool = ProcessPoolExecutor(self.verify_workers, mp_context=multiprocessing.get_context("spawn"))
+                try:
+                    for started in [pool.submit(_open_worker_store, self._database_url)
+                                    for _ in range(self.verify_workers)]:
+                        started.result()
+                except BaseException:
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    raise
+                self._verify_pool = pool
+            return self._verify_pool
+
+    def _body_bytes(self) -> Any:
+        """The body column as UTF-8 bytes, converted by the database (hashed as is, without a copy per row)."""
+        body = audit_records.c.body
+        if self.engine.dialect.name == "postgresql":
+            return func.convert_to(body, "UTF8")  # a text::bytea cast would read backslashes as escapes
+        return cast(body, LargeBinary)
 
     @staticmethod
     def _certificates(conn: Connection) -> list[Certificate]:

@@ -7,13 +7,14 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 from mindcavs_proto import AuditRecord, RunManifest, RunResult, SignedAuditRecord, SignedCheckpoint
 from mindcavs_proto.security import Certificate, Envelope, Reason, Verifier, message_digest
 
 from .domain.chain import ChainMonitor
 from .domain.trust import Offered, Refused, authenticate
+from .domain.wire import ReceivedRecord, RecordHead
 from .store import AuditStore, Batch, BatchResult, StoreError, TelemetryItem, canonical_json
 
 log = logging.getLogger(__name__)
@@ -23,7 +24,7 @@ RETRY_INITIAL_S = 0.2  # [s] first back-off after a transient database error
 RETRY_MAX_S = 5.0  # [s] longest back-off
 STOP_RETRIES = 3  # transient failures tolerated per batch once stopping, before the batch is given up
 
-Item = AuditRecord | SignedAuditRecord | SignedCheckpoint | RunManifest | RunResult | TelemetryItem
+Item = AuditRecord | SignedAuditRecord | ReceivedRecord | SignedCheckpoint | RunManifest | RunResult | TelemetryItem
 _STOP = object()
 
 
@@ -32,9 +33,10 @@ class _Encoded:
     """A record with its canonical body, encoded by the submitting thread: while the writer thread waits on
     the database, the next records are being encoded (~50 µs each), instead of after it."""
 
-    record: AuditRecord
+    record: AuditRecord | RecordHead
     body: str
     envelope: Envelope | None = None
+    hashed: bool = False  # the body is known to hash to the record's hash
 
 
 @dataclass(frozen=True)
@@ -84,7 +86,9 @@ class AuditWriter:
         self.on_stored = on_stored
         self._queue: queue.Queue[object] = queue.Queue(maxsize=MAX_PENDING)
         self._lock = threading.Lock()
-        self._stats = WriterStats()
+        # Plain counters, snapshotted on read: building a new WriterStats per received item cost more than
+        # storing the item.
+        self._counts: dict[str, int] = dict.fromkeys(WriterStats.__dataclass_fields__, 0)
         self._accepting = False
         self._stopping = False
         self._thread: threading.Thread | None = None
@@ -93,11 +97,12 @@ class AuditWriter:
     def stats(self) -> WriterStats:
         """A snapshot of the counters."""
         with self._lock:
-            return self._stats
+            return WriterStats(**self._counts)
 
     def _count(self, **deltas: int) -> None:
         with self._lock:
-            self._stats = replace(self._stats, **{k: getattr(self._stats, k) + v for k, v in deltas.items()})
+            for name, delta in deltas.items():
+                self._counts[name] += delta
 
     def start(self) -> None:
         """Start the writer thread."""
@@ -118,6 +123,12 @@ class AuditWriter:
             queued: object = _Encoded(item, canonical_json(item))
         elif isinstance(item, SignedAuditRecord):
             queued = _Encoded(item.record, canonical_json(item.record), item.envelope)
+        elif isinstance(item, ReceivedRecord):
+            if self.verifier is None:  # its body is stored as received only once its signature vouches for it
+                self._count(dropped=1)
+                log.error("no trust bundle: refusing %s received unparsed", _describe(item))
+                return False
+            queued = _Encoded(item.record, item.body, item.envelope, hashed=True)
         else:
             queued = item
         try:
@@ -167,7 +178,7 @@ class AuditWriter:
                 self._flush(self._admit(batch, offered))
                 return
             if isinstance(item, _Encoded):
-                offered.append(Offered(item.record, item.body, item.envelope))
+                offered.append(Offered(item.record, item.body, item.envelope, item.hashed))
                 batch.records.append(item.record)
             elif isinstance(item, SignedCheckpoint):
                 batch.checkpoints.append(item)
@@ -205,6 +216,7 @@ class AuditWriter:
             batch.checkpoints = checkpoints
             batch.certificates = self._new_certificates([*(o.envelope for o in accepted if o.envelope),
                                                          *(c.envelope for c in checkpoints)])
+            batch.hashes_checked = True  # authenticate() checked that every accepted body hashes to its hash
         batch.records = [o.record for o in accepted]
         # The first copy of a record id wins, as the store keeps the first record: a later copy's body
         # (a conflicting resend) must never be stored under the first one's checked link.
@@ -240,8 +252,9 @@ class AuditWriter:
                 log.error("could not store %d checkpoints and quarantined items: %s", len(extras), extras_exc)
             for item in batch.items():
                 single = Batch()
-                if isinstance(item, AuditRecord):
+                if isinstance(item, AuditRecord | RecordHead):
                     single.records.append(item)
+                    single.hashes_checked = batch.hashes_checked
                     single.bodies = batch.bodies
                     single.signatures = batch.signatures
                 elif isinstance(item, RunManifest):
@@ -310,8 +323,10 @@ class AuditWriter:
 
 
 def _describe(item: object) -> str:
-    if isinstance(item, AuditRecord):
+    if isinstance(item, AuditRecord | RecordHead):
         return f"audit record {item.mec_id}/{item.seq} ({item.record_id})"
+    if isinstance(item, SignedAuditRecord | ReceivedRecord):
+        return _describe(item.record)
     if isinstance(item, RunManifest):
         return f"manifest of run {item.run_id}"
     if isinstance(item, RunResult):

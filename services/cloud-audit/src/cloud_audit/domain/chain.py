@@ -145,7 +145,13 @@ class ChainMonitor:
             for mec_id, seqs in sorted(by_mec.items()):
                 chain = self._chains.setdefault(mec_id, SeqRanges())
                 before = chain.highest if chain.highest is not None else -1
-                filled = [seq for seq in sorted(set(seqs)) if chain.add(seq) and seq < before]
+                filled: list[int] = []
+                for first, last in _as_ranges(set(seqs)):
+                    # Beyond the highest stored seq (the usual case) a whole range is added at once; below it
+                    # each seq is added alone, to know which ones filled a gap.
+                    filled += [seq for seq in range(first, min(last, before - 1) + 1) if chain.add(seq)]
+                    if last >= before:
+                        chain.add_range(max(first, before), last)
                 opened = [(a, b) for a, b in chain.missing() if a > before]
                 changes += [GapChange(mec_id, a, b, True) for a, b in opened]
                 changes += [GapChange(mec_id, a, b, False) for a, b in _as_ranges(filled)]

@@ -16,6 +16,7 @@ from mindcavs_proto import AuditRecord
 from mindcavs_proto.security import Envelope, Reason, Verifier, record_digest
 
 from .verify import body_hash_ok
+from .wire import RecordHead
 
 KIND = "audit-record"
 
@@ -24,9 +25,10 @@ KIND = "audit-record"
 class Offered:
     """A record as it came: its canonical body (hash included) and its envelope (None: unsigned)."""
 
-    record: AuditRecord
+    record: AuditRecord | RecordHead  # a head only when the body came unparsed off the wire (domain.wire)
     body: str
     envelope: Envelope | None
+    hashed: bool = False  # the body is known to hash to the record's hash (checked when it was received)
 
 
 @dataclass(frozen=True)
@@ -58,7 +60,7 @@ def authenticate(items: list[Offered], verifier: Verifier) -> tuple[list[Offered
         verdict = verifier.authorise(KIND, item.envelope, subject=item.record.mec_id)
         if not verdict:
             refused.append(refuse(item, verdict.reason or Reason.NOT_PERMITTED, verdict.detail))
-        elif not body_hash_ok(item.body, item.record.hash):
+        elif not item.hashed and not body_hash_ok(item.body, item.record.hash):
             detail = "the content does not hash to the signed hash"
             verifier.fail(Reason.BAD_CONTENT, item.envelope.signer, KIND, detail)
             refused.append(refuse(item, Reason.BAD_CONTENT, detail))
@@ -108,5 +110,5 @@ def _linked_runs(items: list[Offered]) -> list[list[Offered]]:
     return runs
 
 
-def _follows(before: AuditRecord, after: AuditRecord) -> bool:
+def _follows(before: AuditRecord | RecordHead, after: AuditRecord | RecordHead) -> bool:
     return after.mec_id == before.mec_id and after.seq == before.seq + 1 and after.prev_hash == before.hash

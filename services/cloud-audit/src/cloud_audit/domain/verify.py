@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, NamedTuple, Protocol
 
 from mindcavs_proto import GENESIS_HASH, AuditRecord, compute_hash
 from pydantic import ValidationError
@@ -25,15 +25,14 @@ ProblemKind = Literal[
 MAX_PROBLEMS = 1000  # problems listed in one report (all are counted)
 
 
-@dataclass(frozen=True)
-class ChainRow:
-    """What verification needs of one stored record."""
+class ChainRow(NamedTuple):
+    """What verification needs of one stored record (a tuple: a run's rows are made by the hundred thousand)."""
 
     mec_id: str
     seq: int
     hash: str
     prev_hash: str
-    body: str
+    body: str | bytes  # UTF-8 bytes when read for verification: hashed without a copy
     run_id: str = ""
 
 
@@ -78,16 +77,22 @@ class ChainReport:
         return min(self.problems) if self.problems else None
 
 
-def body_hash_ok(body: str, hash_: str) -> bool:
+def body_hash_ok(body: str | bytes, hash_: str) -> bool:
     """Whether the canonical body, cut of its `"hash":"<hash_>"` member, hashes to `hash_` (the fast path)."""
-    member = f',"hash":"{hash_}"'
+    if isinstance(body, str):
+        body = body.encode("utf-8")
+    member = b',"hash":"' + hash_.encode("ascii", "replace") + b'"'
     i = body.find(member)
     if i < 0:
         return False
-    return hashlib.sha256((body[:i] + body[i + len(member) :]).encode("utf-8")).hexdigest() == hash_
+    # The two sides of the member are hashed in place: no new string of the body is made.
+    view = memoryview(body)
+    digest = hashlib.sha256(view[:i])
+    digest.update(view[i + len(member) :])
+    return digest.hexdigest() == hash_
 
 
-def diagnose(body: str, hash_: str) -> tuple[ProblemKind, str] | None:
+def diagnose(body: str | bytes, hash_: str) -> tuple[ProblemKind, str] | None:
     """Re-hash the parsed record with mindcavs_proto.compute_hash; None if the hash is right and the body canonical."""
     try:
         record = AuditRecord.model_validate_json(body)
@@ -166,6 +171,20 @@ def verify_chains(rows: Iterable[ChainRow], lookup: Lookup, deep: bool = False) 
         last = None
 
     for row in rows:
+        # The usual row: the next of its chain after one of this run, linked to it, hashing right. Checked
+        # here without the bookkeeping of `visit`; any doubt falls through to it, which checks all again.
+        if (
+            not deep
+            and last is own_last is not None
+            and row.seq == own_last.seq + 1
+            and row.mec_id == own_last.mec_id
+            and row.prev_hash == own_last.hash
+            and body_hash_ok(row.body, row.hash)
+        ):
+            report.records += 1
+            own_last = last = row
+            own_count += 1
+            continue
         report.records += 1
         if own_last is None or own_last.mec_id != row.mec_id:
             finish()
@@ -189,3 +208,44 @@ def verify_chains(rows: Iterable[ChainRow], lookup: Lookup, deep: bool = False) 
     report.missing.sort()
     report.problems = sorted(problems)
     return report
+
+
+def merge_slices(parts: list[tuple[str, int, int, ChainReport]]) -> ChainReport:
+    """One report from reports of (mec_id, low, high) slices of a run whose chains have no gap inside the run.
+
+    Each slice was verified with its neighbours (the rows just outside it), so every link across a boundary
+    was checked by both sides. A finding about a row inside another slice is left to that slice, which
+    walked the row as its own (the link from k to k+1 is reported at k, by the slice that holds k); findings
+    about rows of other runs next to the run are kept, as a verification in one piece reports them.
+    """
+    ranges: dict[str, list[tuple[int, int]]] = {}
+    for mec_id, low, high, _ in parts:
+        ranges.setdefault(mec_id, []).append((low, high))
+
+    def elsewhere(problem: Problem, mec_id: str, low: int, high: int) -> bool:
+        if problem.mec_id != mec_id or low <= problem.seq <= high:
+            return False
+        return any(a <= problem.seq <= b for a, b in ranges[mec_id])
+
+    merged = ChainReport()
+    problems: set[Problem] = set()
+    missing: set[tuple[str, int, int]] = set()
+    heads: dict[str, ChainSummary] = {}
+    for mec_id, low, high, part in parts:
+        merged.records += part.records
+        problems.update(p for p in part.problems if not elsewhere(p, mec_id, low, high))
+        missing.update(part.missing)
+        for chain in part.chains:
+            before = heads.get(chain.mec_id)
+            if before is None:
+                heads[chain.mec_id] = chain
+                continue
+            upper = chain if chain.last_seq > before.last_seq else before
+            heads[chain.mec_id] = ChainSummary(
+                chain.mec_id, before.records + chain.records, min(before.first_seq, chain.first_seq),
+                upper.last_seq, upper.head_hash,
+            )
+    merged.chains = sorted(heads.values(), key=lambda c: c.mec_id)
+    merged.missing = sorted(missing)
+    merged.problems = sorted(problems)
+    return merged
