@@ -36,9 +36,10 @@ from mindcavs_proto import (
     SignedAuditRecord,
     Tick,
     bus,
+    compute_hash,
 )
 from mindcavs_proto.keys import SERVICES
-from mindcavs_proto.security import SecurityError, load_identity
+from mindcavs_proto.security import Identity, Reason, SecurityError, load_identity, record_digest
 from mindcavs_proto.settings import load_settings
 
 from .settings import DEFAULT_LINGER_S, BridgeSettings
@@ -325,6 +326,34 @@ def warm_up() -> None:
     blueprint(load_scenario("S1"))
 
 
+def authentic_record(identity: Identity, message: SignedAuditRecord | AuditRecord) -> AuditRecord | None:
+    """The record to show, or None when a trust bundle is set and its MEC did not sign this content.
+
+    As cloud-audit judges it: an envelope of a MEC speaking for the record's own mec_id, over the record's
+    hash, and content that hashes to that hash; refusals are counted and logged (once per signer) by the
+    verifier. A live view is no evidence, but a forged decision must not appear in it either.
+    """
+    signed = isinstance(message, SignedAuditRecord)
+    record = message.record if signed else message
+    if identity.verifier is None:
+        return record
+    envelope = message.envelope if signed else None
+    verdict = identity.verifier.verify("audit-record", record_digest(record.hash), envelope, record.mec_id)
+    if not verdict:
+        return None
+    if compute_hash(record) != record.hash:
+        assert envelope is not None  # verify() refuses an unsigned record
+        identity.verifier.fail(Reason.BAD_CONTENT, envelope.signer, "audit-record", "content does not hash to its hash")
+        return None
+    return record
+
+
+def _put_if_authentic(events: queue.SimpleQueue[Any], identity: Identity, message: Any) -> None:
+    record = authentic_record(identity, message)
+    if record is not None:
+        events.put(record)
+
+
 def run_bridge(settings: BridgeSettings) -> int:
     """Subscribe, announce readiness, record until SIGTERM / SIGINT, close every recording; returns the exit code."""
     out_dir, sink, niceness = settings.out_dir, settings.sink(), settings.niceness
@@ -365,7 +394,7 @@ def run_bridge(settings: BridgeSettings) -> int:
                           subject_is_key=True),
             # Arbiters with a key publish each record in its envelope; the recording shows the record.
             bus.subscribe(session, keys.audit_all(), SignedAuditRecord | AuditRecord,
-                          lambda m, _key: events.put(m.record if isinstance(m, SignedAuditRecord) else m)),
+                          lambda m, _key: _put_if_authentic(events, identity, m)),
             bus.subscribe(session, keys.run_result_all(), RunResult, on_message, identity=identity,
                           kind="run-result"),
         ]
