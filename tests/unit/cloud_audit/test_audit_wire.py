@@ -119,3 +119,19 @@ def test_json_of_the_message_is_unchanged_by_splitting(trust) -> None:
     received = split_signed_record(raw)
     assert received is not None
     assert json.loads(raw)["record"] == json.loads(received.body)
+
+
+def test_a_genuine_body_with_its_hash_member_moved_is_stored_as_sent_and_deep_verification_says_not_canonical(
+    store, trust
+) -> None:
+    record = sample_records("run-1", 1)[0]
+    body = canonical_json(record)
+    member = f',"hash":"{record.hash}"'
+    moved = body.replace(member, "", 1)[:-1] + member + "}"  # same members, hash last
+    assert json.loads(moved) == json.loads(body) and moved != body
+    envelope = sign_records([record], trust.mec)[0].envelope
+    ingest(store, trust, [signed_record_bytes(envelope, moved.encode())])
+    assert store.records("run-1") == [record]
+    assert store.verify_run("run-1").ok  # same content, right hash
+    deep = store.verify_run("run-1", deep=True)
+    assert [(p.seq, p.kind) for p in deep.problems] == [(0, "not_canonical")]

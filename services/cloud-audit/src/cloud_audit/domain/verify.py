@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple, Protocol
 
 from mindcavs_proto import GENESIS_HASH, AuditRecord, compute_hash
+from mindcavs_proto.security import canonical_json
 from pydantic import ValidationError
 
 ProblemKind = Literal[
@@ -101,7 +102,8 @@ def diagnose(body: str | bytes, hash_: str) -> tuple[ProblemKind, str] | None:
     actual = compute_hash(record)
     if actual != hash_ or record.hash != hash_:
         return "bad_hash", f"content hashes to {actual}, stored hash is {hash_}"
-    if not body_hash_ok(body, hash_):
+    stored = body.encode("utf-8") if isinstance(body, str) else body
+    if stored != canonical_json(record.model_dump(mode="json")):  # e.g. members in another order
         return "not_canonical", "content verifies but the stored bytes are not its canonical encoding"
     return None
 

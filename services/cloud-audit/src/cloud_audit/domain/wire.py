@@ -9,6 +9,11 @@ is, byte for byte, what that MEC sealed, so it is stored as received. Every fiel
 checks use is read from BODY itself (`RecordHead`), never from elsewhere in the message, so the columns the
 database derives from the body and the fields the checks used cannot disagree.
 
+The body's bytes are kept, so a sender could move the top-level `hash` member elsewhere in an otherwise
+genuine body and it would still hash right: the same content in another order. It is stored as sent (a
+copy of a stored record in another order is refused as a conflict, as any differing copy is), `deep`
+verification reports such a body as `not_canonical`, and only a MEC may put records on the router.
+
 Whatever does not have this shape is left to the full decode (`None`): nothing is refused here. That
 includes a body that does not hash to its own `hash` member: a sender may encode the record its own way
 (pydantic's field order, say); the full decode stores the record's canonical form, and the trust checks
