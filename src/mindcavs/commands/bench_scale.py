@@ -19,7 +19,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -42,6 +42,7 @@ class Sample:
     pss_mb: float
     cpu_s: dict[int, float]
     running: bool = False
+    rss_mb_by_service: dict[str, float] = field(default_factory=dict)  # VmRSS summed per service (SERVICE_MARKS)
 
 
 def proc_kib(path: str, field: str) -> int:
@@ -86,19 +87,43 @@ def descendants(pid: int) -> list[int]:
     return found
 
 
-def _is_conductor(pid: int) -> bool:
+# What a launch's process is, by a word of its command line (first match wins); others count as "other".
+SERVICE_MARKS = (
+    ("sim-conductor", (b"sim_conductor", b"sim-conductor")),
+    ("vehicle-agent", (b"vehicle_agent", b"vehicle-agent")),
+    ("mec-arbiter", (b"mec_arbiter", b"mec-arbiter")),
+    ("cloud-audit", (b"cloud_audit", b"cloud-audit")),
+    ("rerun-bridge", (b"rerun_bridge", b"rerun-bridge")),
+    ("zenoh-router", (b"mindcavs.router", b"zenohd")),
+)
+
+
+def service_of(cmdline: bytes) -> str:
+    """The service a process runs, from its command line (see SERVICE_MARKS)."""
+    for name, marks in SERVICE_MARKS:
+        if any(mark in cmdline for mark in marks):
+            return name
+    return "other"
+
+
+def _cmdline(pid: int) -> bytes:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as fh:
-            return b"sim_conductor" in fh.read()
+            return fh.read()
     except OSError:
-        return False
+        return b""
 
 
 def sample(pids: list[int]) -> Sample:
     cpu = {pid: c for pid in pids if (c := proc_cpu_s(pid)) is not None}
-    rss = sum(proc_kib(f"/proc/{p}/status", "VmRSS:") for p in pids) / 1024.0
+    by_service: dict[str, float] = {}
+    running = False
+    for p in pids:
+        service = service_of(_cmdline(p))
+        running = running or service == "sim-conductor"
+        by_service[service] = by_service.get(service, 0.0) + proc_kib(f"/proc/{p}/status", "VmRSS:") / 1024.0
     pss = sum(proc_kib(f"/proc/{p}/smaps_rollup", "Pss:") for p in pids) / 1024.0
-    return Sample(rss, pss, cpu, running=any(_is_conductor(p) for p in pids))
+    return Sample(sum(by_service.values()), pss, cpu, running=running, rss_mb_by_service=by_service)
 
 
 def run_cpu_s(samples: list[Sample]) -> float:
@@ -133,6 +158,11 @@ def summarize(vehicles: int, run: dict[str, Any], dt_s: float, samples: list[Sam
         "rss_mb_per_vehicle": round(rss / vehicles, 2),
         "pss_mb_total": round(pss, 1),
         "pss_mb_per_vehicle": round(pss / vehicles, 2),
+        # each service's own peak (they need not peak together): which process the memory is in
+        "rss_mb_peak_by_service": {
+            name: round(max(s.rss_mb_by_service.get(name, 0.0) for s in samples), 1)
+            for name in sorted({n for s in samples for n in s.rss_mb_by_service})
+        },
         "cpu_ms_per_vehicle_step": round(1000.0 * cpu_s / (vehicles * steps), 3) if steps else None,
         "tick_bytes": tick_bytes,
         "arbiter_decisions": decisions,

@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from mindcavs.cli import app
-from mindcavs.commands.bench_scale import Sample, descendants, run_cpu_s, summarize, tick_bytes
+from mindcavs.commands.bench_scale import Sample, descendants, run_cpu_s, service_of, summarize, tick_bytes
 from mindcavs.traffic import TrafficParams, generate
 
 RUN = {"mode": "mind", "steps": 300, "wall_time_s": 15.0, "completed": True, "decisions": {"ACK": 3, "PLAN": 6,
@@ -55,3 +55,28 @@ def test_descendants_finds_this_process_children():
 def test_bad_options_are_refused_with_a_message(option, value):
     result = CliRunner().invoke(app, ["bench", "scale", option, value])
     assert result.exit_code == 2 and option in result.output, result.output
+
+
+def test_memory_is_told_apart_by_service_each_at_its_own_peak():
+    samples = [
+        Sample(300.0, 200.0, {}, rss_mb_by_service={"mec-arbiter": 100.0, "vehicle-agent": 200.0}),
+        Sample(450.0, 300.0, {}, running=True, rss_mb_by_service={"mec-arbiter": 250.0, "vehicle-agent": 200.0}),
+        Sample(400.0, 300.0, {}, running=True, rss_mb_by_service={"mec-arbiter": 150.0, "vehicle-agent": 250.0}),
+    ]
+    figures = summarize(10, RUN, 0.1, samples, tick_bytes=2048)
+    assert figures["rss_mb_peak_by_service"] == {"mec-arbiter": 250.0, "vehicle-agent": 250.0}
+    assert figures["rss_mb_total"] == 450.0
+
+
+@pytest.mark.parametrize(
+    ("cmdline", "service"),
+    [
+        (b"/venv/bin/python\x00-m\x00sim_conductor\x00--run", "sim-conductor"),
+        (b"/venv/bin/vehicle-agent\x00--vehicles\x00V1,V2", "vehicle-agent"),
+        (b"python\x00-m\x00mec_arbiter", "mec-arbiter"),
+        (b"python3\x00-m\x00mindcavs.router\x00--listen", "zenoh-router"),
+        (b"/usr/bin/sleep\x005", "other"),
+    ],
+)
+def test_a_process_is_known_by_its_command_line(cmdline: bytes, service: str):
+    assert service_of(cmdline) == service
