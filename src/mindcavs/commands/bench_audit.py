@@ -227,7 +227,7 @@ def audit(
     signed: Annotated[bool, typer.Option(help="sign the records and check the signatures on ingest and verify")] = True,
 ) -> None:
     """Ingest records/s on SQLite and PostgreSQL (durable batched commits) and chain verification records/s."""
-    batches = tuple(batch or (100, 500))
+    batches = tuple(batch or (500, 100))  # the first is the service's default (AUDIT_BATCH_SIZE): the summary's
     flush_interval_s = 0.2  # the service default: a batch is committed when full or 0.2 s old
     sample = _records(records)
     from cloud_audit.samples import sample_trust

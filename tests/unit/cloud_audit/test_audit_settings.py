@@ -12,7 +12,7 @@ from mindcavs_proto.settings import load_settings
 def test_defaults() -> None:
     s = AuditSettings()
     assert (s.database_url, s.api_host, s.api_port) == ("sqlite:///audit.sqlite", "127.0.0.1", 8088)
-    assert (s.batch_size, s.flush_interval_s, s.log_level_number) == (100, 0.2, logging.INFO)
+    assert (s.batch_size, s.flush_interval_s, s.log_level_number) == (500, 0.2, logging.INFO)
     assert (s.tokens, s.auto_migrate, s.ack_interval_s, s.replay_timeout_s) == ({}, True, 1.0, 2.0)
 
 

@@ -29,8 +29,10 @@ class AuditSettings(ZenohSettings):
     )
     api_host: str = Field(default="127.0.0.1", description="Interface the HTTP API binds to (0.0.0.0 in containers)")
     api_port: int = Field(default=8088, ge=1, le=65535, description="TCP port of the HTTP API")
+    # Group commit: each transaction waits for one fsync (~4-5 ms here), so a larger cap pays it over more
+    # records under load; at low rates a batch is written when its oldest item is flush_interval_s old.
     batch_size: int = Field(
-        default=100,
+        default=500,
         ge=1,
         le=10_000,
         description="Most items (records, manifests, results, frames) written in one transaction",

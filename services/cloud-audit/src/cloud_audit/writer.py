@@ -69,7 +69,7 @@ class AuditWriter:
     def __init__(
         self,
         store: AuditStore,
-        batch_size: int = 100,
+        batch_size: int = 500,
         flush_interval_s: float = 0.2,
         monitor: ChainMonitor | None = None,
         on_stored: Callable[[set[str]], None] | None = None,
