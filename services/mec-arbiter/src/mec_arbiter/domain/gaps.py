@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -49,6 +50,19 @@ class AlignBounds:
 
 
 def _distance_m(v0: float, target_mps: float, n_steps: int, dt_s: float, dynamics: Dynamics) -> float:
+    """Distance [m] covered in `n_steps` steps tracking `target_mps` from `v0`.
+
+    Joint revision aligns the same request with the gaps of a dozen traffics that differ in one vehicle: the
+    same few (start speed, target, hold) come back every time, so the results are kept. The signs of the
+    speeds are part of the key (0.0 == -0.0 as keys, but they are not the same input).
+    """
+    return _distance_cached(v0, math.copysign(1.0, v0), target_mps, math.copysign(1.0, target_mps), n_steps, dt_s,
+                            dynamics)
+
+
+@lru_cache(maxsize=1 << 14)
+def _distance_cached(v0: float, _v0_sign: float, target_mps: float, _target_sign: float, n_steps: int, dt_s: float,
+                     dynamics: Dynamics) -> float:
     return float(speed_profile(v0, [(target_mps, n_steps)], dt_s, dynamics)[1][-1])
 
 

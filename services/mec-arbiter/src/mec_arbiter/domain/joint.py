@@ -26,7 +26,18 @@ from .context import ArbiterLimits, ArbitrationContext, active_plan_from, start_
 from .occupancy import Occupancy
 from .reasoner import Reasoner
 from .revision import RevisionMemo, UtilityWeights, candidate_conflicts, changes_lanes, finalize, goal_lane, revise
-from .validator import active_plan_occupancy, build_traffic, check, exit_reason, reach_m, rules_of, validate
+from .traffic import Traffic
+from .validator import (
+    TrafficOf,
+    active_plan_occupancy,
+    build_traffic,
+    check,
+    exit_reason,
+    predict_others,
+    reach_m,
+    rules_of,
+    validate,
+)
 
 _EPS = 1e-9
 DIRECTIVE_MARK = ":yield:"  # a directive id is <causing request id>:yield:<yielder id>
@@ -183,6 +194,39 @@ def _with_plan(
     return replace(context, active_plans=tuple(plans), plan_occupancies=MappingProxyType(occupancies))
 
 
+class _TrafficAround:
+    """The other vehicles' traffic of `rc` for one request, built once per window; for a context that differs
+    from `rc` only in one vehicle's plan (a yield), only that vehicle's row is predicted again.
+
+    `for_change` gives the `TrafficOf` the validator and `revise` take: the same traffic `build_traffic` makes
+    from the changed context (another vehicle's prediction depends on its own BSM, plan and occupancy alone,
+    which the change keeps, and the changed vehicle passes the same near test on its own).
+    """
+
+    def __init__(self, rc: ArbitrationContext, limits: ArbiterLimits, exclude: str) -> None:
+        self.rc, self.limits, self.exclude = rc, limits, exclude
+        self._base: dict[tuple[int, int, tuple[float, float]], Traffic] = {}
+
+    def base(self, first_step: int, last_step: int, s_range: tuple[float, float]) -> Traffic:
+        key = (first_step, last_step, s_range)
+        traffic = self._base.get(key)
+        if traffic is None:
+            traffic = self._base[key] = build_traffic(
+                self.rc, self.limits, self.exclude, first_step, last_step, s_range=s_range
+            )
+        return traffic
+
+    def for_change(self, context: ArbitrationContext, vehicle_id: str) -> TrafficOf:
+        """Traffic builder for `context`: `rc` with `vehicle_id`'s plan replaced."""
+
+        def traffic_of(first_step: int, last_step: int, s_range: tuple[float, float]) -> Traffic:
+            mine = predict_others(context, self.limits, self.exclude, last_step, near=(first_step, *s_range),
+                                  cached=True, only={vehicle_id})
+            return self.base(first_step, last_step, s_range).with_row(vehicle_id, mine[0] if mine else None)
+
+        return traffic_of
+
+
 def _mean_speed(occupancy: Occupancy, first: int, last: int) -> float:
     occ = occupancy.extended_to(last)
     i = max(0, first - occ.start_step)
@@ -261,6 +305,7 @@ def joint_search(
     best: tuple[tuple, JointRevision] | None = None
     tried = 0
     memo = RevisionMemo()  # every revision below is of the same request from the same start
+    around = _TrafficAround(rc, limits, request.vehicle_id)  # ... against the same traffic but for the yielder
     helpless = _helpless(request, rc, limits, memo, set(blockers))
     own_x_m = (rc.bsms.get(request.vehicle_id) or request.observation).x_m  # the same tick as the others' BSMs
     for rank, yielder in enumerate(sorted(set(blockers))):
@@ -288,11 +333,13 @@ def joint_search(
             if yielder in helpless:
                 continue  # checked, it would fail: the requester conflicts with others than this yielder anyway
             with_yield = _with_plan(rc, yactive, yocc)
-            own = check(request, with_yield, limits, plan=request.plan)
+            traffic_of = around.for_change(with_yield, yielder)
+            own = check(request, with_yield, limits, plan=request.plan, traffic_of=traffic_of)
             if own.verdict.ok:
                 plan, plan_label = request.plan, "the plan as proposed"
             else:
-                result = revise(request, with_yield, limits, weights, max_candidates=max_candidates, memo=memo)
+                result = revise(request, with_yield, limits, weights, max_candidates=max_candidates, memo=memo,
+                                traffic_of=traffic_of)
                 if result.best is None:
                     continue
                 plan, plan_label = finalize(result.best), f"revised: {result.best.candidate.label}"

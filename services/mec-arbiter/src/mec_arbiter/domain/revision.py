@@ -14,7 +14,15 @@ from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
 from .gaps import AlignBounds, gap_alignments
 from .occupancy import Occupancy, OccupancyBatch, plan_occupancy_batch, steps
 from .traffic import SafetyRules, Traffic
-from .validator import build_traffic, committed_tail_conflicts, exit_reason, plan_form_ok, reach_m, rules_of
+from .validator import (
+    TrafficOf,
+    build_traffic,
+    committed_tail_conflicts,
+    exit_reason,
+    plan_form_ok,
+    reach_m,
+    rules_of,
+)
 
 DELAYS_S = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0)  # delays of the first lane change
 SPEED_DELTAS_MPS = (2.0, 4.0, -2.0, -4.0)  # gap-opening speed changes, clipped to [0, limit]
@@ -235,6 +243,7 @@ def revise(
     *,
     max_candidates: int = MAX_CANDIDATES,
     memo: RevisionMemo | None = None,
+    traffic_of: TrafficOf | None = None,
 ) -> RevisionResult:
     """Search candidate revisions against `context` (already at the PLAN effective step); pick the best.
 
@@ -244,14 +253,15 @@ def revise(
     highest speed it can reach) cannot beat the best finalist of the same progress is skipped, and
     partial-progress families only run if no complete one passed. Finalists are ranked by `Scored.key`.
     At most `max_candidates` candidates are validated. `memo` keeps what does not depend on the other
-    vehicles' plans for the next call with the same request and start (see `RevisionMemo`).
+    vehicles' plans for the next call with the same request and start (see `RevisionMemo`). `traffic_of`
+    builds the other vehicles' traffic as `build_traffic` would (see `validator.check`).
     """
     start = start_state(request, context)
     memo = memo if memo is not None else RevisionMemo()
     candidates = memo.candidates_for(request, start, context, limits)
     max_extension_s = limits.max_revision_extension_s
     horizon_cap_s = request.intent.horizon_s + max_extension_s
-    first, window_end, traffic = _revision_traffic(request, context, limits, start, candidates)
+    first, window_end, traffic = _revision_traffic(request, context, limits, start, candidates, traffic_of)
     families = _families_of(candidates)
     order = sorted(families, key=lambda f: (-f[1], _family_rank(f[0]), f[0]))
     rules = rules_of(limits)
@@ -416,6 +426,7 @@ def _revision_traffic(
     limits: ArbiterLimits,
     start: StartState,
     candidates: list[Candidate],
+    traffic_of: TrafficOf | None = None,
 ) -> tuple[int, int, Traffic]:
     """The window every candidate is checked over, and the other vehicles packed over it."""
     max_len_s = max((sum(p.hold_s for p in c.primitives) for c in candidates), default=0.0)
@@ -424,6 +435,8 @@ def _revision_traffic(
     limit = max(context.road.speed_limit_mps, start.speed_mps)
     reach = reach_m(limits, context, limit)
     s_range = (start.x_m - reach, start.x_m + limit * (window_end - first) * context.dt_s + reach)
+    if traffic_of is not None:
+        return first, window_end, traffic_of(first, window_end, s_range)
     return first, window_end, build_traffic(context, limits, request.vehicle_id, first, window_end, s_range=s_range)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -145,6 +146,42 @@ class Traffic:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    def with_row(self, vehicle_id: str, prediction: Prediction | None) -> Traffic:
+        """This traffic with `vehicle_id`'s row made from `prediction` instead (None: without that vehicle).
+
+        The same arrays as building the traffic afresh from the changed predictions: rows stay in vehicle id
+        order, and a row is a function of its prediction and the window alone. Joint revision changes one
+        vehicle's plan per yield candidate; this redoes that one row, not the whole traffic.
+        """
+        at = bisect.bisect_left(self.ids, vehicle_id)
+        present = at < len(self.ids) and self.ids[at] == vehicle_id
+        if prediction is None and not present:
+            return self
+        out = object.__new__(Traffic)
+        out.first_step, out.last_step = self.first_step, self.last_step
+        out._v_max = None
+        names = ("s", "v", "llo", "lhi", "ylo", "yhi", "valid_from")
+        if prediction is None:
+            out.ids = self.ids[:at] + self.ids[at + 1 :]
+            out.sources = self.sources[:at] + self.sources[at + 1 :]
+            for name in names:
+                setattr(out, name, np.delete(getattr(self, name), at, axis=0))
+            return out
+        row = _row(prediction.occupancy, self.first_step, self.last_step)
+        if present:
+            out.ids = self.ids
+            out.sources = (*self.sources[:at], prediction.source, *self.sources[at + 1 :])
+            for name, value in zip(names, row, strict=True):
+                array = getattr(self, name).copy()
+                array[at] = value
+                setattr(out, name, array)
+            return out
+        out.ids = (*self.ids[:at], vehicle_id, *self.ids[at:])
+        out.sources = (*self.sources[:at], prediction.source, *self.sources[at:])
+        for name, value in zip(names, row, strict=True):
+            setattr(out, name, np.insert(getattr(self, name), at, value, axis=0))
+        return out
 
     @property
     def v_max(self) -> float:
@@ -477,6 +514,22 @@ class Traffic:
         dy = np.maximum(0.0, np.maximum(self.ylo[:, tc] - own.y_hi_m[oc], own.y_lo_m[oc] - self.yhi[:, tc]))
         out[oc] = np.hypot(dx, dy).min(axis=0)
         return out
+
+
+def _row(occupancy: Occupancy, first_step: int, last_step: int) -> tuple:
+    """One vehicle's row over [first_step, last_step]: s, v, lane_lo, lane_hi, y_lo, y_hi and its first valid
+    column, as `Traffic.__init__` fills a row (before the prediction exists, its first sample repeated)."""
+    occ = occupancy.window(first_step, last_step)
+    off = max(0, occ.start_step - first_step)
+    t = last_step - first_step + 1
+    out = []
+    for source, dtype in ((occ.s_m, float), (occ.speed_mps, float), (occ.lane_lo, np.int64), (occ.lane_hi, np.int64),
+                          (occ.y_lo_m, float), (occ.y_hi_m, float)):
+        row = np.empty(t, dtype=dtype)
+        row[off : off + len(occ)] = source
+        row[:off] = source[0]
+        out.append(row)
+    return (*out, off)
 
 
 def _first_false_after(viol: np.ndarray, first: np.ndarray) -> np.ndarray:
