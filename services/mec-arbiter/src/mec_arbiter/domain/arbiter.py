@@ -6,6 +6,7 @@ import logging
 from collections import Counter
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, replace
+from functools import cache
 from types import MappingProxyType
 
 import numpy as np
@@ -283,9 +284,13 @@ class Arbiter:
         before = context.active_plans
         if request.intent.priority_class == "emergency":
             self._emergency.add(request.vehicle_id)
-        not_yielding = self._not_yielding(context, decided_step) if self.joint.enabled else frozenset()
+        # Who may not be asked to yield: made only when a joint search runs, before anything is committed (a
+        # joint result below implies it was made then; `cache` keeps that value for the replay context).
+        not_yielding_now = cache(
+            lambda: self._not_yielding(context, decided_step) if self.joint.enabled else frozenset()
+        )
         policy = self.joint if self.run.mode == "mind" else None
-        result, joint = arbitrate_jointly(request, context, self.limits, self.reasoner, policy, not_yielding)
+        result, joint = arbitrate_jointly(request, context, self.limits, self.reasoner, policy, not_yielding_now)
         kind = result.kind
         committed: ActivePlan | None = None
         end_step: int | None = None
@@ -325,7 +330,7 @@ class Arbiter:
         if joint is not None and replay is not None:
             relevant = set(context.bsms) | {p.vehicle_id for p in before}
             replay = replay.model_copy(
-                update={"joint": self.joint.as_dict(), "not_yielding": tuple(sorted(not_yielding & relevant))}
+                update={"joint": self.joint.as_dict(), "not_yielding": tuple(sorted(not_yielding_now() & relevant))}
             )
         return Outcome(
             request, decision, before, replay, committed, end_step, rejection, self._latency.draws, directives, yields

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from types import MappingProxyType
 
@@ -32,9 +32,13 @@ from .validator import (
     active_plan_occupancy,
     build_traffic,
     check,
+    committed_tail_conflicts,
     exit_reason,
+    own_occupancy,
+    plan_form_reasons,
     predict_others,
     reach_m,
+    request_form_reasons,
     rules_of,
     validate,
 )
@@ -227,6 +231,32 @@ class _TrafficAround:
         return traffic_of
 
 
+def _own_plan_occupancy(request: IntentRequest, rc: ArbitrationContext, limits: ArbiterLimits) -> Occupancy | None:
+    """The occupancy `check` makes of the request's own plan in `rc`; None where `check` refuses the plan
+    whatever the other vehicles do (the request or plan not well-formed, or entering the exit outside it).
+
+    A yield changes none of that: only the traffic and tail parts of the check are redone per yield."""
+    if request_form_reasons(request, rc, limits):
+        return None
+    start = start_state(request, rc)
+    if plan_form_reasons(request, request.plan, start, rc, limits):
+        return None
+    own = own_occupancy(request.plan, start, rc, limits)
+    return None if exit_reason(own, rc) else own
+
+
+def _own_plan_passes(
+    request: IntentRequest, context: ArbitrationContext, limits: ArbiterLimits, own: Occupancy, traffic_of: TrafficOf
+) -> bool:
+    """`check(request, context, limits).verdict.ok` for an own plan of occupancy `own` (`_own_plan_occupancy`):
+    whom it conflicts with, without describing how (the verdict's reasons are not needed here)."""
+    reach = reach_m(limits, context, float(own.speed_mps.max()))
+    traffic = traffic_of(own.start_step, own.end_step, (float(own.s_m[0]) - reach, float(own.s_m[-1]) + reach))
+    if traffic.conflicting(own, rules_of(limits))[0]:
+        return False
+    return not committed_tail_conflicts(own, context, limits, request.vehicle_id)
+
+
 def _mean_speed(occupancy: Occupancy, first: int, last: int) -> float:
     occ = occupancy.extended_to(last)
     i = max(0, first - occ.start_step)
@@ -306,6 +336,7 @@ def joint_search(
     tried = 0
     memo = RevisionMemo()  # every revision below is of the same request from the same start
     around = _TrafficAround(rc, limits, request.vehicle_id)  # ... against the same traffic but for the yielder
+    own_occ = _own_plan_occupancy(request, rc, limits)
     helpless = _helpless(request, rc, limits, memo, set(blockers))
     own_x_m = (rc.bsms.get(request.vehicle_id) or request.observation).x_m  # the same tick as the others' BSMs
     for rank, yielder in enumerate(sorted(set(blockers))):
@@ -334,8 +365,7 @@ def joint_search(
                 continue  # checked, it would fail: the requester conflicts with others than this yielder anyway
             with_yield = _with_plan(rc, yactive, yocc)
             traffic_of = around.for_change(with_yield, yielder)
-            own = check(request, with_yield, limits, plan=request.plan, traffic_of=traffic_of)
-            if own.verdict.ok:
+            if own_occ is not None and _own_plan_passes(request, with_yield, limits, own_occ, traffic_of):
                 plan, plan_label = request.plan, "the plan as proposed"
             else:
                 result = revise(request, with_yield, limits, weights, max_candidates=max_candidates, memo=memo,
@@ -367,12 +397,13 @@ def arbitrate_jointly(
     limits: ArbiterLimits,
     reasoner: Reasoner,
     policy: JointPolicy | None,
-    not_yielding: frozenset[str],
+    not_yielding: frozenset[str] | Callable[[], frozenset[str]],
 ) -> tuple[Arbitration, JointRevision | None]:
     """Algorithm 1, then (a NACK of the rules reasoner over conflicts, revision allowed, `policy` on) joint revision.
 
     The requester's own plan or revision always wins when one passes: a vehicle that did not ask is only
-    asked when nothing else works. Pure; the arbiter and `redecide` both call this.
+    asked when nothing else works. Pure; the arbiter and `redecide` both call this. `not_yielding` may be
+    given as a function that makes it: most decisions never search, and so never need it.
     """
     result = arbitrate(request, context, limits, reasoner)
     if (
@@ -390,7 +421,7 @@ def arbitrate_jointly(
         context,
         limits,
         result.verdict.conflicts_with,
-        not_yielding,
+        not_yielding() if callable(not_yielding) else not_yielding,
         policy,
         reasoner.weights,
         int(getattr(reasoner, "max_candidates", 32)),  # type: ignore[attr-defined]

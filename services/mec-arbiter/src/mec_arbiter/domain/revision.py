@@ -208,6 +208,7 @@ class RevisionMemo:
         self._key: tuple | None = None
         self.candidates: list[Candidate] = []
         self.form_ok: dict[int, bool] = {}
+        self.eligible: dict[int, bool] = {}
         self.batches: dict[tuple[int, ...], tuple[OccupancyBatch, list[int]]] = {}
 
     def candidates_for(
@@ -219,7 +220,7 @@ class RevisionMemo:
         if not (same and _same_start(old[1], start)):
             self._key = key
             self.candidates = list(generate(request, start, context))
-            self.form_ok, self.batches = {}, {}
+            self.form_ok, self.eligible, self.batches = {}, {}, {}
         return self.candidates
 
 
@@ -492,7 +493,15 @@ class _Outcomes:
         self.horizon_cap_s = horizon_cap_s
         self._order = order
         self._family_of = {c.index: key for key, members in families.items() for c in members}
-        self._eligible = {c.index: self._is_eligible(c) for members in families.values() for c in members}
+        # (whether a candidate may be tried depends on it and the request alone: kept in the memo)
+        known = memo.eligible
+        self._eligible = {}
+        for members in families.values():
+            for c in members:
+                ok = known.get(c.index)
+                if ok is None:
+                    ok = known[c.index] = self._is_eligible(c)
+                self._eligible[c.index] = ok
         # the members the search may try, per family, in search order
         self._members = {key: [c for c in members if self._eligible[c.index]] for key, members in families.items()}
         self._done: dict[int, tuple[tuple[str, ...], int | None] | None] = {}

@@ -14,7 +14,8 @@ from .occupancy import Occupancy, plan_occupancy, state_occupancy, steps
 from .traffic import Conflict, Prediction, SafetyRules, Traffic, pack
 
 _EPS = 1e-9
-# (first step, last step, s range) -> what `build_traffic` gives for them, for one request and context
+# (first step, last step, s range) -> what `build_traffic` gives for them, for one request and context (joint
+# revision passes one that redoes only the yielder's row, see `joint._TrafficAround`)
 TrafficOf = Callable[[int, int, tuple[float, float]], Traffic]
 MAX_REASONS = 8  # a verdict lists at most this many reasons (a garbage plan can have one per primitive)
 
@@ -67,13 +68,8 @@ def check(
     traffic: Traffic | None = None,
     revised: bool = False,
     plan_occupancies: dict[str, Occupancy] | None = None,
-    traffic_of: TrafficOf | None = None,
 ) -> Check:
-    """`validate`, also returning the plan's occupancy.
-
-    `traffic_of`, when given, builds the traffic `build_traffic` would (the same window and s range, the
-    context's own plan occupancies): joint revision passes one that redoes only the yielder's row.
-    """
+    """`validate`, also returning the plan's occupancy."""
     plan = plan if plan is not None else request.plan
     request_reasons = request_form_reasons(request, context, limits)
     if request_reasons:
@@ -90,12 +86,9 @@ def check(
     if traffic is None:
         reach = reach_m(limits, context, float(own.speed_mps.max()))
         s_range = (float(own.s_m[0]) - reach, float(own.s_m[-1]) + reach)
-        if traffic_of is not None and plan_occupancies is None:
-            traffic = traffic_of(own.start_step, own.end_step, s_range)
-        else:
-            traffic = build_traffic(
-                context, limits, request.vehicle_id, own.start_step, own.end_step, plan_occupancies, s_range
-            )
+        traffic = build_traffic(
+            context, limits, request.vehicle_id, own.start_step, own.end_step, plan_occupancies, s_range
+        )
     verdict = conflict_verdict(own, traffic, limits, start.sim_time_s)
     if verdict.ok:
         tail = committed_tail_conflicts(own, context, limits, request.vehicle_id, plan_occupancies)
