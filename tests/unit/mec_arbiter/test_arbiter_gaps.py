@@ -64,3 +64,21 @@ def test_a_keep_lane_request_gets_no_gap_candidates(build):
     arb = build.arbiter(bsms=bsms)
     ((decision, _record),) = arb.decide_batch([req], decided_step=1)
     assert "meet the gap" not in decision.rationale
+
+
+def test_kept_alignments_are_those_made_afresh_for_each_traffic(build):
+    """The per-hold memo gives what no memo gives, whichever traffic comes first, and is used when it can be."""
+    limits = ArbiterLimits()
+    rules, dynamics = rules_of(limits), limits.dynamics(4.0)
+    bounds = AlignBounds(78.0, V, 13.8889, 3.0, 6.0, 0.1)
+    platoon = build_traffic(build.context(bsms=_platoon(build, 78.0)), limits, "V1", 0, 80)
+    # the same platoon with its second car 1.5 m further on and 1 m/s slower: other gaps at every hold
+    moved = _platoon(build, 78.0)
+    moved = (*moved[:2], build.bsm("P1", 2, PLATOON_X_M[1] + 1.5, V - 1.0), *moved[3:])
+    other = build_traffic(build.context(bsms=moved), limits, "V1", 0, 80)
+    afresh = [gap_alignments(t, 2, bounds, rules, dynamics) for t in (platoon, other)]
+    assert afresh[0] != afresh[1]
+    memo: dict = {}
+    for _ in range(2):
+        assert [gap_alignments(t, 2, bounds, rules, dynamics, memo=memo) for t in (platoon, other)] == afresh
+    assert memo and all(isinstance(found, list) for found in memo.values())

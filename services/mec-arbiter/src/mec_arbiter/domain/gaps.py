@@ -102,6 +102,7 @@ def gap_alignments(
     rules: SafetyRules,
     dynamics: Dynamics,
     holds_s: tuple[float, ...] = ALIGN_HOLDS_S,
+    memo: dict | None = None,
 ) -> list[GapAlignment]:
     """Aligning phases toward the gaps of `target_lane` the vehicle can reach, ordered by least deviation.
 
@@ -111,11 +112,13 @@ def gap_alignments(
     bounds) to arrive there, aiming `AIM_INSIDE_M` + `PREDICTION_DRIFT_MPS` x hold inside the interval (its middle
     if it is narrower); the change then runs at the gap's speed.
     Whether a candidate built from an alignment really is conflict-free is the validator's to say.
+    `memo` keeps each hold's alignments by what they are made of (the vehicles in the lane at that step, their
+    positions and speeds bit for bit): joint revision asks again with traffics that differ in one vehicle only.
     """
     out: list[GapAlignment] = []
     if len(traffic) == 0:
         return out
-    v0, x0 = bounds.speed_mps, bounds.x_m
+    v0 = bounds.speed_mps
     width = traffic.s.shape[1]
     for hold in holds_s:
         col = steps(hold, bounds.dt_s)
@@ -125,42 +128,66 @@ def gap_alignments(
         v_hi = min(bounds.speed_cap_mps, v0 + bounds.accel_mps2 * hold)
         if v_hi < v_lo:
             continue
-        d_lo = _distance_m(v0, v_lo, col, bounds.dt_s, dynamics)
-        d_hi = _distance_m(v0, v_hi, col, bounds.dt_s, dynamics)
-        d_nat = _distance_m(v0, v0, col, bounds.dt_s, dynamics)
         in_lane = ((traffic.llo[:, col] <= target_lane) & (traffic.lhi[:, col] >= target_lane)
                    & (traffic.valid_from <= col))
         rows = np.flatnonzero(in_lane)
         order = rows[np.argsort(traffic.s[rows, col], kind="stable")]
-        s = [float(traffic.s[r, col]) for r in order]
-        v = [float(traffic.v[r, col]) for r in order]
-        gaps = []
-        for k in range(len(order) + 1):
-            behind = k - 1 if k > 0 else None
-            ahead = k if k < len(order) else None
-            speeds = [v[j] for j in (behind, ahead) if j is not None]
-            gap_v = min(bounds.speed_cap_mps, max(0.0, sum(speeds) / len(speeds))) if speeds else v0
-            lo = (s[behind] + rules.vehicle_length_m + rules.min_headway_s * v[behind] + rules.margin_m
-                  if behind is not None else -math.inf)
-            hi = (s[ahead] - rules.vehicle_length_m - rules.min_headway_s * gap_v - rules.margin_m
-                  if ahead is not None else math.inf)
-            if hi < lo:
-                continue
-            aim_m = AIM_INSIDE_M + PREDICTION_DRIFT_MPS * hold
-            inside = min(aim_m, (hi - lo) / 2) if math.isfinite(hi - lo) else aim_m
-            # where the vehicle may be, relative to its start, with room to spare, and reachable in this hold
-            want_lo = max(lo + inside - x0, d_lo)
-            want_hi = min(hi - inside - x0, d_hi)
-            if want_hi < want_lo:
-                continue
-            distance = min(max(d_nat, want_lo), want_hi)
-            ids = (traffic.ids[order[behind]] if behind is not None else None,
-                   traffic.ids[order[ahead]] if ahead is not None else None)
-            gaps.append((abs(distance - d_nat), distance, gap_v, ids))
-        gaps.sort(key=lambda g: (g[0], g[1]))
-        for _shift, distance, gap_v, (behind_id, ahead_id) in gaps[:MAX_GAPS_PER_HOLD]:
-            speed = _speed_for(distance, v_lo, v_hi, d_lo, d_hi, v0, col, bounds.dt_s, dynamics)
-            speed = math.floor(speed * 1e4) / 1e4
-            out.append(GapAlignment(hold, speed, gap_v, behind_id, ahead_id, round(distance - d_nat, 6)))
+        s_col, v_col = traffic.s[order, col], traffic.v[order, col]
+        ids = tuple(traffic.ids[r] for r in order.tolist())
+        key = (hold, target_lane, bounds, rules, dynamics, ids, s_col.tobytes(), v_col.tobytes())
+        found = memo.get(key) if memo is not None else None
+        if found is None:
+            found = _alignments_at(hold, col, v_lo, v_hi, s_col.tolist(), v_col.tolist(), ids, bounds, rules, dynamics)
+            if memo is not None:
+                memo[key] = found
+        out.extend(found)
     out.sort(key=lambda a: (round(abs(a.shift_m), 1), a.hold_s, a.speed_mps))
+    return out
+
+
+def _alignments_at(
+    hold: float,
+    col: int,
+    v_lo: float,
+    v_hi: float,
+    s: list[float],
+    v: list[float],
+    ids: tuple[str, ...],
+    bounds: AlignBounds,
+    rules: SafetyRules,
+    dynamics: Dynamics,
+) -> list[GapAlignment]:
+    """The alignments of one hold (`col` steps), given the target lane's vehicles at its end sorted by position."""
+    v0, x0 = bounds.speed_mps, bounds.x_m
+    d_lo = _distance_m(v0, v_lo, col, bounds.dt_s, dynamics)
+    d_hi = _distance_m(v0, v_hi, col, bounds.dt_s, dynamics)
+    d_nat = _distance_m(v0, v0, col, bounds.dt_s, dynamics)
+    gaps = []
+    for k in range(len(s) + 1):
+        behind = k - 1 if k > 0 else None
+        ahead = k if k < len(s) else None
+        speeds = [v[j] for j in (behind, ahead) if j is not None]
+        gap_v = min(bounds.speed_cap_mps, max(0.0, sum(speeds) / len(speeds))) if speeds else v0
+        lo = (s[behind] + rules.vehicle_length_m + rules.min_headway_s * v[behind] + rules.margin_m
+              if behind is not None else -math.inf)
+        hi = (s[ahead] - rules.vehicle_length_m - rules.min_headway_s * gap_v - rules.margin_m
+              if ahead is not None else math.inf)
+        if hi < lo:
+            continue
+        aim_m = AIM_INSIDE_M + PREDICTION_DRIFT_MPS * hold
+        inside = min(aim_m, (hi - lo) / 2) if math.isfinite(hi - lo) else aim_m
+        # where the vehicle may be, relative to its start, with room to spare, and reachable in this hold
+        want_lo = max(lo + inside - x0, d_lo)
+        want_hi = min(hi - inside - x0, d_hi)
+        if want_hi < want_lo:
+            continue
+        distance = min(max(d_nat, want_lo), want_hi)
+        gaps.append((abs(distance - d_nat), distance, gap_v, (ids[behind] if behind is not None else None,
+                                                              ids[ahead] if ahead is not None else None)))
+    gaps.sort(key=lambda g: (g[0], g[1]))
+    out = []
+    for _shift, distance, gap_v, (behind_id, ahead_id) in gaps[:MAX_GAPS_PER_HOLD]:
+        speed = _speed_for(distance, v_lo, v_hi, d_lo, d_hi, v0, col, bounds.dt_s, dynamics)
+        speed = math.floor(speed * 1e4) / 1e4
+        out.append(GapAlignment(hold, speed, gap_v, behind_id, ahead_id, round(distance - d_nat, 6)))
     return out

@@ -209,6 +209,7 @@ class RevisionMemo:
         self.candidates: list[Candidate] = []
         self.form_ok: dict[int, bool] = {}
         self.eligible: dict[int, bool] = {}
+        self.gaps: dict[tuple, list] = {}  # `gap_alignments`' per-hold alignments (keyed by what they are made of)
         self.batches: dict[tuple[int, ...], tuple[OccupancyBatch, list[int]]] = {}
 
     def candidates_for(
@@ -220,7 +221,7 @@ class RevisionMemo:
         if not (same and _same_start(old[1], start)):
             self._key = key
             self.candidates = list(generate(request, start, context))
-            self.form_ok, self.eligible, self.batches = {}, {}, {}
+            self.form_ok, self.eligible, self.gaps, self.batches = {}, {}, {}, {}
         return self.candidates
 
 
@@ -273,7 +274,8 @@ def revise(
     search.run(whole, families, outcomes, max_candidates)
     if search.best is None and complete > 0:
         # None of the blind variants fits: aim at the gaps the predicted traffic leaves in the next lane
-        gap_candidates = list(_gap_candidates(request, start, context, limits, traffic, rules, len(candidates)))
+        gap_candidates = list(_gap_candidates(request, start, context, limits, traffic, rules, len(candidates),
+                                              memo.gaps))
         gap_families = _families_of(gap_candidates)
         gap_order = sorted(gap_families, key=lambda f: -f[1])
         # gap candidates depend on the other vehicles' predictions: never memoised across contexts
@@ -382,6 +384,7 @@ def _gap_candidates(
     traffic: Traffic,
     rules: SafetyRules,
     first_index: int,
+    gap_memo: dict | None = None,
 ) -> Iterator[Candidate]:
     """Candidates that align with a gap of the next lane first (`gaps.gap_alignments`), then follow the plan.
 
@@ -401,7 +404,7 @@ def _gap_candidates(
     bounds = AlignBounds(start.x_m, start.speed_mps, cap, accel, decel, context.dt_s)
     dynamics = limits.dynamics(context.road.lane_width_m)
     index = first_index
-    for align in gap_alignments(traffic, prims[first].target_lane, bounds, rules, dynamics):
+    for align in gap_alignments(traffic, prims[first].target_lane, bounds, rules, dynamics, memo=gap_memo):
         hold_change = prims[first].hold_s
         bound = (accel if align.gap_speed_mps > align.speed_mps else decel) * hold_change
         gap_v = math.floor(min(cap, max(0.0, align.speed_mps - bound, min(align.speed_mps + bound,
