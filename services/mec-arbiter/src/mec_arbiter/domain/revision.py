@@ -207,7 +207,8 @@ class RevisionMemo:
     def __init__(self) -> None:
         self._key: tuple | None = None
         self.candidates: list[Candidate] = []
-        self.form_ok: dict[int, bool] = {}
+        # plan_form_ok by the candidate's primitives (all it reads besides the request, start, road and limits)
+        self.form_ok: dict[tuple, bool] = {}
         self.eligible: dict[int, bool] = {}
         self.gaps: dict[tuple, list] = {}  # `gap_alignments`' per-hold alignments (keyed by what they are made of)
         self.batches: dict[tuple[int, ...], tuple[OccupancyBatch, list[int]]] = {}
@@ -223,6 +224,16 @@ class RevisionMemo:
             self.candidates = list(generate(request, start, context))
             self.form_ok, self.eligible, self.gaps, self.batches = {}, {}, {}, {}
         return self.candidates
+
+    def for_gap_candidates(self) -> RevisionMemo:
+        """A memo for one revise's gap-aligned candidates, sharing only the form checks with this one.
+
+        Gap candidates are read off that revise's traffic, so their occupancies and outcomes are their own;
+        whether a plan is well-formed is not (the same alignments come back for traffics that differ little).
+        """
+        out = RevisionMemo()
+        out.form_ok = self.form_ok
+        return out
 
 
 def _same_start(a: StartState, b: StartState) -> bool:
@@ -280,7 +291,7 @@ def revise(
         gap_order = sorted(gap_families, key=lambda f: -f[1])
         # gap candidates depend on the other vehicles' predictions: never memoised across contexts
         gap_outcomes = _Outcomes(request, gap_families, gap_order, start, context, limits, traffic, rules,
-                                 horizon_cap_s, RevisionMemo())
+                                 horizon_cap_s, memo.for_gap_candidates())
         search.run([f for f in gap_order if f[1] >= complete], gap_families, gap_outcomes, GAP_MAX_CANDIDATES)
         if search.best is None:
             search.run([f for f in order if f[1] < complete], families, outcomes, max_candidates)
@@ -561,9 +572,9 @@ class _Outcomes:
         extension_s = limits.max_revision_extension_s
         form_ok = self.memo.form_ok
         for cand in todo:
-            ok = form_ok.get(cand.index)
+            ok = form_ok.get(cand.primitives)
             if ok is None:
-                ok = form_ok[cand.index] = plan_form_ok(
+                ok = form_ok[cand.primitives] = plan_form_ok(
                     request, cand.primitives, start, context, limits, horizon_extension_s=extension_s
                 )
             if ok:
