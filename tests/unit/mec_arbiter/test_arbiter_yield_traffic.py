@@ -67,3 +67,26 @@ def test_joint_revision_decides_the_same_with_the_traffic_built_afresh(monkeypat
     monkeypatch.setattr(joint_module._TrafficAround, "for_change", afresh)
     assert patched == _decisions(40, 30, 3)
     assert any("joint revision" in decision for decision in patched)
+
+
+@pytest.mark.parametrize(("changed", "x_m"), [("B", 24.0), ("B", 300.0), ("C", 26.0), ("A0", 12.0), ("D", None)])
+def test_batch_check_of_a_with_row_traffic_is_that_of_the_traffic_built_afresh(changed: str, x_m: float | None):
+    from mec_arbiter.domain.occupancy import DEFAULT_DYNAMICS, plan_occupancy_batch
+    from mec_arbiter.domain.revision import CandidatePrimitive as P
+    from mec_arbiter.domain.traffic import SafetyRules
+
+    others = [
+        _prediction("A", _occupancy(0, 12.0, 10.0, 1)),
+        _prediction("B", _occupancy(0, 33.0, 12.0, 2), "state"),
+        _prediction("D", _occupancy(0, 40.0, 9.0, 3)),
+    ]
+    plans = [(P(2, 10.0, 2.0),), (P(1, 10.0, 1.0), P(2, 12.0, 2.0)), (P(3, 8.0, 2.5),), (P(1, 11.0, 3.0),)]
+    batch = plan_occupancy_batch(plans, 20.0, 1, 10.0, FIRST * 0.1, 0.1, DEFAULT_DYNAMICS)
+    rules = SafetyRules()
+    before = Traffic(others, FIRST, LAST)
+    new = None if x_m is None else _prediction(changed, _occupancy(0, x_m, 8.0, 2))
+    after = sorted([p for p in others if p.vehicle_id != changed] + ([new] if new else []), key=lambda p: p.vehicle_id)
+    afresh = Traffic(after, FIRST, LAST).conflicting_batch(batch, rules)
+    assert any(ids for ids, _ in afresh)
+    for _ in range(2):  # the second time from the answers kept for `before`
+        assert before.with_row(changed, new).conflicting_batch(batch, rules) == afresh

@@ -94,6 +94,7 @@ class Traffic:
         n, t = len(predictions), last_step - first_step + 1
         self.valid_from = np.zeros(n, dtype=np.int64)  # first column where the prediction exists
         self._v_max: float | None = None
+        self._init_derived(None)
         # Predictions that cover the whole window (nearly all: they are cached with headroom) are rows cut
         # straight out of their arrays, stacked in one call per array; the others are filled in below.
         covering = [p.occupancy.start_step <= first_step and p.occupancy.end_step >= last_step for p in predictions]
@@ -144,6 +145,12 @@ class Traffic:
                 if off > 0:  # before the prediction exists: never conflicts (see `conflicts`)
                     target[i, :off] = source[lo]
 
+    def _init_derived(self, changed: tuple[Traffic, int, str] | None) -> None:
+        # (the traffic this one is `with_row` of, the changed row's index, "replace" | "insert" | "delete")
+        self._changed = changed
+        # batch check results against this traffic, by batch: {id(batch): (batch, rules, first hits)}
+        self._batch_hits: dict[int, tuple[OccupancyBatch, SafetyRules, np.ndarray]] = {}
+
     def __len__(self) -> int:
         return len(self.ids)
 
@@ -161,6 +168,8 @@ class Traffic:
         out = object.__new__(Traffic)
         out.first_step, out.last_step = self.first_step, self.last_step
         out._v_max = None
+        out._init_derived((self, at, "replace" if present and prediction is not None else
+                           "delete" if present else "insert"))
         names = ("s", "v", "llo", "lhi", "ylo", "yhi", "valid_from")
         if prediction is None:
             out.ids = self.ids[:at] + self.ids[at + 1 :]
@@ -199,6 +208,7 @@ class Traffic:
         for name in ("s", "v", "llo", "lhi", "ylo", "yhi", "valid_from"):
             setattr(out, name, getattr(self, name)[keep])
         out._v_max = None
+        out._init_derived(None)
         return out
 
     def near(self, s_lo_m: float, s_hi_m: float) -> Traffic:
@@ -242,6 +252,44 @@ class Traffic:
         count = len(batch)
         if len(self) == 0:
             return [((), None)] * count
+        first_hits = self._first_hits(batch, rules)
+        ids = self.ids
+        out: list[tuple[tuple[str, ...], int | None]] = [((), None)] * count
+        pc, pr = np.nonzero(first_hits >= 0)  # plan-major, vehicles in row order
+        for c, r, j in zip(pc.tolist(), pr.tolist(), first_hits[pc, pr].tolist(), strict=True):
+            found, earliest = out[c]
+            out[c] = ((*found, ids[r]), j if earliest is None else min(earliest, j))
+        return out
+
+    def _first_hits(self, batch: OccupancyBatch, rules: SafetyRules) -> np.ndarray:
+        """First conflicting column of every (plan of `batch`, vehicle row) pair, -1 where none.
+
+        A pair's answer depends on the plan and that one vehicle's row alone (the reach the kernel is given
+        only skips samples where no rule can bite, and each call's reach covers its own pairs). So for a
+        traffic made by `with_row`, the answers against the traffic it was made of (kept per batch, for the
+        next yield's traffic) are reused and only the changed row's column is worked out.
+        """
+        changed = self._changed
+        if changed is None or len(changed[0]) == 0:
+            return self._kernel_hits(batch, rules)
+        base, at, how = changed
+        entry = base._batch_hits.get(id(batch))
+        if entry is None or entry[0] is not batch or entry[1] != rules:
+            entry = base._batch_hits[id(batch)] = (batch, rules, base._kernel_hits(batch, rules))
+        hits = entry[2]
+        if how == "delete":
+            return np.delete(hits, at, axis=1)
+        only = np.zeros(len(self), dtype=bool)
+        only[at] = True
+        column = self.subset(only)._kernel_hits(batch, rules)[:, 0]
+        if how == "insert":
+            return np.insert(hits, at, column, axis=1)
+        out = hits.copy()
+        out[:, at] = column
+        return out
+
+    def _kernel_hits(self, batch: OccupancyBatch, rules: SafetyRules) -> np.ndarray:
+        """`_first_hits` by the compiled kernel, every pair."""
         reach = rules.vehicle_length_m + rules.min_headway_s * max(self.v_max, float(batch.speed_mps.max()))
         reach += rules.margin_m
         b_lo, b_hi, b_ylo, b_yhi = batch.base
@@ -258,13 +306,7 @@ class Traffic:
             float(rules.d_safe_m), float(rules.min_headway_s), float(rules.vehicle_length_m), float(rules.margin_m),
             float(max(reach, rules.d_safe_m + rules.margin_m)), _GRACE_EPS_M,
         )  # fmt: skip
-        ids = self.ids
-        out: list[tuple[tuple[str, ...], int | None]] = [((), None)] * count
-        pc, pr = np.nonzero(first_hits >= 0)  # plan-major, vehicles in row order
-        for c, r, j in zip(pc.tolist(), pr.tolist(), first_hits[pc, pr].tolist(), strict=True):
-            found, earliest = out[c]
-            out[c] = ((*found, ids[r]), j if earliest is None else min(earliest, j))
-        return out
+        return first_hits
 
     def conflicting_batch_reference(
         self, batch: OccupancyBatch, rules: SafetyRules
