@@ -211,7 +211,8 @@ class RevisionMemo:
         self.form_ok: dict[tuple, bool] = {}
         self.eligible: dict[int, bool] = {}
         self.gaps: dict[tuple, list] = {}  # `gap_alignments`' per-hold alignments (keyed by what they are made of)
-        self.batches: dict[tuple[int, ...], tuple[OccupancyBatch, list[int]]] = {}
+        # occupancy batches and their exit checks, by `_batch_key` of the candidates they were made of
+        self.batches: dict[tuple, tuple[OccupancyBatch, list[int]]] = {}
 
     def candidates_for(
         self, request: IntentRequest, start: StartState, context: ArbitrationContext, limits: ArbiterLimits
@@ -226,14 +227,22 @@ class RevisionMemo:
         return self.candidates
 
     def for_gap_candidates(self) -> RevisionMemo:
-        """A memo for one revise's gap-aligned candidates, sharing only the form checks with this one.
+        """A memo for one revise's gap-aligned candidates, sharing the form checks and batches with this one.
 
-        Gap candidates are read off that revise's traffic, so their occupancies and outcomes are their own;
-        whether a plan is well-formed is not (the same alignments come back for traffics that differ little).
+        Gap candidates are read off that revise's traffic, so they and their outcomes are its own (a fresh
+        memo: new candidate indices). What depends only on their primitives is not: the same alignments, so
+        the same primitives, come back for traffics that differ in one vehicle. (A shared batch also lets a
+        yield's traffic reuse its conflict answers: `Traffic.with_row`.)
         """
         out = RevisionMemo()
-        out.form_ok = self.form_ok
+        out.form_ok, out.batches = self.form_ok, self.batches
         return out
+
+
+def _batch_key(candidates: list[Candidate]) -> tuple:
+    """What an occupancy batch of `candidates` is made of besides a memo's start: their primitives, with the
+    signs of their speeds (0.0 == -0.0 as keys, but they are not the same input)."""
+    return tuple((c.primitives, tuple(math.copysign(1.0, p.speed_mps) for p in c.primitives)) for c in candidates)
 
 
 def _same_start(a: StartState, b: StartState) -> bool:
@@ -584,7 +593,7 @@ class _Outcomes:
         if not formed:
             return
         # the occupancies and the exit check of the very same candidates from the very same start: memoised
-        made = self.memo.batches.get(key := tuple(c.index for c in formed))
+        made = self.memo.batches.get(key := _batch_key(formed))
         if made is None:
             batch = plan_occupancy_batch(
                 [c.primitives for c in formed],

@@ -211,6 +211,17 @@ class Traffic:
         out._init_derived(None)
         return out
 
+    def _row_only(self, at: int) -> Traffic:
+        """Only row `at` (`subset` of one row, as views: traffic arrays are never written after they are made)."""
+        out = object.__new__(Traffic)
+        out.first_step, out.last_step = self.first_step, self.last_step
+        out.ids, out.sources = self.ids[at : at + 1], self.sources[at : at + 1]
+        for name in ("s", "v", "llo", "lhi", "ylo", "yhi", "valid_from"):
+            setattr(out, name, getattr(self, name)[at : at + 1])
+        out._v_max = None
+        out._init_derived(None)
+        return out
+
     def near(self, s_lo_m: float, s_hi_m: float) -> Traffic:
         """Vehicles whose s range over the window comes within [s_lo, s_hi] (s is monotone: speeds >= 0)."""
         if len(self) == 0:
@@ -279,9 +290,7 @@ class Traffic:
         hits = entry[2]
         if how == "delete":
             return np.delete(hits, at, axis=1)
-        only = np.zeros(len(self), dtype=bool)
-        only[at] = True
-        column = self.subset(only)._kernel_hits(batch, rules)[:, 0]
+        column = self._row_only(at)._kernel_hits(batch, rules)[:, 0]
         if how == "insert":
             return np.insert(hits, at, column, axis=1)
         out = hits.copy()
