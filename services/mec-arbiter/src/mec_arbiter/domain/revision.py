@@ -14,7 +14,15 @@ from .context import ArbiterLimits, ArbitrationContext, StartState, start_state
 from .gaps import AlignBounds, gap_alignments
 from .occupancy import Occupancy, OccupancyBatch, plan_occupancy_batch, steps
 from .traffic import SafetyRules, Traffic
-from .validator import build_traffic, committed_tail_conflicts, exit_reason, plan_form_ok, reach_m, rules_of
+from .validator import (
+    TrafficOf,
+    build_traffic,
+    committed_tail_conflicts,
+    exit_reason,
+    plan_form_ok,
+    reach_m,
+    rules_of,
+)
 
 DELAYS_S = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0)  # delays of the first lane change
 SPEED_DELTAS_MPS = (2.0, 4.0, -2.0, -4.0)  # gap-opening speed changes, clipped to [0, limit]
@@ -199,8 +207,12 @@ class RevisionMemo:
     def __init__(self) -> None:
         self._key: tuple | None = None
         self.candidates: list[Candidate] = []
-        self.form_ok: dict[int, bool] = {}
-        self.batches: dict[tuple[int, ...], tuple[OccupancyBatch, list[int]]] = {}
+        # plan_form_ok by the candidate's primitives (all it reads besides the request, start, road and limits)
+        self.form_ok: dict[tuple, bool] = {}
+        self.eligible: dict[int, bool] = {}
+        self.gaps: dict[tuple, list] = {}  # `gap_alignments`' per-hold alignments (keyed by what they are made of)
+        # occupancy batches and their exit checks, by `_batch_key` of the candidates they were made of
+        self.batches: dict[tuple, tuple[OccupancyBatch, list[int]]] = {}
 
     def candidates_for(
         self, request: IntentRequest, start: StartState, context: ArbitrationContext, limits: ArbiterLimits
@@ -211,8 +223,26 @@ class RevisionMemo:
         if not (same and _same_start(old[1], start)):
             self._key = key
             self.candidates = list(generate(request, start, context))
-            self.form_ok, self.batches = {}, {}
+            self.form_ok, self.eligible, self.gaps, self.batches = {}, {}, {}, {}
         return self.candidates
+
+    def for_gap_candidates(self) -> RevisionMemo:
+        """A memo for one revise's gap-aligned candidates, sharing the form checks and batches with this one.
+
+        Gap candidates are read off that revise's traffic, so they and their outcomes are its own (a fresh
+        memo: new candidate indices). What depends only on their primitives is not: the same alignments, so
+        the same primitives, come back for traffics that differ in one vehicle. (A shared batch also lets a
+        yield's traffic reuse its conflict answers: `Traffic.with_row`.)
+        """
+        out = RevisionMemo()
+        out.form_ok, out.batches = self.form_ok, self.batches
+        return out
+
+
+def _batch_key(candidates: list[Candidate]) -> tuple:
+    """What an occupancy batch of `candidates` is made of besides a memo's start: their primitives, with the
+    signs of their speeds (0.0 == -0.0 as keys, but they are not the same input)."""
+    return tuple((c.primitives, tuple(math.copysign(1.0, p.speed_mps) for p in c.primitives)) for c in candidates)
 
 
 def _same_start(a: StartState, b: StartState) -> bool:
@@ -235,6 +265,7 @@ def revise(
     *,
     max_candidates: int = MAX_CANDIDATES,
     memo: RevisionMemo | None = None,
+    traffic_of: TrafficOf | None = None,
 ) -> RevisionResult:
     """Search candidate revisions against `context` (already at the PLAN effective step); pick the best.
 
@@ -244,14 +275,15 @@ def revise(
     highest speed it can reach) cannot beat the best finalist of the same progress is skipped, and
     partial-progress families only run if no complete one passed. Finalists are ranked by `Scored.key`.
     At most `max_candidates` candidates are validated. `memo` keeps what does not depend on the other
-    vehicles' plans for the next call with the same request and start (see `RevisionMemo`).
+    vehicles' plans for the next call with the same request and start (see `RevisionMemo`). `traffic_of`
+    builds the other vehicles' traffic as `build_traffic` would (see `validator.check`).
     """
     start = start_state(request, context)
     memo = memo if memo is not None else RevisionMemo()
     candidates = memo.candidates_for(request, start, context, limits)
     max_extension_s = limits.max_revision_extension_s
     horizon_cap_s = request.intent.horizon_s + max_extension_s
-    first, window_end, traffic = _revision_traffic(request, context, limits, start, candidates)
+    first, window_end, traffic = _revision_traffic(request, context, limits, start, candidates, traffic_of)
     families = _families_of(candidates)
     order = sorted(families, key=lambda f: (-f[1], _family_rank(f[0]), f[0]))
     rules = rules_of(limits)
@@ -262,12 +294,13 @@ def revise(
     search.run(whole, families, outcomes, max_candidates)
     if search.best is None and complete > 0:
         # None of the blind variants fits: aim at the gaps the predicted traffic leaves in the next lane
-        gap_candidates = list(_gap_candidates(request, start, context, limits, traffic, rules, len(candidates)))
+        gap_candidates = list(_gap_candidates(request, start, context, limits, traffic, rules, len(candidates),
+                                              memo.gaps))
         gap_families = _families_of(gap_candidates)
         gap_order = sorted(gap_families, key=lambda f: -f[1])
         # gap candidates depend on the other vehicles' predictions: never memoised across contexts
         gap_outcomes = _Outcomes(request, gap_families, gap_order, start, context, limits, traffic, rules,
-                                 horizon_cap_s, RevisionMemo())
+                                 horizon_cap_s, memo.for_gap_candidates())
         search.run([f for f in gap_order if f[1] >= complete], gap_families, gap_outcomes, GAP_MAX_CANDIDATES)
         if search.best is None:
             search.run([f for f in order if f[1] < complete], families, outcomes, max_candidates)
@@ -371,6 +404,7 @@ def _gap_candidates(
     traffic: Traffic,
     rules: SafetyRules,
     first_index: int,
+    gap_memo: dict | None = None,
 ) -> Iterator[Candidate]:
     """Candidates that align with a gap of the next lane first (`gaps.gap_alignments`), then follow the plan.
 
@@ -390,7 +424,7 @@ def _gap_candidates(
     bounds = AlignBounds(start.x_m, start.speed_mps, cap, accel, decel, context.dt_s)
     dynamics = limits.dynamics(context.road.lane_width_m)
     index = first_index
-    for align in gap_alignments(traffic, prims[first].target_lane, bounds, rules, dynamics):
+    for align in gap_alignments(traffic, prims[first].target_lane, bounds, rules, dynamics, memo=gap_memo):
         hold_change = prims[first].hold_s
         bound = (accel if align.gap_speed_mps > align.speed_mps else decel) * hold_change
         gap_v = math.floor(min(cap, max(0.0, align.speed_mps - bound, min(align.speed_mps + bound,
@@ -416,6 +450,7 @@ def _revision_traffic(
     limits: ArbiterLimits,
     start: StartState,
     candidates: list[Candidate],
+    traffic_of: TrafficOf | None = None,
 ) -> tuple[int, int, Traffic]:
     """The window every candidate is checked over, and the other vehicles packed over it."""
     max_len_s = max((sum(p.hold_s for p in c.primitives) for c in candidates), default=0.0)
@@ -424,6 +459,8 @@ def _revision_traffic(
     limit = max(context.road.speed_limit_mps, start.speed_mps)
     reach = reach_m(limits, context, limit)
     s_range = (start.x_m - reach, start.x_m + limit * (window_end - first) * context.dt_s + reach)
+    if traffic_of is not None:
+        return first, window_end, traffic_of(first, window_end, s_range)
     return first, window_end, build_traffic(context, limits, request.vehicle_id, first, window_end, s_range=s_range)
 
 
@@ -479,7 +516,15 @@ class _Outcomes:
         self.horizon_cap_s = horizon_cap_s
         self._order = order
         self._family_of = {c.index: key for key, members in families.items() for c in members}
-        self._eligible = {c.index: self._is_eligible(c) for members in families.values() for c in members}
+        # (whether a candidate may be tried depends on it and the request alone: kept in the memo)
+        known = memo.eligible
+        self._eligible = {}
+        for members in families.values():
+            for c in members:
+                ok = known.get(c.index)
+                if ok is None:
+                    ok = known[c.index] = self._is_eligible(c)
+                self._eligible[c.index] = ok
         # the members the search may try, per family, in search order
         self._members = {key: [c for c in members if self._eligible[c.index]] for key, members in families.items()}
         self._done: dict[int, tuple[tuple[str, ...], int | None] | None] = {}
@@ -536,9 +581,9 @@ class _Outcomes:
         extension_s = limits.max_revision_extension_s
         form_ok = self.memo.form_ok
         for cand in todo:
-            ok = form_ok.get(cand.index)
+            ok = form_ok.get(cand.primitives)
             if ok is None:
-                ok = form_ok[cand.index] = plan_form_ok(
+                ok = form_ok[cand.primitives] = plan_form_ok(
                     request, cand.primitives, start, context, limits, horizon_extension_s=extension_s
                 )
             if ok:
@@ -548,7 +593,7 @@ class _Outcomes:
         if not formed:
             return
         # the occupancies and the exit check of the very same candidates from the very same start: memoised
-        made = self.memo.batches.get(key := tuple(c.index for c in formed))
+        made = self.memo.batches.get(key := _batch_key(formed))
         if made is None:
             batch = plan_occupancy_batch(
                 [c.primitives for c in formed],

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,6 +14,9 @@ from .occupancy import Occupancy, plan_occupancy, state_occupancy, steps
 from .traffic import Conflict, Prediction, SafetyRules, Traffic, pack
 
 _EPS = 1e-9
+# (first step, last step, s range) -> what `build_traffic` gives for them, for one request and context (joint
+# revision passes one that redoes only the yielder's row, see `joint._TrafficAround`)
+TrafficOf = Callable[[int, int, tuple[float, float]], Traffic]
 MAX_REASONS = 8  # a verdict lists at most this many reasons (a garbage plan can have one per primitive)
 
 
