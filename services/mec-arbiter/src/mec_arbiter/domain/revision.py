@@ -348,13 +348,15 @@ class _Search:
         self.finalists: list[Scored] = []
         self.blocking: dict[str, None] = {}
         self.tried_total = 0
-        self._tried: dict[int, int] = {}  # per outcomes table: each has its own candidate budget
+        # Per outcomes table (each has its own candidate budget), keyed by the table itself: an id() key could be
+        # reused by a table made after an earlier one was freed, and hand it that table's spent budget.
+        self._tried: dict[_Outcomes, int] = {}
 
     def run(self, order: list[tuple[str, int]], families: dict[tuple[str, int], list[Candidate]],
             outcomes: _Outcomes, max_candidates: int) -> None:
         """Search `order`'s families (the loop of `revise`), within `max_candidates` tries for `outcomes`."""
         start, context, limits, weights = self.start, self.context, self.limits, self.weights
-        tried = self._tried.get(id(outcomes), 0)
+        tried = self._tried.get(outcomes, 0)
         for fam in order:
             members = families[fam]
             best = self.best
@@ -393,7 +395,7 @@ class _Search:
                 if self.best is None or scored.key() > self.best.key():
                     self.best = scored
                 break
-        self._tried[id(outcomes)] = tried
+        self._tried[outcomes] = tried
 
 
 def _gap_candidates(
