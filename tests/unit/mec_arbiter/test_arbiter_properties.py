@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 from mec_arbiter.domain import ArbiterLimits, JointPolicy, RulesReasoner
@@ -204,6 +205,25 @@ def test_no_approved_plan_conflicts_with_d_or_predicted_traffic(build, world):
     for vid, traj in others.items():
         bad = violations(own, traj)
         assert not bad, f"{decision.kind} {approved} conflicts with {vid}: {bad[:3]}"
+
+
+# Found by the property above (hypothesis draws constants from the loaded local modules, so which examples it
+# tries depends on what else was imported): a joint revision whose yielder, back at its speed, passes the
+# requester in the next lane while the requester changes lanes away from it, at 4.99 m. docs/performance.md.
+YIELDER_PASSES_MID_CHANGE = (
+    [("P0", 4, 84.0, 8.0, Plan(primitives=(PlanPrimitive(target_lane=4, speed_mps=8.0, hold_s=1.0),)))],
+    [("S0", 2, 40.0, 12.0)],
+    (3, 77.0, 11.0, Plan(primitives=(PlanPrimitive(target_lane=4, speed_mps=6.0, hold_s=1.0),))),
+)
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known: the requester is not checked against a yielder's plan with the both-lanes rule "
+                   "of a lane change (docs/performance.md)")
+@settings(max_examples=1, database=None, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(world=st.just(YIELDER_PASSES_MID_CHANGE))
+def test_the_known_counterexample_of_a_yielder_passing_a_requester_mid_lane_change(build, world):
+    test_no_approved_plan_conflicts_with_d_or_predicted_traffic.hypothesis.inner_test(build, world)
 
 
 @over_worlds
