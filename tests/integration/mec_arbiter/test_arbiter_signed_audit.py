@@ -7,6 +7,7 @@ import queue
 import signal
 import time
 
+import pytest
 from mindcavs_proto import Keys, RunResult, SignedAuditAck, SignedAuditRecord, SignedCheckpoint
 from mindcavs_proto.bus import publish, subscribe
 from mindcavs_proto.security import (
@@ -97,12 +98,15 @@ def test_signed_records_checkpoints_and_only_genuine_acks_drop_records(
         sub.undeclare()
 
 
+@pytest.mark.parametrize("end", ["result", "next run"])
 def test_an_arbiter_restarted_after_a_runs_last_decision_still_publishes_its_final_checkpoint(
-    zenoh_settings, zenoh_session, tmp_path, wire, s1_run
+    zenoh_settings, zenoh_session, tmp_path, wire, s1_run, end
 ):
     """SIGKILL after the run's last decision, restart, then the run's result: the final checkpoint covers the
     head the restart recovered. Before, the restarted arbiter knew no head until it shipped a new record, so a
-    run that decided nothing more had no final checkpoint and `/verify` said `no_final_checkpoint`."""
+    run that decided nothing more had no final checkpoint and `/verify` said `no_final_checkpoint`.
+    `end="next run"`: the run's result was published while the arbiter was down (missed); the next run's first
+    tick ends the run for the arbiter, and its final checkpoint comes then."""
     keys_dir = tmp_path / "keys"
     issue_deployment(keys_dir, [Participant(MEC_ID, Role.MEC), Participant("V1", Role.VEHICLE),
                                 Participant("V2", Role.VEHICLE), Participant("sim-conductor", Role.CONDUCTOR)])
@@ -134,11 +138,16 @@ def test_an_arbiter_restarted_after_a_runs_last_decision_still_publishes_its_fin
     again = start_arbiter(zenoh_settings, tmp_path / "arbiter-2.log", **env)
     try:
         wait_alive(zenoh_session, keys, MEC_ID, again)
-        result = RunResult(run_id=s1_run.run_id, scenario="S1", mode="mind", seed=11, completed=True,
-                           completion_time_s=1.0, gap_violations=0, unnecessary_braking=0,
-                           unnecessary_braking_windowed=0, decisions={"ACK": 0, "PLAN": 4, "NACK": 0}, steps=3)
-        publish(zenoh_session, keys.run_result(s1_run.run_id), result,
-                identity=players["sim-conductor"], kind="run-result")
+        if end == "result":
+            result = RunResult(run_id=s1_run.run_id, scenario="S1", mode="mind", seed=11, completed=True,
+                               completion_time_s=1.0, gap_violations=0, unnecessary_braking=0,
+                               unnecessary_braking_windowed=0, decisions={"ACK": 0, "PLAN": 4, "NACK": 0}, steps=3)
+            publish(zenoh_session, keys.run_result(s1_run.run_id), result,
+                    identity=players["sim-conductor"], kind="run-result")
+        else:
+            next_run = s1_run.model_copy(update={"run_id": "it-run-2"})
+            publish(zenoh_session, keys.tick(), wire.tick(next_run, 0, first=True),
+                    identity=players["sim-conductor"], kind="tick")
         final = checkpoints.get(timeout=20)
     finally:
         stop(again)

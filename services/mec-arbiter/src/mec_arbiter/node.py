@@ -428,6 +428,8 @@ class ArbiterNode:
         if tick.run is not None and tick.run.run_id != self.desk.run_id:
             # the old run's rejections come first
             self._do(self.desk.start_run(tick.run.run_id, tick.step, self._admission(tick.run)))
+            if self._shipper is not None:
+                self._shipper.run_started(tick.run.run_id)  # the previous run's final checkpoint, if it was missed
             with self._lock:
                 self.arbiter.start_run(tick.run)
             if self._journal is not None:

@@ -115,6 +115,7 @@ class AuditShipper:
         self._last_checkpoint = time.monotonic()
         self._checkpoint_lock = threading.Lock()
         self._checkpoints: dict[str | None, bytes] = {}  # run id -> its latest checkpoint (republished)
+        self._finals: dict[str | None, None] = {}  # runs whose final checkpoint was published (the latest few)
 
     # --- lifecycle -----------------------------------------------------------------------------
 
@@ -212,6 +213,10 @@ class AuditShipper:
             self._checkpoints[head.run_id] = body
             while len(self._checkpoints) > CHECKPOINTS_KEPT:
                 self._checkpoints.pop(next(iter(self._checkpoints)))
+            if final:
+                self._finals[head.run_id] = None
+                while len(self._finals) > CHECKPOINTS_KEPT:
+                    self._finals.pop(next(iter(self._finals)))
         try:
             self.session.put(self.keys.audit_checkpoint(self.mec_id), body,
                              congestion_control=zenoh.CongestionControl.BLOCK)
@@ -220,6 +225,17 @@ class AuditShipper:
             return False
         self.stats.checkpoints += 1
         return True
+
+    def run_started(self, run_id: str) -> bool:
+        """A new run started: the run the chain's head belongs to is over for this MEC. Its final checkpoint is
+        published now unless it was at that run's result, which a restarted arbiter can miss (the run ended
+        while it was down). True if published."""
+        with self._checkpoint_lock:
+            previous = self._head.run_id if self._head is not None else None
+            done = previous in self._finals
+        if previous is None or previous == run_id or done:
+            return False
+        return self.checkpoint(final=True, run_id=previous)
 
     def _republish_checkpoints(self) -> None:
         with self._checkpoint_lock:
