@@ -14,12 +14,14 @@ import pytest
 from mec_arbiter.domain import ArbiterLimits, RulesReasoner, plan_occupancy
 from mec_arbiter.service import ArbiterService
 from mindcavs_proto import (
+    ActivePlan,
     Intent,
     IntentRequest,
     Observation,
     Plan,
     PlanPrimitive,
     RunInfo,
+    ScenarioSpec,
     SceneGrid,
     Tick,
     load_scenario,
@@ -176,3 +178,122 @@ def test_the_occupancy_model_tracks_the_worlds_motion():
             lanes = occ.lanes_at(i)
             assert b.lane in lanes, (vid, step, b.lane, lanes)
             assert occ.y_lo_m[i] - 0.2 <= b.y_m <= occ.y_hi_m[i] + 0.2, (vid, step, b.y_m)
+
+
+def _one_vehicle_world(lane: int, speed_mps: float) -> sim_world.World:
+    spec = ScenarioSpec.model_validate(
+        {
+            "name": "lane-change-lag",
+            "road": {"lanes_count": 4, "speed_limit_mps": 13.8889},
+            "timeout_s": 60.0,
+            "vehicles": [{"vehicle_id": "R", "lane": lane, "x_m": 50.0, "speed_mps": speed_mps, "goal": "keep lane"}],
+        }
+    )
+    return sim_world.World(spec, seed=0)
+
+
+@pytest.mark.parametrize("speed_mps", [1.0, 2.0, 4.0, 8.0, 11.1, 13.9])
+def test_a_lane_change_leaves_the_vehicle_behind_a_straight_one_by_the_modelled_amount_at_any_speed(speed_mps):
+    """The occupancy model's lane-change loss (7.7 m^2/s / v, at most 2 m) against the world: the same vehicle
+    driven straight and through a lane change at constant target speed. Below ~4 m/s the world's heading limit
+    caps the loss (about 2.1 m at 1 m/s), where 7.7 / v would say 7.7 m."""
+    straight, changing = _one_vehicle_world(3, speed_mps), _one_vehicle_world(3, speed_mps)
+    for _ in range(80):
+        straight.apply_control("R", 3, speed_mps)
+        changing.apply_control("R", 4, speed_mps)
+        straight.advance()
+        changing.advance()
+    lag_m = straight.bsms()[0].x_m - changing.bsms()[0].x_m
+    modelled_m = min(7.7 / speed_mps, 2.0)
+    assert abs(lag_m - modelled_m) < 0.4, (lag_m, modelled_m)
+    assert lag_m <= 2.2
+
+
+def test_the_property_tests_yield_counterexample_keeps_its_distance_in_the_real_world():
+    """The decision the no-conflict property once flagged (a yielder passing the requester while it changes
+    lanes after a slow phase, at 4.99 m by a checker whose lane-change lag was extrapolated below the speeds it
+    was measured at), executed in the world: requester, yielder and the committed plan's vehicle keep 5 m."""
+    spec = ScenarioSpec.model_validate(
+        {
+            "name": "yield-counterexample",
+            "road": {"lanes_count": 4, "speed_limit_mps": 13.8889},
+            "timeout_s": 60.0,
+            "vehicles": [
+                {"vehicle_id": "P0", "lane": 4, "x_m": 84.0, "speed_mps": 8.0, "goal": "keep lane"},
+                {"vehicle_id": "R", "lane": 3, "x_m": 77.0, "speed_mps": 11.0, "goal": "keep lane"},
+                {"vehicle_id": "S0", "lane": 2, "x_m": 40.0, "speed_mps": 12.0, "goal": "keep lane"},
+            ],
+        }
+    )
+    run = RunInfo(run_id="yield-cx", scenario=spec, mode="mind", seed=0)
+    world = sim_world.World(spec, seed=0)
+    arb = ArbiterService("mec-w", RulesReasoner(), ArbiterLimits(), "world-test")
+    arb.start_run(run)
+    committed = {"P0": (Plan(primitives=(PlanPrimitive(target_lane=4, speed_mps=8.0, hold_s=1.0),)), 0)}
+    cruise = {b.vehicle_id: (b.lane, b.speed_mps) for b in world.bsms()}
+    own = Plan(primitives=(PlanPrimitive(target_lane=4, speed_mps=6.0, hold_s=1.0),))
+    frames = []
+    for step in range(160):
+        bsms = world.bsms()
+        frames.append(bsms)
+        arb.on_tick(
+            Tick(run_id=run.run_id, step=step, sim_time_s=world.sim_time_s, bsms=bsms, run=run if step == 0 else None)
+        )
+        if step == 0:
+            arb.db.add(
+                ActivePlan(
+                    vehicle_id="P0",
+                    request_id="P0-r",
+                    plan=committed["P0"][0],
+                    start_step=0,
+                    start_sim_time_s=0.0,
+                    start_x_m=84.0,
+                    start_lane=4,
+                    start_speed_mps=8.0,
+                )
+            )
+            r = next(b for b in bsms if b.vehicle_id == "R")
+            obs = Observation(
+                vehicle_id="R",
+                step=0,
+                sim_time_s=0.0,
+                x_m=r.x_m,
+                y_m=r.y_m,
+                heading_rad=0.0,
+                speed_mps=r.speed_mps,
+                lane=r.lane,
+                scene=SceneGrid(cell_length_m=5.0, behind_m=50.0, ahead_m=50.0, rows=("....",) * 4),
+            )
+            request = IntentRequest(
+                request_id="R-0",
+                run_id=run.run_id,
+                vehicle_id="R",
+                step=0,
+                sim_time_s=0.0,
+                intent=Intent(
+                    goal="keep lane",
+                    maneuver="adjust_speed",
+                    horizon_s=own.duration_s,
+                    constraints={"max_accel_mps2": 6.0, "max_decel_mps2": 6.0},
+                ),
+                plan=own,
+                observation=obs,
+            )
+        if step == 1:
+            ((decision, _),) = arb.decide_batch([request], decided_step=1)
+            assert decision.kind == "PLAN" and decision.directive_ids, decision  # a joint revision, as it was found
+            committed["R"] = (decision.approved_plan, decision.effective_step)
+            for active in arb.db.snapshot():
+                if active.request_id in decision.directive_ids:
+                    committed[active.vehicle_id] = (active.plan, active.start_step)
+        for b in bsms:
+            plan, start = committed.get(b.vehicle_id, (None, 0))
+            targets = _executor_targets(plan, start, step, world.dt_s) if plan is not None and step >= start else None
+            if targets is None and plan is not None and step >= start:
+                cruise[b.vehicle_id] = (plan.primitives[-1].target_lane, plan.primitives[-1].speed_mps)
+            world.apply_control(b.vehicle_id, *(targets or cruise[b.vehicle_id]))
+        world.advance()
+    closest_m = min(
+        math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) for f in frames for i, a in enumerate(f) for b in f[i + 1 :]
+    )
+    assert closest_m >= D_SAFE_M, closest_m

@@ -5,15 +5,16 @@ every vehicle with the world's controller at its own 20 Hz substep (a = clip((v*
 Euler), tracks lane changes as "both lanes for LANE_CHANGE_S" and checks every substep with the
 thresholds WITHOUT the arbiter's model margin: same lane |ds| >= d_safe, same-lane centre distance >=
 length + headway x follower speed, Euclidean centre distance (closest lateral point) >= d_safe.
-A lane change's curved path leaves the vehicle 7.7 m^2/s / v behind a straight-driving model (measured in the
-world, docs/arbitration.md); the checker applies that measured lag too, or it would flag a gap the world keeps.
+A lane change's curved path leaves the vehicle 7.7 m^2/s / v behind a straight-driving model, and never more
+than 2.1 m (below ~4 m/s the world's heading limit takes over; measured in the world, docs/arbitration.md and
+tests/integration/mec_arbiter/test_arbiter_with_world.py); the checker applies that measured lag too, or it
+would flag a gap the world keeps.
 """
 
 from __future__ import annotations
 
 import math
 
-import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 from mec_arbiter.domain import ArbiterLimits, JointPolicy, RulesReasoner
@@ -21,7 +22,7 @@ from mec_arbiter.service import ArbiterService
 from mindcavs_proto import LANE_CHANGE_S, ActivePlan, Plan, PlanPrimitive, RoadSpec, RunInfo, ScenarioSpec
 
 DT, H, TAU, A_MAX, W = 0.1, 0.05, 0.6, 6.0, 4.0
-PATH_LAG_M2PS, PATH_LAG_TAU_S = 7.7, 0.3  # measured in the world for 4 m lanes
+PATH_LAG_M2PS, PATH_LAG_MAX_M, PATH_LAG_TAU_S = 7.7, 2.1, 0.3  # measured in the world for 4 m lanes
 D_SAFE, LENGTH, HEADWAY = 5.0, 5.0, 0.8
 ROAD = RoadSpec(lanes_count=4, speed_limit_mps=13.8889)
 SPEC = ScenarioSpec.model_validate(
@@ -73,7 +74,9 @@ def simulate(plan: Plan | None, x: float, lane: int, v: float, t0: float, t_end:
         for begin, _end, _a, _b in changes:
             if t >= begin - 1e-9:
                 v_begin = speed_at_change.setdefault(begin, v)
-                lag += PATH_LAG_M2PS / max(v_begin, 1.0) * (1.0 - math.exp(-(t - begin) / PATH_LAG_TAU_S))
+                lag += min(PATH_LAG_M2PS / max(v_begin, 1.0), PATH_LAG_MAX_M) * (
+                    1.0 - math.exp(-(t - begin) / PATH_LAG_TAU_S)
+                )
         out.append((t, x - lag, v, lo, hi))
         a = 0.0
         if plan is not None and step < active_until:
@@ -209,7 +212,9 @@ def test_no_approved_plan_conflicts_with_d_or_predicted_traffic(build, world):
 
 # Found by the property above (hypothesis draws constants from the loaded local modules, so which examples it
 # tries depends on what else was imported): a joint revision whose yielder, back at its speed, passes the
-# requester in the next lane while the requester changes lanes away from it, at 4.99 m. docs/performance.md.
+# requester in the next lane while the requester changes lanes after a slow phase. The checker then took
+# 7.7 / v of lag at 1.72 m/s (4.5 m, the world's is 2 m: its heading limit) and said 4.99 m; the world keeps
+# 5.5 m (tests/integration/mec_arbiter/test_arbiter_with_world.py). Kept as a fixed example.
 YIELDER_PASSES_MID_CHANGE = (
     [("P0", 4, 84.0, 8.0, Plan(primitives=(PlanPrimitive(target_lane=4, speed_mps=8.0, hold_s=1.0),)))],
     [("S0", 2, 40.0, 12.0)],
@@ -217,12 +222,9 @@ YIELDER_PASSES_MID_CHANGE = (
 )
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known: the requester is not checked against a yielder's plan with the both-lanes rule "
-                   "of a lane change (docs/performance.md)")
 @settings(max_examples=1, database=None, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(world=st.just(YIELDER_PASSES_MID_CHANGE))
-def test_the_known_counterexample_of_a_yielder_passing_a_requester_mid_lane_change(build, world):
+def test_a_yielder_passing_a_requester_that_changes_lanes_after_a_slow_phase(build, world):
     test_no_approved_plan_conflicts_with_d_or_predicted_traffic.hypothesis.inner_test(build, world)
 
 
