@@ -260,6 +260,24 @@ def test_gate_holds_a_change_behind_a_slower_vehicle_reached_in_under_the_gate_t
     assert lane == 2 and not info.lane_held  # 20 m: 3.3 s to close, time to settle behind it
 
 
+def test_gate_holds_a_change_that_would_arrive_level_with_a_vehicle_in_the_lane_beyond(mk):
+    # Lane 1 -> 2 with a vehicle in lane 3 1.6 m ahead at the same speed: 8 m apart sideways now, 4 m once in
+    # lane 2 (3 m centre to centre, inside d_safe 5 m): the side rule of a vehicle already there never lets it
+    # draw level, so the change must not make it arrive level
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 1, CRUISE)
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("B", 101.6, 3, CRUISE)]), 2, CRUISE)
+    assert lane == 1 and info.gate_blocker == "B"
+    # one that the change leaves clear of the zone (sqrt(5.5^2 - 4^2) = 3.8 m) at constant speeds is no reason
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("B", 110.0, 3, CRUISE)]), 2, CRUISE)
+    assert lane == 2 and not info.lane_held
+    # the same from the other side (4 -> 3, a vehicle in lane 2 behind, closing into the zone within the change)
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 4, CRUISE)
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("C", 92.0, 2, CRUISE + 3.0)]), 3, CRUISE)
+    assert lane == 4 and info.gate_blocker == "C"
+
+
 def test_gate_holds_the_lane_for_a_stopped_vehicle_ahead_that_cannot_be_braked_for(mk):
     flt = SafetyFilter(mk.road4)
     ego = _Car("E", 100.0, 1, 13.8889)

@@ -58,9 +58,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from mindcavs_proto import BSM, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M, Observation, RoadSpec
+from mindcavs_proto import BSM, LANE_CHANGE_S, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M, Observation, RoadSpec
 
-from .lanes import bsm_lanes, ego_lanes
+from .lanes import bsm_lanes, ego_lanes, lane_centre_y_m, valid_lane
 
 _INF = 1e30  # OSQP clips to its own OSQP_INFTY
 _TOL = 1e-6  # [m] feasibility tolerance of the fast path
@@ -417,7 +417,33 @@ class SafetyFilter:
             closing_mps = -dv if dx > 0 else dv  # the follower of the two gaining on the leader
             if bumper_m < p.d_safe_m + max(0.0, closing_mps) * p.gate_ttc_s:
                 return obs.lane, b.vehicle_id  # the new lane's gap is, or within gate_ttc_s would be, under d_safe
+        beside = self._beside_after_change(obs, road, target_lane, keep)
+        if beside is not None:
+            return obs.lane, beside
         return target_lane, None
+
+    def _beside_after_change(self, obs: Observation, road: RoadSpec, target_lane: int, keep_m: float) -> str | None:
+        """A vehicle in the lane beyond the new one that the change would bring within `keep_m` (centre to centre),
+        constant speeds over the change: entering the lane next to it level is what the side rule never lets a
+        vehicle already there do, and the ego would arrive level, too late for that rule to drop it back."""
+        p = self.params
+        step = 1 if target_lane > obs.lane else -1
+        beyond = target_lane + step
+        if not valid_lane(beyond, road):
+            return None
+        dy_after_m = abs(lane_centre_y_m(beyond, road) - lane_centre_y_m(target_lane, road))
+        if dy_after_m >= keep_m:
+            return None
+        zone_m = math.sqrt(keep_m**2 - dy_after_m**2)
+        steps = max(1, int(round(LANE_CHANGE_S / p.dt_s)))
+        for b in obs.neighbours:
+            if beyond not in bsm_lanes(b, road):
+                continue
+            dx = b.x_m - obs.x_m
+            dv = b.speed_mps - obs.speed_mps
+            if min(abs(dx + dv * p.dt_s * k) for k in range(steps + 1)) < zone_m:
+                return b.vehicle_id
+        return None
 
 
 def _lanes_between(a: int, b: int) -> set[int]:
