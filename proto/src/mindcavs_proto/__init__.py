@@ -21,7 +21,14 @@ from .audit import (
 )
 from .base import SCHEMA_VERSION, WireModel
 from .codec import DecodeError, decode, encode
-from .dynamics import LANE_CHANGE_S, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M
+from .dynamics import (
+    LANE_CHANGE_S,
+    LANE_CHANGE_X_LOSS_M2PS,
+    LANE_CHANGE_X_LOSS_MAX_M,
+    MAX_ACCEL_MPS2,
+    VEHICLE_LENGTH_M,
+    VEHICLE_WIDTH_M,
+)
 from .goals import Goal, GoalPhraseError, KeepLaneGoal, ReachLaneGoal, TakeExitGoal, parse_goal_phrase
 from .intent import (
     MAX_PLAN_PRIMITIVES,

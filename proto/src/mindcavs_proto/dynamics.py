@@ -13,3 +13,5 @@ SPEED_TAU_S = 0.6  # [s] the world's speed controller: a = (v_target - v) / SPEE
 SUBSTEPS_PER_STEP = 2  # physics sub-steps per 0.1 s simulation step in the world
 # [m²/s] a lane change costs about this / speed of forward progress against a straight path (measured)
 LANE_CHANGE_X_LOSS_M2PS = 7.7
+# [m] ... and never more than this: below ~4 m/s the world's heading limit takes over (2.07 m at 1 m/s, measured)
+LANE_CHANGE_X_LOSS_MAX_M = 2.0

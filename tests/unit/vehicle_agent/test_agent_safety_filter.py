@@ -236,8 +236,10 @@ def test_gate_holds_the_lane_for_a_fast_vehicle_closing_from_behind(mk):
     ego = _Car("E", 100.0, 1, CRUISE)
     lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 90.0, 2, CRUISE + 6.0)]), 2, CRUISE)
     assert lane == 1 and info.gate_blocker == "R"
-    lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 90.0, 2, CRUISE)]), 2, CRUISE)
-    assert lane == 2 and not info.lane_held  # 10 m behind at equal speed: no immediate collision
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 89.0, 2, CRUISE)]), 2, CRUISE)
+    # 11 m behind at equal speed: no immediate collision, and 5.3 m bumper to bumper after the change's 0.7 m
+    # loss of progress (10 m would leave 4.3 m, a lane-aware conflict)
+    assert lane == 2 and not info.lane_held
 
 
 def test_gate_holds_a_cut_in_that_would_leave_less_than_d_safe_bumper_to_bumper(mk):
@@ -258,6 +260,18 @@ def test_gate_holds_a_change_behind_a_slower_vehicle_reached_in_under_the_gate_t
     assert lane == 1 and info.gate_blocker == "S"
     lane, _, info = flt.filter(_obs(mk, ego, [_Car("S", 125.0, 2, CRUISE - 6.0)]), 2, CRUISE)
     assert lane == 2 and not info.lane_held  # 20 m: 3.3 s to close, time to settle behind it
+
+
+def test_gate_counts_the_progress_a_change_costs_against_a_vehicle_behind_in_the_new_lane(mk):
+    # 10.4 m centre to centre (bumper 5.4 m) to a follower in the new lane at the same speed: clear at constant
+    # speeds, but the curved path leaves the ego ~0.65 m behind a straight one at 11.8 m/s (7.7 / v, measured in
+    # the world): 4.75 m bumper to bumper once across, under d_safe
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 100.0, 3, 11.8)
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("F", 89.6, 2, 11.8)]), 2, 11.8)
+    assert lane == 3 and info.gate_blocker == "F"
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("F", 88.9, 2, 11.8)]), 2, 11.8)
+    assert lane == 2 and not info.lane_held  # 0.7 m more: 5.45 m after the loss
 
 
 def test_gate_holds_a_change_that_would_arrive_level_with_a_vehicle_in_the_lane_beyond(mk):

@@ -58,7 +58,17 @@ from dataclasses import dataclass, replace
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from mindcavs_proto import BSM, LANE_CHANGE_S, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M, Observation, RoadSpec
+from mindcavs_proto import (
+    BSM,
+    LANE_CHANGE_S,
+    LANE_CHANGE_X_LOSS_M2PS,
+    LANE_CHANGE_X_LOSS_MAX_M,
+    MAX_ACCEL_MPS2,
+    VEHICLE_LENGTH_M,
+    VEHICLE_WIDTH_M,
+    Observation,
+    RoadSpec,
+)
 
 from .lanes import bsm_lanes, ego_lanes, lane_centre_y_m, valid_lane
 
@@ -402,10 +412,17 @@ class SafetyFilter:
         keep = p.d_safe_m + p.gate_margin_m
         steps = max(1, int(round(p.gate_horizon_s / p.dt_s)))
         new_lanes = _lanes_between(obs.lane, target_lane) - set(occupied)
+        # the change's curved path costs the ego this much forward progress (most of it within ~1 s): a vehicle
+        # behind in the new lane ends up that much closer than constant speeds say
+        lag_m = min(
+            LANE_CHANGE_X_LOSS_M2PS * (road.lane_width_m / 4.0) ** 2 / max(obs.speed_mps, 1.0), LANE_CHANGE_X_LOSS_MAX_M
+        )
         for b in obs.neighbours:
             if not bsm_lanes(b, road) & new_lanes:
                 continue
             dx = b.x_m - obs.x_m
+            if dx < 0:
+                dx = min(0.0, dx + lag_m)
             dv = b.speed_mps - obs.speed_mps
             # constant speeds over the look-ahead: the closest the two centres come
             closest = min(abs(dx + dv * p.dt_s * k) for k in range(steps + 1))
