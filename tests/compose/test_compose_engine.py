@@ -263,10 +263,18 @@ def test_a_crashed_arbiter_container_is_restarted_and_the_experiment_finishes(st
     assert last["completed"] and sum(last["decisions"].values()) >= 1, last
     after.compose("up", "-d", "cloud-audit")
     after.wait_api()
+    # Every decision a vehicle received has its record. The run the kill lands in may have more: a decision the
+    # arbiter made and journaled whose reply died with the process (the vehicle fell back and asked again) is
+    # still a decision of the chain. At most one per vehicle of S2 in flight, and only in that one run.
+    excess = {}
     for run in [*runs, last]:
         status, report = after.api(f"/runs/{run['run_id']}/verify", token=after.token)
-        assert status == 200 and report["ok"] and report["records"] == sum(run["decisions"].values()), (
+        received = sum(run["decisions"].values())
+        assert status == 200 and report["ok"] and report["records"] >= received, (
             json.dumps(report)[:4000], crash.compose("logs", "--tail", "80", "mec-arbiter").stdout[-6000:])
+        if report["records"] != received:
+            excess[run["run_id"]] = report["records"] - received
+    assert len(excess) <= 1 and all(n <= 2 for n in excess.values()), excess
 
 
 def _inspect(container: str, template: str) -> str:
