@@ -8,6 +8,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from mindcavs_proto import LANE_CHANGE_X_LOSS_MAX_M
 
 
 def _cache_dir() -> str:
@@ -258,7 +259,7 @@ def occupancy_rows(
             crossed = amounts[j]
             speed = v_out[c, begins[j]]
             loss = scale * crossed / (1.0 if 1.0 > speed else speed)
-            amount = 2.0 if 2.0 < loss else loss
+            amount = LANE_CHANGE_X_LOSS_MAX_M if LANE_CHANGE_X_LOSS_MAX_M < loss else loss
             for t in range(begins[j], width):
                 s_out[c, t] -= amount * loss_shape[t - begins[j]]
         done = 0

@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from mindcavs_proto import BSM, LANE_CHANGE_S, MAX_ACCEL_MPS2, Plan
+from mindcavs_proto import BSM, LANE_CHANGE_S, LANE_CHANGE_X_LOSS_M2PS, LANE_CHANGE_X_LOSS_MAX_M, MAX_ACCEL_MPS2, Plan
 
 from .kernels import occupancy_rows
 
@@ -17,10 +17,10 @@ SPEED_TAU_S = 0.6
 SUBSTEPS = 2  # the world integrates at 20 Hz under the 10 Hz lockstep (forward Euler, targets fixed per step; the
 # compiled occupancy kernel assumes 2)
 LANE_WIDTH_M = 4.0  # [m] default; plans use the road's lane width
-# A lane change makes the path longer than the x progress: measured in the world (4 m lanes, 11.1 and
-# 13.9 m/s) the vehicle ends up 7.7 / v metres behind a straight-driving model, most of it within ~1 s
-# (time constant 0.3 s). The model subtracts that (tests/integration/mec_arbiter/test_arbiter_with_world.py).
-LANE_CHANGE_X_LOSS_M2PS = 7.7  # [m^2/s] loss * speed, for a 4 m lane (scales with width^2)
+# A lane change makes the path longer than the x progress: measured in the world (4 m lanes) the vehicle ends up
+# LANE_CHANGE_X_LOSS_M2PS / v metres behind a straight-driving model (scales with width^2), at most
+# LANE_CHANGE_X_LOSS_MAX_M (mindcavs_proto.dynamics), most of it within ~1 s (time constant 0.3 s). The model
+# subtracts that (tests/integration/mec_arbiter/test_arbiter_with_world.py).
 LANE_CHANGE_X_LOSS_TAU_S = 0.3
 _EPS = 1e-9
 
@@ -325,7 +325,7 @@ def plan_occupancy(
         scale = LANE_CHANGE_X_LOSS_M2PS * (w / LANE_WIDTH_M) ** 2
         for begin, _end, from_lane, to_lane in changes:
             loss = scale * abs(to_lane - from_lane) / max(float(profile[0][begin]), 1.0)
-            s_m[begin:] -= min(loss, 2.0) * _loss_shape(dt_s, n_steps + 1 - begin)
+            s_m[begin:] -= min(loss, LANE_CHANGE_X_LOSS_MAX_M) * _loss_shape(dt_s, n_steps + 1 - begin)
         y_lo = (lane_lo - 1) * w
         y_hi = (lane_hi - 1) * w
     else:
@@ -601,7 +601,7 @@ def plan_occupancy_batch_reference(
                 begins[c, j], ends[c, j] = begin, end
                 lanes_after[c, j + 1 :] = to_lane
                 loss = scale * abs(to_lane - from_lane) / max(float(speeds[c, begin]), 1.0)
-                amounts[c, j] = min(loss, 2.0)
+                amounts[c, j] = min(loss, LANE_CHANGE_X_LOSS_MAX_M)
         for j in range(n_changes):
             # before its begin the factor is shape[0] == 0.0, and s - 0.0 is s: only the change's own span moves
             s_m -= amounts[:, j : j + 1] * shape[np.maximum(t[None, :] - begins[:, j : j + 1], 0)]

@@ -425,7 +425,7 @@ class SafetyFilter:
                 dx = min(0.0, dx + lag_m)
             dv = b.speed_mps - obs.speed_mps
             # constant speeds over the look-ahead: the closest the two centres come
-            closest = min(abs(dx + dv * p.dt_s * k) for k in range(steps + 1))
+            closest = _closest_m(dx, dv, p.dt_s, steps)
             if closest < keep:
                 return obs.lane, b.vehicle_id
             if dx > 0 and dv < 0 and dx - keep < dv * dv / (2 * p.max_decel_mps2):
@@ -458,9 +458,14 @@ class SafetyFilter:
                 continue
             dx = b.x_m - obs.x_m
             dv = b.speed_mps - obs.speed_mps
-            if min(abs(dx + dv * p.dt_s * k) for k in range(steps + 1)) < zone_m:
+            if _closest_m(dx, dv, p.dt_s, steps) < zone_m:
                 return b.vehicle_id
         return None
+
+
+def _closest_m(dx_m: float, dv_mps: float, dt_s: float, steps: int) -> float:
+    """The closest two centres `dx_m` apart, closing at `-dv_mps`, come over `steps` steps at constant speeds."""
+    return min(abs(dx_m + dv_mps * dt_s * k) for k in range(steps + 1))
 
 
 def _lanes_between(a: int, b: int) -> set[int]:
