@@ -50,7 +50,10 @@ class ArbiterProcess:
         return self.log_path.read_text(errors="replace")
 
 
-def start_arbiter(settings: ZenohSettings, log_path: Path, **env: str) -> subprocess.Popen:
+def start_arbiter(
+    settings: ZenohSettings, log_path: Path, command: tuple[str, ...] = ("-m", "mec_arbiter"), **env: str
+) -> subprocess.Popen:
+    """The arbiter process (`command`: what follows the interpreter), logging to `log_path`."""
     environ = {k: v for k, v in os.environ.items() if not k.startswith("ARBITER_")}
     environ.update(
         ARBITER_ZENOH_CONNECT=settings.zenoh_connect,
@@ -62,7 +65,7 @@ def start_arbiter(settings: ZenohSettings, log_path: Path, **env: str) -> subpro
     )
     with log_path.open("wb") as log:
         return subprocess.Popen(
-            [sys.executable, "-m", "mec_arbiter"], env=environ, stdout=log, stderr=subprocess.STDOUT
+            [sys.executable, *command], env=environ, stdout=log, stderr=subprocess.STDOUT
         )
 
 

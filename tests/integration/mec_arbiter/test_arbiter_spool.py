@@ -18,6 +18,8 @@ from mindcavs_proto.security import OPEN
 
 from .conftest import MEC_ID, start_arbiter, stop, wait_alive, wait_gone
 
+DYING_ARBITER = Path(__file__).with_name("arbiter_dying_after_first_reply.py")
+
 
 def _until(predicate, timeout_s: float = 20.0, what: str = "condition"):
     deadline = time.monotonic() + timeout_s
@@ -180,6 +182,56 @@ def test_reconnect_resends_every_unacknowledged_record_in_seq_order_even_after_a
         if token is not None:
             token.undeclare()
         queryable.undeclare()
+        assert stop(again) == 0
+        recorder.close()
+
+
+def test_a_decision_the_vehicle_received_reaches_the_cloud_even_if_the_arbiter_dies_right_after_replying(
+    zenoh_settings, zenoh_session, tmp_path, wire, spaced_run
+):
+    keys = Keys(zenoh_settings.region)
+    state = tmp_path / "state"
+    env = {"ARBITER_STATE_DIR": str(state), "ARBITER_RESEND_INTERVAL_S": "3600"}
+    recorder = Recorder(zenoh_session, keys, state)
+    dying = start_arbiter(zenoh_settings, tmp_path / "first.log", (str(DYING_ARBITER),), **env)
+    try:
+        wait_alive(zenoh_session, keys, MEC_ID, dying)
+        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 0, first=True))
+        replies = wire.Replies()
+        v1 = wire.request(spaced_run, "V1", (2, 3))
+        replies.send(zenoh_session, keys, v1)
+        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 1, requests_closed=(v1.request_id,)))
+        _, decision, error = replies.get()
+        assert error is None and decision.kind == "ACK"  # the vehicle holds this decision
+        assert dying.wait(timeout=10) == 137  # the crash point: gone right after that reply
+    finally:
+        stop(dying)
+    wait_gone(zenoh_session, keys, MEC_ID)
+    assert recorder.records.empty()  # the dead process published no record
+
+    again = start_arbiter(zenoh_settings, tmp_path / "second.log", **env)
+    token = None
+    try:
+        wait_alive(zenoh_session, keys, MEC_ID, again)
+        assert _spooled(state) == [0]  # the restart found the record in the journal and spooled it
+        token = declare_liveliness(zenoh_session, keys.alive("cloud-audit", "main"))
+        (resent,) = recorder.take(1)
+        assert (resent.seq, resent.request_id, resent.kind) == (0, v1.request_id, "ACK")
+        assert resent.approved_plan == decision.approved_plan
+        # the chain goes on after it
+        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 2))
+        replies = wire.Replies()
+        v2 = wire.request(spaced_run, "V2", (2,), step=2, request_id="V2-2")
+        replies.send(zenoh_session, keys, v2)
+        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 3, requests_closed=(v2.request_id,)))
+        _, decision, error = replies.get()
+        assert error is None and decision is not None
+        (after,) = recorder.take(1)
+        assert (after.seq, after.request_id, after.prev_hash) == (1, "V2-2", resent.hash)
+        assert recorder.unspooled == []
+    finally:
+        if token is not None:
+            token.undeclare()
         assert stop(again) == 0
         recorder.close()
 

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from mec_arbiter.domain import ArbiterLimits, Rejection, RulesReasoner
-from mec_arbiter.journal import ChainEntry, DecisionEntry, DropEntry, from_json, to_json
+from mec_arbiter.journal import ChainEntry, DecisionEntry, DropEntry, StagedEntry, from_json, staged_line, to_json
 from mec_arbiter.service import ArbiterService
 from mec_arbiter.state import StateJournal
+from mindcavs_proto import AuditRecord, decode
 
 V = 11.1111
 
@@ -95,3 +96,50 @@ def test_a_decision_line_of_the_earlier_untyped_journal_still_loads():
     assert entry == DecisionEntry(kind="NACK", run_id="r1", draws=3, vehicle_id="V1",
                                   rejection=Rejection("V1", "V1-0", 0, 0.0, "no"))
     assert to_json(entry) == line
+
+
+def _staged(arb, build):
+    """One decision's journal entry and its sealed record as a staged entry, as the node writes them."""
+    (outcome,) = arb.decide_iter([build.request("V1", build.plan((1, V, 2.0)), 1, 100.0)], decided_step=1)
+    ((record, body),) = arb.seal_all(outcome)
+    return outcome, record, StagedEntry(record.seq, record.hash, body.decode())
+
+
+def test_a_staged_record_reads_back_byte_for_byte_and_is_unspooled_until_a_chain_entry_covers_it(build, tmp_path):
+    arb = build.arbiter(bsms=(build.bsm("V1", 1, 100.0),))
+    journal = StateJournal(tmp_path, "mec-1")
+    journal.rewrite(arb.snapshot_entry())
+    outcome, record, staged = _staged(arb, build)
+    journal.append(outcome.entry)
+    journal.append(staged)
+    journal.close()
+    loaded = StateJournal(tmp_path, "mec-1").load()
+    assert loaded[-1] == staged  # the exact stored bytes, so the hash and any signature over it still hold
+    assert decode(AuditRecord, loaded[-1].body.encode()).hash == record.hash
+
+    restarted = _fresh()
+    for entry in loaded:
+        restarted.apply(entry)
+    assert (restarted.next_seq, restarted.last_hash) == (record.seq + 1, record.hash)  # resumes after it
+    assert restarted.take_unspooled() == [staged]
+    assert restarted.take_unspooled() == []
+
+    # once the batch is spooled its chain entry follows: a restart has nothing left to spool
+    with_chain = _fresh()
+    for entry in [*loaded, arb.chain_entry()]:
+        with_chain.apply(entry)
+    assert with_chain.take_unspooled() == []
+
+
+def test_a_torn_staged_line_is_ignored(build, tmp_path):
+    arb = build.arbiter(bsms=(build.bsm("V1", 1, 100.0),))
+    journal = StateJournal(tmp_path, "mec-1")
+    journal.rewrite(arb.snapshot_entry())
+    _, _, staged = _staged(arb, build)
+    journal.close()
+    with journal.path.open("a") as f:
+        f.write(staged_line(staged)[:-40])  # the process died mid-write
+    restarted = _fresh()
+    for entry in StateJournal(tmp_path, "mec-1").load():
+        restarted.apply(entry)
+    assert restarted.take_unspooled() == [] and restarted.next_seq == 0

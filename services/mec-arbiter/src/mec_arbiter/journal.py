@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -20,6 +21,18 @@ class ChainEntry:
 
     next_seq: int
     last_hash: str
+
+
+@dataclass(frozen=True)
+class StagedEntry:
+    """An audit record sealed before its decision's reply left, in its stored form (`body`, sorted-key JSON).
+
+    The batch's records reach the spool after its replies; a restart spools those no later `ChainEntry` covers.
+    """
+
+    seq: int
+    record_hash: str
+    body: str
 
 
 @dataclass(frozen=True)
@@ -63,7 +76,34 @@ class SnapshotEntry:
     last_step: int = 0
 
 
-JournalEntry = ChainEntry | DropEntry | DecisionEntry | SnapshotEntry
+def staged_line(entry: StagedEntry) -> str:
+    """The entry's journal line, the record's stored form embedded as it is (no re-encoding, no escaping)."""
+    return f'{_staged_prefix(entry.seq, entry.record_hash)}{entry.body}}}\n'
+
+
+def staged_from_line(line: str) -> StagedEntry | None:
+    """The staged entry a journal line holds (None if it is another entry); JournalError if it is not whole."""
+    if not line.startswith(_STAGED_OPENING):
+        return None
+    try:
+        data = json.loads(line)
+        prefix = _staged_prefix(int(data["seq"]), str(data["hash"]))
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise JournalError(f"staged journal entry: {exc}") from exc
+    body = line.rstrip("\n")[len(prefix):-1]
+    if not line.startswith(prefix) or json.loads(body) != data["record"]:
+        raise JournalError("staged journal entry: not in the form `staged_line` writes")
+    return StagedEntry(int(data["seq"]), str(data["hash"]), body)
+
+
+_STAGED_OPENING = '{"op":"staged",'
+
+
+def _staged_prefix(seq: int, record_hash: str) -> str:
+    return f'{_STAGED_OPENING}"seq":{seq},"hash":{json.dumps(record_hash)},"record":'
+
+
+JournalEntry = ChainEntry | StagedEntry | DropEntry | DecisionEntry | SnapshotEntry
 
 
 def to_json(entry: JournalEntry) -> dict[str, Any]:
@@ -71,6 +111,8 @@ def to_json(entry: JournalEntry) -> dict[str, Any]:
     match entry:
         case ChainEntry(next_seq, last_hash):
             return {"op": "chain", "next_seq": next_seq, "last_hash": last_hash}
+        case StagedEntry(seq, record_hash, body):
+            return {"op": "staged", "seq": seq, "hash": record_hash, "record": json.loads(body)}
         case DropEntry(vehicle_id):
             return {"op": "drop", "vehicle_id": vehicle_id}
         case DecisionEntry():
@@ -107,6 +149,8 @@ def from_json(data: dict[str, Any]) -> JournalEntry:
     try:
         if op == "chain":
             return ChainEntry(int(data["next_seq"]), str(data["last_hash"]))
+        if op == "staged":  # the record's exact bytes are in the line: see `staged_from_line`
+            raise JournalError("a staged entry is read from its line, not from its parsed JSON")
         if op == "drop":
             return DropEntry(str(data["vehicle_id"]))
         if op == "decision":

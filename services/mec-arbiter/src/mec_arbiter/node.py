@@ -41,12 +41,12 @@ from .domain.admission import (
     ScenarioEmergencyPermission,
 )
 from .domain.desk import Action, Collect, Decide, Drop, Held, Refuse, Reject, Report, StepDesk
-from .journal import DropEntry, JournalEntry
+from .journal import DropEntry, JournalEntry, StagedEntry
 from .reasoners import make_reasoner
 from .replay import redecide_record
 from .service import ArbiterService, TimedOutcome
 from .settings import ArbiterSettings
-from .shipper import AuditShipper, ChainHead
+from .shipper import AuditShipper, ChainHead, signed_bodies
 from .spool import AuditSpool
 from .state import StateJournal
 
@@ -187,10 +187,18 @@ class ArbiterNode:
             )
         elif entries:
             log.info("audit chain resumed at seq %d", self.arbiter.next_seq)
+        unspooled = self.arbiter.take_unspooled()
+        if unspooled:
+            # sealed and journaled before their replies; the previous process died before spooling them
+            records = [decode(AuditRecord, e.body) for e in unspooled]
+            bodies = signed_bodies(self.identity.signer, records, [e.body.encode() for e in unspooled])
+            self._spool.put(records, bodies)
+            log.info("spooled %d audit record(s) (seq %d..%d) the previous process sealed but did not ship",
+                     len(records), records[0].seq, records[-1].seq)
         spooled = self._spool.last()
         if spooled is not None and spooled[0] >= self.arbiter.next_seq:
-            # The spool commit comes after the journal's chain entry; it can only be ahead if that entry was lost.
-            log.warning("the audit spool is ahead of the journal: the chain resumes after seq %d", spooled[0])
+            # The spool commit comes before the journal's chain entry: the previous process died in between.
+            log.info("the audit spool is ahead of the journal: the chain resumes after seq %d", spooled[0])
             self.arbiter.next_seq, self.arbiter.last_hash = spooled[0] + 1, spooled[1]
         self._journal.rewrite(self.arbiter.snapshot_entry())
 
@@ -506,21 +514,24 @@ class ArbiterNode:
         started = time.perf_counter()
         by_id = {h.request.request_id: h for h in batch}
         outcomes: list[TimedOutcome] = []
+        staged: list[tuple[AuditRecord, bytes]] = []
         try:
-            # Each decision is answered as soon as it is made (after its D change is journaled); the audit
-            # records are sealed and published after the whole batch, off the vehicles' critical path.
+            # Each decision is answered as soon as it is made, after its D change and its sealed records are
+            # journaled: a vehicle never holds a decision the audit chain could lose. Signing, spooling and
+            # publishing the records wait until the batch is answered.
             for outcome in self.arbiter.decide_iter([h.request for h in batch], decided_step=decided_step):
                 outcomes.append(outcome)
                 if outcome.outcome.directives:
                     self._directives[decided_step] = self._directives.get(decided_step, ()) + outcome.outcome.directives
                 self._journal_append(outcome.entry)
+                staged.extend(self._stage(outcome))
                 held = by_id.pop(outcome.request.request_id)
                 self._reply(held, outcome.decision)
         except Exception as exc:
             log.exception("deciding the batch of step %d failed", decided_step - 1)
             for held in by_id.values():
                 self._answer_error(held, "internal_error", f"arbitration failed: {exc}")
-        self._audit(outcomes)
+        self._send(staged)
         log.info(
             "step %d: decided %d request(s) in %.2f ms: %s",
             decided_step - 1,
@@ -535,8 +546,9 @@ class ArbiterNode:
         with self._lock:
             outcome = self.arbiter.reject_outcome(held.request, reason, decided_step=decided_step)
         self._journal_append(outcome.entry)
+        staged = self._stage(outcome)
         self._reply(held, outcome.decision)
-        self._audit([outcome])
+        self._send(staged)
 
     def _reply(self, held: Held[zenoh.Query], decision: Decision) -> None:
         try:
@@ -546,16 +558,24 @@ class ArbiterNode:
         finally:
             held.handle.drop()
 
-    def _audit(self, outcomes: list[TimedOutcome]) -> None:
-        """Seal the outcomes' records in order, journal the chain position, spool (committed), then publish."""
-        if not outcomes:
-            return
+    def _stage(self, outcome: TimedOutcome) -> list[tuple[AuditRecord, bytes]]:
+        """Seal the outcome's records (next in the chain) and journal them: after this a restart spools them."""
         with self._lock:
-            sealed = [pair for o in outcomes for pair in self.arbiter.seal_all(o)]
-        # before anything is published: a restart must not reuse a published seq
-        self._journal_append(self.arbiter.chain_entry())
+            sealed = self.arbiter.seal_all(outcome)
+        for record, body in sealed:
+            self._journal_append(StagedEntry(record.seq, record.hash, body.decode()))
+        return sealed
+
+    def _send(self, staged: list[tuple[AuditRecord, bytes]]) -> None:
+        """Spool the staged records (signed, synced), journal that they are, then publish them in order."""
+        if not staged:
+            return
         assert self._shipper is not None
-        self._shipper.ship([record for record, _ in sealed], [body for _, body in sealed])
+        records = [record for record, _ in staged]
+        signed = self._shipper.stage(records, [body for _, body in staged])
+        # the chain position: a restart resumes after these and knows they are in the spool
+        self._journal_append(self.arbiter.chain_entry())
+        self._shipper.send(records, signed)
 
     def _answer_error(self, held: Held[zenoh.Query], code: str, message: str) -> None:
         log.info("request %s: %s: %s", held.request.request_id, code, message)

@@ -32,7 +32,7 @@ from .domain import (
     Outcome,
     Reasoner,
 )
-from .journal import ChainEntry, DecisionEntry, DropEntry, JournalEntry, PlanInD, SnapshotEntry
+from .journal import ChainEntry, DecisionEntry, DropEntry, JournalEntry, PlanInD, SnapshotEntry, StagedEntry
 
 SNAPSHOT_REJECTIONS = 100  # the latest rejections a snapshot keeps (D's memory of them is informative only)
 
@@ -106,6 +106,7 @@ class ArbiterService:
         # canonical JSON of the plans and BSMs that consecutive audit records share (same bytes, made once)
         self._fragments = CanonicalFragments()
         self.yield_records: list[AuditRecord] = []  # the yielders' records `decide_batch` sealed (tests, benches)
+        self._unspooled: list[StagedEntry] = []  # applied from a journal: staged, no later chain entry covers them
 
     # --- the core, as the node and the tests reach it ----------------------------------------------
 
@@ -277,6 +278,11 @@ class ArbiterService:
     def chain_entry(self) -> ChainEntry:
         return ChainEntry(self.next_seq, self.last_hash)
 
+    def take_unspooled(self) -> list[StagedEntry]:
+        """The staged records the applied journal holds that no later chain entry covers (then forgotten here)."""
+        out, self._unspooled = self._unspooled, []
+        return out
+
     def snapshot_entry(self) -> SnapshotEntry:
         """Everything needed to resume: chain, run, D (with end steps), rejections, counts, latency draws."""
         core = self.core
@@ -301,8 +307,13 @@ class ArbiterService:
         match entry:
             case ChainEntry(next_seq, last_hash):
                 self.next_seq, self.last_hash = next_seq, last_hash
+                self._unspooled = [e for e in self._unspooled if e.seq >= next_seq]
+            case StagedEntry(seq, record_hash):
+                self.next_seq, self.last_hash = seq + 1, record_hash
+                self._unspooled.append(entry)
             case SnapshotEntry():
                 self.next_seq, self.last_hash = entry.next_seq, entry.last_hash
+                self._unspooled = [e for e in self._unspooled if e.seq >= entry.next_seq]
                 if entry.run is not None:
                     core.start_run(entry.run)
                     for plan in entry.plans:

@@ -1,7 +1,7 @@
 """Never lost, arbiter side: spool every audit record before publishing it, drop it when acknowledged, resend the rest.
 
-The worker calls `ship(records)` after a batch's replies have gone out: the records are committed to the spool,
-then published (BLOCK). The cloud publishes an `AuditAck` on `audit-ack/<mec_id>` after its commits and
+After a batch's replies have gone out the worker ships its records: committed to the spool (`stage`), then
+published (`send`, BLOCK). The cloud publishes an `AuditAck` on `audit-ack/<mec_id>` after its commits and
 periodically; each one drops what it covers from the spool. Unacknowledged records are resent, in seq order and
 at a bounded rate, when cloud-audit's liveliness token appears (after asking it what it already has) and every
 `resend_interval_s` while it is alive (only those not sent within the interval). See docs/arbitration.md §8.
@@ -42,6 +42,16 @@ CHUNK = 64  # records read from the spool per resend step (acks are applied betw
 CHECKPOINTS_KEPT = 8  # latest checkpoints republished when cloud-audit reappears (one per recent run)
 _STOP = object()
 AckMessage = SignedAuditAck | AuditAck  # signed by cloud-audit, or bare from one without a key
+
+
+def signed_bodies(signer: Signer | None, records: list[AuditRecord], bodies: list[bytes]) -> list[bytes]:
+    """The records' stored forms in their MEC-signed envelopes (as they are if there is no signer)."""
+    if signer is None:
+        return bodies
+    return [
+        signed_record_bytes(signer.sign("audit-record", record_digest(r.hash)), b)
+        for r, b in zip(records, bodies, strict=True)
+    ]
 
 
 @dataclass(frozen=True)
@@ -151,21 +161,30 @@ class AuditShipper:
 
         `bodies`: the records already encoded (any JSON of the record; the arbiter gives their stored form).
         """
+        if records:
+            self.send(records, self.stage(records, bodies))
+
+    def stage(self, records: list[AuditRecord], bodies: list[bytes] | None = None) -> list[bytes]:
+        """Sign the records and commit them to the spool (synced), not published yet; the bytes `send` takes.
+
+        Never raises.
+        """
         if not records:
-            return
+            return []
         if bodies is None:
             bodies = [encode(r) for r in records]
-        if self.signer is not None:
-            signer = self.signer
-            bodies = [
-                signed_record_bytes(signer.sign("audit-record", record_digest(r.hash)), b)
-                for r, b in zip(records, bodies, strict=True)
-            ]
+        bodies = signed_bodies(self.signer, records, bodies)
         try:
             self.spool.put(records, bodies)
         except Exception:  # still published: the cloud may store them; only the resend guarantee is lost
             self.stats.spool_failures += 1
             log.exception("could not spool audit records %d..%d", records[0].seq, records[-1].seq)
+        return bodies
+
+    def send(self, records: list[AuditRecord], bodies: list[bytes]) -> None:
+        """Publish staged records (BLOCK), in order, and checkpoint when due. Never raises."""
+        if not records:
+            return
         sent: list[int] = []
         for record, body in zip(records, bodies, strict=True):
             try:

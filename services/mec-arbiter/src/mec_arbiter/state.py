@@ -7,19 +7,31 @@ import logging
 import os
 from pathlib import Path
 
-from .journal import ChainEntry, JournalEntry, JournalError, SnapshotEntry, from_json, to_json
+from .journal import (
+    ChainEntry,
+    JournalEntry,
+    JournalError,
+    SnapshotEntry,
+    StagedEntry,
+    from_json,
+    staged_from_line,
+    staged_line,
+    to_json,
+)
 
 log = logging.getLogger(__name__)
 
 COMPACT_AFTER = 5000  # entries; then the journal is rewritten as one snapshot
+COMPACT_AFTER_BYTES = 32 * 1024 * 1024  # or this much appended (staged audit records are 1 kB to 0.3 MB each)
 
 
 class StateJournal:
     """`<dir>/<mec_id>-state.jsonl`: one entry (`mec_arbiter.journal`) per line, applied in order by the service.
 
     Entries: `SnapshotEntry` (everything, written at start, at every run start and on compaction),
-    `DecisionEntry` (what one decision changed in D, written before the reply leaves the process), `ChainEntry`
-    (the audit chain position, written before the batch's records are published), `DropEntry` (a vehicle left).
+    `DecisionEntry` (what one decision changed in D, written before the reply leaves the process), `StagedEntry`
+    (its sealed audit records, also before the reply), `ChainEntry` (the audit chain position, written once the
+    batch's records are spooled, before they are published), `DropEntry` (a vehicle left).
     Appends are flushed to the OS (they survive the process being killed); a snapshot is written to a
     temporary file, fsynced and renamed over the journal, so a crash leaves either the old or the new one.
     A torn last line (the process died mid-write) is ignored on load.
@@ -31,6 +43,7 @@ class StateJournal:
         directory.mkdir(parents=True, exist_ok=True)
         self._file = None
         self._lines = 0
+        self._appended_bytes = 0
 
     def load(self) -> list[JournalEntry]:
         """Every readable entry, in order (a pre-journal chain file counts as one `ChainEntry`)."""
@@ -42,7 +55,7 @@ class StateJournal:
             with self.path.open(encoding="utf-8") as f:
                 for number, line in enumerate(f, start=1):
                     try:
-                        entries.append(from_json(json.loads(line)))
+                        entries.append(staged_from_line(line) or from_json(json.loads(line)))
                     except json.JSONDecodeError:
                         log.warning("%s:%d: unreadable journal line ignored (torn write?)", self.path, number)
                     except JournalError as exc:
@@ -59,18 +72,24 @@ class StateJournal:
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
         self._lines = 1
+        self._appended_bytes = 0
 
     def append(self, entry: JournalEntry) -> None:
         """Append one entry and flush it to the OS."""
         if self._file is None:
             self._file = self.path.open("a", encoding="utf-8")
-        self._file.write(json.dumps(to_json(entry), separators=(",", ":")) + "\n")
+        if isinstance(entry, StagedEntry):
+            line = staged_line(entry)
+        else:
+            line = json.dumps(to_json(entry), separators=(",", ":")) + "\n"
+        self._file.write(line)
         self._file.flush()
         self._lines += 1
+        self._appended_bytes += len(line)
 
     @property
     def needs_compaction(self) -> bool:
-        return self._lines > COMPACT_AFTER
+        return self._lines > COMPACT_AFTER or self._appended_bytes > COMPACT_AFTER_BYTES
 
     def close(self) -> None:
         if self._file is not None:
