@@ -846,6 +846,11 @@ class AuditStore:
         )
         # Two connections: one streams the run's rows while the other looks up neighbours.
         with self.engine.connect() as rows_conn, self.engine.connect() as lookup_conn:
+            if self.engine.dialect.name == "postgresql":
+                # The rows come in (mec_id, seq) order from an index. Before the table's statistics exist (right
+                # after a run's ingest, until autovacuum analyses it) the planner expects a few rows and sorts
+                # them instead: on disk, 106 ms for 20,000 records against 21 ms by the index.
+                rows_conn.exec_driver_sql("SET LOCAL enable_sort = off")
             result = rows_conn.execution_options(yield_per=VERIFY_CHUNK).execute(stmt)
             rows = (ChainRow._make(row) for chunk in result.partitions() for row in chunk)
             return verify_chains(rows, _DbLookup(lookup_conn), deep=deep)
@@ -909,10 +914,14 @@ class AuditStore:
             return self._verify_pool
 
     def _body_bytes(self) -> Any:
-        """The body column as UTF-8 bytes, converted by the database (hashed as is, without a copy per row)."""
+        """The body column for hashing: UTF-8 bytes from SQLite (no copy per row), text from PostgreSQL.
+
+        PostgreSQL sends bytea hex-encoded in the text protocol: reading `convert_to(body, 'UTF8')` took 16.8 µs
+        a row against 5.3 µs for the text itself (20,000 rows of 1.4 kB), which the hash check encodes (~1 µs).
+        """
         body = audit_records.c.body
         if self.engine.dialect.name == "postgresql":
-            return func.convert_to(body, "UTF8")  # a text::bytea cast would read backslashes as escapes
+            return body
         return cast(body, LargeBinary)
 
     @staticmethod
