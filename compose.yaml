@@ -23,8 +23,9 @@ x-after-router: &after-router
     condition: service_healthy
 
 x-agent-env: &agent-env
-  AGENT_ZENOH_CONNECT: tcp/zenoh:7447
+  AGENT_ZENOH_CONNECT: tls/zenoh:7447
   AGENT_ZENOH_MODE: client
+  AGENT_ZENOH_TLS_ROOT_CA_FILE: /keys/tls/ca.pem
   AGENT_REGION: local
   AGENT_TRUST_BUNDLE: /keys/trust.json
 
@@ -42,6 +43,7 @@ services:
     user: "0:0"
     entrypoint: ["sh", "-c", "\"$$@\" && touch /keys/.ready && exec sleep infinity", "keys-init"]
     command: ["mindcavs", "keys", "init", "/keys", "--reuse", "--router-rest", "127.0.0.1:8000",
+              "--tls-host", "zenoh", "--router-listen", "tls/0.0.0.0:7447",
               "--owner", "*=1000:1000", "--owner", "sim-conductor=${HOST_UID:-1000}:${HOST_GID:-1000}"]
     volumes:
       - keys:/keys
@@ -82,8 +84,9 @@ services:
     restart: on-failure:3
     stop_grace_period: 35s # the writer may take up to 30 s to flush at shutdown
     environment:
-      AUDIT_ZENOH_CONNECT: tcp/zenoh:7447
+      AUDIT_ZENOH_CONNECT: tls/zenoh:7447
       AUDIT_ZENOH_MODE: client
+      AUDIT_ZENOH_TLS_ROOT_CA_FILE: /keys/tls/ca.pem
       AUDIT_REGION: local
       AUDIT_DATABASE_URL: postgresql+psycopg://mindcavs:${POSTGRES_PASSWORD:-mindcavs}@postgres:5432/mindcavs
       AUDIT_API_HOST: 0.0.0.0
@@ -105,8 +108,9 @@ services:
         condition: service_healthy
     healthcheck:
       test: ["CMD", "mindcavs", "health", "cloud-audit", "--instance", "main", "--region", "local",
-             "--connect", "tcp/zenoh:7447", "--zenoh-user", "cloud-audit",
-             "--zenoh-password-file", "/keys/participants/cloud-audit.zenoh-password"]
+             "--connect", "tls/zenoh:7447", "--zenoh-user", "cloud-audit",
+             "--zenoh-password-file", "/keys/participants/cloud-audit.zenoh-password",
+             "--tls-root-ca", "/keys/tls/ca.pem"]
       <<: *healthcheck
 
   mec-arbiter:
@@ -114,8 +118,9 @@ services:
     command: ["mec-arbiter"]
     restart: on-failure:3
     environment:
-      ARBITER_ZENOH_CONNECT: tcp/zenoh:7447
+      ARBITER_ZENOH_CONNECT: tls/zenoh:7447
       ARBITER_ZENOH_MODE: client
+      ARBITER_ZENOH_TLS_ROOT_CA_FILE: /keys/tls/ca.pem
       ARBITER_REGION: local
       ARBITER_MEC_ID: mec-1
       ARBITER_STATE_DIR: /var/lib/mindcavs/arbiter
@@ -131,8 +136,9 @@ services:
     depends_on: *after-router
     healthcheck:
       test: ["CMD", "mindcavs", "health", "mec-arbiter", "--instance", "mec-1", "--region", "local",
-             "--connect", "tcp/zenoh:7447", "--zenoh-user", "mec-1",
-             "--zenoh-password-file", "/keys/participants/mec-1.zenoh-password"]
+             "--connect", "tls/zenoh:7447", "--zenoh-user", "mec-1",
+             "--zenoh-password-file", "/keys/participants/mec-1.zenoh-password",
+             "--tls-root-ca", "/keys/tls/ca.pem"]
       <<: *healthcheck
 
   # One agent per vehicle, each with its id: S1-S3 have V1 and V2. Other vehicles: docs/compose.md.
@@ -151,8 +157,9 @@ services:
     depends_on: *after-router
     healthcheck:
       test: ["CMD", "mindcavs", "health", "vehicle-agent", "--instance", "V1", "--region", "local",
-             "--connect", "tcp/zenoh:7447", "--zenoh-user", "V1",
-             "--zenoh-password-file", "/keys/participants/V1.zenoh-password"]
+             "--connect", "tls/zenoh:7447", "--zenoh-user", "V1",
+             "--zenoh-password-file", "/keys/participants/V1.zenoh-password",
+             "--tls-root-ca", "/keys/tls/ca.pem"]
       <<: *healthcheck
 
   vehicle-agent-v2:
@@ -170,8 +177,9 @@ services:
     depends_on: *after-router
     healthcheck:
       test: ["CMD", "mindcavs", "health", "vehicle-agent", "--instance", "V2", "--region", "local",
-             "--connect", "tcp/zenoh:7447", "--zenoh-user", "V2",
-             "--zenoh-password-file", "/keys/participants/V2.zenoh-password"]
+             "--connect", "tls/zenoh:7447", "--zenoh-user", "V2",
+             "--zenoh-password-file", "/keys/participants/V2.zenoh-password",
+             "--tls-root-ca", "/keys/tls/ca.pem"]
       <<: *healthcheck
 
   # Runs the experiment, writes RESULTS_DIR (./runs) and exits; the other services stay up for the audit API.
@@ -180,8 +188,9 @@ services:
     command: ["sim-conductor"]
     user: "${HOST_UID:-1000}:${HOST_GID:-1000}"
     environment:
-      CONDUCTOR_ZENOH_CONNECT: tcp/zenoh:7447
+      CONDUCTOR_ZENOH_CONNECT: tls/zenoh:7447
       CONDUCTOR_ZENOH_MODE: client
+      CONDUCTOR_ZENOH_TLS_ROOT_CA_FILE: /keys/tls/ca.pem
       CONDUCTOR_REGION: local
       CONDUCTOR_SCENARIO: ${SCENARIO:-S2}
       CONDUCTOR_MODE: ${MODE:-mind}

@@ -13,6 +13,7 @@ from mindcavs_proto import Keys, ScenarioError, bus, load_scenario
 from mindcavs_proto.keys import SERVICES
 from mindcavs_proto.settings import ZenohSettings
 from mindcavs_proto.zenoh_access import ZenohAccessError, read_password
+from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
 
@@ -171,6 +172,8 @@ def health(
                                             help="Zenoh user when the router requires a login (e.g. operator)")] = "",
     zenoh_password_file: Annotated[str, typer.Option(envvar="MINDCAVS_ZENOH_PASSWORD_FILE",
                                                      help="file with that user's password")] = "",
+    tls_root_ca: Annotated[str, typer.Option(envvar="MINDCAVS_ZENOH_TLS_ROOT_CA_FILE",
+                                             help="CA certificate (PEM) a tls/ endpoint is verified with")] = "",
 ) -> None:
     """Exit 0 when SERVICE has a liveliness token on the router (used by compose healthchecks)."""
     if service not in SERVICES:
@@ -184,7 +187,14 @@ def health(
             read_password(zenoh_password_file)
         except ZenohAccessError as exc:
             _fail(f"--zenoh-password-file: {exc}")
-    login = ZenohSettings(zenoh_connect=connect, zenoh_username=zenoh_user, zenoh_password_file=zenoh_password_file)
+    try:
+        login = ZenohSettings(zenoh_connect=connect, zenoh_username=zenoh_user, zenoh_password_file=zenoh_password_file,
+                              zenoh_tls_root_ca_file=tls_root_ca)
+    except ValidationError as exc:
+        error = exc.errors()[0]
+        option = {"zenoh_tls_root_ca_file": "--tls-root-ca", "zenoh_connect": "--connect"}.get(
+            str(error["loc"][0]) if error["loc"] else "", "--zenoh-password-file")
+        _fail(f"{option}: {error['msg'].removeprefix('Value error, ')}")
     try:
         with bus.open_session(login) as session:
             alive = bus.alive_instances(session, key, timeout_s=timeout_s)

@@ -45,7 +45,10 @@ KEYS_READY_FILE = f"{COMPOSE_KEYS_DIR}/.ready"  # keys-init's mark that the key 
 ROUTER_CONFIG = f"{COMPOSE_KEYS_DIR}/{ZENOH_ROUTER_CONFIG}"  # the router's users and access rules under compose
 ROUTER_REST = "127.0.0.1:8000"  # zenohd's REST plugin in the router container, for its healthcheck only
 APP_UID = 1000  # the `mindcavs` user of ./Dockerfile: our services run as it (the conductor as HOST_UID)
-COMPOSE_ENDPOINT = "tcp/zenoh:7447"  # the router as compose's clients reach it
+COMPOSE_ROUTER_HOST = "zenoh"  # the router's service name: the host its TLS certificate is issued for
+COMPOSE_ENDPOINT = f"tls/{COMPOSE_ROUTER_HOST}:7447"  # the router as compose's clients reach it
+COMPOSE_ROUTER_LISTEN = "tls/0.0.0.0:7447"
+COMPOSE_TLS_ROOT_CA = f"{COMPOSE_KEYS_DIR}/tls/ca.pem"  # the CA keys-init issued the router's certificate with
 MAX_RESTARTS = 3  # restarts of a survivable service (launcher and compose alike)
 # Fleets up to this size get one agent process per vehicle (S1-S4 have at most 6: their logs stay one per vehicle).
 ONE_AGENT_PROCESS_PER_VEHICLE_UP_TO = 8
@@ -81,7 +84,8 @@ SERVICE_PREFIXES = {name: t.env_prefix for name, t in SERVICE_TYPES.items()}
 # Setting fields whose values depend on where the stack runs; all other settings are identical everywhere.
 SITE_SETTINGS = frozenset(
     {"zenoh_connect", "database_url", "api_host", "api_port", "api_tokens", "api_open_reads", "out_dir", "state_dir",
-     "key_file", "cert_file", "trust_bundle", "trusted_roots", "zenoh_password_file", "keys_dir"}
+     "key_file", "cert_file", "trust_bundle", "trusted_roots", "zenoh_password_file", "keys_dir",
+     "zenoh_tls_root_ca_file"}
 )
 
 
@@ -100,6 +104,7 @@ class Site:
     keys_dir: str = ""  # the launch's key set (`mindcavs keys init`); empty = nothing signed or checked
     trusted_roots: str = ""  # root.cert.json files of earlier key sets (comma-separated), for stored evidence
     zenoh_access: bool = True  # with a key set: the router's logins and access rules (False: an open router)
+    tls_root_ca: str = ""  # the CA file clients verify a tls/ endpoint's router with (empty: not TLS)
 
     @property
     def logins(self) -> bool:
@@ -123,6 +128,7 @@ COMPOSE_SITE = Site(
     state_dir="/var/lib/mindcavs/arbiter",
     api_open_reads=False,  # the API is published: reading needs API_TOKENS
     keys_dir=COMPOSE_KEYS_DIR,
+    tls_root_ca=COMPOSE_TLS_ROOT_CA,
 )
 
 
@@ -213,14 +219,15 @@ class StackService:
         return ServiceSpec(self.name, python_module(self.module, *self.args), env=dict(self.env),
                            restart=self.restart, max_restarts=MAX_RESTARTS)
 
-    def health_argv(self, endpoint: str, region: str = REGION) -> list[str]:
+    def health_argv(self, endpoint: str, region: str = REGION, tls_root_ca: str = "") -> list[str]:
         """The readiness check compose runs in the container (`mindcavs health`); empty when it has none."""
         if self.liveliness is None:
             return []
         service, instance = self.liveliness
         login = ["--zenoh-user", self.login[0], "--zenoh-password-file", self.login[1]] if self.login else []
+        tls = ["--tls-root-ca", tls_root_ca] if tls_root_ca else []
         return ["mindcavs", "health", service, "--instance", instance, "--region", region, "--connect", endpoint,
-                *login]
+                *login, *tls]
 
 
 @dataclass(frozen=True)
@@ -294,7 +301,9 @@ def agent_groups(vehicle_ids: Sequence[str], per_process: int) -> list[tuple[str
 
 def _zenoh_env(kind: ServiceType, site: Site, region: str) -> dict[str, str]:
     p = kind.env_prefix
-    return {f"{p}ZENOH_CONNECT": site.endpoint, f"{p}ZENOH_MODE": "client", f"{p}REGION": region}
+    # always named (empty: no tls/ endpoint), so the launcher and compose set the same settings
+    return {f"{p}ZENOH_CONNECT": site.endpoint, f"{p}ZENOH_MODE": "client", f"{p}REGION": region,
+            f"{p}ZENOH_TLS_ROOT_CA_FILE": site.tls_root_ca}
 
 
 def _identity_env(kind: ServiceType, site: Site, subject: str) -> dict[str, str]:
@@ -470,7 +479,8 @@ def compose_agent(service: StackService) -> dict[str, Any]:
         "environment": dict(service.env),
         "volumes": [f"{COMPOSE_KEYS_VOLUME}:{COMPOSE_KEYS_DIR}:ro"],
         "depends_on": {"zenoh": {"condition": "service_healthy"}},
-        "healthcheck": {"test": ["CMD", *service.health_argv(COMPOSE_ENDPOINT)], **HEALTHCHECK_TIMING},
+        "healthcheck": {"test": ["CMD", *service.health_argv(COMPOSE_ENDPOINT, tls_root_ca=COMPOSE_TLS_ROOT_CA)],
+                        **HEALTHCHECK_TIMING},
     }
 
 
@@ -480,7 +490,8 @@ def keys_init_command(scenario_paths: Sequence[str] = ()) -> list[str]:
     scenarios = [a for path in scenario_paths for a in ("--scenario", path)]
     if scenarios:  # given scenarios replace keys init's default (the built-in ones): name those too
         scenarios = [a for name in builtin_scenario_names() for a in ("--scenario", name)] + scenarios
-    return ["mindcavs", "keys", "init", COMPOSE_KEYS_DIR, "--reuse", "--router-rest", ROUTER_REST, *scenarios,
+    return ["mindcavs", "keys", "init", COMPOSE_KEYS_DIR, "--reuse", "--router-rest", ROUTER_REST,
+            "--tls-host", COMPOSE_ROUTER_HOST, "--router-listen", COMPOSE_ROUTER_LISTEN, *scenarios,
             "--owner", f"*={APP_UID}:{APP_UID}", "--owner", "sim-conductor=${HOST_UID:-1000}:${HOST_GID:-1000}"]
 
 

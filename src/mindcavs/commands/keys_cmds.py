@@ -81,6 +81,9 @@ def init(
     if reuse and (folder / "trust.json").exists() and not force:
         subjects = [p.subject for p in wanted]
         missing = missing_identities(folder, subjects) + missing_zenoh_access(folder, [*subjects, OPERATOR_ID])
+        if tls_host:  # a set made without TLS: its router config listens on tcp/ only
+            missing += [f"tls/{name}" for name in ("ca.pem", "router.pem", "router.key")
+                        if not (folder / "tls" / name).is_file()]
         if missing:
             console.print(f"[red]{folder} holds a key set without {', '.join(missing)}: --force replaces it[/]")
             raise typer.Exit(2)

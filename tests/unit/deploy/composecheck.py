@@ -302,7 +302,7 @@ def check_compose(model: dict[str, Any], *, env: Mapping[str, str] | None = None
                     for k in set(svc["environment"]) | set(spec.env) if svc["environment"].get(k) != spec.env.get(k)}
             problems.append(f"{where}: environment differs from the stack spec (compose, spec): {diff}")
         health = ((svc.get("healthcheck") or {}).get("test")) or []
-        want_health = spec.health_argv(stackspec.COMPOSE_ENDPOINT, stack.region)
+        want_health = spec.health_argv(stackspec.COMPOSE_ENDPOINT, stack.region, stackspec.COMPOSE_SITE.tls_root_ca)
         if want_health and health != ["CMD", *want_health]:
             problems.append(f"{where}: healthcheck {health!r} != ['CMD', *{want_health!r}]")
         if not want_health and health:

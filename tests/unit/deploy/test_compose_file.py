@@ -263,9 +263,10 @@ def test_override_adds_one_agent_per_further_vehicle_and_docker_compose_merges_i
     v1, v3 = (composecheck._normalize(services[n]) for n in ("vehicle-agent-v1", "vehicle-agent-v3"))
     assert v3["command"] == v1["command"] == ["vehicle-agent"]
     assert v3["environment"] == {k: v.replace("V1", "V3") for k, v in v1["environment"].items()}
-    assert v3["healthcheck"]["test"][-9:] == ["V3", "--region", "local", "--connect", "tcp/zenoh:7447",
-                                              "--zenoh-user", "V3", "--zenoh-password-file",
-                                              "/keys/participants/V3.zenoh-password"]
+    assert v3["healthcheck"]["test"][-11:] == ["V3", "--region", "local", "--connect", "tls/zenoh:7447",
+                                               "--zenoh-user", "V3", "--zenoh-password-file",
+                                               "/keys/participants/V3.zenoh-password", "--tls-root-ca",
+                                               "/keys/tls/ca.pem"]
     assert v3["volumes"] == v1["volumes"]
     keys_init = composecheck._normalize(services["keys-init"])
     assert keys_init["command"][-6:-4] == ["--scenario", "/scenarios/S1X.toml"]

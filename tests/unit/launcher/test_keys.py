@@ -66,3 +66,15 @@ def test_security_off_sets_no_identity(tmp_path: Path) -> None:
     plan = launcher.plan_launch([_experiment()], tmp_path, security=False)
     assert not any(k.endswith("KEY_FILE") for s in plan.services for k in s.env)
     assert not (tmp_path / "keys").exists()
+
+
+def test_reuse_keeps_a_tls_key_set_but_refuses_one_made_without_tls(tmp_path: Path) -> None:
+    tls = ["--tls-host", "zenoh", "--router-listen", "tls/0.0.0.0:7447"]
+    with_tls, without = tmp_path / "tls", tmp_path / "tcp"
+    assert CliRunner().invoke(app, ["keys", "init", str(with_tls), "--vehicles", "V1", "--reuse", *tls]).exit_code == 0
+    kept = CliRunner().invoke(app, ["keys", "init", str(with_tls), "--vehicles", "V1", "--reuse", *tls])
+    assert kept.exit_code == 0 and "kept" in kept.output
+    assert CliRunner().invoke(app, ["keys", "init", str(without), "--vehicles", "V1"]).exit_code == 0
+    # compose's keys-init on a volume from before TLS: the router config there would listen on tcp/ only
+    refused = CliRunner().invoke(app, ["keys", "init", str(without), "--vehicles", "V1", "--reuse", *tls])
+    assert refused.exit_code == 2 and "tls/ca.pem" in refused.output and "--force" in refused.output
