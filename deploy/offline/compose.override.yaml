@@ -22,7 +22,7 @@ services:
     init: true
     # The router of `mindcavs run`, listening for the containers, on keys-init's config (users, access rules;
     # zenoh-python ignores its REST plugin section). It runs as the image's user, who owns the key volume's files.
-    command: ["python", "-m", "mindcavs.router", "--listen", "tcp/0.0.0.0:7447", "--config", "/keys/zenoh-router.json5"]
+    command: ["python", "-m", "mindcavs.router", "--listen", "tls/0.0.0.0:7447", "--config", "/keys/zenoh-router.json5"]
     healthcheck:
       # No REST plugin in zenoh-python (and no wget in the image): healthy once the port accepts connections.
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]

@@ -206,6 +206,22 @@ def test_audit_api_answers_runs_with_a_token_and_401_without(stack: Stack):
     assert status == 200 and RUN_ID in json.dumps(body), body
 
 
+def test_the_router_speaks_only_tls_to_clients_that_trust_keys_inits_ca(stack: Stack):
+    stack.compose("up", "-d", "cloud-audit")
+    stack.wait_api()
+    login = ["--zenoh-user", "cloud-audit", "--zenoh-password-file", "/keys/participants/cloud-audit.zenoh-password"]
+
+    def health(*args: str) -> subprocess.CompletedProcess[str]:
+        return stack.compose("exec", "-T", "cloud-audit", "mindcavs", "health", "cloud-audit", "--instance", "main",
+                             *login, *args, check=False, timeout_s=60)
+
+    assert health("--connect", "tls/zenoh:7447", "--tls-root-ca", "/keys/tls/ca.pem").returncode == 0
+    plain = health("--connect", "tcp/zenoh:7447")  # the same port without TLS
+    assert plain.returncode == 1 and "cannot reach the Zenoh router" in plain.stdout + plain.stderr
+    untrusted = health("--connect", "tls/zenoh:7447")  # TLS, but the system's roots do not know keys-init's CA
+    assert untrusted.returncode == 1, untrusted.stdout + untrusted.stderr
+
+
 def test_postgres_holds_exactly_the_runs_decisions_and_verify_is_ok(stack: Stack):
     stack.compose("up", "-d", "cloud-audit")
     stack.wait_api()

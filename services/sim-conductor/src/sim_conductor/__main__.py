@@ -52,7 +52,13 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     keys = Keys(settings.region)
-    with bus.open_session(settings) as session:
+    try:
+        session = bus.open_session(settings)
+    except Exception as exc:  # zenoh raises its own ZError; the message is what the user needs
+        sys.stderr.write(f"sim-conductor: cannot open a Zenoh session (CONDUCTOR_ZENOH_CONNECT="
+                         f"{settings.zenoh_connect}): {' '.join(str(exc).split())}\n")
+        return 1
+    with session:
         conductor = Conductor(
             session, keys, control_timeout_s=settings.control_timeout_s, start_timeout_s=settings.start_timeout_s,
             status_timeout_s=settings.status_timeout_s, stop=stop,

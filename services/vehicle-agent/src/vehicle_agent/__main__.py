@@ -49,11 +49,16 @@ def main(argv: list[str] | None = None) -> int:
     vehicle_ids = settings.hosted_vehicle_ids
     with contextlib.ExitStack() as sessions_open:
         # every session is closed on the way out (an unclosed Zenoh session hangs the exit)
-        if logins is None:
-            session = sessions_open.enter_context(bus.open_session(settings))
-            sessions = dict.fromkeys(vehicle_ids, session)
-        else:
-            sessions = {v: sessions_open.enter_context(bus.open_session(logins[v])) for v in vehicle_ids}
+        try:
+            if logins is None:
+                session = sessions_open.enter_context(bus.open_session(settings))
+                sessions = dict.fromkeys(vehicle_ids, session)
+            else:
+                sessions = {v: sessions_open.enter_context(bus.open_session(logins[v])) for v in vehicle_ids}
+        except Exception as exc:  # zenoh raises its own ZError; the message is what the user needs
+            sys.stderr.write(f"vehicle-agent: cannot open a Zenoh session (AGENT_ZENOH_CONNECT="
+                             f"{settings.zenoh_connect}): {' '.join(str(exc).split())}\n")
+            return 1
         nodes = make_nodes(sessions, keys, settings, identities)
         host = AgentHost(sessions[vehicle_ids[0]], keys, nodes, tick_identity=identities[vehicle_ids[0]])
         if len(vehicle_ids) > 1:
