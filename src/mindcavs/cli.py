@@ -192,8 +192,9 @@ def health(
                               zenoh_tls_root_ca_file=tls_root_ca)
     except ValidationError as exc:
         error = exc.errors()[0]
-        option = {"zenoh_tls_root_ca_file": "--tls-root-ca", "zenoh_connect": "--connect"}.get(
-            str(error["loc"][0]) if error["loc"] else "", "--zenoh-password-file")
+        field = str(error["loc"][0]) if error["loc"] else ""
+        option = {"zenoh_tls_root_ca_file": "--tls-root-ca", "zenoh_connect": "--connect",
+                  "zenoh_username": "--zenoh-user", "zenoh_password_file": "--zenoh-password-file"}.get(field, field)
         _fail(f"{option}: {error['msg'].removeprefix('Value error, ')}")
     try:
         with bus.open_session(login) as session:

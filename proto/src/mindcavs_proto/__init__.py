@@ -28,6 +28,8 @@ from .dynamics import (
     MAX_ACCEL_MPS2,
     VEHICLE_LENGTH_M,
     VEHICLE_WIDTH_M,
+    lane_change_x_loss_m,
+    lane_change_x_loss_scale_m2ps,
 )
 from .goals import Goal, GoalPhraseError, KeepLaneGoal, ReachLaneGoal, TakeExitGoal, parse_goal_phrase
 from .intent import (

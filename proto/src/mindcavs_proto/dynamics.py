@@ -15,3 +15,15 @@ SUBSTEPS_PER_STEP = 2  # physics sub-steps per 0.1 s simulation step in the worl
 LANE_CHANGE_X_LOSS_M2PS = 7.7
 # [m] ... and never more than this: below ~4 m/s the world's heading limit takes over (2.07 m at 1 m/s, measured)
 LANE_CHANGE_X_LOSS_MAX_M = 2.0
+LANE_CHANGE_X_LOSS_LANE_WIDTH_M = 4.0  # [m] the lane width those two were measured on (the loss scales with width²)
+
+
+def lane_change_x_loss_scale_m2ps(lane_width_m: float) -> float:
+    """[m²/s] speed times the forward progress a one-lane change costs, on lanes `lane_width_m` wide (uncapped)."""
+    return LANE_CHANGE_X_LOSS_M2PS * (lane_width_m / LANE_CHANGE_X_LOSS_LANE_WIDTH_M) ** 2
+
+
+def lane_change_x_loss_m(speed_mps: float, lane_width_m: float, lanes_crossed: int = 1) -> float:
+    """[m] how far behind a straight-driving vehicle a lane change leaves one starting at `speed_mps`."""
+    loss = lane_change_x_loss_scale_m2ps(lane_width_m) * lanes_crossed / max(speed_mps, 1.0)
+    return min(loss, LANE_CHANGE_X_LOSS_MAX_M)

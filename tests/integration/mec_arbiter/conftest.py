@@ -29,7 +29,7 @@ from mindcavs_proto import (
     Tick,
     load_scenario,
 )
-from mindcavs_proto.bus import UNSIGNED, alive_instances, query_async, subscribe
+from mindcavs_proto.bus import UNSIGNED, alive_instances, publish, query_async, subscribe
 from mindcavs_proto.settings import ZenohSettings
 
 MEC_ID = "mec-test"
@@ -221,7 +221,19 @@ class Replies:
         return self._queue.get(timeout=timeout_s)
 
 
+def ask(session, keys: Keys, run: RunInfo, request: IntentRequest, first: bool = False):
+    """One request decided alone: the tick opening its step (with the run if `first`), the request, the tick
+    closing the step; returns (decision, error) as the vehicle received them."""
+    publish(session, keys.tick(), make_tick(run, request.step, first=first))
+    replies = Replies()
+    replies.send(session, keys, request)
+    publish(session, keys.tick(), make_tick(run, request.step + 1, requests_closed=(request.request_id,)))
+    _, decision, error = replies.get()
+    return decision, error
+
+
 @pytest.fixture
 def wire() -> SimpleNamespace:
-    """Helpers for the tests: `wire.tick(...)`, `wire.request(...)`, `wire.Replies()`, `wire.stop(proc)`."""
-    return SimpleNamespace(tick=make_tick, request=make_request, Replies=Replies, stop=stop)
+    """Helpers for the tests: `wire.tick(...)`, `wire.request(...)`, `wire.Replies()`, `wire.ask(...)`,
+    `wire.stop(proc)`."""
+    return SimpleNamespace(tick=make_tick, request=make_request, Replies=Replies, ask=ask, stop=stop)

@@ -196,12 +196,8 @@ def test_a_decision_the_vehicle_received_reaches_the_cloud_even_if_the_arbiter_d
     dying = start_arbiter(zenoh_settings, tmp_path / "first.log", (str(DYING_ARBITER),), **env)
     try:
         wait_alive(zenoh_session, keys, MEC_ID, dying)
-        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 0, first=True))
-        replies = wire.Replies()
         v1 = wire.request(spaced_run, "V1", (2, 3))
-        replies.send(zenoh_session, keys, v1)
-        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 1, requests_closed=(v1.request_id,)))
-        _, decision, error = replies.get()
+        decision, error = wire.ask(zenoh_session, keys, spaced_run, v1, first=True)
         assert error is None and decision.kind == "ACK"  # the vehicle holds this decision
         assert dying.wait(timeout=10) == 137  # the crash point: gone right after that reply
     finally:
@@ -219,12 +215,8 @@ def test_a_decision_the_vehicle_received_reaches_the_cloud_even_if_the_arbiter_d
         assert (resent.seq, resent.request_id, resent.kind) == (0, v1.request_id, "ACK")
         assert resent.approved_plan == decision.approved_plan
         # the chain goes on after it
-        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 2))
-        replies = wire.Replies()
         v2 = wire.request(spaced_run, "V2", (2,), step=2, request_id="V2-2")
-        replies.send(zenoh_session, keys, v2)
-        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 3, requests_closed=(v2.request_id,)))
-        _, decision, error = replies.get()
+        decision, error = wire.ask(zenoh_session, keys, spaced_run, v2)
         assert error is None and decision is not None
         (after,) = recorder.take(1)
         assert (after.seq, after.request_id, after.prev_hash) == (1, "V2-2", resent.hash)

@@ -34,12 +34,7 @@ def test_d_and_the_audit_chain_survive_a_killed_arbiter(zenoh_settings, zenoh_se
     proc = start_arbiter(zenoh_settings, tmp_path / "first.log", **env)
     try:
         wait_alive(zenoh_session, keys, MEC_ID, proc)
-        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 0, first=True))
-        replies = wire.Replies()
-        v1 = wire.request(spaced_run, "V1", (2, 3))
-        replies.send(zenoh_session, keys, v1)
-        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 1, requests_closed=(v1.request_id,)))
-        _, decision, error = replies.get()
+        decision, error = wire.ask(zenoh_session, keys, spaced_run, wire.request(spaced_run, "V1", (2, 3)), first=True)
         assert error is None and decision.kind == "ACK"
         assert _status(zenoh_session, keys).active_plans == 1
         proc.send_signal(signal.SIGKILL)  # no shutdown path at all
@@ -55,12 +50,8 @@ def test_d_and_the_audit_chain_survive_a_killed_arbiter(zenoh_settings, zenoh_se
         assert status.run_id == spaced_run.run_id  # the run is known without its first tick
         assert status.active_plans == 1 and status.decisions["ACK"] == 1
         # The restored plan is in force: V2 asking for lane 2 right behind V1's path is decided against it.
-        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 2))
-        replies = wire.Replies()
         v2 = wire.request(spaced_run, "V2", (2, 3), step=2, request_id="V2-2")
-        replies.send(zenoh_session, keys, v2)
-        publish(zenoh_session, keys.tick(), wire.tick(spaced_run, 3, requests_closed=(v2.request_id,)))
-        _, decision, error = replies.get()
+        decision, error = wire.ask(zenoh_session, keys, spaced_run, v2)
         assert error is None
         log = (tmp_path / "second.log").read_text()
         assert "recovered run it-run-spaced: 1 active plan(s), audit chain at seq 1" in log

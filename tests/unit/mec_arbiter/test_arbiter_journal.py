@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from mec_arbiter.domain import ArbiterLimits, Rejection, RulesReasoner
-from mec_arbiter.journal import ChainEntry, DecisionEntry, DropEntry, StagedEntry, from_json, staged_line, to_json
+from mec_arbiter.journal import ChainEntry, DecisionEntry, DropEntry, StagedEntry, from_json, to_json, to_line
 from mec_arbiter.service import ArbiterService
 from mec_arbiter.state import StateJournal
 from mindcavs_proto import AuditRecord, decode
@@ -138,7 +138,7 @@ def test_a_torn_staged_line_is_ignored(build, tmp_path):
     _, _, staged = _staged(arb, build)
     journal.close()
     with journal.path.open("a") as f:
-        f.write(staged_line(staged)[:-40])  # the process died mid-write
+        f.write(to_line(staged)[:-40])  # the process died mid-write
     restarted = _fresh()
     for entry in StateJournal(tmp_path, "mec-1").load():
         restarted.apply(entry)

@@ -76,23 +76,27 @@ class SnapshotEntry:
     last_step: int = 0
 
 
-def staged_line(entry: StagedEntry) -> str:
-    """The entry's journal line, the record's stored form embedded as it is (no re-encoding, no escaping)."""
-    return f'{_staged_prefix(entry.seq, entry.record_hash)}{entry.body}}}\n'
+def to_line(entry: JournalEntry) -> str:
+    """The entry's journal line: compact JSON; a staged record's stored form is embedded as it is (no re-encoding,
+    no escaping), so it reads back byte for byte."""
+    if isinstance(entry, StagedEntry):
+        return f'{_staged_prefix(entry.seq, entry.record_hash)}{entry.body}}}\n'
+    return json.dumps(to_json(entry), separators=(",", ":")) + "\n"
 
 
-def staged_from_line(line: str) -> StagedEntry | None:
-    """The staged entry a journal line holds (None if it is another entry); JournalError if it is not whole."""
+def from_line(line: str) -> JournalEntry:
+    """The entry a journal line holds; json.JSONDecodeError if it is not JSON (a torn write), JournalError if it
+    is no entry this arbiter knows."""
     if not line.startswith(_STAGED_OPENING):
-        return None
+        return from_json(json.loads(line))
+    data = json.loads(line)
     try:
-        data = json.loads(line)
         prefix = _staged_prefix(int(data["seq"]), str(data["hash"]))
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError) as exc:
         raise JournalError(f"staged journal entry: {exc}") from exc
     body = line.rstrip("\n")[len(prefix):-1]
     if not line.startswith(prefix) or json.loads(body) != data["record"]:
-        raise JournalError("staged journal entry: not in the form `staged_line` writes")
+        raise JournalError("staged journal entry: not in the form `to_line` writes")
     return StagedEntry(int(data["seq"]), str(data["hash"]), body)
 
 
@@ -107,12 +111,10 @@ JournalEntry = ChainEntry | StagedEntry | DropEntry | DecisionEntry | SnapshotEn
 
 
 def to_json(entry: JournalEntry) -> dict[str, Any]:
-    """The entry as the journal stores it (an `op` names its type)."""
+    """The entry as the journal stores it (an `op` names its type; a staged entry has only its line: `to_line`)."""
     match entry:
         case ChainEntry(next_seq, last_hash):
             return {"op": "chain", "next_seq": next_seq, "last_hash": last_hash}
-        case StagedEntry(seq, record_hash, body):
-            return {"op": "staged", "seq": seq, "hash": record_hash, "record": json.loads(body)}
         case DropEntry(vehicle_id):
             return {"op": "drop", "vehicle_id": vehicle_id}
         case DecisionEntry():
@@ -149,7 +151,7 @@ def from_json(data: dict[str, Any]) -> JournalEntry:
     try:
         if op == "chain":
             return ChainEntry(int(data["next_seq"]), str(data["last_hash"]))
-        if op == "staged":  # the record's exact bytes are in the line: see `staged_from_line`
+        if op == "staged":  # the record's exact bytes are in the line: see `from_line`
             raise JournalError("a staged entry is read from its line, not from its parsed JSON")
         if op == "drop":
             return DropEntry(str(data["vehicle_id"]))

@@ -572,7 +572,7 @@ class ArbiterNode:
             return
         assert self._shipper is not None
         records = [record for record, _ in staged]
-        signed = self._shipper.stage(records, [body for _, body in staged])
+        signed = self._shipper.commit(records, [body for _, body in staged])
         # the chain position: a restart resumes after these and knows they are in the spool
         self._journal_append(self.arbiter.chain_entry())
         self._shipper.send(records, signed)

@@ -1,6 +1,6 @@
 """Never lost, arbiter side: spool every audit record before publishing it, drop it when acknowledged, resend the rest.
 
-After a batch's replies have gone out the worker ships its records: committed to the spool (`stage`), then
+After a batch's replies have gone out the worker ships its records: committed to the spool (`commit`), then
 published (`send`, BLOCK). The cloud publishes an `AuditAck` on `audit-ack/<mec_id>` after its commits and
 periodically; each one drops what it covers from the spool. Unacknowledged records are resent, in seq order and
 at a bounded rate, when cloud-audit's liveliness token appears (after asking it what it already has) and every
@@ -162,9 +162,9 @@ class AuditShipper:
         `bodies`: the records already encoded (any JSON of the record; the arbiter gives their stored form).
         """
         if records:
-            self.send(records, self.stage(records, bodies))
+            self.send(records, self.commit(records, bodies))
 
-    def stage(self, records: list[AuditRecord], bodies: list[bytes] | None = None) -> list[bytes]:
+    def commit(self, records: list[AuditRecord], bodies: list[bytes] | None = None) -> list[bytes]:
         """Sign the records and commit them to the spool (synced), not published yet; the bytes `send` takes.
 
         Never raises.
@@ -182,7 +182,7 @@ class AuditShipper:
         return bodies
 
     def send(self, records: list[AuditRecord], bodies: list[bytes]) -> None:
-        """Publish staged records (BLOCK), in order, and checkpoint when due. Never raises."""
+        """Publish committed records (BLOCK), in order, and checkpoint when due. Never raises."""
         if not records:
             return
         sent: list[int] = []

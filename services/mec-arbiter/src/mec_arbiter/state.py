@@ -7,17 +7,7 @@ import logging
 import os
 from pathlib import Path
 
-from .journal import (
-    ChainEntry,
-    JournalEntry,
-    JournalError,
-    SnapshotEntry,
-    StagedEntry,
-    from_json,
-    staged_from_line,
-    staged_line,
-    to_json,
-)
+from .journal import ChainEntry, JournalEntry, JournalError, SnapshotEntry, from_line, to_line
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +45,7 @@ class StateJournal:
             with self.path.open(encoding="utf-8") as f:
                 for number, line in enumerate(f, start=1):
                     try:
-                        entries.append(staged_from_line(line) or from_json(json.loads(line)))
+                        entries.append(from_line(line))
                     except json.JSONDecodeError:
                         log.warning("%s:%d: unreadable journal line ignored (torn write?)", self.path, number)
                     except JournalError as exc:
@@ -67,7 +57,7 @@ class StateJournal:
         self.close()
         tmp = self.path.with_suffix(".tmp")
         with tmp.open("w", encoding="utf-8") as f:
-            f.write(json.dumps(to_json(snapshot), separators=(",", ":")) + "\n")
+            f.write(to_line(snapshot))
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
@@ -78,10 +68,7 @@ class StateJournal:
         """Append one entry and flush it to the OS."""
         if self._file is None:
             self._file = self.path.open("a", encoding="utf-8")
-        if isinstance(entry, StagedEntry):
-            line = staged_line(entry)
-        else:
-            line = json.dumps(to_json(entry), separators=(",", ":")) + "\n"
+        line = to_line(entry)
         self._file.write(line)
         self._file.flush()
         self._lines += 1

@@ -6,7 +6,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from mindcavs_proto import BSM, LANE_CHANGE_S, LANE_CHANGE_X_LOSS_M2PS, LANE_CHANGE_X_LOSS_MAX_M, MAX_ACCEL_MPS2, Plan
+from mindcavs_proto import (
+    BSM,
+    LANE_CHANGE_S,
+    MAX_ACCEL_MPS2,
+    Plan,
+    lane_change_x_loss_m,
+    lane_change_x_loss_scale_m2ps,
+)
 
 from .kernels import occupancy_rows
 
@@ -17,10 +24,9 @@ SPEED_TAU_S = 0.6
 SUBSTEPS = 2  # the world integrates at 20 Hz under the 10 Hz lockstep (forward Euler, targets fixed per step; the
 # compiled occupancy kernel assumes 2)
 LANE_WIDTH_M = 4.0  # [m] default; plans use the road's lane width
-# A lane change makes the path longer than the x progress: measured in the world (4 m lanes) the vehicle ends up
-# LANE_CHANGE_X_LOSS_M2PS / v metres behind a straight-driving model (scales with width^2), at most
-# LANE_CHANGE_X_LOSS_MAX_M (mindcavs_proto.dynamics), most of it within ~1 s (time constant 0.3 s). The model
-# subtracts that (tests/integration/mec_arbiter/test_arbiter_with_world.py).
+# A lane change makes the path longer than the x progress: the vehicle ends up
+# mindcavs_proto.lane_change_x_loss_m behind a straight-driving model (measured in the world), most of it within
+# ~1 s (time constant 0.3 s). The model subtracts that (tests/integration/mec_arbiter/test_arbiter_with_world.py).
 LANE_CHANGE_X_LOSS_TAU_S = 0.3
 _EPS = 1e-9
 
@@ -322,10 +328,9 @@ def plan_occupancy(
     y0 = (start_lane - 1) * w
     s_m = start_x_m + profile[1]
     if changes:
-        scale = LANE_CHANGE_X_LOSS_M2PS * (w / LANE_WIDTH_M) ** 2
         for begin, _end, from_lane, to_lane in changes:
-            loss = scale * abs(to_lane - from_lane) / max(float(profile[0][begin]), 1.0)
-            s_m[begin:] -= min(loss, LANE_CHANGE_X_LOSS_MAX_M) * _loss_shape(dt_s, n_steps + 1 - begin)
+            loss_m = lane_change_x_loss_m(float(profile[0][begin]), w, abs(to_lane - from_lane))
+            s_m[begin:] -= loss_m * _loss_shape(dt_s, n_steps + 1 - begin)
         y_lo = (lane_lo - 1) * w
         y_hi = (lane_hi - 1) * w
     else:
@@ -457,7 +462,7 @@ def plan_occupancy_batch(
     speeds_in = np.fromiter((p.speed_mps for p in flat), float, len(flat))
     holds = np.fromiter((p.hold_s for p in flat), float, len(flat))
     w = dynamics.lane_width_m
-    scale = LANE_CHANGE_X_LOSS_M2PS * (w / LANE_WIDTH_M) ** 2
+    scale = lane_change_x_loss_scale_m2ps(w)  # the kernel caps it at LANE_CHANGE_X_LOSS_MAX_M itself
     lengths = np.empty(count, dtype=np.int64)
     none_f, none_i = np.empty((0, 0)), np.empty((0, 0), dtype=np.int64)
     args = (offsets, lanes, speeds_in, holds, dt_s, int(start_lane), float(start_speed_mps), float(start_x_m),
@@ -590,7 +595,6 @@ def plan_occupancy_batch_reference(
     t = _arange(width)
     n_changes = max(len(ch) for ch in changes_of)
     if n_changes:
-        scale = LANE_CHANGE_X_LOSS_M2PS * (w / LANE_WIDTH_M) ** 2
         shape = _loss_shape(dt_s, width)
         begins = np.full((count, n_changes + 1), width, dtype=np.int64)  # `width`: no such change
         ends = np.full((count, n_changes), width, dtype=np.int64)
@@ -600,8 +604,7 @@ def plan_occupancy_batch_reference(
             for j, (begin, end, from_lane, to_lane) in enumerate(changes):
                 begins[c, j], ends[c, j] = begin, end
                 lanes_after[c, j + 1 :] = to_lane
-                loss = scale * abs(to_lane - from_lane) / max(float(speeds[c, begin]), 1.0)
-                amounts[c, j] = min(loss, LANE_CHANGE_X_LOSS_MAX_M)
+                amounts[c, j] = lane_change_x_loss_m(float(speeds[c, begin]), w, abs(to_lane - from_lane))
         for j in range(n_changes):
             # before its begin the factor is shape[0] == 0.0, and s - 0.0 is s: only the change's own span moves
             s_m -= amounts[:, j : j + 1] * shape[np.maximum(t[None, :] - begins[:, j : j + 1], 0)]

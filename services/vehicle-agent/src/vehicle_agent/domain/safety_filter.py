@@ -61,13 +61,12 @@ import scipy.sparse as sp
 from mindcavs_proto import (
     BSM,
     LANE_CHANGE_S,
-    LANE_CHANGE_X_LOSS_M2PS,
-    LANE_CHANGE_X_LOSS_MAX_M,
     MAX_ACCEL_MPS2,
     VEHICLE_LENGTH_M,
     VEHICLE_WIDTH_M,
     Observation,
     RoadSpec,
+    lane_change_x_loss_m,
 )
 
 from .lanes import bsm_lanes, ego_lanes, lane_centre_y_m, valid_lane
@@ -414,9 +413,7 @@ class SafetyFilter:
         new_lanes = _lanes_between(obs.lane, target_lane) - set(occupied)
         # the change's curved path costs the ego this much forward progress (most of it within ~1 s): a vehicle
         # behind in the new lane ends up that much closer than constant speeds say
-        lag_m = min(
-            LANE_CHANGE_X_LOSS_M2PS * (road.lane_width_m / 4.0) ** 2 / max(obs.speed_mps, 1.0), LANE_CHANGE_X_LOSS_MAX_M
-        )
+        lag_m = lane_change_x_loss_m(obs.speed_mps, road.lane_width_m)
         for b in obs.neighbours:
             if not bsm_lanes(b, road) & new_lanes:
                 continue
