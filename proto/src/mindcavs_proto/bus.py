@@ -237,7 +237,11 @@ def _read_reply(reply: zenoh.Reply, reply_type: Any, signed: Signed) -> Any:
 def reply(query_: zenoh.Query, message: Any, *, identity: Identity = OPEN, kind: str | None = None) -> None:
     """Answer a query with a wire model on the query's own key, signed as `kind` when given."""
     payload = encode(message)
-    attachment = identity.seal(kind, payload) if kind else None
+    reply_encoded(query_, payload, identity.seal(kind, payload) if kind else None)
+
+
+def reply_encoded(query_: zenoh.Query, payload: bytes, attachment: bytes | None) -> None:
+    """Answer a query with an encoded wire model and the envelope made for it (or none)."""
     query_.reply(query_.key_expr, payload, encoding=ENCODING, attachment=attachment)
 
 

@@ -112,6 +112,20 @@ RULES: Mapping[str, Rule] = {
 }
 
 
+# One signature serves a decision and its audit record: the arbiter seals the record before it replies, so it
+# signs the pair (the reply's payload digest, the record's hash) once, as this kind, and the same envelope goes
+# with the reply and with the record. A receiver checks its own half (PAIR_HALF[kind]) against what it holds and
+# applies its own kind's rule (a vehicle: "decision", fresh and not replayed; cloud-audit: "audit-record").
+PAIR_KIND = "decision-record"
+PAIR_HALF: Mapping[str, int] = {"decision": 0, "audit-record": 1}
+_PAIR_TAG = b"mindcavs/@v1/decision-record\x00"
+
+
+def pair_digest(decision_digest: bytes, record_digest_: bytes) -> bytes:
+    """What a paired envelope signs: both halves, in order, under their own tag."""
+    return hashlib.sha256(_PAIR_TAG + decision_digest + record_digest_).digest()
+
+
 class SecurityError(ValueError):
     """A key, certificate or bundle file that cannot be used; the message names the file."""
 
@@ -243,6 +257,12 @@ class Envelope(WireModel):
     generation_time_us: int = Field(ge=0, description="Wall-clock generation time, microseconds since the epoch")
     seq: int = Field(ge=0, description="Per-signer sequence number, strictly increasing")
     signature: str = Field(description="The signature (64 bytes), base64")
+    # Omitted unless paired, so every other envelope keeps its bytes.
+    pair: tuple[str, str] | None = Field(
+        default=None, exclude_if=lambda value: value is None,
+        description="A decision and its audit record signed at once (kind decision-record): the decision "
+                    "payload's SHA-256 and the record's hash, hex",
+    )
 
 
 def signing_input(kind: str, signer: str, cert: str, generation_time_us: int, seq: int, digest: bytes) -> bytes:
@@ -307,6 +327,14 @@ class Signer:
         self._seq = int(clock() * 1e6)
 
     def sign(self, kind: str, digest: bytes) -> Envelope:
+        return self._sign(kind, digest, None)
+
+    def sign_pair(self, decision_digest: bytes, record_digest_: bytes) -> Envelope:
+        """One envelope for a decision reply and its audit record (see PAIR_KIND)."""
+        return self._sign(PAIR_KIND, pair_digest(decision_digest, record_digest_),
+                          (decision_digest.hex(), record_digest_.hex()))
+
+    def _sign(self, kind: str, digest: bytes, pair: tuple[str, str] | None) -> Envelope:
         with self._lock:
             self._seq += 1
             seq = self._seq
@@ -314,7 +342,7 @@ class Signer:
         data = signing_input(kind, self.subject, self.cert_digest, generated, seq, digest)
         return Envelope(
             signer=self.subject, cert=self.cert_digest, generation_time_us=generated, seq=seq,
-            signature=_b64(sign_bytes(self.private_key, data)),
+            signature=_b64(sign_bytes(self.private_key, data)), pair=pair,
         )
 
 
@@ -473,6 +501,15 @@ class Verifier:
             known = self._known.get(envelope.cert)
         if known is None or known.key is None:
             return False
+        if envelope.pair is not None:
+            half = PAIR_HALF.get(kind)
+            if half is None or envelope.pair[half] != digest.hex():
+                return False
+            try:
+                halves = bytes.fromhex(envelope.pair[0]), bytes.fromhex(envelope.pair[1])
+            except ValueError:
+                return False
+            kind, digest = PAIR_KIND, pair_digest(*halves)
         data = signing_input(kind, envelope.signer, envelope.cert, envelope.generation_time_us, envelope.seq, digest)
         try:
             verify_bytes(known.key, _unb64(envelope.signature), data)
@@ -649,6 +686,12 @@ class Identity:
         if self.signer is None:
             return None
         return self.signer.sign(kind, payload_digest(payload)).model_dump_json().encode("utf-8")
+
+    def seal_with_record(self, payload: bytes, record_hash: str) -> Envelope | None:
+        """One envelope for a decision reply (`payload`) and its sealed audit record; None when this signs nothing."""
+        if self.signer is None:
+            return None
+        return self.signer.sign_pair(payload_digest(payload), record_digest(record_hash))
 
     def admit(self, kind: str, payload: bytes, attachment: bytes | None, subject: str | None = None) -> Verdict:
         """Check the envelope attached to `payload`; everything is admitted when this participant checks nothing."""

@@ -233,6 +233,7 @@ class _Stack:
         self.secure = secure
         self.vehicles = vehicles
         self.identities: dict[str, Any] = {}  # participant id -> Identity, when secure
+        self.trust_bundle: Path | None = None
 
     def identity(self, subject: str) -> Any:
         """Who this client signs as (a vehicle, or the conductor for ticks); OPEN when not secure."""
@@ -246,6 +247,7 @@ class _Stack:
                                                ["sim-conductor", *(f"V{i}" for i in range(self.vehicles))])
         env.update(ARBITER_KEY_FILE=str(mine.key_file), ARBITER_CERT_FILE=str(mine.cert_file),
                    ARBITER_TRUST_BUNDLE=str(mine.trust_bundle))
+        self.trust_bundle = mine.trust_bundle
 
     def __enter__(self) -> _Stack:
         try:
@@ -525,12 +527,13 @@ def bench_zenoh(
 
 
 def bench_signing(samples: int) -> dict[str, Any]:
-    """What signing costs the arbiter per decision (one audit record each), and cloud-audit's check of it.
+    """What signing an audit record alone costs the arbiter, and cloud-audit's check of a record.
 
     In process, on sealed records: `sign` is the envelope and its bytes around the stored form (what
-    `AuditShipper.ship` adds per record); `verify_each` a full Verifier check of one record, and
-    `verify_batched` cloud-audit's check per record when a write batch of linked records is authenticated by
-    the last one's signature (domain.trust).
+    `AuditShipper.commit` adds per record signed alone: a yielder's record, or one spooled after a restart; a
+    decision's own record shares the reply's signature, `bus.sign_decision`); `verify_each` a full Verifier
+    check of one record, and `verify_batched` cloud-audit's check per record when a write batch of linked
+    records is authenticated by the last one's signature (domain.trust).
     """
     from cloud_audit.domain.trust import Offered, authenticate
     from cloud_audit.samples import sample_records, sample_trust
@@ -571,32 +574,125 @@ def bench_signing(samples: int) -> dict[str, Any]:
     }
 
 
-def bench_security_throughput(batches: int) -> dict[str, Any]:
+def _drive_prepared(stack: _Stack, n_vehicles: int, steps: int, run_suffix: str) -> dict[str, Any]:
+    """`_drive`'s back-to-back batches with the load generator's own work kept out of the timed window.
+
+    Every request is encoded and signed, and every tick encoded and signed, before the clock starts; replies
+    are kept as bytes with their arrival time and checked after it stops (decoded, and with security on their
+    envelope verified in full, freshness judged at arrival). On a road each vehicle signs and checks on its own
+    computer; here, sharing the arbiter's two cores, that work would be counted against the arbiter.
+    Also returns the arbiter's and the router's CPU time per decision (/proc) over the window.
+    """
+    import zenoh
+    from mindcavs_proto import Decision, RunInfo, decode, encode
+    from mindcavs_proto.bus import ENCODING, publish
+    from mindcavs_proto.security import Verifier, load_bundle, verify_attached
+
+    from .bench_scale import proc_cpu_s
+
+    spec = _scenario(n_vehicles, spacing_m=60.0)
+    run = RunInfo(run_id=f"bench-{run_suffix}", scenario=spec, mode="mind", seed=0)
+    conductor = stack.identity("sim-conductor")
+    publish(stack.session, stack.keys.tick(), _tick(spec, run, 0), identity=conductor, kind="tick")
+    time.sleep(0.3)  # let the arbiter take the run
+    batches = []
+    for k in range(steps):
+        requests = []
+        for v, req in zip(spec.vehicles, _keep_lane_requests(spec, run, k), strict=True):
+            payload = encode(req)
+            requests.append((stack.keys.arbiter_request(v.vehicle_id), payload,
+                             stack.identity(v.vehicle_id).seal("request", payload)))
+        tick = encode(_tick(spec, run, k + 1, tuple(r.request_id for r in _keep_lane_requests(spec, run, k))))
+        batches.append((requests, tick, conductor.seal("tick", tick)))
+    replies: list[tuple[bytes, bytes | None, float]] = []
+    lock = threading.Lock()
+    done = threading.Semaphore(0)
+
+    def on_reply(reply: Any) -> None:
+        if reply.ok is not None:
+            attachment = reply.ok.attachment
+            with lock:
+                replies.append((reply.ok.payload.to_bytes(), attachment.to_bytes() if attachment else None,
+                                time.time()))
+
+    handler_args = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
+    pids = {"arbiter": stack.procs[1].pid, "router": stack.procs[0].pid}
+    cpu_before = {name: proc_cpu_s(pid) or 0.0 for name, pid in pids.items()}
+    started = time.perf_counter()
+    for requests, tick, tick_attachment in batches:
+        for key, payload, attachment in requests:
+            stack.session.get(key, zenoh.handlers.Callback(on_reply, done.release), payload=payload,
+                              encoding=ENCODING, timeout=10.0, attachment=attachment, **handler_args)
+        stack.session.put(stack.keys.tick(), tick, encoding=ENCODING, attachment=tick_attachment)
+    for _ in range(steps * n_vehicles):
+        done.acquire(timeout=15.0)
+    elapsed = time.perf_counter() - started
+    cpu_after = {name: proc_cpu_s(pid) or 0.0 for name, pid in pids.items()}
+    publish(stack.session, stack.keys.tick(), _tick(spec, run, steps + 1).model_copy(update={"final": True}),
+            identity=conductor, kind="tick")
+    arrival = [0.0]
+    verifier = (Verifier.from_bundle(load_bundle(stack.trust_bundle), clock=lambda: arrival[0])
+                if stack.trust_bundle is not None else None)
+    decisions = refused = 0
+    for payload, attachment, arrived in replies:
+        arrival[0] = arrived
+        if verifier is not None and not verify_attached(verifier, "decision", payload, attachment):
+            refused += 1
+            continue
+        decode(Decision, payload)
+        decisions += 1
+    n = max(decisions, 1)
+    return {
+        "decisions": decisions,
+        "refused_replies": refused,
+        "decisions_per_s": round(decisions / elapsed, 1),
+        **{f"{name}_cpu_ms_per_decision": round((cpu_after[name] - cpu_before[name]) * 1000.0 / n, 4)
+           for name in pids},
+    }
+
+
+def bench_security_throughput(batches: int, rounds: int = 2) -> dict[str, Any]:
     """Back-to-back throughput over Zenoh with security off, then on (signed ticks, requests and decisions).
 
     With security on, the arbiter verifies each request's envelope and signs each decision, error and audit
-    record; this client plays the conductor and all vehicles, so it also signs every request and verifies
-    every reply on the same two cores (on a road each vehicle does its own on its own computer).
+    record. The client's own signing and checking is done outside the timed window (`_drive_prepared`). The
+    pair is run `rounds` times, alternating, and the best of each is kept (this machine's speed drifts by
+    ±20 % within minutes); `arbiter_cpu_cost_pct` is the extra arbiter CPU per decision, what security costs
+    an arbiter that has its cores to itself.
     """
     out: dict[str, Any] = {}
-    for name, secure in (("off", False), ("on", True)):
-        with tempfile.TemporaryDirectory(prefix="bench-arbiter-") as tmp, _Stack(Path(tmp), secure=secure) as stack:
-            _drive(stack, 5, 10, 0.1, "warmup")
-            latencies, elapsed = _drive(stack, THROUGHPUT_VEHICLES, batches, None, f"security-{name}")
-            out[f"security_{name}_decisions_per_s"] = round(len(latencies) / elapsed, 1)
-            out[f"security_{name}_decisions"] = len(latencies)
+    best: dict[str, dict[str, Any]] = {}
+    for _ in range(rounds):
+        for name, secure in (("off", False), ("on", True)):
+            with (tempfile.TemporaryDirectory(prefix="bench-arbiter-") as tmp,
+                  _Stack(Path(tmp), secure=secure) as stack):
+                _drive(stack, 5, 10, 0.1, "warmup")
+                got = _drive_prepared(stack, THROUGHPUT_VEHICLES, batches, f"security-{name}")
+            if name not in best or got["decisions_per_s"] > best[name]["decisions_per_s"]:
+                best[name] = got
+    for name, got in best.items():
+        out[f"security_{name}_decisions_per_s"] = got["decisions_per_s"]
+        out[f"security_{name}_decisions"] = got["decisions"]
+        out[f"security_{name}_arbiter_cpu_ms_per_decision"] = got["arbiter_cpu_ms_per_decision"]
+        out[f"security_{name}_router_cpu_ms_per_decision"] = got["router_cpu_ms_per_decision"]
+    out["security_on_refused_replies"] = best["on"]["refused_replies"]
     off, on = out["security_off_decisions_per_s"], out["security_on_decisions_per_s"]
     out["throughput_cost_pct"] = round(100.0 * (off - on) / off, 1) if off else None
+    cpu_off, cpu_on = (out[f"security_{n}_arbiter_cpu_ms_per_decision"] for n in ("off", "on"))
+    out["arbiter_cpu_cost_pct"] = round(100.0 * (1.0 - cpu_off / cpu_on), 1) if cpu_on else None
     return out
 
 
 def bench_bus_signing(samples: int) -> dict[str, Any]:
     """What the signed bus costs the arbiter per decision, in process: verify the request, sign the decision.
 
-    `per_decision_ms` adds the audit record's signature (`signing.sign`) to these two: the arbiter's whole
-    signature work for one decided request.
+    The decision and its audit record are signed at once (`Identity.seal_with_record`): `sign_decision` is that
+    envelope, its bytes as the reply's attachment and the record's signed stored form, i.e. the arbiter's
+    whole signature work for one decided request besides checking the request. `per_decision_ms` adds the two.
     """
-    from mindcavs_proto import encode, make_decision
+    from cloud_audit.samples import sample_records
+    from cloud_audit.store import canonical_json
+    from mindcavs_proto import encode, make_decision, signed_record_bytes
     from mindcavs_proto.intent import ValidatorVerdict
 
     with tempfile.TemporaryDirectory(prefix="bench-bus-") as tmp:
@@ -604,8 +700,9 @@ def bench_bus_signing(samples: int) -> dict[str, Any]:
     mec, vehicle = identities["bench"], identities["V0"]
     requests = [encode(_request("V0", 1, 20.0 + i, [2], i, "bench-bus", f"V0:{i}")) for i in range(samples)]
     sealed = [(payload, vehicle.seal("request", payload)) for payload in requests]
+    records = sample_records("bench-bus", samples, mec_id="bench")
     verify_ms, sign_ms = [], []
-    for i, (payload, attachment) in enumerate(sealed):
+    for i, ((payload, attachment), record) in enumerate(zip(sealed, records, strict=True)):
         t0 = time.perf_counter()
         ok = mec.admit("request", payload, attachment, "V0")
         verify_ms.append((time.perf_counter() - t0) * 1e3)
@@ -615,13 +712,18 @@ def bench_bus_signing(samples: int) -> dict[str, Any]:
             effective_step=i + 2, modelled_latency_s=0.2, rationale="bench", reasoner="rules",
             verdict=ValidatorVerdict(ok=False, reasons=("bench",)),
         ))
+        body = canonical_json(record).encode("utf-8")
         t0 = time.perf_counter()
-        mec.seal("decision", decision)
+        envelope = mec.seal_with_record(decision, record.hash)
+        envelope.model_dump_json().encode("utf-8")
+        signed_record_bytes(envelope, body)
         sign_ms.append((time.perf_counter() - t0) * 1e3)
+    verify_mean, sign_mean = sum(verify_ms) / len(verify_ms), sum(sign_ms) / len(sign_ms)
     return {
         "requests": samples,
-        "verify_request": {**_percentiles(verify_ms), "mean_ms": round(sum(verify_ms) / len(verify_ms), 4)},
-        "sign_decision": {**_percentiles(sign_ms), "mean_ms": round(sum(sign_ms) / len(sign_ms), 4)},
+        "verify_request": {**_percentiles(verify_ms), "mean_ms": round(verify_mean, 4)},
+        "sign_decision": {**_percentiles(sign_ms), "mean_ms": round(sign_mean, 4)},
+        "per_decision_ms": round(verify_mean + sign_mean, 4),
     }
 
 
@@ -645,11 +747,7 @@ def arbiter(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     result: dict[str, Any] = {"signing": bench_signing(min(samples * 5, 2000))}
-    bus_signing = bench_bus_signing(min(samples * 5, 2000))
-    bus_signing["per_decision_ms"] = round(
-        bus_signing["verify_request"]["mean_ms"] + bus_signing["sign_decision"]["mean_ms"]
-        + result["signing"]["sign"]["mean_ms"], 4)
-    result["signing"]["bus"] = bus_signing
+    result["signing"]["bus"] = bench_bus_signing(min(samples * 5, 2000))
     if signing_only:
         result["machine"] = machine()
         typer.echo(json.dumps(result) if json_out else json.dumps(result, indent=2))

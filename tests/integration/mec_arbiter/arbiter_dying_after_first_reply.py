@@ -11,8 +11,8 @@ from mec_arbiter import node
 _reply = node.ArbiterNode._reply
 
 
-def _reply_then_die(self, held, decision) -> None:
-    _reply(self, held, decision)
+def _reply_then_die(self, *args) -> None:
+    _reply(self, *args)
     time.sleep(0.5)  # the reply reaches the vehicle before the process goes
     os._exit(137)
 

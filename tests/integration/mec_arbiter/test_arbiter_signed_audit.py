@@ -62,6 +62,8 @@ def test_signed_records_checkpoints_and_only_genuine_acks_drop_records(
         signed = [records.get(timeout=20) for _ in range(decided)]
         for s in signed:
             assert verifier.verify("audit-record", record_digest(s.record.hash), s.envelope, s.record.mec_id)
+            # one signature for the decision the vehicle verified (in _play) and for its record
+            assert s.envelope.pair is not None and s.envelope.pair[1] == s.record.hash
         cp = checkpoints.get(timeout=20)  # every 4 records
         assert verifier.verify("audit-checkpoint", message_digest(cp.checkpoint), cp.envelope, MEC_ID)
         assert cp.checkpoint.seq in (3, 7) and cp.checkpoint.count == cp.checkpoint.seq + 1

@@ -311,3 +311,29 @@ def test_a_p256_key_does_not_sign_for_an_ed25519_certificate(clock):
     cert = root.issue("mec-1", Role.MEC, ed.public_key(), lifetime_s=3600, now_unix_s=NOW - 10)
     with pytest.raises(SecurityError):
         Signer(generate_key(Algorithm.P256), cert)
+
+
+def test_a_paired_envelope_signs_a_decision_and_its_record_at_once(clock):
+    from mindcavs_proto.security import PAIR_KIND, Envelope
+
+    root = TrustRoot.generate(lifetime_s=86_400, now_unix_s=NOW - 10)
+    mec = member(root, "mec-1", Role.MEC, clock)
+    v = Verifier(root.certificate, [mec.certificate], clock=clock)
+    decision, record = b"\x02" * 32, b"\x03" * 32
+    envelope = mec.sign_pair(decision, record)
+    assert envelope.pair == (decision.hex(), record.hex())
+    assert v.verify("decision", decision, envelope).ok  # what the vehicle checks: its reply's digest
+    assert v.verify("audit-record", record, envelope, "mec-1").ok  # what cloud-audit checks: the record's hash
+    # each receiver checks its own half: a decision is not a record, another record or decision is not this one
+    assert not v.signature_ok("decision", record, envelope)
+    assert not v.signature_ok("audit-record", decision, envelope)
+    assert not v.signature_ok("audit-record", b"\x04" * 32, envelope)
+    assert not v.signature_ok("status", decision, envelope)  # a pair serves these two kinds only
+    for forged in ((decision.hex(), (b"\x04" * 32).hex()), (record.hex(), decision.hex()), ("zz", record.hex())):
+        assert not v.signature_ok("decision", decision, envelope.model_copy(update={"pair": forged}))
+    # the signature is over the pair as its own kind: it is no signature of either half alone
+    unpaired = envelope.model_copy(update={"pair": None})
+    assert not v.signature_ok("decision", decision, unpaired) and not v.signature_ok(PAIR_KIND, decision, unpaired)
+    stored = Envelope.model_validate_json(envelope.model_dump_json(), strict=True)
+    assert stored == envelope and v.signature_ok("audit-record", record, stored)
+    assert "pair" not in mec.sign("decision", decision).model_dump_json()  # other envelopes keep their bytes

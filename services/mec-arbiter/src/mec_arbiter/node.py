@@ -27,8 +27,8 @@ from mindcavs_proto import (
     bus,
     last_chunk,
 )
-from mindcavs_proto.codec import ENCODING, DecodeError, decode
-from mindcavs_proto.security import SecurityError, load_identity
+from mindcavs_proto.codec import ENCODING, DecodeError, decode, encode
+from mindcavs_proto.security import Envelope, SecurityError, load_identity
 from mindcavs_proto.settings import load_settings
 
 from .domain import kernels
@@ -515,23 +515,26 @@ class ArbiterNode:
         by_id = {h.request.request_id: h for h in batch}
         outcomes: list[TimedOutcome] = []
         staged: list[tuple[AuditRecord, bytes]] = []
+        envelopes: dict[int, Envelope] = {}
         try:
             # Each decision is answered as soon as it is made, after its D change and its sealed records are
-            # journaled: a vehicle never holds a decision the audit chain could lose. Signing, spooling and
-            # publishing the records wait until the batch is answered.
+            # journaled: a vehicle never holds a decision the audit chain could lose. The reply's envelope
+            # also signs the decision's record; spooling and publishing the records wait until the batch is
+            # answered.
             for outcome in self.arbiter.decide_iter([h.request for h in batch], decided_step=decided_step):
                 outcomes.append(outcome)
                 if outcome.outcome.directives:
                     self._directives[decided_step] = self._directives.get(decided_step, ()) + outcome.outcome.directives
                 self._journal_append(outcome.entry)
-                staged.extend(self._stage(outcome))
+                sealed = self._stage(outcome)
+                staged.extend(sealed)
                 held = by_id.pop(outcome.request.request_id)
-                self._reply(held, outcome.decision)
+                self._reply(held, outcome.decision, sealed[0][0], envelopes)
         except Exception as exc:
             log.exception("deciding the batch of step %d failed", decided_step - 1)
             for held in by_id.values():
                 self._answer_error(held, "internal_error", f"arbitration failed: {exc}")
-        self._send(staged)
+        self._send(staged, envelopes)
         log.info(
             "step %d: decided %d request(s) in %.2f ms: %s",
             decided_step - 1,
@@ -547,12 +550,21 @@ class ArbiterNode:
             outcome = self.arbiter.reject_outcome(held.request, reason, decided_step=decided_step)
         self._journal_append(outcome.entry)
         staged = self._stage(outcome)
-        self._reply(held, outcome.decision)
-        self._send(staged)
+        envelopes: dict[int, Envelope] = {}
+        self._reply(held, outcome.decision, staged[0][0], envelopes)
+        self._send(staged, envelopes)
 
-    def _reply(self, held: Held[zenoh.Query], decision: Decision) -> None:
+    def _reply(
+        self, held: Held[zenoh.Query], decision: Decision, record: AuditRecord, envelopes: dict[int, Envelope]
+    ) -> None:
+        """Answer with the decision, signed together with its sealed `record` (its envelope kept in `envelopes`)."""
         try:
-            bus.reply(held.handle, decision, identity=self.identity, kind="decision")
+            payload = encode(decision)
+            envelope = self.identity.seal_with_record(payload, record.hash)
+            if envelope is not None:
+                envelopes[record.seq] = envelope
+            bus.reply_encoded(held.handle, payload,
+                              envelope.model_dump_json().encode("utf-8") if envelope is not None else None)
         except Exception:
             log.exception("could not reply to %s", held.request.request_id)
         finally:
@@ -566,13 +578,13 @@ class ArbiterNode:
             self._journal_append(StagedEntry(record.seq, record.hash, body.decode()))
         return sealed
 
-    def _send(self, staged: list[tuple[AuditRecord, bytes]]) -> None:
+    def _send(self, staged: list[tuple[AuditRecord, bytes]], envelopes: dict[int, Envelope]) -> None:
         """Spool the staged records (signed, synced), journal that they are, then publish them in order."""
         if not staged:
             return
         assert self._shipper is not None
         records = [record for record, _ in staged]
-        signed = self._shipper.commit(records, [body for _, body in staged])
+        signed = self._shipper.commit(records, [body for _, body in staged], envelopes)
         # the chain position: a restart resumes after these and knows they are in the spool
         self._journal_append(self.arbiter.chain_entry())
         self._shipper.send(records, signed)

@@ -13,6 +13,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,7 +31,7 @@ from mindcavs_proto import (
     signed_record_bytes,
 )
 from mindcavs_proto.codec import encode
-from mindcavs_proto.security import Reason, Signer, Verifier, message_digest, record_digest
+from mindcavs_proto.security import Envelope, Reason, Signer, Verifier, message_digest, record_digest
 
 from .spool import AuditSpool
 
@@ -44,12 +45,20 @@ _STOP = object()
 AckMessage = SignedAuditAck | AuditAck  # signed by cloud-audit, or bare from one without a key
 
 
-def signed_bodies(signer: Signer | None, records: list[AuditRecord], bodies: list[bytes]) -> list[bytes]:
-    """The records' stored forms in their MEC-signed envelopes (as they are if there is no signer)."""
+def signed_bodies(
+    signer: Signer | None, records: list[AuditRecord], bodies: list[bytes],
+    envelopes: Mapping[int, Envelope] | None = None,
+) -> list[bytes]:
+    """The records' stored forms in their MEC-signed envelopes (as they are if there is no signer).
+
+    `envelopes` (by seq): envelopes already made for some records (a decision and its record signed at once);
+    the others are signed here.
+    """
     if signer is None:
         return bodies
+    made = envelopes or {}
     return [
-        signed_record_bytes(signer.sign("audit-record", record_digest(r.hash)), b)
+        signed_record_bytes(made.get(r.seq) or signer.sign("audit-record", record_digest(r.hash)), b)
         for r, b in zip(records, bodies, strict=True)
     ]
 
@@ -164,16 +173,18 @@ class AuditShipper:
         if records:
             self.send(records, self.commit(records, bodies))
 
-    def commit(self, records: list[AuditRecord], bodies: list[bytes] | None = None) -> list[bytes]:
-        """Sign the records and commit them to the spool (synced), not published yet; the bytes `send` takes.
-
-        Never raises.
+    def commit(
+        self, records: list[AuditRecord], bodies: list[bytes] | None = None,
+        envelopes: Mapping[int, Envelope] | None = None,
+    ) -> list[bytes]:
+        """Sign the records (those without an envelope in `envelopes`, by seq) and commit them to the spool
+        (synced), not published yet; the bytes `send` takes. Never raises.
         """
         if not records:
             return []
         if bodies is None:
             bodies = [encode(r) for r in records]
-        bodies = signed_bodies(self.signer, records, bodies)
+        bodies = signed_bodies(self.signer, records, bodies, envelopes)
         try:
             self.spool.put(records, bodies)
         except Exception:  # still published: the cloud may store them; only the resend guarantee is lost
