@@ -39,7 +39,7 @@ class DQNConfig:
     """Hyper-parameters of one training run (the defaults are what the shipped weights were trained with)."""
 
     seed: int = 0
-    env_steps: int = 120_000  # decisions (env.step calls); each yields one transition per live agent
+    env_steps: int = 80_000  # decisions (env.step calls); each yields one transition per live agent
     hidden_sizes: tuple[int, ...] = (128, 128)
     buffer_size: int = 200_000  # transitions
     batch_size: int = 128
@@ -58,7 +58,9 @@ class DQNConfig:
     threads: int = 1  # torch threads: a 2x128 MLP is faster on one thread, and one thread is deterministic
     scenarios: tuple[str, ...] = DEFAULT_SCENARIOS
     reward: RewardParams = field(default_factory=RewardParams)
-    randomization: RandomizationParams = field(default_factory=RandomizationParams)
+    # Half of the episodes on generated traffic (8-24 vehicles, all or half connected), the traffic the suite
+    # evaluates on; the other half S1-S3 variants, where the S1 bar is checked.
+    randomization: RandomizationParams = field(default_factory=lambda: RandomizationParams(traffic_fraction=0.5))
 
 
 @dataclass
@@ -131,8 +133,8 @@ def validate(net: nn.Module, config: DQNConfig) -> dict[str, Any]:
     episodes += [{"randomize": True}] * config.eval_random_episodes
     for i, options in enumerate(episodes):
         obs, _ = env.reset(seed=config.seed + 10_000 + i, options=options)
-        total = dict.fromkeys(env.possible_agents, 0.0)
-        frames = dict.fromkeys(env.possible_agents, 0)
+        total = dict.fromkeys(env.agents, 0.0)  # this episode's agents (a traffic episode has its own fleet)
+        frames = dict.fromkeys(env.agents, 0)
         while env.agents:
             obs, rewards, _te, _tr, infos = env.step(greedy_actions(net, obs, env.agents))
             for a, r in rewards.items():
@@ -179,7 +181,7 @@ def _train(config: DQNConfig, progress: Callable[[int, dict[str, Any]], None] | 
     buffer = ReplayBuffer(config.buffer_size, OBS_SIZE)
 
     obs, _ = env.reset(seed=config.seed)
-    returns_now = dict.fromkeys(env.possible_agents, 0.0)
+    returns_now = dict.fromkeys(env.agents, 0.0)
     episode_returns: list[float] = []
     episode_success: list[bool] = []
     episode_end_steps: list[int] = []
@@ -208,8 +210,8 @@ def _train(config: DQNConfig, progress: Callable[[int, dict[str, Any]], None] | 
             episode_returns.append(float(np.mean(list(returns_now.values()))))
             episode_success.append(env.episode_success())
             episode_end_steps.append(t + 1)
-            returns_now = dict.fromkeys(env.possible_agents, 0.0)
             obs, _ = env.reset()
+            returns_now = dict.fromkeys(env.agents, 0.0)
 
         if t >= config.learning_starts and t % config.train_every == 0 and buffer.size >= config.batch_size:
             _update(net, target, optimiser, buffer, rng, config)

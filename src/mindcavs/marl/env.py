@@ -37,6 +37,8 @@ from vehicle_agent.public import (
     exit_window_m,
 )
 
+from mindcavs.traffic import TrafficParams, generate
+
 DEFAULT_SCENARIOS = ("S1", "S2", "S3")
 
 
@@ -72,6 +74,13 @@ class RandomizationParams:
     p_keep: float = 0.3  # goal probabilities per vehicle in random episodes (renormalised without an exit)
     p_exit: float = 0.15
     exit_deadline_s: float = 60.0
+    # Generated traffic (mindcavs.traffic, as the traffic suite evaluates on): this share of episodes is a
+    # generated highway instead of a scenario variant. Its generator seed is drawn at or above
+    # traffic_seed_base, far from every seed an evaluation uses.
+    traffic_fraction: float = 0.0
+    traffic_vehicles: tuple[int, ...] = (8, 12, 16, 24)
+    traffic_connected_shares: tuple[float, ...] = (1.0, 0.5)
+    traffic_seed_base: int = 1_000_000
 
 
 @dataclass
@@ -114,10 +123,13 @@ class MarlHighwayEnv(ParallelEnv):
         specs = [s if isinstance(s, ScenarioSpec) else load_scenario(s) for s in scenarios]
         if not specs:
             raise ValueError("need at least one scenario")
-        ids = [v.vehicle_id for v in specs[0].vehicles]
+        ids = [v.vehicle_id for v in specs[0].vehicles if v.connected]
         for s in specs[1:]:
-            if [v.vehicle_id for v in s.vehicles] != ids:
+            if [v.vehicle_id for v in s.vehicles if v.connected] != ids:
                 raise ValueError(f"scenario {s.name}: vehicle ids {[v.vehicle_id for v in s.vehicles]} != {ids}")
+        if randomization.traffic_fraction > 0:  # generated traffic names its connected vehicles V1, V2, ...
+            more = [f"V{i}" for i in range(1, max(randomization.traffic_vehicles) + 1)]
+            ids = ids + [a for a in more if a not in ids]
         self.scenarios = {s.name: s for s in specs}
         self.randomize = randomize
         self.reward_params = reward
@@ -169,19 +181,31 @@ class MarlHighwayEnv(ParallelEnv):
         name = options.get("scenario") or names[int(self._rng.integers(len(names)))]
         base = self.scenarios[name]
         randomize = bool(options.get("randomize", self.randomize))
-        spec = sample_episode(base, self._rng, self.randomization) if randomize else base
+        r = self.randomization
+        # drawn only when traffic is asked for, so that training without it keeps its random stream
+        traffic = randomize and r.traffic_fraction > 0 and not options.get("scenario")
+        if traffic and self._rng.random() < r.traffic_fraction:
+            spec = generate(TrafficParams(
+                vehicles=int(self._rng.choice(r.traffic_vehicles)),
+                connected_share=float(self._rng.choice(r.traffic_connected_shares)),
+                lanes=base.road.lanes_count, seed=r.traffic_seed_base + int(self._rng.integers(1_000_000)),
+            ))
+        else:
+            spec = sample_episode(base, self._rng, r) if randomize else base
         self._spec = spec
         self._world = World(spec, seed=int(self._rng.integers(2**31)))
         road = spec.road
         self._state = {}
         for v in spec.vehicles:
+            if not v.connected:  # background traffic: highway-env's own models drive it
+                continue
             target = GoalTarget.from_goal(v.goal, road, v.lane)
             self._state[v.vehicle_id] = _Agent(target, ManeuverController(target, v.lane, v.speed_mps, road),
                                                v.speed_mps)
         self._decisions = 0
         self._max_decisions = int(round(spec.timeout_s / (spec.dt_s * DECISION_STEPS)))
         self._bsms = self._world.bsms()
-        self.agents = list(self.possible_agents)
+        self.agents = [a for a in self.possible_agents if a in self._state]
         obs = {a: self._observe(a) for a in self.agents}
         infos = {a: self._info(a) for a in self.agents}
         return obs, infos
@@ -202,12 +226,11 @@ class MarlHighwayEnv(ParallelEnv):
                 if c.change_started_s != started_before:
                     changed.add(a)
         before = {b.vehicle_id: b for b in self._bsms}
-        violations = dict.fromkeys(self.possible_agents, 0)
         vehicles = list(zip(world.vehicle_ids, world.road.vehicles, strict=True))
+        violations = dict.fromkeys(world.vehicle_ids, 0)
         for _ in range(DECISION_STEPS):
-            for vid, _v in vehicles:
-                c = self._state[vid].controller
-                world.apply_control(vid, c.target_lane, c.target_speed_mps)
+            for vid, st in self._state.items():
+                world.apply_control(vid, st.controller.target_lane, st.controller.target_speed_mps)
             world.advance()
             for vid, d in _nearest_distances(vehicles).items():
                 if d < spec.d_safe_m - 1e-9:

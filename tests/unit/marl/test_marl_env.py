@@ -138,3 +138,27 @@ def test_braking_is_penalised():
     env.reset()
     _, slower, *_ = env.step({"V1": SLOWER, "V2": KEEP})
     assert slower["V1"] < keep["V1"] < 0
+
+
+def test_traffic_episodes_are_generated_highways_whose_connected_vehicles_are_the_agents():
+    from mindcavs.marl.env import RandomizationParams
+
+    params = RandomizationParams(traffic_fraction=1.0, traffic_vehicles=(8,), traffic_connected_shares=(0.5,))
+    env = MarlHighwayEnv(randomization=params, seed=5)
+    assert env.possible_agents[:2] == ["V1", "V2"] and len(env.possible_agents) == 8
+    obs, _ = env.reset()
+    spec = env.episode_scenario
+    assert spec.name.startswith("traffic_n8_c50_") and int(spec.name.rsplit("_s", 1)[1]) >= params.traffic_seed_base
+    connected = [v.vehicle_id for v in spec.vehicles if v.connected]
+    assert len(connected) == 4 and env.agents == connected and sorted(obs) == sorted(connected)
+    background = [v.vehicle_id for v in spec.vehicles if not v.connected]
+    assert len(background) == 4
+    assert all(b not in env.possible_agents for b in background)  # highway-env drives them: no agent, no action
+    xs = {b.vehicle_id: b.x_m for b in env.world.bsms()}
+    _, rewards, *_ = env.step(dict.fromkeys(env.agents, 0))
+    assert sorted(rewards) == sorted(connected)
+    moved = {b.vehicle_id: b.x_m - xs[b.vehicle_id] for b in env.world.bsms()}
+    assert all(moved[b] > 1.0 for b in background)  # stepped by their IDM over the decision's 0.5 s
+    # the scenario's own episodes still come when asked for by name
+    obs, _ = env.reset(options={"scenario": "S1", "randomize": False})
+    assert env.episode_scenario.name == "S1" and env.agents == ["V1", "V2"]
