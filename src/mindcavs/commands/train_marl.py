@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -28,6 +29,9 @@ def train_marl(
                          ] = None,
     evaluate_after: Annotated[bool, typer.Option("--evaluate/--no-evaluate",
                                                  help="run the S1-S3 x seeds 0-9 check afterwards")] = True,
+    traffic_fraction: Annotated[float, typer.Option(
+        min=0.0, max=1.0, help="share of training episodes on generated traffic (8-24 vehicles; the shipped "
+                               "weights: 0)")] = 0.0,
 ) -> None:
     """Train the parameter-shared DQN policy; the same seed reproduces the shipped weights."""
     from rich.progress import (
@@ -40,9 +44,12 @@ def train_marl(
     )
 
     from mindcavs.marl.dqn import DQNConfig, save, train
+    from mindcavs.marl.env import RandomizationParams
     from mindcavs.marl.evaluate import evaluate, meets_bar
 
-    config = DQNConfig(seed=seed) if env_steps is None else DQNConfig(seed=seed, env_steps=env_steps)
+    config = DQNConfig(seed=seed, randomization=RandomizationParams(traffic_fraction=traffic_fraction))
+    if env_steps is not None:
+        config = replace(config, env_steps=env_steps)
     console.print(f"[bold]MARL baseline[/]: parameter-shared Double DQN, seed {seed}, {config.env_steps} decisions "
                   f"on {', '.join(config.scenarios)} (randomised) · output {out}/")
     columns = (TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),

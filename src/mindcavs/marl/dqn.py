@@ -39,7 +39,7 @@ class DQNConfig:
     """Hyper-parameters of one training run (the defaults are what the shipped weights were trained with)."""
 
     seed: int = 0
-    env_steps: int = 80_000  # decisions (env.step calls); each yields one transition per live agent
+    env_steps: int = 120_000  # decisions (env.step calls); each yields one transition per live agent
     hidden_sizes: tuple[int, ...] = (128, 128)
     buffer_size: int = 200_000  # transitions
     batch_size: int = 128
@@ -58,9 +58,9 @@ class DQNConfig:
     threads: int = 1  # torch threads: a 2x128 MLP is faster on one thread, and one thread is deterministic
     scenarios: tuple[str, ...] = DEFAULT_SCENARIOS
     reward: RewardParams = field(default_factory=RewardParams)
-    # Half of the episodes on generated traffic (8-24 vehicles, all or half connected), the traffic the suite
-    # evaluates on; the other half S1-S3 variants, where the S1 bar is checked.
-    randomization: RandomizationParams = field(default_factory=lambda: RandomizationParams(traffic_fraction=0.5))
+    # S1-S3 variants only, as the shipped weights were trained; `traffic_fraction` adds generated traffic
+    # (docs/marl.md: a policy trained with it passed the in-process check and failed S1 in the stack).
+    randomization: RandomizationParams = field(default_factory=RandomizationParams)
 
 
 @dataclass
@@ -276,7 +276,9 @@ def metadata(result: TrainResult, evaluation: dict[str, Any] | None = None) -> d
         "speed_step_mps": SPEED_STEP_MPS,
         "training": {
             "seed": cfg.seed,
-            "command": f"mindcavs train-marl --seed {cfg.seed} --env-steps {cfg.env_steps}",
+            "command": f"mindcavs train-marl --seed {cfg.seed} --env-steps {cfg.env_steps}"
+                       + (f" --traffic-fraction {cfg.randomization.traffic_fraction:g}"
+                          if cfg.randomization.traffic_fraction else ""),
             "env_steps": cfg.env_steps,
             "episodes": result.episodes,
             "transitions": result.transitions,
