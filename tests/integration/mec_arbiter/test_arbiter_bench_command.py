@@ -32,6 +32,13 @@ def test_bench_arbiter_prints_every_documented_figure(tmp_path):
     per_decision_ms = in_process["decide_ms"] + in_process["seal_ms"]  # each rounded to 0.1 us
     assert in_process["decisions_per_s"] == pytest.approx(1000.0 / per_decision_ms, rel=1e-3, abs=0.1)
     assert result["machine"]["python_reference_ms"] > 0
+    security = result["security"]  # the load generator's signing and checking outside the timed window
+    assert security["security_off_decisions"] == security["security_on_decisions"] == 200
+    assert security["security_on_refused_replies"] == 0  # every signed reply checked after the window verified
+    assert security["security_on_arbiter_cpu_ms_per_decision"] > 0 and security["arbiter_cpu_cost_pct"] is not None
+    bus = result["signing"]["bus"]  # one signature for the decision and its record
+    assert bus["per_decision_ms"] == pytest.approx(
+        bus["verify_request"]["mean_ms"] + bus["sign_decision"]["mean_ms"], abs=2e-4)
     for n in (1, 50):  # saturated exactly when the vehicles offer more than the measured throughput
         entry = roundtrip[f"vehicles_{n}"]
         assert entry["saturated"] == (entry["offered_per_s"] > result["throughput_decisions_per_s"])
