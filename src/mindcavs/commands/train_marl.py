@@ -32,6 +32,10 @@ def train_marl(
     traffic_fraction: Annotated[float, typer.Option(
         min=0.0, max=1.0, help="share of training episodes on generated traffic (8-24 vehicles; the shipped "
                                "weights: 0)")] = 0.0,
+    safety_filter: Annotated[bool, typer.Option(
+        "--safety-filter/--no-safety-filter",
+        help="train with the node's safety filter between the policy and the world (the shipped weights: off)")
+    ] = False,
 ) -> None:
     """Train the parameter-shared DQN policy; the same seed reproduces the shipped weights."""
     from rich.progress import (
@@ -47,7 +51,8 @@ def train_marl(
     from mindcavs.marl.env import RandomizationParams
     from mindcavs.marl.evaluate import evaluate, meets_bar
 
-    config = DQNConfig(seed=seed, randomization=RandomizationParams(traffic_fraction=traffic_fraction))
+    config = DQNConfig(seed=seed, randomization=RandomizationParams(traffic_fraction=traffic_fraction),
+                       safety_filter=safety_filter)
     if env_steps is not None:
         config = replace(config, env_steps=env_steps)
     console.print(f"[bold]MARL baseline[/]: parameter-shared Double DQN, seed {seed}, {config.env_steps} decisions "
@@ -71,7 +76,7 @@ def train_marl(
     evaluation = None
     if evaluate_after:
         console.print("checking the selected weights: S1-S3 x seeds 0-9 on the World with the runtime policy ...")
-        evaluation = evaluate(result.net)
+        evaluation = evaluate(result.net, safety_filter=config.safety_filter)
     weights = save(result, out, evaluation)
     console.print(f"trained in {result.wall_time_s / 60:.1f} min · {result.episodes} episodes · final mean reward "
                   f"{result.final_mean_reward:.3f} · selected weights of step {result.selected_step}")
@@ -86,11 +91,14 @@ def eval_marl(
     weights: Annotated[Path | None, typer.Option(help="weights file (default: the shipped ones)")] = None,
     runs: Annotated[int, typer.Option(min=1, help="seeds 0..runs-1 per scenario")] = 10,
     out: Annotated[Path | None, typer.Option(help="write the result as JSON here")] = None,
+    safety_filter: Annotated[bool, typer.Option(
+        "--safety-filter/--no-safety-filter", help="put the node's safety filter between the policy and the world")
+    ] = False,
 ) -> None:
     """Drive S1-S3 with the runtime MARL policy on the World (no services) and count goals reached."""
     from mindcavs.marl.evaluate import evaluate, meets_bar
 
-    result = evaluate(weights, seeds=range(runs))
+    result = evaluate(weights, seeds=range(runs), safety_filter=safety_filter)
     console.print(evaluation_table(result))
     if out is not None:
         out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")

@@ -55,6 +55,7 @@ class DQNConfig:
     perception_noise: tuple[float, float] = (0.3, 0.1)  # σ of others' position [m] and speed [m/s] while training
     eval_every: int = 10_000  # env steps between greedy validations (0: none, the last weights are kept)
     eval_random_episodes: int = 30  # randomised validation episodes (fixed seed) besides the exact scenarios
+    safety_filter: bool = False  # the node's safety filter in the training loop (MarlHighwayEnv.safety_filter)
     threads: int = 1  # torch threads: a 2x128 MLP is faster on one thread, and one thread is deterministic
     scenarios: tuple[str, ...] = DEFAULT_SCENARIOS
     reward: RewardParams = field(default_factory=RewardParams)
@@ -124,7 +125,7 @@ def greedy_actions(net: nn.Module, obs: dict[str, np.ndarray], agents: Sequence[
 def validate(net: nn.Module, config: DQNConfig) -> dict[str, Any]:
     """Greedy episodes without perception noise: each scenario exactly as written, then randomised ones (fixed seed)."""
     env = MarlHighwayEnv(config.scenarios, reward=config.reward, randomization=config.randomization,
-                         seed=config.seed + 10_000)
+                         safety_filter=config.safety_filter, seed=config.seed + 10_000)
     exact: dict[str, bool] = {}
     returns: list[float] = []
     successes: list[bool] = []
@@ -174,7 +175,8 @@ def _train(config: DQNConfig, progress: Callable[[int, dict[str, Any]], None] | 
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     env = MarlHighwayEnv(config.scenarios, reward=config.reward, randomization=config.randomization,
-                         perception_noise=config.perception_noise, seed=config.seed)
+                         perception_noise=config.perception_noise, safety_filter=config.safety_filter,
+                         seed=config.seed)
     net = build_network(config.hidden_sizes)
     target = copy.deepcopy(net)
     optimiser = torch.optim.Adam(net.parameters(), lr=config.lr)
@@ -278,7 +280,8 @@ def metadata(result: TrainResult, evaluation: dict[str, Any] | None = None) -> d
             "seed": cfg.seed,
             "command": f"mindcavs train-marl --seed {cfg.seed} --env-steps {cfg.env_steps}"
                        + (f" --traffic-fraction {cfg.randomization.traffic_fraction:g}"
-                          if cfg.randomization.traffic_fraction else ""),
+                          if cfg.randomization.traffic_fraction else "")
+                       + (" --safety-filter" if cfg.safety_filter else ""),
             "env_steps": cfg.env_steps,
             "episodes": result.episodes,
             "transitions": result.transitions,

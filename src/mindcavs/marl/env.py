@@ -31,10 +31,13 @@ from vehicle_agent.public import (
     OBS_CLIP,
     OBS_SIZE,
     SPEED_STEP_MPS,
+    FilterParams,
     GoalTarget,
     ManeuverController,
+    SafetyFilter,
     encode_observation,
     exit_window_m,
+    observe,
 )
 
 from mindcavs.traffic import TrafficParams, generate
@@ -118,6 +121,7 @@ class MarlHighwayEnv(ParallelEnv):
         reward: RewardParams = RewardParams(),
         randomization: RandomizationParams = RandomizationParams(),
         perception_noise: tuple[float, float] = (0.0, 0.0),
+        safety_filter: bool = False,
         seed: int = 0,
     ) -> None:
         specs = [s if isinstance(s, ScenarioSpec) else load_scenario(s) for s in scenarios]
@@ -135,6 +139,10 @@ class MarlHighwayEnv(ParallelEnv):
         self.reward_params = reward
         self.randomization = randomization
         self.perception_noise = perception_noise  # σ of other vehicles' (x, y) [m] and speed [m/s] in observations
+        # The node's safety filter (its lane-change gate and speed bound) between each agent's held targets and
+        # the world, every 0.1 s step, as in a run: the policy learns what the stack lets it do.
+        self.safety_filter = safety_filter
+        self._filters: dict[str, SafetyFilter] = {}
         self.possible_agents = list(ids)
         self.agents: list[str] = []
         self._rng = np.random.default_rng(seed)
@@ -202,6 +210,9 @@ class MarlHighwayEnv(ParallelEnv):
             target = GoalTarget.from_goal(v.goal, road, v.lane)
             self._state[v.vehicle_id] = _Agent(target, ManeuverController(target, v.lane, v.speed_mps, road),
                                                v.speed_mps)
+        if self.safety_filter:
+            params = FilterParams(dt_s=spec.dt_s, d_safe_m=spec.d_safe_m)
+            self._filters = {a: SafetyFilter(road, params) for a in self._state}
         self._decisions = 0
         self._max_decisions = int(round(spec.timeout_s / (spec.dt_s * DECISION_STEPS)))
         self._bsms = self._world.bsms()
@@ -229,8 +240,13 @@ class MarlHighwayEnv(ParallelEnv):
         vehicles = list(zip(world.vehicle_ids, world.road.vehicles, strict=True))
         violations = dict.fromkeys(world.vehicle_ids, 0)
         for _ in range(DECISION_STEPS):
+            step_bsms = world.bsms() if self.safety_filter else ()
             for vid, st in self._state.items():
-                world.apply_control(vid, st.controller.target_lane, st.controller.target_speed_mps)
+                lane, speed = st.controller.target_lane, st.controller.target_speed_mps
+                if self.safety_filter:
+                    obs = observe(vid, step_bsms, spec.road, world.step, world.sim_time_s)
+                    lane, speed, _info = self._filters[vid].filter(obs, lane, speed)
+                world.apply_control(vid, lane, speed)
             world.advance()
             for vid, d in _nearest_distances(vehicles).items():
                 if d < spec.d_safe_m - 1e-9:

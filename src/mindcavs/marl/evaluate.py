@@ -1,4 +1,4 @@
-"""In-process check of the MARL baseline: the runtime MarlPolicy driving every vehicle of a scenario on the World."""
+"""In-process check of the MARL baseline: the runtime MarlPolicy, alone or behind the safety filter, on the World."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 from mindcavs_proto import BSM, ScenarioSpec, load_scenario
 from sim_conductor.public import RunMetrics, World, all_goals_satisfied, compute_metrics
 from torch import nn
-from vehicle_agent.public import MarlPolicy, load_network, observe
+from vehicle_agent.public import FilterParams, MarlPolicy, SafetyFilter, load_network, observe
 
 GOAL_BAR = 8  # of 10 S1 runs: the bar the MARL baseline must reach to count as trained (docs/marl.md)
 
@@ -37,15 +37,18 @@ DEFAULT_SETTINGS = (
 )
 
 
-def run_scenario(scenario: ScenarioSpec, seed: int, net: nn.Module, settings: EvalSettings = EvalSettings()
-                 ) -> RunMetrics:
+def run_scenario(scenario: ScenarioSpec, seed: int, net: nn.Module, settings: EvalSettings = EvalSettings(),
+                 safety_filter: bool = False) -> RunMetrics:
     """One run like the conductor's: lockstep at dt, every vehicle on MarlPolicy, until all goals hold or timeout.
 
     Perception is the vehicle agent's own `observe` on the step's BSMs; the policy gets those BSMs as the shared
-    vehicle states. There is no safety filter here (the node applies it at run time).
+    vehicle states. With `safety_filter` the node's safety filter (lane-change gate, speed bound) stands between
+    the policy and the world as at run time; without it (the default) the policy drives alone.
     """
     world = World(scenario, seed=seed)
     road = scenario.road
+    params = FilterParams(dt_s=scenario.dt_s, d_safe_m=scenario.d_safe_m)
+    filters = {v.vehicle_id: SafetyFilter(road, params) for v in scenario.vehicles} if safety_filter else {}
     policies = {
         v.vehicle_id: MarlPolicy(net, v.goal, epsilon=settings.epsilon, seed=seed * 1_000 + i)
         for i, v in enumerate(scenario.vehicles)
@@ -63,6 +66,8 @@ def run_scenario(scenario: ScenarioSpec, seed: int, net: nn.Module, settings: Ev
             obs = observe(vid, bsms, road, world.step, world.sim_time_s)
             shared = _noisy(bsms, vid, rng, settings)
             target_lane, target_speed_mps = policy.act(obs, shared, road)
+            if safety_filter:
+                target_lane, target_speed_mps, _info = filters[vid].filter(obs, target_lane, target_speed_mps)
             world.apply_control(vid, target_lane, target_speed_mps)
         world.advance()
     return compute_metrics(scenario, frames)
@@ -83,18 +88,19 @@ def _noisy(bsms: Sequence[BSM], ego_id: str, rng: np.random.Generator, s: EvalSe
 
 
 def evaluate(weights: str | Path | nn.Module | None = None, scenarios: Sequence[str] = ("S1", "S2", "S3"),
-             seeds: Sequence[int] = range(10), settings: Sequence[EvalSettings] = DEFAULT_SETTINGS) -> dict[str, Any]:
+             seeds: Sequence[int] = range(10), settings: Sequence[EvalSettings] = DEFAULT_SETTINGS,
+             safety_filter: bool = False) -> dict[str, Any]:
     """Goal-reach counts and mean metrics per setting and scenario over `seeds` (JSON-ready).
 
     `weights`: a weights file, an already loaded Q-network, or None for the shipped weights.
     """
     net = weights if isinstance(weights, nn.Module) else load_network(weights)[0]
-    out: dict[str, Any] = {"seeds": list(seeds), "settings": {}}
+    out: dict[str, Any] = {"seeds": list(seeds), "safety_filter": safety_filter, "settings": {}}
     for s in settings:
         per_scenario: dict[str, Any] = {}
         for name in scenarios:
             spec = load_scenario(name)
-            runs = [run_scenario(spec, seed, net, s) for seed in seeds]
+            runs = [run_scenario(spec, seed, net, s, safety_filter) for seed in seeds]
             done = [r for r in runs if r.completed]
             per_scenario[spec.name] = {
                 "reached": len(done),

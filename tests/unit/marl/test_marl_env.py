@@ -162,3 +162,20 @@ def test_traffic_episodes_are_generated_highways_whose_connected_vehicles_are_th
     # the scenario's own episodes still come when asked for by name
     obs, _ = env.reset(options={"scenario": "S1", "randomize": False})
     assert env.episode_scenario.name == "S1" and env.agents == ["V1", "V2"]
+
+
+def test_with_the_safety_filter_the_node_s_lane_change_gate_holds_a_merge_the_world_alone_would_make():
+    """S1: V1 starts 6 m ahead of V2, one lane over. Asked to merge at once, the world lets it; the node's gate does
+    not (too close ahead of a follower in the new lane), and the policy must learn what the stack allows."""
+    from vehicle_agent.public import ACTIONS
+
+    right = ACTIONS.index("right")
+    ys = {}
+    for with_filter in (False, True):
+        env = MarlHighwayEnv(safety_filter=with_filter, seed=0)
+        env.reset(options={"scenario": "S1", "randomize": False})
+        y0 = next(b.y_m for b in env.world.bsms() if b.vehicle_id == "V1")
+        env.step({"V1": right, "V2": 0})
+        ys[with_filter] = next(b.y_m for b in env.world.bsms() if b.vehicle_id == "V1") - y0
+    assert ys[False] > 0.5  # drifting into Lane 2 within the decision's 0.5 s
+    assert abs(ys[True]) < 0.05  # held in Lane 1
