@@ -58,8 +58,10 @@ def test_an_unlisted_request_outside_the_tick_window_is_refused_at_once(
     arb = arbiter_process
     publish(zenoh_session, arb.keys.tick(), wire.tick(spaced_run, 0, first=True))
     request = wire.request(spaced_run, "V1", (2,), step=0, request_id="ahead")
-    kind, answer = RawQuery(zenoh_session, arb.keys.arbiter_request("V1"), _raw(request, step=40)).wait(8.0)
-    assert kind == "error" and answer.code == "refused" and "outside the current tick window [0, 1]" in answer.message
+    # (a step a little ahead is held: this process's tick stream may lag the vehicles'; this one is no step of
+    # the run's clock at all)
+    kind, answer = RawQuery(zenoh_session, arb.keys.arbiter_request("V1"), _raw(request, step=10**4)).wait(8.0)
+    assert kind == "error" and answer.code == "refused" and "outside the current tick window [0, 600]" in answer.message
 
 
 def test_a_request_on_another_vehicles_key_is_refused(zenoh_session, arbiter_process, wire, spaced_run):

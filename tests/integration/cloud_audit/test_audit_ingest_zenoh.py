@@ -6,6 +6,7 @@ import threading
 import time
 from pathlib import Path
 
+import zenoh
 from cloud_audit.ingest import Ingest
 from cloud_audit.samples import sample_frames, sample_manifest, sample_records, sample_result
 from cloud_audit.store import AuditStore
@@ -37,8 +38,8 @@ def test_ingest_stores_records_and_manifests_skips_bad_payloads_and_stops_listen
         time.sleep(0.3)  # let the router learn the new subscribers before anything is published
         zenoh_session.put(keys.audit("mec-7"), b'{"not": "a record"}')
         publish(zenoh_session, keys.manifest("run-z"), sample_manifest("run-z"))
-        for record in records:
-            publish(zenoh_session, keys.audit(record.mec_id), record)
+        for record in records:  # as the arbiter publishes them (BLOCK): a loaded machine drops nothing
+            publish(zenoh_session, keys.audit(record.mec_id), record, block=True)
         assert wait_for(lambda: writer.stats.received == 121), writer.stats
 
         stats = ingest.stop()
@@ -60,7 +61,8 @@ def test_telemetry_frames_take_the_run_id_of_their_key_and_results_become_metric
         ingest.start()
         time.sleep(0.3)
         for frame in frames:
-            zenoh_session.put(keys.telemetry("run-t"), frame.model_dump_json(exclude_none=True))
+            zenoh_session.put(keys.telemetry("run-t"), frame.model_dump_json(exclude_none=True),
+                              congestion_control=zenoh.CongestionControl.BLOCK)
         publish(zenoh_session, keys.run_result("run-t"), sample_result("run-t"))
         assert wait_for(lambda: ingest.writer.stats.received == 26), ingest.writer.stats
         ingest.stop()

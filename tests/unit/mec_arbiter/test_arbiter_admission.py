@@ -5,6 +5,7 @@ from __future__ import annotations
 from mec_arbiter.domain.admission import (
     EMERGENCY_NOT_PERMITTED,
     STEP_OUTSIDE_WINDOW,
+    STEPS_AHEAD_ON_ARRIVAL,
     TOO_MANY_HELD,
     UNKNOWN_VEHICLE,
     UNLISTED_RATE,
@@ -158,3 +159,19 @@ def test_a_tick_of_a_declared_outage_drops_its_batch_and_whatever_of_it_comes_la
     later = _held("V2", request_id="later", step=0)
     assert d.receive(later) == [Drop(later)]
     assert d.held == ()
+
+
+def test_a_request_ahead_of_a_lagging_tick_stream_is_held_and_decided_when_its_tick_lists_it():
+    """This process's last tick can lag the vehicles' (its tick subscriber starved on a loaded machine): a
+    request of step 5 arriving while the desk has seen only tick 0 is a genuine one. Before, it was refused at
+    receive (window [0, 1]), so the run's outcome depended on the machine's load."""
+    d = _desk()
+    ahead = _held("V1", step=5, request_id="ahead")
+    assert d.receive(ahead) == []  # held, not refused
+    for k in range(1, 6):
+        assert d.tick(tick(k, ()), current=True) == []
+    (collect,) = d.tick(tick(6, (), requests_closed=("ahead",)), current=True)
+    assert d.collected(collect) == [Decide(6, (ahead,))]
+    far = _held("V2", step=6 + STEPS_AHEAD_ON_ARRIVAL + 1, request_id="far")
+    (action,) = d.receive(far)  # beyond any lag: no request of this run's clock, refused at once
+    assert isinstance(action, Refuse) and action.reason == STEP_OUTSIDE_WINDOW

@@ -21,9 +21,14 @@ TOO_MANY_HELD = "too_many_held"  # more requests of one vehicle (or of unknown r
 UNLISTED_RATE = "unlisted_rate"  # unlisted requests beyond the per-vehicle audit budget: answered, not sealed
 
 # A request of step k is sent after Tick(k) and listed by Tick(k + 1); it may arrive a tick early (its Tick(k) is
-# still queued here) or a little late. Anything further from the last tick is no request of this run's clock.
+# still queued here) or a little late. Anything further from the listing tick is no request of this run's clock.
 STEPS_BEHIND = 2
 STEPS_AHEAD = 1
+# On arrival the last tick this process has seen can lag the vehicles' by several steps (its tick subscriber
+# starved on a loaded machine: 5 steps measured), so a request ahead of it is held, not refused, up to this
+# bound: refusing it would make a run's outcome depend on the machine's load. The tick that lists it applies
+# the exact window above; held requests are capped per vehicle, and one no tick lists times out.
+STEPS_AHEAD_ON_ARRIVAL = 600
 
 
 class EmergencyPermission(Protocol):
@@ -106,9 +111,9 @@ def key_mismatch(request: IntentRequest, key_vehicle_id: str | None) -> Refusal 
     )
 
 
-def step_outside_window(request: IntentRequest, last_step: int) -> Refusal | None:
-    """`request.step` must lie in [last tick - STEPS_BEHIND, last tick + STEPS_AHEAD]."""
-    lo, hi = max(0, last_step - STEPS_BEHIND), last_step + STEPS_AHEAD
+def step_outside_window(request: IntentRequest, last_step: int, ahead: int = STEPS_AHEAD) -> Refusal | None:
+    """`request.step` must lie in [last tick - STEPS_BEHIND, last tick + `ahead`]."""
+    lo, hi = max(0, last_step - STEPS_BEHIND), last_step + ahead
     if lo <= request.step <= hi:
         return None
     return Refusal(

@@ -11,6 +11,7 @@ from mindcavs_proto import IntentRequest, Tick
 
 from .admission import (
     DUPLICATE,
+    STEPS_AHEAD_ON_ARRIVAL,
     TOO_MANY_HELD,
     UNKNOWN_RUN,
     UNLISTED_RATE,
@@ -181,7 +182,7 @@ class StepDesk(Generic[H]):
         request = held.request
         refusal = self.admission.refusal(request) if self.admission is not None else None
         if refusal is None and self._clock_known:
-            refusal = step_outside_window(request, self.last_step)
+            refusal = step_outside_window(request, self.last_step, ahead=STEPS_AHEAD_ON_ARRIVAL)
         if refusal is not None:
             return [Refuse.of(held, refusal)]
         if self._held_of[request.vehicle_id] >= MAX_HELD_PER_VEHICLE:
