@@ -35,14 +35,15 @@ def test_ingest_stores_records_and_manifests_skips_bad_payloads_and_stops_listen
         writer = AuditWriter(store, batch_size=50, flush_interval_s=5.0)  # only size or stop() flushes in time
         ingest = Ingest(session, keys, writer)
         ingest.start()
-        time.sleep(0.3)  # let the router learn the new subscribers before anything is published
-        zenoh_session.put(keys.audit("mec-7"), b'{"not": "a record"}')
-        publish(zenoh_session, keys.manifest("run-z"), sample_manifest("run-z"))
-        for record in records:  # as the arbiter publishes them (BLOCK): a loaded machine drops nothing
-            publish(zenoh_session, keys.audit(record.mec_id), record, block=True)
-        assert wait_for(lambda: writer.stats.received == 121), writer.stats
-
-        stats = ingest.stop()
+        try:
+            time.sleep(0.3)  # let the router learn the new subscribers before anything is published
+            zenoh_session.put(keys.audit("mec-7"), b'{"not": "a record"}')
+            publish(zenoh_session, keys.manifest("run-z"), sample_manifest("run-z"))
+            for record in records:  # as the arbiter publishes them (BLOCK): a loaded machine drops nothing
+                publish(zenoh_session, keys.audit(record.mec_id), record, block=True)
+            assert wait_for(lambda: writer.stats.received == 121), writer.stats
+        finally:  # a failure must not leave the writer's thread running (pytest would never exit)
+            stats = ingest.stop()
 
         assert (stats.inserted, stats.runs, stats.failed) == (120, 1, 0)
         assert store.records("run-z") == records  # the last partial batch was flushed by stop()
