@@ -597,12 +597,13 @@ def _drive_prepared(stack: _Stack, n_vehicles: int, steps: int, run_suffix: str)
     time.sleep(0.3)  # let the arbiter take the run
     batches = []
     for k in range(steps):
+        step_requests = _keep_lane_requests(spec, run, k)
         requests = []
-        for v, req in zip(spec.vehicles, _keep_lane_requests(spec, run, k), strict=True):
+        for v, req in zip(spec.vehicles, step_requests, strict=True):
             payload = encode(req)
             requests.append((stack.keys.arbiter_request(v.vehicle_id), payload,
                              stack.identity(v.vehicle_id).seal("request", payload)))
-        tick = encode(_tick(spec, run, k + 1, tuple(r.request_id for r in _keep_lane_requests(spec, run, k))))
+        tick = encode(_tick(spec, run, k + 1, tuple(r.request_id for r in step_requests)))
         batches.append((requests, tick, conductor.seal("tick", tick)))
     replies: list[tuple[bytes, bytes | None, float]] = []
     lock = threading.Lock()
@@ -615,14 +616,15 @@ def _drive_prepared(stack: _Stack, n_vehicles: int, steps: int, run_suffix: str)
                 replies.append((reply.ok.payload.to_bytes(), attachment.to_bytes() if attachment else None,
                                 time.time()))
 
-    handler_args = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
+    # as a vehicle that checks replies asks (bus._get): every queryable, every reply
+    get_options = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
     pids = {"arbiter": stack.procs[1].pid, "router": stack.procs[0].pid}
     cpu_before = {name: proc_cpu_s(pid) or 0.0 for name, pid in pids.items()}
     started = time.perf_counter()
     for requests, tick, tick_attachment in batches:
         for key, payload, attachment in requests:
             stack.session.get(key, zenoh.handlers.Callback(on_reply, done.release), payload=payload,
-                              encoding=ENCODING, timeout=10.0, attachment=attachment, **handler_args)
+                              encoding=ENCODING, timeout=10.0, attachment=attachment, **get_options)
         stack.session.put(stack.keys.tick(), tick, encoding=ENCODING, attachment=tick_attachment)
     for _ in range(steps * n_vehicles):
         done.acquire(timeout=15.0)
