@@ -244,7 +244,7 @@ class MarlHighwayEnv(ParallelEnv):
             for vid, st in self._state.items():
                 lane, speed = st.controller.target_lane, st.controller.target_speed_mps
                 if self.safety_filter:
-                    obs = observe(vid, step_bsms, spec.road, world.step, world.sim_time_s)
+                    obs = observe(vid, step_bsms, spec.road, world.step, world.sim_time_s, with_scene=False)
                     lane, speed, _info = self._filters[vid].filter(obs, lane, speed)
                 world.apply_control(vid, lane, speed)
             world.advance()

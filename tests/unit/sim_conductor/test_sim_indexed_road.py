@@ -1,14 +1,15 @@
-"""The indexed road finds exactly highway-env's neighbours and collisions, on random worlds and over whole runs."""
+"""The indexed road finds exactly highway-env's neighbours, collisions and closest lanes, on random worlds and runs."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from highway_env.road.road import Road
+from highway_env.road.lane import StraightLane
+from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from mindcavs_proto import ScenarioSpec
 from sim_conductor.domain import world as world_module
-from sim_conductor.domain.indexed_road import IndexedRoad
+from sim_conductor.domain.indexed_road import IndexedRoad, IndexedRoadNetwork
 from sim_conductor.domain.world import World
 
 from mindcavs.traffic import TrafficParams, generate
@@ -93,13 +94,15 @@ def test_collision_candidates_hold_every_pair_the_spherical_check_lets_through(s
 
 
 def _frames(spec: ScenarioSpec, steps: int, road_class: type) -> list:
-    original = world_module.IndexedRoad
-    world_module.IndexedRoad = road_class
+    """Frames of a world on `road_class`; highway-env's Road also gets highway-env's RoadNetwork."""
+    network_class = IndexedRoadNetwork if road_class is IndexedRoad else RoadNetwork
+    originals = world_module.IndexedRoad, world_module.IndexedRoadNetwork
+    world_module.IndexedRoad, world_module.IndexedRoadNetwork = road_class, network_class
     try:
         world = World(spec, seed=0)
     finally:
-        world_module.IndexedRoad = original
-    assert type(world.road) is road_class
+        world_module.IndexedRoad, world_module.IndexedRoadNetwork = originals
+    assert type(world.road) is road_class and type(world.road.network) is network_class
     out = []
     for _ in range(steps):
         world.advance()
@@ -150,3 +153,37 @@ def test_a_background_vehicle_uses_the_indexed_search() -> None:
     finally:
         IndexedRoad._lane_view = original
     assert calls  # the background vehicles' IDM/MOBIL queries went through the lane index
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_closest_lane_on_random_positions_is_highway_envs(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    network = World(_exit_road(2)).road.network
+    assert isinstance(network, IndexedRoadNetwork) and network._straight_lanes()  # every lane straight along +x
+    lanes = [(a, b, i) for a, to in network.graph.items() for b, ls in to.items() for i in range(len(ls))]
+    picked = set()
+    for _ in range(2000):
+        # on and between lanes, at and beyond segment ends (x = 200, 350), headings from straight to sideways;
+        # a coarse grid makes equal distances to two lanes frequent
+        x = float(rng.choice([rng.uniform(-50.0, 700.0), rng.choice([0.0, 200.0, 350.0, 600.0]),
+                              round(rng.uniform(150.0, 400.0) / 5.0) * 5.0]))
+        y = float(rng.choice([rng.uniform(-6.0, 18.0), rng.integers(0, 7) * 2.0]))
+        heading = rng.choice([None, 0.0, float(rng.normal(0.0, 0.3)), float(rng.uniform(-3.2, 3.2))])
+        position = np.array([x, y])
+        got = network.get_closest_lane_index(position, heading)
+        assert got == RoadNetwork.get_closest_lane_index(network, position, heading), (x, y, heading)
+        picked.add(got)
+    assert len(picked) == len(lanes)  # every lane of the network was the closest somewhere
+
+
+def test_closest_lane_with_a_curved_lane_falls_back_to_highway_env() -> None:
+    from highway_env.road.lane import CircularLane
+
+    network = IndexedRoadNetwork()
+    network.add_lane("a", "b", StraightLane([0.0, 0.0], [100.0, 0.0]))
+    assert network._straight_lanes()
+    network.add_lane("b", "c", CircularLane([100.0, 20.0], 20.0, -np.pi / 2, 0.0))
+    assert network._straight_lanes() is None  # rebuilt after the lane was added, and refused
+    for position in ([50.0, 1.0], [115.0, 12.0], [121.0, 20.0]):
+        p = np.array(position)
+        assert network.get_closest_lane_index(p, 0.3) == RoadNetwork.get_closest_lane_index(network, p, 0.3)

@@ -64,3 +64,32 @@ def test_vehicles_outside_the_grid_are_not_drawn_but_still_perceived(mk):
     obs = mk.obs("V1", bsms)
     assert "x" not in "".join(obs.scene.rows)
     assert [n.vehicle_id for n in obs.neighbours] == ["F"]
+
+
+def test_an_observation_without_scene_filters_exactly_as_one_with_it():
+    # the training loop's filter-only observations leave the grid out: the filter must not read it
+    from sim_conductor.domain.world import World
+    from vehicle_agent.domain.perception import NO_SCENE
+    from vehicle_agent.domain.safety_filter import FilterParams, SafetyFilter
+
+    from mindcavs.traffic import TrafficParams, generate
+
+    spec = generate(TrafficParams(vehicles=16, connected_share=1.0, seed=11))
+    world = World(spec, seed=0)
+    ids = [v.vehicle_id for v in spec.vehicles]
+    with_grid = {v: SafetyFilter(spec.road, FilterParams(dt_s=spec.dt_s)) for v in ids}
+    without = {v: SafetyFilter(spec.road, FilterParams(dt_s=spec.dt_s)) for v in ids}
+    reduced = 0
+    for k in range(120):
+        bsms = world.bsms()
+        for i, vid in enumerate(ids):
+            lane, speed = 1 + (i + k // 30) % spec.road.lanes_count, 14.0  # lane changes and speeding up: the filter works
+            full = observe(vid, bsms, spec.road, world.step, world.sim_time_s)
+            bare = observe(vid, bsms, spec.road, world.step, world.sim_time_s, with_scene=False)
+            assert bare.scene == NO_SCENE and bare.model_copy(update={"scene": full.scene}) == full
+            got = with_grid[vid].filter(full, lane, speed)
+            assert without[vid].filter(bare, lane, speed) == got
+            reduced += got[2].speed_reduced or got[2].lane_held
+            world.apply_control(vid, got[0], got[1])
+        world.advance()
+    assert reduced > 0

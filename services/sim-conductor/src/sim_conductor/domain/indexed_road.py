@@ -1,15 +1,77 @@
-"""highway-env's Road with neighbour search over position-sorted lanes and a sorted collision broad phase."""
+"""highway-env's Road with neighbour search over position-sorted lanes and a sorted collision broad phase, and its
+RoadNetwork with a closest-lane search that skips lanes which cannot be the closest."""
 
 from __future__ import annotations
 
+import math
 from bisect import bisect_left, bisect_right
 
 import numpy as np
 from highway_env.road.lane import StraightLane
-from highway_env.road.road import Road
+from highway_env.road.road import LaneIndex, Road, RoadNetwork
 
 _NEIGHBOUR_MARGIN_M = 1.0  # the margin highway-env's neighbour_vehicles gives lane.on_lane
 _BROAD_PHASE_SLACK_M = 1e-6  # [m] keeps every pair whose exact pre-check could pass despite rounding
+
+
+class IndexedRoadNetwork(RoadNetwork):
+    """A `RoadNetwork` whose `get_closest_lane_index` gives highway-env's answer while measuring few lanes.
+
+    Every vehicle asks it after every substep, and highway-env measures its weighted distance to every lane of
+    the network (every lane of every segment). For a straight lane along +x that distance is
+    |r| + max(s - length, 0) + max(-s, 0) + |heading offset|, and the same sum without the heading term is
+    computed here exactly as highway-env computes its first three terms (s and r are the plain x and y
+    differences: its dot products with (1, 0) and (-0, 1) add exact zeros). Adding a non-negative term never
+    lowers a float sum, so that sum is a lower bound. Lanes are measured with highway-env's own
+    `distance_with_heading` in increasing order of it, until the next bound exceeds the best distance found;
+    the first lane (in highway-env's order) at the smallest distance is returned, which is `np.argmin`'s
+    choice. Networks with other lanes, and non-finite positions or headings, use highway-env's search.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._straight: list[tuple[LaneIndex, StraightLane, float, float, float]] | None = None
+        self._straight_count = -1
+
+    def _straight_lanes(self) -> list[tuple[LaneIndex, StraightLane, float, float, float]] | None:
+        """(index, lane, start x, start y, length) of every lane in highway-env's order; None unless all are +x."""
+        count = sum(len(lanes) for to_dict in self.graph.values() for lanes in to_dict.values())
+        if count != self._straight_count:  # lanes were added since: rebuilt
+            table: list[tuple[LaneIndex, StraightLane, float, float, float]] | None = []
+            for _from, to_dict in self.graph.items():
+                for _to, lanes in to_dict.items():
+                    for _id, lane in enumerate(lanes):
+                        if table is None or not _along_x(lane):
+                            table = None
+                            continue
+                        table.append(((_from, _to, _id), lane, lane.start[0], lane.start[1], lane.length))
+            self._straight, self._straight_count = table, count
+        return self._straight
+
+    def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
+        table = self._straight_lanes()
+        x, y = position[0], position[1]
+        if (not table or not (math.isfinite(x) and math.isfinite(y))
+                or (heading is not None and not math.isfinite(heading))):
+            return super().get_closest_lane_index(position, heading)
+        bounds = []
+        for order, (_index, _lane, x0, y0, length) in enumerate(table):
+            s, r = float(x - x0), float(y - y0)
+            bounds.append((abs(r) + max(s - length, 0) + max(0 - s, 0), order))
+        bounds.sort()
+        best, measured = math.inf, []
+        for bound, order in bounds:
+            if bound > best:
+                break
+            distance = table[order][1].distance_with_heading(position, heading)
+            measured.append((distance, order))
+            best = min(best, distance)
+        return table[min(measured)[1]][0]
+
+
+def _along_x(lane: object) -> bool:
+    return (type(lane) is StraightLane and lane.direction[0] == 1.0 and lane.direction[1] == 0.0
+            and lane.direction_lateral[1] == 1.0 and lane.direction_lateral[0] == 0.0)
 
 
 class IndexedRoad(Road):

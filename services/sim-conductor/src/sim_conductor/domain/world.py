@@ -10,7 +10,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from mindcavs_proto import BSM, MAX_ACCEL_MPS2, ScenarioSpec, TelemetryFrame, VehicleTelemetry
 
-from .indexed_road import IndexedRoad
+from .indexed_road import IndexedRoad, IndexedRoadNetwork
 
 MAX_ACCELERATION_MPS2 = MAX_ACCEL_MPS2  # shared bound (mindcavs_proto.dynamics); highway-env itself does not clip
 MAX_TARGET_SPEED_MPS = 40.0  # [m/s] highway-env's Vehicle.MAX_SPEED; the speed limit is the arbiter's business
@@ -104,7 +104,7 @@ class World:
             segments = [(0.0, road.exit.start_x_m, False), (road.exit.start_x_m, exit_end_m, True)]
             if exit_end_m < road.length_m:
                 segments.append((exit_end_m, road.length_m, False))
-        net = RoadNetwork()
+        net = IndexedRoadNetwork()
         for k, (x0_m, x1_m, has_exit) in enumerate(segments):
             nodes = (f"s{k}", f"s{k + 1}")
             lanes = n + 1 if has_exit else n

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -29,11 +30,19 @@ def lanes_occupied(y_m: float, width_m: float, reported_lane: int, road: RoadSpe
     A vehicle in the middle of a lane change overlaps both lanes; counting it in both is what keeps the
     governor and the gap check conservative while a neighbour is crossing.
     """
-    half_lane_m = road.lane_width_m / 2
+    return _lanes_occupied(y_m, width_m, reported_lane, road.lane_width_m, road.exit_lane or road.lanes_count)
+
+
+# Every agent asks this of every BSM near it, each step, and many agents share a process (and a training loop
+# shares all of them): the answer depends on these five numbers only, so it is kept.
+@functools.lru_cache(maxsize=16_384)
+def _lanes_occupied(y_m: float, width_m: float, reported_lane: int, lane_width_m: float,
+                    last_lane: int) -> frozenset[int]:
+    half_lane_m = lane_width_m / 2
     lo_m, hi_m = y_m - width_m / 2, y_m + width_m / 2
     lanes = {reported_lane}
-    for lane in row_lanes(road):
-        centre_m = lane_centre_y_m(lane, road)
+    for lane in range(1, last_lane + 1):  # row_lanes
+        centre_m = (lane - 1) * lane_width_m  # lane_centre_y_m
         if hi_m > centre_m - half_lane_m and lo_m < centre_m + half_lane_m:
             lanes.add(lane)
     return frozenset(lanes)

@@ -15,6 +15,7 @@ CELL_LENGTH_M = 5.0  # [m] one vehicle length per grid cell
 GRID_BEHIND_M = 50.0  # [m]
 GRID_AHEAD_M = 50.0  # [m]
 FREE, OCCUPIED, EGO = ".", "x", "E"
+NO_SCENE = SceneGrid(cell_length_m=CELL_LENGTH_M, behind_m=0.0, ahead_m=0.0, rows=())  # observe(with_scene=False)
 
 
 def scene_grid(
@@ -68,11 +69,15 @@ def observe(
     step: int,
     sim_time_s: float,
     sensor_range_m: float = 100.0,
+    *,
+    with_scene: bool = True,
 ) -> Observation:
     """The ego's local observation at `step`: its pose, speed and lane, neighbours within range, and the grid.
 
     Neighbours are the other vehicles whose centre is within `sensor_range_m` (Euclidean) of the ego's, sorted
     by vehicle id so the observation does not depend on message order. Raises KeyError if `ego_id` has no BSM.
+    `with_scene=False` leaves the grid without rows (`NO_SCENE`): for a caller that only runs the safety filter,
+    which never reads it, at every 0.1 s step of a training loop.
     """
     ego = next((b for b in bsms if b.vehicle_id == ego_id), None)
     if ego is None:
@@ -96,7 +101,7 @@ def observe(
         heading_rad=ego.heading_rad,
         speed_mps=ego.speed_mps,
         lane=ego.lane,
-        scene=scene_grid(ego, neighbours, road),
+        scene=scene_grid(ego, neighbours, road) if with_scene else NO_SCENE,
         neighbours=neighbours,
     )
 

@@ -204,6 +204,7 @@ class SafetyFilter:
         self._a = sp.csc_matrix(np.hstack([a_u, a_s]))
         self._m = self._a.shape[0]
         self._n = 2 * n
+        self._t_s = p.dt_s * np.arange(1, n + 1)  # the horizon's sample times after now
         # Constant parts of the bounds that multiply v0
         self._gap_v0 = ax[1:] + h * av[1:]
         self._term_v0 = ax[n] + (h + c_t) * av[n]
@@ -257,10 +258,11 @@ class SafetyFilter:
             lane_held=blocker is not None, gate_blocker=blocker, side_holder=holder,
             speed_reduced=wanted < desired - 10 ** -_SPEED_DECIMALS,
         )
-        if not leaders or self._keeps_gaps(obs.speed_mps, wanted, leaders):
+        bounds = self._bounds_rhs(leaders) if leaders else None
+        if bounds is None or self._keeps_gaps(obs.speed_mps, wanted, bounds):
             speed, info = wanted, base
         else:
-            speed, info = self._solve(obs.speed_mps, wanted, leaders, base)
+            speed, info = self._solve(obs.speed_mps, wanted, bounds, base)
             info = replace(info, desired_speed_mps=desired, speed_reduced=speed < desired - 10 ** -_SPEED_DECIMALS)
         if info.speed_reduced:
             self.interventions += 1
@@ -323,7 +325,7 @@ class SafetyFilter:
     def _bounds_rhs(self, leaders: list[_Leader]) -> tuple[np.ndarray, float, np.ndarray]:
         """Leader-dependent parts of the gap (k = 1..N), terminal and side rows: max over leaders of D_j - x_j(k)."""
         p = self.params
-        t = p.dt_s * np.arange(1, p.horizon + 1)
+        t = self._t_s
         gap = np.full(p.horizon, -_INF)
         side = np.full(p.horizon, -_INF)
         term = -_INF
@@ -336,7 +338,7 @@ class SafetyFilter:
             term = max(term, lead.gap_m - x_lead[-1] - p.terminal_coeff_s * lead.speed_mps)
         return gap, term, side
 
-    def _keeps_gaps(self, v0: float, desired: float, leaders: list[_Leader]) -> bool:
+    def _keeps_gaps(self, v0: float, desired: float, bounds: tuple[np.ndarray, float, np.ndarray]) -> bool:
         """Whether holding the desired speed (within the acceleration bound) keeps every gap row."""
         p = self.params
         e = math.exp(-p.dt_s / p.speed_tau_s)
@@ -349,17 +351,18 @@ class SafetyFilter:
             v = u + (v - u) * e
             vs.append(v)
             xs.append(x)
-        gap, term, side = self._bounds_rhs(leaders)
+        gap, term, side = bounds
         h = p.time_headway_s
         x_arr, v_arr = np.asarray(xs), np.asarray(vs)
         if np.any(-x_arr - h * v_arr < gap - _TOL) or np.any(-x_arr < side - _TOL):
             return False
         return -xs[-1] - (h + p.terminal_coeff_s) * vs[-1] >= term - _TOL
 
-    def _solve(self, v0: float, desired: float, leaders: list[_Leader], base: FilterInfo) -> tuple[float, FilterInfo]:
+    def _solve(self, v0: float, desired: float, bounds: tuple[np.ndarray, float, np.ndarray],
+               base: FilterInfo) -> tuple[float, FilterInfo]:
         p = self.params
         n = p.horizon
-        gap, term, side = self._bounds_rhs(leaders)
+        gap, term, side = bounds
         tau = p.speed_tau_s
         lo = np.concatenate([
             gap + self._gap_v0 * v0,
