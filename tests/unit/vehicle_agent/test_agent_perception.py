@@ -83,7 +83,8 @@ def test_an_observation_without_scene_filters_exactly_as_one_with_it():
     for k in range(120):
         bsms = world.bsms()
         for i, vid in enumerate(ids):
-            lane, speed = 1 + (i + k // 30) % spec.road.lanes_count, 14.0  # lane changes and speeding up: the filter works
+            # lane changes and speeding up: the filter has work to do
+            lane, speed = 1 + (i + k // 30) % spec.road.lanes_count, 14.0
             full = observe(vid, bsms, spec.road, world.step, world.sim_time_s)
             bare = observe(vid, bsms, spec.road, world.step, world.sim_time_s, with_scene=False)
             assert bare.scene == NO_SCENE and bare.model_copy(update={"scene": full.scene}) == full
