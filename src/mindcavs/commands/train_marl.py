@@ -29,13 +29,13 @@ def train_marl(
                          ] = None,
     evaluate_after: Annotated[bool, typer.Option("--evaluate/--no-evaluate",
                                                  help="run the S1-S3 x seeds 0-9 check afterwards")] = True,
-    traffic_fraction: Annotated[float, typer.Option(
-        min=0.0, max=1.0, help="share of training episodes on generated traffic (8-24 vehicles; the shipped "
-                               "weights: 0)")] = 0.0,
+    traffic_fraction: Annotated[float | None, typer.Option(
+        min=0.0, max=1.0, help="share of training episodes on generated traffic (8-24 vehicles; default: the "
+                               "shipped weights' 0.5)")] = None,
     safety_filter: Annotated[bool, typer.Option(
         "--safety-filter/--no-safety-filter",
-        help="train with the node's safety filter between the policy and the world (the shipped weights: off)")
-    ] = False,
+        help="train with the node's safety filter between the policy and the world (the shipped weights: on)")
+    ] = True,
 ) -> None:
     """Train the parameter-shared DQN policy; the same seed reproduces the shipped weights."""
     from rich.progress import (
@@ -51,8 +51,9 @@ def train_marl(
     from mindcavs.marl.env import RandomizationParams
     from mindcavs.marl.evaluate import evaluate, meets_bar
 
-    config = DQNConfig(seed=seed, randomization=RandomizationParams(traffic_fraction=traffic_fraction),
-                       safety_filter=safety_filter)
+    config = DQNConfig(seed=seed, safety_filter=safety_filter)
+    if traffic_fraction is not None:
+        config = replace(config, randomization=RandomizationParams(traffic_fraction=traffic_fraction))
     if env_steps is not None:
         config = replace(config, env_steps=env_steps)
     console.print(f"[bold]MARL baseline[/]: parameter-shared Double DQN, seed {seed}, {config.env_steps} decisions "

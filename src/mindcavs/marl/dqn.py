@@ -39,7 +39,7 @@ class DQNConfig:
     """Hyper-parameters of one training run (the defaults are what the shipped weights were trained with)."""
 
     seed: int = 0
-    env_steps: int = 120_000  # decisions (env.step calls); each yields one transition per live agent
+    env_steps: int = 50_000  # decisions (env.step calls); each yields one transition per live agent
     hidden_sizes: tuple[int, ...] = (128, 128)
     buffer_size: int = 200_000  # transitions
     batch_size: int = 128
@@ -55,13 +55,13 @@ class DQNConfig:
     perception_noise: tuple[float, float] = (0.3, 0.1)  # σ of others' position [m] and speed [m/s] while training
     eval_every: int = 10_000  # env steps between greedy validations (0: none, the last weights are kept)
     eval_random_episodes: int = 30  # randomised validation episodes (fixed seed) besides the exact scenarios
-    safety_filter: bool = False  # the node's safety filter in the training loop (MarlHighwayEnv.safety_filter)
+    safety_filter: bool = True  # the node's safety filter in the training loop (MarlHighwayEnv.safety_filter)
     threads: int = 1  # torch threads: a 2x128 MLP is faster on one thread, and one thread is deterministic
     scenarios: tuple[str, ...] = DEFAULT_SCENARIOS
     reward: RewardParams = field(default_factory=RewardParams)
-    # S1-S3 variants only, as the shipped weights were trained; `traffic_fraction` adds generated traffic
-    # (docs/marl.md: a policy trained with it passed the in-process check and failed S1 in the stack).
-    randomization: RandomizationParams = field(default_factory=RandomizationParams)
+    # S1-S3 variants, and generated traffic in half of the episodes (docs/marl.md: trained on traffic without the
+    # filter, a policy passed the in-process check and failed S1 in the stack)
+    randomization: RandomizationParams = field(default_factory=lambda: RandomizationParams(traffic_fraction=0.5))
 
 
 @dataclass
@@ -279,9 +279,8 @@ def metadata(result: TrainResult, evaluation: dict[str, Any] | None = None) -> d
         "training": {
             "seed": cfg.seed,
             "command": f"mindcavs train-marl --seed {cfg.seed} --env-steps {cfg.env_steps}"
-                       + (f" --traffic-fraction {cfg.randomization.traffic_fraction:g}"
-                          if cfg.randomization.traffic_fraction else "")
-                       + (" --safety-filter" if cfg.safety_filter else ""),
+                       f" --traffic-fraction {cfg.randomization.traffic_fraction:g}"
+                       + (" --safety-filter" if cfg.safety_filter else " --no-safety-filter"),
             "env_steps": cfg.env_steps,
             "episodes": result.episodes,
             "transitions": result.transitions,

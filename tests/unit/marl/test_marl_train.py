@@ -9,10 +9,12 @@ from mindcavs_proto import load_scenario
 from vehicle_agent.marl_policy import build_network, load_network, sidecar_path
 
 from mindcavs.marl.dqn import DQNConfig, save, train
+from mindcavs.marl.env import RandomizationParams
 from mindcavs.marl.evaluate import EvalSettings, run_scenario
 
+# S1-S3 variants only and no filter: a quick run (the shipped recipe's traffic and filter are tested in test_marl_env)
 SMOKE = DQNConfig(seed=7, env_steps=200, learning_starts=40, batch_size=32, buffer_size=2_000, target_update=50,
-                  hidden_sizes=(32, 32), eval_every=0)
+                  hidden_sizes=(32, 32), eval_every=0, safety_filter=False, randomization=RandomizationParams())
 
 
 def _state(result) -> dict[str, torch.Tensor]:
@@ -35,6 +37,9 @@ def test_training_changes_the_weights_and_is_deterministic_per_seed(tmp_path):
     assert (tmp_path / "learning_curve.png").stat().st_size > 0
     meta = json.loads(sidecar_path(weights).read_text())
     assert meta["training"]["seed"] == 7 and meta["training"]["env_steps"] == 200
+    # every option spelled out: the command's defaults are the shipped recipe (traffic and the filter on)
+    assert meta["training"]["command"] == ("mindcavs train-marl --seed 7 --env-steps 200 --traffic-fraction 0 "
+                                           "--no-safety-filter")
     net, _ = load_network(weights)
     assert all(torch.equal(net.state_dict()[k], a[k]) for k in a)
 
