@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import copy
 import json
+import logging
 import math
+import multiprocessing
 import platform
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +31,8 @@ from vehicle_agent.public import (
 )
 
 from .env import DEFAULT_SCENARIOS, MarlHighwayEnv, RandomizationParams, RewardParams
+
+log = logging.getLogger(__name__)
 
 WEIGHTS_NAME = "marl_policy.pt"
 CURVE_NAME = "learning_curve.png"
@@ -154,6 +159,63 @@ def validate(net: nn.Module, config: DQNConfig) -> dict[str, Any]:
             "score": success_rate - 0.01 * mean_violations + 0.001 * float(np.mean(returns))}
 
 
+def _validate_state(state: dict[str, torch.Tensor], config: DQNConfig) -> dict[str, Any]:
+    """`validate` of a network snapshot, in a worker process (torch set up as in training: same answers)."""
+    torch.set_num_threads(config.threads)
+    torch.use_deterministic_algorithms(True)
+    net = build_network(config.hidden_sizes)
+    net.load_state_dict(state)
+    net.eval()
+    return validate(net, config)
+
+
+class _Validations:
+    """The periodic validations, run on another core while training goes on; collected in step order.
+
+    A validation reads only its snapshot of the weights and its own seeded episodes, so where it runs changes
+    nothing: the same results, the same selected network. Without a worker process it validates in process.
+    """
+
+    def __init__(self, config: DQNConfig) -> None:
+        self.config = config
+        self.done: list[tuple[dict[str, Any], dict[str, torch.Tensor]]] = []
+        self._pending: list[tuple[int, dict[str, torch.Tensor], Future | dict[str, Any]]] = []
+        self._pool: ProcessPoolExecutor | None = None
+        try:
+            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        except (OSError, RuntimeError) as exc:  # no second process here: validate in process, slower
+            log.warning("validating in process (%s)", exc)
+
+    def submit(self, env_step: int, net: nn.Module) -> None:
+        state = copy.deepcopy(net.state_dict())
+        work: Future | dict[str, Any] | None = None
+        if self._pool is not None:
+            try:
+                work = self._pool.submit(_validate_state, state, self.config)
+            except RuntimeError as exc:  # the pool broke: the rest in process
+                log.warning("validating in process (%s)", exc)
+                self._pool = None
+        self._pending.append((env_step, state, work if work is not None else _validate_state(state, self.config)))
+
+    def collect(self, wait: bool = False) -> None:
+        """Move finished validations (all of them with `wait`), in step order, to `done`."""
+        while self._pending:
+            env_step, state, work = self._pending[0]
+            if isinstance(work, Future):
+                if not wait and not work.done():
+                    return
+                result = work.result()
+            else:
+                result = work
+            result["env_step"] = env_step
+            self.done.append((result, state))
+            self._pending.pop(0)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def train(config: DQNConfig, progress: Callable[[int, dict[str, Any]], None] | None = None) -> TrainResult:
     """Train from `config.seed`; deterministic: the same config gives bit-identical weights on the same machine.
 
@@ -188,7 +250,8 @@ def _train(config: DQNConfig, progress: Callable[[int, dict[str, Any]], None] | 
     episode_success: list[bool] = []
     episode_end_steps: list[int] = []
     validations: list[dict[str, Any]] = []
-    best_score, best_state, selected_step = -math.inf, None, config.env_steps
+    selected_step = config.env_steps
+    checks = _Validations(config) if config.eval_every else None
     transitions = grad_steps = 0
     decay_steps = max(1, int(config.eps_fraction * config.env_steps))
     n_actions = len(ACTIONS)
@@ -221,20 +284,28 @@ def _train(config: DQNConfig, progress: Callable[[int, dict[str, Any]], None] | 
             if grad_steps % config.target_update == 0:
                 target.load_state_dict(net.state_dict())
 
-        if config.eval_every and (t + 1) % config.eval_every == 0:
-            result = validate(net, config)
-            result["env_step"] = t + 1
-            validations.append(result)
-            if result["score"] >= best_score:  # ties go to the later (longer trained) network
-                best_score, best_state, selected_step = result["score"], copy.deepcopy(net.state_dict()), t + 1
+        if checks is not None and (t + 1) % config.eval_every == 0:
+            checks.submit(t + 1, net)
+        if checks is not None and progress is not None:
+            checks.collect()
         if progress is not None:
             tail = episode_returns[-100:]
             progress(t + 1, {
                 "epsilon": eps, "episodes": len(episode_returns),
                 "mean_return": float(np.mean(tail)) if tail else float("nan"),
                 "success": float(np.mean(episode_success[-100:])) if episode_success else float("nan"),
-                "validation": validations[-1] if validations else None,
+                "validation": checks.done[-1][0] if checks is not None and checks.done else None,
             })
+    best_score, best_state = -math.inf, None
+    if checks is not None:
+        try:
+            checks.collect(wait=True)
+        finally:
+            checks.close()
+        for result, state in checks.done:
+            validations.append(result)
+            if result["score"] >= best_score:  # ties go to the later (longer trained) network
+                best_score, best_state, selected_step = result["score"], state, result["env_step"]
     if best_state is not None:
         net.load_state_dict(best_state)
     net.eval()

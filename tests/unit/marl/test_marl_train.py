@@ -48,3 +48,20 @@ def test_shipped_weights_reach_the_s1_goal():
     net, _ = load_network()
     metrics = run_scenario(load_scenario("S1"), 0, net, EvalSettings())
     assert metrics.completed and metrics.gap_violations == 0
+
+
+def test_validations_on_another_core_select_what_in_process_validation_selects(monkeypatch):
+    import mindcavs.marl.dqn as dqn
+
+    config = DQNConfig(**{**SMOKE.__dict__, "env_steps": 150, "eval_every": 50, "eval_random_episodes": 2})
+    parallel = train(config)
+    assert [v["env_step"] for v in parallel.validations] == [50, 100, 150]
+
+    def no_pool(*_args, **_kwargs):
+        raise OSError("no processes here")
+
+    monkeypatch.setattr(dqn, "ProcessPoolExecutor", no_pool)
+    alone = train(config)
+    assert parallel.validations == alone.validations and parallel.selected_step == alone.selected_step
+    a, b = _state(parallel), _state(alone)
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -38,8 +38,9 @@ class ConductedVehicle(ControlledVehicle):
     def clip_actions(self) -> None:
         """Clip as highway-env does, then bound acceleration (also the crash braking, which would exceed it)."""
         super().clip_actions()
+        # np.clip's value on a float (NaN and -0.0 included), without its dispatch: this runs every substep
         self.action["acceleration"] = float(
-            np.clip(self.action["acceleration"], -MAX_ACCELERATION_MPS2, MAX_ACCELERATION_MPS2)
+            min(max(self.action["acceleration"], -MAX_ACCELERATION_MPS2), MAX_ACCELERATION_MPS2)
         )
 
 

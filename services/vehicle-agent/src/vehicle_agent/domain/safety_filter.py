@@ -325,17 +325,23 @@ class SafetyFilter:
     def _bounds_rhs(self, leaders: list[_Leader]) -> tuple[np.ndarray, float, np.ndarray]:
         """Leader-dependent parts of the gap (k = 1..N), terminal and side rows: max over leaders of D_j - x_j(k)."""
         p = self.params
-        t = self._t_s
-        gap = np.full(p.horizon, -_INF)
-        side = np.full(p.horizon, -_INF)
+        # All leaders of a kind at once: per element the same D_j - (dx_j + v_j t_k), and max is exact
+        gap, side = np.full(p.horizon, -_INF), np.full(p.horizon, -_INF)
         term = -_INF
-        for lead in leaders:
-            x_lead = lead.dx_m + lead.speed_mps * t
-            if lead.side:
-                side = np.maximum(side, lead.gap_m - x_lead)
+        for is_side in (False, True):
+            kind = [lead for lead in leaders if lead.side is is_side]
+            if not kind:
                 continue
-            gap = np.maximum(gap, lead.gap_m - x_lead)
-            term = max(term, lead.gap_m - x_lead[-1] - p.terminal_coeff_s * lead.speed_mps)
+            d_m = np.array([lead.gap_m for lead in kind])
+            v_mps = np.array([lead.speed_mps for lead in kind])
+            x_lead = np.array([lead.dx_m for lead in kind])[:, None] + v_mps[:, None] * self._t_s
+            bound = (d_m[:, None] - x_lead).max(axis=0)
+            if is_side:
+                side = bound
+                continue
+            gap = bound
+            for value in ((d_m - x_lead[:, -1]) - p.terminal_coeff_s * v_mps).tolist():
+                term = max(term, value)
         return gap, term, side
 
     def _keeps_gaps(self, v0: float, desired: float, bounds: tuple[np.ndarray, float, np.ndarray]) -> bool:
@@ -353,9 +359,10 @@ class SafetyFilter:
             xs.append(x)
         gap, term, side = bounds
         h = p.time_headway_s
-        x_arr, v_arr = np.asarray(xs), np.asarray(vs)
-        if np.any(-x_arr - h * v_arr < gap - _TOL) or np.any(-x_arr < side - _TOL):
-            return False
+        # the rows, element by element, in plain floats: the same arithmetic as on arrays, without their overhead
+        for x, v, gap_m, side_m in zip(xs, vs, gap.tolist(), side.tolist(), strict=True):
+            if -x - h * v < gap_m - _TOL or -x < side_m - _TOL:
+                return False
         return -xs[-1] - (h + p.terminal_coeff_s) * vs[-1] >= term - _TOL
 
     def _solve(self, v0: float, desired: float, bounds: tuple[np.ndarray, float, np.ndarray],
