@@ -10,7 +10,7 @@ import multiprocessing
 import platform
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import BrokenExecutor, Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -192,7 +192,7 @@ class _Validations:
         if self._pool is not None:
             try:
                 work = self._pool.submit(_validate_state, state, self.config)
-            except RuntimeError as exc:  # the pool broke: the rest in process
+            except BrokenExecutor as exc:  # the pool broke: the rest in process
                 log.warning("validating in process (%s)", exc)
                 self._pool = None
         self._pending.append((env_step, state, work if work is not None else _validate_state(state, self.config)))
@@ -204,7 +204,12 @@ class _Validations:
             if isinstance(work, Future):
                 if not wait and not work.done():
                     return
-                result = work.result()
+                try:
+                    result = work.result()
+                except BrokenExecutor as exc:  # the worker died: this one and the rest in process, same answers
+                    log.warning("validating in process (%s)", exc)
+                    self._pool = None
+                    result = _validate_state(state, self.config)
             else:
                 result = work
             result["env_step"] = env_step

@@ -65,3 +65,30 @@ def test_validations_on_another_core_select_what_in_process_validation_selects(m
     assert parallel.validations == alone.validations and parallel.selected_step == alone.selected_step
     a, b = _state(parallel), _state(alone)
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_validation_worker_that_dies_is_replaced_by_validating_in_process(monkeypatch):
+    from concurrent.futures import Future
+    from concurrent.futures.process import BrokenProcessPool
+
+    import mindcavs.marl.dqn as dqn
+
+    class DeadPool:  # every validation handed to it is lost, as when the worker process is killed
+        def __init__(self, *_args, **_kwargs):
+            pass
+
+        def submit(self, *_args, **_kwargs):
+            lost = Future()
+            lost.set_exception(BrokenProcessPool("worker killed"))
+            return lost
+
+        def shutdown(self, **_kwargs):
+            pass
+
+    config = DQNConfig(**{**SMOKE.__dict__, "env_steps": 100, "eval_every": 50, "eval_random_episodes": 2})
+    monkeypatch.setattr(dqn, "ProcessPoolExecutor", DeadPool)
+    rescued = train(config)
+    monkeypatch.setattr(dqn, "ProcessPoolExecutor", lambda *_a, **_k: (_ for _ in ()).throw(OSError("none")))
+    alone = train(config)
+    assert [v["env_step"] for v in rescued.validations] == [50, 100]
+    assert rescued.validations == alone.validations and rescued.selected_step == alone.selected_step

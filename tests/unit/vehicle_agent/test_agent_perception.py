@@ -68,6 +68,8 @@ def test_vehicles_outside_the_grid_are_not_drawn_but_still_perceived(mk):
 
 def test_an_observation_without_scene_filters_exactly_as_one_with_it():
     # the training loop's filter-only observations leave the grid out: the filter must not read it
+    from dataclasses import replace
+
     from sim_conductor.domain.world import World
     from vehicle_agent.domain.perception import NO_SCENE
     from vehicle_agent.domain.safety_filter import FilterParams, SafetyFilter
@@ -79,18 +81,21 @@ def test_an_observation_without_scene_filters_exactly_as_one_with_it():
     ids = [v.vehicle_id for v in spec.vehicles]
     with_grid = {v: SafetyFilter(spec.road, FilterParams(dt_s=spec.dt_s)) for v in ids}
     without = {v: SafetyFilter(spec.road, FilterParams(dt_s=spec.dt_s)) for v in ids}
-    reduced = 0
+    reduced = solved = 0
     for k in range(120):
         bsms = world.bsms()
         for i, vid in enumerate(ids):
-            # lane changes and speeding up: the filter has work to do
-            lane, speed = 1 + (i + k // 30) % spec.road.lanes_count, 14.0
+            # lane changes and hard acceleration onto leaders: the gate, the side cap and the QP all act
+            lane, speed = 1 + (i + k // 30) % spec.road.lanes_count, 30.0
             full = observe(vid, bsms, spec.road, world.step, world.sim_time_s)
             bare = observe(vid, bsms, spec.road, world.step, world.sim_time_s, with_scene=False)
             assert bare.scene == NO_SCENE and bare.model_copy(update={"scene": full.scene}) == full
             got = with_grid[vid].filter(full, lane, speed)
-            assert without[vid].filter(bare, lane, speed) == got
+            other = without[vid].filter(bare, lane, speed)
+            # everything but the solver's wall-clock time
+            assert other[:2] == got[:2] and replace(other[2], solve_time_s=0.0) == replace(got[2], solve_time_s=0.0)
             reduced += got[2].speed_reduced or got[2].lane_held
+            solved += got[2].active
             world.apply_control(vid, got[0], got[1])
         world.advance()
-    assert reduced > 0
+    assert reduced > 0 and solved > 0
