@@ -253,8 +253,10 @@ class AgentNode:
             self._end_run("final tick")
             return
         # Every mode perceives the same way: others' states with seeded noise (see docs/decisions.md, Stochasticity).
+        # Only the marl policy reads beyond the sensor range (its nearest others, wherever they are).
         bsms = perceive(self.vehicle_id, tick.bsms, self._perception_rng, x_sigma_m=self._noise_x_m,
-                        speed_sigma_mps=self._noise_speed_mps)
+                        speed_sigma_mps=self._noise_speed_mps,
+                        within_m=None if run.mode == "marl" else self._sensor_range_m)
         obs = observe(
             self.vehicle_id, bsms, run.scenario.road, tick.step, tick.sim_time_s,
             sensor_range_m=self._sensor_range_m,

@@ -112,21 +112,57 @@ def perception_rng(run_seed: int, vehicle_id: str) -> np.random.Generator:
 
 
 def perceive(
-    ego_id: str, bsms: Sequence[BSM], rng: np.random.Generator, *, x_sigma_m: float, speed_sigma_mps: float
+    ego_id: str,
+    bsms: Sequence[BSM],
+    rng: np.random.Generator,
+    *,
+    x_sigma_m: float,
+    speed_sigma_mps: float,
+    within_m: float | None = None,
 ) -> tuple[BSM, ...]:
     """Other vehicles' states as this vehicle perceives them: Gaussian noise on position along the road and speed.
 
     The ego's own state is exact (odometry); lanes stay exact (lane assignment is discrete). Draws happen in
     vehicle-id order, two per other vehicle per step, so the noise depends only on the seed and the step.
+    Returned in vehicle-id order. With `within_m`, only the ego and the vehicles whose perceived centre lies
+    within `within_m` of the ego's are returned (what `observe` keeps at that sensor range), and only those are
+    copied: the noise is still drawn for every other vehicle, so the generator and the returned states are
+    exactly those of the whole list. That keeps a step O(fleet) in cheap array work per vehicle, not O(fleet)
+    model copies.
     """
-    perceived = []
-    for b in sorted(bsms, key=lambda b: b.vehicle_id):
-        if b.vehicle_id == ego_id or (x_sigma_m <= 0 and speed_sigma_mps <= 0):
-            perceived.append(b)
+    ordered = sorted(bsms, key=_by_id)
+    others = [b for b in ordered if b.vehicle_id != ego_id]
+    noisy = x_sigma_m > 0 or speed_sigma_mps > 0
+    # One call draws what one size-2 call per vehicle would, in the same order (numpy fills row by row).
+    draws = rng.normal(0.0, 1.0, size=(len(others), 2)) if noisy else None
+    ego = next((b for b in ordered if b.vehicle_id == ego_id), None)
+    if within_m is None or ego is None:
+        keep = range(len(others))
+    else:
+        xs = np.fromiter((b.x_m for b in others), dtype=np.float64, count=len(others))
+        ys = np.fromiter((b.y_m for b in others), dtype=np.float64, count=len(others))
+        if draws is not None:
+            xs = xs + x_sigma_m * draws[:, 0]
+        # Rounding to 0.1 mm and numpy's hypot move a distance by far less than the slack; `observe` then
+        # applies the exact test to the exact copies.
+        keep = np.flatnonzero(np.hypot(xs - ego.x_m, ys - ego.y_m) <= within_m + _RANGE_SLACK_M).tolist()
+    seen = {}
+    for j in keep:
+        b = others[j]
+        if draws is None:
+            seen[b.vehicle_id] = b
             continue
-        dx, dv = rng.normal(0.0, 1.0, size=2)
-        perceived.append(b.model_copy(update={
-            "x_m": round(b.x_m + x_sigma_m * float(dx), 4),
-            "speed_mps": round(max(0.0, b.speed_mps + speed_sigma_mps * float(dv)), 4),
-        }))
-    return tuple(perceived)
+        dx, dv = float(draws[j, 0]), float(draws[j, 1])
+        seen[b.vehicle_id] = b.model_copy(update={
+            "x_m": round(b.x_m + x_sigma_m * dx, 4),
+            "speed_mps": round(max(0.0, b.speed_mps + speed_sigma_mps * dv), 4),
+        })
+    return tuple(b if b.vehicle_id == ego_id else seen[b.vehicle_id] for b in ordered
+                 if b.vehicle_id == ego_id or b.vehicle_id in seen)
+
+
+_RANGE_SLACK_M = 0.01  # [m] see perceive(within_m=...)
+
+
+def _by_id(b: BSM) -> str:
+    return b.vehicle_id
