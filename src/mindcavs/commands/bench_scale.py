@@ -43,6 +43,7 @@ class Sample:
     cpu_s: dict[int, float]
     running: bool = False
     rss_mb_by_service: dict[str, float] = field(default_factory=dict)  # VmRSS summed per service (SERVICE_MARKS)
+    service_by_pid: dict[int, str] = field(default_factory=dict)
 
 
 def proc_kib(path: str, field: str) -> int:
@@ -117,26 +118,45 @@ def _cmdline(pid: int) -> bytes:
 def sample(pids: list[int]) -> Sample:
     cpu = {pid: c for pid in pids if (c := proc_cpu_s(pid)) is not None}
     by_service: dict[str, float] = {}
+    service_by_pid: dict[int, str] = {}
     running = False
     for p in pids:
-        service = service_of(_cmdline(p))
+        service = service_by_pid[p] = service_of(_cmdline(p))
         running = running or service == "sim-conductor"
         by_service[service] = by_service.get(service, 0.0) + proc_kib(f"/proc/{p}/status", "VmRSS:") / 1024.0
     pss = sum(proc_kib(f"/proc/{p}/smaps_rollup", "Pss:") for p in pids) / 1024.0
-    return Sample(sum(by_service.values()), pss, cpu, running=running, rss_mb_by_service=by_service)
+    return Sample(sum(by_service.values()), pss, cpu, running=running, rss_mb_by_service=by_service,
+                  service_by_pid=service_by_pid)
 
 
-def run_cpu_s(samples: list[Sample]) -> float:
-    """CPU seconds of every process from the conductor's start to the last sample (start-up of the services
+def run_cpu_s_by_pid(samples: list[Sample]) -> dict[int, float]:
+    """CPU seconds of each process from the conductor's start to the last sample (start-up of the services
     before it excluded; the conductor's own start-up included): what the run costs, not the launch."""
     first = next((i for i, s in enumerate(samples) if s.running), None)
     if first is None:
-        return 0.0
+        return {}
     baseline = samples[first - 1].cpu_s if first > 0 else {}
     last: dict[int, float] = {}
     for s in samples[first:]:  # a process's latest sample is its total so far (an exited one keeps its last)
         last.update(s.cpu_s)
-    return sum(total - baseline.get(pid, 0.0) for pid, total in last.items())
+    return {pid: total - baseline.get(pid, 0.0) for pid, total in last.items()}
+
+
+def run_cpu_s(samples: list[Sample]) -> float:
+    """CPU seconds of every process of the run (run_cpu_s_by_pid, summed)."""
+    return sum(run_cpu_s_by_pid(samples).values())
+
+
+def run_cpu_s_by_service(samples: list[Sample]) -> dict[str, float]:
+    """run_cpu_s_by_pid summed per service (the service a pid was last seen running)."""
+    service: dict[int, str] = {}
+    for s in samples:
+        service.update(s.service_by_pid)
+    totals: dict[str, float] = {}
+    for pid, cpu in run_cpu_s_by_pid(samples).items():
+        name = service.get(pid, "other")
+        totals[name] = totals.get(name, 0.0) + cpu
+    return {name: round(totals[name], 2) for name in sorted(totals)}
 
 
 def summarize(vehicles: int, run: dict[str, Any], dt_s: float, samples: list[Sample], tick_bytes: int) -> dict:
@@ -164,6 +184,7 @@ def summarize(vehicles: int, run: dict[str, Any], dt_s: float, samples: list[Sam
             for name in sorted({n for s in samples for n in s.rss_mb_by_service})
         },
         "cpu_ms_per_vehicle_step": round(1000.0 * cpu_s / (vehicles * steps), 3) if steps else None,
+        "cpu_s_by_service": run_cpu_s_by_service(samples),  # where that CPU went
         "tick_bytes": tick_bytes,
         "arbiter_decisions": decisions,
         "arbiter_decisions_per_s": round(decisions / wall_s, 1) if wall_s > 0 else None,

@@ -30,6 +30,18 @@ def test_the_run_costs_what_every_process_spent_after_the_conductor_started():
     assert figures["arbiter_decisions"] == 10 and figures["arbiter_decisions_per_s"] == pytest.approx(10 / 15.0, 0.1)
 
 
+def test_the_runs_cpu_is_told_apart_by_service():
+    samples = [
+        Sample(500.0, 300.0, {1: 4.0, 2: 3.0}, service_by_pid={1: "vehicle-agent", 2: "mec-arbiter"}),
+        Sample(700.0, 420.0, {1: 5.0, 2: 3.5, 3: 1.0}, running=True,
+               service_by_pid={1: "vehicle-agent", 2: "mec-arbiter", 3: "sim-conductor"}),
+        Sample(650.0, 400.0, {1: 9.0, 2: 6.0}, running=True, service_by_pid={1: "vehicle-agent", 2: "mec-arbiter"}),
+    ]
+    by_service = summarize(10, RUN, 0.1, samples, tick_bytes=2048)["cpu_s_by_service"]
+    assert by_service == {"mec-arbiter": 3.0, "sim-conductor": 1.0, "vehicle-agent": 5.0}
+    assert sum(by_service.values()) == pytest.approx(run_cpu_s(samples))
+
+
 def test_no_conductor_seen_means_no_run_cost_rather_than_the_launchs():
     assert run_cpu_s([Sample(100.0, 80.0, {1: 3.0})]) == 0.0
 
