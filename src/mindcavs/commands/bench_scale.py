@@ -148,10 +148,10 @@ def run_cpu_s(samples: list[Sample]) -> float:
 
 
 def run_cpu_s_by_service(samples: list[Sample]) -> dict[str, float]:
-    """run_cpu_s_by_pid summed per service (the service a pid was last seen running)."""
+    """run_cpu_s_by_pid summed per service."""
     service: dict[int, str] = {}
-    for s in samples:
-        service.update(s.service_by_pid)
+    for s in samples:  # a process that has exited has no command line left: keep what it was seen running
+        service.update({pid: name for pid, name in s.service_by_pid.items() if name != "other" or pid not in service})
     totals: dict[str, float] = {}
     for pid, cpu in run_cpu_s_by_pid(samples).items():
         name = service.get(pid, "other")

@@ -35,7 +35,7 @@ def test_the_runs_cpu_is_told_apart_by_service():
         Sample(500.0, 300.0, {1: 4.0, 2: 3.0}, service_by_pid={1: "vehicle-agent", 2: "mec-arbiter"}),
         Sample(700.0, 420.0, {1: 5.0, 2: 3.5, 3: 1.0}, running=True,
                service_by_pid={1: "vehicle-agent", 2: "mec-arbiter", 3: "sim-conductor"}),
-        Sample(650.0, 400.0, {1: 9.0, 2: 6.0}, running=True, service_by_pid={1: "vehicle-agent", 2: "mec-arbiter"}),
+        Sample(650.0, 400.0, {1: 9.0, 2: 6.0}, running=True, service_by_pid={1: "vehicle-agent", 2: "other"}),
     ]
     by_service = summarize(10, RUN, 0.1, samples, tick_bytes=2048)["cpu_s_by_service"]
     assert by_service == {"mec-arbiter": 3.0, "sim-conductor": 1.0, "vehicle-agent": 5.0}
