@@ -55,7 +55,8 @@ def test_perceiving_within_the_sensor_range_gives_what_observe_keeps_of_the_whol
         sigma = (0.0, 0.0) if trial % 10 == 0 else (0.3, 0.15)
         whole_rng, near_rng = perception_rng(trial, ego), perception_rng(trial, ego)
         whole = perceive(ego, fleet, whole_rng, x_sigma_m=sigma[0], speed_sigma_mps=sigma[1])
-        near = perceive(ego, fleet, near_rng, x_sigma_m=sigma[0], speed_sigma_mps=sigma[1], within_m=100.0)
+        # a tuple, as a tick carries them: its sorted table is kept for the process's other vehicles
+        near = perceive(ego, tuple(fleet), near_rng, x_sigma_m=sigma[0], speed_sigma_mps=sigma[1], within_m=100.0)
         assert set(near) <= set(whole)  # the same copies, noise and rounding included
         a = observe(ego, whole, road, 1, 0.1, sensor_range_m=100.0)
         b = observe(ego, near, road, 1, 0.1, sensor_range_m=100.0)
@@ -64,3 +65,17 @@ def test_perceiving_within_the_sensor_range_gives_what_observe_keeps_of_the_whol
         compared += len(a.neighbours)
         kept_out += len(whole) - len(near)
     assert compared > 500 and kept_out > 500  # both sides of the range were exercised
+
+
+def test_a_tick_without_the_ego_or_with_its_id_twice_is_perceived_like_the_whole_list():
+    fleet = tuple(_fleet(np.random.default_rng(5), 12))
+    whole = perceive("V99", fleet, perception_rng(1, "V99"), x_sigma_m=0.3, speed_sigma_mps=0.15)
+    # no ego: no centre to measure a range from, so everything (observe then refuses the missing ego)
+    assert perceive("V99", fleet, perception_rng(1, "V99"), x_sigma_m=0.3, speed_sigma_mps=0.15,
+                    within_m=60.0) == whole
+    ego = fleet[3].vehicle_id
+    twice = (*fleet, fleet[3].model_copy(update={"x_m": fleet[3].x_m + 1.0}))
+    whole = perceive(ego, twice, perception_rng(1, ego), x_sigma_m=0.3, speed_sigma_mps=0.15)
+    near = perceive(ego, twice, perception_rng(1, ego), x_sigma_m=0.3, speed_sigma_mps=0.15, within_m=60.0)
+    assert [b for b in whole if b in near] == list(near)  # a subsequence of the whole list, both ego entries kept
+    assert sum(b.vehicle_id == ego for b in near) == 2 and len(near) < len(whole)

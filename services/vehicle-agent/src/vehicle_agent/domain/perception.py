@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import bisect
 import math
 import zlib
+from collections import Counter
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from mindcavs_proto import BSM, Observation, RoadSpec, SceneGrid
@@ -130,38 +133,91 @@ def perceive(
     exactly those of the whole list. That keeps a step O(fleet) in cheap array work per vehicle, not O(fleet)
     model copies.
     """
-    ordered = sorted(bsms, key=_by_id)
-    others = [b for b in ordered if b.vehicle_id != ego_id]
+    fleet = _fleet_of(bsms)
+    ordered = fleet.ordered
+    ego_at = fleet.first_index.get(ego_id)
+    single_ego = ego_at is not None and fleet.count[ego_id] == 1
+    if single_ego:
+        others = ordered[:ego_at] + ordered[ego_at + 1:]
+    else:
+        others = tuple(b for b in ordered if b.vehicle_id != ego_id)
     noisy = x_sigma_m > 0 or speed_sigma_mps > 0
     # One call draws what one size-2 call per vehicle would, in the same order (numpy fills row by row).
     draws = rng.normal(0.0, 1.0, size=(len(others), 2)) if noisy else None
-    ego = next((b for b in ordered if b.vehicle_id == ego_id), None)
-    if within_m is None or ego is None:
+    if within_m is None or ego_at is None:
         keep = range(len(others))
     else:
-        xs = np.fromiter((b.x_m for b in others), dtype=np.float64, count=len(others))
-        ys = np.fromiter((b.y_m for b in others), dtype=np.float64, count=len(others))
+        ego = ordered[ego_at]
+        if single_ego:
+            xs = np.delete(fleet.x_m, ego_at)
+            ys = np.delete(fleet.y_m, ego_at)
+        else:
+            xs = np.fromiter((b.x_m for b in others), dtype=np.float64, count=len(others))
+            ys = np.fromiter((b.y_m for b in others), dtype=np.float64, count=len(others))
         if draws is not None:
             xs = xs + x_sigma_m * draws[:, 0]
         # Rounding to 0.1 mm and numpy's hypot move a distance by far less than the slack; `observe` then
         # applies the exact test to the exact copies.
         keep = np.flatnonzero(np.hypot(xs - ego.x_m, ys - ego.y_m) <= within_m + _RANGE_SLACK_M).tolist()
-    seen = {}
+    perceived = []
     for j in keep:
         b = others[j]
         if draws is None:
-            seen[b.vehicle_id] = b
+            perceived.append(b)
             continue
         dx, dv = float(draws[j, 0]), float(draws[j, 1])
-        seen[b.vehicle_id] = b.model_copy(update={
+        perceived.append(b.model_copy(update={
             "x_m": round(b.x_m + x_sigma_m * dx, 4),
             "speed_mps": round(max(0.0, b.speed_mps + speed_sigma_mps * dv), 4),
-        })
-    return tuple(b if b.vehicle_id == ego_id else seen[b.vehicle_id] for b in ordered
-                 if b.vehicle_id == ego_id or b.vehicle_id in seen)
+        }))
+    if not single_ego:  # no ego, or several entries under its id: put them back where they were
+        other_at = [i for i, b in enumerate(ordered) if b.vehicle_id != ego_id]
+        kept_at = {other_at[j] for j in keep}
+        seen = iter(perceived)
+        return tuple(b if b.vehicle_id == ego_id else next(seen) for i, b in enumerate(ordered)
+                     if b.vehicle_id == ego_id or i in kept_at)
+    # `others` is `ordered` without the ego at `ego_at`, and `keep` ascends: the ego goes back between them.
+    cut = bisect.bisect_left(keep, ego_at)
+    return (*perceived[:cut], ordered[ego_at], *perceived[cut:])
 
 
 _RANGE_SLACK_M = 0.01  # [m] see perceive(within_m=...)
+
+
+@dataclass(frozen=True)
+class _Fleet:
+    """One step's BSMs in vehicle-id order, with their positions as arrays: shared by every vehicle a process hosts."""
+
+    ordered: tuple[BSM, ...]
+    x_m: np.ndarray
+    y_m: np.ndarray
+    first_index: dict[str, int]
+    count: Counter[str]
+
+
+_last_fleet: tuple[tuple[BSM, ...], _Fleet] | None = None
+
+
+def _fleet_of(bsms: Sequence[BSM]) -> _Fleet:
+    """The fleet table of `bsms`; for a tuple (a tick's, immutable) the last one is kept and reused by identity."""
+    global _last_fleet
+    cached = _last_fleet
+    if cached is not None and cached[0] is bsms:
+        return cached[1]
+    ordered = tuple(sorted(bsms, key=_by_id))
+    first_index: dict[str, int] = {}
+    for i, b in enumerate(ordered):
+        first_index.setdefault(b.vehicle_id, i)
+    fleet = _Fleet(
+        ordered=ordered,
+        x_m=np.fromiter((b.x_m for b in ordered), dtype=np.float64, count=len(ordered)),
+        y_m=np.fromiter((b.y_m for b in ordered), dtype=np.float64, count=len(ordered)),
+        first_index=first_index,
+        count=Counter(b.vehicle_id for b in ordered),
+    )
+    if isinstance(bsms, tuple):  # the cache holds the tuple, so its identity cannot be reused while cached
+        _last_fleet = (bsms, fleet)
+    return fleet
 
 
 def _by_id(b: BSM) -> str:
