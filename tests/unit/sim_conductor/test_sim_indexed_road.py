@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from highway_env.road.lane import StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle
 from mindcavs_proto import ScenarioSpec
 from sim_conductor.domain import world as world_module
 from sim_conductor.domain.indexed_road import IndexedRoad, IndexedRoadNetwork
@@ -187,3 +190,44 @@ def test_closest_lane_with_a_curved_lane_falls_back_to_highway_env() -> None:
     for position in ([50.0, 1.0], [115.0, 12.0], [121.0, 20.0]):
         p = np.array(position)
         assert network.get_closest_lane_index(p, 0.3) == RoadNetwork.get_closest_lane_index(network, p, 0.3)
+
+
+def test_the_conducted_steering_is_highway_envs_to_the_last_bit() -> None:
+    spec = generate(TrafficParams(vehicles=8, connected_share=1.0, seed=4))
+    world = World(spec, seed=0)
+    vehicle = next(v for v in world.road.vehicles if isinstance(v, world_module.ConductedVehicle))
+    rng = np.random.default_rng(11)
+    lanes = [("s0", "s1", k) for k in range(spec.road.lanes_count)]
+    for trial in range(3000):
+        vehicle.position = np.array([rng.uniform(0, 400), rng.uniform(-6, 18)])
+        vehicle.heading = float(rng.uniform(-1.2, 1.2))
+        # crawling, standing and reversing speeds push the clips to both bounds
+        vehicle.speed = float(rng.choice([0.0, -0.0, 1e-3, -2.0, rng.uniform(0, 40)]))
+        lane = lanes[trial % len(lanes)]
+        ours = world_module.ConductedVehicle.steering_control(vehicle, lane)
+        theirs = ControlledVehicle.steering_control(vehicle, lane)
+        assert ours == theirs or (math.isnan(ours) and math.isnan(theirs)), (trial, ours, theirs)
+        assert math.copysign(1.0, ours) == math.copysign(1.0, theirs)
+
+
+def _steered_frames(spec: ScenarioSpec, steps: int) -> list[str]:
+    """Frames of a run in which connected vehicles change lanes and speed often (so steering does real work)."""
+    world = World(spec, seed=0)
+    ids = [v.vehicle_id for v in spec.vehicles if v.connected]
+    out = []
+    for step in range(steps):
+        for k, vid in enumerate(ids):
+            if (step + 7 * k) % 40 == 0:
+                lane = 1 + (step // 40 + k) % spec.road.lanes_count
+                world.apply_control(vid, lane, 8.0 + (step + k) % 5 * 4.0)
+        world.advance()
+        out.append(world.frame().model_dump_json())
+    return out
+
+
+def test_a_whole_run_steers_exactly_as_highway_envs_controller(monkeypatch: pytest.MonkeyPatch) -> None:
+    spec = generate(TrafficParams(vehicles=24, connected_share=0.75, seed=6))
+    fast = _steered_frames(spec, 240)
+    assert len({f[f.index('"vehicles"'):] for f in fast}) == len(fast)  # the world moved
+    monkeypatch.setattr(world_module.ConductedVehicle, "steering_control", ControlledVehicle.steering_control)
+    assert _steered_frames(spec, 240) == fast

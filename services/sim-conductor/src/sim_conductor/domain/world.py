@@ -43,6 +43,29 @@ class ConductedVehicle(ControlledVehicle):
             min(max(self.action["acceleration"], -MAX_ACCELERATION_MPS2), MAX_ACCELERATION_MPS2)
         )
 
+    def steering_control(self, target_lane_index: LaneIndex) -> float:
+        """highway-env's `ControlledVehicle.steering_control`, step for step, with its scalar `np.clip`s as
+        min/max: the same float in every case (NaN and -0.0 included) without numpy's dispatch, which was a
+        sixth of the conductor's time at 100 vehicles. The trigonometry stays numpy's, so every value is the
+        library's to the last bit (a test compares the two on random states and whole runs)."""
+        target_lane = self.road.network.get_lane(target_lane_index)
+        lane_coords = target_lane.local_coordinates(self.position)
+        lane_next_coords = lane_coords[0] + self.speed * self.TAU_PURSUIT
+        lane_future_heading = target_lane.heading_at(lane_next_coords)
+        lateral_speed_command = -self.KP_LATERAL * lane_coords[1]
+        heading_command = np.arcsin(_clip(lateral_speed_command / utils.not_zero(self.speed), -1, 1))
+        heading_ref = lane_future_heading + _clip(heading_command, -np.pi / 4, np.pi / 4)
+        heading_rate_command = self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
+        slip_angle = np.arcsin(_clip(self.LENGTH / 2 / utils.not_zero(self.speed) * heading_rate_command, -1, 1))
+        steering_angle = np.arctan(2 * np.tan(slip_angle))
+        steering_angle = _clip(steering_angle, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+        return float(steering_angle)
+
+
+def _clip(value: float, low: float, high: float) -> float:
+    # np.clip's result on one number: NaN stays NaN (max/min return their first argument when it compares false)
+    return min(max(value, low), high)
+
 
 def _round(value: float, decimals: int) -> float:
     # + 0.0 turns -0.0 into 0.0 so that JSON never shows "-0.0"
