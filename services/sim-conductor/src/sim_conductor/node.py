@@ -65,6 +65,9 @@ class _StepControls:
     run_id: str = ""
     step: int = -1
     received: dict[str, Control] = field(default_factory=dict)
+    # The collector sleeps until this many controls are in (it needs at least that many): waking it for every
+    # one of a hundred controls cost more than the check it then makes.
+    wake_at: int = 0
 
 
 class Conductor:
@@ -148,7 +151,8 @@ class Conductor:
             c = self._controls
             if control.run_id == c.run_id and control.step == c.step:
                 c.received[control.vehicle_id] = control
-                self._cond.notify_all()
+                if len(c.received) >= c.wake_at:
+                    self._cond.notify_all()
 
     def _on_notice(self, notice: BatchDecided, _key: str) -> None:
         with self._cond:
@@ -397,20 +401,22 @@ class Conductor:
     def _collect_controls(self, scenario: ScenarioSpec, failed: set[str], timeout_s: float) -> dict[str, Control]:
         """Wait for the control of every live, non-failed vehicle for the armed step."""
         deadline = time.monotonic() + timeout_s
+        connected = set(scenario.connected_vehicle_ids)
         with self._cond:
             while True:
-                expected = set(scenario.connected_vehicle_ids) - failed
-                expected &= self._alive_agents | set(self._controls.received)
-                if expected <= set(self._controls.received):
+                received = self._controls.received.keys()
+                expected = (connected - failed) & (self._alive_agents | received)
+                if expected <= received:
                     break
                 remaining = deadline - time.monotonic()
                 if remaining <= 0 or self._stop.is_set():
-                    late = expected - set(self._controls.received)
+                    late = expected - received
                     for vehicle_id in sorted(late):
                         log.error("vehicle-agent %s sent no control for step %d: marked failed for this run",
                                   vehicle_id, self._controls.step)
                     failed |= late
                     break
+                self._controls.wake_at = len(expected)  # received ⊇ expected needs at least this many
                 self._cond.wait(remaining)
             for vehicle_id in scenario.connected_vehicle_ids:
                 if vehicle_id not in self._alive_agents and vehicle_id not in failed:
