@@ -225,9 +225,10 @@ def _steered_frames(spec: ScenarioSpec, steps: int) -> list[str]:
     return out
 
 
-def test_a_whole_run_steers_exactly_as_highway_envs_controller(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_whole_run_steers_and_acts_exactly_as_highway_envs_controller(monkeypatch: pytest.MonkeyPatch) -> None:
     spec = generate(TrafficParams(vehicles=24, connected_share=0.75, seed=6))
     fast = _steered_frames(spec, 240)
     assert len({f[f.index('"vehicles"'):] for f in fast}) == len(fast)  # the world moved
     monkeypatch.setattr(world_module.ConductedVehicle, "steering_control", ControlledVehicle.steering_control)
+    monkeypatch.setattr(world_module.ConductedVehicle, "act", ControlledVehicle.act)
     assert _steered_frames(spec, 240) == fast

@@ -8,6 +8,7 @@ from highway_env.road.lane import LineType, StraightLane
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.kinematics import Vehicle
 from mindcavs_proto import BSM, MAX_ACCEL_MPS2, ScenarioSpec, TelemetryFrame, VehicleTelemetry
 
 from .indexed_road import IndexedRoad, IndexedRoadNetwork
@@ -42,6 +43,17 @@ class ConductedVehicle(ControlledVehicle):
         self.action["acceleration"] = float(
             min(max(self.action["acceleration"], -MAX_ACCELERATION_MPS2), MAX_ACCELERATION_MPS2)
         )
+
+    def act(self, action: dict | str | None = None) -> None:
+        """highway-env's `ControlledVehicle.act` for the world's call (no high-level action), with its scalar
+        `np.clip` of the steering as min/max (same value; `clip_actions` makes it a float either way)."""
+        if action is not None:
+            super().act(action)
+            return
+        self.follow_road()
+        steering = _clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
+                         self.MAX_STEERING_ANGLE)
+        Vehicle.act(self, {"steering": steering, "acceleration": self.speed_control(self.target_speed)})
 
     def steering_control(self, target_lane_index: LaneIndex) -> float:
         """highway-env's `ControlledVehicle.steering_control`, step for step, with its scalar `np.clip`s as
