@@ -260,6 +260,8 @@ class AgentNode:
         obs = observe(
             self.vehicle_id, bsms, run.scenario.road, tick.step, tick.sim_time_s,
             sensor_range_m=self._sensor_range_m,
+            # the scene grid travels only in intents: the modes that send none never read it
+            with_scene=run.mode in ARBITRATED_MODES,
         )
         try:
             target_lane, target_speed, status, request_id = self._policy(run, tick, obs, bsms)
