@@ -586,3 +586,27 @@ def test_a_directive_for_another_vehicle_or_run_is_ignored(mk):
     agent.on_directive(_directive(slow, 2, run_id="other"))
     out = _tick(agent, _alone(mk, 2))
     assert out.status == "cruising" and agent.counters.directives == 0
+
+
+def test_a_scene_made_on_request_gives_the_request_observe_would_have_built(mk):
+    from vehicle_agent.domain.perception import observe, scene_grid
+
+    bsms = [*mk.s1(), mk.bsm("V3", 70.0, 3), mk.bsm("V4", 40.0, 1)]
+    ego = bsms[0]
+    with_grid, without = _agent(mk), _agent(mk)
+    made = []
+
+    def scene(obs):
+        made.append(obs.step)
+        return scene_grid(ego, obs.neighbours, mk.road4)
+
+    requests = []
+    for step in range(3):
+        full = observe("V1", bsms, mk.road4, step, round(step * 0.1, 6))
+        bare = observe("V1", bsms, mk.road4, step, round(step * 0.1, 6), with_scene=False)
+        a = with_grid.on_tick(full, step, full.sim_time_s)
+        b = without.on_tick(bare, step, bare.sim_time_s, scene=lambda o=bare: scene(o))
+        assert a == b
+        requests += [b.request] if b.request is not None else []
+    assert made == [0] and len(requests) == 1  # only the step that sent a request paid for a grid
+    assert any("x" in row for row in requests[0].observation.scene.rows)

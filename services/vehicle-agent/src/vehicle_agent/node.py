@@ -27,7 +27,7 @@ from mindcavs_proto.security import OPEN, Identity
 
 from .domain.ia import IsolatedAutonomyPolicy
 from .domain.mind import MindAgent
-from .domain.perception import observe, perceive, perception_rng
+from .domain.perception import observe, perceive, perception_rng, scene_grid
 from .domain.safety_filter import FilterInfo, FilterParams, SafetyFilter
 
 log = logging.getLogger("vehicle_agent")
@@ -260,8 +260,8 @@ class AgentNode:
         obs = observe(
             self.vehicle_id, bsms, run.scenario.road, tick.step, tick.sim_time_s,
             sensor_range_m=self._sensor_range_m,
-            # the scene grid travels only in intents: the modes that send none never read it
-            with_scene=run.mode in ARBITRATED_MODES,
+            # the scene grid travels only in intents: it is made when one is sent (MindAgent.on_tick's `scene`)
+            with_scene=False,
         )
         try:
             target_lane, target_speed, status, request_id = self._policy(run, tick, obs, bsms)
@@ -301,7 +301,10 @@ class AgentNode:
                     log.info("%s: step %d directive %s (from step %d): %s", self.vehicle_id, tick.step,
                              directive.directive_id, directive.effective_step, directive.rationale)
                     self._mind.on_directive(directive)
-            out = self._mind.on_tick(obs, tick.step, tick.sim_time_s)
+            ego = next(b for b in bsms if b.vehicle_id == self.vehicle_id)
+            road = run.scenario.road
+            out = self._mind.on_tick(obs, tick.step, tick.sim_time_s,
+                                     scene=lambda: scene_grid(ego, obs.neighbours, road))
             target_lane, target_speed, status = out.target_lane, out.target_speed_mps, out.status
             if out.request is not None and tick.arbiter_unreachable:
                 # the arbiter is unreachable at this sim time: the request is lost, its answer due at k + 2 never comes

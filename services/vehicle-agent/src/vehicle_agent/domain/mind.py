@@ -7,6 +7,7 @@ arrival order without revision; a NACKed vehicle retries after a back-off with s
 from __future__ import annotations
 
 import random
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 from mindcavs_proto import (
@@ -22,6 +23,7 @@ from mindcavs_proto import (
     PlanPrimitive,
     PriorityClass,
     RoadSpec,
+    SceneGrid,
     VehicleStatus,
 )
 
@@ -221,8 +223,14 @@ class MindAgent:
         self._drift_rng = random.Random(f"{seed}:{self.vehicle_id}:drift")
         self._reset_state()
 
-    def on_tick(self, obs: Observation, step: int, sim_time_s: float) -> AgentOutput:
-        """Decide this step's targets (and maybe a request to send), from the observation and what is known."""
+    def on_tick(
+        self, obs: Observation, step: int, sim_time_s: float, *, scene: Callable[[], SceneGrid] | None = None
+    ) -> AgentOutput:
+        """Decide this step's targets (and maybe a request to send), from the observation and what is known.
+
+        `scene`, if given, makes the scene grid of an `obs` built without one: called only when a request is
+        sent (the grid travels in the intent; nothing else here reads it).
+        """
         if self._run_id is None:
             raise RuntimeError("MindAgent.reset(run_id) must be called before on_tick")
         if self._cruise_mps is None:
@@ -230,7 +238,7 @@ class MindAgent:
         self._resolve_pending(step)
         self._adopt_directive(step)
         self._finish_plan(obs, step)
-        request = self._maybe_request(obs, step, sim_time_s)
+        request = self._maybe_request(obs, step, sim_time_s, scene)
         lane, speed, status = self._command(obs, step)
         self._last_status = status
         return AgentOutput(target_lane=lane, target_speed_mps=speed, status=status, request=request)
@@ -464,7 +472,9 @@ class MindAgent:
             and ex.remaining_s(step) <= REPLAN_LEAD_S + _EPS
         )
 
-    def _maybe_request(self, obs: Observation, step: int, sim_time_s: float) -> IntentRequest | None:
+    def _maybe_request(
+        self, obs: Observation, step: int, sim_time_s: float, scene: Callable[[], SceneGrid] | None = None
+    ) -> IntentRequest | None:
         if self._pending is not None or step < self._retry_at_step:
             return None
         if goal_satisfied(self.goal, obs, self.road):
@@ -506,7 +516,7 @@ class MindAgent:
             sim_time_s=sim_time_s,
             intent=intent,
             plan=plan,
-            observation=obs,
+            observation=obs if scene is None else obs.model_copy(update={"scene": scene()}),
         )
         self._pending = _Pending(
             request=request, submitted_step=step, deadline_step=step + self._deadline_steps, seek=seek
