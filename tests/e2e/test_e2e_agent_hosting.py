@@ -31,7 +31,7 @@ def _twelve(tmp_path: Path) -> Path:
     return scenario
 
 
-def test_twelve_vehicles_four_per_process_drive_exactly_as_one_per_process(tmp_path):
+def test_twelve_vehicles_four_or_six_per_process_drive_exactly_as_one_per_process(tmp_path):
     scenario = _twelve(tmp_path)
     alone, run_alone, agents_alone = _run(tmp_path / "one", str(scenario), "--vehicles-per-process", "1")
     hosted, run_hosted, agents_hosted = _run(tmp_path / "four", str(scenario), "--vehicles-per-process", "4")
@@ -43,6 +43,11 @@ def test_twelve_vehicles_four_per_process_drive_exactly_as_one_per_process(tmp_p
     assert hosted == alone
     log = (tmp_path / "four" / "logs" / "vehicle-agents-3.log").read_text()
     assert "drives 4 vehicles in this process: V9, V10, V11, V12" in log
+    # six per process run on the default four threads: two of them take two vehicles in turn
+    paired, run_paired, agents_paired = _run(tmp_path / "six", str(scenario), "--vehicles-per-process", "6")
+    assert agents_paired == {"vehicle-agents-1", "vehicle-agents-2"}
+    assert run_paired["completed"] and run_paired["decisions"] == run_alone["decisions"]
+    assert paired == alone
 
 
 def test_s2_is_the_same_with_its_two_vehicles_in_one_process(tmp_path):

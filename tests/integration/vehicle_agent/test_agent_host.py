@@ -24,7 +24,7 @@ from mindcavs_proto.security import (
     load_verifier,
     verify_attached,
 )
-from vehicle_agent.host import AgentHost, hosted_identities, make_nodes
+from vehicle_agent.host import AgentHost, hosted_identities, make_nodes, worker_thread_count
 from vehicle_agent.settings import AgentSettings
 
 from .conftest import DT_S, make_run, stop
@@ -138,10 +138,12 @@ def test_one_process_answers_every_tick_for_three_vehicles_each_signed_by_its_ow
     assert log_text.count("ended (agent stopped)") == 3
 
 
-def test_a_failing_vehicle_does_not_stop_its_siblings(zenoh_settings, zenoh_session, keys_dir, caplog):
+@pytest.mark.parametrize("worker_threads", [0, 1, 2])  # a thread per vehicle; all three on one; split 2 + 1
+def test_a_failing_vehicle_does_not_stop_its_siblings(zenoh_settings, zenoh_session, keys_dir, caplog,
+                                                      worker_threads):
     """In-process host: V2's policy always raises (it falls back each step), V3 fails a whole step once."""
     keys = Keys(zenoh_settings.region)
-    settings = AgentSettings(vehicles=",".join(HOSTED), keys_dir=str(keys_dir),
+    settings = AgentSettings(vehicles=",".join(HOSTED), keys_dir=str(keys_dir), worker_threads=worker_threads,
                              zenoh_connect=zenoh_settings.zenoh_connect, region=zenoh_settings.region)
     identities = hosted_identities(settings)
     caplog.set_level(logging.INFO, logger="vehicle_agent")
@@ -155,13 +157,15 @@ def test_a_failing_vehicle_does_not_stop_its_siblings(zenoh_settings, zenoh_sess
         by_id["V2"]._policy = broken_policy
         handle_v3 = by_id["V3"]._handle_tick
 
-        def broken_once(tick):
+        def broken_once(tick, reply_deadline=None):
             if tick.step == 2:
                 raise RuntimeError("step bug")
-            handle_v3(tick)
+            handle_v3(tick, reply_deadline)
 
         by_id["V3"]._handle_tick = broken_once
-        host = AgentHost(session, keys, nodes, tick_identity=identities["V1"])
+        host = AgentHost(session, keys, nodes, tick_identity=identities["V1"],
+                         groups=worker_thread_count(settings), reply_wait_s=settings.reply_wait_wall_s)
+        assert len(host.groups) == worker_threads
         conductor = Conductor(zenoh_session, keys, make_run("ia", scenario="S4"), _conductor(keys_dir))
         try:
             _wait_alive(zenoh_session, keys, HOSTED)

@@ -12,7 +12,7 @@ import threading
 from mindcavs_proto import GoalPhraseError, Keys, bus, parse_goal_phrase
 from mindcavs_proto.settings import load_settings
 
-from .host import AgentHost, HostConfigError, hosted_identities, make_nodes, session_settings
+from .host import AgentHost, HostConfigError, hosted_identities, make_nodes, session_settings, worker_thread_count
 from .settings import AgentSettings
 
 log = logging.getLogger("vehicle_agent")
@@ -60,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
                              f"{settings.zenoh_connect}): {' '.join(str(exc).split())}\n")
             return 1
         nodes = make_nodes(sessions, keys, settings, identities)
-        host = AgentHost(sessions[vehicle_ids[0]], keys, nodes, tick_identity=identities[vehicle_ids[0]])
+        host = AgentHost(sessions[vehicle_ids[0]], keys, nodes, tick_identity=identities[vehicle_ids[0]],
+                         groups=worker_thread_count(settings), reply_wait_s=settings.reply_wait_wall_s)
         if len(vehicle_ids) > 1:
             log.info("vehicle-agent drives %d vehicles in this process: %s", len(vehicle_ids), ", ".join(vehicle_ids))
         for vehicle_id in vehicle_ids:

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import logging
+import queue
+import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -107,9 +110,19 @@ def session_settings(settings: AgentSettings) -> dict[str, AgentSettings] | None
     return logins
 
 
+def worker_thread_count(settings: AgentSettings) -> int:
+    """How many VehicleGroups run the hosted vehicles; 0: each node has its own worker thread."""
+    hosted = len(settings.hosted_vehicle_ids)
+    return 0 if hosted == 1 or settings.worker_threads == 0 else min(settings.worker_threads, hosted)
+
+
 def make_nodes(sessions: dict[str, zenoh.Session], keys: Keys, settings: AgentSettings,
                identities: dict[str, Identity]) -> list[AgentNode]:
-    """One AgentNode per hosted vehicle, on its session, with the process's settings and its own identity."""
+    """One AgentNode per hosted vehicle, on its session, with the process's settings and its own identity.
+
+    With worker groups (worker_thread_count > 0) the nodes get no thread of their own: AgentHost runs them.
+    """
+    own_worker = worker_thread_count(settings) == 0
     nodes: list[AgentNode] = []
     try:
         for vehicle_id in settings.hosted_vehicle_ids:
@@ -121,6 +134,7 @@ def make_nodes(sessions: dict[str, zenoh.Session], keys: Keys, settings: AgentSe
                 preload_marl=settings.preload_marl and not nodes,
                 perception_noise_x_m=settings.perception_noise_x_m,
                 perception_noise_speed_mps=settings.perception_noise_speed_mps, identity=identities[vehicle_id],
+                own_worker=own_worker,
             ))
     except Exception:
         for node in nodes:
@@ -129,21 +143,61 @@ def make_nodes(sessions: dict[str, zenoh.Session], keys: Keys, settings: AgentSe
     return nodes
 
 
+class VehicleGroup:
+    """One thread that runs the steps of several hosted vehicles, in a fixed order, tick after tick.
+
+    A Python process runs one thread at a time, so a thread per vehicle buys no parallelism; what it costs is a
+    wake-up and a GIL hand-over per vehicle and step. A group does one of each per tick. Every vehicle of a
+    group waits for a due arbiter reply against the same deadline, `reply_wait_s` after the tick arrived (what
+    a thread of its own would have given it), so the waits of a group never add up; a vehicle whose step fails
+    is logged by id (AgentNode.handle) and its siblings go on.
+    """
+
+    def __init__(self, nodes: Sequence[AgentNode], reply_wait_s: float, name: str) -> None:
+        self.nodes = tuple(nodes)
+        self._reply_wait_s = reply_wait_s
+        self._ticks: queue.Queue[Tick | None] = queue.Queue()
+        self._thread = threading.Thread(target=self._work, name=name, daemon=True)
+        self._thread.start()
+
+    def deliver(self, tick: Tick) -> None:
+        self._ticks.put(tick)
+
+    def stop(self) -> None:
+        self._ticks.put(None)
+
+    def join(self, timeout_s: float) -> None:
+        self._thread.join(timeout=timeout_s)
+
+    def _work(self) -> None:
+        while (tick := self._ticks.get()) is not None:
+            deadline = time.monotonic() + self._reply_wait_s
+            for node in self.nodes:
+                node.handle(tick, reply_deadline=deadline)
+        for node in self.nodes:
+            node.finish()
+
+
 class AgentHost:
     """The vehicles of one process on the wire.
 
-    Every hosted vehicle stays its own participant: its own AgentNode (state, worker thread, control publisher,
-    requests signed with its own key) and its own liveliness token, so the conductor waits for and marks failed
-    each vehicle as before. By default they also share the process's one Zenoh session; with per-vehicle logins
+    Every hosted vehicle stays its own participant: its own AgentNode (state, control publisher, requests signed
+    with its own key) and its own liveliness token, so the conductor waits for and marks failed each vehicle as
+    before. By default they also share the process's one Zenoh session; with per-vehicle logins
     (session_settings) each has its own. What they always share is the tick: one subscription, one decode and one
-    signature check per tick for the whole process, handed to every node's queue (with one process per vehicle,
-    a fleet of n decoded every tick n times per step in total; hosting k vehicles per process divides that by k).
-    A node's worker thread catches its own failures per tick, so one vehicle's exception never stops its siblings.
+    signature check per tick for the whole process (with one process per vehicle, a fleet of n decoded every tick
+    n times per step in total; hosting k vehicles per process divides that by k). The tick goes to each of
+    `groups` VehicleGroups, or with `groups=0` to every node's own worker thread. A node catches its own failures
+    per tick, so one vehicle's exception never stops its siblings.
     """
 
     def __init__(self, tick_session: zenoh.Session, keys: Keys, nodes: Sequence[AgentNode],
-                 tick_identity: Identity = OPEN) -> None:
+                 tick_identity: Identity = OPEN, *, groups: int = 0, reply_wait_s: float = 2.0) -> None:
         self.nodes = tuple(nodes)
+        # vehicle i runs on group i mod groups: a vehicle always on the same thread, the groups about equal
+        self.groups = tuple(
+            VehicleGroup(self.nodes[g::groups], reply_wait_s, name=f"agents-{g}") for g in range(groups)
+        )
         self._subscriber = bus.subscribe(tick_session, keys.tick(), Tick, self._dispatch, identity=tick_identity,
                                          kind="tick")
         # each token on the vehicle's own session: with per-vehicle logins, the router admits it only from there
@@ -151,8 +205,11 @@ class AgentHost:
                         for n in self.nodes]
 
     def _dispatch(self, tick: Tick, _key: str) -> None:
-        for node in self.nodes:
-            node.deliver(tick)
+        for group in self.groups:
+            group.deliver(tick)
+        if not self.groups:
+            for node in self.nodes:
+                node.deliver(tick)
 
     def close(self) -> None:
         """Stop listening, withdraw every token, then stop all workers together (not one 5 s join after another)."""
@@ -161,5 +218,9 @@ class AgentHost:
             token.undeclare()
         for node in self.nodes:
             node.stop()
+        for group in self.groups:
+            group.stop()
+        for group in self.groups:
+            group.join(timeout_s=5)
         for node in self.nodes:
             node.close()

@@ -6,6 +6,7 @@ import importlib
 import logging
 import queue
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -74,6 +75,7 @@ class AgentNode:
         perception_noise_x_m: float = 0.0,
         perception_noise_speed_mps: float = 0.0,
         identity: Identity = OPEN,
+        own_worker: bool = True,
     ) -> None:
         self._session = session
         # Signs this vehicle's controls and requests; admits only ticks signed by the conductor and replies
@@ -114,8 +116,11 @@ class AgentNode:
         if preload_marl:
             threading.Thread(target=self._load_marl_module, name="marl-preload", daemon=True).start()
         self._control_pub = bus.declare_lockstep_publisher(session, keys.control(vehicle_id))
-        self._worker = threading.Thread(target=self._work, name=f"agent-{vehicle_id}", daemon=True)
-        self._worker.start()
+        # Without its own worker the node's steps are run by whoever calls `handle` (host.VehicleGroup).
+        self._worker: threading.Thread | None = None
+        if own_worker:
+            self._worker = threading.Thread(target=self._work, name=f"agent-{vehicle_id}", daemon=True)
+            self._worker.start()
         self._stopped = False
         self._alive_sub = session.liveliness().declare_subscriber(
             keys.alive_all("mec-arbiter"), self._on_arbiter_liveliness, history=True
@@ -127,19 +132,36 @@ class AgentNode:
         return self._session
 
     def deliver(self, tick: Tick) -> None:
-        """Queue a tick (already decoded and verified by the process's one tick subscription, see host.py)."""
+        """Queue a tick for the node's own worker (already decoded and verified by the process's one tick
+        subscription, see host.py)."""
+        if self._worker is None:
+            raise RuntimeError(f"{self.vehicle_id} has no worker of its own: its group runs handle()")
         self._ticks.put(tick)
+
+    def handle(self, tick: Tick, reply_deadline: float | None = None) -> None:
+        """One step on the caller's thread. `reply_deadline` (time.monotonic()) bounds the wait for a due reply;
+        None: `reply_wait_wall_s` from now. A failure is logged and stays this vehicle's."""
+        try:
+            self._handle_tick(tick, reply_deadline)
+        except Exception:  # a bug in one step must not silence the vehicle for the rest of the run
+            log.exception("%s: failed to handle tick %d", self.vehicle_id, tick.step)
+
+    def finish(self) -> None:
+        """The run's summary, once no more ticks will be handled (what the own worker does when it stops)."""
+        self._end_run("agent stopped")
 
     def stop(self) -> None:
         """Ask the worker to finish after the ticks already queued; returns at once (close() waits)."""
         if not self._stopped:
             self._stopped = True
             self._alive_sub.undeclare()
-            self._ticks.put(None)
+            if self._worker is not None:
+                self._ticks.put(None)
 
     def close(self) -> None:
         self.stop()
-        self._worker.join(timeout=5)
+        if self._worker is not None:
+            self._worker.join(timeout=5)
         self._control_pub.undeclare()
 
     # --- Zenoh callbacks -----------------------------------------------------------------------------------
@@ -171,11 +193,8 @@ class AgentNode:
 
     def _work(self) -> None:
         while (tick := self._ticks.get()) is not None:
-            try:
-                self._handle_tick(tick)
-            except Exception:  # a bug in one step must not silence the vehicle for the rest of the run
-                log.exception("%s: failed to handle tick %d", self.vehicle_id, tick.step)
-        self._end_run("agent stopped")
+            self.handle(tick)
+        self.finish()
 
     def _start_run(self, run: RunInfo) -> None:
         self._end_run("a new run started")
@@ -239,7 +258,7 @@ class AgentNode:
         log.info("%s: run %s ended (%s): %s", self.vehicle_id, self._run.run_id, why,
                  " ".join(f"{k}={v}" for k, v in parts.items()))
 
-    def _handle_tick(self, tick: Tick) -> None:
+    def _handle_tick(self, tick: Tick, reply_deadline: float | None = None) -> None:
         if tick.run is not None:
             if not any(v.vehicle_id == self.vehicle_id for v in tick.run.scenario.vehicles):
                 self._end_run("a run without this vehicle started")
@@ -264,7 +283,7 @@ class AgentNode:
             with_scene=False,
         )
         try:
-            target_lane, target_speed, status, request_id = self._policy(run, tick, obs, bsms)
+            target_lane, target_speed, status, request_id = self._policy(run, tick, obs, bsms, reply_deadline)
         except Exception:  # a policy bug must not leave the conductor without a control: keep lane, slow down
             log.exception("%s: policy failed at step %d; keeping lane", self.vehicle_id, tick.step)
             target_lane, target_speed, status, request_id = obs.lane, max(0.0, obs.speed_mps - 3.0), "fallback", None
@@ -287,7 +306,7 @@ class AgentNode:
         bus.put_signed(self._control_pub, control, identity=self._identity, kind="control")
 
     def _policy(
-        self, run: RunInfo, tick: Tick, obs: Observation, bsms: tuple[BSM, ...]
+        self, run: RunInfo, tick: Tick, obs: Observation, bsms: tuple[BSM, ...], reply_deadline: float | None = None
     ) -> tuple[int, float, VehicleStatus, str | None]:
         """The run mode's (target lane, target speed, status, request id sent this step)."""
         request_id = None
@@ -295,7 +314,7 @@ class AgentNode:
         if self._mind is not None:
             self._check_arbiter(obs, tick.step)
             self._check_declared_outage(obs, tick)
-            self._apply_replies(tick.step)
+            self._apply_replies(tick.step, reply_deadline)
             for directive in tick.directives:
                 if directive.vehicle_id == self.vehicle_id:
                     log.info("%s: step %d directive %s (from step %d): %s", self.vehicle_id, tick.step,
@@ -358,15 +377,19 @@ class AgentNode:
         if starts and self._mind.on_arbiter_lost(obs, tick.step):
             log.warning("%s: step %d arbiter unreachable (declared outage): fallback", self.vehicle_id, tick.step)
 
-    def _apply_replies(self, step: int) -> None:
-        """Hand arrived replies to the state machine; block for one that is due so timing never matters."""
+    def _apply_replies(self, step: int, deadline: float | None = None) -> None:
+        """Hand arrived replies to the state machine; block for one that is due so timing never matters.
+
+        The wait ends at `deadline` (time.monotonic()), by default `reply_wait_wall_s` from now: vehicles that
+        share a thread share the tick's deadline, so their waits never add up."""
         assert self._mind is not None
         due = self._mind.pending_request_needing_reply(step)
         with self._alive_lock:
             gone = self._arbiter_gone or self._declared_down or due in self._unsent
         with self._reply_cond:
             if due is not None and due not in self._replies and not gone:
-                self._reply_cond.wait_for(lambda: due in self._replies, timeout=self._reply_wait_wall_s)
+                wait_s = self._reply_wait_wall_s if deadline is None else max(0.0, deadline - time.monotonic())
+                self._reply_cond.wait_for(lambda: due in self._replies, timeout=wait_s)
             arrived = sorted(self._replies.items())
             self._replies.clear()
         for request_id, (decision, error) in arrived:

@@ -55,6 +55,11 @@ class AgentSettings(ZenohSettings):
     preload_marl: bool = Field(
         default=False, description="Import the MARL policy (and torch, several seconds) at start instead of at step 0"
     )
+    worker_threads: int = Field(
+        default=4, ge=0,
+        description="Threads that run the hosted vehicles' steps, each vehicle always on the same one, in turn; "
+        "0: a thread per vehicle (one hosted vehicle always has its own)",
+    )
 
     @field_validator("vehicles")
     @classmethod
