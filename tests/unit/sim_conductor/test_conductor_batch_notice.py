@@ -79,3 +79,39 @@ def test_notices_of_other_runs_or_far_steps_are_dropped_and_counted_not_kept() -
     conductor._on_notice(BatchDecided(run_id="r", mec_id="rogue", step=1, directives=()), "k")  # 4 behind
     assert conductor._notices == {}
     assert conductor.refusals == {"notice_outside_window": 1002}
+
+
+def _with_arbiter(conductor: Conductor, hold_timeout_s: float) -> Conductor:
+    conductor._arbiter_tokens = {"alive/mec-arbiter/mec-1"}
+    conductor._arbiter_hold_timeout_s = hold_timeout_s
+    return conductor
+
+
+def _liveliness(conductor: Conductor, alive: bool) -> None:
+    with conductor._cond:
+        (conductor._arbiter_tokens.add if alive else conductor._arbiter_tokens.discard)("alive/mec-arbiter/mec-1")
+        conductor._cond.notify_all()
+
+
+def test_an_arbiter_that_dies_during_the_notice_wait_holds_the_clock_and_the_notice_waits_afresh(caplog) -> None:
+    """It died after deciding the batch but before its notice, and restarted faster than the notice timeout:
+    the wait must hold while it is gone and then give the restarted arbiter the whole timeout again."""
+    conductor = _with_arbiter(_bare_conductor(0.6), hold_timeout_s=30.0)
+    notice = BatchDecided(run_id="r", mec_id="mec-1", step=4, directives=(_directive("r"),))
+    threading.Timer(0.1, _liveliness, args=(conductor, False)).start()
+    threading.Timer(0.9, _liveliness, args=(conductor, True)).start()  # gone for 0.8 s: longer than the timeout
+    threading.Timer(1.3, conductor._on_notice, args=(notice, "k")).start()  # 0.4 s after it is back
+    assert conductor._await_notice("r", 4, hold=True) == notice.directives
+    assert "holding the clock" in caplog.text and "resumes" in caplog.text
+
+
+def test_without_hold_the_notice_wait_runs_out_while_the_arbiter_is_gone() -> None:
+    conductor = _with_arbiter(_bare_conductor(0.3), hold_timeout_s=30.0)
+    threading.Timer(0.05, _liveliness, args=(conductor, False)).start()
+    assert conductor._await_notice("r", 4) == () and conductor._notices_lost
+
+
+def test_an_arbiter_that_never_comes_back_ends_the_hold_and_the_wait() -> None:
+    conductor = _with_arbiter(_bare_conductor(30.0), hold_timeout_s=0.3)
+    threading.Timer(0.05, _liveliness, args=(conductor, False)).start()
+    assert conductor._await_notice("r", 4, hold=True) == () and conductor._notices_lost

@@ -170,20 +170,28 @@ class Conductor:
             self._notices_lost = False
             self._cond.notify_all()
 
-    def _await_notice(self, run_id: str, request_step: int) -> tuple[Directive, ...]:
+    def _await_notice(self, run_id: str, request_step: int, *, hold: bool = False) -> tuple[Directive, ...]:
         """The directives of the batch of `request_step`, once the arbiter says it is decided (bounded wait).
 
         Listing them in the tick two steps after the requests makes the step at which a yielder learns of a
         directive depend only on the run, never on when the notice arrived. After a notice that never came (the
         arbiter is down) the conductor does not wait again until some notice arrives: a run without its arbiter
         is not deterministic anyway, and it must not crawl at one timeout per step.
+
+        With `hold`, an arbiter that dies during the wait is waited for as `_hold_for_arbiter` does (the clock
+        stands still however long its restart takes), and the notice then gets a fresh wait.
         """
         deadline = time.monotonic() + self._batch_notice_timeout_s
         with self._cond:
             while (run_id, request_step) not in self._notices:
-                remaining = deadline - time.monotonic()
                 if self._notices_lost:
                     return ()
+                if hold and not self._arbiter_tokens:
+                    if not self._hold_during_notice_wait(request_step):
+                        self._notices_lost = True
+                        return ()
+                    deadline = time.monotonic() + self._batch_notice_timeout_s
+                remaining = deadline - time.monotonic()
                 if remaining <= 0 or self._stop.is_set():
                     self._notices_lost = True
                     log.error("no batch notice for step %d of %s within %.1f s: no directives listed",
@@ -194,6 +202,32 @@ class Conductor:
             for key in [k for k in self._notices if k[0] != run_id or k[1] < request_step]:
                 del self._notices[key]
         return tuple(d for d in notice.directives if d.run_id == run_id)
+
+    def _hold_during_notice_wait(self, request_step: int) -> bool:
+        """Under `_cond`: wait (bounded by the hold timeout) for an arbiter to be alive again; False if none came."""
+        log.warning("mec-arbiter liveliness lost while waiting for the batch notice of step %d: holding the clock "
+                    "until it is back", request_step)
+        held_s = self._wait_for_arbiter()
+        if held_s is None:
+            log.error("mec-arbiter not back within %.0f s: no directives listed for the batch of step %d",
+                      self._arbiter_hold_timeout_s, request_step)
+            return False
+        log.warning("mec-arbiter is back after %.1f s (wall): the wait for the notice of step %d resumes", held_s,
+                    request_step)
+        return True
+
+    def _wait_for_arbiter(self) -> float | None:
+        """Under `_cond`: until an arbiter is alive, bounded by the hold timeout; the wall seconds it took, or None."""
+        held_from = time.monotonic()
+        deadline = held_from + self._arbiter_hold_timeout_s
+        while not self._arbiter_tokens:
+            remaining = deadline - time.monotonic()
+            if self._stop.is_set():
+                raise ConductorError("stopped by signal")
+            if remaining <= 0:
+                return None
+            self._cond.wait(min(remaining, 0.5))
+        return time.monotonic() - held_from
 
     def _on_agent_liveliness(self, sample: zenoh.Sample) -> None:
         vehicle_id = last_chunk(sample.key_expr)
@@ -216,22 +250,16 @@ class Conductor:
     def _hold_for_arbiter(self, step: int) -> bool:
         """Publish no tick while no arbiter is alive (a restart): sim time stands still, so the run cannot depend
         on how long the restart takes. Bounded by the hold timeout; False if the run must go on without it."""
-        deadline = time.monotonic() + self._arbiter_hold_timeout_s
         with self._cond:
             if self._arbiter_tokens:
                 return True
             log.warning("mec-arbiter liveliness lost before step %d: holding the clock until it is back", step)
-            held_from = time.monotonic()
-            while not self._arbiter_tokens:
-                remaining = deadline - time.monotonic()
-                if self._stop.is_set():
-                    raise ConductorError("stopped by signal")
-                if remaining <= 0:
-                    log.error("mec-arbiter not back within %.0f s: step %d and the rest of the run go on without it",
-                              self._arbiter_hold_timeout_s, step)
-                    return False
-                self._cond.wait(min(remaining, 0.5))
-        log.warning("mec-arbiter is back after %.1f s (wall): step %d resumes", time.monotonic() - held_from, step)
+            held_s = self._wait_for_arbiter()
+        if held_s is None:
+            log.error("mec-arbiter not back within %.0f s: step %d and the rest of the run go on without it",
+                      self._arbiter_hold_timeout_s, step)
+            return False
+        log.warning("mec-arbiter is back after %.1f s (wall): step %d resumes", held_s, step)
         return True
 
     # --- experiment -------------------------------------------------------------------------
@@ -312,7 +340,7 @@ class Conductor:
             bsms = world.bsms()
             directives: tuple[Directive, ...] = ()
             if notice_for is not None:
-                directives = self._await_notice(run_id, notice_for)
+                directives = self._await_notice(run_id, notice_for, hold=hold)
                 notice_for = None
             # a declared outage: the arbiter drops the batch this tick closes, so it announces none
             unreachable = mode in ("mind", "fcfs") and self._faults.arbiter_down(step, scenario.dt_s)
