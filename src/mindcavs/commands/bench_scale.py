@@ -25,7 +25,7 @@ from typing import Annotated, Any
 
 import typer
 
-from ._bench import attach, machine
+from ._bench import attach, machine, python_reference_ms
 
 MINDCAVS = str(Path(sys.executable).with_name("mindcavs"))
 SAMPLE_S = 0.5
@@ -275,10 +275,14 @@ def scale(
             for n in fleets:
                 for mode in wanted:
                     bar.update(task, description=f"{n} vehicles · {mode}")
+                    # this machine's speed moves within minutes: say how fast it was around each run
+                    before_ms = python_reference_ms()
                     try:
-                        results.append(measure(n, mode, seed, sim_s, workdir))
+                        result = measure(n, mode, seed, sim_s, workdir)
                     except RuntimeError as exc:
-                        results.append({"vehicles": n, "mode": mode, "error": str(exc)[-500:]})
+                        result = {"vehicles": n, "mode": mode, "error": str(exc)[-500:]}
+                    result["python_reference_ms_before_after"] = [before_ms, python_reference_ms()]
+                    results.append(result)
                     bar.advance(task)
     report = {"runs": results, "regions": 1, "seed": seed, "sim_s": sim_s, "machine": machine()}
     if plot is not None:
