@@ -184,6 +184,21 @@ def test_a_failing_vehicle_does_not_stop_its_siblings(zenoh_settings, zenoh_sess
     assert any(m.startswith("V3: failed to handle tick 2") for m in messages)
 
 
+def test_a_host_whose_threads_disagree_with_its_nodes_is_refused_at_once(zenoh_settings, keys_dir):
+    keys = Keys(zenoh_settings.region)
+    settings = AgentSettings(vehicles=",".join(HOSTED), keys_dir=str(keys_dir), worker_threads=2,
+                             zenoh_connect=zenoh_settings.zenoh_connect, region=zenoh_settings.region)
+    identities = hosted_identities(settings)
+    with bus.open_session(settings) as session:
+        nodes = make_nodes(dict.fromkeys(HOSTED, session), keys, settings, identities)  # no threads of their own
+        try:
+            with pytest.raises(ValueError, match="groups=0"):
+                AgentHost(session, keys, nodes, tick_identity=identities["V1"])
+        finally:
+            for node in nodes:
+                node.close()
+
+
 @pytest.mark.parametrize(("env", "setting"), [
     ({"AGENT_VEHICLES": "V1,V9"}, "AGENT_KEYS_DIR"),  # V9 has no key in the folder
     ({"AGENT_VEHICLES": "V1,V2", "AGENT_KEYS_DIR": "", "AGENT_KEY_FILE": "x.pem", "AGENT_CERT_FILE": "x.json"},

@@ -194,6 +194,11 @@ class AgentHost:
     def __init__(self, tick_session: zenoh.Session, keys: Keys, nodes: Sequence[AgentNode],
                  tick_identity: Identity = OPEN, *, groups: int = 0, reply_wait_s: float = 2.0) -> None:
         self.nodes = tuple(nodes)
+        if any(n.has_own_worker == (groups > 0) for n in self.nodes):
+            # make_nodes and this host must agree (both follow worker_thread_count), or steps would run twice
+            # or never: say so now rather than from every tick's callback
+            raise ValueError(f"groups={groups} but the nodes were made {'with' if groups else 'without'} "
+                             "threads of their own (make_nodes and AgentHost both take worker_thread_count)")
         # vehicle i runs on group i mod groups: a vehicle always on the same thread, the groups about equal
         self.groups = tuple(
             VehicleGroup(self.nodes[g::groups], reply_wait_s, name=f"agents-{g}") for g in range(groups)

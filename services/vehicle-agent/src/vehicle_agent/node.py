@@ -131,6 +131,11 @@ class AgentNode:
         """The Zenoh session this vehicle speaks on (its own, when each hosted vehicle logs in as itself)."""
         return self._session
 
+    @property
+    def has_own_worker(self) -> bool:
+        """Whether the node runs its steps on a thread of its own (else a host.VehicleGroup calls `handle`)."""
+        return self._worker is not None
+
     def deliver(self, tick: Tick) -> None:
         """Queue a tick for the node's own worker (already decoded and verified by the process's one tick
         subscription, see host.py)."""
