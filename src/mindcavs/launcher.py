@@ -37,6 +37,8 @@ from .stackspec import (  # noqa: F401 (re-exported)
     free_port,
     identity_subjects,
     local_site,
+    mec_ids,
+    mec_regions,
 )
 from .supervisor import ServiceSpec, Supervisor
 
@@ -114,7 +116,8 @@ def plan_launch(
                                   "from before Zenoh access control; make a new one)")
             keys_dir = keys
         else:
-            keys_dir = fresh_key_set(out_dir, [e.scenario for e in experiments], region=region)
+            keys_dir = fresh_key_set(out_dir, [e.scenario for e in experiments], mec_ids(experiments),
+                                     region=region, mec_regions=mec_regions(experiments))
         roots = earlier_roots(out_dir, keys_dir)
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
                       api_tokens=",".join(tokens), keys_dir=keys_dir, trusted_roots=roots, zenoh_access=zenoh_access)

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from mindcavs_proto import ScenarioSpec, load_scenario, run_id
+from mindcavs_proto import ScenarioSpec, load_scenario, region_mec_id, run_id
 from mindcavs_proto.scenario import builtin_scenario_names
 from mindcavs_proto.security import identity_files
 from mindcavs_proto.zenoh_access import ZENOH_ROUTER_CONFIG, password_file
@@ -324,9 +324,26 @@ def _login(site: Site, subject: str) -> tuple[str, str] | None:
     return (subject, str(password_file(Path(site.keys_dir), subject))) if site.logins else None
 
 
+def mec_regions(experiments: Sequence[ExperimentLike]) -> tuple[str, ...]:
+    """The MEC regions of a launch (one arbiter each); () for the road's one arbiter.
+
+    Experiments of one launch share their arbiters, so they must agree on the regions: ValueError otherwise.
+    """
+    found = {(e.scenario.regions.names if e.scenario.regions is not None else ()) for e in experiments}
+    if len(found) > 1:
+        raise ValueError("the experiments of one launch must have the same MEC regions (scenario [regions] "
+                         f"names), got {' and '.join(str(list(f)) for f in sorted(found))}: launch them separately")
+    return next(iter(found), ())
+
+
+def mec_ids(experiments: Sequence[ExperimentLike]) -> list[str]:
+    """The MECs of a launch: `mec-1` for one region, else one `mec-<region>` per region."""
+    return [region_mec_id(r) for r in mec_regions(experiments)] or [MEC_ID]
+
+
 def identity_subjects(experiments: Sequence[ExperimentLike], rerun: str = "off") -> list[str]:
     """Every participant a launch of `experiments` needs a key for."""
-    return [*sorted(agent_vehicle_ids(experiments)), MEC_ID, "sim-conductor", "cloud-audit",
+    return [*sorted(agent_vehicle_ids(experiments)), *mec_ids(experiments), "sim-conductor", "cloud-audit",
             *(["rerun-bridge"] if rerun != "off" else [])]
 
 
@@ -371,15 +388,21 @@ def build_stack(
                  **_identity_env(audit, site, "cloud-audit")},
             liveliness=("cloud-audit", AUDIT_INSTANCE), needs=("router",), login=_login(site, "cloud-audit"),
         ),
-        StackService(
-            "mec-arbiter", "mec-arbiter", arbiter.module, type=arbiter, restart=True,
-            env={**_zenoh_env(arbiter, site, region), "ARBITER_MEC_ID": MEC_ID, "ARBITER_STATE_DIR": site.state_dir,
+    ]
+    # One arbiter for the road, or one per MEC region, each with its own MEC id (audit chain) and state folder.
+    regions = mec_regions(experiments)
+    for served, mec_id in [(r, region_mec_id(r)) for r in regions] or [(None, MEC_ID)]:
+        services.append(StackService(
+            "mec-arbiter" if served is None else f"mec-arbiter-{served}",
+            "mec-arbiter" if served is None else f"mec-arbiter-{served}", arbiter.module, type=arbiter,
+            restart=True,
+            env={**_zenoh_env(arbiter, site, region), "ARBITER_MEC_ID": mec_id, "ARBITER_STATE_DIR": site.state_dir,
+                 **({"ARBITER_MEC_REGION": served} if served is not None else {}),
                  **({"ARBITER_LATENCY_PROFILE": latency_profile} if latency_profile != DEFAULT_LATENCY_PROFILE
                     else {}),
-                 **_identity_env(arbiter, site, MEC_ID)},
-            liveliness=("mec-arbiter", MEC_ID), needs=("router",), login=_login(site, MEC_ID),
-        ),
-    ]
+                 **_identity_env(arbiter, site, mec_id)},
+            liveliness=("mec-arbiter", mec_id), needs=("router",), login=_login(site, mec_id),
+        ))
     if vehicles_per_process < 1:
         raise ValueError(f"vehicles per process must be at least 1, not {vehicles_per_process}")
     if vehicles_per_process == 1:

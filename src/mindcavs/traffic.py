@@ -19,6 +19,8 @@ ROAD_END_MARGIN_M = 100.0
 DEFAULT_TIMEOUT_S = 60.0
 DEFAULT_JITTER_POSITION_M = 1.0
 DEFAULT_JITTER_SPEED_MPS = 0.3
+DEFAULT_REGION_OVERLAP_M = 100.0
+MAX_REGIONS = 16
 _DECIMALS = 2
 
 
@@ -36,6 +38,8 @@ class TrafficParams:
     timeout_s: float = DEFAULT_TIMEOUT_S
     jitter_position_m: float = DEFAULT_JITTER_POSITION_M
     jitter_speed_mps: float = DEFAULT_JITTER_SPEED_MPS
+    regions: int = 1  # MEC regions along the road (one arbiter each)
+    region_overlap_m: float = DEFAULT_REGION_OVERLAP_M
 
     def check(self) -> None:
         """ValueError naming the first setting that is out of range."""
@@ -50,12 +54,16 @@ class TrafficParams:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
         if self.jitter_position_m < 0 or self.jitter_speed_mps < 0:
             raise ValueError("jitter bounds must be >= 0")
+        if not 1 <= self.regions <= MAX_REGIONS:
+            raise ValueError(f"--regions must be 1..{MAX_REGIONS}, got {self.regions}")
+        if self.region_overlap_m < 0:
+            raise ValueError(f"--region-overlap-m must be >= 0, got {self.region_overlap_m}")
 
     @property
     def name(self) -> str:
         """Scenario name: density, shares and seed (no '-': run ids join name, mode and seed with '-')."""
         return (f"traffic_n{self.vehicles}_c{round(self.connected_share * 100)}"
-                f"_g{round(self.goal_share * 100)}_s{self.seed}")
+                f"_g{round(self.goal_share * 100)}_s{self.seed}" + (f"_r{self.regions}" if self.regions > 1 else ""))
 
     @property
     def stagger_m(self) -> float:
@@ -124,6 +132,16 @@ def generate(params: TrafficParams) -> ScenarioSpec:
     }
     if params.jitter_position_m or params.jitter_speed_mps:
         data["jitter"] = {"position_m": params.jitter_position_m, "speed_mps": params.jitter_speed_mps}
+    if params.regions > 1:
+        # Boundaries split evenly the stretch the traffic covers in the run (from the first start to where the
+        # front would be at the nominal speed at the timeout), so vehicles cross them while they drive.
+        end_m = last_x_m + params.timeout_s * NOMINAL_SPEED_MPS
+        span_m = (end_m - FIRST_X_M) / params.regions
+        data["regions"] = {
+            "names": [f"r{i}" for i in range(1, params.regions + 1)],
+            "boundaries_m": [round(FIRST_X_M + i * span_m) * 1.0 for i in range(1, params.regions)],
+            "overlap_m": params.region_overlap_m,
+        }
     return ScenarioSpec.model_validate(data)
 
 
@@ -133,6 +151,10 @@ def _toml_value(value: object) -> str:
     if isinstance(value, int | float):
         return repr(float(value)) if isinstance(value, float) else str(value)
     return json.dumps(value)  # a TOML basic string is a JSON string for the characters used here
+
+
+def _toml_list(values: list[object]) -> str:
+    return "[" + ", ".join(_toml_value(v) for v in values) + "]"
 
 
 def to_toml(spec: ScenarioSpec, command: str = "") -> str:
@@ -153,6 +175,11 @@ def to_toml(spec: ScenarioSpec, command: str = "") -> str:
         lines += ["", "# Each run draws offsets uniform in ± these bounds from its seed (ten seeds, ten realisations)",
                   "[jitter]"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in spec.jitter.model_dump(mode="json").items()]
+    if spec.regions is not None:
+        lines += ["", "# MEC regions along x, one arbiter each; plans within overlap_m of a boundary are handed over",
+                  "[regions]"]
+        lines += [f"{k} = {_toml_list(v) if isinstance(v, list) else _toml_value(v)}"
+                  for k, v in spec.regions.model_dump(mode="json").items()]
     for v in spec.vehicles:
         if isinstance(v.goal, ReachLaneGoal):
             goal = f"move to lane {v.goal.target_lane(spec.road.lanes_count)}"

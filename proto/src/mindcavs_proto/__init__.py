@@ -51,11 +51,12 @@ from .intent import (
     ValidatorVerdict,
     make_decision,
 )
-from .keys import Keys, last_chunk
+from .keys import Keys, last_chunk, region_mec_id
 from .kinematics import BSM, Observation, SceneGrid
 from .scenario import (
     ExitSpec,
     JitterSpec,
+    RegionsSpec,
     RoadSpec,
     ScenarioError,
     ScenarioSpec,
@@ -66,7 +67,9 @@ from .scenario import (
 from .sim import (
     ArbiterStatus,
     BatchDecided,
+    BoundaryPlans,
     Control,
+    HandedPlan,
     Mode,
     RunInfo,
     RunManifest,

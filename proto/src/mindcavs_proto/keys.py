@@ -53,6 +53,10 @@ class Keys:
         """Where the arbiter announces each decided batch and its directives (BatchDecided)."""
         return f"{self.prefix}/arbiter/batch-decided"
 
+    def arbiter_handover(self) -> str:
+        """Where the region's arbiter publishes, each step, its plans that reach a neighbouring region."""
+        return f"{self.prefix}/arbiter/handover"
+
     def arbiter_status(self) -> str:
         return f"{self.prefix}/arbiter/status"
 
@@ -108,6 +112,11 @@ class Keys:
 
     def alive_all(self, service: str | None = None) -> str:
         return f"{self.prefix}/alive/{service}/*" if service else f"{self.prefix}/alive/**"
+
+
+def region_mec_id(region: str) -> str:
+    """The MEC id of a region's arbiter when the road has several regions (its audit chain, keys, liveliness)."""
+    return f"mec-{_chunk(region, 'region')}"
 
 
 def last_chunk(key_expr: object) -> str:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import bisect
+import math
 import random
 import tomllib
 from pathlib import Path
@@ -67,6 +69,55 @@ class JitterSpec(WireModel):
     speed_mps: float = Field(default=0.0, ge=0, description="Bound of the initial-speed offset")
 
 
+class RegionsSpec(WireModel):
+    """The road split into MEC regions along x: region i covers [boundaries_m[i - 1], boundaries_m[i]).
+
+    Each region has its own arbiter (its requests, decisions and batch notices under
+    `mindcavs/@v1/<region>/arbiter/...`, its own audit chain). A vehicle asks the arbiter of the region its
+    centre is in. Plans that reach within `overlap_m` of a neighbouring region are handed to that region's
+    arbiter before the vehicle gets there, and a decision there is checked against them.
+    """
+
+    names: tuple[str, ...] = Field(min_length=2, description="Region names, in road order (key-expression chunks)")
+    boundaries_m: tuple[float, ...] = Field(description="x of each boundary between consecutive regions, increasing")
+    overlap_m: float = Field(default=100.0, ge=0, description="How far past a boundary a neighbour's plans are shared")
+
+    @model_validator(mode="after")
+    def _check(self) -> RegionsSpec:
+        if len(set(self.names)) != len(self.names):
+            raise ValueError(f"region names must be unique, got {list(self.names)}")
+        for name in self.names:
+            if not name or any(c in name for c in "/*$?#@ "):
+                raise ValueError(f"region name {name!r} is not a valid key-expression chunk")
+        if len(self.boundaries_m) != len(self.names) - 1:
+            raise ValueError(f"{len(self.names)} regions need {len(self.names) - 1} boundaries, "
+                             f"got {len(self.boundaries_m)}")
+        if any(b >= c for b, c in zip(self.boundaries_m, self.boundaries_m[1:], strict=False)):
+            raise ValueError(f"region boundaries must increase, got {list(self.boundaries_m)}")
+        return self
+
+    def index_at(self, x_m: float) -> int:
+        """The region whose interval holds `x_m` (the first below the first boundary, the last past the last)."""
+        return bisect.bisect_right(self.boundaries_m, x_m)
+
+    def name_at(self, x_m: float) -> str:
+        return self.names[self.index_at(x_m)]
+
+    def extent_m(self, index: int) -> tuple[float, float]:
+        """[lo, hi) of region `index`; the first starts at -inf, the last ends at +inf."""
+        lo = self.boundaries_m[index - 1] if index > 0 else -math.inf
+        hi = self.boundaries_m[index] if index < len(self.boundaries_m) else math.inf
+        return lo, hi
+
+    def neighbours(self, index: int) -> tuple[int, ...]:
+        return tuple(i for i in (index - 1, index + 1) if 0 <= i < len(self.names))
+
+    def reaches(self, index: int, x_lo_m: float, x_hi_m: float) -> bool:
+        """Whether a plan spanning [x_lo_m, x_hi_m] comes within `overlap_m` of region `index`."""
+        lo, hi = self.extent_m(index)
+        return x_hi_m >= lo - self.overlap_m and x_lo_m < hi + self.overlap_m
+
+
 # Salt of the jitter draws, so they never share a stream with another seeded source of the run.
 _JITTER_SALT = "mindcavs-scenario-jitter"
 _JITTER_DECIMALS = 4
@@ -86,6 +137,8 @@ class ScenarioSpec(WireModel):
     delta_b_kmh: float = Field(default=5.0, gt=0)
     braking_window_s: float = Field(default=1.0, gt=0)
     jitter: JitterSpec | None = Field(default=None, exclude_if=lambda value: value is None)
+    # One MEC region (the launcher's) when absent; omitted then, so one-region scenarios keep their bytes.
+    regions: RegionsSpec | None = Field(default=None, exclude_if=lambda value: value is None)
 
     @model_validator(mode="after")
     def _check_consistency(self) -> ScenarioSpec:

@@ -99,6 +99,7 @@ RULES: Mapping[str, Rule] = {
     "error-reply": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
     "status": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
     "directive": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
+    "handover": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
     "tick": Rule(frozenset({Role.CONDUCTOR}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
     # what the conductor sends the store: resent after an audit outage, and the store keeps the first copy
     "run-result": Rule(frozenset({Role.CONDUCTOR}), past_s=None, future_s=None, replay=False),

@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
+from .audit import ActivePlan
 from .base import SCHEMA_VERSION, WireModel
 from .intent import DecisionKind, Directive
 from .kinematics import BSM
@@ -42,6 +43,8 @@ class Tick(WireModel):
     sim_time_s: float = Field(ge=0)
     bsms: tuple[BSM, ...]
     requests_closed: tuple[str, ...] = ()
+    # With several MEC regions: the region each closed request went to (same order); omitted with one region.
+    requests_closed_regions: tuple[str, ...] = Field(default=(), exclude_if=lambda value: not value)
     run: RunInfo | None = Field(default=None, description="Present on step 0 of every run")
     final: bool = Field(default=False, description="True on the last tick of a run; no control is expected")
     # The directives of the batch of step - 2 (decided on Tick(step - 1)); omitted when empty, so ticks of runs
@@ -62,6 +65,28 @@ class BatchDecided(WireModel):
     directives: tuple[Directive, ...] = ()
 
 
+class HandedPlan(WireModel):
+    """One approved plan of D as handed to a neighbouring region's arbiter, with its last step in D."""
+
+    active: ActivePlan
+    end_step: int
+
+
+class BoundaryPlans(WireModel):
+    """A region's arbiter, after deciding the batch of `step`: every plan of its D that reaches a neighbour.
+
+    Published every step (also when empty), so a neighbour knows the whole set as of `step`: a plan missing
+    from it has ended or been replaced.
+    """
+
+    schema_version: int = SCHEMA_VERSION
+    run_id: str
+    mec_id: str
+    region: str
+    step: int = Field(ge=-1, description="The batches up to this step are decided (-1: none yet)")
+    plans: tuple[HandedPlan, ...] = ()
+
+
 class Control(WireModel):
     """A vehicle agent's command for one step: lane and speed targets for the low-level controllers."""
 
@@ -73,6 +98,8 @@ class Control(WireModel):
     target_speed_mps: float = Field(ge=0)
     status: VehicleStatus = "cruising"
     request_id: str | None = Field(default=None, description="Set when an intent request was sent this step")
+    # With several MEC regions: the region whose arbiter the request went to; omitted otherwise.
+    request_region: str | None = Field(default=None, exclude_if=lambda value: value is None)
     # Set (from its effective step on) while the vehicle executes a directive; omitted otherwise.
     directive_id: str | None = Field(default=None, exclude_if=lambda value: value is None)
     directive_complied: bool | None = Field(

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .keys import Keys
+from .keys import Keys, region_mec_id
 from .security import PARTICIPANTS, Role
 
 ZENOH_USERS = "zenoh-users.txt"  # the router's usrpwd dictionary: `user:password`, one a line
@@ -55,7 +55,7 @@ def _grants(send: dict[str, list[str]], receive: dict[str, list[str]]) -> Grants
     return Grants({m: tuple(k) for m, k in send.items() if k}, {m: tuple(k) for m, k in receive.items() if k})
 
 
-def grants(subject: str, role: Role | str, keys: Keys) -> Grants:
+def grants(subject: str, role: Role | str, keys: Keys, mec_regions: Sequence[str] = ()) -> Grants:
     """The rights of one participant, derived from the key table of docs/protocol.md.
 
     A subscription or queryable on a wildcard needs a rule whose key expression includes that wildcard (Zenoh
@@ -67,40 +67,54 @@ def grants(subject: str, role: Role | str, keys: Keys) -> Grants:
     k = keys
     role = Role(role) if role != OPERATOR_ROLE else OPERATOR_ROLE
     watch_only: list[str] = []
+    # With several MEC regions, each region's arbiter endpoints are under that region's prefix (the road's keys
+    # hold everything else); with one, the road's own.
+    arbiters = [Keys(r) for r in mec_regions] or [k]
     if role is Role.VEHICLE:
         own_alive = k.alive("vehicle-agent", subject)
         watch_only = [k.alive_all("mec-arbiter")]
+        asked = [a.arbiter_request(subject) for a in arbiters]
         return _grants(
-            {PUT: [k.control(subject), k.intent(subject)], QUERY: [k.arbiter_request(subject)],
+            {PUT: [k.control(subject), k.intent(subject)], QUERY: asked,
              SUBSCRIBE: [k.tick()], TOKEN: [own_alive], WATCH: watch_only, ASK_ALIVE: [*watch_only, own_alive]},
-            {PUT: [k.tick()], REPLY: [k.arbiter_request(subject)], TOKEN: [*watch_only, own_alive],
-             SUBSCRIBE: [k.control_all(), k.intent_all()], QUERYABLE: [k.arbiter_request_all()]},
+            {PUT: [k.tick()], REPLY: asked, TOKEN: [*watch_only, own_alive],
+             SUBSCRIBE: [k.control_all(), k.intent_all()], QUERYABLE: [a.arbiter_request_all() for a in arbiters]},
         )
     if role is Role.MEC:
         own_alive = k.alive("mec-arbiter", subject)
-        served = [k.arbiter_request_all(), k.arbiter_status(), k.arbiter_replay()]
+        region = next((r for r in mec_regions if region_mec_id(r) == subject), None)
+        a = Keys(region) if region is not None else k
+        served = [a.arbiter_request_all(), a.arbiter_status(), k.arbiter_replay()]
         watch_only = [k.alive_all("vehicle-agent"), k.alive_all("cloud-audit")]
+        # a region's arbiter hands its boundary plans to the others and watches whether they are alive
+        handover = [Keys(r).arbiter_handover() for r in mec_regions if r != region]
+        own_handover = [a.arbiter_handover()] if region is not None else []
+        if region is not None:
+            watch_only.append(k.alive_all("mec-arbiter"))
         return _grants(
             {QUERYABLE: served, REPLY: served,
-             PUT: [k.audit(subject), k.audit_checkpoint(subject), k.arbiter_batch_decided()],
-             SUBSCRIBE: [k.tick(), k.audit_ack(subject), k.run_result_all()], QUERY: [k.audit_ack(subject)],
+             PUT: [k.audit(subject), k.audit_checkpoint(subject), a.arbiter_batch_decided(), *own_handover],
+             SUBSCRIBE: [k.tick(), k.audit_ack(subject), k.run_result_all(), *handover],
+             QUERY: [k.audit_ack(subject)],
              TOKEN: [own_alive], WATCH: watch_only, ASK_ALIVE: [*watch_only, own_alive]},
-            {QUERY: served, PUT: [k.tick(), k.audit_ack(subject), k.run_result_all()], REPLY: [k.audit_ack(subject)],
-             TOKEN: [*watch_only, own_alive],
-             SUBSCRIBE: [k.audit_all(), k.audit_checkpoint_all(), k.arbiter_batch_decided()],
+            {QUERY: served, PUT: [k.tick(), k.audit_ack(subject), k.run_result_all(), *handover],
+             REPLY: [k.audit_ack(subject)], TOKEN: [*watch_only, own_alive],
+             SUBSCRIBE: [k.audit_all(), k.audit_checkpoint_all(), a.arbiter_batch_decided(), *own_handover],
              QUERYABLE: [k.audit_ack_all()]},
         )
     if role is Role.CONDUCTOR:
         own_alive = k.alive("sim-conductor", "main")
         watch_only = [k.alive_all("vehicle-agent"), k.alive_all("mec-arbiter"), k.alive_all("cloud-audit")]
+        notices = list(dict.fromkeys([k.arbiter_batch_decided(), *(a.arbiter_batch_decided() for a in arbiters)]))
+        statuses = [a.arbiter_status() for a in arbiters]
         return _grants(
             {PUT: [k.tick(), k.bsm_all(), k.telemetry(), k.manifest_all(), k.run_result_all()],
-             SUBSCRIBE: [k.control_all(), k.arbiter_batch_decided()], QUERY: [k.arbiter_status()],
+             SUBSCRIBE: [k.control_all(), *notices], QUERY: statuses,
              TOKEN: [own_alive], WATCH: watch_only, ASK_ALIVE: [*watch_only, own_alive]},
-            {PUT: [k.control_all(), k.arbiter_batch_decided()], REPLY: [k.arbiter_status()],
+            {PUT: [k.control_all(), *notices], REPLY: statuses,
              TOKEN: [*watch_only, own_alive],
              SUBSCRIBE: [k.tick(), k.bsm_all(), k.telemetry(), k.manifest_all(), k.run_result_all()],
-             QUERYABLE: [k.arbiter_status()]},
+             QUERYABLE: statuses},
         )
     if role is Role.CLOUD_AUDIT:
         own_alive = k.alive("cloud-audit", "main")
@@ -123,13 +137,15 @@ def grants(subject: str, role: Role | str, keys: Keys) -> Grants:
     raise ZenohAccessError(f"role {role} has no Zenoh rights")
 
 
-def access_control(participants: Iterable[tuple[str, Role | str]], keys: Keys) -> dict[str, Any]:
+def access_control(
+    participants: Iterable[tuple[str, Role | str]], keys: Keys, mec_regions: Sequence[str] = (),
+) -> dict[str, Any]:
     """The router's `access_control` section: default deny, one subject (by username) and its rules each."""
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for subject, role in participants:
-        g = grants(subject, role, keys)
+        g = grants(subject, role, keys, mec_regions)
         ids = []
         for flow, table in (("ingress", g.send), ("egress", g.receive)):
             for message, key_exprs in sorted(table.items()):
@@ -146,6 +162,7 @@ def access_control(participants: Iterable[tuple[str, Role | str]], keys: Keys) -
 def router_config(
     users_file: Path, participants: Iterable[tuple[str, Role | str]], keys: Keys,
     listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, rest_http_port: str = "", tls: RouterTls | None = None,
+    mec_regions: Sequence[str] = (),
 ) -> dict[str, Any]:
     """A complete Zenoh router config: listen, no multicast scouting, usrpwd users, default-deny access control.
 
@@ -157,7 +174,7 @@ def router_config(
         "listen": {"endpoints": list(listen)},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"dictionary_file": str(users_file)}}},
-        "access_control": access_control(participants, keys),
+        "access_control": access_control(participants, keys, mec_regions),
     }
     if rest_http_port:
         config["plugins"] = {"rest": {"__required__": True, "http_port": rest_http_port}}
@@ -236,7 +253,7 @@ def _write_private(path: Path, text: str) -> None:
 def issue_zenoh_access(
     folder: Path, participants: Iterable[tuple[str, Role | str]], *, region: str = "local",
     listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, users_file_path: str | None = None, rest_http_port: str = "",
-    tls_hostnames: Sequence[str] = (),
+    tls_hostnames: Sequence[str] = (), mec_regions: Sequence[str] = (),
 ) -> Path:
     """A fresh password for every participant (and the operator), the router's users file and config.
 
@@ -259,7 +276,7 @@ def issue_zenoh_access(
     tls = issue_router_tls(folder, tls_hostnames) if tls_hostnames else None
     if tls is not None:
         tls = RouterTls(tls.ca_file.resolve(), tls.cert_file.resolve(), tls.key_file.resolve())
-    config = router_config(Path(users), wanted, Keys(region), listen, rest_http_port, tls)
+    config = router_config(Path(users), wanted, Keys(region), listen, rest_http_port, tls, mec_regions)
     path = folder / ZENOH_ROUTER_CONFIG
     path.write_text("// Generated by `mindcavs keys init`: the router's users and default-deny access control.\n"
                     + json.dumps(config, indent=2) + "\n", encoding="utf-8")

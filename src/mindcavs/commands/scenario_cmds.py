@@ -29,13 +29,18 @@ def generate(
     jitter_position_m: Annotated[float, typer.Option(min=0.0, help="[jitter] bound on each run's position "
                                                      "offset (0 with the speed bound: no jitter table)")] = 1.0,
     jitter_speed_mps: Annotated[float, typer.Option(min=0.0, help="[jitter] bound on each run's speed offset")] = 0.3,
+    regions: Annotated[int, typer.Option(min=1, max=16, help="MEC regions along the road, one arbiter each "
+                                         "([regions]; 1: the road's one arbiter)")] = 1,
+    region_overlap_m: Annotated[float, typer.Option(min=0.0, help="how far past a boundary plans are handed "
+                                                    "to the neighbouring region")] = 100.0,
 ) -> None:
     """Write a physically sensible highway scenario: safe same-lane headways, lanes staggered beyond d_safe."""
     from ..traffic import TrafficParams, to_toml
     from ..traffic import generate as generate_scenario
 
     params = TrafficParams(vehicles=vehicles, connected_share=connected_share, goal_share=goal_share, lanes=lanes,
-                           seed=seed, jitter_position_m=jitter_position_m, jitter_speed_mps=jitter_speed_mps)
+                           seed=seed, jitter_position_m=jitter_position_m, jitter_speed_mps=jitter_speed_mps,
+                           regions=regions, region_overlap_m=region_overlap_m)
     try:
         spec = generate_scenario(params)
     except ValueError as exc:
@@ -43,7 +48,9 @@ def generate(
         raise typer.Exit(2) from None
     command = (f"mindcavs scenario generate --vehicles {vehicles} --connected-share {connected_share} "
                f"--goal-share {goal_share} --lanes {lanes} --seed {seed} --jitter-position-m {jitter_position_m} "
-               f"--jitter-speed-mps {jitter_speed_mps} --out {out.name}")
+               f"--jitter-speed-mps {jitter_speed_mps}"
+               + (f" --regions {regions} --region-overlap-m {region_overlap_m}" if regions > 1 else "")
+               + f" --out {out.name}")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(to_toml(spec, command), encoding="utf-8")
     background = sum(1 for v in spec.vehicles if not v.connected)

@@ -16,6 +16,7 @@ def _bare_conductor(timeout_s: float) -> Conductor:
     conductor._stop = threading.Event()
     conductor._batch_notice_timeout_s = timeout_s
     conductor._notices_lost = False
+    conductor._region_names = ()
     conductor._controls = _StepControls(run_id="r", step=5)  # the notice of step 4 comes while step 5 is armed
     conductor.refusals = {}
     conductor._offenders = set()
@@ -35,6 +36,21 @@ def test_the_directives_of_the_awaited_batch_are_returned_once_its_notice_arrive
     notice = BatchDecided(run_id="r", mec_id="mec-1", step=4, directives=(_directive("r"),))
     threading.Timer(0.05, conductor._on_notice, args=(notice, "k")).start()
     assert conductor._await_notice("r", 4) == notice.directives
+    assert conductor._notices == {}
+
+
+def test_with_two_regions_the_batch_waits_for_both_arbiters_and_lists_their_directives_in_mec_order() -> None:
+    conductor = _bare_conductor(0.3)
+    conductor._region_names = ("r1", "r2")
+    late = BatchDecided(run_id="r", mec_id="mec-r2", step=4, directives=(_directive("r"),))
+    early = BatchDecided(run_id="r", mec_id="mec-r1", step=4,
+                         directives=(_directive("r").model_copy(update={"directive_id": "r:V1:4:yield:V9"}),))
+    conductor._on_notice(late, "k")
+    assert conductor._await_notice("r", 4) == ()  # one of two arbiters announced: the wait runs out
+    conductor._notices_lost = False
+    conductor._on_notice(late, "k")
+    threading.Timer(0.05, conductor._on_notice, args=(early, "k")).start()
+    assert conductor._await_notice("r", 4) == early.directives + late.directives
     assert conductor._notices == {}
 
 

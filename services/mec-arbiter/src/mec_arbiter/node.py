@@ -18,8 +18,10 @@ import zenoh
 from mindcavs_proto import (
     AuditRecord,
     BatchDecided,
+    BoundaryPlans,
     Decision,
     Directive,
+    HandedPlan,
     IntentRequest,
     Keys,
     RunInfo,
@@ -122,7 +124,9 @@ class ArbiterNode:
         self.settings = settings
         self.refusals = Refusals()  # counted under `_lock` (zenoh threads count malformed payloads)
         self.session = session
-        self.keys = Keys(settings.region)
+        self.keys = Keys(settings.region)  # the road's: ticks, liveliness, audit, replay
+        # this MEC region's own endpoints: requests, status, batch notices, handover (the road's with one region)
+        self.mec_keys = Keys(settings.served_region)
         # Raises SecurityError naming the file when a key, certificate or bundle cannot be used.
         self.identity = load_identity(settings.key_file, settings.cert_file, settings.trust_bundle)
         if self.identity.signer is not None and self.identity.signer.subject != settings.mec_id:
@@ -147,6 +151,7 @@ class ArbiterNode:
             latency=settings.latency(),
             d_safe_from_scenario=settings.d_safe_m is None,
             joint=settings.joint(),
+            region=settings.mec_region,
         )
         self._audit_key = self.keys.audit(settings.mec_id)
         self._lock = threading.Lock()  # the status queryable reads the arbiter from a zenoh thread
@@ -165,6 +170,13 @@ class ArbiterNode:
         self._replayer = threading.Thread(target=self._replay_work, name="arbiter-replay")
         self._declared: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
+        # MEC regions: the neighbours' latest boundary plans by (run id, region), their MEC ids, who is alive
+        self._handover_cond = threading.Condition()
+        self._handed: dict[tuple[str, str], BoundaryPlans] = {}
+        self._neighbour_mec: dict[str, str] = {}
+        self._mec_tokens: set[str] = set()
+        self._handover_subs: dict[str, Any] = {}  # by neighbouring region
+        self.handover_waits_timed_out = 0
 
     def _recover(self) -> None:
         """Rebuild D, the run and the audit chain position from the journal (and spool) a previous process left."""
@@ -250,19 +262,25 @@ class ArbiterNode:
             log.warning("no ARBITER_STATE_DIR: unacknowledged audit records are kept in memory only")
         self._declared = [
             bus.subscribe(self.session, self.keys.tick(), Tick, self._on_tick, identity=self.identity, kind="tick"),
-            self.session.declare_queryable(self.keys.arbiter_request_all(), self._on_request),
-            self.session.declare_queryable(self.keys.arbiter_status(), self._on_status),
+            self.session.declare_queryable(self.mec_keys.arbiter_request_all(), self._on_request),
+            self.session.declare_queryable(self.mec_keys.arbiter_status(), self._on_status),
             self.session.declare_queryable(self.keys.arbiter_replay(), self._on_replay),
             self.session.liveliness().declare_subscriber(
                 self.keys.alive_all("vehicle-agent"), self._on_liveliness, history=True
             ),
         ]
+        if self.settings.mec_region is not None:
+            self._declared.append(self.session.liveliness().declare_subscriber(
+                self.keys.alive_all(SERVICE), self._on_mec_liveliness, history=True))
+            if self.arbiter.run is not None:  # a restart: the neighbours get this region's plans again at once
+                self._watch_neighbours()
+                self._publish_boundary(self.arbiter.run.run_id, self.arbiter.last_step - 1)
         # Peers that see the token can rely on the subscriber and queryables above.
         self._token = bus.declare_liveliness(self.session, self.keys.alive(SERVICE, self.settings.mec_id))
         log.info(
             "mec-arbiter %s serving region %r (reasoner %s, config %s)",
             self.settings.mec_id,
-            self.settings.region,
+            self.settings.served_region,
             self.settings.reasoner,
             self.arbiter.config_version,
         )
@@ -275,6 +293,9 @@ class ArbiterNode:
         for declared in reversed(self._declared):
             declared.undeclare()
         self._declared = []
+        for subscriber in self._handover_subs.values():
+            subscriber.undeclare()
+        self._handover_subs = {}
         self._inbox.put(_STOP)
         if self._worker.is_alive():
             self._worker.join(timeout=10.0)
@@ -318,6 +339,26 @@ class ArbiterNode:
 
     def _on_tick(self, tick: Tick, _key: str) -> None:
         self._inbox.put(TickArrived(tick))
+
+    def _on_mec_liveliness(self, sample: zenoh.Sample) -> None:
+        with self._handover_cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._mec_tokens.add(last_chunk(sample.key_expr))
+            else:
+                self._mec_tokens.discard(last_chunk(sample.key_expr))
+            self._handover_cond.notify_all()
+
+    def _on_handover(self, region: str, plans: BoundaryPlans) -> None:
+        if plans.region != region:
+            self._count_refusal("handover_region_mismatch", plans.mec_id,
+                                f"boundary plans of region {plans.region!r} arrived on {region!r}'s key")
+            return
+        with self._handover_cond:
+            held = self._handed.get((plans.run_id, region))
+            if held is None or plans.step > held.step:
+                self._handed[(plans.run_id, region)] = plans
+                self._neighbour_mec[region] = plans.mec_id
+                self._handover_cond.notify_all()
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
@@ -442,15 +483,102 @@ class ArbiterNode:
                 self.arbiter.start_run(tick.run)
             if self._journal is not None:
                 self._journal.rewrite(self.arbiter.snapshot_entry())
+            self._watch_neighbours()
         with self._lock:
             current = self.arbiter.on_tick(tick)
-        for action in self.desk.tick(tick, current):
+        if current and self.arbiter.core.neighbour_regions:
+            # every step, so this region hands over step k only after the regions before it did
+            self._take_neighbours(tick.step)
+        for action in self.desk.tick(self._own_requests(tick), current):
             if isinstance(action, Collect):
                 self._do(self._collect(action))
             else:
                 self._do([action])
+        if current and self.arbiter.core.neighbour_regions:
+            self._publish_boundary(tick.run_id, tick.step - 1)
+        # every region's arbiter announces every closed batch (the conductor waits for all of them)
         if current and tick.requests_closed and tick.step > 0 and not tick.arbiter_unreachable:
             self._announce(tick)
+
+    def _own_requests(self, tick: Tick) -> Tick:
+        """The tick as this region's desk sees it: only the closed requests that were sent to this region."""
+        if not tick.requests_closed_regions or self.settings.mec_region is None:
+            return tick
+        own = tuple(r for r, region in zip(tick.requests_closed, tick.requests_closed_regions, strict=False)
+                    if region == self.settings.mec_region)
+        return tick.model_copy(update={"requests_closed": own, "requests_closed_regions": ()})
+
+    # --- MEC regions: boundary plans to and from the neighbours --------------------------------------
+
+    def _watch_neighbours(self) -> None:
+        """Subscribe to the boundary plans of the current run's neighbouring regions (and no others)."""
+        wanted = {name for _, name in self.arbiter.core.neighbour_regions}
+        for name in [n for n in self._handover_subs if n not in wanted]:
+            self._handover_subs.pop(name).undeclare()
+        for name in sorted(wanted - set(self._handover_subs)):
+            self._handover_subs[name] = bus.subscribe(
+                self.session, Keys(name).arbiter_handover(), BoundaryPlans,
+                lambda plans, _key, region=name: self._on_handover(region, plans),
+                identity=self.identity, kind="handover",
+            )
+        run_id = self.arbiter.run_id
+        with self._handover_cond:
+            for key in [k for k in self._handed if k[0] != run_id]:
+                del self._handed[key]
+
+    def _publish_boundary(self, run_id: str, decided_through_step: int) -> None:
+        """Hand the neighbours this region's plans that reach them, as of the batches decided so far."""
+        with self._lock:
+            plans = self.arbiter.core.boundary_plans()
+        message = BoundaryPlans(
+            run_id=run_id, mec_id=self.settings.mec_id, region=self.settings.served_region,
+            step=max(-1, decided_through_step), plans=tuple(HandedPlan(active=a, end_step=e) for a, e in plans),
+        )
+        try:
+            bus.publish(self.session, self.mec_keys.arbiter_handover(), message, block=True,
+                        identity=self.identity, kind="handover")
+        except Exception:
+            log.exception("could not hand over the boundary plans of step %d", decided_through_step)
+
+    def _take_neighbours(self, decided_step: int) -> None:
+        """Before deciding the batch of step k: D takes the neighbours' boundary plans as of the batch they
+        decided last, deterministically. Regions decide a step in road order, so a neighbour before this
+        region must have handed over step k (its decisions of this step), one after it step k - 1.
+
+        Bounded by `handover_wait_s`; while that neighbour's arbiter is not alive (a restart), by
+        `handover_hold_s` (the conductor holds the clock meanwhile). On timeout it decides with what it has.
+        """
+        own = self.arbiter.core.region_index
+        neighbours = self.arbiter.core.neighbour_regions
+        run_id = self.arbiter.run_id
+        if own is None or not neighbours or run_id is None:
+            return
+        batch_step = decided_step - 1
+        needed = {name: batch_step if index < own else batch_step - 1 for index, name in neighbours}
+        # a set "as of step -1" holds nothing (no batch was decided before step 0): nothing to wait for
+        needed = {name: step for name, step in needed.items() if step >= 0}
+        started = time.monotonic()
+        with self._handover_cond:
+            while True:
+                missing = [n for n, step in needed.items()
+                           if (held := self._handed.get((run_id, n))) is None or held.step < step]
+                if not missing:
+                    break
+                down = any(self._neighbour_mec.get(n) not in self._mec_tokens for n in missing
+                           if n in self._neighbour_mec)
+                limit = started + (self.settings.handover_hold_s if down else self.settings.handover_wait_s)
+                remaining = limit - time.monotonic()
+                if remaining <= 0:
+                    self.handover_waits_timed_out += 1
+                    log.error("step %d: no boundary plans from region(s) %s within %.1f s: deciding with the last "
+                              "ones known", batch_step, ", ".join(missing), time.monotonic() - started)
+                    break
+                self._handover_cond.wait(min(remaining, 0.5))
+            sets = {n: self._handed.get((run_id, n)) for n in needed}
+        with self._lock:
+            for name, handed in sets.items():
+                if handed is not None:
+                    self.arbiter.core.take_handover(name, [(h.active, h.end_step) for h in handed.plans])
 
     def _announce(self, tick: Tick) -> None:
         """Tell the conductor the batch of step k is decided (on Tick(k + 1)), with its directives (often none).
@@ -462,7 +590,7 @@ class ArbiterNode:
             run_id=tick.run_id, mec_id=self.settings.mec_id, step=tick.step - 1, directives=directives
         )
         try:
-            bus.publish(self.session, self.keys.arbiter_batch_decided(), notice, block=True, identity=self.identity,
+            bus.publish(self.session, self.mec_keys.arbiter_batch_decided(), notice, block=True, identity=self.identity,
                         kind="directive")
         except Exception:
             log.exception("could not announce the batch of step %d", tick.step - 1)
@@ -489,6 +617,7 @@ class ArbiterNode:
         for action in actions:
             match action:
                 case Decide(decided_step, batch):
+                    self._take_neighbours(decided_step)
                     self._decide(decided_step, batch)
                 case Reject(held, reason, decided_step):
                     self._reject(held, reason, decided_step)

@@ -93,10 +93,11 @@ class ArbiterService:
         wall_clock: Callable[[], float] = time.time,
         keep_replay: bool = True,
         joint: JointPolicy | None = None,
+        region: str | None = None,
     ) -> None:
         self.core = Arbiter(
             mec_id, reasoner, limits, latency, d_safe_from_scenario=d_safe_from_scenario, keep_replay=keep_replay,
-            joint=joint,
+            joint=joint, region=region,
         )
         self.mec_id = mec_id
         self.config_version = config_version
@@ -289,7 +290,8 @@ class ArbiterService:
         if core.run is None:
             return SnapshotEntry(self.next_seq, self.last_hash, draws=core.draws, last_step=core.last_step)
         ends = core.db.end_steps_by_vehicle()
-        plans = tuple(PlanInD(p, ends[p.vehicle_id]) for p in core.db.snapshot())
+        # handed-over plans are the neighbour's: it hands them again after a restart
+        plans = tuple(PlanInD(p, ends[p.vehicle_id]) for p in core.db.snapshot() if not core.is_foreign(p.vehicle_id))
         return SnapshotEntry(
             next_seq=self.next_seq,
             last_hash=self.last_hash,

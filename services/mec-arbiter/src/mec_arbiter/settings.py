@@ -48,6 +48,19 @@ class ArbiterSettings(ZenohSettings):
     model_config = SettingsConfigDict(env_prefix="ARBITER_")
 
     mec_id: str = Field(default="mec-1", description="This MEC's id: audit key chunk, record ids, liveliness")
+    mec_region: str | None = Field(
+        default=None,
+        description="The MEC region this arbiter serves, one of the scenario's [regions] names: its request, "
+        "status, batch-notice and handover keys are under mindcavs/@v1/<mec_region>/ (default: the region)",
+    )
+    handover_wait_s: float = Field(
+        default=5.0, gt=0,
+        description="Max wall time a decision waits for a neighbouring region's boundary plans of the step it "
+        "needs (longer while that neighbour's arbiter is not alive, up to handover_hold_s)",
+    )
+    handover_hold_s: float = Field(
+        default=120.0, gt=0, description="Max wall time to wait for a neighbouring region's arbiter to come back",
+    )
     reasoner: Literal["rules", "llm"] = Field(
         default="rules", description="Arbitration reasoner: rules (deterministic search) or llm (chat endpoint)"
     )
@@ -148,6 +161,18 @@ class ArbiterSettings(ZenohSettings):
         if not value or any(c in value for c in "/*$?#@ "):
             raise ValueError("must be a non-empty key-expression chunk (no / * $ ? # @ or spaces)")
         return value
+
+    @field_validator("mec_region")
+    @classmethod
+    def _region_chunk(cls, value: str | None) -> str | None:
+        if value is not None and (not value or any(c in value for c in "/*$?#@ ")):
+            raise ValueError("must be a non-empty key-expression chunk (no / * $ ? # @ or spaces)")
+        return value
+
+    @property
+    def served_region(self) -> str:
+        """The key-expression region of this arbiter's own endpoints (its MEC region, else the road's)."""
+        return self.mec_region or self.region
 
     def limits(self) -> ArbiterLimits:
         """Validator limits; d_safe_m here is only the fallback when the scenario's value is not used."""

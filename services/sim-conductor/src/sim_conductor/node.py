@@ -97,7 +97,10 @@ class Conductor:
         self._arbiter_hold_timeout_s = arbiter_hold_timeout_s
         self._arbiter_tokens: set[str] = set()  # mec-arbiter liveliness tokens present now
         self._batch_notice_timeout_s = batch_notice_timeout_s
-        self._notices: dict[tuple[str, int], BatchDecided] = {}  # by (run id, request step), until used
+        # by (run id, request step), then by MEC: every region's arbiter announces every batch
+        self._notices: dict[tuple[str, int], dict[str, BatchDecided]] = {}
+        self._region_names: tuple[str, ...] = ()  # the current run's MEC regions (none: the road's one arbiter)
+        self._region_notice_subs: list[Any] = []
         # set when a notice did not come (the arbiter is down): no more waiting until a notice arrives again
         self._notices_lost = False
         self._keys = keys
@@ -166,7 +169,7 @@ class Conductor:
                     "is armed",
                 )
                 return
-            self._notices[(notice.run_id, notice.step)] = notice
+            self._notices.setdefault((notice.run_id, notice.step), {})[notice.mec_id] = notice
             self._notices_lost = False
             self._cond.notify_all()
 
@@ -183,10 +186,10 @@ class Conductor:
         """
         deadline = time.monotonic() + self._batch_notice_timeout_s
         with self._cond:
-            while (run_id, request_step) not in self._notices:
+            while len(self._notices.get((run_id, request_step), ())) < self._expected_arbiters:
                 if self._notices_lost:
                     return ()
-                if hold and not self._arbiter_tokens:
+                if hold and len(self._arbiter_tokens) < self._expected_arbiters:
                     if not self._hold_during_notice_wait(request_step):
                         self._notices_lost = True
                         return ()
@@ -198,10 +201,29 @@ class Conductor:
                               request_step, run_id, self._batch_notice_timeout_s)
                     return ()
                 self._cond.wait(remaining)
-            notice = self._notices.pop((run_id, request_step))
+            notices = self._notices.pop((run_id, request_step))
             for key in [k for k in self._notices if k[0] != run_id or k[1] < request_step]:
                 del self._notices[key]
-        return tuple(d for d in notice.directives if d.run_id == run_id)
+        return tuple(d for mec_id in sorted(notices) for d in notices[mec_id].directives if d.run_id == run_id)
+
+    @property
+    def _expected_arbiters(self) -> int:
+        """How many arbiters the current run has: one per MEC region."""
+        return max(1, len(self._region_names))
+
+    def _watch_regions(self, scenario: ScenarioSpec) -> None:
+        """Listen to the batch notices of each of the run's MEC regions (the road's own key covers one region)."""
+        for subscriber in self._region_notice_subs:
+            subscriber.undeclare()
+        self._region_notice_subs = []
+        names = scenario.regions.names if scenario.regions is not None else ()
+        with self._cond:
+            self._region_names = names
+        for name in names:
+            if name != self._keys.region:
+                self._region_notice_subs.append(bus.subscribe(
+                    self._session, Keys(name).arbiter_batch_decided(), BatchDecided, self._on_notice,
+                    identity=self._identity, kind="directive"))
 
     def _hold_during_notice_wait(self, request_step: int) -> bool:
         """Under `_cond`: wait (bounded by the hold timeout) for an arbiter to be alive again; False if none came."""
@@ -220,7 +242,7 @@ class Conductor:
         """Under `_cond`: until an arbiter is alive, bounded by the hold timeout; the wall seconds it took, or None."""
         held_from = time.monotonic()
         deadline = held_from + self._arbiter_hold_timeout_s
-        while not self._arbiter_tokens:
+        while len(self._arbiter_tokens) < self._expected_arbiters:
             remaining = deadline - time.monotonic()
             if self._stop.is_set():
                 raise ConductorError("stopped by signal")
@@ -251,7 +273,7 @@ class Conductor:
         """Publish no tick while no arbiter is alive (a restart): sim time stands still, so the run cannot depend
         on how long the restart takes. Bounded by the hold timeout; False if the run must go on without it."""
         with self._cond:
-            if self._arbiter_tokens:
+            if len(self._arbiter_tokens) >= self._expected_arbiters:
                 return True
             log.warning("mec-arbiter liveliness lost before step %d: holding the clock until it is back", step)
             held_s = self._wait_for_arbiter()
@@ -276,9 +298,12 @@ class Conductor:
                     raise ConductorError(f"vehicle agents not alive after {self._start_timeout_s:.0f} s: {missing}")
                 self._cond.wait(min(remaining, 0.2))
         if mode in ("mind", "fcfs"):
-            while not bus.alive_instances(self._session, self._keys.alive_all("mec-arbiter"), timeout_s=0.5):
+            wanted_arbiters = max(1, len(scenario.regions.names) if scenario.regions is not None else 0)
+            while len(bus.alive_instances(self._session, self._keys.alive_all("mec-arbiter"),
+                                          timeout_s=0.5)) < wanted_arbiters:
                 if time.monotonic() > deadline or self._stop.is_set():
-                    raise ConductorError(f"mode {mode!r} needs the mec-arbiter, which is not alive")
+                    raise ConductorError(f"mode {mode!r} needs {wanted_arbiters} mec-arbiter(s) (one per region), "
+                                         "which are not all alive")
                 time.sleep(0.1)
 
     def run_experiment(
@@ -320,9 +345,11 @@ class Conductor:
         # Everyone sees the scenario as realised for this seed (jitter applied), as the world was built from it
         info = RunInfo(run_id=run_id, scenario=world.scenario, mode=mode, seed=seed)  # type: ignore[arg-type]
         connected = set(world.scenario.connected_vehicle_ids)
+        self._watch_regions(world.scenario)
         frames: list[TelemetryFrame] = []
         failed: set[str] = set()
         requests_closed: tuple[str, ...] = ()
+        requests_closed_regions: tuple[str, ...] = ()
         notice_for: int | None = None  # the request step whose batch notice the next tick waits for
         statuses: dict[str, str] = {}  # each vehicle's latest control status, written into its frames
         telemetry_key = self._keys.telemetry(run_id)
@@ -350,7 +377,8 @@ class Conductor:
                 self._controls = _StepControls(run_id=run_id, step=step)
             tick = Tick(
                 run_id=run_id, step=step, sim_time_s=sim_time_s, bsms=bsms, requests_closed=requests_closed,
-                run=info if step == 0 else None, final=final, directives=directives,
+                requests_closed_regions=requests_closed_regions, run=info if step == 0 else None, final=final,
+                directives=directives,
                 arbiter_unreachable=unreachable,
             )
             for bsm in bsms:
@@ -366,13 +394,18 @@ class Conductor:
             yielding = {vid: c for vid, c in controls.items() if vid in connected and c.directive_id is not None}
             self._record_frame(frames, frame, statuses, telemetry_key, yielding)
             requests = []
+            request_regions = []
             for vehicle_id, control in sorted(controls.items()):
                 if vehicle_id not in connected:
                     continue  # background traffic drives itself; a stray agent of that id is not listened to
                 world.apply_control(vehicle_id, control.target_lane, control.target_speed_mps)
                 if control.request_id:
                     requests.append(control.request_id)
+                    request_regions.append(control.request_region or "")
             requests_closed = tuple(requests)
+            # with several regions each arbiter decides the requests sent to it (a request naming no region
+            # is listed under none, so no arbiter waits for it)
+            requests_closed_regions = tuple(request_regions) if self._region_names else ()
             world.advance()
         wall_s = time.perf_counter() - wall_start
 
@@ -453,25 +486,33 @@ class Conductor:
             return dict(self._controls.received)
 
     def _decision_counts(self, run_id: str) -> dict[str, int]:
-        """Ask the arbiter how many ACK / PLAN / NACK it gave in this run (zeros if it does not answer)."""
-        try:
-            status = bus.query(
-                self._session, f"{self._keys.arbiter_status()}?run_id={run_id}", None, ArbiterStatus,
-                timeout_s=self._status_timeout_s, signed=bus.Signed(self._identity, reply_kind="status"),
-            )
-        except bus.QueryError as exc:
-            log.error("arbiter status query failed: %s", exc)
-            status = None
-        if status is None:
-            log.error("arbiter did not answer the status query for %s; decisions recorded as 0", run_id)
-            return {"ACK": 0, "PLAN": 0, "NACK": 0}
-        return {k: int(status.decisions.get(k, 0)) for k in ("ACK", "PLAN", "NACK")}
+        """Ask each region's arbiter how many ACK / PLAN / NACK it gave in this run, summed (an arbiter that does
+        not answer counts zeros)."""
+        total = {"ACK": 0, "PLAN": 0, "NACK": 0}
+        for keys in [Keys(name) for name in self._region_names] or [self._keys]:
+            try:
+                status = bus.query(
+                    self._session, f"{keys.arbiter_status()}?run_id={run_id}", None, ArbiterStatus,
+                    timeout_s=self._status_timeout_s, signed=bus.Signed(self._identity, reply_kind="status"),
+                )
+            except bus.QueryError as exc:
+                log.error("arbiter status query on %s failed: %s", keys.prefix, exc)
+                status = None
+            if status is None:
+                log.error("the arbiter of %s did not answer the status query for %s; its decisions recorded as 0",
+                          keys.prefix, run_id)
+                continue
+            for kind in total:
+                total[kind] += int(status.decisions.get(kind, 0))
+        return total
 
     def close(self) -> None:
         # Stopped by a signal: no waiting for a cloud-audit that is down (the launcher is tearing down).
         self._backfill.close(wait_for_audit_s=0.0 if self._stop.is_set() else WAIT_FOR_AUDIT_S)
         self._subscriber.undeclare()
         self._notice_sub.undeclare()
+        for subscriber in self._region_notice_subs:
+            subscriber.undeclare()
         self._liveliness_sub.undeclare()
         self._arbiter_sub.undeclare()
         self._tick_pub.undeclare()

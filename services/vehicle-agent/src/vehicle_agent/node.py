@@ -103,6 +103,7 @@ class AgentNode:
         self._losses_seen = 0
         self._declared_down = False  # the last tick declared the arbiter unreachable (the conductor's fault plan)
         self._unsent: set[str] = set()  # requests made during a declared outage: never sent, never answered
+        self._request_region: str | None = None  # the MEC region this step's request went to (several regions)
         self._run: RunInfo | None = None
         self._mind: MindAgent | None = None
         self._ia: IsolatedAutonomyPolicy | None = None
@@ -287,6 +288,7 @@ class AgentNode:
             # the scene grid travels only in intents: it is made when one is sent (MindAgent.on_tick's `scene`)
             with_scene=False,
         )
+        self._request_region = None
         try:
             target_lane, target_speed, status, request_id = self._policy(run, tick, obs, bsms, reply_deadline)
         except Exception:  # a policy bug must not leave the conductor without a control: keep lane, slow down
@@ -305,7 +307,8 @@ class AgentNode:
         directive_id = self._mind.directive_in_force(tick.step) if self._mind is not None else None
         control = Control(
             run_id=run.run_id, vehicle_id=self.vehicle_id, step=tick.step, target_lane=lane,
-            target_speed_mps=max(0.0, speed), status=status, request_id=request_id, directive_id=directive_id,
+            target_speed_mps=max(0.0, speed), status=status, request_id=request_id,
+            request_region=self._request_region if request_id is not None else None, directive_id=directive_id,
             directive_complied=None if directive_id is None else not (info.speed_reduced or info.lane_held),
         )
         bus.put_signed(self._control_pub, control, identity=self._identity, kind="control")
@@ -337,8 +340,13 @@ class AgentNode:
                 request_id = out.request.request_id
                 bus.publish(self._session, self._keys.intent(self.vehicle_id), out.request, identity=self._identity,
                             kind="intent")
+                # With several MEC regions, the arbiter of the region the vehicle is in decides (its plans reach
+                # the neighbour's arbiter by handover, so a vehicle crossing a boundary keeps its plan).
+                regions = run.scenario.regions
+                self._request_region = regions.name_at(ego.x_m) if regions is not None else None
+                arbiter_keys = Keys(self._request_region) if self._request_region is not None else self._keys
                 bus.query_async(
-                    self._session, self._keys.arbiter_request(self.vehicle_id), out.request, Decision,
+                    self._session, arbiter_keys.arbiter_request(self.vehicle_id), out.request, Decision,
                     timeout_s=self._reply_wait_wall_s + 5.0,
                     on_reply=lambda msg, err, rid=request_id: self._on_reply(rid, msg, err),
                     signed=bus.Signed(self._identity, request_kind="request", reply_kind="decision",

@@ -43,6 +43,13 @@ KINDS: tuple[DecisionKind, ...] = ("ACK", "PLAN", "NACK")
 FCFS_SALT = 0xFCF5  # mixed into the FCFS arrival-order seed so it is independent of the latency stream
 
 
+def _x_span(active: ActivePlan, occupancy: Occupancy | None) -> tuple[float, float]:
+    """The longitudinal span [lo, hi] the plan's occupancy covers (its start position without one)."""
+    if occupancy is None or len(occupancy) == 0:
+        return active.start_x_m, active.start_x_m
+    return float(np.min(occupancy.s_m)), float(np.max(occupancy.s_m))
+
+
 class NoRunError(RuntimeError):
     """A batch was given before any run started."""
 
@@ -97,8 +104,13 @@ class Arbiter:
         d_safe_from_scenario: bool = False,
         keep_replay: bool = True,
         joint: JointPolicy | None = None,
+        region: str | None = None,
     ) -> None:
         self.mec_id = mec_id
+        # The MEC region this arbiter serves when the run's road has several (None: it serves the whole road).
+        self.region = region
+        self._region_index: int | None = None  # its index in the current run's regions
+        self._foreign: dict[str, str] = {}  # vehicle id -> region whose arbiter approved the plan D holds for it
         self.joint = joint if joint is not None else JointPolicy()
         self.reasoner = reasoner
         self.latency_params = latency or LatencyParams()
@@ -151,6 +163,14 @@ class Arbiter:
         self.last_step = 0
         self._emergency = set()
         self._yielded_at = {}
+        self._foreign = {}
+        regions = run_info.scenario.regions
+        self._region_index = (
+            regions.names.index(self.region) if regions is not None and self.region in regions.names else None
+        )
+        if regions is not None and self._region_index is None:
+            log.error("run %s has regions %s but this arbiter serves %r: it decides without its neighbours' plans",
+                      run_info.run_id, ", ".join(regions.names), self.region)
         log.info(
             "run %s started (scenario %s, mode %s, seed %d)",
             run_info.run_id,
@@ -170,11 +190,82 @@ class Arbiter:
         for vehicle_id in [p.vehicle_id for p in self.db.snapshot() if p.vehicle_id not in self._bsms]:
             self.db.drop_vehicle(vehicle_id)
         self.db.expire(tick.step)
+        for vehicle_id in [v for v in self._foreign if v not in self.db]:
+            del self._foreign[vehicle_id]
         return True
 
     def drop_vehicle(self, vehicle_id: str) -> bool:
         """Forget a vehicle's active plan (its agent's liveliness token went away); True if it had one."""
+        self._foreign.pop(vehicle_id, None)
         return self.db.drop_vehicle(vehicle_id) is not None
+
+    # --- MEC regions -----------------------------------------------------------------------------
+
+    @property
+    def neighbour_regions(self) -> tuple[tuple[int, str], ...]:
+        """(index, name) of the regions next to this arbiter's in the current run (none with one region)."""
+        regions = self.run.scenario.regions if self.run is not None else None
+        if regions is None or self._region_index is None:
+            return ()
+        return tuple((i, regions.names[i]) for i in regions.neighbours(self._region_index))
+
+    @property
+    def region_index(self) -> int | None:
+        return self._region_index
+
+    def is_foreign(self, vehicle_id: str) -> bool:
+        """Whether D's plan for the vehicle was approved by a neighbouring region's arbiter (handed over)."""
+        return vehicle_id in self._foreign
+
+    def boundary_plans(self) -> tuple[tuple[ActivePlan, int], ...]:
+        """This arbiter's own plans in D (not handed-over ones) that come within the overlap of a neighbour,
+        by vehicle id, with their end steps: what the neighbours must know before deciding near the boundary."""
+        regions = self.run.scenario.regions if self.run is not None else None
+        if regions is None or self._region_index is None:
+            return ()
+        neighbours = regions.neighbours(self._region_index)
+        ends = self.db.end_steps_by_vehicle()
+        occupancies = self.db.occupancies_by_vehicle()
+        out = []
+        for active in self.db.snapshot():
+            if active.vehicle_id in self._foreign:
+                continue
+            lo_m, hi_m = _x_span(active, occupancies.get(active.vehicle_id))
+            if any(regions.reaches(i, lo_m, hi_m) for i in neighbours):
+                out.append((active, ends[active.vehicle_id]))
+        return tuple(out)
+
+    def take_handover(self, from_region: str, plans: Iterable[tuple[ActivePlan, int]]) -> None:
+        """Make D hold the neighbour `from_region`'s current set of boundary plans (`boundary_plans` there).
+
+        Its earlier plans missing from the set are dropped (ended or replaced there). A handed plan replaces
+        what D holds for that vehicle unless D's plan started later (the vehicle asked again meanwhile, here or
+        elsewhere); plans that do not reach this region are not kept.
+        """
+        regions = self.run.scenario.regions if self.run is not None else None
+        if regions is None or self._region_index is None:
+            return
+        given = {active.vehicle_id: (active, end) for active, end in plans}
+        for vehicle_id in [v for v, r in self._foreign.items() if r == from_region and v not in given]:
+            del self._foreign[vehicle_id]
+            self.db.drop_vehicle(vehicle_id)
+        for vehicle_id in sorted(given):
+            active, end_step = given[vehicle_id]
+            if end_step < self.last_step:
+                continue
+            held = self.db.get(vehicle_id)
+            if held is not None and (held == active or held.start_step > active.start_step or (
+                    held.start_step == active.start_step and vehicle_id not in self._foreign)):
+                continue  # D's own or later plan stands
+            occupancy = active_plan_occupancy(active, self.dt_s, self.limits, self._lane_width)
+            lo_m, hi_m = _x_span(active, occupancy)
+            if not regions.reaches(self._region_index, lo_m, hi_m):
+                if self._foreign.get(vehicle_id) == from_region:
+                    del self._foreign[vehicle_id]
+                    self.db.drop_vehicle(vehicle_id)
+                continue
+            self.db.add(active, end_step=end_step, occupancy=occupancy)
+            self._foreign[vehicle_id] = from_region
 
     def restore(self, active: ActivePlan, end_step: int) -> None:
         """Put `active` into D until `end_step` inclusive, as if it had been approved (journal, tests, benches)."""
@@ -240,6 +331,7 @@ class Arbiter:
             active = self.db.get(vehicle_id)
             if (
                 vehicle_id in self._emergency
+                or vehicle_id in self._foreign  # its plan is a neighbouring region's to revise
                 or vehicle_id in self._batch_vehicles
                 or len(recent) >= self.joint.budget
                 or (active is not None and is_directive_id(active.request_id))
@@ -446,6 +538,7 @@ class Arbiter:
 
     def _commit(self, request: IntentRequest, plan: Plan, context: ArbitrationContext) -> tuple[ActivePlan, int]:
         active = active_plan_from(request, plan, context)
+        self._foreign.pop(request.vehicle_id, None)  # it asked here: the plan is this region's now
         # The occupancy's end covers a lane change that runs past the last primitive.
         occupancy = active_plan_occupancy(active, self.dt_s, self.limits, self._lane_width)
         self.db.add(active, end_step=occupancy.end_step, occupancy=occupancy)
