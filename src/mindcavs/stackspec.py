@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from mindcavs_proto import ScenarioSpec, load_scenario, region_mec_id, run_id
+from mindcavs_proto import ScenarioSpec, common_regions, load_scenario, region_mec_id, run_id
 from mindcavs_proto.scenario import builtin_scenario_names
 from mindcavs_proto.security import identity_files
 from mindcavs_proto.zenoh_access import ZENOH_ROUTER_CONFIG, password_file
@@ -329,11 +329,7 @@ def mec_regions(experiments: Sequence[ExperimentLike]) -> tuple[str, ...]:
 
     Experiments of one launch share their arbiters, so they must agree on the regions: ValueError otherwise.
     """
-    found = {(e.scenario.regions.names if e.scenario.regions is not None else ()) for e in experiments}
-    if len(found) > 1:
-        raise ValueError("the experiments of one launch must have the same MEC regions (scenario [regions] "
-                         f"names), got {' and '.join(str(list(f)) for f in sorted(found))}: launch them separately")
-    return next(iter(found), ())
+    return common_regions(e.scenario for e in experiments)
 
 
 def mec_ids(experiments: Sequence[ExperimentLike]) -> list[str]:

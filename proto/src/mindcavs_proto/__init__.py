@@ -62,6 +62,7 @@ from .scenario import (
     ScenarioSpec,
     VehicleSpec,
     builtin_scenario_names,
+    common_regions,
     load_scenario,
 )
 from .sim import (

@@ -6,6 +6,7 @@ import bisect
 import math
 import random
 import tomllib
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated
 
@@ -116,6 +117,18 @@ class RegionsSpec(WireModel):
         """Whether a plan spanning [x_lo_m, x_hi_m] comes within `overlap_m` of region `index`."""
         lo, hi = self.extent_m(index)
         return x_hi_m >= lo - self.overlap_m and x_lo_m < hi + self.overlap_m
+
+
+def common_regions(specs: Iterable[ScenarioSpec]) -> tuple[str, ...]:
+    """The MEC region names the scenarios share (one arbiter each); () when they have none.
+
+    Scenarios launched together share their arbiters, so they must agree: ValueError naming both otherwise.
+    """
+    found = {spec.regions.names if spec.regions is not None else () for spec in specs}
+    if len(found) > 1:
+        raise ValueError("scenarios launched together must have the same MEC regions ([regions] names), got "
+                         + " and ".join(str(list(f)) for f in sorted(found)) + ": launch them separately")
+    return next(iter(found), ())
 
 
 # Salt of the jitter draws, so they never share a stream with another seeded source of the run.

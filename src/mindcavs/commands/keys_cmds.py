@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from mindcavs_proto import ScenarioError, load_scenario
+from mindcavs_proto import ScenarioError, common_regions, load_scenario, region_mec_id
 from mindcavs_proto.security import DEFAULT_LIFETIME_S, PARTICIPANTS, SecurityError
 from mindcavs_proto.zenoh_access import DEFAULT_ROUTER_LISTEN, OPERATOR_ID, ZENOH_ROUTER_CONFIG, ZenohAccessError
 from rich.console import Console
@@ -77,7 +77,14 @@ def init(
     except ScenarioError as exc:
         console.print(f"[red]{exc}[/]")
         raise typer.Exit(2) from None
-    wanted = participants([*scenario_vehicles(specs), *listed], tuple(mec or DEFAULT_MEC_IDS))
+    try:
+        regions = common_regions(specs)
+    except ValueError as exc:
+        console.print(f"[red]--scenario: {exc}[/]")
+        raise typer.Exit(2) from None
+    # one MEC per region of the scenarios (mec-<region>), unless --mec names them
+    default_mecs = tuple(region_mec_id(r) for r in regions) or DEFAULT_MEC_IDS
+    wanted = participants([*scenario_vehicles(specs), *listed], tuple(mec or default_mecs))
     if reuse and (folder / "trust.json").exists() and not force:
         subjects = [p.subject for p in wanted]
         missing = missing_identities(folder, subjects) + missing_zenoh_access(folder, [*subjects, OPERATOR_ID])
@@ -93,7 +100,7 @@ def init(
     try:
         bundle = issue_key_set(folder, wanted, region=region, lifetime_s=lifetime_days * 86_400,
                                router_listen=[e.strip() for e in router_listen.split(",") if e.strip()],
-                               router_rest=router_rest, tls_hostnames=tls_host or ())
+                               router_rest=router_rest, tls_hostnames=tls_host or (), mec_regions=regions)
     except (SecurityError, ZenohAccessError, ValueError) as exc:
         console.print(f"[red]{exc}[/]")
         raise typer.Exit(2) from None

@@ -158,3 +158,22 @@ def test_a_latency_profile_reaches_the_arbiter_only_when_it_is_not_the_default(t
     # the launcher never imports a service, so it names the profiles itself: they must be the arbiter's
     assert set(stackspec.LATENCY_PROFILES) == set(ArbiterSettings.model_fields["latency_profile"].annotation.__args__)
     assert stackspec.DEFAULT_LATENCY_PROFILE == ArbiterSettings().latency_profile
+
+
+def test_a_launch_of_a_two_region_scenario_starts_one_arbiter_per_region_each_with_its_own_identity(tmp_path):
+    from mindcavs_proto import RegionsSpec
+
+    regions = RegionsSpec(names=("west", "east"), boundaries_m=(120.0,), overlap_m=50.0)
+    split = load_scenario("S2").model_copy(update={"regions": regions})
+    experiments = [launcher.Experiment("S2", split, "mind", 1, 0)]
+    plan = launcher.plan_launch(experiments, tmp_path, router_port=17004, api_port=18004)
+    arbiters = {s.name: dict(s.env) for s in plan.services if s.name.startswith("mec-arbiter")}
+    assert set(arbiters) == {"mec-arbiter-west", "mec-arbiter-east"}
+    assert arbiters["mec-arbiter-west"]["ARBITER_MEC_ID"] == "mec-west"
+    assert arbiters["mec-arbiter-east"]["ARBITER_MEC_REGION"] == "east"
+    assert arbiters["mec-arbiter-west"]["ARBITER_KEY_FILE"].endswith("mec-west.key.pem")
+    assert stackspec.identity_subjects(experiments)[-4:-2] == ["mec-west", "mec-east"]
+    # experiments that disagree on regions cannot share their arbiters
+    with pytest.raises(launcher.LaunchError, match="same MEC regions"):
+        launcher.plan_launch([*experiments, launcher.Experiment("S2", load_scenario("S2"), "mind", 1, 0)],
+                             tmp_path, router_port=17005, api_port=18005)

@@ -99,3 +99,18 @@ def test_an_id_connected_in_one_experiment_and_background_in_another_cannot_shar
                    launcher.Experiment("b.toml", other, "mind", 1, 0)]
     with pytest.raises(launcher.LaunchError, match="V1 is connected in a.toml but background traffic in b.toml"):
         launcher.plan_launch(experiments, tmp_path)
+
+
+def test_regions_split_the_stretch_the_traffic_drives_and_survive_the_toml(tmp_path: Path) -> None:
+    params = TrafficParams(vehicles=12, seed=3, regions=3, region_overlap_m=80.0)
+    spec = generate(params)
+    assert spec.name.endswith("_r3") and generate(TrafficParams(vehicles=12, seed=3)).regions is None
+    regions = spec.regions
+    assert regions.names == ("r1", "r2", "r3") and regions.overlap_m == 80.0
+    first_m = min(v.x_m for v in spec.vehicles)
+    assert first_m < regions.boundaries_m[0] < regions.boundaries_m[1] < spec.road.length_m
+    path = tmp_path / "split.toml"
+    path.write_text(to_toml(spec), encoding="utf-8")
+    assert load_scenario(path) == spec
+    with pytest.raises(ValueError, match="--regions"):
+        generate(TrafficParams(vehicles=12, regions=0))

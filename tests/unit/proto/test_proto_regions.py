@@ -1,0 +1,61 @@
+"""MEC regions on the wire: the scenario's [regions], who may use which region's keys, and what a launch starts."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from mindcavs_proto import Keys, RegionsSpec, common_regions, load_scenario, region_mec_id
+from mindcavs_proto.security import Role
+from mindcavs_proto.zenoh_access import PUT, QUERY, QUERYABLE, SUBSCRIBE, grants
+from pydantic import ValidationError
+
+REGIONS = RegionsSpec(names=("west", "east"), boundaries_m=(500.0,), overlap_m=100.0)
+
+
+def test_a_position_belongs_to_exactly_one_region_and_plans_reach_a_neighbour_within_the_overlap():
+    assert [REGIONS.name_at(x) for x in (-5.0, 499.99, 500.0, 1e9)] == ["west", "west", "east", "east"]
+    assert REGIONS.extent_m(0) == (-math.inf, 500.0) and REGIONS.extent_m(1) == (500.0, math.inf)
+    assert REGIONS.neighbours(0) == (1,) and REGIONS.neighbours(1) == (0,)
+    assert REGIONS.reaches(1, 300.0, 400.0)  # ends exactly at the overlap's edge
+    assert not REGIONS.reaches(1, 300.0, 399.9)
+    assert REGIONS.reaches(0, 599.9, 700.0) and not REGIONS.reaches(0, 600.0, 700.0)
+
+
+@pytest.mark.parametrize("bad", [
+    {"names": ("a",), "boundaries_m": ()},
+    {"names": ("a", "a"), "boundaries_m": (1.0,)},
+    {"names": ("a", "b/c"), "boundaries_m": (1.0,)},
+    {"names": ("a", "b"), "boundaries_m": ()},
+    {"names": ("a", "b", "c"), "boundaries_m": (5.0, 5.0)},
+    {"names": ("a", "b"), "boundaries_m": (5.0,), "overlap_m": -1.0},
+])
+def test_a_bad_regions_table_is_refused(bad):
+    with pytest.raises(ValidationError):
+        RegionsSpec(**bad)
+
+
+def test_a_scenario_without_regions_keeps_its_bytes_and_scenarios_launched_together_must_agree():
+    s1 = load_scenario("S1")
+    assert "regions" not in s1.model_dump_json()
+    split = s1.model_copy(update={"regions": REGIONS})
+    assert common_regions([s1, load_scenario("S2")]) == ()
+    assert common_regions([split, split]) == ("west", "east")
+    with pytest.raises(ValueError, match="same MEC regions"):
+        common_regions([s1, split])
+
+
+def test_each_region_s_arbiter_serves_only_its_own_keys_and_a_vehicle_asks_any_region_only_for_itself():
+    regions = REGIONS.names
+    west, east = Keys("west"), Keys("east")
+    vehicle = grants("V1", Role.VEHICLE, Keys("local"), regions)
+    assert set(vehicle.send[QUERY]) == {west.arbiter_request("V1"), east.arbiter_request("V1")}
+    mec = grants(region_mec_id("west"), Role.MEC, Keys("local"), regions)
+    assert west.arbiter_request_all() in mec.send[QUERYABLE] and east.arbiter_request_all() not in mec.send[QUERYABLE]
+    assert west.arbiter_handover() in mec.send[PUT] and east.arbiter_handover() not in mec.send[PUT]
+    assert east.arbiter_handover() in mec.send[SUBSCRIBE] and west.arbiter_batch_decided() in mec.send[PUT]
+    conductor = grants("sim-conductor", Role.CONDUCTOR, Keys("local"), regions)
+    assert {west.arbiter_batch_decided(), east.arbiter_batch_decided()} <= set(conductor.send[SUBSCRIBE])
+    assert set(conductor.send[QUERY]) == {west.arbiter_status(), east.arbiter_status()}
+    # one region: the road's own keys, exactly as before regions existed
+    assert grants("V1", Role.VEHICLE, Keys("local")).send[QUERY] == (Keys("local").arbiter_request("V1"),)
