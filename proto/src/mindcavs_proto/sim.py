@@ -85,6 +85,9 @@ class BoundaryPlans(WireModel):
     region: str
     step: int = Field(ge=-1, description="The batches up to this step are decided (-1: none yet)")
     plans: tuple[HandedPlan, ...] = ()
+    # Sent once by an arbiter that restarted, with the D it recovered: whatever it had not decided before it
+    # died is lost, so the set stands for every step up to now (a neighbour waiting for one takes it).
+    restarted: bool = Field(default=False, exclude_if=lambda value: not value)
 
 
 class Control(WireModel):

@@ -274,7 +274,7 @@ class ArbiterNode:
                 self.keys.alive_all(SERVICE), self._on_mec_liveliness, history=True))
             if self.arbiter.run is not None:  # a restart: the neighbours get this region's plans again at once
                 self._watch_neighbours()
-                self._publish_boundary(self.arbiter.run.run_id, self.arbiter.last_step - 1)
+                self._publish_boundary(self.arbiter.run.run_id, self.arbiter.last_step - 1, restarted=True)
         # Peers that see the token can rely on the subscriber and queryables above.
         self._token = bus.declare_liveliness(self.session, self.keys.alive(SERVICE, self.settings.mec_id))
         log.info(
@@ -355,7 +355,7 @@ class ArbiterNode:
             return
         with self._handover_cond:
             held = self._handed.get((plans.run_id, region))
-            if held is None or plans.step > held.step:
+            if held is None or plans.step > held.step or plans.restarted:
                 self._handed[(plans.run_id, region)] = plans
                 self._neighbour_mec[region] = plans.mec_id
                 self._handover_cond.notify_all()
@@ -526,13 +526,14 @@ class ArbiterNode:
             for key in [k for k in self._handed if k[0] != run_id]:
                 del self._handed[key]
 
-    def _publish_boundary(self, run_id: str, decided_through_step: int) -> None:
+    def _publish_boundary(self, run_id: str, decided_through_step: int, *, restarted: bool = False) -> None:
         """Hand the neighbours this region's plans that reach them, as of the batches decided so far."""
         with self._lock:
             plans = self.arbiter.core.boundary_plans()
         message = BoundaryPlans(
             run_id=run_id, mec_id=self.settings.mec_id, region=self.settings.served_region,
             step=max(-1, decided_through_step), plans=tuple(HandedPlan(active=a, end_step=e) for a, e in plans),
+            restarted=restarted,
         )
         try:
             bus.publish(self.session, self.mec_keys.arbiter_handover(), message, block=True,
@@ -546,7 +547,8 @@ class ArbiterNode:
         region must have handed over step k (its decisions of this step), one after it step k - 1.
 
         Bounded by `handover_wait_s`; while that neighbour's arbiter is not alive (a restart), by
-        `handover_hold_s` (the conductor holds the clock meanwhile). On timeout it decides with what it has.
+        `handover_hold_s` (the conductor holds the clock meanwhile); a neighbour that restarted hands over what it
+        recovered at once, which stands for every step before. On timeout it decides with what it has.
         """
         own = self.arbiter.core.region_index
         neighbours = self.arbiter.core.neighbour_regions
@@ -560,8 +562,8 @@ class ArbiterNode:
         started = time.monotonic()
         with self._handover_cond:
             while True:
-                missing = [n for n, step in needed.items()
-                           if (held := self._handed.get((run_id, n))) is None or held.step < step]
+                missing = [n for n, step in needed.items() if (held := self._handed.get((run_id, n))) is None
+                           or (held.step < step and not held.restarted)]
                 if not missing:
                     break
                 down = any(self._neighbour_mec.get(n) not in self._mec_tokens for n in missing
