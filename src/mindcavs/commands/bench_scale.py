@@ -5,8 +5,9 @@ generator, seed given), runs it with `mindcavs run` as a child process (security
 vehicles per process), and samples every process of that launch from /proc while it runs: resident memory (sum of
 VmRSS, and of Pss, each shared page split among the processes mapping it) and CPU seconds. It reports the
 real-time factor (sim seconds per wall second of the conductor's loop), memory total and per vehicle, CPU ms per
-vehicle-step, the bytes of one tick and the arbiter's decisions per second of that run. One MEC region: regions
-are not built yet, so "per region" is the one arbiter.
+vehicle-step, the bytes of one tick and the arbiter's decisions per second of that run, and per MEC region (one
+by default, `--regions N` splits the road) its decisions, decisions per second and arbitration time p99, read from
+the run's audit records.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -204,11 +206,32 @@ def tick_bytes(spec: Any) -> int:
     return len(Tick(run_id=f"{spec.name}-x-s0", step=0, sim_time_s=0.0, bsms=bsms).model_dump_json().encode())
 
 
-def measure(vehicles: int, mode: str, seed: int, sim_s: float, workdir: Path) -> dict[str, Any]:
+def per_region(audit_db: Path, wall_s: float) -> dict[str, dict[str, float | int | None]]:
+    """Each MEC's decisions (requests answered, not the yielders' records), decisions per wall second and
+    arbitration time p99 (ms, the core's own, as its audit records say)."""
+    if not audit_db.is_file():
+        return {}
+    with sqlite3.connect(audit_db) as db:
+        rows = db.execute("SELECT mec_id, json_extract(body, '$.arbitration_latency_ms') FROM audit_records "
+                          "WHERE json_extract(body, '$.caused_by') IS NULL").fetchall()
+    by_mec: dict[str, list[float]] = {}
+    for mec_id, latency_ms in rows:
+        by_mec.setdefault(mec_id, []).append(float(latency_ms))
+    out: dict[str, dict[str, float | int | None]] = {}
+    for mec_id, latencies in sorted(by_mec.items()):
+        latencies.sort()
+        p99 = latencies[min(len(latencies) - 1, int(0.99 * len(latencies)))]
+        out[mec_id] = {"decisions": len(latencies),
+                       "decisions_per_s": round(len(latencies) / wall_s, 1) if wall_s > 0 else None,
+                       "arbitration_p99_ms": round(p99, 3)}
+    return out
+
+
+def measure(vehicles: int, mode: str, seed: int, sim_s: float, workdir: Path, regions: int = 1) -> dict[str, Any]:
     """One `mindcavs run` of the generated fleet in `mode`, sampled from /proc; its summary."""
     from mindcavs.traffic import TrafficParams, generate, to_toml
 
-    spec = generate(TrafficParams(vehicles=vehicles, seed=seed, timeout_s=sim_s))
+    spec = generate(TrafficParams(vehicles=vehicles, seed=seed, timeout_s=sim_s, regions=regions))
     scenario = workdir / f"{spec.name}.toml"
     scenario.write_text(to_toml(spec, f"mindcavs bench scale (vehicles {vehicles}, seed {seed})"), encoding="utf-8")
     out = workdir / f"{spec.name}-{mode}"
@@ -231,7 +254,8 @@ def measure(vehicles: int, mode: str, seed: int, sim_s: float, workdir: Path) ->
         raise RuntimeError(f"mindcavs run of {vehicles} vehicles ({mode}) exited {proc.returncode}:\n{tail}")
     (run,) = json.loads((out / "results.json").read_text())["runs"]
     agents = len({m for line in printed for m in re.findall(r"vehicle-agents?-[\w+]+=\d+", line)})
-    return {**summarize(vehicles, run, spec.dt_s, samples, tick_bytes(spec)), "agent_processes": agents or None}
+    return {**summarize(vehicles, run, spec.dt_s, samples, tick_bytes(spec)), "agent_processes": agents or None,
+            "regions": regions, "per_region": per_region(out / "audit.sqlite", float(run["wall_time_s"]))}
 
 
 def _ints(text: str) -> list[int]:
@@ -253,6 +277,8 @@ def scale(
     plot: Annotated[Path | None, typer.Option(help="also draw the figures against fleet size as a PNG",
                                               dir_okay=False)] = None,
     keep: Annotated[Path | None, typer.Option(help="keep the generated scenarios and runs here")] = None,
+    regions: Annotated[int, typer.Option(min=1, max=16, help="MEC regions the road is split into (one arbiter "
+                                         "each)")] = 1,
 ) -> None:
     """Real-time factor, memory, CPU per vehicle-step, tick bytes and arbiter decisions/s against fleet size."""
     from rich.console import Console
@@ -278,13 +304,13 @@ def scale(
                     # this machine's speed moves within minutes: say how fast it was around each run
                     before_ms = python_reference_ms()
                     try:
-                        result = measure(n, mode, seed, sim_s, workdir)
+                        result = measure(n, mode, seed, sim_s, workdir, regions)
                     except RuntimeError as exc:
                         result = {"vehicles": n, "mode": mode, "error": str(exc)[-500:]}
                     result["python_reference_ms_before_after"] = [before_ms, python_reference_ms()]
                     results.append(result)
                     bar.advance(task)
-    report = {"runs": results, "regions": 1, "seed": seed, "sim_s": sim_s, "machine": machine()}
+    report = {"runs": results, "regions": regions, "seed": seed, "sim_s": sim_s, "machine": machine()}
     if plot is not None:
         _plot(plot, results, report["machine"])
     typer.echo(json.dumps(report) if json_out else json.dumps(report, indent=2))

@@ -92,3 +92,23 @@ def test_memory_is_told_apart_by_service_each_at_its_own_peak():
 )
 def test_a_process_is_known_by_its_command_line(cmdline: bytes, service: str):
     assert service_of(cmdline) == service
+
+
+def test_per_region_counts_each_mecs_answered_requests_and_its_p99(tmp_path):
+    import json
+    import sqlite3
+
+    from mindcavs.commands.bench_scale import per_region
+
+    db = sqlite3.connect(tmp_path / "audit.sqlite")
+    db.execute("CREATE TABLE audit_records (mec_id TEXT, body TEXT)")
+    rows = [("mec-r1", {"arbitration_latency_ms": float(ms)}) for ms in range(1, 101)]
+    rows += [("mec-r2", {"arbitration_latency_ms": 2.0}), ("mec-r2", {"arbitration_latency_ms": 9.0,
+                                                                       "caused_by": {"request_id": "x"}})]
+    db.executemany("INSERT INTO audit_records VALUES (?, ?)", [(m, json.dumps(b)) for m, b in rows])
+    db.commit()
+    db.close()
+    figures = per_region(tmp_path / "audit.sqlite", wall_s=10.0)
+    assert figures["mec-r1"] == {"decisions": 100, "decisions_per_s": 10.0, "arbitration_p99_ms": 100.0}
+    assert figures["mec-r2"] == {"decisions": 1, "decisions_per_s": 0.1, "arbitration_p99_ms": 2.0}  # no yielder
+    assert per_region(tmp_path / "missing.sqlite", 1.0) == {}
