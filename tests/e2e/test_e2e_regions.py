@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import sqlite3
 from pathlib import Path
 
+import httpx
 import pytest
 from mec_arbiter.replay import redecide_record
 from mindcavs_proto import AuditRecord, TelemetryFrame, load_scenario
 
-from ._helpers import parse_pids, read_until, run_mindcavs, start_mindcavs, wait_for_log
+from ._helpers import alive, parse_pids, read_until, run_mindcavs, start_mindcavs, wait_for_log
 
 pytestmark = pytest.mark.e2e
 SEED = "5"
@@ -42,7 +44,8 @@ def _run(out: Path, scenario: Path) -> dict:
     return run
 
 
-def test_two_regions_hand_plans_over_the_boundary_catch_conflicts_across_it_and_decide_nothing_twice(tmp_path):
+def test_two_regions_hand_plans_over_the_boundary_catch_conflicts_across_it_and_decide_nothing_twice(tmp_path,
+                                                                                                   free_port):
     scenario = _scenario(tmp_path)
     boundary_m = load_scenario(scenario).regions.boundaries_m[0]
     run = _run(tmp_path / "out", scenario)
@@ -85,6 +88,45 @@ def test_two_regions_hand_plans_over_the_boundary_catch_conflicts_across_it_and_
     assert caught > 0
     r1_log = (tmp_path / "out" / "logs" / "mec-arbiter-r1.log").read_text()
     assert "no boundary plans" not in r1_log  # every step's handover came in time: decided deterministically
+    _forensics_span_both_regions(tmp_path / "out", run["run_id"], records, free_port())
+
+
+def _forensics_span_both_regions(out: Path, run_id: str, records: list[AuditRecord], api_port: int) -> None:
+    """The audit API of the recorded run verifies and replays both chains, and explains a vehicle in either region."""
+    crossed = sorted({r.vehicle_id for r in records if r.mec_id == "mec-r1" and r.caused_by is None}
+                     & {r.vehicle_id for r in records if r.mec_id == "mec-r2" and r.caused_by is None})
+    assert crossed, "no vehicle was decided in both regions"
+    vehicle = crossed[0]
+    own = [r for r in records if r.vehicle_id == vehicle]
+    first_east = min((r for r in own if r.mec_id == "mec-r2"), key=lambda r: r.step)
+    west = [r for r in own if r.mec_id == "mec-r1" and r.effective_step < first_east.effective_step]
+    serve = start_mindcavs("serve", "--out", str(out), "--api-port", str(api_port), "--read-token", "r")
+    try:
+        seen = read_until(serve, "Serving")
+        pids = parse_pids(seen)
+        admin_token = re.search(r"Bearer (\S+)", seen).group(1)
+        admin = {"Authorization": f"Bearer {admin_token}"}
+        base, read = f"http://127.0.0.1:{api_port}", {"Authorization": "Bearer r"}
+        verify = httpx.get(f"{base}/runs/{run_id}/verify", headers=read, timeout=60).json()
+        assert verify["ok"] and verify["records"] == len(records) and verify["problems"] == [], verify
+        replay = httpx.post(f"{base}/runs/{run_id}/replay", headers=admin, timeout=300).json()
+        assert replay["total"] == len(records) and replay["matched"] == replay["total"], replay
+
+        def explained(record: AuditRecord) -> dict:
+            t_s = round(record.effective_step * 0.1, 9)
+            answer = httpx.get(f"{base}/runs/{run_id}/vehicles/{vehicle}/explain", params={"t_s": t_s},
+                               headers=read, timeout=30)
+            assert answer.status_code == 200, answer.text
+            return answer.json()["decision"]
+
+        assert explained(first_east)["mec_id"] == "mec-r2"
+        if west:
+            assert explained(max(west, key=lambda r: r.effective_step))["mec_id"] == "mec-r1"
+    finally:
+        serve.send_signal(signal.SIGINT)
+        rest, _ = serve.communicate(timeout=30)
+    assert serve.returncode == 0, rest
+    assert not [n for n, pid in pids.items() if alive(pid)]
 
 
 def test_handover_goes_on_while_the_neighbouring_arbiter_restarts(tmp_path):

@@ -204,3 +204,5 @@ class ArbiterStatus(WireModel):
     )
     # Signature checks of this MEC (acks): accepted and refusals by reason; omitted when it checks none.
     security: dict[str, int] = Field(default_factory=dict, exclude_if=lambda value: not value)
+    # With several MEC regions: handed-over plans in D now, boundary sets received, waits that ran out.
+    handover: dict[str, int] = Field(default_factory=dict, exclude_if=lambda value: not value)

@@ -177,6 +177,7 @@ class ArbiterNode:
         self._mec_tokens: set[str] = set()
         self._handover_subs: dict[str, Any] = {}  # by neighbouring region
         self.handover_waits_timed_out = 0
+        self.handover_sets_received = 0
 
     def _recover(self) -> None:
         """Rebuild D, the run and the audit chain position from the journal (and spool) a previous process left."""
@@ -358,6 +359,7 @@ class ArbiterNode:
             if held is None or plans.step > held.step or plans.restarted:
                 self._handed[(plans.run_id, region)] = plans
                 self._neighbour_mec[region] = plans.mec_id
+                self.handover_sets_received += 1
                 self._handover_cond.notify_all()
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
@@ -374,6 +376,12 @@ class ArbiterNode:
             run_id = query.parameters.get("run_id") or None
             with self._lock:
                 status = self.arbiter.status(run_id).model_copy(update={"refusals": self.refusals.as_dict()})
+                if self.settings.mec_region is not None:
+                    status = status.model_copy(update={"handover": {
+                        "handed_plans_in_d": self.arbiter.core.foreign_plan_count,
+                        "sets_received": self.handover_sets_received,
+                        "waits_timed_out": self.handover_waits_timed_out,
+                    }})
             if self.identity.verifier is not None:
                 status = status.model_copy(update={"security": self.identity.verifier.snapshot()})
             bus.reply(query, status, identity=self.identity, kind="status")

@@ -213,6 +213,10 @@ class Arbiter:
     def region_index(self) -> int | None:
         return self._region_index
 
+    @property
+    def foreign_plan_count(self) -> int:
+        return len(self._foreign)
+
     def is_foreign(self, vehicle_id: str) -> bool:
         """Whether D's plan for the vehicle was approved by a neighbouring region's arbiter (handed over)."""
         return vehicle_id in self._foreign
