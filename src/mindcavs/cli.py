@@ -61,6 +61,9 @@ def run(
     vehicles_per_process: Annotated[int | None, typer.Option(
         min=1, help="vehicles one vehicle-agent process drives (default: 1 up to 8 connected vehicles, else "
         "ceil(n / (2 x CPUs)))")] = None,
+    region_routers: Annotated[bool, typer.Option(
+        help="with MEC regions: every region after the first gets its own Zenoh router, linked to the road's "
+             "router, and its arbiter connects there (regions on separate routers, as on separate machines)")] = False,
 ) -> None:
     """Start the router and every service as processes, run the scenario, tear down, print a table."""
     logging.basicConfig(level=logging.WARNING)
@@ -97,7 +100,8 @@ def run(
     try:
         plan = plan_launch(experiments, out, rerun=rerun, api_token=secrets.token_urlsafe(16),
                            latency_profile=latency_profile, fault=fault, keys=keys, security=security,
-                           zenoh_access=zenoh_access, vehicles_per_process=vehicles_per_process)
+                           zenoh_access=zenoh_access, vehicles_per_process=vehicles_per_process,
+                           region_routers=region_routers)
         results = run_stack(plan, experiments, out, console)
     except LaunchError as exc:
         _fail(str(exc), code=1)

@@ -55,18 +55,19 @@ def scenario_vehicles(specs: Iterable[ScenarioSpec]) -> list[tuple[str, bool]]:
 def issue_key_set(
     folder: Path, wanted: Sequence[Participant], *, region: str = "local", lifetime_s: float = DEFAULT_LIFETIME_S,
     router_listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, router_rest: str = "", tls_hostnames: Sequence[str] = (),
-    mec_regions: Sequence[str] = (),
+    mec_regions: Sequence[str] = (), region_routers: bool = False,
 ) -> TrustBundle:
     """Keys and certificates (signing) plus Zenoh passwords, users file and router config (transport access)."""
     bundle = issue_deployment(folder, wanted, lifetime_s=lifetime_s)
     issue_zenoh_access(folder, [(p.subject, p.role) for p in wanted], region=region, listen=router_listen,
-                       rest_http_port=router_rest, tls_hostnames=tls_hostnames, mec_regions=mec_regions)
+                       rest_http_port=router_rest, tls_hostnames=tls_hostnames, mec_regions=mec_regions,
+                       region_routers=region_routers)
     return bundle
 
 
 def fresh_key_set(
     out_dir: Path, specs: Iterable[ScenarioSpec], mec_ids: Sequence[str] = DEFAULT_MEC_IDS, *, region: str = "local",
-    mec_regions: Sequence[str] = (),
+    mec_regions: Sequence[str] = (), region_routers: bool = False,
 ) -> Path:
     """A new root and identities for this launch, in `<out>/keys/<UTC time>/`; returns that folder."""
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
@@ -75,7 +76,8 @@ def fresh_key_set(
     while folder.exists():  # two launches in one second
         folder = out_dir / KEYS_FOLDER / f"{stamp}-{n}"
         n += 1
-    issue_key_set(folder, participants(scenario_vehicles(specs), mec_ids), region=region, mec_regions=mec_regions)
+    issue_key_set(folder, participants(scenario_vehicles(specs), mec_ids), region=region, mec_regions=mec_regions,
+                  region_routers=region_routers)
     return folder
 
 

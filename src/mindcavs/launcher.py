@@ -87,7 +87,7 @@ def plan_launch(
     api_port: int | None = None, database_url: str | None = None, resume: bool = False, rerun: str = "off",
     api_token: str = "", read_token: str = "", latency_profile: str = DEFAULT_LATENCY_PROFILE, fault: str = "",
     keys: Path | None = None, security: bool = True, zenoh_access: bool = True,
-    vehicles_per_process: int | None = None,
+    vehicles_per_process: int | None = None, region_routers: bool = False,
 ) -> LaunchPlan:
     """Decide the processes and their environment from the stack spec that compose.yaml follows too.
 
@@ -95,7 +95,8 @@ def plan_launch(
     compose runs): save | spawn | connect=HOST:PORT. `latency_profile` is the arbiter's modelled latency profile.
     With `security` (the default) every participant gets its key and certificate: from `keys` (a `mindcavs
     keys init` folder) or from a fresh key set made for this launch under `<out>/keys/`. `vehicles_per_process`
-    None chooses from the fleet size and the CPUs (`default_vehicles_per_process`).
+    None chooses from the fleet size and the CPUs (`default_vehicles_per_process`). `region_routers` gives every
+    MEC region after the first its own Zenoh router, linked to the road's, which its arbiter connects to.
     """
     tokens = [f"{api_token}:admin"] * bool(api_token) + [f"{read_token}:read"] * bool(read_token)
     keys_dir: Path | None = None
@@ -117,7 +118,8 @@ def plan_launch(
             keys_dir = keys
         else:
             keys_dir = fresh_key_set(out_dir, [e.scenario for e in experiments], mec_ids(experiments),
-                                     region=region, mec_regions=mec_regions(experiments))
+                                     region=region, mec_regions=mec_regions(experiments),
+                                     region_routers=region_routers)
         roots = earlier_roots(out_dir, keys_dir)
     site = local_site(out_dir, router_port=router_port, api_port=api_port, database_url=database_url,
                       api_tokens=",".join(tokens), keys_dir=keys_dir, trusted_roots=roots, zenoh_access=zenoh_access)
@@ -125,7 +127,8 @@ def plan_launch(
         if vehicles_per_process is None:
             vehicles_per_process = default_vehicles_per_process(len(agent_vehicle_ids(experiments)))
         stack = build_stack(experiments, site, region=region, resume=resume, rerun=rerun,
-                            latency_profile=latency_profile, fault=fault, vehicles_per_process=vehicles_per_process)
+                            latency_profile=latency_profile, fault=fault, vehicles_per_process=vehicles_per_process,
+                            region_routers=region_routers)
     except ValueError as exc:  # experiments that cannot share one launch, a bad vehicles-per-process
         raise LaunchError(str(exc)) from None
     services, waits = stack.process_specs(), stack.waits_for
@@ -164,6 +167,14 @@ def started_stack(
         if not _wait_for_port(plan.endpoint, 10.0):
             _raise_if_dead(sup, console)
             raise LaunchError(f"router did not listen on {plan.endpoint} within 10 s")
+        # region routers next, each listening before its arbiter connects
+        for spec in [s for s in others if s.name.startswith("router-")]:
+            sup.start(spec)
+            listen = spec.argv[spec.argv.index("--listen") + 1]
+            if not _wait_for_port(listen, 10.0):
+                _raise_if_dead(sup, console)
+                raise LaunchError(f"{spec.name} did not listen on {listen} within 10 s")
+        others = [s for s in others if not s.name.startswith("router-")]
         keys = Keys(plan.region)
         with bus.open_session(plan.operator_settings()) as session:
             for spec in others:
@@ -236,8 +247,8 @@ def serve_stack(plan: LaunchPlan, out_dir: Path, console: Console, *, start_time
 def _report_deaths(sup: Supervisor, console: Console, reported: set[str]) -> None:
     """Restart what may be restarted; name the services that died; stop if the router is gone."""
     for name, dead_code in sup.poll(on_event=lambda m: console.print(f"[yellow]{m}[/]")).items():
-        if name == "router":
-            raise LaunchError(f"the Zenoh router exited with code {dead_code}; the run cannot go on")
+        if name == "router" or name.startswith("router-"):
+            raise LaunchError(f"the Zenoh {name} exited with code {dead_code}; the run cannot go on")
         if name not in reported:
             reported.add(name)
             console.print(f"[red]{name} died (exit {dead_code}); last log lines:[/]\n{sup.log_tail(name)}")

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 from mindcavs_proto import ScenarioSpec, common_regions, load_scenario, region_mec_id, run_id
 from mindcavs_proto.scenario import builtin_scenario_names
 from mindcavs_proto.security import identity_files
-from mindcavs_proto.zenoh_access import ZENOH_ROUTER_CONFIG, password_file
+from mindcavs_proto.zenoh_access import ZENOH_ROUTER_CONFIG, password_file, region_router_config_name
 
 from .supervisor import ServiceSpec, python_module
 
@@ -346,6 +346,7 @@ def identity_subjects(experiments: Sequence[ExperimentLike], rerun: str = "off")
 def build_stack(
     experiments: Sequence[ExperimentLike], site: Site, *, region: str = REGION, resume: bool = False,
     rerun: str = "off", latency_profile: str = DEFAULT_LATENCY_PROFILE, fault: str = "", vehicles_per_process: int = 1,
+    region_routers: bool = False,
 ) -> Stack:
     """The processes of one launch and the environment of each: shared services once, one conductor per experiment.
 
@@ -387,17 +388,28 @@ def build_stack(
     ]
     # One arbiter for the road, or one per MEC region, each with its own MEC id (audit chain) and state folder.
     regions = mec_regions(experiments)
+    if region_routers and not regions:
+        raise ValueError("--region-routers needs a scenario with MEC regions ([regions])")
+    linked: dict[str, str] = {}  # region -> endpoint of its own router (every region after the first)
+    for index, r in enumerate(regions[1:] if region_routers else (), 1):
+        linked[r] = f"tcp/127.0.0.1:{free_port()}"
+        config = (("--config", str(Path(site.keys_dir) / region_router_config_name(r))) if site.logins else ())
+        services.insert(index, StackService(f"router-{r}", f"router-{r}", "mindcavs.router",
+                                        ("--listen", linked[r], "--connect", site.endpoint, *config),
+                                        needs=("router",)))
     for served, mec_id in [(r, region_mec_id(r)) for r in regions] or [(None, MEC_ID)]:
+        own_router = {"ARBITER_ZENOH_CONNECT": linked[served]} if served in linked else {}
         services.append(StackService(
             "mec-arbiter" if served is None else f"mec-arbiter-{served}",
             "mec-arbiter" if served is None else f"mec-arbiter-{served}", arbiter.module, type=arbiter,
             restart=True,
             env={**_zenoh_env(arbiter, site, region), "ARBITER_MEC_ID": mec_id, "ARBITER_STATE_DIR": site.state_dir,
-                 **({"ARBITER_MEC_REGION": served} if served is not None else {}),
+                 **({"ARBITER_MEC_REGION": served} if served is not None else {}), **own_router,
                  **({"ARBITER_LATENCY_PROFILE": latency_profile} if latency_profile != DEFAULT_LATENCY_PROFILE
                     else {}),
                  **_identity_env(arbiter, site, mec_id)},
-            liveliness=("mec-arbiter", mec_id), needs=("router",), login=_login(site, mec_id),
+            liveliness=("mec-arbiter", mec_id), needs=("router", *(f"router-{served}" for _ in own_router)),
+            login=_login(site, mec_id),
         ))
     if vehicles_per_process < 1:
         raise ValueError(f"vehicles per process must be at least 1, not {vehicles_per_process}")

@@ -35,9 +35,9 @@ def _records(out: Path) -> list[AuditRecord]:
     return [AuditRecord.model_validate_json(body) for (body,) in rows]
 
 
-def _run(out: Path, scenario: Path) -> dict:
+def _run(out: Path, scenario: Path, *extra: str) -> dict:
     proc = run_mindcavs("run", "--scenario", str(scenario), "--mode", "mind", "--runs", "1", "--seed", SEED,
-                        "--rerun", "off", "--out", str(out))
+                        "--rerun", "off", "--out", str(out), *extra)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert {"mec-arbiter-r1", "mec-arbiter-r2"} <= set(parse_pids(proc.stdout))
     (run,) = json.loads((out / "results.json").read_text())["runs"]
@@ -89,6 +89,14 @@ def test_two_regions_hand_plans_over_the_boundary_catch_conflicts_across_it_and_
     r1_log = (tmp_path / "out" / "logs" / "mec-arbiter-r1.log").read_text()
     assert "no boundary plans" not in r1_log  # every step's handover came in time: decided deterministically
     _forensics_span_both_regions(tmp_path / "out", run["run_id"], records, free_port())
+
+    # The east region behind its own router, linked to the road's (with both routers' logins and the road
+    # router's access rules for the link): the same run, byte for byte.
+    linked = _run(tmp_path / "linked", scenario, "--region-routers")
+    assert "linked to" in (tmp_path / "linked" / "logs" / "router-r2.log").read_text()
+    east_env = (tmp_path / "linked" / "logs" / "mec-arbiter-r2.log").read_text()
+    assert "no boundary plans" not in east_env
+    assert (Path(linked["dir"]) / "telemetry.jsonl").read_bytes() == (Path(run["dir"]) / "telemetry.jsonl").read_bytes()
 
 
 def _forensics_span_both_regions(out: Path, run_id: str, records: list[AuditRecord], api_port: int) -> None:

@@ -114,6 +114,16 @@ class Keys:
         return f"{self.prefix}/alive/{service}/*" if service else f"{self.prefix}/alive/**"
 
 
+def handover_all_regions() -> str:
+    """Every region's `arbiter_handover()` (a region's arbiter listens to it from its start, before any run)."""
+    return f"{ROOT}/*/arbiter/handover"
+
+
+def region_of(key_expr: object) -> str:
+    """The region chunk of a concrete key (`mindcavs/@v1/<region>/...`)."""
+    return str(key_expr).split("/")[2]
+
+
 def region_mec_id(region: str) -> str:
     """The MEC id of a region's arbiter when the road has several regions (its audit chain, keys, liveliness)."""
     return f"mec-{_chunk(region, 'region')}"

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .keys import Keys, region_mec_id
+from .keys import Keys, handover_all_regions, region_mec_id
 from .security import PARTICIPANTS, Role
 
 ZENOH_USERS = "zenoh-users.txt"  # the router's usrpwd dictionary: `user:password`, one a line
@@ -24,7 +24,18 @@ TLS_LIFETIME_DAYS = 365
 # A Zenoh-only user (no signing key): the launcher and `mindcavs health` read liveliness with it, nothing else.
 OPERATOR_ID = "operator"
 OPERATOR_ROLE = "operator"
-DEFAULT_ROUTER_LISTEN = ("tcp/0.0.0.0:7447",)  # compose's; the local launcher's router overrides it (--listen)
+DEFAULT_ROUTER_LISTEN = ("tcp/0.0.0.0:7447",)
+# A region's own router, linked to the road's: it logs in there as `router-<region>` with the rights of the MEC
+# behind it, and its own config (zenoh-router-<region>.json5) only logs its clients in.
+REGION_ROUTER_ROLE = "region-router"
+
+
+def region_router_id(region: str) -> str:
+    return f"router-{region}"
+
+
+def region_router_config_name(region: str) -> str:
+    return f"zenoh-router-{region}.json5"  # compose's; the local launcher's router overrides it (--listen)
 
 # Zenoh ACL message types. A router checks a message twice: when it comes in from the sender's session
 # (ingress, matched against the sender's username) and when it goes out to a receiver's session (egress,
@@ -65,7 +76,7 @@ def grants(subject: str, role: Role | str, keys: Keys, mec_regions: Sequence[str
     a querier receives the queryables it asks. Knowing that a subscriber or queryable exists is all that grants.
     """
     k = keys
-    role = Role(role) if role != OPERATOR_ROLE else OPERATOR_ROLE
+    role = Role(role) if role not in (OPERATOR_ROLE, REGION_ROUTER_ROLE) else role
     watch_only: list[str] = []
     # With several MEC regions, each region's arbiter endpoints are under that region's prefix (the road's keys
     # hold everything else); with one, the road's own.
@@ -86,8 +97,9 @@ def grants(subject: str, role: Role | str, keys: Keys, mec_regions: Sequence[str
         a = Keys(region) if region is not None else k
         served = [a.arbiter_request_all(), a.arbiter_status(), k.arbiter_replay()]
         watch_only = [k.alive_all("vehicle-agent"), k.alive_all("cloud-audit")]
-        # a region's arbiter hands its boundary plans to the others and watches whether they are alive
-        handover = [Keys(r).arbiter_handover() for r in mec_regions if r != region]
+        # a region's arbiter hands its boundary plans to the others (it listens to every region's from its start,
+        # before it knows the run's regions) and watches whether they are alive
+        handover = [handover_all_regions()] if region is not None else []
         own_handover = [a.arbiter_handover()] if region is not None else []
         if region is not None:
             watch_only.append(k.alive_all("mec-arbiter"))
@@ -99,7 +111,9 @@ def grants(subject: str, role: Role | str, keys: Keys, mec_regions: Sequence[str
              TOKEN: [own_alive], WATCH: watch_only, ASK_ALIVE: [*watch_only, own_alive]},
             {QUERY: served, PUT: [k.tick(), k.audit_ack(subject), k.run_result_all(), *handover],
              REPLY: [k.audit_ack(subject)], TOKEN: [*watch_only, own_alive],
-             SUBSCRIBE: [k.audit_all(), k.audit_checkpoint_all(), a.arbiter_batch_decided(), *own_handover],
+             # the neighbours' subscriptions to every region's sets (a wildcard) are what its own sets go out to
+             SUBSCRIBE: [k.audit_all(), k.audit_checkpoint_all(), a.arbiter_batch_decided(), *own_handover,
+                         *handover],
              QUERYABLE: [k.audit_ack_all()]},
         )
     if role is Role.CONDUCTOR:
@@ -134,6 +148,12 @@ def grants(subject: str, role: Role | str, keys: Keys, mec_regions: Sequence[str
         )
     if role == OPERATOR_ROLE:
         return _grants({WATCH: [k.alive_all()], ASK_ALIVE: [k.alive_all()]}, {TOKEN: [k.alive_all()]})
+    if role == REGION_ROUTER_ROLE:
+        # what its region's arbiter may send and receive, as the road's router sees that link
+        region = next((r for r in mec_regions if region_router_id(r) == subject), None)
+        if region is None:
+            raise ZenohAccessError(f"region router {subject!r} serves none of the regions {list(mec_regions)}")
+        return grants(region_mec_id(region), Role.MEC, keys, mec_regions)
     raise ZenohAccessError(f"role {role} has no Zenoh rights")
 
 
@@ -253,7 +273,7 @@ def _write_private(path: Path, text: str) -> None:
 def issue_zenoh_access(
     folder: Path, participants: Iterable[tuple[str, Role | str]], *, region: str = "local",
     listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, users_file_path: str | None = None, rest_http_port: str = "",
-    tls_hostnames: Sequence[str] = (), mec_regions: Sequence[str] = (),
+    tls_hostnames: Sequence[str] = (), mec_regions: Sequence[str] = (), region_routers: bool = False,
 ) -> Path:
     """A fresh password for every participant (and the operator), the router's users file and config.
 
@@ -264,6 +284,10 @@ def issue_zenoh_access(
     wanted = [(s, r) for s, r in participants if r is not Role.ROOT]
     if OPERATOR_ID not in {s for s, _ in wanted}:
         wanted.append((OPERATOR_ID, OPERATOR_ROLE))
+    linked = list(mec_regions[1:]) if region_routers else []  # the first region's arbiter is on the road's router
+    if linked and tls_hostnames:
+        raise ZenohAccessError("region routers are not made for a TLS key set yet: use tcp/ endpoints")
+    wanted += [(region_router_id(r), REGION_ROUTER_ROLE) for r in linked]
     lines = []
     for subject, _ in wanted:
         if ":" in subject or not subject.strip():
@@ -280,6 +304,20 @@ def issue_zenoh_access(
     path = folder / ZENOH_ROUTER_CONFIG
     path.write_text("// Generated by `mindcavs keys init`: the router's users and default-deny access control.\n"
                     + json.dumps(config, indent=2) + "\n", encoding="utf-8")
+    for r in linked:
+        # Its clients log in with the same users file; what crosses the link is checked by the road's router
+        # against `router-<region>`'s rights. No access rules of its own: its link to the road's router is not
+        # a login it could match (see docs/regions.md).
+        regional = {
+            "mode": "router",
+            "listen": {"endpoints": list(listen)},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"auth": {"usrpwd": {"dictionary_file": users, "user": region_router_id(r),
+                                              "password": read_password(password_file(folder, region_router_id(r)))}}},
+        }
+        _write_private(folder / region_router_config_name(r),
+                       f"// Generated by `mindcavs keys init`: the router of region {r}, linked to the road's.\n"
+                       + json.dumps(regional, indent=2) + "\n")
     return path
 
 

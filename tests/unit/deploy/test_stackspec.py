@@ -177,3 +177,25 @@ def test_a_launch_of_a_two_region_scenario_starts_one_arbiter_per_region_each_wi
     with pytest.raises(launcher.LaunchError, match="same MEC regions"):
         launcher.plan_launch([*experiments, launcher.Experiment("S2", load_scenario("S2"), "mind", 1, 0)],
                              tmp_path, router_port=17005, api_port=18005)
+
+
+def test_region_routers_give_each_later_region_a_router_linked_to_the_roads_and_its_arbiter_connects_there(tmp_path):
+    from mindcavs_proto import RegionsSpec
+
+    regions = RegionsSpec(names=("a", "b", "c"), boundaries_m=(100.0, 200.0), overlap_m=50.0)
+    split = load_scenario("S2").model_copy(update={"regions": regions})
+    experiments = [launcher.Experiment("S2", split, "mind", 1, 0)]
+    plan = launcher.plan_launch(experiments, tmp_path, router_port=17006, api_port=18006, region_routers=True)
+    by_name = {s.name: s for s in plan.services}
+    assert [s.name for s in plan.services][:3] == ["router", "router-b", "router-c"]
+    for name in ("b", "c"):
+        argv = by_name[f"router-{name}"].argv
+        listen = argv[argv.index("--listen") + 1]
+        assert argv[argv.index("--connect") + 1] == plan.endpoint and listen != plan.endpoint
+        assert argv[argv.index("--config") + 1].endswith(f"zenoh-router-{name}.json5")
+        assert Path(argv[argv.index("--config") + 1]).is_file()
+        assert by_name[f"mec-arbiter-{name}"].env["ARBITER_ZENOH_CONNECT"] == listen
+    assert by_name["mec-arbiter-a"].env["ARBITER_ZENOH_CONNECT"] == plan.endpoint
+    with pytest.raises(launcher.LaunchError, match="needs a scenario with MEC regions"):
+        launcher.plan_launch([launcher.Experiment("S2", load_scenario("S2"), "mind", 1, 0)], tmp_path / "x",
+                             router_port=17007, api_port=18007, region_routers=True)

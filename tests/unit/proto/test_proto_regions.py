@@ -5,7 +5,15 @@ from __future__ import annotations
 import math
 
 import pytest
-from mindcavs_proto import Keys, RegionsSpec, common_regions, load_scenario, region_mec_id
+from mindcavs_proto import (
+    Keys,
+    RegionsSpec,
+    common_regions,
+    handover_all_regions,
+    load_scenario,
+    region_mec_id,
+    region_of,
+)
 from mindcavs_proto.security import Role
 from mindcavs_proto.zenoh_access import PUT, QUERY, QUERYABLE, SUBSCRIBE, grants
 from pydantic import ValidationError
@@ -53,9 +61,31 @@ def test_each_region_s_arbiter_serves_only_its_own_keys_and_a_vehicle_asks_any_r
     mec = grants(region_mec_id("west"), Role.MEC, Keys("local"), regions)
     assert west.arbiter_request_all() in mec.send[QUERYABLE] and east.arbiter_request_all() not in mec.send[QUERYABLE]
     assert west.arbiter_handover() in mec.send[PUT] and east.arbiter_handover() not in mec.send[PUT]
-    assert east.arbiter_handover() in mec.send[SUBSCRIBE] and west.arbiter_batch_decided() in mec.send[PUT]
+    assert handover_all_regions() in mec.send[SUBSCRIBE] and west.arbiter_batch_decided() in mec.send[PUT]
     conductor = grants("sim-conductor", Role.CONDUCTOR, Keys("local"), regions)
     assert {west.arbiter_batch_decided(), east.arbiter_batch_decided()} <= set(conductor.send[SUBSCRIBE])
     assert set(conductor.send[QUERY]) == {west.arbiter_status(), east.arbiter_status()}
+    assert region_of(east.arbiter_handover()) == "east"
     # one region: the road's own keys, exactly as before regions existed
     assert grants("V1", Role.VEHICLE, Keys("local")).send[QUERY] == (Keys("local").arbiter_request("V1"),)
+
+
+def test_a_region_router_gets_its_arbiter_s_rights_on_the_road_router_and_a_config_that_logs_in_there(tmp_path):
+    import json
+
+    from mindcavs_proto.zenoh_access import REGION_ROUTER_ROLE, ZENOH_ROUTER_CONFIG, issue_zenoh_access
+
+    regions = ("west", "east")
+    linked = grants("router-east", REGION_ROUTER_ROLE, Keys("local"), regions)
+    assert linked == grants(region_mec_id("east"), Role.MEC, Keys("local"), regions)
+    with pytest.raises(ValueError, match="serves none"):
+        grants("router-north", REGION_ROUTER_ROLE, Keys("local"), regions)
+    issue_zenoh_access(tmp_path, [("mec-west", Role.MEC), ("mec-east", Role.MEC)], mec_regions=regions,
+                       region_routers=True)
+    road = json.loads((tmp_path / ZENOH_ROUTER_CONFIG).read_text().split("\n", 1)[1])
+    assert "router-east" in {s["id"] for s in road["access_control"]["subjects"]}
+    assert not (tmp_path / "zenoh-router-west.json5").exists()  # the first region stays on the road's router
+    east = json.loads((tmp_path / "zenoh-router-east.json5").read_text().split("\n", 1)[1])
+    login = east["transport"]["auth"]["usrpwd"]
+    assert login["user"] == "router-east" and login["password"] and "access_control" not in east
+    assert f"router-east:{login['password']}" in (tmp_path / "zenoh-users.txt").read_text()

@@ -27,7 +27,9 @@ from mindcavs_proto import (
     RunInfo,
     Tick,
     bus,
+    handover_all_regions,
     last_chunk,
+    region_of,
 )
 from mindcavs_proto.codec import ENCODING, DecodeError, decode, encode
 from mindcavs_proto.security import Envelope, SecurityError, load_identity
@@ -175,7 +177,6 @@ class ArbiterNode:
         self._handed: dict[tuple[str, str], BoundaryPlans] = {}
         self._neighbour_mec: dict[str, str] = {}
         self._mec_tokens: set[str] = set()
-        self._handover_subs: dict[str, Any] = {}  # by neighbouring region
         self.handover_waits_timed_out = 0
         self.handover_sets_received = 0
 
@@ -271,10 +272,15 @@ class ArbiterNode:
             ),
         ]
         if self.settings.mec_region is not None:
-            self._declared.append(self.session.liveliness().declare_subscriber(
-                self.keys.alive_all(SERVICE), self._on_mec_liveliness, history=True))
+            # from the start, before any run: a neighbour's first set of a run can come before this arbiter's tick 0
+            self._declared += [
+                self.session.liveliness().declare_subscriber(
+                    self.keys.alive_all(SERVICE), self._on_mec_liveliness, history=True),
+                bus.subscribe(self.session, handover_all_regions(), BoundaryPlans, self._on_handover,
+                              identity=self.identity, kind="handover"),
+            ]
             if self.arbiter.run is not None:  # a restart: the neighbours get this region's plans again at once
-                self._watch_neighbours()
+                self._forget_other_runs()
                 self._publish_boundary(self.arbiter.run.run_id, self.arbiter.last_step - 1, restarted=True)
         # Peers that see the token can rely on the subscriber and queryables above.
         self._token = bus.declare_liveliness(self.session, self.keys.alive(SERVICE, self.settings.mec_id))
@@ -294,9 +300,6 @@ class ArbiterNode:
         for declared in reversed(self._declared):
             declared.undeclare()
         self._declared = []
-        for subscriber in self._handover_subs.values():
-            subscriber.undeclare()
-        self._handover_subs = {}
         self._inbox.put(_STOP)
         if self._worker.is_alive():
             self._worker.join(timeout=10.0)
@@ -349,7 +352,10 @@ class ArbiterNode:
                 self._mec_tokens.discard(last_chunk(sample.key_expr))
             self._handover_cond.notify_all()
 
-    def _on_handover(self, region: str, plans: BoundaryPlans) -> None:
+    def _on_handover(self, plans: BoundaryPlans, key: str) -> None:
+        region = region_of(key)
+        if region == self.settings.mec_region:
+            return  # its own
         if plans.region != region:
             self._count_refusal("handover_region_mismatch", plans.mec_id,
                                 f"boundary plans of region {plans.region!r} arrived on {region!r}'s key")
@@ -491,7 +497,7 @@ class ArbiterNode:
                 self.arbiter.start_run(tick.run)
             if self._journal is not None:
                 self._journal.rewrite(self.arbiter.snapshot_entry())
-            self._watch_neighbours()
+            self._forget_other_runs()
         with self._lock:
             current = self.arbiter.on_tick(tick)
         if current and self.arbiter.core.neighbour_regions:
@@ -518,17 +524,8 @@ class ArbiterNode:
 
     # --- MEC regions: boundary plans to and from the neighbours --------------------------------------
 
-    def _watch_neighbours(self) -> None:
-        """Subscribe to the boundary plans of the current run's neighbouring regions (and no others)."""
-        wanted = {name for _, name in self.arbiter.core.neighbour_regions}
-        for name in [n for n in self._handover_subs if n not in wanted]:
-            self._handover_subs.pop(name).undeclare()
-        for name in sorted(wanted - set(self._handover_subs)):
-            self._handover_subs[name] = bus.subscribe(
-                self.session, Keys(name).arbiter_handover(), BoundaryPlans,
-                lambda plans, _key, region=name: self._on_handover(region, plans),
-                identity=self.identity, kind="handover",
-            )
+    def _forget_other_runs(self) -> None:
+        """A new run: forget the boundary plans of other runs."""
         run_id = self.arbiter.run_id
         with self._handover_cond:
             for key in [k for k in self._handed if k[0] != run_id]:
