@@ -113,10 +113,12 @@ class RegionsSpec(WireModel):
     def neighbours(self, index: int) -> tuple[int, ...]:
         return tuple(i for i in (index - 1, index + 1) if 0 <= i < len(self.names))
 
-    def reaches(self, index: int, x_lo_m: float, x_hi_m: float) -> bool:
-        """Whether a plan spanning [x_lo_m, x_hi_m] comes within `overlap_m` of region `index`."""
+    def reaches(self, index: int, x_lo_m: float, x_hi_m: float, margin_m: float | None = None) -> bool:
+        """Whether a plan spanning [x_lo_m, x_hi_m] comes within `margin_m` (default `overlap_m`) of region
+        `index`."""
         lo, hi = self.extent_m(index)
-        return x_hi_m >= lo - self.overlap_m and x_lo_m < hi + self.overlap_m
+        margin_m = self.overlap_m if margin_m is None else margin_m
+        return x_hi_m >= lo - margin_m and x_lo_m < hi + margin_m
 
 
 def common_regions(specs: Iterable[ScenarioSpec]) -> tuple[str, ...]:

@@ -97,3 +97,17 @@ def test_without_regions_nothing_is_handed_over_or_taken(build):
     assert arb.core.boundary_plans() == () and arb.core.neighbour_regions == ()
     arb.core.take_handover("r2", ())
     assert "V1" in arb.db
+
+
+def test_a_plan_within_a_rules_reach_of_the_boundary_is_handed_over_even_with_a_smaller_overlap(build):
+    tight = REGIONS.model_copy(update={"overlap_m": 1.0})
+    spec = load_scenario("S1").model_copy(update={"regions": tight})
+    run = build.run_info(scenario=spec)
+    standing_x_m = BOUNDARY_M - 15.0  # 15 m short of the boundary, standing: a headway rule reaches ~21 m
+    bsms = (build.bsm("V1", 1, standing_x_m, speed_mps=0.0),)
+    west = ArbiterService("mec-r1", RulesReasoner(), ArbiterLimits(), config_version="test", region="r1")
+    west.start_run(run)
+    west.on_tick(build.tick(0, bsms, run=run))
+    west.decide_batch([build.request("V1", build.plan((1, 0.0, 3.0)), lane=1, x_m=standing_x_m, speed_mps=0.0)],
+                      decided_step=1)
+    assert [a.vehicle_id for a, _ in west.core.boundary_plans()] == ["V1"]

@@ -35,7 +35,7 @@ from .occupancy import Occupancy
 from .priority import in_priority_order
 from .reasoner import Reasoner
 from .replay import limits_dict
-from .validator import BSM_TABLE_KEY, BsmTable, active_plan_occupancy, relevant_vehicles
+from .validator import BSM_TABLE_KEY, BsmTable, active_plan_occupancy, reach_at_m, relevant_vehicles
 
 log = logging.getLogger(__name__)
 
@@ -228,6 +228,7 @@ class Arbiter:
         if regions is None or self._region_index is None:
             return ()
         neighbours = regions.neighbours(self._region_index)
+        margin_m = self._handover_margin_m(regions.overlap_m)
         ends = self.db.end_steps_by_vehicle()
         occupancies = self.db.occupancies_by_vehicle()
         out = []
@@ -235,9 +236,16 @@ class Arbiter:
             if active.vehicle_id in self._foreign:
                 continue
             lo_m, hi_m = _x_span(active, occupancies.get(active.vehicle_id))
-            if any(regions.reaches(i, lo_m, hi_m) for i in neighbours):
+            if any(regions.reaches(i, lo_m, hi_m, margin_m) for i in neighbours):
                 out.append((active, ends[active.vehicle_id]))
         return tuple(out)
+
+    def _handover_margin_m(self, overlap_m: float) -> float:
+        """The overlap, or more when a rule can bite further (headway at the fastest speed around): plans that
+        could conflict always reach each other's regions, whatever overlap the scenario sets."""
+        road = self.run.scenario.road if self.run is not None else None
+        v_max = max([road.speed_limit_mps if road else 0.0, *(b.speed_mps for b in self._bsms.values())])
+        return max(overlap_m, reach_at_m(self.limits, v_max))
 
     def take_handover(self, from_region: str, plans: Iterable[tuple[ActivePlan, int]]) -> None:
         """Make D hold the neighbour `from_region`'s current set of boundary plans (`boundary_plans` there).
@@ -263,7 +271,7 @@ class Arbiter:
                 continue  # D's own or later plan stands
             occupancy = active_plan_occupancy(active, self.dt_s, self.limits, self._lane_width)
             lo_m, hi_m = _x_span(active, occupancy)
-            if not regions.reaches(self._region_index, lo_m, hi_m):
+            if not regions.reaches(self._region_index, lo_m, hi_m, self._handover_margin_m(regions.overlap_m)):
                 if self._foreign.get(vehicle_id) == from_region:
                     del self._foreign[vehicle_id]
                     self.db.drop_vehicle(vehicle_id)

@@ -463,7 +463,7 @@ def relevant_vehicles(
     if table is None:
         reach = reach_m(limits, context, v_own)
     else:
-        reach = _reach_at(limits, max(v_own, table.top_speed_mps(context.road.speed_limit_mps)))
+        reach = reach_at_m(limits, max(v_own, table.top_speed_mps(context.road.speed_limit_mps)))
     t_last = last * context.dt_s - t_own
     near = (first, x0 - reach, x0 + v_own * max(0.0, t_last) + reach)
     if table is None:
@@ -525,10 +525,10 @@ def _plan_near(
 def reach_m(limits: ArbiterLimits, context: ArbitrationContext, own_v_max_mps: float) -> float:
     """Largest centre distance at which any rule can bite (headway at the fastest speed around, margins)."""
     v_max = max([own_v_max_mps, context.road.speed_limit_mps, *(b.speed_mps for b in context.bsms.values())])
-    return _reach_at(limits, v_max)
+    return reach_at_m(limits, v_max)
 
 
-def _reach_at(limits: ArbiterLimits, v_max_mps: float) -> float:
+def reach_at_m(limits: ArbiterLimits, v_max_mps: float) -> float:
     return limits.vehicle_length_m + limits.min_headway_s * v_max_mps + limits.position_margin_m + limits.d_safe_m
 
 
