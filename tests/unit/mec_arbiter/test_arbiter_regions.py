@@ -111,3 +111,19 @@ def test_a_plan_within_a_rules_reach_of_the_boundary_is_handed_over_even_with_a_
     west.decide_batch([build.request("V1", build.plan((1, 0.0, 3.0)), lane=1, x_m=standing_x_m, speed_mps=0.0)],
                       decided_step=1)
     assert [a.vehicle_id for a, _ in west.core.boundary_plans()] == ["V1"]
+
+
+def test_each_regions_desk_sees_only_the_requests_sent_to_it_and_one_region_sees_them_all(build):
+    from types import SimpleNamespace
+
+    from mec_arbiter.node import ArbiterNode
+
+    tick = build.tick(5, (), requests_closed=("V1-4", "V2-4", "V3-4"), requests_closed_regions=("r1", "r2", "r1"))
+    node = object.__new__(ArbiterNode)  # only the filter: no session is needed for it
+    node.settings = SimpleNamespace(mec_region="r1")
+    own = node._own_requests(tick)
+    assert own.requests_closed == ("V1-4", "V3-4") and own.requests_closed_regions == ()
+    node.settings = SimpleNamespace(mec_region="r2")
+    assert node._own_requests(tick).requests_closed == ("V2-4",)
+    node.settings = SimpleNamespace(mec_region=None)  # the road's one arbiter decides every request
+    assert node._own_requests(tick) is tick
