@@ -127,3 +127,33 @@ def test_each_regions_desk_sees_only_the_requests_sent_to_it_and_one_region_sees
     assert node._own_requests(tick).requests_closed == ("V2-4",)
     node.settings = SimpleNamespace(mec_region=None)  # the road's one arbiter decides every request
     assert node._own_requests(tick) is tick
+
+
+def test_a_set_is_kept_per_run_and_region_a_newer_or_restarted_one_replaces_it_and_a_mislabelled_one_is_refused():
+    import threading
+    from types import SimpleNamespace
+
+    from mec_arbiter.domain.admission import Refusals
+    from mec_arbiter.node import ArbiterNode
+    from mindcavs_proto import BoundaryPlans, Keys
+
+    node = object.__new__(ArbiterNode)
+    node.settings = SimpleNamespace(mec_region="r1")
+    node._lock, node.refusals = threading.Lock(), Refusals()
+    node._handover_cond, node._handed, node._neighbour_mec = threading.Condition(), {}, {}
+    node.handover_sets_received = 0
+    key = Keys("r2").arbiter_handover()
+
+    def put(step, region="r2", restarted=False):
+        node._on_handover(BoundaryPlans(run_id="r", mec_id="mec-r2", region=region, step=step,
+                                        restarted=restarted), key)
+
+    put(7)
+    put(5)  # older: ignored
+    assert node._handed[("r", "r2")].step == 7
+    put(3, restarted=True)  # what a restarted neighbour recovered stands, whatever its step
+    assert node._handed[("r", "r2")].restarted and node._neighbour_mec == {"r2": "mec-r2"}
+    put(9, region="r3")  # says it is r3's but came on r2's key
+    assert node._handed[("r", "r2")].step == 3 and "handover_region_mismatch" in node.refusals.as_dict()
+    node._on_handover(BoundaryPlans(run_id="r", mec_id="mec-r1", region="r1", step=8), Keys("r1").arbiter_handover())
+    assert ("r", "r1") not in node._handed  # its own set, heard back on the wildcard

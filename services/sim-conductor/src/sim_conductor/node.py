@@ -11,6 +11,7 @@ from typing import Any
 
 import zenoh
 from mindcavs_proto import (
+    BSM,
     ArbiterStatus,
     BatchDecided,
     Control,
@@ -32,7 +33,7 @@ from .backfill import WAIT_FOR_AUDIT_S, AuditBackfill
 from .domain.faults import FaultPlan
 from .domain.goals import all_goals_satisfied
 from .domain.metrics import compute_metrics
-from .domain.world import World
+from .domain.world import World, frame_from_bsms
 from .runfiles import build_manifest, finished_run_ids, merge_results, write_json, write_telemetry
 
 log = logging.getLogger("sim_conductor")
@@ -114,6 +115,9 @@ class Conductor:
         self.refusals: dict[str, int] = {}  # inputs dropped, by reason (logged at each run's end)
         self._offenders: set[tuple[str, str]] = set()
         self._tick_pub = bus.declare_lockstep_publisher(session, keys.tick())
+        # never put on: its matching status says whether anyone subscribes to some vehicle's BSM key (declared
+        # now, so it is settled before the first run)
+        self._bsm_watch = session.declare_publisher(keys.bsm_all())
         self._subscriber = bus.subscribe(session, keys.control_all(), Control, self._on_control, identity=identity,
                                          kind="control", subject_is_key=True)
         self._notice_sub = bus.subscribe(session, keys.arbiter_batch_decided(), BatchDecided, self._on_notice,
@@ -362,9 +366,9 @@ class Conductor:
             step, sim_time_s = world.step, world.sim_time_s
             if hold:
                 hold = self._hold_for_arbiter(step)
-            frame = world.frame()
-            final = all_goals_satisfied(scenario, frame) or step >= max_steps
             bsms = world.bsms()
+            frame = frame_from_bsms(step, sim_time_s, bsms)  # the same BSMs: they are made once a step
+            final = all_goals_satisfied(scenario, frame) or step >= max_steps
             directives: tuple[Directive, ...] = ()
             if notice_for is not None:
                 directives = self._await_notice(run_id, notice_for, hold=hold)
@@ -381,8 +385,7 @@ class Conductor:
                 directives=directives,
                 arbiter_unreachable=unreachable,
             )
-            for bsm in bsms:
-                bus.publish(self._session, self._keys.bsm(bsm.vehicle_id), bsm)
+            self._publish_bsms(bsms)
             bus.put_signed(self._tick_pub, tick, identity=self._identity, kind="tick")
             if final:
                 self._record_frame(frames, frame, statuses, telemetry_key)
@@ -438,6 +441,14 @@ class Conductor:
         result = RunResult.model_validate({k: v for k, v in entry.items() if k in RunResult.model_fields})
         self._store_bound(run_id, self._keys.run_result(run_id), "run-result", encode(result))
         return entry
+
+    def _publish_bsms(self, bsms: tuple[BSM, ...]) -> None:
+        """Each vehicle's BSM on its own key, for outside observers (agents read the tick): encoded only while
+        someone subscribes to it."""
+        if not self._bsm_watch.matching_status.matching:
+            return
+        for bsm in bsms:
+            bus.publish(self._session, self._keys.bsm(bsm.vehicle_id), bsm)
 
     def _record_frame(
         self,
@@ -516,3 +527,4 @@ class Conductor:
         self._liveliness_sub.undeclare()
         self._arbiter_sub.undeclare()
         self._tick_pub.undeclare()
+        self._bsm_watch.undeclare()
