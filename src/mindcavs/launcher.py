@@ -21,7 +21,7 @@ from typing import Any
 
 from mindcavs_proto import Keys, bus
 from mindcavs_proto.settings import ZenohSettings
-from mindcavs_proto.zenoh_access import OPERATOR_ID, password_file
+from mindcavs_proto.zenoh_access import OPERATOR_ID, password_file, region_router_config_name
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -112,6 +112,11 @@ def plan_launch(
                 raise LaunchError(f"--keys {keys}: no key or certificate for {', '.join(missing)} "
                                   "(make them with `mindcavs keys init`)")
             missing = missing_zenoh_access(keys, [*subjects, OPERATOR_ID])
+            routers = [name for name in (region_router_config_name(r) for r in mec_regions(experiments)[1:])
+                       if not (keys / name).is_file()] if region_routers and zenoh_access else []
+            if routers and not missing:
+                raise LaunchError(f"--keys {keys}: no {', '.join(routers)} (make the key set with `mindcavs keys "
+                                  "init --scenario ... --region-routers`)")
             if missing:
                 raise LaunchError(f"--keys {keys}: no {', '.join(missing)} (a key set of `mindcavs keys init` "
                                   "from before Zenoh access control; make a new one)")

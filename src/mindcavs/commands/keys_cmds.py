@@ -41,6 +41,9 @@ def init(
     lifetime_days: Annotated[float, typer.Option(min=0.001, help="certificate lifetime")] = DEFAULT_LIFETIME_S / 86_400,
     force: Annotated[bool, typer.Option(help="replace the keys already in FOLDER")] = False,
     region: Annotated[str, typer.Option(help="key-expression region the router's access rules cover")] = "local",
+    region_routers: Annotated[bool, typer.Option(help="with MEC regions: also a router login and config "
+                                                 "(zenoh-router-<region>.json5) for every region after the first, "
+                                                 "for `mindcavs run --region-routers`")] = False,
     router_listen: Annotated[str, typer.Option(help="comma-separated endpoints in the generated router config")] = (
         ",".join(DEFAULT_ROUTER_LISTEN)
     ),
@@ -100,7 +103,8 @@ def init(
     try:
         bundle = issue_key_set(folder, wanted, region=region, lifetime_s=lifetime_days * 86_400,
                                router_listen=[e.strip() for e in router_listen.split(",") if e.strip()],
-                               router_rest=router_rest, tls_hostnames=tls_host or (), mec_regions=regions)
+                               router_rest=router_rest, tls_hostnames=tls_host or (), mec_regions=regions,
+                               region_routers=region_routers)
     except (SecurityError, ZenohAccessError, ValueError) as exc:
         console.print(f"[red]{exc}[/]")
         raise typer.Exit(2) from None

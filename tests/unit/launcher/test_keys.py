@@ -78,3 +78,30 @@ def test_reuse_keeps_a_tls_key_set_but_refuses_one_made_without_tls(tmp_path: Pa
     # compose's keys-init on a volume from before TLS: the router config there would listen on tcp/ only
     refused = CliRunner().invoke(app, ["keys", "init", str(without), "--vehicles", "V1", "--reuse", *tls])
     assert refused.exit_code == 2 and "tls/ca.pem" in refused.output and "--force" in refused.output
+
+
+def test_keys_init_of_a_regions_scenario_issues_one_mec_per_region_and_region_router_configs_on_request(tmp_path):
+    split = tmp_path / "split.toml"
+    made = CliRunner().invoke(app, ["scenario", "generate", "--vehicles", "6", "--seed", "1", "--regions", "3",
+                                    "--out", str(split)])
+    assert made.exit_code == 0, made.output
+    folder = tmp_path / "keys"
+    result = CliRunner().invoke(app, ["keys", "init", str(folder), "--scenario", str(split)])
+    assert result.exit_code == 0, result.output
+    mecs = {c.subject for c in load_bundle(folder / "trust.json").certificates if c.role is Role.MEC}
+    assert mecs == {"mec-r1", "mec-r2", "mec-r3"}
+    assert not list(folder.glob("zenoh-router-r*.json5"))
+    experiment = launcher.Experiment(str(split), load_scenario(split), "mind", 1, 0)
+    with pytest.raises(launcher.LaunchError, match="--region-routers"):
+        launcher.plan_launch([experiment], tmp_path / "out", keys=folder, region_routers=True)
+    again = CliRunner().invoke(app, ["keys", "init", str(folder), "--scenario", str(split), "--region-routers",
+                                     "--force"])
+    assert again.exit_code == 0, again.output
+    assert sorted(p.name for p in folder.glob("zenoh-router-r*.json5")) == ["zenoh-router-r2.json5",
+                                                                            "zenoh-router-r3.json5"]
+    plan = launcher.plan_launch([experiment], tmp_path / "out", keys=folder, region_routers=True)
+    assert {"router-r2", "router-r3"} <= {s.name for s in plan.services}
+    # scenarios of different regions cannot share one key set's MECs
+    mixed = CliRunner().invoke(app, ["keys", "init", str(tmp_path / "k2"), "--scenario", "S1", "--scenario",
+                                     str(split)])
+    assert mixed.exit_code == 2 and "same MEC regions" in mixed.output
