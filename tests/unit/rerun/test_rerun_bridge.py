@@ -191,3 +191,23 @@ def test_messages_of_a_run_that_never_starts_are_dropped_after_a_while(make_brid
     clock.now += EARLY_KEEP_S + 0.1
     bridge.expire()
     assert not bridge._early and bridge.closed == []  # ... then dropped, nothing recorded
+
+
+def test_a_road_split_into_mec_regions_shows_its_boundaries_and_which_mec_decided(make_bridge, tmp_path):
+    from mindcavs_proto import RegionsSpec
+
+    regions = RegionsSpec(names=("west", "east"), boundaries_m=(120.0,), overlap_m=40.0)
+    run = synthetic_run(60, scenario=load_scenario("S1").model_copy(update={"regions": regions}))
+    bridge = make_bridge()
+    for message in run.in_order():
+        bridge.handle(message)
+    summary = summarize(tmp_path / "out" / run.run_id / RECORDING_FILE)
+    assert {"/world/road/regions/boundaries", "/world/road/regions/overlap",
+            "/world/road/regions/labels"} <= summary.static_entities
+    assert all(f"by {r.mec_id}" in text for (_, _, text), r in zip(summary.decisions, run.audits, strict=True))
+    # one region: nothing of it in the recording
+    plain = synthetic_run(60, run_id="S1-mind-s9")
+    for message in plain.in_order():
+        bridge.handle(message)
+    assert not {e for e in summarize(tmp_path / "out" / plain.run_id / RECORDING_FILE).static_entities
+                if "regions" in e}

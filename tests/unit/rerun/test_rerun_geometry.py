@@ -116,3 +116,15 @@ def test_plan_path_dashes_alternate_along_the_path():
 def test_min_pair_distance_is_euclidean_between_centres():
     assert min_pair_distance([(0.0, 0.0)]) is None
     assert min_pair_distance([(0.0, 0.0), (3.0, 4.0), (30.0, 0.0)]) == pytest.approx(5.0)
+
+
+def test_region_lines_cross_every_lane_at_each_boundary_with_the_overlap_either_side():
+    from mindcavs_proto import RegionsSpec, RoadSpec
+    from rerun_bridge.geometry import region_lines
+
+    road = RoadSpec(lanes_count=3, lane_width_m=4.0)
+    lines = region_lines(road, RegionsSpec(names=("a", "b", "c"), boundaries_m=(100.0, 300.0), overlap_m=25.0))
+    assert lines.boundaries == [[(100.0, -2.0), (100.0, 10.0)], [(300.0, -2.0), (300.0, 10.0)]]
+    assert [edge[0][0] for edge in lines.overlap_edges] == [75.0, 125.0, 275.0, 325.0]
+    assert lines.labels == ["MEC region a", "MEC region b", "MEC region c"]
+    assert [p[0] for p in lines.label_positions] == [5.0, 105.0, 305.0]

@@ -5,6 +5,7 @@ Entity tree (timelines `step` and `sim_time`; static data has no time):
     /run                              static  TextDocument: scenario, mode, seed, vehicles, thresholds, manifest
     /world/road/edges|separators|exit static  LineStrips2D: lane lines (Lane 1 = leftmost, at y = 0)
     /world/road/lane_numbers          static  Points2D labelled "Lane n"; /world/road/exit_label "Exit · Lane 5"
+    /world/road/regions/boundaries|overlap|labels  static (scenarios with MEC regions): where regions meet
     /world/camera                     Transform3D following the vehicles (origin of the road view)
     /world/vehicles/<vid>             LineStrips2D: oriented box, coloured by status, labelled id · speed · lane
     /world/vehicles/<vid>/label       Points2D: the same label, drawn beside the box
@@ -31,7 +32,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from mindcavs_proto import VEHICLE_LENGTH_M, VEHICLE_WIDTH_M, AuditRecord, Observation, Plan, RunManifest, ScenarioSpec
 
-from .geometry import min_pair_distance, plan_path, road_lines, vehicle_outline
+from .geometry import min_pair_distance, plan_path, region_lines, road_lines, vehicle_outline
 
 APPLICATION_ID = "mindcavs"
 TIMELINE_STEP = "step"
@@ -63,6 +64,7 @@ ROAD_COLOR = (230, 230, 230)
 SEPARATOR_COLOR = (150, 150, 150)
 LANE_LABEL_COLOR = (255, 241, 118)
 EXIT_COLOR = (255, 213, 79)
+REGION_COLOR = (171, 71, 188)  # MEC region boundaries and their overlap
 
 
 class VehicleState(Protocol):
@@ -215,6 +217,15 @@ class RunRecorder:
             rec.log("world/road/exit_label", rr.Points2D([lines.exit_label_position], radii=0.3, colors=EXIT_COLOR,
                                                          labels=[f"Exit · Lane {road.exit_lane}"], show_labels=True),
                     static=True)
+        if self.scenario.regions is not None:
+            regions = region_lines(road, self.scenario.regions)
+            rec.log("world/road/regions/boundaries", rr.LineStrips2D(regions.boundaries, radii=0.3,
+                                                                     colors=REGION_COLOR, draw_order=1.5), static=True)
+            rec.log("world/road/regions/overlap", rr.LineStrips2D(regions.overlap_edges, radii=0.08,
+                                                                  colors=REGION_COLOR, draw_order=1.5), static=True)
+            rec.log("world/road/regions/labels", rr.Points2D(regions.label_positions, labels=regions.labels,
+                                                             radii=0.2, colors=REGION_COLOR, show_labels=True,
+                                                             draw_order=2.0), static=True)
         rec.log(MIN_DISTANCE, rr.SeriesLines(names="min pairwise distance", colors=(0, 188, 212), widths=2.0),
                 static=True)
         rec.log(D_SAFE, rr.SeriesLines(names=f"d_safe = {self.scenario.d_safe_m:g} m", colors=(244, 67, 54),
@@ -352,7 +363,8 @@ class RunRecorder:
         delay_s = (record.effective_step - record.step) * self.dt_s
         text = (f"{record.kind} {record.vehicle_id}: {record.rationale} "
                 f"[request {record.request_id}, effective at step {record.effective_step} (+{delay_s:.1f} s), "
-                f"{record.reasoner}, {record.arbitration_latency_ms:.2f} ms]")
+                f"{record.reasoner}, {record.arbitration_latency_ms:.2f} ms"
+                + (f", by {record.mec_id}" if self.scenario.regions is not None else "") + "]")
         if not record.verdict.ok and record.verdict.reasons:
             text += " validator: " + "; ".join(record.verdict.reasons)
         if record.verdict.conflicts_with:

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from mindcavs_proto import LANE_CHANGE_S, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M, Plan, RoadSpec
+from mindcavs_proto import LANE_CHANGE_S, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, VEHICLE_WIDTH_M, Plan, RegionsSpec, RoadSpec
 
 DASH_M = 3.0  # [m] painted length of a dashed lane line
 GAP_M = 6.0  # [m] gap between two dashes of a lane line
@@ -50,6 +50,29 @@ def dashed(start: Point, end: Point, dash_m: float, gap_m: float) -> list[Strip]
         strips.append([(x0 + ux * s, y0 + uy * s), (x0 + ux * e, y0 + uy * e)])
         s += dash_m + gap_m
     return strips
+
+
+@dataclass(frozen=True)
+class RegionLines:
+    """MEC region boundaries across the road (solid) and their overlap edges (thin), with a label per region."""
+
+    boundaries: list[list[tuple[float, float]]]
+    overlap_edges: list[list[tuple[float, float]]]
+    label_positions: list[tuple[float, float]]
+    labels: list[str]
+
+
+def region_lines(road: RoadSpec, regions: RegionsSpec) -> RegionLines:
+    """Where the road's MEC regions meet: a line across every lane at each boundary, thin lines `overlap_m` to
+    either side (how far plans are handed over), and "MEC region <name>" just inside each region's start."""
+    top, bottom = -road.lane_width_m / 2, (road.lanes_count + (1 if road.exit else 0) - 0.5) * road.lane_width_m
+    boundaries = [[(x, top), (x, bottom)] for x in regions.boundaries_m]
+    edges = [[(x + d, top), (x + d, bottom)] for x in regions.boundaries_m for d in (-regions.overlap_m,
+                                                                                   regions.overlap_m)]
+    starts = [0.0, *regions.boundaries_m]
+    label_y = top - road.lane_width_m / 2
+    return RegionLines(boundaries, edges, [(x + 5.0, label_y) for x in starts],
+                       [f"MEC region {name}" for name in regions.names])
 
 
 def road_lines(road: RoadSpec) -> RoadLines:
