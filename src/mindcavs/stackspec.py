@@ -408,7 +408,7 @@ def build_stack(
                  **({"ARBITER_LATENCY_PROFILE": latency_profile} if latency_profile != DEFAULT_LATENCY_PROFILE
                     else {}),
                  **_identity_env(arbiter, site, mec_id)},
-            liveliness=("mec-arbiter", mec_id), needs=("router", *(f"router-{served}" for _ in own_router)),
+            liveliness=("mec-arbiter", mec_id), needs=("router", f"router-{served}") if own_router else ("router",),
             login=_login(site, mec_id),
         ))
     if vehicles_per_process < 1:

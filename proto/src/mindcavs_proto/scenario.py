@@ -15,6 +15,7 @@ from pydantic import BeforeValidator, Field, ValidationError, model_validator
 from .base import WireModel
 from .goals import Goal, KeepLaneGoal, TakeExitGoal, coerce_goal
 from .intent import PriorityClass
+from .keys import Keys
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 
@@ -88,8 +89,7 @@ class RegionsSpec(WireModel):
         if len(set(self.names)) != len(self.names):
             raise ValueError(f"region names must be unique, got {list(self.names)}")
         for name in self.names:
-            if not name or any(c in name for c in "/*$?#@ "):
-                raise ValueError(f"region name {name!r} is not a valid key-expression chunk")
+            Keys(name)  # ValueError naming it unless it is a valid key-expression chunk
         if len(self.boundaries_m) != len(self.names) - 1:
             raise ValueError(f"{len(self.names)} regions need {len(self.names) - 1} boundaries, "
                              f"got {len(self.boundaries_m)}")

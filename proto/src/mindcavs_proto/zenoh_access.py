@@ -24,7 +24,7 @@ TLS_LIFETIME_DAYS = 365
 # A Zenoh-only user (no signing key): the launcher and `mindcavs health` read liveliness with it, nothing else.
 OPERATOR_ID = "operator"
 OPERATOR_ROLE = "operator"
-DEFAULT_ROUTER_LISTEN = ("tcp/0.0.0.0:7447",)
+DEFAULT_ROUTER_LISTEN = ("tcp/0.0.0.0:7447",)  # compose's; the local launcher's router overrides it (--listen)
 # A region's own router, linked to the road's: it logs in there as `router-<region>` with the rights of the MEC
 # behind it, and its own config (zenoh-router-<region>.json5) only logs its clients in.
 REGION_ROUTER_ROLE = "region-router"
@@ -35,7 +35,7 @@ def region_router_id(region: str) -> str:
 
 
 def region_router_config_name(region: str) -> str:
-    return f"zenoh-router-{region}.json5"  # compose's; the local launcher's router overrides it (--listen)
+    return f"zenoh-router-{region}.json5"
 
 # Zenoh ACL message types. A router checks a message twice: when it comes in from the sender's session
 # (ingress, matched against the sender's username) and when it goes out to a receiver's session (egress,

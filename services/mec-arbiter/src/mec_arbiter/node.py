@@ -624,7 +624,6 @@ class ArbiterNode:
         for action in actions:
             match action:
                 case Decide(decided_step, batch):
-                    self._take_neighbours(decided_step)
                     self._decide(decided_step, batch)
                 case Reject(held, reason, decided_step):
                     self._reject(held, reason, decided_step)

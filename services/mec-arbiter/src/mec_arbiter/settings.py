@@ -155,16 +155,9 @@ class ArbiterSettings(ZenohSettings):
     )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(default="INFO", description="Logging level")
 
-    @field_validator("mec_id")
+    @field_validator("mec_id", "mec_region")
     @classmethod
-    def _key_chunk(cls, value: str) -> str:
-        if not value or any(c in value for c in "/*$?#@ "):
-            raise ValueError("must be a non-empty key-expression chunk (no / * $ ? # @ or spaces)")
-        return value
-
-    @field_validator("mec_region")
-    @classmethod
-    def _region_chunk(cls, value: str | None) -> str | None:
+    def _key_chunk(cls, value: str | None) -> str | None:
         if value is not None and (not value or any(c in value for c in "/*$?#@ ")):
             raise ValueError("must be a non-empty key-expression chunk (no / * $ ? # @ or spaces)")
         return value

@@ -230,7 +230,8 @@ class Conductor:
                     identity=self._identity, kind="directive"))
 
     def _hold_during_notice_wait(self, request_step: int) -> bool:
-        """Under `_cond`: wait (bounded by the hold timeout) for an arbiter to be alive again; False if none came."""
+        """Under `_cond`: wait (bounded by the hold timeout) for every region's arbiter to be alive again; False if
+        they did not all come."""
         log.warning("mec-arbiter liveliness lost while waiting for the batch notice of step %d: holding the clock "
                     "until it is back", request_step)
         held_s = self._wait_for_arbiter()
@@ -243,7 +244,8 @@ class Conductor:
         return True
 
     def _wait_for_arbiter(self) -> float | None:
-        """Under `_cond`: until an arbiter is alive, bounded by the hold timeout; the wall seconds it took, or None."""
+        """Under `_cond`: until every region's arbiter is alive (one without regions), bounded by the hold timeout;
+        the wall seconds it took, or None."""
         held_from = time.monotonic()
         deadline = held_from + self._arbiter_hold_timeout_s
         while len(self._arbiter_tokens) < self._expected_arbiters:

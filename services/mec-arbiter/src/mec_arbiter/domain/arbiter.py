@@ -257,6 +257,7 @@ class Arbiter:
         regions = self.run.scenario.regions if self.run is not None else None
         if regions is None or self._region_index is None:
             return
+        margin_m = self._handover_margin_m(regions.overlap_m)
         given = {active.vehicle_id: (active, end) for active, end in plans}
         for vehicle_id in [v for v, r in self._foreign.items() if r == from_region and v not in given]:
             del self._foreign[vehicle_id]
@@ -271,7 +272,7 @@ class Arbiter:
                 continue  # D's own or later plan stands
             occupancy = active_plan_occupancy(active, self.dt_s, self.limits, self._lane_width)
             lo_m, hi_m = _x_span(active, occupancy)
-            if not regions.reaches(self._region_index, lo_m, hi_m, self._handover_margin_m(regions.overlap_m)):
+            if not regions.reaches(self._region_index, lo_m, hi_m, margin_m):
                 if self._foreign.get(vehicle_id) == from_region:
                     del self._foreign[vehicle_id]
                     self.db.drop_vehicle(vehicle_id)
