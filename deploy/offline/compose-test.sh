@@ -13,5 +13,6 @@ offline_vars=$(PYTHON=$PYTHON deploy/offline/prepare.sh)
 eval "$offline_vars"
 echo "compose-test: engine and image inputs ready after $(($(date +%s) - started)) s" >&2
 MINDCAVS_COMPOSE_FILES=compose.yaml:deploy/offline/compose.override.yaml \
+MINDCAVS_COMPOSE_REGION_FILES=compose.regions.yaml:deploy/offline/compose.regions.override.yaml \
   "$PYTHON" -m pytest -p no:cacheprovider -v tests/compose
 echo "compose-test: done in $(($(date +%s) - started)) s" >&2

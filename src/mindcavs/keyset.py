@@ -29,9 +29,12 @@ KEYS_FOLDER = "keys"  # under a launch's output folder: one key set per launch, 
 
 def participants(vehicles: Iterable[tuple[str, bool]], mec_ids: Sequence[str] = DEFAULT_MEC_IDS) -> list[Participant]:
     """Every participant: vehicles (id, may use emergency priority), MECs, the conductor, cloud-audit, the bridge."""
+    may_use_emergency: dict[str, bool] = {}
+    for vid, emergency in vehicles:  # a vehicle named twice (a scenario and --vehicles) keeps a grant either gives
+        may_use_emergency[vid] = may_use_emergency.get(vid, False) or emergency
     out = [
         Participant(vid, Role.VEHICLE, (PERMISSION_EMERGENCY,) if emergency else ())
-        for vid, emergency in sorted(dict(vehicles).items())
+        for vid, emergency in sorted(may_use_emergency.items())
     ]
     out += [Participant(m, Role.MEC) for m in mec_ids]
     out += [

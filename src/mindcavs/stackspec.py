@@ -105,6 +105,8 @@ class Site:
     trusted_roots: str = ""  # root.cert.json files of earlier key sets (comma-separated), for stored evidence
     zenoh_access: bool = True  # with a key set: the router's logins and access rules (False: an open router)
     tls_root_ca: str = ""  # the CA file clients verify a tls/ endpoint's router with (empty: not TLS)
+    # a region's own router (`{region}` filled in) as its arbiter reaches it; empty: a free port on this machine
+    region_router_endpoint: str = ""
 
     @property
     def logins(self) -> bool:
@@ -129,6 +131,7 @@ COMPOSE_SITE = Site(
     api_open_reads=False,  # the API is published: reading needs API_TOKENS
     keys_dir=COMPOSE_KEYS_DIR,
     tls_root_ca=COMPOSE_TLS_ROOT_CA,
+    region_router_endpoint=f"tls/{COMPOSE_ROUTER_HOST}-{{region}}:7447",  # its certificate's name: zenoh-r2
 )
 
 
@@ -392,16 +395,18 @@ def build_stack(
         raise ValueError("--region-routers needs a scenario with MEC regions ([regions])")
     linked: dict[str, str] = {}  # region -> endpoint of its own router (every region after the first)
     for index, r in enumerate(regions[1:] if region_routers else (), 1):
-        linked[r] = f"tcp/127.0.0.1:{free_port()}"
+        linked[r] = (site.region_router_endpoint.format(region=r) if site.region_router_endpoint
+                     else f"tcp/127.0.0.1:{free_port()}")
         config = (("--config", str(Path(site.keys_dir) / region_router_config_name(r))) if site.logins else ())
-        services.insert(index, StackService(f"router-{r}", f"router-{r}", "mindcavs.router",
-                                        ("--listen", linked[r], "--connect", site.endpoint, *config),
-                                        needs=("router",)))
-    for served, mec_id in [(r, region_mec_id(r)) for r in regions] or [(None, MEC_ID)]:
+        services.insert(index, StackService(f"router-{r}", f"{COMPOSE_ROUTER_HOST}-{r}", "mindcavs.router",
+                                            ("--listen", linked[r], "--connect", site.endpoint, *config),
+                                            needs=("router",)))
+    for index, (served, mec_id) in enumerate([(r, region_mec_id(r)) for r in regions] or [(None, MEC_ID)]):
         own_router = {"ARBITER_ZENOH_CONNECT": linked[served]} if served in linked else {}
         services.append(StackService(
             "mec-arbiter" if served is None else f"mec-arbiter-{served}",
-            "mec-arbiter" if served is None else f"mec-arbiter-{served}", arbiter.module, type=arbiter,
+            # under compose the first region's arbiter is compose.yaml's `mec-arbiter`, given its region
+            "mec-arbiter" if index == 0 else f"mec-arbiter-{served}", arbiter.module, type=arbiter,
             restart=True,
             env={**_zenoh_env(arbiter, site, region), "ARBITER_MEC_ID": mec_id, "ARBITER_STATE_DIR": site.state_dir,
                  **({"ARBITER_MEC_REGION": served} if served is not None else {}), **own_router,
@@ -500,42 +505,99 @@ COMPOSE_OUTPUT_DIRS = frozenset({"./runs"})  # bind-mounted host folders that a 
 HEALTHCHECK_TIMING = {"interval": "5s", "timeout": "10s", "retries": 12, "start_period": "30s"}
 
 
-def compose_agent(service: StackService) -> dict[str, Any]:
-    """A vehicle agent as a compose service, exactly as compose.yaml writes V1 and V2 (a test checks both)."""
+def _compose_app(service: StackService, volumes: Sequence[str], router: str = "zenoh") -> dict[str, Any]:
+    """One of our services (the app image) as compose writes it: command, settings, volumes, the router it needs
+    healthy first, and its `mindcavs health` check against the endpoint it connects to."""
+    endpoint = next((v for k, v in service.env.items() if k.endswith("ZENOH_CONNECT")), COMPOSE_ENDPOINT)
     return {
         "build": {"context": ".", "dockerfile": "Dockerfile"},
         "image": APP_IMAGE,
         "init": True,
         "command": [service.script],
+        **({"restart": service.compose_restart} if service.restart else {}),
         "environment": dict(service.env),
-        "volumes": [f"{COMPOSE_KEYS_VOLUME}:{COMPOSE_KEYS_DIR}:ro"],
-        "depends_on": {"zenoh": {"condition": "service_healthy"}},
-        "healthcheck": {"test": ["CMD", *service.health_argv(COMPOSE_ENDPOINT, tls_root_ca=COMPOSE_TLS_ROOT_CA)],
+        "volumes": list(volumes),
+        "depends_on": {router: {"condition": "service_healthy"}},
+        "healthcheck": {"test": ["CMD", *service.health_argv(endpoint, tls_root_ca=COMPOSE_TLS_ROOT_CA)],
                         **HEALTHCHECK_TIMING},
     }
 
 
-def keys_init_command(scenario_paths: Sequence[str] = ()) -> list[str]:
+KEYS_MOUNT = f"{COMPOSE_KEYS_VOLUME}:{COMPOSE_KEYS_DIR}:ro"
+
+
+def compose_agent(service: StackService) -> dict[str, Any]:
+    """A vehicle agent as a compose service, exactly as compose.yaml writes V1 and V2 (a test checks both)."""
+    return _compose_app(service, [KEYS_MOUNT])
+
+
+def arbiter_state_volume(index: int, region: str | None) -> str:
+    """The volume of an arbiter's audit-chain position: compose.yaml's `arbiter-state` for the first (or only)
+    arbiter, `arbiter-state-<region>` for the others (each region's MEC a machine of its own)."""
+    return "arbiter-state" if index == 0 or region is None else f"arbiter-state-{region}"
+
+
+def compose_region_router(service: StackService, region: str) -> dict[str, Any]:
+    """A region's own router (eclipse/zenoh) on keys-init's zenoh-router-<region>.json5, linked to the road's."""
+    return {
+        "image": ROUTER_IMAGE,
+        "command": ["-c", f"{COMPOSE_KEYS_DIR}/{region_router_config_name(region)}", "-e", COMPOSE_ENDPOINT],
+        "volumes": [KEYS_MOUNT],
+        "depends_on": {"zenoh": {"condition": "service_healthy"}},
+        "healthcheck": {"test": ["CMD", "wget", "-q", "-O", "/dev/null", f"http://{ROUTER_REST}/@/*/router"],
+                        **HEALTHCHECK_TIMING},
+    }
+
+
+def keys_init_command(scenario_paths: Sequence[str] = (), *, regions: bool = False,
+                      region_routers: bool = False) -> list[str]:
     """compose's keys-init: the key set of the built-in scenarios' vehicles (and those of `scenario_paths`, files
-    inside the container), kept when the volume already holds it, each service's files given to its user."""
+    inside the container), kept when the volume already holds it, each service's files given to its user.
+
+    A scenario with MEC regions (`regions`) cannot share a key set with the built-in ones (one MEC for the road):
+    its set has its own vehicles, V1 and V2 (compose.yaml's agents) and one MEC per region.
+    """
     scenarios = [a for path in scenario_paths for a in ("--scenario", path)]
-    if scenarios:  # given scenarios replace keys init's default (the built-in ones): name those too
+    if scenarios and not regions:  # given scenarios replace keys init's default (the built-in ones): name those too
         scenarios = [a for name in builtin_scenario_names() for a in ("--scenario", name)] + scenarios
+    if regions:
+        scenarios += ["--vehicles", "V1,V2", *(["--region-routers"] if region_routers else [])]
     return ["mindcavs", "keys", "init", COMPOSE_KEYS_DIR, "--reuse", "--router-rest", ROUTER_REST,
             "--tls-host", COMPOSE_ROUTER_HOST, "--router-listen", COMPOSE_ROUTER_LISTEN, *scenarios,
             "--owner", f"*={APP_UID}:{APP_UID}", "--owner", "sim-conductor=${HOST_UID:-1000}:${HOST_GID:-1000}"]
 
 
-def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_path: str | None = None) -> dict[str, Any]:
+def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_path: str | None = None,
+                     region_routers: bool = False) -> dict[str, Any]:
     """compose services for a scenario whose vehicles compose.yaml does not have (it has V1 and V2).
 
     One `vehicle-agent-<id>` per further vehicle, the scenario file mounted read-only into the conductor, the
-    conductor's CONDUCTOR_SCENARIO pointing at it, and the conductor waiting for every agent.
+    conductor's CONDUCTOR_SCENARIO pointing at it, and the conductor waiting for every agent. A scenario with MEC
+    regions also gets one arbiter per region (the first is compose.yaml's `mec-arbiter`, given its region), and
+    with `region_routers` every later region its own router `zenoh-<region>` linked to the road's, over TLS.
     """
-    stack = build_stack([Experiment(scenario_ref, scenario, "mind", 1, 0)], COMPOSE_SITE)
+    stack = build_stack([Experiment(scenario_ref, scenario, "mind", 1, 0)], COMPOSE_SITE,
+                        region_routers=region_routers)
     target = container_path or f"/scenarios/{Path(scenario_ref).name}"
     services: dict[str, Any] = {}
     depends: dict[str, Any] = {}
+    volumes: dict[str, Any] = {}
+    arbiters = [s for s in stack.services if s.type is not None and s.type.service == "mec-arbiter"]
+    compose_names = {s.name: s.compose_name for s in stack.services}
+    for s in stack.services:
+        if s.type is None and s.compose_name != "zenoh":  # a region's own router
+            services[s.compose_name] = compose_region_router(s, s.name.removeprefix("router-"))
+    for index, s in enumerate(arbiters if scenario.regions is not None else ()):
+        region = s.env.get("ARBITER_MEC_REGION")
+        volume = arbiter_state_volume(index, region)
+        router = next((compose_names[n] for n in s.needs if n != "router"), "zenoh")  # its region's router
+        service = _compose_app(s, [f"{volume}:{COMPOSE_SITE.state_dir}", KEYS_MOUNT], router=router)
+        if index == 0:  # compose.yaml's arbiter: only what differs (its MEC id, region, identity, check)
+            service = {k: service[k] for k in ("environment", "healthcheck")}
+        else:
+            volumes[volume] = {}
+        services[s.compose_name] = service
+        depends[s.compose_name] = {"condition": "service_healthy"}
     for s in stack.services:
         if s.type is None or s.type.service != "vehicle-agent":
             continue
@@ -550,9 +612,11 @@ def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_pat
         conductor["environment"] = {"CONDUCTOR_SCENARIO": target}
         conductor["volumes"] = [f"{source}:{target}:ro"]
         # Its vehicles need keys and logins too: keys-init reads the same file.
-        services["keys-init"] = {"command": keys_init_command([target]), "volumes": [f"{source}:{target}:ro"]}
+        services["keys-init"] = {"command": keys_init_command([target], regions=scenario.regions is not None,
+                                                              region_routers=region_routers),
+                                 "volumes": [f"{source}:{target}:ro"]}
     services["sim-conductor"] = conductor
-    return {"services": services}
+    return {"services": services, **({"volumes": volumes} if volumes else {})}
 
 
 def _yaml(data: Any) -> str:
@@ -566,14 +630,20 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     override = sub.add_parser("compose-override", help="compose services for a scenario's vehicles (YAML on stdout)")
     override.add_argument("scenario", help="S1, S2, S3 or a scenario TOML path relative to the repository root")
+    override.add_argument("--region-routers", action="store_true",
+                          help="with MEC regions: every region after the first behind its own router (zenoh-<region>)")
     args = parser.parse_args(argv)
     try:
         spec = load_scenario(args.scenario)
     except Exception as exc:  # ScenarioError and file errors: one line for the user
         sys.stderr.write(f"{exc}\n")
         return 2
-    sys.stdout.write("# Generated by `python -m mindcavs.stackspec compose-override " + args.scenario + "`.\n"
-                     + _yaml(compose_override(args.scenario, spec)))
+    if args.region_routers and spec.regions is None:
+        sys.stderr.write(f"--region-routers: {args.scenario} has no MEC regions ([regions])\n")
+        return 2
+    flags = " --region-routers" if args.region_routers else ""
+    sys.stdout.write(f"# Generated by `python -m mindcavs.stackspec compose-override {args.scenario}{flags}`.\n"
+                     + _yaml(compose_override(args.scenario, spec, region_routers=args.region_routers)))
     return 0
 
 

@@ -145,29 +145,32 @@ def _without_host_fields(run: dict) -> dict:
     return {k: v for k, v in run.items() if k not in HOST_FIELDS}
 
 
-@pytest.fixture(scope="module")
-def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    """`compose up --build --exit-code-from sim-conductor` for S2 mind seed 0, once; `down -v` at the end."""
-    tmp = tmp_path_factory.mktemp("compose")
+def _new_stack(tmp: Path, files: list[str], project: str, health_for: tuple[str, ...]) -> Stack:
+    """A compose project over `files` (paths from the repository root) plus this test's override: the audit API
+    with a token (compose.yaml serves no open reads) and, when asked, the longer health-check timeout."""
     results = tmp / "runs"
     results.mkdir()
     token = secrets.token_hex(16)
-    # Only for this test: the audit API with a token (compose.yaml leaves reading open).
     services: dict[str, dict] = {"cloud-audit": {"environment": {"AUDIT_API_TOKENS": f"{token}:read"}}}
     if HEALTH_TIMEOUT:
-        for name in ("zenoh", "cloud-audit", "mec-arbiter", "vehicle-agent-v1", "vehicle-agent-v2"):
+        for name in health_for:
             services.setdefault(name, {})["healthcheck"] = {"timeout": HEALTH_TIMEOUT}
     override = tmp / "compose.test.yaml"
     override.write_text(json.dumps({"services": services}))
-    files = [str(ROOT / f) for f in COMPOSE_FILES.split(":")] + [str(override)]
-    project = f"mindcavs-test-{os.getpid()}"
     argv = [*_compose_command(), "-p", project]
-    for f in files:
+    for f in [str(ROOT / f) for f in files] + [str(override)]:
         argv += ["-f", f]
     env = {**os.environ, "SCENARIO": "S2", "MODE": "mind", "RUNS": "1", "SEED": "0", "RESUME": "false",
            "RESULTS_DIR": str(results), "HOST_UID": str(os.getuid()), "HOST_GID": str(os.getgid()),
            "API_PORT": str(free_port()), "VIEWER_PORT": str(free_port()), "VIEWER_GRPC_PORT": str(free_port())}
-    built = Stack(argv, env, project, results, int(env["API_PORT"]), int(env["VIEWER_PORT"]), token)
+    return Stack(argv, env, project, results, int(env["API_PORT"]), int(env["VIEWER_PORT"]), token)
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """`compose up --build --exit-code-from sim-conductor` for S2 mind seed 0, once; `down -v` at the end."""
+    built = _new_stack(tmp_path_factory.mktemp("compose"), COMPOSE_FILES.split(":"), f"mindcavs-test-{os.getpid()}",
+                       ("zenoh", "cloud-audit", "mec-arbiter", "vehicle-agent-v1", "vehicle-agent-v2"))
     try:
         started = time.monotonic()
         built.compose("up", "--build", "--exit-code-from", "sim-conductor", timeout_s=BUILD_TIMEOUT_S)
@@ -314,3 +317,50 @@ def test_viewer_profile_serves_the_web_viewer_over_http(stack: Stack):
 def test_down_removes_every_container_network_and_volume_of_the_project(stack: Stack):
     stack.compose("--profile", "viewer", "down", "-v", "--remove-orphans", "--timeout", "40")
     assert stack.leftovers() == {"containers": [], "networks": [], "volumes": []}
+
+
+# compose.regions.yaml on top of the files above; `make compose-test` adds its offline override after it.
+REGION_FILES = os.environ.get("MINDCAVS_COMPOSE_REGION_FILES", "compose.regions.yaml")
+REGIONS_SCENARIO = ROOT / "scenarios" / "two-regions.toml"
+
+
+def test_two_regions_with_a_router_each_hand_plans_over_tls_and_run_as_the_launcher_does(tmp_path: Path):
+    """The two-region example: mec-r1 on the road's router, mec-r2 behind its own (zenoh-r2) linked to it over TLS.
+    Both regions decide (a vehicle in both), both chains verify in PostgreSQL, no handover wait ran out, and the
+    run is the launcher's `--region-routers` run, byte for byte."""
+    from mindcavs_proto import load_scenario
+
+    run_id = f"{load_scenario(REGIONS_SCENARIO).name}-mind-s0"
+    regions = _new_stack(tmp_path, [*COMPOSE_FILES.split(":"), *REGION_FILES.split(":")],
+                         f"mindcavs-regions-{os.getpid()}",
+                         ("zenoh", "zenoh-r2", "cloud-audit", "mec-arbiter", "mec-arbiter-r2",
+                          *(f"vehicle-agent-v{i}" for i in range(1, 7))))
+    try:
+        regions.compose("up", "--build", "--exit-code-from", "sim-conductor", timeout_s=BUILD_TIMEOUT_S)
+        (run,) = _read_results(regions.results_dir)["runs"]
+        assert run["run_id"] == run_id and run["failed_agents"] == [], run
+        logs = regions.compose("logs", "--no-color", "mec-arbiter", "mec-arbiter-r2").stdout
+        assert "no boundary plans" not in logs  # every step's handover set arrived through the link in time
+        regions.compose("up", "-d", "cloud-audit")
+        regions.wait_api()
+        per_mec = {mec: int(n) for mec, n in regions.psql(
+            f"SELECT mec_id, count(*) FROM audit_records WHERE run_id = '{run_id}' GROUP BY mec_id")}
+        assert set(per_mec) == {"mec-r1", "mec-r2"} and min(per_mec.values()) > 0, per_mec
+        crossed = regions.psql(f"SELECT vehicle_id FROM audit_records WHERE run_id = '{run_id}' AND mec_id = 'mec-r1' "
+                               f"INTERSECT SELECT vehicle_id FROM audit_records WHERE run_id = '{run_id}' "
+                               "AND mec_id = 'mec-r2'")
+        assert crossed, "no vehicle was decided in both regions"
+        status, report = regions.api(f"/runs/{run_id}/verify", token=regions.token)
+        assert status == 200 and report["ok"] and report["records"] == sum(per_mec.values()), report
+
+        local = subprocess.run([MINDCAVS, "run", "--scenario", str(REGIONS_SCENARIO), "--mode", "mind", "--runs", "1",
+                                "--seed", "0", "--region-routers", "--out", str(tmp_path / "local"), "--rerun", "off"],
+                               capture_output=True, text=True, timeout=600)
+        assert local.returncode == 0, local.stdout + local.stderr
+        (reference,) = _read_results(tmp_path / "local")["runs"]
+        assert _without_host_fields(run) == _without_host_fields(reference)
+        assert ((regions.results_dir / run_id / "telemetry.jsonl").read_bytes()
+                == (tmp_path / "local" / run_id / "telemetry.jsonl").read_bytes())
+    finally:
+        regions.compose("down", "-v", "--remove-orphans", "--timeout", "40", check=False)
+    assert regions.leftovers() == {"containers": [], "networks": [], "volumes": []}

@@ -213,13 +213,24 @@ class RouterTls:
     key_file: Path
 
 
-def tls_files(folder: Path) -> RouterTls:
+def tls_files(folder: Path, region: str | None = None) -> RouterTls:
+    """The road router's TLS files, or with `region` those of that region's own router (same CA)."""
     base = folder / TLS_FOLDER
-    return RouterTls(base / TLS_CA, base / TLS_ROUTER_CERT, base / TLS_ROUTER_KEY)
+    if region is None:
+        return RouterTls(base / TLS_CA, base / TLS_ROUTER_CERT, base / TLS_ROUTER_KEY)
+    return RouterTls(base / TLS_CA, base / f"{region_router_id(region)}.pem", base / f"{region_router_id(region)}.key")
 
 
-def issue_router_tls(folder: Path, hostnames: Sequence[str], *, lifetime_days: float = TLS_LIFETIME_DAYS) -> RouterTls:
-    """A CA and a router certificate for `hostnames` (the names clients connect to, e.g. zenoh, localhost).
+def region_router_tls_hosts(tls_hostnames: Sequence[str], region: str) -> list[str]:
+    """The names a region's own router is reached by: `<host>-<region>` for every name of the road's router
+    (compose's `zenoh` -> `zenoh-r2`), so its certificate cannot stand in for the road's router."""
+    return [f"{h}-{region}" for h in tls_hostnames]
+
+
+def issue_router_tls(folder: Path, hostnames: Sequence[str], *, lifetime_days: float = TLS_LIFETIME_DAYS,
+                     regions: Sequence[str] = ()) -> RouterTls:
+    """A CA and a router certificate for `hostnames` (the names clients connect to, e.g. zenoh, localhost), and
+    one for each of `regions`' own routers (`region_router_tls_hosts`); returns the road router's files.
 
     ECDSA P-256: what every TLS stack verifies. The CA's key is not kept: to add a name, issue a new set.
     """
@@ -240,20 +251,26 @@ def issue_router_tls(folder: Path, hostnames: Sequence[str], *, lifetime_days: f
           .serial_number(x509.random_serial_number()).not_valid_before(now).not_valid_after(until)
           .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
           .sign(ca_key, hashes.SHA256()))
-    key = ec.generate_private_key(ec.SECP256R1())
-    cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, hostnames[0])]))
-            .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now).not_valid_after(until)
-            .add_extension(x509.SubjectAlternativeName([x509.DNSName(h) for h in hostnames]), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .sign(ca_key, hashes.SHA256()))
     files = tls_files(folder)
     files.ca_file.parent.mkdir(parents=True, exist_ok=True)
     files.ca_file.write_bytes(ca.public_bytes(serialization.Encoding.PEM))
-    files.cert_file.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-    _write_private(files.key_file, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                                     serialization.NoEncryption()).decode("ascii"))
+
+    def issue(names: Sequence[str], where: RouterTls) -> None:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (x509.CertificateBuilder()
+                .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, names[0])]))
+                .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
+                .not_valid_before(now).not_valid_after(until)
+                .add_extension(x509.SubjectAlternativeName([x509.DNSName(h) for h in names]), critical=False)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .sign(ca_key, hashes.SHA256()))
+        where.cert_file.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        _write_private(where.key_file, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                                         serialization.NoEncryption()).decode("ascii"))
+
+    issue(hostnames, files)
+    for r in regions:
+        issue(region_router_tls_hosts(hostnames, r), tls_files(folder, r))
     return files
 
 
@@ -285,8 +302,6 @@ def issue_zenoh_access(
     if OPERATOR_ID not in {s for s, _ in wanted}:
         wanted.append((OPERATOR_ID, OPERATOR_ROLE))
     linked = list(mec_regions[1:]) if region_routers else []  # the first region's arbiter is on the road's router
-    if linked and tls_hostnames:
-        raise ZenohAccessError("region routers are not made for a TLS key set yet: use tcp/ endpoints")
     wanted += [(region_router_id(r), REGION_ROUTER_ROLE) for r in linked]
     lines = []
     for subject, _ in wanted:
@@ -297,7 +312,7 @@ def issue_zenoh_access(
         lines.append(f"{subject}:{password}\n")
     _write_private(folder / ZENOH_USERS, "".join(lines))
     users = users_file_path or str((folder / ZENOH_USERS).resolve())
-    tls = issue_router_tls(folder, tls_hostnames) if tls_hostnames else None
+    tls = issue_router_tls(folder, tls_hostnames, regions=linked) if tls_hostnames else None
     if tls is not None:
         tls = RouterTls(tls.ca_file.resolve(), tls.cert_file.resolve(), tls.key_file.resolve())
     config = router_config(Path(users), wanted, Keys(region), listen, rest_http_port, tls, mec_regions)
@@ -308,13 +323,21 @@ def issue_zenoh_access(
         # Its clients log in with the same users file; what crosses the link is checked by the road's router
         # against `router-<region>`'s rights. No access rules of its own: its link to the road's router is not
         # a login it could match (see docs/regions.md).
-        regional = {
+        regional: dict[str, Any] = {
             "mode": "router",
             "listen": {"endpoints": list(listen)},
             "scouting": {"multicast": {"enabled": False}},
             "transport": {"auth": {"usrpwd": {"dictionary_file": users, "user": region_router_id(r),
                                               "password": read_password(password_file(folder, region_router_id(r)))}}},
         }
+        if rest_http_port:
+            regional["plugins"] = {"rest": {"__required__": True, "http_port": rest_http_port}}
+        if tls is not None:
+            # Its own certificate to listen with; the CA to check the road's router with when it links there.
+            own = tls_files(folder, r)
+            regional["transport"]["link"] = {"tls": {"listen_certificate": str(own.cert_file.resolve()),
+                                                     "listen_private_key": str(own.key_file.resolve()),
+                                                     "root_ca_certificate": str(tls.ca_file)}}
         _write_private(folder / region_router_config_name(r),
                        f"// Generated by `mindcavs keys init`: the router of region {r}, linked to the road's.\n"
                        + json.dumps(regional, indent=2) + "\n")

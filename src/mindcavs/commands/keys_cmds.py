@@ -10,7 +10,14 @@ from typing import Annotated
 import typer
 from mindcavs_proto import ScenarioError, common_regions, load_scenario, region_mec_id
 from mindcavs_proto.security import DEFAULT_LIFETIME_S, PARTICIPANTS, SecurityError
-from mindcavs_proto.zenoh_access import DEFAULT_ROUTER_LISTEN, OPERATOR_ID, ZENOH_ROUTER_CONFIG, ZenohAccessError
+from mindcavs_proto.zenoh_access import (
+    DEFAULT_ROUTER_LISTEN,
+    OPERATOR_ID,
+    ZENOH_ROUTER_CONFIG,
+    ZenohAccessError,
+    region_router_config_name,
+    tls_files,
+)
 from rich.console import Console
 
 from ..keyset import (
@@ -94,6 +101,12 @@ def init(
         if tls_host:  # a set made without TLS: its router config listens on tcp/ only
             missing += [f"tls/{name}" for name in ("ca.pem", "router.pem", "router.key")
                         if not (folder / "tls" / name).is_file()]
+        linked = regions[1:] if region_routers else ()
+        missing += [name for name in map(region_router_config_name, linked) if not (folder / name).is_file()]
+        if tls_host:
+            missing += [f"tls/{path.name}" for r in linked for path in (tls_files(folder, r).cert_file,
+                                                                         tls_files(folder, r).key_file)
+                        if not path.is_file()]
         if missing:
             console.print(f"[red]{folder} holds a key set without {', '.join(missing)}: --force replaces it[/]")
             raise typer.Exit(2)

@@ -101,7 +101,34 @@ def test_keys_init_of_a_regions_scenario_issues_one_mec_per_region_and_region_ro
                                                                             "zenoh-router-r3.json5"]
     plan = launcher.plan_launch([experiment], tmp_path / "out", keys=folder, region_routers=True)
     assert {"router-r2", "router-r3"} <= {s.name for s in plan.services}
+    # --reuse keeps a set only when it has everything asked for: regional MECs, region routers, their TLS files
+    kept = CliRunner().invoke(app, ["keys", "init", str(folder), "--scenario", str(split), "--region-routers",
+                                    "--reuse"])
+    assert kept.exit_code == 0 and "kept" in kept.output, kept.output
+    (folder / "zenoh-router-r3.json5").unlink()
+    lacking = CliRunner().invoke(app, ["keys", "init", str(folder), "--scenario", str(split), "--region-routers",
+                                       "--reuse"])
+    assert lacking.exit_code == 2 and "zenoh-router-r3.json5" in lacking.output, lacking.output
+    single = CliRunner().invoke(app, ["keys", "init", str(folder), "--reuse"])  # the built-in scenarios: mec-1
+    assert single.exit_code == 2 and "mec-1" in single.output, single.output
+    tls = tmp_path / "tls-keys"
+    made_tls = CliRunner().invoke(app, ["keys", "init", str(tls), "--scenario", str(split), "--region-routers",
+                                        "--tls-host", "zenoh", "--router-listen", "tls/0.0.0.0:7447"])
+    assert made_tls.exit_code == 0, made_tls.output
+    (tls / "tls" / "router-r2.key").unlink()
+    lacking_tls = CliRunner().invoke(app, ["keys", "init", str(tls), "--scenario", str(split), "--region-routers",
+                                           "--tls-host", "zenoh", "--reuse"])
+    assert lacking_tls.exit_code == 2 and "tls/router-r2.key" in lacking_tls.output, lacking_tls.output
     # scenarios of different regions cannot share one key set's MECs
     mixed = CliRunner().invoke(app, ["keys", "init", str(tmp_path / "k2"), "--scenario", "S1", "--scenario",
                                      str(split)])
     assert mixed.exit_code == 2 and "same MEC regions" in mixed.output
+
+
+def test_a_vehicle_named_by_a_scenario_and_by_vehicles_keeps_the_emergency_grant_either_gives():
+    from mindcavs.keyset import participants
+
+    (v1, v2) = [p for p in participants([("V1", True), ("V2", False), ("V1", False), ("V2", True)])
+                if p.role is Role.VEHICLE]
+    assert (v1.subject, v2.subject) == ("V1", "V2")
+    assert v1.permissions == v2.permissions and v1.permissions  # both keep the emergency class

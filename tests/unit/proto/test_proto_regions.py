@@ -89,3 +89,39 @@ def test_a_region_router_gets_its_arbiter_s_rights_on_the_road_router_and_a_conf
     login = east["transport"]["auth"]["usrpwd"]
     assert login["user"] == "router-east" and login["password"] and "access_control" not in east
     assert f"router-east:{login['password']}" in (tmp_path / "zenoh-users.txt").read_text()
+
+
+def test_a_tls_key_set_gives_each_region_router_its_own_certificate_and_the_ca_to_check_the_road_router_with(tmp_path):
+    import json
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from mindcavs_proto.zenoh_access import issue_zenoh_access, tls_files
+
+    issue_zenoh_access(tmp_path, [("mec-west", Role.MEC), ("mec-east", Role.MEC)], mec_regions=("west", "east"),
+                       region_routers=True, tls_hostnames=("zenoh",), listen=("tls/0.0.0.0:7447",),
+                       rest_http_port="127.0.0.1:8000")
+    road, own = tls_files(tmp_path), tls_files(tmp_path, "east")
+    ca = x509.load_pem_x509_certificate(road.ca_file.read_bytes())
+
+    def names(path):
+        cert = x509.load_pem_x509_certificate(path.read_bytes())
+        cert.verify_directly_issued_by(ca)
+        return cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value.get_values_for_type(
+            x509.DNSName)
+
+    assert names(road.cert_file) == ["zenoh"]
+    assert names(own.cert_file) == ["zenoh-east"]  # not the road router's name: it cannot stand in for it
+    assert own.key_file.stat().st_mode & 0o077 == 0
+    assert not tls_files(tmp_path, "west").cert_file.exists()  # the first region is on the road's router
+    east = json.loads((tmp_path / "zenoh-router-east.json5").read_text().split("\n", 1)[1])
+    assert east["transport"]["link"]["tls"] == {"listen_certificate": str(own.cert_file.resolve()),
+                                                "listen_private_key": str(own.key_file.resolve()),
+                                                "root_ca_certificate": str(road.ca_file.resolve())}
+    assert east["listen"]["endpoints"] == ["tls/0.0.0.0:7447"] and east["plugins"]["rest"]["http_port"]
+    from cryptography.hazmat.primitives import serialization
+
+    key = serialization.load_pem_private_key(own.key_file.read_bytes(), None)
+    assert isinstance(key, ec.EllipticCurvePrivateKey)
+    assert key.public_key().public_numbers() == x509.load_pem_x509_certificate(
+        own.cert_file.read_bytes()).public_key().public_numbers()
