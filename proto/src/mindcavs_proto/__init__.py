@@ -51,7 +51,7 @@ from .intent import (
     ValidatorVerdict,
     make_decision,
 )
-from .keys import Keys, handover_all_regions, last_chunk, region_mec_id, region_of
+from .keys import Keys, handover_all_regions, handover_signer, last_chunk, region_mec_id, region_of
 from .kinematics import BSM, Observation, SceneGrid
 from .scenario import (
     ExitSpec,

@@ -129,6 +129,15 @@ def region_mec_id(region: str) -> str:
     return f"mec-{_chunk(region, 'region')}"
 
 
+def handover_signer(key_expr: object) -> str:
+    """Who may sign the boundary plans on a concrete handover key: its region's MEC. "" (nobody) for a key whose
+    region chunk is no valid region name, so a receiver refuses it instead of failing."""
+    try:
+        return region_mec_id(region_of(key_expr))
+    except (ValueError, IndexError):
+        return ""
+
+
 def last_chunk(key_expr: object) -> str:
     """The rightmost chunk of a concrete key (e.g. the vehicle id of a control key)."""
     return str(key_expr).rsplit("/", 1)[-1]

@@ -99,7 +99,8 @@ RULES: Mapping[str, Rule] = {
     "error-reply": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
     "status": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
     "directive": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
-    "handover": Rule(frozenset({Role.MEC}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
+    # a region's boundary plans: only that region's MEC (the key names the region, `handover_signer` its MEC)
+    "handover": Rule(frozenset({Role.MEC}), own_subject=True, past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
     "tick": Rule(frozenset({Role.CONDUCTOR}), past_s=LOCKSTEP_PAST_S, future_s=LOCKSTEP_FUTURE_S),
     # what the conductor sends the store: resent after an audit outage, and the store keeps the first copy
     "run-result": Rule(frozenset({Role.CONDUCTOR}), past_s=None, future_s=None, replay=False),

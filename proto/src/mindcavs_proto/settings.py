@@ -105,5 +105,8 @@ def load_settings(settings_type: type[S], service: str, **overrides: object) -> 
         prefix = settings_type.model_config.get("env_prefix", "")
         for err in exc.errors():
             field = ".".join(str(p) for p in err["loc"])
+            if not field:  # a check across settings: its message names them
+                sys.stderr.write(f"{service}: bad settings: {err['msg']}\n")
+                continue
             sys.stderr.write(f"{service}: bad setting {prefix}{field.upper()} ({field}): {err['msg']}\n")
         raise SystemExit(2) from None

@@ -155,5 +155,21 @@ def test_a_set_is_kept_per_run_and_region_a_newer_or_restarted_one_replaces_it_a
     assert node._handed[("r", "r2")].restarted and node._neighbour_mec == {"r2": "mec-r2"}
     put(9, region="r3")  # says it is r3's but came on r2's key
     assert node._handed[("r", "r2")].step == 3 and "handover_region_mismatch" in node.refusals.as_dict()
+    node._on_handover(BoundaryPlans(run_id="r", mec_id="mec-r3", region="r2", step=10), key)  # r3's MEC for r2
+    assert node._handed[("r", "r2")].step == 3 and node.refusals.as_dict()["handover_region_mismatch"] == 2
     node._on_handover(BoundaryPlans(run_id="r", mec_id="mec-r1", region="r1", step=8), Keys("r1").arbiter_handover())
     assert ("r", "r1") not in node._handed  # its own set, heard back on the wildcard
+
+
+def test_an_arbiter_of_a_region_must_be_that_region_s_mec_or_it_exits_naming_both_settings(capsys):
+    import pytest
+    from mec_arbiter.settings import ArbiterSettings
+    from mindcavs_proto.settings import load_settings
+
+    assert ArbiterSettings(mec_region="r2", mec_id="mec-r2").served_region == "r2"
+    assert ArbiterSettings(mec_id="edge-7").mec_id == "edge-7"  # one region for the road: any id
+    with pytest.raises(SystemExit) as exited:
+        load_settings(ArbiterSettings, "mec-arbiter", mec_region="r2", mec_id="mec-1")
+    assert exited.value.code == 2
+    err = capsys.readouterr().err
+    assert "ARBITER_MEC_ID 'mec-1' cannot serve ARBITER_MEC_REGION 'r2'" in err and "'mec-r2'" in err

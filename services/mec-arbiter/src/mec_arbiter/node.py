@@ -28,7 +28,9 @@ from mindcavs_proto import (
     Tick,
     bus,
     handover_all_regions,
+    handover_signer,
     last_chunk,
+    region_mec_id,
     region_of,
 )
 from mindcavs_proto.codec import ENCODING, DecodeError, decode, encode
@@ -276,8 +278,10 @@ class ArbiterNode:
             self._declared += [
                 self.session.liveliness().declare_subscriber(
                     self.keys.alive_all(SERVICE), self._on_mec_liveliness, history=True),
+                # a region's set counts only when its own MEC (mec-<region>) signed it: no MEC speaks for another
                 bus.subscribe(self.session, handover_all_regions(), BoundaryPlans, self._on_handover,
-                              identity=self.identity, kind="handover"),
+                              identity=self.identity, kind="handover",
+                              subject_of_key=handover_signer),
             ]
             if self.arbiter.run is not None:  # a restart: the neighbours get this region's plans again at once
                 self._forget_other_runs()
@@ -356,9 +360,10 @@ class ArbiterNode:
         region = region_of(key)
         if region == self.settings.mec_region:
             return  # its own
-        if plans.region != region:
+        if plans.region != region or plans.mec_id != region_mec_id(region):
             self._count_refusal("handover_region_mismatch", plans.mec_id,
-                                f"boundary plans of region {plans.region!r} arrived on {region!r}'s key")
+                                f"boundary plans of region {plans.region!r} from {plans.mec_id!r} arrived on "
+                                f"{region!r}'s key (its MEC is {region_mec_id(region)!r})")
             return
         with self._handover_cond:
             held = self._handed.get((plans.run_id, region))

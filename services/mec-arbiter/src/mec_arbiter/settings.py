@@ -8,9 +8,9 @@ from importlib import metadata
 from pathlib import Path
 from typing import Literal
 
-from mindcavs_proto import LANE_CHANGE_S, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M
+from mindcavs_proto import LANE_CHANGE_S, MAX_ACCEL_MPS2, VEHICLE_LENGTH_M, region_mec_id
 from mindcavs_proto.settings import ZenohSettings
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from .domain import LATENCY_PROFILES, MAX_CANDIDATES, ArbiterLimits, JointPolicy, LatencyParams
@@ -161,6 +161,14 @@ class ArbiterSettings(ZenohSettings):
         if value is not None and (not value or any(c in value for c in "/*$?#@ ")):
             raise ValueError("must be a non-empty key-expression chunk (no / * $ ? # @ or spaces)")
         return value
+
+    @model_validator(mode="after")
+    def _region_mec_id(self) -> ArbiterSettings:
+        # neighbours accept a region's boundary plans only from mec-<region>, and the access rules name it so
+        if self.mec_region is not None and self.mec_id != region_mec_id(self.mec_region):
+            raise ValueError(f"ARBITER_MEC_ID {self.mec_id!r} cannot serve ARBITER_MEC_REGION {self.mec_region!r}: "
+                             f"a region's MEC is {region_mec_id(self.mec_region)!r}")
+        return self
 
     @property
     def served_region(self) -> str:
