@@ -116,3 +116,21 @@ def test_docker_compose_merges_the_example_online_and_offline():
                                                  env={"OFFLINE_PYTHON_BASE": "base:x", "OFFLINE_POSTGRES_BASE": "pg:x"})
     assert offline.returncode == 0, offline.stderr
     assert yaml.safe_load(offline.stdout)["services"]["zenoh-r2"]["image"] == stackspec.APP_IMAGE
+
+
+def test_without_region_routers_every_region_s_arbiter_is_on_the_road_s_router(tmp_path):
+    override = stackspec.compose_override(SCENARIO, load_scenario(ROOT / SCENARIO))
+    services = override["services"]
+    assert not any(name.startswith("zenoh") for name in services)
+    r2 = services["mec-arbiter-r2"]
+    assert r2["environment"]["ARBITER_ZENOH_CONNECT"] == stackspec.COMPOSE_ENDPOINT
+    assert list(r2["depends_on"]) == ["zenoh"]
+    command = [a.replace("/scenarios/two-regions.toml", str(ROOT / SCENARIO)) for a in services["keys-init"]["command"]]
+    assert "--region-routers" not in command
+    key_set = composecheck.generated_key_set(command, tmp_path / "keys")
+    assert not list(key_set.glob("zenoh-router-*.json5")) and (key_set / "participants" / "mec-r2.key.pem").is_file()
+    if composecheck.docker_compose() is not None:
+        path = tmp_path / "compose.shared.yaml"
+        path.write_text(yaml.safe_dump(override), encoding="utf-8")
+        merged = composecheck.docker_compose_config(composecheck.COMPOSE, path, env={})
+        assert merged.returncode == 0, merged.stderr
