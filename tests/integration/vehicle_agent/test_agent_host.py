@@ -138,6 +138,38 @@ def test_one_process_answers_every_tick_for_three_vehicles_each_signed_by_its_ow
     assert log_text.count("ended (agent stopped)") == 3
 
 
+def test_a_vehicle_that_is_background_traffic_in_the_run_stays_idle_while_its_siblings_drive(
+    zenoh_settings, zenoh_session, keys_dir, tmp_path,
+):
+    keys = Keys(zenoh_settings.region)
+    log_path = tmp_path / "vehicle-agents.log"
+    run = make_run("ia", scenario="S4")
+    vehicles = tuple(v.model_copy(update={"connected": False, "goal": "keep lane"}) if v.vehicle_id == "V3" else v
+                     for v in run.scenario.vehicles)
+    run = run.model_copy(update={"scenario": run.scenario.model_copy(update={"vehicles": vehicles})})
+    with log_path.open("wb") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "vehicle_agent", "--vehicles", ",".join(HOSTED)],
+            env=_agent_env(zenoh_settings, AGENT_KEYS_DIR=str(keys_dir)), stdout=log, stderr=subprocess.STDOUT,
+        )
+    conductor = Conductor(zenoh_session, keys, run, _conductor(keys_dir))
+    try:
+        _wait_alive(zenoh_session, keys, HOSTED, proc)
+        for step in range(3):
+            assert set(conductor.step_controls(step, {"V1", "V2"})) == {"V1", "V2"}
+        time.sleep(0.5)  # a control of V3's would have come with its siblings'
+        late = []
+        while not conductor.controls.empty():
+            late.append(conductor.controls.get()[0])
+        assert "V3" not in late
+    finally:
+        conductor.close()
+        code = stop(proc)
+    log_text = log_path.read_text()
+    assert code == 0, log_text
+    assert "V3" in log_text and "background traffic" in log_text
+
+
 @pytest.mark.parametrize("worker_threads", [0, 1, 2])  # a thread per vehicle; all three on one; split 2 + 1
 def test_a_failing_vehicle_does_not_stop_its_siblings(zenoh_settings, zenoh_session, keys_dir, caplog,
                                                       worker_threads):

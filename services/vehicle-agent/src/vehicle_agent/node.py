@@ -270,6 +270,12 @@ class AgentNode:
                 self._end_run("a run without this vehicle started")
                 self._run = None
                 return
+            if not any(v.vehicle_id == self.vehicle_id and v.connected for v in tick.run.scenario.vehicles):
+                # highway-env drives it as background traffic: no controls, no requests (nobody would read them)
+                self._end_run("a run in which this vehicle is background traffic started")
+                self._run = None
+                log.info("%s is background traffic in %s: idle for that run", self.vehicle_id, tick.run_id)
+                return
             self._start_run(tick.run)
         run = self._run
         if run is None or tick.run_id != run.run_id:
