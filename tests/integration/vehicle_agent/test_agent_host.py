@@ -144,8 +144,8 @@ def test_a_vehicle_that_is_background_traffic_in_the_run_stays_idle_while_its_si
     keys = Keys(zenoh_settings.region)
     log_path = tmp_path / "vehicle-agents.log"
     run = make_run("ia", scenario="S4")
-    vehicles = tuple(v.model_copy(update={"connected": False, "goal": "keep lane"}) if v.vehicle_id == "V3" else v
-                     for v in run.scenario.vehicles)
+    vehicles = tuple(type(v).model_validate({**v.model_dump(), "connected": False, "goal": "keep lane"})
+                     if v.vehicle_id == "V3" else v for v in run.scenario.vehicles)
     run = run.model_copy(update={"scenario": run.scenario.model_copy(update={"vehicles": vehicles})})
     with log_path.open("wb") as log:
         proc = subprocess.Popen(
