@@ -531,13 +531,7 @@ def compose_agent(service: StackService) -> dict[str, Any]:
     return _compose_app(service, [KEYS_MOUNT])
 
 
-def arbiter_state_volume(index: int, region: str | None) -> str:
-    """The volume of an arbiter's audit-chain position: compose.yaml's `arbiter-state` for the first (or only)
-    arbiter, `arbiter-state-<region>` for the others (each region's MEC a machine of its own)."""
-    return "arbiter-state" if index == 0 or region is None else f"arbiter-state-{region}"
-
-
-def compose_region_router(service: StackService, region: str) -> dict[str, Any]:
+def compose_region_router(region: str) -> dict[str, Any]:
     """A region's own router (eclipse/zenoh) on keys-init's zenoh-router-<region>.json5, linked to the road's."""
     return {
         "image": ROUTER_IMAGE,
@@ -586,17 +580,16 @@ def compose_override(scenario_ref: str, scenario: ScenarioSpec, *, container_pat
     compose_names = {s.name: s.compose_name for s in stack.services}
     for s in stack.services:
         if s.type is None and s.compose_name != "zenoh":  # a region's own router
-            services[s.compose_name] = compose_region_router(s, s.name.removeprefix("router-"))
+            services[s.compose_name] = compose_region_router(s.name.removeprefix("router-"))
     for index, s in enumerate(arbiters if scenario.regions is not None else ()):
-        region = s.env.get("ARBITER_MEC_REGION")
-        volume = arbiter_state_volume(index, region)
-        router = next((compose_names[n] for n in s.needs if n != "router"), "zenoh")  # its region's router
-        service = _compose_app(s, [f"{volume}:{COMPOSE_SITE.state_dir}", KEYS_MOUNT], router=router)
-        if index == 0:  # compose.yaml's arbiter: only what differs (its MEC id, region, identity, check)
-            service = {k: service[k] for k in ("environment", "healthcheck")}
-        else:
+        if index == 0:  # compose.yaml's arbiter, on its `arbiter-state`: only what differs (MEC id, region, check)
+            full = _compose_app(s, [KEYS_MOUNT])
+            services[s.compose_name] = {k: full[k] for k in ("environment", "healthcheck")}
+        else:  # each later region's MEC a machine of its own: its own chain position, behind its own router if any
+            volume = f"arbiter-state-{s.env['ARBITER_MEC_REGION']}"
             volumes[volume] = {}
-        services[s.compose_name] = service
+            router = next((compose_names[n] for n in s.needs if n != "router"), "zenoh")
+            services[s.compose_name] = _compose_app(s, [f"{volume}:{COMPOSE_SITE.state_dir}", KEYS_MOUNT], router)
         depends[s.compose_name] = {"condition": "service_healthy"}
     for s in stack.services:
         if s.type is None or s.type.service != "vehicle-agent":

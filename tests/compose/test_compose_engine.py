@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from mindcavs_proto import load_scenario
 
 from mindcavs.stackspec import free_port
 
@@ -328,8 +329,6 @@ def test_two_regions_with_a_router_each_hand_plans_over_tls_and_run_as_the_launc
     """The two-region example: mec-r1 on the road's router, mec-r2 behind its own (zenoh-r2) linked to it over TLS.
     Both regions decide (a vehicle in both), both chains verify in PostgreSQL, no handover wait ran out, and the
     run is the launcher's `--region-routers` run, byte for byte."""
-    from mindcavs_proto import load_scenario
-
     run_id = f"{load_scenario(REGIONS_SCENARIO).name}-mind-s0"
     regions = _new_stack(tmp_path, [*COMPOSE_FILES.split(":"), *REGION_FILES.split(":")],
                          f"mindcavs-regions-{os.getpid()}",

@@ -13,7 +13,6 @@ import zenoh
 
 from .codec import ENCODING, DecodeError, decode, encode
 from .intent import ErrorReply
-from .keys import last_chunk
 from .security import OPEN, Identity, message_digest
 from .settings import ZenohSettings
 
@@ -81,22 +80,19 @@ def subscribe(
     *,
     identity: Identity = OPEN,
     kind: str | None = None,
-    subject_is_key: bool = False,
     subject_of_key: Callable[[str], str] | None = None,
 ) -> zenoh.Subscriber:
     """Subscribe to `key`; each decoded message is passed with its concrete key. Bad payloads are logged.
 
     With `kind`, a message is passed on only if its envelope verifies against `identity` (signed by a role
-    that may say `kind`; with `subject_is_key`, by the participant the key's last chunk names; with
-    `subject_of_key`, by the participant it names for the concrete key). Refusals are counted and logged by the
-    verifier.
+    that may say `kind`; with `subject_of_key`, by the participant it names for the concrete key, e.g.
+    `last_chunk` for a vehicle's own key). Refusals are counted and logged by the verifier.
     """
 
     def _callback(sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         if kind is not None:
-            subject = (subject_of_key(str(sample.key_expr)) if subject_of_key is not None
-                       else last_chunk(sample.key_expr) if subject_is_key else None)
+            subject = subject_of_key(str(sample.key_expr)) if subject_of_key is not None else None
             if not identity.admit(kind, payload, _attachment(sample), subject):
                 return
         try:

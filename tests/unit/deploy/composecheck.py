@@ -1,13 +1,12 @@
 """Reads compose.yaml the way compose does (interpolation, YAML merge keys) and checks it against the stack spec.
 
-A helper of the deploy tests (not collected itself; loaded by path with `load_helper`). It imports the services'
-settings models, to know which environment variables are settings.
+A helper of the deploy tests (not collected itself; `from . import composecheck` beside it, loaded by path
+from other folders). It imports the services' settings models, to know which environment variables are settings.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import os
 import re
@@ -34,15 +33,6 @@ KEYS_INIT = "keys-init"
 
 _VAR = re.compile(r"\$(?:(?P<escaped>\$)|\{(?P<braced>[^}]*)\}|(?P<named>[A-Za-z_][A-Za-z0-9_]*))")
 _BRACED = re.compile(r"^(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?:(?P<op>:-|-|:\?|\?|:\+|\+)(?P<arg>.*))?$", re.S)
-
-
-def load_helper(name: str = "composecheck") -> Any:
-    """This module, loaded from its file (the tests run in importlib mode, so it is not importable by name)."""
-    spec = importlib.util.spec_from_file_location(name, Path(__file__))
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    return module
 
 
 # ---- reading -------------------------------------------------------------------------------------------------

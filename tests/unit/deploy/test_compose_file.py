@@ -2,27 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import yaml
 
 from mindcavs import stackspec
 
-
-def _load_helper():
-    """composecheck.py beside this file (tests run in importlib mode: helpers are loaded by path)."""
-    spec = importlib.util.spec_from_file_location("composecheck", Path(__file__).with_name("composecheck.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-composecheck = _load_helper()
+from . import composecheck
 
 ROOT = composecheck.ROOT
 TEXT = composecheck.COMPOSE.read_text(encoding="utf-8")

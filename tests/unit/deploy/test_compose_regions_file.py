@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -13,15 +12,8 @@ from mindcavs_proto.zenoh_access import ZENOH_ROUTER_CONFIG
 
 from mindcavs import stackspec
 
+from . import composecheck
 
-def _load_helper():
-    spec = importlib.util.spec_from_file_location("composecheck", Path(__file__).with_name("composecheck.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-composecheck = _load_helper()
 ROOT = composecheck.ROOT
 SCENARIO = "scenarios/two-regions.toml"
 REGIONS = ROOT / "compose.regions.yaml"

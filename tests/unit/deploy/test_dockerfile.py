@@ -3,21 +3,12 @@
 from __future__ import annotations
 
 import fnmatch
-import importlib.util
 import re
 import tomllib
 from pathlib import Path
 
+from . import composecheck
 
-def _load_helper():
-    """composecheck.py beside this file (tests run in importlib mode: helpers are loaded by path)."""
-    spec = importlib.util.spec_from_file_location("composecheck", Path(__file__).with_name("composecheck.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-composecheck = _load_helper()
 ROOT = composecheck.ROOT
 TEXT = (ROOT / "Dockerfile").read_text(encoding="utf-8")
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -12,16 +11,8 @@ from mindcavs_proto import load_scenario
 
 from mindcavs import launcher, stackspec
 
+from . import composecheck
 
-def _load_helper():
-    """composecheck.py beside this file (tests run in importlib mode: helpers are loaded by path)."""
-    spec = importlib.util.spec_from_file_location("composecheck", Path(__file__).with_name("composecheck.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-composecheck = _load_helper()
 EXPERIMENTS = {
     "S2 mind": [("S2", "mind", 1, 0)],
     "S1 ia x3": [("S1", "ia", 3, 5)],

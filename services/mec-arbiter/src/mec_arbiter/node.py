@@ -30,7 +30,6 @@ from mindcavs_proto import (
     handover_all_regions,
     handover_signer,
     last_chunk,
-    region_mec_id,
     region_of,
 )
 from mindcavs_proto.codec import ENCODING, DecodeError, decode, encode
@@ -360,10 +359,10 @@ class ArbiterNode:
         region = region_of(key)
         if region == self.settings.mec_region:
             return  # its own
-        if plans.region != region or plans.mec_id != region_mec_id(region):
+        if plans.region != region or plans.mec_id != handover_signer(key):
             self._count_refusal("handover_region_mismatch", plans.mec_id,
                                 f"boundary plans of region {plans.region!r} from {plans.mec_id!r} arrived on "
-                                f"{region!r}'s key (its MEC is {region_mec_id(region)!r})")
+                                f"{region!r}'s key (its MEC is {handover_signer(key)!r})")
             return
         with self._handover_cond:
             held = self._handed.get((plans.run_id, region))

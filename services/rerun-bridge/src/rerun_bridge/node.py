@@ -37,6 +37,7 @@ from mindcavs_proto import (
     Tick,
     bus,
     compute_hash,
+    last_chunk,
 )
 from mindcavs_proto.keys import SERVICES
 from mindcavs_proto.security import Identity, Reason, SecurityError, load_identity, record_digest
@@ -389,9 +390,9 @@ def run_bridge(settings: BridgeSettings) -> int:
             bus.subscribe(session, keys.manifest_all(), RunManifest, on_message, identity=identity, kind="manifest"),
             bus.subscribe(session, keys.tick(), Tick, on_message, identity=identity, kind="tick"),
             bus.subscribe(session, keys.control_all(), Control, on_message, identity=identity, kind="control",
-                          subject_is_key=True),
+                          subject_of_key=last_chunk),
             bus.subscribe(session, keys.intent_all(), IntentRequest, on_message, identity=identity, kind="intent",
-                          subject_is_key=True),
+                          subject_of_key=last_chunk),
             # Arbiters with a key publish each record in its envelope; the recording shows the record.
             bus.subscribe(session, keys.audit_all(), SignedAuditRecord | AuditRecord,
                           lambda m, _key: _put_if_authentic(events, identity, m)),

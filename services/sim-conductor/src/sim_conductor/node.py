@@ -119,7 +119,7 @@ class Conductor:
         # now, so it is settled before the first run)
         self._bsm_watch = session.declare_publisher(keys.bsm_all())
         self._subscriber = bus.subscribe(session, keys.control_all(), Control, self._on_control, identity=identity,
-                                         kind="control", subject_is_key=True)
+                                         kind="control", subject_of_key=last_chunk)
         self._notice_sub = bus.subscribe(session, keys.arbiter_batch_decided(), BatchDecided, self._on_notice,
                                          identity=identity, kind="directive")
         self._liveliness_sub = session.liveliness().declare_subscriber(
