@@ -27,6 +27,12 @@ class BSM(WireModel):
         default=True, exclude_if=lambda value: value is True,
         description="False: background traffic (highway-env IDM/MOBIL), which has no agent and sends no intents",
     )
+    # J2735's exteriorLights / ETSI CAM's turn signals: +1 toward a higher lane number, -1 toward a lower one.
+    # Omitted while off, so BSMs of vehicles that never signal keep their bytes.
+    turn_signal: int = Field(
+        default=0, ge=-1, le=1, strict=True, exclude_if=lambda value: value == 0,
+        description="The vehicle's turn signal: +1 toward lane + 1, -1 toward lane - 1, 0 off",
+    )
 
 
 class SceneGrid(WireModel):

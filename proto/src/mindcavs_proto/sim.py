@@ -109,6 +109,11 @@ class Control(WireModel):
         default=None, exclude_if=lambda value: value is None,
         description="False when the safety filter changed the directive's lane or speed this step",
     )
+    # The turn signal the conductor shows in this vehicle's next BSM (omitted while off).
+    turn_signal: int = Field(
+        default=0, ge=-1, le=1, strict=True, exclude_if=lambda value: value == 0,
+        description="+1: a change toward lane + 1 is wanted or due within a few seconds; -1 toward lane - 1; 0 off",
+    )
 
 
 class VehicleTelemetry(WireModel):

@@ -187,3 +187,12 @@ def test_json_schema_export_covers_every_type(tmp_path):
     assert "oneOf" in json.dumps(schemas["Decision"]) or "anyOf" in json.dumps(schemas["Decision"])
     paths = export(tmp_path)
     assert len(paths) == len(WIRE_TYPES) and all(json.loads(p.read_text()) for p in paths)
+
+
+def test_a_turn_signal_is_minus_one_zero_or_plus_one_and_omitted_while_off():
+    fields = dict(vehicle_id="V1", step=1, sim_time_s=0.1, x_m=1, y_m=0, speed_mps=1, heading_rad=0, lane=2)
+    assert "turn_signal" not in BSM(**fields).model_dump_json()
+    assert decode(BSM, BSM(**fields, turn_signal=-1).model_dump_json()).turn_signal == -1
+    for bad in (2, -2, True, 0.5):
+        with pytest.raises(ValueError):
+            BSM(**fields, turn_signal=bad)

@@ -227,3 +227,17 @@ def test_same_scenario_gives_identical_frames() -> None:
     assert first == trace(0)
     assert first == trace(7)  # the dynamics draw no random numbers at all
     assert len(set(first)) == len(first)
+
+
+def test_a_turn_signal_shows_in_the_bsms_after_the_step_it_was_sent_and_goes_off_without_a_control() -> None:
+    world = World(load_scenario("S1"))
+    assert {b.turn_signal for b in world.bsms()} == {0}
+    world.apply_control("V1", bsm(world, "V1").lane, 11.1111, turn_signal=1)
+    world.apply_control("V2", bsm(world, "V2").lane, 11.1111, turn_signal=-1)
+    world.advance()
+    assert (bsm(world, "V1").turn_signal, bsm(world, "V2").turn_signal) == (1, -1)
+    assert '"turn_signal":1' in bsm(world, "V1").model_dump_json()
+    world.apply_control("V1", bsm(world, "V1").lane, 11.1111)  # V1 stops signalling, V2 sends nothing
+    world.advance()
+    assert (bsm(world, "V1").turn_signal, bsm(world, "V2").turn_signal) == (0, 0)
+    assert "turn_signal" not in bsm(world, "V1").model_dump_json()  # off: the BSM keeps the bytes it had

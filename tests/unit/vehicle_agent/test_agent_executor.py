@@ -53,3 +53,15 @@ def test_remaining_primitives():
 def test_non_positive_dt_is_refused():
     with pytest.raises(ValueError):
         PlanExecutor(_plan(1.0), start_step=0, dt_s=0.0)
+
+
+def test_a_lane_change_is_due_from_the_lead_before_its_primitive_until_the_vehicle_is_in_its_lane():
+    # lanes 1 (steps 10-49), 2 (50-89), 3 (90-109): signalled 30 steps ahead
+    ex = PlanExecutor(_plan(4.0, 4.0, 2.0), start_step=10, dt_s=0.1)
+    assert ex.lane_change_due(19, lane=1, within_steps=30) == 0  # 31 steps before the change
+    assert ex.lane_change_due(20, lane=1, within_steps=30) == 1
+    assert ex.lane_change_due(55, lane=1, within_steps=30) == 1  # due and still in lane 1 (held back)
+    assert ex.lane_change_due(55, lane=2, within_steps=30) == 0  # done; the next change is 35 steps away
+    assert ex.lane_change_due(60, lane=2, within_steps=30) == 1
+    assert ex.lane_change_due(95, lane=4, within_steps=30) == -1  # off its plan's lane, on the other side
+    assert ex.lane_change_due(110, lane=1, within_steps=30) == 0  # the plan is over

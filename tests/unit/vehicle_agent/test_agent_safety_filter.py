@@ -7,6 +7,7 @@ import math
 
 import pytest
 from mindcavs_proto import BSM
+from vehicle_agent.domain.lanes import turn_signal
 from vehicle_agent.domain.safety_filter import DEFAULT_FILTER, SafetyFilter
 
 CRUISE = 40 / 3.6
@@ -22,6 +23,7 @@ class _Car:
         self.vehicle_id, self.x_m, self.y_m, self.speed_mps = vehicle_id, x_m, (lane - 1) * 4.0, speed_mps
         self.target_lane, self.target_speed_mps = lane, speed_mps
         self.max_abs_accel = 0.0
+        self.turn_signal = 0
 
     @property
     def lane(self) -> int:
@@ -30,7 +32,7 @@ class _Car:
     def bsm(self, step: int) -> BSM:
         return BSM(
             vehicle_id=self.vehicle_id, step=step, sim_time_s=round(step * 0.1, 6), x_m=self.x_m, y_m=self.y_m,
-            speed_mps=self.speed_mps, heading_rad=0.0, lane=self.lane,
+            speed_mps=self.speed_mps, heading_rad=0.0, lane=self.lane, turn_signal=self.turn_signal,
         )
 
     def advance(self) -> None:
@@ -195,6 +197,47 @@ def test_a_neighbour_drifting_toward_the_ego_lane_is_still_not_passed(mk):
     drifting.y_m = 2.8
     _, speed, info = flt.filter(_obs(mk, ego, [drifting]), 1, CRUISE)
     assert info.active and speed < CRUISE - 1.0
+
+
+def _merge_beside_a_follower(mk, signals: bool, steps: int = 100) -> tuple[int | None, float]:
+    """N (lane 2, 5 m ahead, same speed) wants into lane 1 where E cruises; both through their own filter.
+
+    Returns the step at which N's change was let go (None: held throughout) and the least centre distance."""
+    flt_e, flt_n = SafetyFilter(mk.road4), SafetyFilter(mk.road4)
+    ego, merger = _Car("E", 0.0, 1, CRUISE), _Car("N", 5.0, 2, CRUISE)
+    released, min_gap = None, math.inf
+    for step in range(steps):
+        merger.turn_signal = turn_signal(merger.lane, 1) if signals else 0
+        lane_e, speed_e, _ = flt_e.filter(_obs(mk, ego, [merger], step), 1, CRUISE)
+        lane_n, speed_n, _ = flt_n.filter(_obs(mk, merger, [ego], step), 1, CRUISE)
+        if lane_n == 1 and released is None:
+            released = step
+        ego.target_lane, ego.target_speed_mps = lane_e, speed_e
+        merger.target_lane, merger.target_speed_mps = lane_n, speed_n
+        ego.advance()
+        merger.advance()
+        min_gap = min(min_gap, math.hypot(merger.x_m - ego.x_m, merger.y_m - ego.y_m))
+    return released, min_gap
+
+
+def test_a_follower_one_lane_over_drops_back_for_a_vehicle_that_signals_into_its_lane(mk):
+    # Without a signal E keeps its side row 4-5 m behind N, inside N's gate, for good: N's change is held
+    # throughout (the box seen in dense traffic). With N signalling, E opens the gap and N goes within seconds.
+    held, _ = _merge_beside_a_follower(mk, signals=False)
+    assert held is None
+    released, min_gap = _merge_beside_a_follower(mk, signals=True)
+    # within the time a plan gives it: signalled SIGNAL_LEAD_S (3 s) ahead, abandoned 1 s after it was due
+    assert released is not None and released * 0.1 <= 4.0
+    assert min_gap >= DEFAULT_FILTER.d_safe_m - 0.5  # level one lane over is not reached either
+
+
+def test_a_signal_into_another_lane_or_from_a_vehicle_behind_changes_nothing(mk):
+    flt = SafetyFilter(mk.road4)
+    ego = _Car("E", 0.0, 1, CRUISE)
+    for other in (_Car("A", 5.0, 3, CRUISE), _Car("B", -5.0, 2, CRUISE)):
+        other.turn_signal = -1  # A: from lane 3 into lane 2; B: into lane 1, but behind the ego
+        _, speed, info = flt.filter(_obs(mk, ego, [other]), 1, CRUISE)
+        assert speed == CRUISE and info.side_holder is None
 
 
 def _two_level(mk, dx_m: float, steps: int = 150):

@@ -16,6 +16,7 @@ from mec_arbiter.domain import Arbiter, ArbiterLimits, RulesReasoner
 from mindcavs_proto import Decision, IntentRequest, RunInfo, ScenarioSpec, Tick
 from sim_conductor.domain.goals import vehicle_goal_satisfied
 from sim_conductor.domain.world import World, frame_from_bsms
+from vehicle_agent.domain.lanes import turn_signal
 from vehicle_agent.domain.mind import MindAgent
 from vehicle_agent.domain.perception import observe, perceive, perception_rng
 from vehicle_agent.domain.safety_filter import FilterParams, SafetyFilter
@@ -94,7 +95,8 @@ def run_closed_loop(scenario: ScenarioSpec, mode: str = "mind", seed: int = 0, s
             obs = observe(vid, seen, road, step, t_s)
             out = agent.on_tick(obs, step, t_s)
             lane, speed, _ = filters[vid].filter(obs, out.target_lane, out.target_speed_mps)
-            world.apply_control(vid, lane, max(0.0, speed))
+            signal = turn_signal(obs.lane, out.target_lane) or agent.lane_change_due(obs.lane, step)
+            world.apply_control(vid, lane, max(0.0, speed), signal)
             if out.request is not None:
                 submitted[out.request.request_id] = out.request
                 result.requests.append(out.request)

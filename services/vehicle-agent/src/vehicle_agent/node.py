@@ -27,6 +27,7 @@ from mindcavs_proto import (
 from mindcavs_proto.security import OPEN, Identity
 
 from .domain.ia import IsolatedAutonomyPolicy
+from .domain.lanes import turn_signal
 from .domain.mind import MindAgent
 from .domain.perception import observe, perceive, perception_rng, scene_grid
 from .domain.safety_filter import FilterInfo, FilterParams, SafetyFilter
@@ -311,11 +312,15 @@ class AgentNode:
             log.info("%s: step %d lane change to %d held back (%s too close)", self.vehicle_id, tick.step,
                      info.desired_lane, info.gate_blocker)
         directive_id = self._mind.directive_in_force(tick.step) if self._mind is not None else None
+        # the policy's wish (the gate may be holding it), else a change the approved plan makes soon
+        signal = turn_signal(obs.lane, int(target_lane)) or (
+            self._mind.lane_change_due(obs.lane, tick.step) if self._mind is not None else 0)
         control = Control(
             run_id=run.run_id, vehicle_id=self.vehicle_id, step=tick.step, target_lane=lane,
             target_speed_mps=max(0.0, speed), status=status, request_id=request_id,
             request_region=self._request_region if request_id is not None else None, directive_id=directive_id,
             directive_complied=None if directive_id is None else not (info.speed_reduced or info.lane_held),
+            turn_signal=signal,
         )
         bus.put_signed(self._control_pub, control, identity=self._identity, kind="control")
 

@@ -110,6 +110,9 @@ class World:
         self._road = IndexedRoad(network=self._network, np_random=np.random.RandomState(seed), record_history=False)
         self._vehicles: dict[str, ControlledVehicle] = {}
         self._background: set[str] = set()
+        # turn signals of this step's controls, and those the BSMs show (the last step's: off without a control)
+        self._signals: dict[str, int] = {}
+        self._shown_signals: dict[str, int] = {}
         width_m = scenario.road.lane_width_m
         for spec in scenario.vehicles:
             position = np.array([spec.x_m, (spec.lane - 1) * width_m], dtype=np.float64)
@@ -222,8 +225,10 @@ class World:
 
     # --- commands -------------------------------------------------------------------------------------------------
 
-    def apply_control(self, vehicle_id: str, target_lane: int, target_speed_mps: float) -> None:
+    def apply_control(self, vehicle_id: str, target_lane: int, target_speed_mps: float, turn_signal: int = 0) -> None:
         """Set a vehicle's lane and speed targets; the low-level controllers track them from the next advance().
+
+        `turn_signal` (-1, 0, +1) shows in the vehicle's BSMs after that advance (off for a vehicle that sent none).
 
         `target_lane` is paper-numbered and clipped to the lanes of the road segment the vehicle is on (the exit
         lane exists only where the exit runs); the speed is clipped to [0, MAX_TARGET_SPEED_MPS].
@@ -238,6 +243,10 @@ class World:
         index = int(np.clip(int(target_lane) - 1, 0, lanes_here - 1))
         vehicle.target_lane_index = (_from, _to, index)
         vehicle.target_speed = float(np.clip(target_speed_mps, 0.0, MAX_TARGET_SPEED_MPS))
+        if turn_signal:
+            self._signals[vehicle_id] = 1 if turn_signal > 0 else -1
+        else:
+            self._signals.pop(vehicle_id, None)
 
     def advance(self) -> None:
         """Step the world by dt: SUBSTEPS_PER_STEP rounds of low-level control and physics, targets held fixed."""
@@ -246,6 +255,7 @@ class World:
             self._road.act()
             self._road.step(sub_dt_s)
         self._step += 1
+        self._shown_signals, self._signals = self._signals, {}
 
     # --- read-out -------------------------------------------------------------------------------------------------
 
@@ -257,6 +267,7 @@ class World:
     def bsms(self) -> tuple[BSM, ...]:
         """Every vehicle's Basic Safety Message for the current step, in scenario order."""
         step, t_s = self._step, self.sim_time_s
+        signals = self._shown_signals
         return tuple(
             BSM(
                 vehicle_id=vid,
@@ -271,6 +282,7 @@ class World:
                 width_m=float(v.WIDTH),
                 crashed=bool(v.crashed),
                 connected=vid not in self._background,
+                turn_signal=signals.get(vid, 0),
             )
             for vid, v in self._vehicles.items()
         )

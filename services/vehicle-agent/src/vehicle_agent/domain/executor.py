@@ -75,3 +75,17 @@ class PlanExecutor:
             return self.plan.primitives
         index = self.primitive_index(step)
         return () if index is None else self.plan.primitives[index:]
+
+    def lane_change_due(self, step: int, lane: int, within_steps: int) -> int:
+        """Direction (+1 / -1) of the first lane change from `lane` the plan makes at `step` or within
+        `within_steps` after it, else 0 (a change is due while a primitive of another lane is active or starts)."""
+        if self.done(step):
+            return 0
+        for begin, end, primitive in zip(self._bounds, self._bounds[1:], self.plan.primitives, strict=False):
+            if end <= step or begin == end:
+                continue  # over, or given no step at all
+            if begin > step + within_steps:
+                return 0
+            if primitive.target_lane != lane:
+                return 1 if primitive.target_lane > lane else -1
+        return 0

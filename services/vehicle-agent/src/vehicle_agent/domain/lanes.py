@@ -14,6 +14,16 @@ from mindcavs_proto import BSM, LANE_CHANGE_S, VEHICLE_LENGTH_M, Observation, Ro
 D_SAFE_M = 5.0  # [m] Euclidean centre distance below which a frame counts as a gap violation (paper §VII-C)
 
 
+def turn_signal(lane: int, target_lane: int) -> int:
+    """The turn signal of a vehicle in `lane` that wants `target_lane`: +1 toward higher lane numbers, -1, or 0."""
+    return (target_lane > lane) - (target_lane < lane)
+
+
+def signals_into(b: BSM, lanes: Iterable[int]) -> bool:
+    """Whether `b` signals a change into one of `lanes` (the lane next to it on the side its signal shows)."""
+    return b.turn_signal != 0 and b.lane + b.turn_signal in lanes
+
+
 def row_lanes(road: RoadSpec) -> range:
     """Paper-numbered lanes that have a row in the scene grid: 1..lanes_count, plus the exit lane if any."""
     return range(1, (road.exit_lane or road.lanes_count) + 1)

@@ -40,6 +40,9 @@ from .planner import (
     propose,
 )
 
+# [s] a planned lane change is signalled this long before it is due (drivers signal about 3 s ahead; a follower at
+# 11 m/s drops back the ~7 m a change needs in about that time at the filter's courtesy rate)
+SIGNAL_LEAD_S = 3.0
 FALLBACK_SLOWDOWN_MPS = 3.0  # [m/s] fallback drives this much below cruise (paper §IV-A: "reduce speed")
 # After a NACK (seek_gap_after_nack), the next request is a keep-lane speed change for SEEK_HOLD_S, away from the
 # nearest vehicle the NACK named (else toward the local gap-opening speed):
@@ -277,6 +280,14 @@ class MindAgent:
             self.counters.stale_decisions += 1
             return
         self._directive = directive
+
+    def lane_change_due(self, lane: int, step: int) -> int:
+        """Direction of a lane change the running plan makes from `lane` within `SIGNAL_LEAD_S` of `step`, else 0:
+        what the turn signal shows, so that a follower in that lane can open the gap before the change is due."""
+        ex = self._executor
+        if ex is None or self._fallback:
+            return 0
+        return ex.lane_change_due(step, lane, int(round(SIGNAL_LEAD_S / self.dt_s + _EPS)))
 
     def directive_in_force(self, step: int) -> str | None:
         """The id of the directive being executed at `step`, if the running plan is one."""

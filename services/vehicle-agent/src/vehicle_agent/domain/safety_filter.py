@@ -26,6 +26,10 @@ would cost (`_side`); it is kept ahead by sqrt((d_safe + margin)^2 - dy^2):
 - otherwise, the ego outside that distance: a side row (it is not passed); inside it and clearly behind
   (`level_tolerance_m`, a few sigma of perception noise): the desired speed is capped so the ego drops back at
   most to that share of its desired speed; level within the tolerance: nothing.
+A vehicle ahead one lane over whose turn signal points into a lane the ego occupies (and which is clearly ahead)
+is given the gap its change needs instead: the desired speed is capped until it is (half the two lengths + d_safe +
+margin + the progress its change costs) ahead, never below that share of the desired speed. Without it the ego
+would sit in the side row, 4-5 m behind, inside that vehicle's gate, and follow it whatever it did: neither moved.
 Why: a hard "never pass" braked a vehicle to whatever its neighbour did, so one slowed vehicle slowed every lane
 beside it, and two vehicles level with each other (each, with noise, seeing the other ahead) braked each other to a
 standstill, as hard as the slack allowed.
@@ -69,7 +73,7 @@ from mindcavs_proto import (
     lane_change_x_loss_m,
 )
 
-from .lanes import bsm_lanes, ego_lanes, lane_centre_y_m, valid_lane
+from .lanes import bsm_lanes, ego_lanes, lane_centre_y_m, signals_into, valid_lane
 
 _INF = 1e30  # OSQP clips to its own OSQP_INFTY
 _TOL = 1e-6  # [m] feasibility tolerance of the fast path
@@ -100,6 +104,9 @@ class FilterParams:
     pass_below_share: float = 0.5
     level_tolerance_m: float = 1.0  # [m] a side vehicle less than this ahead is level: not followed (noise is 0.3 m)
     side_close_s: float = 2.0  # [s] time constant of settling behind a side vehicle that is followed
+    # [s] time constant of dropping back behind a vehicle ahead one lane over that signals into the ego's lane
+    # (courtesy: the gap its lane change needs, instead of the side row it would otherwise be kept in)
+    courtesy_close_s: float = 2.0
     gate_margin_m: float = 0.5  # [m] on top of d_safe for the lateral gate
     gate_horizon_s: float = 1.0  # [s] "immediate": constant-speed look-ahead of the lateral gate
     # A change is not started where, in the new lane, the bumper gap to the vehicle ahead or behind is under d_safe,
@@ -291,7 +298,19 @@ class SafetyFilter:
         cap, holder = desired, None
         for b in obs.neighbours:
             dx = b.x_m - obs.x_m
-            if dx <= 0 or abs(b.y_m - obs.y_m) >= p.d_safe_m + p.margin_m or bsm_lanes(b, road) & lanes:
+            if dx <= 0 or bsm_lanes(b, road) & lanes:
+                continue
+            if dx >= p.level_tolerance_m and signals_into(b, lanes):
+                # It wants into the ego's lane: open the bumper gap its change needs (d_safe, plus the progress the
+                # change costs it) rather than sit in the side row, where its gate would hold it for good
+                need_m = ((p.ego_length_m + b.length_m) / 2 + p.d_safe_m + p.margin_m
+                          + lane_change_x_loss_m(b.speed_mps, road.lane_width_m))
+                if dx < need_m:
+                    bound = max(floor, b.speed_mps - (need_m - dx) / p.courtesy_close_s)
+                    if bound < cap:
+                        cap, holder = bound, b.vehicle_id
+                continue
+            if abs(b.y_m - obs.y_m) >= p.d_safe_m + p.margin_m:
                 continue
             kind, behind_m = self._side(b, obs, desired)
             if kind != "drop":
