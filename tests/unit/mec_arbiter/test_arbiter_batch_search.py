@@ -52,7 +52,7 @@ def test_batch_occupancy_rows_are_bit_identical_to_plan_occupancy(dynamics):
 
 
 def _traffic(rng: np.random.Generator, first: int, last: int, x0: float) -> Traffic:
-    predictions = []
+    predictions, held = [], set()
     for k in range(int(rng.integers(0, 12))):
         lane = int(rng.integers(1, 5))
         x = x0 + float(rng.uniform(-40, 60))
@@ -70,14 +70,16 @@ def _traffic(rng: np.random.Generator, first: int, last: int, x0: float) -> Traf
             )
             occ = state_occupancy(bsm, (last - step) * DT, DT, 4.0, 4)
             source = "state"
+            if rng.random() < 0.5:
+                held.add(f"O{k}")  # a side follower: taken behind the plan (SafetyRules), any lane and place
         predictions.append(Prediction(f"O{k}", occ.extended_to(last), source))
-    return Traffic(predictions, first, last)
+    return Traffic(predictions, first, last, held, float(rng.uniform(0, 15)))
 
 
 def test_batch_conflict_check_equals_the_one_plan_check():
     rng = np.random.default_rng(11)
     rules = SafetyRules()
-    checked = conflicting = 0
+    checked = conflicting = held_decided = 0
     for _ in range(300):
         first = int(rng.integers(0, 100))
         x0, lane0, v0 = float(rng.uniform(0, 500)), int(rng.integers(1, 5)), float(rng.uniform(0, 20))
@@ -90,9 +92,18 @@ def test_batch_conflict_check_equals_the_one_plan_check():
         for i in range(len(batch)):
             want = traffic.conflicting(batch.row(i), rules)
             assert got[i] == want
+            held_decided += want != _unheld(traffic).conflicting(batch.row(i), rules)
             checked += 1
             conflicting += bool(want[0])
     assert conflicting > checked // 10  # the cases exercise conflicts, not only clear roads
+    assert held_decided > checked // 20  # ... and pairs whose answer the held rows change
+
+
+def _unheld(traffic: Traffic) -> Traffic:
+    """The same traffic with no held row (every vehicle at its constant-speed or plan prediction)."""
+    plain = traffic.subset(np.ones(len(traffic), dtype=bool))
+    plain.held = np.zeros_like(traffic.held)
+    return plain
 
 
 def test_plan_form_ok_agrees_with_plan_form_reasons():

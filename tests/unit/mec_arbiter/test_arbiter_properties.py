@@ -98,6 +98,20 @@ def _covered_s(plan: Plan, lane: int) -> float:
     return max(t, free)
 
 
+def held_behind(other, own, limits: ArbiterLimits):
+    """A connected vehicle without a plan one lane over behind the requester, as its safety filter drives it:
+    never closer behind than the Euclidean distance with the arbiter's margin while the requester keeps at
+    least the side-follow share of the speed limit (constant speed otherwise)."""
+    keep = limits.d_safe_m + limits.position_margin_m
+    out = []
+    for (t, x2, v2, lo2, hi2), (_, x1, v1, lo1, hi1) in zip(other, own, strict=False):
+        dy = max(0.0, (lo2 - hi1) * W, (lo1 - hi2) * W)
+        if dy < keep and v1 >= limits.side_follow_min_share * ROAD.speed_limit_mps:
+            x2 = min(x2, x1 - math.sqrt(keep**2 - dy**2))
+        out.append((t, x2, v2, lo2, hi2))
+    return out
+
+
 def violations(own, other):
     bad = []
     for (t, x1, v1, lo1, hi1), (_, x2, v2, lo2, hi2) in zip(own, other, strict=False):
@@ -197,8 +211,11 @@ def test_no_approved_plan_conflicts_with_d_or_predicted_traffic(build, world):
     for vid, alane, ax, av, aplan in actives:
         full = simulate(aplan, ax, alane, av, 0.1, t_end + 30.0)
         others[vid] = [s for s in full if s[0] >= t0 - 1e-9][: len(own)]
+    limits = ArbiterLimits()
     for vid, slane, sx, sv in states:
         others[vid] = simulate(None, sx + sv * (t0 - 0.1), slane, sv, t0, t_end)
+        if abs(slane - lane) == 1 and sx <= _x - limits.side_follow_lead_m:
+            others[vid] = held_behind(others[vid], own, limits)
     for vid, y in yields.items():
         assert abs(y.start_sim_time_s - t0) < 1e-9
         others[vid] = simulate(y.plan, y.start_x_m, y.start_lane, y.start_speed_mps, t0, t_end)

@@ -113,3 +113,12 @@ def test_replay_cli_reads_old_replay_logs_for_records_without_a_context(build, m
     assert [r.get("match") for r in results[:-1]] == [True] * len(decided)
     assert all(r["exact"] for r in results[:-1])
     assert "error" in results[-1]
+
+
+def test_records_without_the_side_follow_limit_are_re_decided_without_it():
+    from mec_arbiter.domain.replay import limits_dict, limits_from
+
+    assert limits_from(limits_dict(ArbiterLimits(), None)).side_follow is True
+    assert limits_from(limits_dict(ArbiterLimits(side_follow=False), None)).side_follow is False
+    older = {k: v for k, v in limits_dict(ArbiterLimits(), None).items() if not k.startswith("side_follow")}
+    assert limits_from(older).side_follow is False  # decided before the rule existed

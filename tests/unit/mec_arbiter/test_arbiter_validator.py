@@ -183,3 +183,28 @@ def test_validation_is_deterministic(build):
     first = _check(build, req, bsms=bsms)
     assert first == _check(build, req, bsms=bsms)
     assert first.conflicts_with == ("V2", "V3")
+
+
+def test_slowing_beside_a_connected_follower_one_lane_over_counts_on_it_staying_behind(build):
+    # V2 (connected, no plan) is 4.5 m behind V1 in the next lane at the same speed. Predicted at constant
+    # speed it would pass V1 level as soon as V1 slows; its safety filter keeps it in a side row instead.
+    slow = build.request("V1", build.plan((2, 8.3, 3.0), (2, 8.3, 2.0)), lane=2, x_m=100.0)
+    follower = build.bsm("V2", 3, 95.5)
+    bsms = (build.bsm("V1", 2, 100.0), follower)
+    assert _check(build, slow, bsms=bsms).ok
+    # not for background traffic (IDM/MOBIL has no side rule), nor with the prediction switched off
+    background = (bsms[0], follower.model_copy(update={"connected": False}))
+    verdict = _check(build, slow, bsms=background)
+    assert not verdict.ok and verdict.conflicts_with == ("V2",) and "centre distance" in verdict.reasons[0]
+    ctx = build.context(bsms=bsms)
+    assert not validate(slow, ctx, ArbiterLimits(side_follow=False)).ok
+    # nor when V1 slows below the share of V2's speed at which V2's filter passes it
+    crawl = build.request("V1", build.plan((2, 5.0, 3.0), (2, 5.0, 2.0)), lane=2, x_m=100.0, max_decel_mps2=6.0)
+    assert not _check(build, crawl, bsms=bsms).ok
+    # nor when V2 is level (within the lead: its filter treats V1 as level and may pass)
+    level = (bsms[0], build.bsm("V2", 3, 99.0))
+    assert not _check(build, slow, bsms=level).ok
+    # held behind V1, V2 is right there: changing into its lane in front of it is a headway conflict
+    cut_in = build.request("V1", build.plan((2, 8.3, 1.0), (3, 8.3, 2.5), (3, 8.3, 1.5)), lane=2, x_m=100.0)
+    verdict = _check(build, cut_in, bsms=bsms)
+    assert not verdict.ok and "headway" in verdict.reasons[0]

@@ -189,6 +189,26 @@ def test_a_much_slower_vehicle_in_the_next_lane_is_passed_on_lateral_clearance(m
     assert min(speed for _, speed in commands) > CRUISE * DEFAULT_FILTER.pass_below_share - 1e-6
 
 
+def test_a_slow_neighbour_is_not_passed_when_the_ego_lane_is_as_slow(mk):
+    # A jam in every lane: the neighbour one lane over crawls at 3 m/s 4.2 m ahead, and so does the ego's own
+    # leader 25 m ahead. Passing the neighbour would gain nothing and crawl level with it (a Euclidean violation)
+    # for seconds: the ego stays behind it, as it does where the neighbour is not much slower than its lane.
+    flt = SafetyFilter(mk.road4)
+    ego, beside, ahead = _Car("E", 0.0, 1, 3.0), _Car("N", 4.2, 2, 3.0), _Car("A", 25.0, 1, 3.0)
+    for step in range(100):
+        obs = _obs(mk, ego, [beside, ahead], step)
+        _, speed, _ = flt.filter(obs, 1, CRUISE)
+        ego.target_speed_mps = speed
+        for car in (ego, beside, ahead):
+            car.advance()
+        assert math.hypot(beside.x_m - ego.x_m, beside.y_m - ego.y_m) >= DEFAULT_FILTER.d_safe_m
+    assert ego.x_m < beside.x_m
+    # with its own lane free it passes the same neighbour (the rule above, unchanged)
+    flt.reset()
+    _, speed, info = flt.filter(_obs(mk, _Car("E", 0.0, 1, 3.0), [_Car("N", 4.2, 2, 3.0)]), 1, CRUISE)
+    assert speed == CRUISE and info.side_holder is None
+
+
 def test_a_neighbour_drifting_toward_the_ego_lane_is_still_not_passed(mk):
     # 2.8 m sideways: 0.8 m between the bodies, less than the clearance passing needs
     flt = SafetyFilter(mk.road4)

@@ -41,6 +41,14 @@ class ArbiterLimits:
     # A revision (delay, gap-opening phase) may make the plan last this much longer than the intent's horizon.
     max_revision_extension_s: float = 10.0
     speed_tau_s: float = SPEED_TAU_S
+    # A connected vehicle without a plan, one lane over and at least `side_follow_lead_m` behind the requester,
+    # is predicted to stay behind it (its safety filter keeps a side row: it does not draw level with a
+    # vehicle ahead in the next lane) while the requester drives at least `side_follow_min_share` of the
+    # road's speed limit (the filter passes a vehicle under half its desired speed, which is at most the
+    # limit). False: predicted at constant speed throughout.
+    side_follow: bool = True
+    side_follow_lead_m: float = 1.5
+    side_follow_min_share: float = 0.55
 
     def dynamics(self, lane_width_m: float) -> Dynamics:
         return Dynamics(

@@ -38,21 +38,37 @@ _NO_HIT = -1
 _SIGNATURE = (
     "int64[:, ::1](float64[:, ::1], float64[:, ::1], int64[:, ::1], int64[:, ::1], float64[:, ::1], "
     "float64[:, ::1], int64[::1], int64, int64, float64, float64, float64[:, ::1], float64[:, ::1], "
-    "int64[:, ::1], int64[:, ::1], float64[:, ::1], float64[:, ::1], int64[::1], int64, float64, float64, "
-    "float64, float64, float64, float64)"
+    "int64[:, ::1], int64[:, ::1], float64[:, ::1], float64[:, ::1], int64[::1], int64[::1], int64, float64, "
+    "float64, float64, float64, float64, float64, float64)"
 )
+_HELD_EPS_M = 1e-6  # as traffic._HELD_EPS_M (a held row sits this much beyond the Euclidean distance)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _held_s(s_b, ylo_b, yhi_b, s_a, v_a, ylo_a, yhi_a, eucl_req, min_speed):
+    """`traffic.held_s` of one sample, in the same order of operations."""
+    p, q = ylo_b - yhi_a, ylo_a - yhi_b
+    m = p if p >= q else q
+    dy = 0.0 if 0.0 >= m else m
+    if not (dy < eucl_req and v_a >= min_speed):
+        return s_b
+    w = eucl_req * eucl_req - dy * dy
+    row = math.sqrt(0.0 if 0.0 >= w else w) + _HELD_EPS_M
+    back = s_a - row
+    return back if back < s_b else s_b
 
 
 @njit(_SIGNATURE, cache=True, nogil=True)
 def pair_first_hits(
     s_a, v_a, llo_a, lhi_a, ylo_a, yhi_a, lengths, base_lo, base_hi, base_ylo, base_yhi,
-    s_b, v_b, llo_b, lhi_b, ylo_b, yhi_b, valid_from, width,
-    d_safe, min_headway, vehicle_length, margin, bound, grace_eps,
+    s_b, v_b, llo_b, lhi_b, ylo_b, yhi_b, valid_from, held, width,
+    d_safe, min_headway, vehicle_length, margin, bound, grace_eps, held_min_speed,
 ):  # fmt: skip
     """First conflicting column of every (plan, vehicle row) pair, -1 where none (`Traffic.conflicting_batch`).
 
     Per sample exactly the elementwise arithmetic of the numpy reference (`_sparse_pair_hits`), in the same
     order, without fast-math (no reassociation or fused multiply-add), so every comparison comes out the same.
+    A held row (`held[r]`) is taken at `traffic.held_s` of its position (`SafetyRules`).
     """
     n_plans, n_rows = s_a.shape[0], s_b.shape[0]
     out = np.full((n_plans, n_rows), _NO_HIT, dtype=np.int64)
@@ -77,15 +93,18 @@ def pair_first_hits(
             a_min = x if x < a_min else a_min
             a_max = x if x > a_max else a_max
         for r in range(n_rows):
-            if b_min[r] - a_max >= bound or a_min - b_max[r] >= bound:
-                continue
+            is_held = held[r] != 0
+            if not is_held and (b_min[r] - a_max >= bound or a_min - b_max[r] >= bound):
+                continue  # (a held row is taken behind the plan: its own range does not bound it)
             first = min(valid_from[r], width - 1)
             start = valid_from[r]  # no conflict before the prediction exists
             # the pair's state at its first column: violating there, and how badly (the grace)
             graced = False
             sev0 = 0.0
             if start <= first < n_t:
-                dx = s_b[r, first] - s_a[c, first]
+                sb = _held_s(s_b[r, first], ylo_b[r, first], yhi_b[r, first], s_a[c, first], v_a[c, first],
+                             ylo_a[c, first], yhi_a[c, first], eucl_req, held_min_speed) if is_held else s_b[r, first]
+                dx = sb - s_a[c, first]
                 adx = abs(dx)
                 if adx < bound:
                     shared = llo_a[c, first] <= lhi_b[r, first] and llo_b[r, first] <= lhi_a[c, first]
@@ -107,7 +126,9 @@ def pair_first_hits(
                         graced = sev0 > 0
             in_run = graced  # still inside the initial run of violations (only while graced)
             for t in range(max(start, 0), n_t):
-                dx = s_b[r, t] - s_a[c, t]
+                sb = _held_s(s_b[r, t], ylo_b[r, t], yhi_b[r, t], s_a[c, t], v_a[c, t], ylo_a[c, t], yhi_a[c, t],
+                             eucl_req, held_min_speed) if is_held else s_b[r, t]
+                dx = sb - s_a[c, t]
                 adx = abs(dx)
                 viol = False
                 severity = 0.0
@@ -281,8 +302,9 @@ def warm_up() -> None:
     """Run the kernels once on tiny inputs (loads them from numba's disk cache, or compiles and stores them)."""
     f2, i2 = np.zeros((1, 2)), np.ones((1, 2), dtype=np.int64)
     lengths, valid = np.full(1, 2, dtype=np.int64), np.zeros(1, dtype=np.int64)
-    pair_first_hits(f2, f2, i2, i2, f2, f2, lengths, 1, 1, 0.0, 0.0, f2, f2, i2, i2, f2, f2, valid, 2,
-                    5.0, 0.8, 5.0, 0.5, 20.0, 0.05)  # fmt: skip
+    for held in (valid, lengths // 2):
+        pair_first_hits(f2, f2, i2, i2, f2, f2, lengths, 1, 1, 0.0, 0.0, f2, f2, i2, i2, f2, f2, valid, held, 2,
+                        5.0, 0.8, 5.0, 0.5, 20.0, 0.05, 0.6)  # fmt: skip
     offsets, lanes = np.array([0, 1], dtype=np.int64), np.array([2], dtype=np.int64)
     table = np.ones(8)
     for fill in (0, 1):

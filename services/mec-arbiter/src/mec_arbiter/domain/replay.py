@@ -27,7 +27,7 @@ MAX_CANDIDATES_KEY = "max_candidates"  # the rules reasoner's search bound, carr
 
 def limits_dict(limits: ArbiterLimits, max_candidates: int | None) -> dict[str, float | int]:
     """What `ReplayContext.limits` holds: every validator limit and the revision search bound."""
-    out: dict[str, float | int] = dict(asdict(limits))
+    out: dict[str, float | int] = {k: int(v) if isinstance(v, bool) else v for k, v in asdict(limits).items()}
     if max_candidates is not None:
         out[MAX_CANDIDATES_KEY] = max_candidates
     return out
@@ -35,7 +35,10 @@ def limits_dict(limits: ArbiterLimits, max_candidates: int | None) -> dict[str, 
 
 def limits_from(values: dict[str, float | int]) -> ArbiterLimits:
     known = set(asdict(ArbiterLimits()))
-    return ArbiterLimits(**{k: v for k, v in values.items() if k in known})  # type: ignore[arg-type]
+    kept = {k: v for k, v in values.items() if k in known}
+    # records decided before side-follow prediction existed carry no such key: re-decide them without it
+    kept["side_follow"] = bool(kept.get("side_follow", False))
+    return ArbiterLimits(**kept)  # type: ignore[arg-type]
 
 
 def request_of(record: AuditRecord, replay: ReplayContext | None = None) -> IntentRequest:

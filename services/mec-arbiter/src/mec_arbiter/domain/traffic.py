@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import bisect
-from collections.abc import Sequence
+import math
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,12 +27,26 @@ class SafetyRules:
     - Euclidean: the closest centre distance (lateral intervals) < d_safe + margin.
     A pair already in conflict at its first common sample is tolerated while the conflict lasts
     without getting worse (a plan cannot undo where the vehicles already are; it must not make it worse).
+    A *held* row (a side follower, `Traffic`) is taken at s_b' = min(s_b, s_own - sqrt(eucl_req^2 - dy^2))
+    wherever dy < eucl_req and the own speed is at least the traffic's `held_min_speed_mps`: it stays just
+    outside the Euclidean distance behind the plan, as its safety filter keeps it; every rule is then
+    applied to s_b'.
     """
 
     d_safe_m: float = 5.0
     min_headway_s: float = 0.8
     vehicle_length_m: float = 5.0
     margin_m: float = 0.5
+
+
+_HELD_EPS_M = 1e-6  # [m] a held row sits this much beyond the Euclidean distance (no rounding onto it)
+
+
+def held_s(s_b, dy, s_a, v_a, eucl_req: float, min_speed_mps: float):
+    """Where a held row is taken (`SafetyRules`): elementwise, numpy arrays or floats alike."""
+    row = np.sqrt(np.maximum(0.0, eucl_req * eucl_req - dy * dy)) + _HELD_EPS_M
+    holds = (dy < eucl_req) & (v_a >= min_speed_mps)
+    return np.where(holds, np.minimum(s_b, s_a - row), s_b)
 
 
 @dataclass(frozen=True)
@@ -84,15 +99,27 @@ class Traffic:
     """The other vehicles over one step window [first_step, last_step], as (vehicles x steps) arrays.
 
     Built once per request and reused for every candidate plan the revision search checks.
+    `held`: ids of the side followers among them (vehicles the validator predicts to stay behind the
+    requester while it drives at least `held_min_speed_mps`, `SafetyRules`); their rows are marked in
+    `self.held`.
     """
 
-    def __init__(self, predictions: Sequence[Prediction], first_step: int, last_step: int) -> None:
+    def __init__(
+        self,
+        predictions: Sequence[Prediction],
+        first_step: int,
+        last_step: int,
+        held: Collection[str] = (),
+        held_min_speed_mps: float = math.inf,
+    ) -> None:
+        self.held_min_speed_mps = float(held_min_speed_mps)
         self.first_step = first_step
         self.last_step = last_step
         self.ids = tuple(p.vehicle_id for p in predictions)
         self.sources = tuple(p.source for p in predictions)
         n, t = len(predictions), last_step - first_step + 1
         self.valid_from = np.zeros(n, dtype=np.int64)  # first column where the prediction exists
+        self.held = np.array([vid in held for vid in self.ids], dtype=np.int64) if held else np.zeros(n, np.int64)
         self._v_max: float | None = None
         self._init_derived(None)
         # Predictions that cover the whole window (nearly all: they are cached with headroom) are rows cut
@@ -167,17 +194,19 @@ class Traffic:
             return self
         out = object.__new__(Traffic)
         out.first_step, out.last_step = self.first_step, self.last_step
+        out.held_min_speed_mps = self.held_min_speed_mps
         out._v_max = None
         out._init_derived((self, at, "replace" if present and prediction is not None else
                            "delete" if present else "insert"))
-        names = ("s", "v", "llo", "lhi", "ylo", "yhi", "valid_from")
+        names = ("s", "v", "llo", "lhi", "ylo", "yhi", "valid_from", "held")
         if prediction is None:
             out.ids = self.ids[:at] + self.ids[at + 1 :]
             out.sources = self.sources[:at] + self.sources[at + 1 :]
             for name in names:
                 setattr(out, name, np.delete(getattr(self, name), at, axis=0))
             return out
-        row = _row(prediction.occupancy, self.first_step, self.last_step)
+        # a replaced or new row is not held (the validator marks state predictions only, a yield is a plan)
+        row = (*_row(prediction.occupancy, self.first_step, self.last_step), 0)
         if present:
             out.ids = self.ids
             out.sources = (*self.sources[:at], prediction.source, *self.sources[at + 1 :])
@@ -203,9 +232,10 @@ class Traffic:
         """Only the rows in `keep` (a boolean mask)."""
         out = object.__new__(Traffic)
         out.first_step, out.last_step = self.first_step, self.last_step
+        out.held_min_speed_mps = self.held_min_speed_mps
         out.ids = tuple(i for i, k in zip(self.ids, keep, strict=True) if k)
         out.sources = tuple(s for s, k in zip(self.sources, keep, strict=True) if k)
-        for name in ("s", "v", "llo", "lhi", "ylo", "yhi", "valid_from"):
+        for name in ("s", "v", "llo", "lhi", "ylo", "yhi", "valid_from", "held"):
             setattr(out, name, getattr(self, name)[keep])
         out._v_max = None
         out._init_derived(None)
@@ -215,8 +245,9 @@ class Traffic:
         """Only row `at` (`subset` of one row, as views: traffic arrays are never written after they are made)."""
         out = object.__new__(Traffic)
         out.first_step, out.last_step = self.first_step, self.last_step
+        out.held_min_speed_mps = self.held_min_speed_mps
         out.ids, out.sources = self.ids[at : at + 1], self.sources[at : at + 1]
-        for name in ("s", "v", "llo", "lhi", "ylo", "yhi", "valid_from"):
+        for name in ("s", "v", "llo", "lhi", "ylo", "yhi", "valid_from", "held"):
             setattr(out, name, getattr(self, name)[at : at + 1])
         out._v_max = None
         out._init_derived(None)
@@ -311,9 +342,9 @@ class Traffic:
             c(self.s, dtype=np.float64), c(self.v, dtype=np.float64),
             c(self.llo, dtype=np.int64), c(self.lhi, dtype=np.int64),
             c(self.ylo, dtype=np.float64), c(self.yhi, dtype=np.float64),
-            c(self.valid_from, dtype=np.int64), min(batch.s_m.shape[1], self.s.shape[1]),
+            c(self.valid_from, dtype=np.int64), c(self.held, dtype=np.int64), min(batch.s_m.shape[1], self.s.shape[1]),
             float(rules.d_safe_m), float(rules.min_headway_s), float(rules.vehicle_length_m), float(rules.margin_m),
-            float(max(reach, rules.d_safe_m + rules.margin_m)), _GRACE_EPS_M,
+            float(max(reach, rules.d_safe_m + rules.margin_m)), _GRACE_EPS_M, self.held_min_speed_mps,
         )  # fmt: skip
         return first_hits
 
@@ -350,6 +381,7 @@ class Traffic:
         b_lo, b_hi = np.minimum.reduceat(s_b, starts, axis=1), np.maximum.reduceat(s_b, starts, axis=1)
         gap_lb = np.maximum(b_lo[None, :, :] - own_hi[:, None, :], own_lo[:, None, :] - b_hi[None, :, :])
         close = (gap_lb < max(reach, rules.d_safe_m + rules.margin_m)).any(axis=2)
+        close |= self.held[None, :].astype(bool)  # a held row is taken behind the plan: always checked
         pc, pr = np.nonzero(close)  # (plan, vehicle) pairs, plan-major, vehicles in row order
         if pc.size == 0:
             return none
@@ -387,7 +419,16 @@ class Traffic:
         eucl_req = rules.d_safe_m + rules.margin_m
         has_late = bool(self.valid_from.any())
         first = np.minimum(self.valid_from[pr], width - 1) if has_late else np.zeros(pc.size, dtype=np.int64)
-        dx = (self.s[:, :width].take(pr, axis=0) - s_own.take(pc, axis=0)).ravel()
+        s_b = self.s[:, :width].take(pr, axis=0)
+        held = np.flatnonzero(self.held[pr])
+        if held.size:
+            hp, hr = pc[held], pr[held]
+            ylo_h, yhi_h = self.ylo[hr, :width], self.yhi[hr, :width]
+            ylo_o, yhi_o = batch.y_lo_m[hp, :width], batch.y_hi_m[hp, :width]
+            dy_h = np.maximum(0.0, np.maximum(ylo_h - yhi_o, ylo_o - yhi_h))
+            s_b[held] = held_s(s_b[held], dy_h, s_own[hp], batch.speed_mps[hp, :width], eucl_req,
+                               self.held_min_speed_mps)
+        dx = (s_b - s_own.take(pc, axis=0)).ravel()
         adx = np.abs(dx)
         e = np.flatnonzero(adx < bound_m)  # samples within reach, in (pair, column) order
         if e.size == 0:
@@ -494,7 +535,13 @@ class Traffic:
         oc, tc = cols
         s_a, v_a = own.s_m[oc], own.speed_mps[oc]
         llo_a, lhi_a, ylo_a, yhi_a = own.lane_lo[oc], own.lane_hi[oc], own.y_lo_m[oc], own.y_hi_m[oc]
-        dx = self.s[:, tc] - s_a
+        s_b = self.s[:, tc]
+        if self.held.any():
+            h = np.flatnonzero(self.held)
+            dy_h = np.maximum(0.0, np.maximum(self.ylo[h, tc] - yhi_a, ylo_a - self.yhi[h, tc]))
+            s_b = s_b.copy()
+            s_b[h] = held_s(s_b[h], dy_h, s_a, v_a, rules.d_safe_m + rules.margin_m, self.held_min_speed_mps)
+        dx = s_b - s_a
         adx = np.abs(dx)
         # Only vehicles that ever come within the largest distance at which any rule can bite are checked.
         reach = rules.vehicle_length_m + rules.min_headway_s * max(self.v_max, float(v_a.max())) + rules.margin_m

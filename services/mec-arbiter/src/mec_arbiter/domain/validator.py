@@ -544,7 +544,32 @@ def build_traffic(
     """The other vehicles' predictions packed over [first_step, last_step] (only those near `s_range`)."""
     near = (first_step, s_range[0], s_range[1]) if s_range is not None else None
     predictions = predict_others(context, limits, exclude, last_step, plan_occupancies, near=near, cached=True)
-    return Traffic(predictions, first_step, last_step)
+    held = side_followers(context, limits, exclude, predictions)
+    # a follower's desired speed is at most the limit, and its filter passes a vehicle under a share of it
+    return Traffic(predictions, first_step, last_step, held,
+                   limits.side_follow_min_share * context.road.speed_limit_mps if held else math.inf)
+
+
+def side_followers(
+    context: ArbitrationContext, limits: ArbiterLimits, requester: str, predictions: list[Prediction]
+) -> frozenset[str]:
+    """The vehicles predicted to stay behind `requester` (held rows, `SafetyRules`): connected, without a
+    plan, one lane over and at least `side_follow_lead_m` behind it in the tick's BSMs.
+
+    Their safety filter keeps them out of the requester's side (a side row, docs/vehicle.md), as a follower
+    in the same lane keeps its headway; predicted at constant speed, a requester slowing beside them would
+    be refused for a pass that does not happen. Background traffic (IDM/MOBIL) has no such rule.
+    """
+    own = context.bsms.get(requester)
+    if not limits.side_follow or own is None:
+        return frozenset()
+    held = set()
+    for p in predictions:
+        b = context.bsms.get(p.vehicle_id) if p.source == "state" else None
+        if b is not None and b.connected and abs(b.lane - own.lane) == 1 \
+                and b.x_m <= own.x_m - limits.side_follow_lead_m:
+            held.add(p.vehicle_id)
+    return frozenset(held)
 
 
 def _bsm_step(bsm: BSM, dt_s: float) -> int:

@@ -22,10 +22,12 @@ in the next lane counts as a gap violation although the two bodies are 2 m apart
 a vehicle ahead of it one lane over (dy < d_safe + margin) is decided on lateral clearance and on what not passing
 would cost (`_side`); it is kept ahead by sqrt((d_safe + margin)^2 - dy^2):
 - body closer sideways than `min_lateral_clearance_m` (it drifts toward the ego's lane): a side row, never passed;
-- slower than `pass_below_share` (half) of the ego's desired speed: passed (no constraint);
+- slower than `pass_below_share` (half) of the speed the ego's own lane allows (its desired speed, or a slower
+  vehicle ahead in its lane within `pass_lookahead_s` at that speed): passed (no constraint). In a jam that holds
+  every lane, passing a crawling neighbour gains nothing and crawls level with it for seconds;
 - otherwise, the ego outside that distance: a side row (it is not passed); inside it and clearly behind
   (`level_tolerance_m`, a few sigma of perception noise): the desired speed is capped so the ego drops back at
-  most to that share of its desired speed; level within the tolerance: nothing.
+  most to that share of the speed its lane allows; level within the tolerance: nothing.
 A vehicle ahead one lane over whose turn signal points into a lane the ego occupies (and which is clearly ahead)
 is given the gap its change needs instead: the desired speed is capped until it is (half the two lengths + d_safe +
 margin + the progress its change costs) ahead, never below that share of the desired speed. Without it the ego
@@ -99,9 +101,10 @@ class FilterParams:
     w_slack_lin: float = 1.0e3  # per m of gap violation (exact penalty)
     w_slack_quad: float = 1.0e2  # per m^2 of gap violation
     min_lateral_clearance_m: float = 1.0  # [m] between the bodies of two vehicles one lane apart: passing is fine
-    # a side vehicle slower than this share of the ego's desired speed is passed, and dropping back behind one never
-    # asks for less than it: one slowed vehicle cannot drag the lanes beside it below half their speed
+    # a side vehicle slower than this share of the speed the ego's lane allows is passed, and dropping back behind one
+    # never asks for less than it: one slowed vehicle cannot drag the lanes beside it below half their speed
     pass_below_share: float = 0.5
+    pass_lookahead_s: float = 3.0  # [s] a same-lane vehicle this far ahead (at the desired speed) bounds the pass speed
     level_tolerance_m: float = 1.0  # [m] a side vehicle less than this ahead is level: not followed (noise is 0.3 m)
     side_close_s: float = 2.0  # [s] time constant of settling behind a side vehicle that is followed
     # [s] time constant of dropping back behind a vehicle ahead one lane over that signals into the ego's lane
@@ -258,8 +261,9 @@ class SafetyFilter:
         if blocker is not None:
             self.lane_holds += 1
         lanes = set(ego_lanes(obs, road)) | _lanes_between(obs.lane, lane)
-        leaders = self._leaders(obs, road, lanes, desired)
-        wanted, holder = self._side_cap(obs, road, lanes, desired)
+        pass_below_mps = self._lane_speed(obs, road, lanes, desired) * self.params.pass_below_share
+        leaders = self._leaders(obs, road, lanes, desired, pass_below_mps)
+        wanted, holder = self._side_cap(obs, road, lanes, desired, pass_below_mps)
         base = FilterInfo(
             desired_lane=int(target_lane), desired_speed_mps=desired, leaders=len(leaders),
             lane_held=blocker is not None, gate_blocker=blocker, side_holder=holder,
@@ -275,7 +279,7 @@ class SafetyFilter:
             self.interventions += 1
         return lane, speed, info
 
-    def _side(self, b: BSM, obs: Observation, desired: float) -> tuple[str, float]:
+    def _side(self, b: BSM, obs: Observation, pass_below_mps: float) -> tuple[str, float]:
         """How a vehicle one lane over, ahead by dx and dy to the side (dy < d_safe + margin), is treated, and the
         distance ahead it is kept at: "row" (never draw level: a QP side row), "drop" (the ego is inside that
         distance and clearly behind: it drops back, desired speed capped), or "pass"."""
@@ -285,16 +289,29 @@ class SafetyFilter:
         behind_m = math.sqrt(keep**2 - dy**2)
         if dy - (p.ego_width_m + b.width_m) / 2 < p.min_lateral_clearance_m:
             return "row", behind_m  # too close sideways to pass at all
-        if b.speed_mps < desired * p.pass_below_share:
-            return "pass", behind_m  # staying behind would halve the ego's speed: pass it
+        if b.speed_mps < pass_below_mps:
+            return "pass", behind_m  # staying behind would halve the speed the ego's lane allows: pass it
         if dx >= behind_m:
             return "row", behind_m
         return ("drop" if dx >= p.level_tolerance_m else "pass"), behind_m
 
-    def _side_cap(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> tuple[float, str | None]:
+    def _lane_speed(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> float:
+        """The speed the ego's own lanes allow: its desired speed, or a slower vehicle ahead in them within
+        `pass_lookahead_s` at that speed."""
+        reach_m = desired * self.params.pass_lookahead_s
+        speed = desired
+        for b in obs.neighbours:
+            dx = b.x_m - obs.x_m
+            if 0 < dx <= reach_m and b.speed_mps < speed and bsm_lanes(b, road) & lanes:
+                speed = max(0.0, b.speed_mps)
+        return speed
+
+    def _side_cap(
+        self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float, pass_below_mps: float
+    ) -> tuple[float, str | None]:
         """The desired speed capped so the ego drops back behind side vehicles it is level with (module doc)."""
         p = self.params
-        floor = desired * p.pass_below_share
+        floor = pass_below_mps  # (half what the lane allows: never dragged below it by a side vehicle)
         cap, holder = desired, None
         for b in obs.neighbours:
             dx = b.x_m - obs.x_m
@@ -312,7 +329,7 @@ class SafetyFilter:
                 continue
             if abs(b.y_m - obs.y_m) >= p.d_safe_m + p.margin_m:
                 continue
-            kind, behind_m = self._side(b, obs, desired)
+            kind, behind_m = self._side(b, obs, pass_below_mps)
             if kind != "drop":
                 continue
             bound = max(floor, b.speed_mps - (behind_m - dx) / p.side_close_s)
@@ -322,7 +339,9 @@ class SafetyFilter:
             return desired, None
         return max(0.0, round(cap, _SPEED_DECIMALS)), holder
 
-    def _leaders(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> list[_Leader]:
+    def _leaders(
+        self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float, pass_below_mps: float
+    ) -> list[_Leader]:
         p = self.params
         keep = p.d_safe_m + p.margin_m
         out = []
@@ -336,7 +355,7 @@ class SafetyFilter:
                 continue
             if abs(b.y_m - obs.y_m) >= keep:
                 continue
-            kind, behind_m = self._side(b, obs, desired)
+            kind, behind_m = self._side(b, obs, pass_below_mps)
             if kind == "row":
                 out.append(_Leader(b.vehicle_id, dx, max(0.0, b.speed_mps), behind_m, side=True))
         return out
