@@ -203,10 +203,16 @@ def test_a_slow_neighbour_is_not_passed_when_the_ego_lane_is_as_slow(mk):
             car.advance()
         assert math.hypot(beside.x_m - ego.x_m, beside.y_m - ego.y_m) >= DEFAULT_FILTER.d_safe_m
     assert ego.x_m < beside.x_m
-    # with its own lane free it passes the same neighbour (the rule above, unchanged)
+    # with its own lane free it passes the same neighbour (the rule above, unchanged) ...
     flt.reset()
     _, speed, info = flt.filter(_obs(mk, _Car("E", 0.0, 1, 3.0), [_Car("N", 4.2, 2, 3.0)]), 1, CRUISE)
     assert speed == CRUISE and info.side_holder is None
+    # ... but not while a slow vehicle ahead signals into the ego's lane: it is about to be the ego's leader
+    merging = _Car("M", 20.0, 2, 3.0)
+    merging.turn_signal = -1
+    flt.reset()
+    _, speed, info = flt.filter(_obs(mk, _Car("E", 0.0, 1, 3.0), [_Car("N", 4.2, 2, 3.0), merging]), 1, CRUISE)
+    assert speed < 3.0 and info.side_holder == "N"
 
 
 def test_a_neighbour_drifting_toward_the_ego_lane_is_still_not_passed(mk):

@@ -296,13 +296,13 @@ class SafetyFilter:
         return ("drop" if dx >= p.level_tolerance_m else "pass"), behind_m
 
     def _lane_speed(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> float:
-        """The speed the ego's own lanes allow: its desired speed, or a slower vehicle ahead in them within
-        `pass_lookahead_s` at that speed."""
+        """The speed the ego's own lanes allow: its desired speed, or a slower vehicle ahead in them (or signalling
+        into them: it is about to be there) within `pass_lookahead_s` at that speed."""
         reach_m = desired * self.params.pass_lookahead_s
         speed = desired
         for b in obs.neighbours:
             dx = b.x_m - obs.x_m
-            if 0 < dx <= reach_m and b.speed_mps < speed and bsm_lanes(b, road) & lanes:
+            if 0 < dx <= reach_m and b.speed_mps < speed and (bsm_lanes(b, road) & lanes or signals_into(b, lanes)):
                 speed = max(0.0, b.speed_mps)
         return speed
 
