@@ -305,10 +305,15 @@ def test_gate_holds_the_lane_for_a_fast_vehicle_closing_from_behind(mk):
     ego = _Car("E", 100.0, 1, CRUISE)
     lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 90.0, 2, CRUISE + 6.0)]), 2, CRUISE)
     assert lane == 1 and info.gate_blocker == "R"
-    lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 89.0, 2, CRUISE)]), 2, CRUISE)
-    # 11 m behind at equal speed: no immediate collision, and 5.3 m bumper to bumper after the change's 0.7 m
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 88.5, 2, CRUISE)]), 2, CRUISE)
+    # 11.5 m behind at equal speed: no immediate collision, and 5.8 m bumper to bumper after the change's 0.7 m
     # loss of progress (10 m would leave 4.3 m, a lane-aware conflict)
     assert lane == 2 and not info.lane_held
+    # 11 m leaves 5.3 m: over d_safe, but within the gate's model-error margin (a change started there ended at
+    # 4.9 m in generated traffic)
+    flt.reset()
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 89.0, 2, CRUISE)]), 2, CRUISE)
+    assert lane == 1 and info.gate_blocker == "R"
 
 
 def test_gate_holds_a_cut_in_that_would_leave_less_than_d_safe_bumper_to_bumper(mk):
@@ -339,8 +344,8 @@ def test_gate_counts_the_progress_a_change_costs_against_a_vehicle_behind_in_the
     ego = _Car("E", 100.0, 3, 11.8)
     lane, _, info = flt.filter(_obs(mk, ego, [_Car("F", 89.6, 2, 11.8)]), 2, 11.8)
     assert lane == 3 and info.gate_blocker == "F"
-    lane, _, info = flt.filter(_obs(mk, ego, [_Car("F", 88.9, 2, 11.8)]), 2, 11.8)
-    assert lane == 2 and not info.lane_held  # 0.7 m more: 5.45 m after the loss
+    lane, _, info = flt.filter(_obs(mk, ego, [_Car("F", 88.4, 2, 11.8)]), 2, 11.8)
+    assert lane == 2 and not info.lane_held  # 1.2 m more: 5.95 m after the loss, beyond d_safe + the 0.5 m margin
 
 
 def test_gate_holds_a_change_that_would_arrive_level_with_a_vehicle_in_the_lane_beyond(mk):

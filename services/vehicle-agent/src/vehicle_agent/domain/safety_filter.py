@@ -477,7 +477,9 @@ class SafetyFilter:
                 return obs.lane, b.vehicle_id  # ahead, closing, and too close to brake for
             bumper_m = abs(dx) - (p.ego_length_m + b.length_m) / 2
             closing_mps = -dv if dx > 0 else dv  # the follower of the two gaining on the leader
-            if bumper_m < p.d_safe_m + max(0.0, closing_mps) * p.gate_ttc_s:
+            # (with the same model-error margin as the lateral rule: the change's path and the others' speeds are
+            # estimates, and a gap started at exactly d_safe ended under it)
+            if bumper_m < p.d_safe_m + p.gate_margin_m + max(0.0, closing_mps) * p.gate_ttc_s:
                 return obs.lane, b.vehicle_id  # the new lane's gap is, or within gate_ttc_s would be, under d_safe
         beside = self._beside_after_change(obs, road, target_lane, keep)
         if beside is not None:
