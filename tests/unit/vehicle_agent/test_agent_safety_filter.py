@@ -305,7 +305,6 @@ def test_gate_holds_the_lane_for_a_fast_vehicle_closing_from_behind(mk):
     ego = _Car("E", 100.0, 1, CRUISE)
     lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 90.0, 2, CRUISE + 6.0)]), 2, CRUISE)
     assert lane == 1 and info.gate_blocker == "R"
-    flt.reset()  # (a change held the step before needs more room to be released)
     lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 88.5, 2, CRUISE)]), 2, CRUISE)
     # 11.5 m behind at equal speed: no immediate collision, and 5.8 m bumper to bumper after the change's 0.7 m
     # loss of progress (10 m would leave 4.3 m, a lane-aware conflict)
@@ -315,20 +314,6 @@ def test_gate_holds_the_lane_for_a_fast_vehicle_closing_from_behind(mk):
     flt.reset()
     lane, _, info = flt.filter(_obs(mk, ego, [_Car("R", 89.0, 2, CRUISE)]), 2, CRUISE)
     assert lane == 1 and info.gate_blocker == "R"
-
-
-def test_a_held_change_is_released_only_with_room_to_spare(mk):
-    # 11.5 m ahead of an equal-speed follower starts a change (5.8 m bumper to bumper after the path's loss) ...
-    flt = SafetyFilter(mk.road4)
-    ego = _Car("E", 100.0, 1, CRUISE)
-    lane, _, _ = flt.filter(_obs(mk, ego, [_Car("R", 88.5, 2, CRUISE)]), 2, CRUISE)
-    assert lane == 2
-    # ... but not right after the same change was held at 11 m: one sample 0.5 m better (perception noise is
-    # 0.3 m) does not release it; 1 m better does
-    flt.reset()
-    assert flt.filter(_obs(mk, ego, [_Car("R", 89.0, 2, CRUISE)]), 2, CRUISE)[0] == 1
-    assert flt.filter(_obs(mk, ego, [_Car("R", 88.5, 2, CRUISE)], step=1), 2, CRUISE)[0] == 1
-    assert flt.filter(_obs(mk, ego, [_Car("R", 88.0, 2, CRUISE)], step=2), 2, CRUISE)[0] == 2
 
 
 def test_gate_holds_a_cut_in_that_would_leave_less_than_d_safe_bumper_to_bumper(mk):
@@ -359,7 +344,6 @@ def test_gate_counts_the_progress_a_change_costs_against_a_vehicle_behind_in_the
     ego = _Car("E", 100.0, 3, 11.8)
     lane, _, info = flt.filter(_obs(mk, ego, [_Car("F", 89.6, 2, 11.8)]), 2, 11.8)
     assert lane == 3 and info.gate_blocker == "F"
-    flt.reset()
     lane, _, info = flt.filter(_obs(mk, ego, [_Car("F", 88.4, 2, 11.8)]), 2, 11.8)
     assert lane == 2 and not info.lane_held  # 1.2 m more: 5.95 m after the loss, beyond d_safe + the 0.5 m margin
 

@@ -109,7 +109,7 @@ class FilterParams:
     side_close_s: float = 2.0  # [s] time constant of settling behind a side vehicle that is followed
     # [s] time constant of dropping back behind a vehicle ahead one lane over that signals into the ego's lane
     # (courtesy: the gap its lane change needs, instead of the side row it would otherwise be kept in)
-    courtesy_close_s: float = 1.5
+    courtesy_close_s: float = 2.0
     gate_margin_m: float = 0.5  # [m] on top of d_safe for the lateral gate
     gate_horizon_s: float = 1.0  # [s] "immediate": constant-speed look-ahead of the lateral gate
     # A change is not started where, in the new lane, the bumper gap to the vehicle ahead or behind is under d_safe,
@@ -118,9 +118,6 @@ class FilterParams:
     # metric counts. An approved plan leaves far more (the arbiter's headway rule); this catches a vehicle that did
     # not get where its plan said (held back, or a neighbour that braked) before it cuts in.
     gate_ttc_s: float = 2.0
-    # [m] once a change is held for a vehicle's gap, it is released only with this much more gap: one noisy sample
-    # (perception sigma 0.3 m on x, 0.15 m/s on speed) must not start a change the samples before it held
-    gate_release_m: float = 0.5
     ego_length_m: float = VEHICLE_LENGTH_M
     ego_width_m: float = VEHICLE_WIDTH_M
 
@@ -246,7 +243,6 @@ class SafetyFilter:
             self.road = road
         self._solver.warm_start(x=np.zeros(self._n), y=np.zeros(self._m))
         self._last_lane: int | None = None
-        self._gate_held = False  # the last step held a lane change back (release needs `gate_release_m` more)
         self.solves = 0
         self.interventions = 0
         self.lane_holds = 0
@@ -262,7 +258,6 @@ class SafetyFilter:
         step_lane = obs.lane + max(-1, min(1, int(target_lane) - obs.lane))
         lane, blocker = self._gate(obs, road, step_lane, desired)
         self._last_lane = lane
-        self._gate_held = blocker is not None
         if blocker is not None:
             self.lane_holds += 1
         lanes = set(ego_lanes(obs, road)) | _lanes_between(obs.lane, lane)
@@ -325,8 +320,7 @@ class SafetyFilter:
             if dx >= p.level_tolerance_m and signals_into(b, lanes):
                 # It wants into the ego's lane: open the bumper gap its change needs (d_safe, plus the progress the
                 # change costs it) rather than sit in the side row, where its gate would hold it for good
-                # (+ the release margin: the signaller's gate, if it held the change, needs that much more)
-                need_m = ((p.ego_length_m + b.length_m) / 2 + p.d_safe_m + p.margin_m + p.gate_release_m
+                need_m = ((p.ego_length_m + b.length_m) / 2 + p.d_safe_m + p.margin_m
                           + lane_change_x_loss_m(b.speed_mps, road.lane_width_m))
                 if dx < need_m:
                     bound = max(floor, b.speed_mps - (need_m - dx) / p.courtesy_close_s)
@@ -485,8 +479,7 @@ class SafetyFilter:
             closing_mps = -dv if dx > 0 else dv  # the follower of the two gaining on the leader
             # (with the same model-error margin as the lateral rule: the change's path and the others' speeds are
             # estimates, and a gap started at exactly d_safe ended under it)
-            release_m = p.gate_release_m if self._gate_held else 0.0
-            if bumper_m < p.d_safe_m + p.gate_margin_m + release_m + max(0.0, closing_mps) * p.gate_ttc_s:
+            if bumper_m < p.d_safe_m + p.gate_margin_m + max(0.0, closing_mps) * p.gate_ttc_s:
                 return obs.lane, b.vehicle_id  # the new lane's gap is, or within gate_ttc_s would be, under d_safe
         beside = self._beside_after_change(obs, road, target_lane, keep)
         if beside is not None:
