@@ -46,6 +46,21 @@ def wait_for_log(path: Path, text: str, timeout_s: float = 120) -> None:
         time.sleep(0.01)
 
 
+def wait_for_decision(path: Path, from_step: int, timeout_s: float = 120) -> int:
+    """Until the arbiter log `path` shows a batch decided at `from_step` or later; returns that step.
+
+    (Not one exact step: which steps carry requests moves whenever the policies or the arbiter change.)"""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        text = path.read_text(errors="replace") if path.exists() else ""
+        steps = [int(m) for m in re.findall(r"step (\d+): decided", text)]
+        later = [n for n in steps if n >= from_step]
+        if later:
+            return later[0]
+        assert time.monotonic() < deadline, f"no decision at step >= {from_step} in {path}"
+        time.sleep(0.01)
+
+
 def read_until(proc: subprocess.Popen[str], marker: str, timeout_s: float = 90) -> str:
     """Everything `proc` printed up to and including the line with `marker`."""
     seen = ""

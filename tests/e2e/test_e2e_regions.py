@@ -14,7 +14,7 @@ import pytest
 from mec_arbiter.replay import redecide_record
 from mindcavs_proto import AuditRecord, TelemetryFrame, load_scenario
 
-from ._helpers import alive, parse_pids, read_until, run_mindcavs, start_mindcavs, wait_for_log
+from ._helpers import alive, parse_pids, read_until, run_mindcavs, start_mindcavs, wait_for_decision
 
 pytestmark = pytest.mark.e2e
 SEED = "5"
@@ -144,7 +144,7 @@ def test_handover_goes_on_while_the_neighbouring_arbiter_restarts(tmp_path):
                           "--rerun", "off", "--out", str(out))
     seen = read_until(proc, "sim-conductor pid=")
     pids = parse_pids(seen)
-    wait_for_log(out / "logs" / "mec-arbiter-r2.log", "step 356: decided")  # east decides from ~step 290 on
+    killed_after = wait_for_decision(out / "logs" / "mec-arbiter-r2.log", 350)  # east decides from ~step 290 on
     os.kill(pids["mec-arbiter-r2"], signal.SIGKILL)
     rest, _ = proc.communicate(timeout=400)
     assert proc.returncode == 0, seen + rest
@@ -157,7 +157,7 @@ def test_handover_goes_on_while_the_neighbouring_arbiter_restarts(tmp_path):
     east = [r for r in records if r.mec_id == "mec-r2"]
     # the restarted east resumed its chain and kept deciding, and still saw the west's plans
     assert [r.seq for r in east] == list(range(len(east)))
-    assert max(r.step for r in east) > 356
+    assert max(r.step for r in east) > killed_after
     decided_by = {r.request_id: r.mec_id for r in records}
     late = [r for r in east if r.step > 400]
     assert any(decided_by.get(p.request_id) == "mec-r1" for r in late for p in r.context), \

@@ -51,7 +51,7 @@ def test_sigkill_of_the_arbiter_mid_s4_holds_the_clock_and_keeps_the_clean_outco
                                       "--rerun", "off")
     seen = e2e_helpers.read_until(proc, "sim-conductor pid=")
     pids = e2e_helpers.parse_pids(seen)
-    e2e_helpers.wait_for_log(out / "logs" / "mec-arbiter.log", "step 52: decided")  # mid-run: S4 decides to ~150
+    e2e_helpers.wait_for_decision(out / "logs" / "mec-arbiter.log", 50)  # mid-run: S4 decides to ~150
     os.kill(pids["mec-arbiter"], signal.SIGKILL)
     rest, _ = proc.communicate(timeout=300)
     assert proc.returncode == 0, seen + rest
