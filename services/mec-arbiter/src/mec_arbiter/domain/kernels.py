@@ -41,7 +41,7 @@ _SIGNATURE = (
     "int64[:, ::1], int64[:, ::1], float64[:, ::1], float64[:, ::1], int64[::1], int64[::1], int64, float64, "
     "float64, float64, float64, float64, float64, float64)"
 )
-_HELD_EPS_M = 1e-6  # as traffic._HELD_EPS_M (a held row sits this much beyond the Euclidean distance)
+HELD_EPS_M = 1e-6  # [m] a held row (traffic.held_s) sits this much beyond the Euclidean distance (no rounding onto it)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -53,7 +53,7 @@ def _held_s(s_b, ylo_b, yhi_b, s_a, v_a, ylo_a, yhi_a, eucl_req, min_speed):
     if not (dy < eucl_req and v_a >= min_speed):
         return s_b
     w = eucl_req * eucl_req - dy * dy
-    row = math.sqrt(0.0 if 0.0 >= w else w) + _HELD_EPS_M
+    row = math.sqrt(0.0 if 0.0 >= w else w) + HELD_EPS_M
     back = s_a - row
     return back if back < s_b else s_b
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kernels import pair_first_hits
+from .kernels import HELD_EPS_M, pair_first_hits
 from .occupancy import Occupancy, OccupancyBatch
 
 _ARANGE = np.arange(1 << 12)  # 0, 1, 2, ... (column indices, sliced)
@@ -39,12 +39,9 @@ class SafetyRules:
     margin_m: float = 0.5
 
 
-_HELD_EPS_M = 1e-6  # [m] a held row sits this much beyond the Euclidean distance (no rounding onto it)
-
-
 def held_s(s_b, dy, s_a, v_a, eucl_req: float, min_speed_mps: float):
     """Where a held row is taken (`SafetyRules`): elementwise, numpy arrays or floats alike."""
-    row = np.sqrt(np.maximum(0.0, eucl_req * eucl_req - dy * dy)) + _HELD_EPS_M
+    row = np.sqrt(np.maximum(0.0, eucl_req * eucl_req - dy * dy)) + HELD_EPS_M
     holds = (dy < eucl_req) & (v_a >= min_speed_mps)
     return np.where(holds, np.minimum(s_b, s_a - row), s_b)
 

@@ -30,7 +30,7 @@ would cost (`_side`); it is kept ahead by sqrt((d_safe + margin)^2 - dy^2):
   most to that share of the speed its lane allows; level within the tolerance: nothing.
 A vehicle ahead one lane over whose turn signal points into a lane the ego occupies (and which is clearly ahead)
 is given the gap its change needs instead: the desired speed is capped until it is (half the two lengths + d_safe +
-margin + the progress its change costs) ahead, never below that share of the desired speed. Without it the ego
+margin + the progress its change costs) ahead, never below that share of what the lane allows. Without it the ego
 would sit in the side row, 4-5 m behind, inside that vehicle's gate, and follow it whatever it did: neither moved.
 Why: a hard "never pass" braked a vehicle to whatever its neighbour did, so one slowed vehicle slowed every lane
 beside it, and two vehicles level with each other (each, with noise, seeing the other ahead) braked each other to a
@@ -262,7 +262,7 @@ class SafetyFilter:
             self.lane_holds += 1
         lanes = set(ego_lanes(obs, road)) | _lanes_between(obs.lane, lane)
         pass_below_mps = self._lane_speed(obs, road, lanes, desired) * self.params.pass_below_share
-        leaders = self._leaders(obs, road, lanes, desired, pass_below_mps)
+        leaders = self._leaders(obs, road, lanes, pass_below_mps)
         wanted, holder = self._side_cap(obs, road, lanes, desired, pass_below_mps)
         base = FilterInfo(
             desired_lane=int(target_lane), desired_speed_mps=desired, leaders=len(leaders),
@@ -339,9 +339,7 @@ class SafetyFilter:
             return desired, None
         return max(0.0, round(cap, _SPEED_DECIMALS)), holder
 
-    def _leaders(
-        self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float, pass_below_mps: float
-    ) -> list[_Leader]:
+    def _leaders(self, obs: Observation, road: RoadSpec, lanes: set[int], pass_below_mps: float) -> list[_Leader]:
         p = self.params
         keep = p.d_safe_m + p.margin_m
         out = []
