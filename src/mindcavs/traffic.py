@@ -40,6 +40,9 @@ class TrafficParams:
     jitter_speed_mps: float = DEFAULT_JITTER_SPEED_MPS
     regions: int = 1  # MEC regions along the road (one arbiter each)
     region_overlap_m: float = DEFAULT_REGION_OVERLAP_M
+    # Traffic is measured over a fixed horizon: a run that stopped when its goals held would compare its busiest
+    # seconds (every lane change) with a whole run of a mode that never finishes.
+    stop_at_goals: bool = False
 
     def check(self) -> None:
         """ValueError naming the first setting that is out of range."""
@@ -130,6 +133,8 @@ def generate(params: TrafficParams) -> ScenarioSpec:
                  "speed_limit_mps": round(SPEED_LIMIT_MPS, 4)},
         "vehicles": vehicles,
     }
+    if not params.stop_at_goals:
+        data["stop_at_goals"] = False
     if params.jitter_position_m or params.jitter_speed_mps:
         data["jitter"] = {"position_m": params.jitter_position_m, "speed_mps": params.jitter_speed_mps}
     if params.regions > 1:
@@ -169,6 +174,9 @@ def to_toml(spec: ScenarioSpec, command: str = "") -> str:
     for key in ("name", "description", "timeout_s", "dt_s", "d_safe_m", "d_conf_m", "delta_b_kmh",
                 "braking_window_s"):
         lines.append(f"{key} = {_toml_value(data[key])}")
+    if not spec.stop_at_goals:
+        lines += ["# the run lasts timeout_s even once every goal holds, so modes share one horizon",
+                  "stop_at_goals = false"]
     lines += ["", "[road]"]
     lines += [f"{k} = {_toml_value(v)}" for k, v in data["road"].items() if v is not None]
     if spec.jitter is not None:

@@ -30,6 +30,9 @@ def test_mixed_traffic_completes_with_background_vehicles_and_repeats_byte_for_b
         (run,) = json.loads((out / "results.json").read_text())["runs"]
         assert run["completed"] and run["goal_reach_rate"] == 1.0 and run["failed_agents"] == []
         assert run["crashed_vehicles"] == 0
+        # generated traffic keeps running after its goals hold: every mode is measured over the whole timeout
+        assert not spec.stop_at_goals and run["completion_time_s"] < spec.timeout_s
+        assert run["steps"] == round(spec.timeout_s / spec.dt_s) + 1
         path = Path(run["dir"]) / "telemetry.jsonl"
         telemetry.append(path.read_bytes())
         frames = [json.loads(line) for line in path.read_text().splitlines()]

@@ -152,6 +152,13 @@ class ScenarioSpec(WireModel):
     delta_b_kmh: float = Field(default=5.0, gt=0)
     braking_window_s: float = Field(default=1.0, gt=0)
     jitter: JitterSpec | None = Field(default=None, exclude_if=lambda value: value is None)
+    # Omitted while true, so S1-S4 and every older scenario keep their bytes (manifests, config hashes).
+    stop_at_goals: bool = Field(
+        default=True,
+        exclude_if=lambda value: value is True,
+        description="True: the run ends at the first step where every goal holds (the paper's completion time); "
+                    "false: it always lasts timeout_s, so modes are compared over the same horizon",
+    )
     # One MEC region (the launcher's) when absent; omitted then, so one-region scenarios keep their bytes.
     regions: RegionsSpec | None = Field(default=None, exclude_if=lambda value: value is None)
 

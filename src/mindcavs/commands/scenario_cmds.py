@@ -33,6 +33,8 @@ def generate(
                                          "([regions]; 1: the road's one arbiter)")] = 1,
     region_overlap_m: Annotated[float, typer.Option(min=0.0, help="how far past a boundary plans are handed "
                                                     "to the neighbouring region")] = 100.0,
+    stop_at_goals: Annotated[bool, typer.Option(help="end each run once every goal holds (the paper's scenarios) "
+                                                "instead of always running timeout_s")] = False,
 ) -> None:
     """Write a physically sensible highway scenario: safe same-lane headways, lanes staggered beyond d_safe."""
     from ..traffic import TrafficParams, to_toml
@@ -40,7 +42,7 @@ def generate(
 
     params = TrafficParams(vehicles=vehicles, connected_share=connected_share, goal_share=goal_share, lanes=lanes,
                            seed=seed, jitter_position_m=jitter_position_m, jitter_speed_mps=jitter_speed_mps,
-                           regions=regions, region_overlap_m=region_overlap_m)
+                           regions=regions, region_overlap_m=region_overlap_m, stop_at_goals=stop_at_goals)
     try:
         spec = generate_scenario(params)
     except ValueError as exc:
@@ -50,6 +52,7 @@ def generate(
                f"--goal-share {goal_share} --lanes {lanes} --seed {seed} --jitter-position-m {jitter_position_m} "
                f"--jitter-speed-mps {jitter_speed_mps}"
                + (f" --regions {regions} --region-overlap-m {region_overlap_m}" if regions > 1 else "")
+               + (" --stop-at-goals" if stop_at_goals else "")
                + f" --out {out.name}")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(to_toml(spec, command), encoding="utf-8")

@@ -60,7 +60,7 @@ def run_scenario(scenario: ScenarioSpec, seed: int, net: nn.Module, settings: Ev
         bsms = world.bsms()
         frame = world.frame()
         frames.append(frame)
-        if all_goals_satisfied(scenario, frame) or world.step >= max_steps:
+        if (scenario.stop_at_goals and all_goals_satisfied(scenario, frame)) or world.step >= max_steps:
             break
         for vid, policy in policies.items():
             obs = observe(vid, bsms, road, world.step, world.sim_time_s)

@@ -72,7 +72,8 @@ def test_committed_traffic_files_are_what_the_generator_writes(path: Path) -> No
     spec = load_scenario(path)
     assert spec.name == path.stem
     n, c, g, s = (int(part[1:]) for part in spec.name.split("_")[1:])
-    regenerated = generate(TrafficParams(vehicles=n, connected_share=c / 100, goal_share=g / 100, seed=s))
+    regenerated = generate(TrafficParams(vehicles=n, connected_share=c / 100, goal_share=g / 100, seed=s,
+                                         stop_at_goals=spec.stop_at_goals))
     assert spec == regenerated
 
 
@@ -114,3 +115,21 @@ def test_regions_split_the_stretch_the_traffic_drives_and_survive_the_toml(tmp_p
     assert load_scenario(path) == spec
     with pytest.raises(ValueError, match="--regions"):
         generate(TrafficParams(vehicles=12, regions=0))
+
+
+def test_generated_traffic_runs_its_whole_horizon_unless_asked_to_stop_at_goals(tmp_path: Path) -> None:
+    horizon = generate(TrafficParams(vehicles=6, seed=2))
+    assert horizon.stop_at_goals is False and "stop_at_goals = false" in to_toml(horizon)
+    out = tmp_path / "stop.toml"
+    result = CliRunner().invoke(app, ["scenario", "generate", "--vehicles", "6", "--seed", "2", "--stop-at-goals",
+                                      "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    stopping = load_scenario(out)
+    assert stopping.stop_at_goals is True and "stop_at_goals" not in out.read_text(encoding="utf-8")
+    assert stopping.model_copy(update={"stop_at_goals": False}) == horizon
+
+
+def test_the_paper_scenarios_stop_at_their_goals_and_keep_their_bytes() -> None:
+    for name in ("S1", "S2", "S3", "S4"):
+        spec = load_scenario(name)
+        assert spec.stop_at_goals is True and "stop_at_goals" not in spec.model_dump_json()

@@ -370,7 +370,7 @@ class Conductor:
                 hold = self._hold_for_arbiter(step)
             bsms = world.bsms()
             frame = frame_from_bsms(step, sim_time_s, bsms)  # the same BSMs: they are made once a step
-            final = all_goals_satisfied(scenario, frame) or step >= max_steps
+            final = (scenario.stop_at_goals and all_goals_satisfied(scenario, frame)) or step >= max_steps
             directives: tuple[Directive, ...] = ()
             if notice_for is not None:
                 directives = self._await_notice(run_id, notice_for, hold=hold)
