@@ -316,6 +316,21 @@ def test_gate_holds_the_lane_for_a_fast_vehicle_closing_from_behind(mk):
     assert lane == 1 and info.gate_blocker == "R"
 
 
+def test_gate_counts_a_follower_closing_on_the_speed_the_ego_is_about_to_slow_to(mk):
+    # 12 m ahead of a follower in the new lane at its speed: 5.9 m bumper to bumper after the change's 1.1 m loss,
+    # clear at the speeds of now. But the new lane's leader, 15 m further on at 6 m/s, is what the ego will follow:
+    # it brakes 1.2 m/s in front of the follower, which closes on it (in generated traffic such a cut-in ended 4.7 m
+    # bumper to bumper)
+    ego, follower = _Car("E", 100.0, 2, 7.2), _Car("R", 88.0, 3, 7.2)
+    lane, _, info = SafetyFilter(mk.road4).filter(_obs(mk, ego, [follower]), 3, 9.1)
+    assert lane == 3 and not info.lane_held
+    lane, _, info = SafetyFilter(mk.road4).filter(_obs(mk, ego, [follower, _Car("L", 115.0, 3, 6.0)]), 3, 9.1)
+    assert lane == 2 and info.gate_blocker == "R"
+    # a plan that itself slows the ego counts the same way
+    lane, _, info = SafetyFilter(mk.road4).filter(_obs(mk, ego, [follower]), 3, 6.0)
+    assert lane == 2 and info.gate_blocker == "R"
+
+
 def test_gate_holds_a_cut_in_that_would_leave_less_than_d_safe_bumper_to_bumper(mk):
     # 8 m centre to centre is clear of the Euclidean 5.5 m, but a 3 m bumper gap in one lane is a lane-aware conflict
     flt = SafetyFilter(mk.road4)

@@ -114,7 +114,8 @@ class FilterParams:
     gate_horizon_s: float = 1.0  # [s] "immediate": constant-speed look-ahead of the lateral gate
     # A change is not started where, in the new lane, the bumper gap to the vehicle ahead or behind is under d_safe,
     # or would be within `gate_ttc_s` at the speeds of now (the time the follower needs to see the change and react,
-    # which runs while the change itself takes 2.5 s): what the lane-aware conflict
+    # which runs while the change itself takes 2.5 s; a follower's closing speed is against the slower of the ego's
+    # speed and what its lanes allow it, since it is about to slow to that): what the lane-aware conflict
     # metric counts. An approved plan leaves far more (the arbiter's headway rule); this catches a vehicle that did
     # not get where its plan said (held back, or a neighbour that braked) before it cuts in.
     gate_ttc_s: float = 2.0
@@ -460,6 +461,9 @@ class SafetyFilter:
         # the change's curved path costs the ego this much forward progress (most of it within ~1 s): a vehicle
         # behind in the new lane ends up that much closer than constant speeds say
         lag_m = lane_change_x_loss_m(obs.speed_mps, road.lane_width_m)
+        # the speed the ego is about to drive at: a follower in the new lane closes on that, not on the speed of now
+        # (a vehicle that cuts in while settling behind a slower leader brakes in front of its new follower)
+        pace_mps = min(obs.speed_mps, self._lane_speed(obs, road, set(occupied) | new_lanes, desired))
         for b in obs.neighbours:
             if not bsm_lanes(b, road) & new_lanes:
                 continue
@@ -474,7 +478,7 @@ class SafetyFilter:
             if dx > 0 and dv < 0 and dx - keep < dv * dv / (2 * p.max_decel_mps2):
                 return obs.lane, b.vehicle_id  # ahead, closing, and too close to brake for
             bumper_m = abs(dx) - (p.ego_length_m + b.length_m) / 2
-            closing_mps = -dv if dx > 0 else dv  # the follower of the two gaining on the leader
+            closing_mps = -dv if dx > 0 else b.speed_mps - pace_mps  # the follower of the two gaining on the leader
             # (with the same model-error margin as the lateral rule: the change's path and the others' speeds are
             # estimates, and a gap started at exactly d_safe ended under it)
             if bumper_m < p.d_safe_m + p.gate_margin_m + max(0.0, closing_mps) * p.gate_ttc_s:
