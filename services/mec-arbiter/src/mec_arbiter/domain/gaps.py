@@ -47,6 +47,7 @@ class AlignBounds:
     accel_mps2: float
     decel_mps2: float
     dt_s: float
+    speed_floor_mps: float = 0.0  # the aligning phase never drives slower (ArbiterLimits.revision_floor_mps)
 
 
 def _distance_m(v0: float, target_mps: float, n_steps: int, dt_s: float, dynamics: Dynamics) -> float:
@@ -124,7 +125,7 @@ def gap_alignments(
         col = steps(hold, bounds.dt_s)
         if col >= width:
             break
-        v_lo = max(0.0, v0 - bounds.decel_mps2 * hold)
+        v_lo = max(0.0, bounds.speed_floor_mps, v0 - bounds.decel_mps2 * hold)
         v_hi = min(bounds.speed_cap_mps, v0 + bounds.accel_mps2 * hold)
         if v_hi < v_lo:
             continue

@@ -38,6 +38,8 @@ def limits_from(values: dict[str, float | int]) -> ArbiterLimits:
     kept = {k: v for k, v in values.items() if k in known}
     # records decided before side-follow prediction existed carry no such key: re-decide them without it
     kept["side_follow"] = bool(kept.get("side_follow", False))
+    # ... and records decided before the revision floor existed without that
+    kept.setdefault("revision_floor_share", 0.0)
     return ArbiterLimits(**kept)  # type: ignore[arg-type]
 
 

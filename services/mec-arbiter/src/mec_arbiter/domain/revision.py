@@ -111,12 +111,14 @@ def _prim(lane: int, speed: float, hold: float) -> CandidatePrimitive:
     return CandidatePrimitive(lane, speed, round(hold, 6))
 
 
-def generate(request: IntentRequest, start: StartState, context: ArbitrationContext) -> Iterator[Candidate]:
+def generate(
+    request: IntentRequest, start: StartState, context: ArbitrationContext, floor_mps: float = 0.0
+) -> Iterator[Candidate]:
     """Candidate revisions of the request's plan, family by family, each family in increasing deviation.
 
-    Families: delay the first lane change; change speed (+-2, +-4 m/s within the limits) for a gap-opening
-    phase, then change lanes at that speed; hold in each intermediate lane of a multi-lane change; stop
-    short of the final lane (partial progress, with delays). See docs/arbitration.md.
+    Families: delay the first lane change; change speed (+-2, +-4 m/s within the limits, never below
+    `floor_mps`) for a gap-opening phase, then change lanes at that speed; hold in each intermediate lane of a
+    multi-lane change; stop short of the final lane (partial progress, with delays). See docs/arbitration.md.
     """
     prims = request.plan.primitives
     lane0 = start.lane
@@ -153,7 +155,7 @@ def generate(request: IntentRequest, start: StartState, context: ArbitrationCont
     for delta in SPEED_DELTAS_MPS:
         # rounded down to 0.1 mm/s so a speed at the limit stays within it
         v = math.floor(min(limit, max(0.0, start.speed_mps + delta)) * 1e4) / 1e4
-        if abs(v - start.speed_mps) < 0.5 or v in seen:
+        if abs(v - start.speed_mps) < 0.5 or v in seen or v < floor_mps - _EPS:
             continue
         seen.add(v)
         for hold in OPEN_HOLDS_S:
@@ -222,7 +224,8 @@ class RevisionMemo:
         same = old is not None and all(old[i] is key[i] for i in (0, 2, 3, 4))  # by identity, the start by value
         if not (same and _same_start(old[1], start)):
             self._key = key
-            self.candidates = list(generate(request, start, context))
+            floor_mps = limits.revision_floor_mps(context.road.speed_limit_mps, start.speed_mps)
+            self.candidates = list(generate(request, start, context, floor_mps))
             self.form_ok, self.eligible, self.gaps, self.batches = {}, {}, {}, {}
         return self.candidates
 
@@ -423,7 +426,8 @@ def _gap_candidates(
     accel = min(limits.accel_limit_mps2, constraints.max_accel_mps2)
     decel = min(limits.accel_limit_mps2, constraints.max_decel_mps2)
     cap = math.floor(min(context.road.speed_limit_mps, constraints.max_speed_mps) * 1e4) / 1e4
-    bounds = AlignBounds(start.x_m, start.speed_mps, cap, accel, decel, context.dt_s)
+    bounds = AlignBounds(start.x_m, start.speed_mps, cap, accel, decel, context.dt_s,
+                         limits.revision_floor_mps(context.road.speed_limit_mps, start.speed_mps))
     dynamics = limits.dynamics(context.road.lane_width_m)
     index = first_index
     for align in gap_alignments(traffic, prims[first].target_lane, bounds, rules, dynamics, memo=gap_memo):
