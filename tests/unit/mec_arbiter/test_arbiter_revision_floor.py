@@ -1,49 +1,50 @@
-"""A revision never has the requester drive slower than min(its speed, a share of the limit) to open or meet a gap."""
+"""A revision never has the requester hold less than half its speed to open or meet a gap (no crawl)."""
 
 from __future__ import annotations
 
-from mec_arbiter.domain import ArbiterLimits, revise
+from mec_arbiter.domain import ArbiterLimits, start_state
+from mec_arbiter.domain.gaps import AlignBounds, gap_alignments
 from mec_arbiter.domain.replay import limits_from
+from mec_arbiter.domain.revision import generate
+from mec_arbiter.domain.validator import build_traffic, rules_of
 
-SLOW_MPS = 8.3  # dense traffic, below the limit (13.89 m/s): the floor is 0.55 x 13.89 = 7.64 m/s
+V = 11.1111
+SLOW_MPS = 6.0  # in a slow lane a -4 m/s gap-opening phase would be a third of its speed
 
 
-def _boxed_lane_change(build):
-    """V1 in lane 1 asks for lane 2 now; V2 is level there and V3 22 m ahead of V2, so the only gap is behind V2.
+def _held_speeds(candidates) -> list[float]:
+    """The speed each candidate holds in the current lane before its first change (what the arbiter chose)."""
+    return [c.primitives[0].speed_mps for c in candidates]
 
-    Dropping back behind V2 is what a crawl does: the cheapest solo revision slows V1 by 4 m/s for seconds.
-    """
-    bsms = (build.bsm("V1", 1, 100.0, SLOW_MPS), build.bsm("V2", 2, 101.0, SLOW_MPS),
-            build.bsm("V3", 2, 123.0, SLOW_MPS))
+
+def test_no_gap_opening_speed_below_half_the_start_speed(build):
     req = build.request("V1", build.plan((2, SLOW_MPS, 2.5), (2, SLOW_MPS, 2.0)), lane=1, x_m=100.0,
-                        speed_mps=SLOW_MPS, horizon_s=4.5)
-    return req, build.context(bsms=bsms, effective_step=2)
+                        speed_mps=SLOW_MPS)
+    ctx = build.context(bsms=(build.bsm("V1", 1, 100.0, SLOW_MPS),), effective_step=2)
+    start = start_state(req, ctx)
+    floor = ArbiterLimits().revision_floor_mps(start.speed_mps)
+    assert abs(floor - SLOW_MPS / 2) < 0.2
+    unfloored = [c for c in generate(req, start, ctx) if c.family.startswith("speed")]
+    assert min(_held_speeds(unfloored)) < floor  # the -4 m/s family, as before
+    floored = [c for c in generate(req, start, ctx, floor) if c.family.startswith("speed")]
+    assert floored and min(_held_speeds(floored)) >= floor
+    assert {c.family for c in unfloored} - {c.family for c in floored} == {f"speed {SLOW_MPS - 4.0:.2f}"}
 
 
-def _lowest_speed(plan) -> float:
-    return min(p.speed_mps for p in plan.primitives)
-
-
-def test_a_revision_never_slows_a_vehicle_below_the_floor(build):
-    req, ctx = _boxed_lane_change(build)
-    floor = ArbiterLimits().revision_floor_mps(ctx.road.speed_limit_mps, SLOW_MPS)
-    assert 7.6 < floor < SLOW_MPS
-    without = revise(req, ctx, ArbiterLimits(revision_floor_share=0.0))
-    assert without.best is not None and _lowest_speed(without.best.plan) < floor - 1.0  # what it did before
-    with_floor = revise(req, ctx, ArbiterLimits())
-    tried = [f.plan for f in with_floor.finalists]
-    assert all(_lowest_speed(p) >= floor - 1e-6 for p in tried)
-    if with_floor.best is not None:
-        assert _lowest_speed(with_floor.best.plan) >= floor - 1e-6
-
-
-def test_the_floor_is_the_vehicles_own_speed_when_it_is_already_slower():
+def test_no_gap_alignment_below_the_floor(build):
+    # V1 level with P1 in lane 2 and a gap only well behind it: the shortest holds reach it by slowing hard
+    bsms = (build.bsm("V1", 1, 100.0), build.bsm("P0", 2, 60.0), build.bsm("P1", 2, 101.0), build.bsm("P2", 2, 123.0))
     limits = ArbiterLimits()
-    assert limits.revision_floor_mps(13.8889, 5.0) == 5.0  # never made slower still
-    assert abs(limits.revision_floor_mps(13.8889, 11.1) - 0.55 * 13.8889) < 1e-9
-    assert ArbiterLimits(revision_floor_share=0.0).revision_floor_mps(13.8889, 11.1) == 0.0
+    traffic = build_traffic(build.context(bsms=bsms), limits, "V1", 0, 80)
+    rules, dynamics = rules_of(limits), limits.dynamics(4.0)
+    unfloored = gap_alignments(traffic, 2, AlignBounds(100.0, V, 13.8889, 3.0, 6.0, 0.1), rules, dynamics)
+    floor = limits.revision_floor_mps(V)
+    assert any(a.speed_mps < floor for a in unfloored)
+    floored = gap_alignments(traffic, 2, AlignBounds(100.0, V, 13.8889, 3.0, 6.0, 0.1, floor), rules, dynamics)
+    assert floored and all(a.speed_mps >= floor - 1e-6 for a in floored)
 
 
 def test_records_decided_before_the_floor_are_re_decided_without_it():
     assert limits_from({}).revision_floor_share == 0.0
-    assert limits_from({"revision_floor_share": 0.55}).revision_floor_share == 0.55
+    assert limits_from({"revision_floor_share": 0.5}).revision_floor_share == 0.5
+    assert ArbiterLimits(revision_floor_share=0.0).revision_floor_mps(V) == 0.0

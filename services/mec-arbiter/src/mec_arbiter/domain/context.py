@@ -49,15 +49,16 @@ class ArbiterLimits:
     side_follow: bool = True
     side_follow_lead_m: float = 1.5
     side_follow_min_share: float = 0.55
-    # The speed a revision has the requester hold to open or meet a gap is never below min(its speed,
-    # `revision_floor_share` x the road's speed limit): lower, its connected neighbours one lane over pass it
-    # (their filter passes a vehicle under half its desired speed, so the side-follow prediction no longer
-    # holds) and it crawls on a free highway. Yields are bounded by the JointPolicy instead. 0: no floor.
-    revision_floor_share: float = 0.55
+    # The speed a revision has the requester hold to open or meet a gap is never below `revision_floor_share` of
+    # its speed at the start: slower, it crawls (the cheapest way to meet a gap behind is to slow hard for a
+    # short hold), and the traffic beside it, which drives about as fast as it did, passes it (the safety
+    # filter passes a vehicle under half of what its own lane allows), so the validator's prediction of that
+    # traffic would no longer hold. Yields are bounded by the JointPolicy instead. 0: no floor.
+    revision_floor_share: float = 0.5
 
-    def revision_floor_mps(self, speed_limit_mps: float, speed_mps: float) -> float:
-        """The lowest speed [m/s] the arbiter may choose for a vehicle now at `speed_mps` (never above it)."""
-        return max(0.0, min(speed_mps, self.revision_floor_share * speed_limit_mps))
+    def revision_floor_mps(self, speed_mps: float) -> float:
+        """The lowest speed [m/s] a revision may have a vehicle that starts at `speed_mps` hold."""
+        return max(0.0, self.revision_floor_share * speed_mps)
 
     def dynamics(self, lane_width_m: float) -> Dynamics:
         return Dynamics(

@@ -224,7 +224,7 @@ class RevisionMemo:
         same = old is not None and all(old[i] is key[i] for i in (0, 2, 3, 4))  # by identity, the start by value
         if not (same and _same_start(old[1], start)):
             self._key = key
-            floor_mps = limits.revision_floor_mps(context.road.speed_limit_mps, start.speed_mps)
+            floor_mps = limits.revision_floor_mps(start.speed_mps)
             self.candidates = list(generate(request, start, context, floor_mps))
             self.form_ok, self.eligible, self.gaps, self.batches = {}, {}, {}, {}
         return self.candidates
@@ -427,7 +427,7 @@ def _gap_candidates(
     decel = min(limits.accel_limit_mps2, constraints.max_decel_mps2)
     cap = math.floor(min(context.road.speed_limit_mps, constraints.max_speed_mps) * 1e4) / 1e4
     bounds = AlignBounds(start.x_m, start.speed_mps, cap, accel, decel, context.dt_s,
-                         limits.revision_floor_mps(context.road.speed_limit_mps, start.speed_mps))
+                         limits.revision_floor_mps(start.speed_mps))
     dynamics = limits.dynamics(context.road.lane_width_m)
     index = first_index
     for align in gap_alignments(traffic, prims[first].target_lane, bounds, rules, dynamics, memo=gap_memo):
