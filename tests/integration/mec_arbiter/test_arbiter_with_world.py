@@ -227,7 +227,9 @@ def test_the_property_tests_yield_counterexample_keeps_its_distance_in_the_real_
     )
     run = RunInfo(run_id="yield-cx", scenario=spec, mode="mind", seed=0)
     world = sim_world.World(spec, seed=0)
-    arb = ArbiterService("mec-w", RulesReasoner(), ArbiterLimits(), "world-test")
+    # decided as it was found, by an arbiter without the revision floor (its slow phase is under half of R's speed;
+    # with the floor the same request is NACKed): the world must still keep 5 m if such a decision is executed
+    arb = ArbiterService("mec-w", RulesReasoner(), ArbiterLimits(revision_floor_share=0.0), "world-test")
     arb.start_run(run)
     committed = {"P0": (Plan(primitives=(PlanPrimitive(target_lane=4, speed_mps=8.0, hold_s=1.0),)), 0)}
     cruise = {b.vehicle_id: (b.lane, b.speed_mps) for b in world.bsms()}
