@@ -26,6 +26,7 @@ from .dynamics import (
     LANE_CHANGE_X_LOSS_M2PS,
     LANE_CHANGE_X_LOSS_MAX_M,
     MAX_ACCEL_MPS2,
+    MAX_LATERAL_OFFSET_M,
     VEHICLE_LENGTH_M,
     VEHICLE_WIDTH_M,
     lane_change_x_loss_m,

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 VEHICLE_LENGTH_M = 5.0  # [m] highway-env's default vehicle length
 VEHICLE_WIDTH_M = 2.0  # [m]
+# [m] bound on a control's lateral offset from its lane's centre: a 2 m body inside a 4 m lane (the world clips
+# it further on narrower lanes)
+MAX_LATERAL_OFFSET_M = 1.0
 MAX_ACCEL_MPS2 = 6.0  # [m/s²] bound on |acceleration| enforced by the conductor's world, in every mode
 # [s] time a lane change occupies both lanes. Measured in the world: the reported lane
 # switches 0.4 s after the command and the offset to the new centre is < 0.2 m after 1.8 s at

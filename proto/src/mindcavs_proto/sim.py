@@ -8,6 +8,7 @@ from pydantic import Field
 
 from .audit import ActivePlan
 from .base import SCHEMA_VERSION, WireModel
+from .dynamics import MAX_LATERAL_OFFSET_M
 from .intent import DecisionKind, Directive
 from .kinematics import BSM
 from .scenario import ScenarioSpec
@@ -113,6 +114,14 @@ class Control(WireModel):
     turn_signal: int = Field(
         default=0, ge=-1, le=1, strict=True, exclude_if=lambda value: value == 0,
         description="+1: a change toward lane + 1 is wanted or due within a few seconds; -1 toward lane - 1; 0 off",
+    )
+    # Where in its lane the vehicle drives (omitted at 0, the lane centre): passing a vehicle one lane over, the two
+    # move apart sideways so that their centres stay d_safe apart (docs/vehicle.md, "Lateral clearance").
+    lateral_offset_m: float = Field(
+        default=0.0, ge=-MAX_LATERAL_OFFSET_M, le=MAX_LATERAL_OFFSET_M, allow_inf_nan=False,
+        exclude_if=lambda value: value == 0,
+        description="[m] offset from the target lane's centre line, + toward lane + 1; the world clips it so the "
+                    "body stays inside the lane",
     )
 
 

@@ -243,10 +243,12 @@ class MarlHighwayEnv(ParallelEnv):
             step_bsms = world.bsms() if self.safety_filter else ()
             for vid, st in self._state.items():
                 lane, speed = st.controller.target_lane, st.controller.target_speed_mps
-                if self.safety_filter:
+                offset_m = 0.0
+                if self.safety_filter:  # the filter and its lateral clearance, as the vehicle agent applies them
                     obs = observe(vid, step_bsms, spec.road, world.step, world.sim_time_s, with_scene=False)
                     lane, speed, _info = self._filters[vid].filter(obs, lane, speed)
-                world.apply_control(vid, lane, speed)
+                    offset_m = self._filters[vid].lateral_offset(obs, lane)
+                world.apply_control(vid, lane, speed, lateral_offset_m=offset_m)
             world.advance()
             for vid, d in _nearest_distances(vehicles).items():
                 if d < spec.d_safe_m - 1e-9:

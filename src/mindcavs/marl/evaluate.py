@@ -66,9 +66,11 @@ def run_scenario(scenario: ScenarioSpec, seed: int, net: nn.Module, settings: Ev
             obs = observe(vid, bsms, road, world.step, world.sim_time_s)
             shared = _noisy(bsms, vid, rng, settings)
             target_lane, target_speed_mps = policy.act(obs, shared, road)
-            if safety_filter:
+            offset_m = 0.0
+            if safety_filter:  # the filter and its lateral clearance, as the vehicle agent applies them
                 target_lane, target_speed_mps, _info = filters[vid].filter(obs, target_lane, target_speed_mps)
-            world.apply_control(vid, target_lane, target_speed_mps)
+                offset_m = filters[vid].lateral_offset(obs, target_lane)
+            world.apply_control(vid, target_lane, target_speed_mps, lateral_offset_m=offset_m)
         world.advance()
     return compute_metrics(scenario, frames)
 

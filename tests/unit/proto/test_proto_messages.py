@@ -96,6 +96,18 @@ def test_decode_rejects_unknown_fields_and_names_the_field():
         decode(Control, b"not json")
 
 
+def test_a_control_lateral_offset_is_bounded_finite_and_omitted_at_the_centre():
+    base = dict(run_id="r", vehicle_id="V1", step=0, target_lane=1, target_speed_mps=10)
+    assert "lateral_offset_m" not in encode(Control(**base)).decode()  # controls of old keep their bytes
+    shifted = Control(**base, lateral_offset_m=-0.7)
+    assert decode(Control, encode(shifted)).lateral_offset_m == -0.7
+    for bad in ("1.5", "-2", "NaN", "Infinity"):
+        data = json.loads(encode(Control(**base)))
+        raw = json.dumps(data)[:-1] + f', "lateral_offset_m": {bad}}}'
+        with pytest.raises(DecodeError, match="lateral_offset_m"):
+            decode(Control, raw.encode())
+
+
 def test_lane_zero_is_refused_because_lanes_start_at_one():
     with pytest.raises(ValueError):
         BSM(vehicle_id="V1", step=0, sim_time_s=0, x_m=0, y_m=0, speed_mps=1, heading_rad=0, lane=0)

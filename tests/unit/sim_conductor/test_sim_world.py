@@ -241,3 +241,23 @@ def test_a_turn_signal_shows_in_the_bsms_after_the_step_it_was_sent_and_goes_off
     world.advance()
     assert (bsm(world, "V1").turn_signal, bsm(world, "V2").turn_signal) == (0, 0)
     assert "turn_signal" not in bsm(world, "V1").model_dump_json()  # off: the BSM keeps the bytes it had
+
+
+def test_a_lateral_offset_moves_the_vehicle_beside_its_lane_centre_inside_the_lane_and_back() -> None:
+    world = World(load_scenario("S1"))
+    run(world, 3.0, {})
+    before = bsm(world, "V2").y_m
+    for _ in range(30):  # 3 s: the world's steering settles an offset in about that time
+        world.apply_control("V1", 1, 11.1111, lateral_offset_m=-0.7)
+        world.apply_control("V2", 2, 11.1111, lateral_offset_m=5.0)  # more than the lane has room for: clipped
+        world.advance()
+    v1, v2 = bsm(world, "V1"), bsm(world, "V2")
+    assert v1.y_m == pytest.approx(-0.7, abs=0.02) and v1.lane == 1
+    assert v2.y_m == pytest.approx(before + 1.0, abs=0.03) and v2.lane == 2  # body edge on the lane line, not over
+    for _ in range(40):
+        world.apply_control("V1", 1, 11.1111)
+        world.apply_control("V2", 2, 11.1111)
+        world.advance()
+    assert bsm(world, "V1").y_m == pytest.approx(0.0, abs=0.02)
+    assert bsm(world, "V2").y_m == pytest.approx(4.0, abs=0.02)
+

@@ -96,7 +96,7 @@ def run_closed_loop(scenario: ScenarioSpec, mode: str = "mind", seed: int = 0, s
             out = agent.on_tick(obs, step, t_s)
             lane, speed, _ = filters[vid].filter(obs, out.target_lane, out.target_speed_mps)
             signal = turn_signal(obs.lane, out.target_lane) or agent.lane_change_due(obs.lane, step)
-            world.apply_control(vid, lane, max(0.0, speed), signal)
+            world.apply_control(vid, lane, max(0.0, speed), signal, filters[vid].lateral_offset(obs, lane))
             if out.request is not None:
                 submitted[out.request.request_id] = out.request
                 result.requests.append(out.request)

@@ -403,7 +403,8 @@ class Conductor:
             for vehicle_id, control in sorted(controls.items()):
                 if vehicle_id not in connected:
                     continue  # background traffic drives itself; a stray agent of that id is not listened to
-                world.apply_control(vehicle_id, control.target_lane, control.target_speed_mps, control.turn_signal)
+                world.apply_control(vehicle_id, control.target_lane, control.target_speed_mps, control.turn_signal,
+                                    control.lateral_offset_m)
                 if control.request_id:
                     requests.append(control.request_id)
                     request_regions.append(control.request_region or "")

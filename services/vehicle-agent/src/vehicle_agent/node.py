@@ -301,7 +301,7 @@ class AgentNode:
         except Exception:  # a policy bug must not leave the conductor without a control: keep lane, slow down
             log.exception("%s: policy failed at step %d; keeping lane", self.vehicle_id, tick.step)
             target_lane, target_speed, status, request_id = obs.lane, max(0.0, obs.speed_mps - 3.0), "fallback", None
-        lane, speed, info = self._safe(obs, int(target_lane), float(target_speed))
+        lane, speed, info, offset_m = self._safe(obs, int(target_lane), float(target_speed))
         stats = self._stats
         stats.steps += 1
         stats.statuses[status] = stats.statuses.get(status, 0) + 1
@@ -320,7 +320,7 @@ class AgentNode:
             target_speed_mps=max(0.0, speed), status=status, request_id=request_id,
             request_region=self._request_region if request_id is not None else None, directive_id=directive_id,
             directive_complied=None if directive_id is None else not (info.speed_reduced or info.lane_held),
-            turn_signal=signal,
+            turn_signal=signal, lateral_offset_m=offset_m,
         )
         bus.put_signed(self._control_pub, control, identity=self._identity, kind="control")
 
@@ -371,16 +371,18 @@ class AgentNode:
             target_lane, target_speed = obs.lane, obs.speed_mps
         return int(target_lane), float(target_speed), status, request_id
 
-    def _safe(self, obs: Observation, lane: int, speed: float) -> tuple[int, float, FilterInfo]:
-        """The safety filter under the policy's command; should it ever fail, brake in the current lane."""
+    def _safe(self, obs: Observation, lane: int, speed: float) -> tuple[int, float, FilterInfo, float]:
+        """The safety filter under the policy's command, and the lateral offset in the lane it keeps; should the
+        filter ever fail, brake in the current lane, on its centre line."""
         assert self._filter is not None
         try:
-            return self._filter.filter(obs, lane, speed)
+            safe_lane, safe_speed, info = self._filter.filter(obs, lane, speed)
+            return safe_lane, safe_speed, info, self._filter.lateral_offset(obs, safe_lane)
         except Exception:
             log.exception("%s: safety filter failed at step %d; braking in lane", self.vehicle_id, obs.step)
             p = self._filter.params
             braking = max(0.0, obs.speed_mps - p.speed_tau_s * p.max_decel_mps2)
-            return obs.lane, braking, FilterInfo(desired_lane=lane, desired_speed_mps=speed, speed_reduced=True)
+            return obs.lane, braking, FilterInfo(desired_lane=lane, desired_speed_mps=speed, speed_reduced=True), 0.0
 
     def _check_arbiter(self, obs: Observation, step: int) -> None:
         """Deliver an arbiter loss (liveliness gone) to the state machine once, at the next step."""

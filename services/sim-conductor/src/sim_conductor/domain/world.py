@@ -34,7 +34,10 @@ _EXIT_NODE = "exit"
 
 
 class ConductedVehicle(ControlledVehicle):
-    """highway-env's two-loop controlled vehicle with acceleration bounded to ±MAX_ACCELERATION_MPS2."""
+    """highway-env's two-loop controlled vehicle with acceleration bounded to ±MAX_ACCELERATION_MPS2, steering to
+    its target lane's centre line or to a line `lateral_offset_m` beside it (+ toward the next lane's number)."""
+
+    lateral_offset_m: float = 0.0
 
     def clip_actions(self) -> None:
         """Clip as highway-env does, then bound acceleration (also the crash braking, which would exceed it)."""
@@ -64,7 +67,10 @@ class ConductedVehicle(ControlledVehicle):
         lane_coords = target_lane.local_coordinates(self.position)
         lane_next_coords = lane_coords[0] + self.speed * self.TAU_PURSUIT
         lane_future_heading = target_lane.heading_at(lane_next_coords)
-        lateral_speed_command = -self.KP_LATERAL * lane_coords[1]
+        # an offset of 0 leaves highway-env's arithmetic untouched (x - 0.0 would be the same float, but the branch
+        # says so): a run that never offsets is the library's bit for bit
+        lateral_error_m = lane_coords[1] - self.lateral_offset_m if self.lateral_offset_m else lane_coords[1]
+        lateral_speed_command = -self.KP_LATERAL * lateral_error_m
         heading_command = np.arcsin(_clip(lateral_speed_command / utils.not_zero(self.speed), -1, 1))
         heading_ref = lane_future_heading + _clip(heading_command, -np.pi / 4, np.pi / 4)
         heading_rate_command = self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
@@ -225,10 +231,13 @@ class World:
 
     # --- commands -------------------------------------------------------------------------------------------------
 
-    def apply_control(self, vehicle_id: str, target_lane: int, target_speed_mps: float, turn_signal: int = 0) -> None:
+    def apply_control(self, vehicle_id: str, target_lane: int, target_speed_mps: float, turn_signal: int = 0,
+                      lateral_offset_m: float = 0.0) -> None:
         """Set a vehicle's lane and speed targets; the low-level controllers track them from the next advance().
 
         `turn_signal` (-1, 0, +1) shows in the vehicle's BSMs after that advance (off for a vehicle that sent none).
+        `lateral_offset_m` moves the line the steering follows beside the target lane's centre (+ toward lane + 1),
+        clipped so that the body stays inside the lane.
 
         `target_lane` is paper-numbered and clipped to the lanes of the road segment the vehicle is on (the exit
         lane exists only where the exit runs); the speed is clipped to [0, MAX_TARGET_SPEED_MPS].
@@ -243,6 +252,9 @@ class World:
         index = int(np.clip(int(target_lane) - 1, 0, lanes_here - 1))
         vehicle.target_lane_index = (_from, _to, index)
         vehicle.target_speed = float(np.clip(target_speed_mps, 0.0, MAX_TARGET_SPEED_MPS))
+        if isinstance(vehicle, ConductedVehicle):
+            room_m = max(0.0, (self._scenario.road.lane_width_m - float(vehicle.WIDTH)) / 2)
+            vehicle.lateral_offset_m = _clip(float(lateral_offset_m), -room_m, room_m) + 0.0
         if turn_signal:
             self._signals[vehicle_id] = 1 if turn_signal > 0 else -1
         else:

@@ -39,6 +39,7 @@ from .planner import (
     goal_satisfied,
     propose,
 )
+from .safety_filter import DEFAULT_FILTER
 
 # [s] a planned lane change is signalled this long before it is due (drivers signal about 3 s ahead; a follower at
 # 11 m/s drops back the ~7 m a change needs in about that time at the filter's courtesy rate)
@@ -57,6 +58,7 @@ REPLAN_LEAD_S = 1.0  # [s] a plan that stops short of the goal is followed up th
 # planned for someone else
 LATE_CHANGE_S = 1.0
 LANE_CENTRED_M = 0.5  # [m] lateral offset from the lane centre under which a change has not begun
+CLEARANCE_SHIFT_M = DEFAULT_FILTER.clearance_shift_m  # [m] a vehicle keeping its lane may drive this far off centre
 _EPS = 1e-9
 
 
@@ -471,7 +473,8 @@ class MindAgent:
         begin = starts[index]
         if index > 0:
             begin = max(begin, starts[index - 1] + int(round(LANE_CHANGE_S / self.dt_s + _EPS)))
-        centred = abs(obs.y_m - (obs.lane - 1) * self.road.lane_width_m) < LANE_CENTRED_M
+        # (a vehicle keeping its lane may drive up to the filter's clearance shift off the centre line)
+        centred = abs(obs.y_m - (obs.lane - 1) * self.road.lane_width_m) < LANE_CENTRED_M + CLEARANCE_SHIFT_M
         return centred and step - begin >= int(round(LATE_CHANGE_S / self.dt_s + _EPS))
 
     def _may_replan_during(self, ex: PlanExecutor, obs: Observation, step: int) -> bool:

@@ -22,6 +22,10 @@ in the next lane counts as a gap violation although the two bodies are 2 m apart
 a vehicle ahead of it one lane over (dy < d_safe + margin) is decided on lateral clearance and on what not passing
 would cost (`_side`); it is kept ahead by sqrt((d_safe + margin)^2 - dy^2):
 - body closer sideways than `min_lateral_clearance_m` (it drifts toward the ego's lane): a side row, never passed;
+- at least d_safe + `lateral_pass_margin_m` away sideways: passed. Lateral clearance makes that the usual case
+  between connected vehicles: each one that keeps its lane drives `clearance_shift_m` off its centre line, away
+  from a vehicle one lane over that it is or will soon be level with (`lateral_offset`, sent in the control), so
+  two of them pass 5.4 m apart (the body still 0.3 m inside the lane line);
 - slower than `pass_below_share` (half) of the speed the ego's own lane allows (its desired speed, or a slower
   vehicle ahead in its lane within `pass_lookahead_s` at that speed): passed (no constraint). In a jam that holds
   every lane, passing a crawling neighbour gains nothing and crawls level with it for seconds;
@@ -119,6 +123,15 @@ class FilterParams:
     # metric counts. An approved plan leaves far more (the arbiter's headway rule); this catches a vehicle that did
     # not get where its plan said (held back, or a neighbour that braked) before it cuts in.
     gate_ttc_s: float = 2.0
+    # Lateral clearance: a vehicle that keeps its lane moves this far from its lane's centre, away from a vehicle one
+    # lane over that it is, or within `clearance_lead_s` will be, level with (two connected vehicles doing so are
+    # 4 + 2 * 0.7 = 5.4 m apart: the world's steering settles 0.6 m of a shift in ~1.2 s, measured); a side vehicle
+    # at least `d_safe_m + lateral_pass_margin_m` away sideways is passed (centre distance never under d_safe).
+    # 0 switches both off.
+    clearance_shift_m: float = 0.7
+    clearance_lead_s: float = 2.0
+    clearance_release_m: float = 2.0  # [m] a shift is held this much longer than it is started (no flapping)
+    lateral_pass_margin_m: float = 0.2
     ego_length_m: float = VEHICLE_LENGTH_M
     ego_width_m: float = VEHICLE_WIDTH_M
 
@@ -290,11 +303,54 @@ class SafetyFilter:
         behind_m = math.sqrt(keep**2 - dy**2)
         if dy - (p.ego_width_m + b.width_m) / 2 < p.min_lateral_clearance_m:
             return "row", behind_m  # too close sideways to pass at all
+        if p.clearance_shift_m > 0 and dy >= p.d_safe_m + p.lateral_pass_margin_m:
+            return "pass", behind_m  # the two have moved apart sideways: level, their centres stay d_safe apart
         if b.speed_mps < pass_below_mps:
             return "pass", behind_m  # staying behind would halve the speed the ego's lane allows: pass it
         if dx >= behind_m:
             return "row", behind_m
         return ("drop" if dx >= p.level_tolerance_m else "pass"), behind_m
+
+    def lateral_offset(self, obs: Observation, lane: int) -> float:
+        """Where in its lane the ego should drive [m from the centre, + toward lane + 1]: `clearance_shift_m` away
+        from the vehicles one lane over on one side that it is, or within `clearance_lead_s` at their closing speed
+        will be, within the Euclidean zone of (level, d_safe + margin centre to centre); 0 (the centre) while it
+        changes lanes, when there are such vehicles on both sides, or when there are none."""
+        p = self.params
+        road = self.road
+        if p.clearance_shift_m <= 0 or lane != obs.lane:
+            return 0.0
+        keep = p.d_safe_m + p.margin_m
+        width = road.lane_width_m
+        if width >= keep:
+            return 0.0  # lanes this wide keep the zone without moving
+        zone_m = math.sqrt(keep**2 - width**2)
+        centre = lane_centre_y_m(obs.lane, road)
+        now_m = obs.y_m - centre
+        away_from = -1 if now_m > 0.1 else 1 if now_m < -0.1 else 0  # the side it has already moved away from
+        own = ego_lanes(obs, road, p.ego_width_m)
+        sides: set[int] = set()
+        for b in obs.neighbours:
+            dy = b.y_m - centre
+            if abs(dy) >= 1.5 * width or bsm_lanes(b, road) & own:
+                continue  # not one lane over (a vehicle overlapping the ego's lane is a leader or a follower)
+            side = 1 if dy > 0 else -1
+            dx = b.x_m - obs.x_m
+            closing = obs.speed_mps - b.speed_mps if dx > 0 else b.speed_mps - obs.speed_mps
+            window = zone_m + max(0.0, closing) * p.clearance_lead_s
+            if side == away_from:  # already moved away from that side: hold it a little longer
+                window += p.clearance_release_m
+            if abs(dx) < window:
+                sides.add(side)
+        room_m = max(0.0, (width - p.ego_width_m) / 2)
+        shift_m = min(p.clearance_shift_m, room_m)
+        if away_from in sides:
+            # Committed: a vehicle on the other side coming near does not pull it back to the centre while it is
+            # level with the one it moved away from (that one may be passing on the clearance)
+            return -away_from * shift_m
+        if len(sides) != 1:
+            return 0.0
+        return -sides.pop() * shift_m
 
     def _lane_speed(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> float:
         """The speed the ego's own lanes allow: its desired speed, or a slower vehicle ahead in them (or signalling
