@@ -132,6 +132,9 @@ class FilterParams:
     clearance_lead_s: float = 2.0
     clearance_release_m: float = 2.0  # [m] a shift is held this much longer than it is started (no flapping)
     lateral_pass_margin_m: float = 0.2
+    # [m/s] a shift moving sideways slower than this has arrived (what the lane-aware metric counts as not heading
+    # into the next lane)
+    clearance_settled_mps: float = 0.1
     ego_length_m: float = VEHICLE_LENGTH_M
     ego_width_m: float = VEHICLE_WIDTH_M
 
@@ -346,11 +349,42 @@ class SafetyFilter:
         shift_m = min(p.clearance_shift_m, room_m)
         if away_from in sides:
             # Committed: a vehicle on the other side coming near does not pull it back to the centre while it is
-            # level with the one it moved away from (that one may be passing on the clearance)
-            return -away_from * shift_m
+            # level with the one it moved away from (that one may be passing on the clearance) once it has got
+            # there; while it is still moving sideways it is heading for that lane, and moves on only with room there
+            settled = (abs(obs.speed_mps * math.sin(obs.heading_rad)) <= p.clearance_settled_mps
+                       and abs(now_m) >= shift_m - 0.1)
+            if settled or self._room_toward(obs, road, obs.lane - away_from):
+                return -away_from * shift_m
+            return 0.0
         if len(sides) != 1:
             return 0.0
-        return -sides.pop() * shift_m
+        side = sides.pop()
+        if not self._room_toward(obs, road, obs.lane - side):
+            return 0.0
+        return -side * shift_m
+
+    def _room_toward(self, obs: Observation, road: RoadSpec, lane: int) -> bool:
+        """Whether the ego may drift toward `lane` (the one beside it on the side it would move to): nobody there
+        within d_safe + margin bumper to bumper, or closing to that within `gate_ttc_s`. Moving toward a lane is
+        how a lane change begins, so it is done only where one could begin; a shift already made is held."""
+        p = self.params
+        lane_y_m = lane_centre_y_m(lane, road)
+        for b in obs.neighbours:
+            # in that lane (its body at its heading overlapping it: a vehicle ending a lane change beyond it still
+            # sweeps it), or on its way there: signalling into it, or moving sideways toward it from beyond it
+            reach_m = b.width_m / 2 * abs(math.cos(b.heading_rad)) + b.length_m / 2 * abs(math.sin(b.heading_rad))
+            overlaps = abs(b.y_m - lane_y_m) < road.lane_width_m / 2 + reach_m
+            toward_mps = b.speed_mps * math.sin(b.heading_rad) * (1 if lane_y_m > b.y_m else -1)
+            if (not overlaps and lane not in bsm_lanes(b, road) and not signals_into(b, (lane,))
+                    and not (toward_mps > p.clearance_settled_mps
+                             and abs(b.y_m - lane_y_m) < 2 * road.lane_width_m)):
+                continue
+            dx = b.x_m - obs.x_m
+            bumper_m = abs(dx) - (p.ego_length_m + b.length_m) / 2
+            closing = obs.speed_mps - b.speed_mps if dx > 0 else b.speed_mps - obs.speed_mps
+            if bumper_m < p.d_safe_m + p.margin_m + max(0.0, closing) * p.gate_ttc_s:
+                return False
+        return True
 
     def _lane_speed(self, obs: Observation, road: RoadSpec, lanes: set[int], desired: float) -> float:
         """The speed the ego's own lanes allow: its desired speed, or a slower vehicle ahead in them (or signalling
