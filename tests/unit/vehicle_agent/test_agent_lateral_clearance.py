@@ -127,3 +127,26 @@ def test_a_side_vehicle_d_safe_away_sideways_is_passed_and_one_closer_is_not(mk)
     flt.reset()
     _, speed, info = flt.filter(mk.obs("E", [mk.bsm("E", 0.0, 1, y_m=-SHIFT_M), half]), 1, CRUISE)
     assert speed < CRUISE
+
+
+def test_it_drifts_toward_a_lane_only_where_a_lane_change_could_begin(mk):
+    # Moving sideways toward a lane is how a change into it begins (and what the lane-aware metric reads as one), so
+    # the ego in Lane 2, level with N in Lane 1, moves toward Lane 3 only with room there
+    flt = SafetyFilter(mk.road4)
+    road = mk.road4
+    level = mk.bsm("N", 1.0, 1)
+    assert flt.lateral_offset(mk.obs("E", [mk.bsm("E", 0.0, 2), level], road), 2) == pytest.approx(SHIFT_M)
+    close_in_lane_3 = mk.bsm("C", 9.0, 3)  # 4 m bumper to bumper
+    assert flt.lateral_offset(mk.obs("E", [mk.bsm("E", 0.0, 2), level, close_in_lane_3], road), 2) == 0.0
+    signalling = mk.bsm("S", 9.0, 4).model_copy(update={"turn_signal": -1})  # about to change into Lane 3
+    assert flt.lateral_offset(mk.obs("E", [mk.bsm("E", 0.0, 2), level, signalling], road), 2) == 0.0
+    ending_change = mk.bsm("X", 9.0, 4, y_m=11.2).model_copy(update={"heading_rad": 0.2})  # its body sweeps Lane 3
+    assert flt.lateral_offset(mk.obs("E", [mk.bsm("E", 0.0, 2), level, ending_change], road), 2) == 0.0
+    far = mk.bsm("F", 30.0, 3)
+    assert flt.lateral_offset(mk.obs("E", [mk.bsm("E", 0.0, 2), level, far], road), 2) == pytest.approx(SHIFT_M)
+    # half-way there and still moving: it stops where it is (back to the centre would close the gap of a pass under
+    # way); once there it stays (no longer moving sideways)
+    moving = mk.bsm("E", 0.0, 2, y_m=4.4).model_copy(update={"heading_rad": 0.03})
+    assert flt.lateral_offset(mk.obs("E", [moving, level, close_in_lane_3], road), 2) == pytest.approx(0.4)
+    arrived = mk.bsm("E", 0.0, 2, y_m=4.0 + SHIFT_M)
+    assert flt.lateral_offset(mk.obs("E", [arrived, level, close_in_lane_3], road), 2) == pytest.approx(SHIFT_M)

@@ -349,13 +349,14 @@ class SafetyFilter:
         shift_m = min(p.clearance_shift_m, room_m)
         if away_from in sides:
             # Committed: a vehicle on the other side coming near does not pull it back to the centre while it is
-            # level with the one it moved away from (that one may be passing on the clearance) once it has got
-            # there; while it is still moving sideways it is heading for that lane, and moves on only with room there
+            # level with the one it moved away from (that one may be passing on the clearance). Still on its way
+            # out it is heading for the lane on that side, and goes on only with room there; without, it stops
+            # where it is (back to the centre would close the gap of a pass under way)
             settled = (abs(obs.speed_mps * math.sin(obs.heading_rad)) <= p.clearance_settled_mps
                        and abs(now_m) >= shift_m - 0.1)
             if settled or self._room_toward(obs, road, obs.lane - away_from):
                 return -away_from * shift_m
-            return 0.0
+            return round(max(-shift_m, min(shift_m, now_m)), 4)
         if len(sides) != 1:
             return 0.0
         side = sides.pop()
