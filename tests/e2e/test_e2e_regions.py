@@ -21,10 +21,14 @@ SEED = "5"
 
 
 def _scenario(tmp_path: Path) -> Path:
-    """24 vehicles (18 connected) on 4 lanes, the road split in two regions that the traffic crosses mid-run."""
+    """24 vehicles (18 connected) on 4 lanes, the road split in two regions that the traffic crosses mid-run.
+
+    The generator's seed is one whose traffic (with run seed SEED) has decisions that a plan handed over from the
+    other region changes, which is what the first test needs to see; any change to how vehicles drive can move
+    that (lateral clearance did: seed 11 had such decisions before it, none after; 15 has three)."""
     scenario = tmp_path / "split24.toml"
     made = run_mindcavs("scenario", "generate", "--vehicles", "24", "--connected-share", "0.75", "--goal-share",
-                        "0.5", "--lanes", "4", "--seed", "11", "--regions", "2", "--out", str(scenario))
+                        "0.5", "--lanes", "4", "--seed", "15", "--regions", "2", "--out", str(scenario))
     assert made.returncode == 0, made.stdout + made.stderr
     return scenario
 
