@@ -317,8 +317,9 @@ class SafetyFilter:
     def lateral_offset(self, obs: Observation, lane: int) -> float:
         """Where in its lane the ego should drive [m from the centre, + toward lane + 1]: `clearance_shift_m` away
         from the vehicles one lane over on one side that it is, or within `clearance_lead_s` at their closing speed
-        will be, within the Euclidean zone of (level, d_safe + margin centre to centre); 0 (the centre) while it
-        changes lanes, when there are such vehicles on both sides, or when there are none."""
+        will be, within the Euclidean zone of (level, d_safe + margin centre to centre), if there is room on the side
+        it moves to (`_room_toward`); 0 (the centre) while it changes lanes, when there are such vehicles on both
+        sides, or when there are none. A shift already begun is held while its vehicle is near (see below)."""
         p = self.params
         road = self.road
         if p.clearance_shift_m <= 0 or lane != obs.lane:
