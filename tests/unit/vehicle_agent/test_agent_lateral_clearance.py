@@ -70,10 +70,6 @@ def test_without_lateral_clearance_the_faster_vehicle_stays_behind():
     assert e.x_m < n.x_m and closest >= DEFAULT_FILTER.d_safe_m and widest < 1e-6
 
 
-def _obs(mk, ego_y_m: float = 0.0, others=(), ego_speed_mps: float = CRUISE):
-    return mk.obs("E", [mk.bsm("E", 0.0, 1, ego_speed_mps, y_m=ego_y_m), *others])
-
-
 def test_the_offset_points_away_from_a_vehicle_one_lane_over_that_is_or_soon_will_be_level(mk):
     flt = SafetyFilter(mk.road4)
     road = mk.road4

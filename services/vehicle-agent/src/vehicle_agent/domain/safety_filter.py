@@ -340,8 +340,7 @@ class SafetyFilter:
                 continue  # not one lane over (a vehicle overlapping the ego's lane is a leader or a follower)
             side = 1 if dy > 0 else -1
             dx = b.x_m - obs.x_m
-            closing = obs.speed_mps - b.speed_mps if dx > 0 else b.speed_mps - obs.speed_mps
-            window = zone_m + max(0.0, closing) * p.clearance_lead_s
+            window = zone_m + _closing_mps(obs, b, dx) * p.clearance_lead_s
             if side == away_from:  # already moved away from that side: hold it a little longer
                 window += p.clearance_release_m
             if abs(dx) < window:
@@ -383,8 +382,7 @@ class SafetyFilter:
                 continue
             dx = b.x_m - obs.x_m
             bumper_m = abs(dx) - (p.ego_length_m + b.length_m) / 2
-            closing = obs.speed_mps - b.speed_mps if dx > 0 else b.speed_mps - obs.speed_mps
-            if bumper_m < p.d_safe_m + p.margin_m + max(0.0, closing) * p.gate_ttc_s:
+            if bumper_m < p.d_safe_m + p.margin_m + _closing_mps(obs, b, dx) * p.gate_ttc_s:
                 return False
         return True
 
@@ -602,6 +600,11 @@ class SafetyFilter:
             if _closest_m(dx, dv, p.dt_s, steps) < zone_m:
                 return b.vehicle_id
         return None
+
+
+def _closing_mps(obs: Observation, b: BSM, dx_m: float) -> float:
+    """How fast the ego and `b`, `dx_m` ahead of it (behind when negative), close in on each other (0 if not)."""
+    return max(0.0, obs.speed_mps - b.speed_mps if dx_m > 0 else b.speed_mps - obs.speed_mps)
 
 
 def _closest_m(dx_m: float, dv_mps: float, dt_s: float, steps: int) -> float:
